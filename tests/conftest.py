@@ -1,0 +1,58 @@
+"""Shared fixtures. Small synthetic cases are made once per session from the shipped liver."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+CASES = ROOT / "cases"
+SHARED_DATA = ROOT.parent / "shared" / "data"
+LIVER = CASES / "p2ilf-rigid" / "preop.ply"
+
+
+def shared_mesh(rel: str) -> Path:
+    """A mesh from ../shared/data; tests that need it fail loudly if it is missing."""
+    p = SHARED_DATA / rel
+    if not p.exists():
+        pytest.fail(f"{p} is missing: the real liver meshes of ../shared/data are needed for this test")
+    return p
+
+
+@pytest.fixture(scope="session")
+def liver_mesh():
+    from v2r.case import load_mesh
+
+    return load_mesh(LIVER)
+
+
+@pytest.fixture(scope="session")
+def small_settings():
+    from v2r.synth import SynthSettings
+
+    return SynthSettings(width=320, height=180, occluders=(1, 1), max_points=3000)
+
+
+@pytest.fixture(scope="session")
+def small_case_dir(tmp_path_factory, liver_mesh, small_settings):
+    """A deformed 320 x 180 synthetic case on disk (do not modify; copy it first)."""
+    from v2r.case import save_case
+    from v2r.synth import synthesize
+
+    out = tmp_path_factory.mktemp("cases") / "small"
+    save_case(synthesize(liver_mesh, 11, small_settings, source="p2ilf"), out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def small_case(small_case_dir):
+    from v2r.case import load_case
+
+    return load_case(small_case_dir)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _headless():
+    os.environ.setdefault("MPLBACKEND", "Agg")

@@ -1,0 +1,121 @@
+"""The ``v2r`` command line: parse, call the library, print. Bad input exits 2 with one line."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .errors import InputError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="v2r: visibility-aware 3D-2D registration of a preoperative liver to laparoscopic views (mm).")
+
+
+def _fail(msg: str, code: int = 2):
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+def cli_errors(fn):
+    """Turn InputError into a one-line message and exit code 2 (no traceback)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except InputError as e:
+            _fail(str(e))
+
+    return wrapper
+
+
+def parse_range(text: str, cast=float) -> tuple:
+    """'0.1-0.4' or '0.25' -> (low, high)."""
+    try:
+        parts = [cast(p) for p in text.split("-", 1)] if "-" in text.lstrip("-") else [cast(text)] * 2
+    except ValueError:
+        raise InputError(None, f"expected a number or a range LOW-HIGH, got {text!r}") from None
+    lo, hi = parts
+    if lo > hi:
+        raise InputError(None, f"range {text!r} has low > high")
+    return lo, hi
+
+
+@app.command()
+@cli_errors
+def check(case_dir: Path = typer.Argument(..., help="case folder (docs/case-format.md)")):
+    """Validate a case and print a short summary."""
+    from .case import load_case
+    from .summary import describe_case
+
+    case = load_case(case_dir)
+    for line in describe_case(case):
+        typer.echo(line)
+    typer.echo("ok")
+
+
+@app.command()
+@cli_errors
+def synth(
+    out_dir: Path = typer.Argument(..., help="folder to write the case to"),
+    mesh: Path = typer.Option(..., help="preop liver mesh (PLY/OBJ/STL/OFF, mm)"),
+    mesh_scale: float = typer.Option(1.0, help="multiply the mesh's coordinates first (for meshes in other units)"),
+    seed: int = typer.Option(0, help="random seed: same seed, same case"),
+    views: int = typer.Option(3, min=1, help="number of views F"),
+    deform: str = typer.Option("smooth", help="deformation: none | smooth"),
+    amplitude: str = typer.Option("5-20", help="maximum displacement, mm (value or LOW-HIGH)"),
+    visible_fraction: str = typer.Option("0.1-0.4", help="fraction of the surface seen (value or LOW-HIGH)"),
+    width: int = typer.Option(960, min=16, help="image width, px (intrinsics scaled from the camera)"),
+    height: int = typer.Option(540, min=16, help="image height, px"),
+    camera: Optional[Path] = typer.Option(None, help="camera.json with the intrinsics to use "
+                                                     "(default: the P2ILF laparoscope, 1920 x 1080)"),
+    occluders: str = typer.Option("0-2", help="number of instruments (value or LOW-HIGH)"),
+    noise: bool = typer.Option(True, help="monocular-style depth noise, bias and outliers"),
+    scale: float = typer.Option(1.0, help="true scale of the similarity transform"),
+    max_points: int = typer.Option(8000, help="points kept per view"),
+    depth: bool = typer.Option(False, help="also write depth.npy"),
+    image: bool = typer.Option(True, help="write a shaded image.png"),
+    ignore: bool = typer.Option(True, help="write ignore.png where instruments hide the liver"),
+    overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
+):
+    """Write a synthetic case with ground truth (gt/) from a real liver mesh."""
+    from .case import load_mesh, read_camera, save_case
+    from .synth import DEFORMATIONS, SynthSettings, synthesize
+
+    if deform not in DEFORMATIONS:
+        raise InputError(None, f"unknown deformation {deform!r} (choose from {', '.join(DEFORMATIONS)})")
+    m = load_mesh(mesh, mesh_scale)
+    kw = {}
+    if camera is not None:
+        kw["camera"] = read_camera(camera)
+    s = SynthSettings(views=views, deform=deform, amplitude_mm=parse_range(amplitude),
+                      visible_fraction=parse_range(visible_fraction), width=width, height=height,
+                      occluders=parse_range(occluders, int), noise=noise, scale=scale, max_points=max_points,
+                      write_depth=depth, write_image=image, write_ignore=ignore, **kw)
+    case = synthesize(m, seed, s, source=mesh.name)
+    save_case(case, out_dir, overwrite=overwrite)
+    typer.echo(f"wrote {out_dir}: {case.notes}")
+
+
+@app.command("convert-units")
+@cli_errors
+def convert_units(
+    case_dir: Path = typer.Argument(..., help="case whose lengths are not in mm"),
+    out_dir: Path = typer.Argument(..., help="where to write the case in mm"),
+    from_units: str = typer.Option(..., "--from", help="the case's unit: m or cm"),
+    overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
+):
+    """Rewrite a case given in metres (or cm) in millimetres."""
+    from .case import load_case, save_case
+
+    case = load_case(case_dir, from_units=from_units)
+    save_case(case, out_dir, overwrite=overwrite)
+    typer.echo(f"wrote {out_dir} in mm (lengths x {1000 if from_units == 'm' else 10:g})")
+
+
+def main():  # pragma: no cover
+    sys.exit(app())

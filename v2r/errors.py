@@ -1,0 +1,17 @@
+"""Errors that reach the user as one line: the file, then the problem."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class InputError(Exception):
+    """Bad user input. ``str(err)`` is ``"<path>: <problem>"``, one line, no traceback needed.
+
+    The CLI turns it into exit code 2.
+    """
+
+    def __init__(self, path: str | Path | None, problem: str):
+        self.path = None if path is None else Path(path)
+        self.problem = problem
+        super().__init__(problem if path is None else f"{path}: {problem}")

@@ -1,0 +1,182 @@
+"""Registration metrics. Lengths in mm, angles in degrees.
+
+Every figure carries its exact definition in its name (``result.json`` keys):
+
+- ``dice``: silhouette Dice of the *ray-cast* mesh against the mask, ignored pixels skipped.
+- ``chamfer_obs_to_surface_mm``: mean over all observed points (every view, world frame)
+  of the distance to the registered mesh *surface* (one-way, mm);
+  ``l3d_obs_to_surface_mm2``: the same with squared distances (the paper's L3D form, mm²).
+- ``chamfer_sym_visible_mm``: per view, the symmetric Chamfer between Q_v and the visible
+  domain V_v of the registered mesh (its ray-cast depth inside the mask, back-projected),
+  as the mean of the two one-way mean distances (mm), averaged over views;
+  ``chamfer_sym_visible_sq_sum_mm2``: the sum of the two one-way mean *squared* distances
+  (PyTorch3D's ``chamfer_distance`` convention, mm²), averaged over views.
+- ``rre_deg`` = arccos((tr(R_gtᵀ R) − 1) / 2), ``rte_mm`` = ‖t − t_gt‖ (as GeoTransformer).
+- ``tre_*``: per-vertex distance between the registered and the true deformed liver.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .camera import Camera
+from .raycast import raycast_mesh, visible_vertices
+from .transform import Similarity
+
+
+def dice(pred: np.ndarray, target: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """Dice of two (H, W) bool masks over the ``valid`` pixels (all if None). Two empty masks give 1."""
+    pred = np.asarray(pred, bool)
+    target = np.asarray(target, bool)
+    if valid is not None:
+        pred = pred & valid
+        target = target & valid
+    denom = pred.sum() + target.sum()
+    return 1.0 if denom == 0 else float(2.0 * (pred & target).sum() / denom)
+
+
+def silhouette(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> np.ndarray:
+    """(H, W) bool: pixels whose ray hits the mesh. vertices: (V, 3) world frame, mm."""
+    return raycast_mesh(vertices, faces, camera).hit
+
+
+def mesh_dice(vertices: np.ndarray, faces: np.ndarray, view) -> float:
+    """Dice of the ray-cast silhouette of a world-frame mesh against ``view.mask``,
+    skipping ``view.ignore`` pixels."""
+    return dice(silhouette(vertices, faces, view.camera), view.mask, view.valid)
+
+
+def nearest_distances(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """(N,) distance from each of src (N, 3) to its nearest point of dst (M, 3), mm."""
+    return cKDTree(np.asarray(dst, dtype=np.float64)).query(np.asarray(src, dtype=np.float64), workers=-1)[0]
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
+    """Chamfer figures between point sets a (N, 3) and b (M, 3), mm / mm².
+
+    ``a_to_b_mm``: mean nearest distance from a to b; ``a_to_b_mm2``: mean squared;
+    ``sym_mm``: mean of the two one-way means; ``sym_sq_sum_mm2``: sum of the two
+    one-way mean squared distances (PyTorch3D's convention).
+    """
+    ab = nearest_distances(a, b)
+    ba = nearest_distances(b, a)
+    return {
+        "a_to_b_mm": float(ab.mean()), "a_to_b_mm2": float((ab**2).mean()),
+        "sym_mm": float(0.5 * (ab.mean() + ba.mean())),
+        "sym_sq_sum_mm2": float((ab**2).mean() + (ba**2).mean()),
+    }
+
+
+def surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,) unsigned distance from points (N, 3) to a triangle mesh's surface, mm."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))
+    q = o3d.core.Tensor(np.asarray(points, dtype=np.float32))
+    return scene.compute_distance(q).numpy().astype(np.float64)
+
+
+def visible_points(vertices: np.ndarray, faces: np.ndarray, view, cap: int = 5000) -> np.ndarray:
+    """The visible domain of a world-frame mesh in ``view``: its ray-cast depth at the
+    mask's pixels, back-projected; (≤ cap, 3) in the view's camera frame, mm.
+    Subsampled with a fixed stride so the result is deterministic."""
+    from .camera import backproject_depth
+
+    ray = raycast_mesh(vertices, faces, view.camera)
+    pts = backproject_depth(ray.depth, view.camera, ray.hit & view.mask)
+    if len(pts) > cap:
+        pts = pts[np.linspace(0, len(pts) - 1, cap).astype(np.int64)]
+    return pts
+
+
+def data_fit(case, warped: np.ndarray) -> dict[str, float]:
+    """Chamfer figures of a registered mesh (warped: (V, 3) world, mm) against the
+    observations; definitions in the module doc."""
+    faces = np.asarray(case.preop.faces)
+    obs = np.concatenate([v.points_world for v in case.views])
+    d = surface_distances(obs, warped, faces)
+    out = {"chamfer_obs_to_surface_mm": float(d.mean()), "l3d_obs_to_surface_mm2": float((d**2).mean())}
+    sym, sq = [], []
+    for v in case.views:
+        vis = visible_points(warped, faces, v)
+        if len(vis) == 0:
+            continue
+        c = chamfer(v.points, vis)
+        sym.append(c["sym_mm"])
+        sq.append(c["sym_sq_sum_mm2"])
+    out["chamfer_sym_visible_mm"] = float(np.mean(sym)) if sym else float("nan")
+    out["chamfer_sym_visible_sq_sum_mm2"] = float(np.mean(sq)) if sq else float("nan")
+    return out
+
+
+def rre_deg(r_est: np.ndarray, r_gt: np.ndarray) -> float:
+    """Relative rotation error, degrees."""
+    c = (np.trace(np.asarray(r_gt).T @ np.asarray(r_est)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def rte_mm(t_est: np.ndarray, t_gt: np.ndarray) -> float:
+    """Relative translation error, mm."""
+    return float(np.linalg.norm(np.asarray(t_est) - np.asarray(t_gt)))
+
+
+def rigid_errors(est: Similarity, gt: Similarity) -> dict[str, float]:
+    return {"rre_deg": rre_deg(est.rotation, gt.rotation), "rte_mm": rte_mm(est.translation, gt.translation),
+            "scale_error": float(est.scale / gt.scale - 1.0)}
+
+
+def seen_vertices(vertices: np.ndarray, faces: np.ndarray, views) -> np.ndarray:
+    """(V,) bool: vertices of a world-frame mesh that some view sees inside its liver mask
+    (unoccluded, in the image, not under an instrument)."""
+    seen = np.zeros(len(vertices), bool)
+    for v in views:
+        seen |= visible_vertices(vertices, faces, v.camera, v.mask)
+    return seen
+
+
+def _summary(d: np.ndarray, prefix: str) -> dict[str, float]:
+    if len(d) == 0:
+        return {f"{prefix}_mean_mm": float("nan"), f"{prefix}_median_mm": float("nan"),
+                f"{prefix}_p95_mm": float("nan")}
+    return {f"{prefix}_mean_mm": float(d.mean()), f"{prefix}_median_mm": float(np.median(d)),
+            f"{prefix}_p95_mm": float(np.percentile(d, 95))}
+
+
+def tre(warped: np.ndarray, deformed: np.ndarray, seen: np.ndarray | None = None) -> dict[str, float]:
+    """Target registration error per vertex: warped (V, 3) vs true deformed (V, 3), mm.
+
+    Returns mean, median, 95th percentile over all vertices and, when ``seen`` (V,) bool is
+    given, over the seen and unseen vertices, plus the seen fraction.
+    """
+    d = np.linalg.norm(np.asarray(warped) - np.asarray(deformed), axis=1)
+    out = _summary(d, "tre")
+    if seen is not None:
+        seen = np.asarray(seen, bool)
+        out |= _summary(d[seen], "tre_seen") | _summary(d[~seen], "tre_unseen")
+        out["seen_vertex_fraction"] = float(seen.mean())
+    return out
+
+
+def evaluate(case, warped: np.ndarray, transform: Similarity | None = None) -> dict:
+    """All metrics of a registered preop mesh (warped: (V, 3) world frame, mm) on ``case``.
+
+    Always: per-view Dice (ray-cast) and Chamfer against the merged observations.
+    With ground truth: TRE (all / seen / unseen), RRE/RTE of ``transform``, and the
+    Dice of the true deformed mesh (a fit that beats it overfits the masks).
+    """
+    faces = np.asarray(case.preop.faces)
+    out: dict = {"dice_per_view": [mesh_dice(warped, faces, v) for v in case.views]}
+    out["dice"] = float(np.mean(out["dice_per_view"]))
+    out |= data_fit(case, warped)
+    if case.gt is not None:
+        gt_world = case.gt.deformed
+        seen = seen_vertices(gt_world, faces, case.views)
+        out |= tre(warped, gt_world, seen)
+        out["gt_dice_per_view"] = [mesh_dice(gt_world, faces, v) for v in case.views]
+        out["gt_dice"] = float(np.mean(out["gt_dice_per_view"]))
+        if transform is not None:
+            out |= rigid_errors(transform, case.gt.transform)
+    return out

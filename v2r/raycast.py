@@ -1,0 +1,100 @@
+"""Exact mesh rendering by ray casting (Open3D ``RaycastingScene``, CPU).
+
+This is the reference renderer: synthetic cases and the reported Dice use it,
+never the differentiable point splats.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera, project
+from .transform import transform_points
+
+
+@dataclass(frozen=True)
+class RaycastImage:
+    """What a camera sees of a mesh.
+
+    depth: (H, W) float64 mm along the optical axis, 0 where no hit.
+    hit: (H, W) bool. triangle: (H, W) int64 face index, -1 where no hit.
+    normal: (H, W, 3) unit face normals in the camera frame (winding-dependent sign).
+    barycentric: (H, W, 2) the hit's (u, v) weights of the triangle's 2nd and 3rd vertex.
+    """
+
+    depth: np.ndarray
+    hit: np.ndarray
+    triangle: np.ndarray
+    normal: np.ndarray
+    barycentric: np.ndarray
+
+
+def _scene(vertices_cam: np.ndarray, faces: np.ndarray):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices_cam, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
+    return scene
+
+
+def raycast_mesh(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> RaycastImage:
+    """Ray-cast a mesh given in the world frame into ``camera``.
+
+    vertices: (V, 3) world frame, mm; faces: (F, 3) int. One ray per pixel centre
+    in the case-format convention (Open3D casts through (u + 1/2, v + 1/2), so K
+    is shifted by half a pixel to match).
+    """
+    import open3d as o3d
+
+    vc = transform_points(camera.camera_from_world, vertices)
+    scene = _scene(vc, faces)
+    k = camera.K.copy()
+    k[0, 2] += 0.5
+    k[1, 2] += 0.5
+    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor(k), o3d.core.Tensor(np.eye(4)), camera.width, camera.height)
+    ans = scene.cast_rays(rays)
+    t = ans["t_hit"].numpy().astype(np.float64)
+    hit = np.isfinite(t)
+    # Rays have unit z, so t is depth along z.
+    depth = np.where(hit, t, 0.0)
+    tri = ans["primitive_ids"].numpy().astype(np.int64)
+    tri[~hit] = -1
+    normal = ans["primitive_normals"].numpy().astype(np.float64)
+    normal[~hit] = 0.0
+    bary = ans["primitive_uvs"].numpy().astype(np.float64)
+    bary[~hit] = 0.0
+    return RaycastImage(depth, hit, tri, normal, bary)
+
+
+def visible_vertices(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
+                     mask: np.ndarray | None = None, tol_mm: float = 0.5) -> np.ndarray:
+    """Vertices that ``camera`` sees: in front, inside the image (and ``mask``), unoccluded.
+
+    vertices: (V, 3) world frame, mm. mask: (H, W) bool, e.g. the liver mask, which
+    excludes instrument pixels. A vertex is unoccluded when the first hit of the ray
+    from the camera centre towards it lies within ``tol_mm`` (+0.2 % of its range)
+    of the vertex. Returns (V,) bool.
+    """
+    vc = transform_points(camera.camera_from_world, vertices)
+    uv, z = project(vc, camera)
+    ui = np.round(uv[:, 0]).astype(np.int64)
+    vi = np.round(uv[:, 1]).astype(np.int64)
+    ok = (z > 1e-6) & (ui >= 0) & (ui < camera.width) & (vi >= 0) & (vi < camera.height)
+    if mask is not None:
+        ok[ok] &= np.asarray(mask, dtype=bool)[vi[ok], ui[ok]]
+    idx = np.nonzero(ok)[0]
+    if len(idx) == 0:
+        return ok
+    import open3d as o3d
+
+    scene = _scene(vc, faces)
+    rng = np.linalg.norm(vc[idx], axis=1)
+    d = vc[idx] / rng[:, None]
+    rays = np.concatenate([np.zeros_like(d), d], 1).astype(np.float32)
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+    ok[idx] = t >= rng - (tol_mm + 2e-3 * rng)
+    return ok

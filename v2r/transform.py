@@ -1,0 +1,122 @@
+"""Similarity transforms ``x' = s R x + t`` (mm) and 4x4 rigid poses."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """``apply(x) = scale * rotation @ x + translation``.
+
+    scale: float (unitless); rotation: (3, 3) proper rotation; translation: (3,) mm.
+    JSON schema (``gt/transform.json`` and ``result.json``):
+    ``{"scale": s, "rotation": [[...], [...], [...]], "translation": [tx, ty, tz]}``.
+    """
+
+    scale: float = 1.0
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    translation: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self):
+        object.__setattr__(self, "scale", float(self.scale))
+        object.__setattr__(self, "rotation", np.asarray(self.rotation, dtype=np.float64).reshape(3, 3))
+        object.__setattr__(self, "translation", np.asarray(self.translation, dtype=np.float64).reshape(3))
+
+    def apply(self, points: np.ndarray) -> np.ndarray:
+        """points: (N, 3) mm -> (N, 3) mm."""
+        return self.scale * np.asarray(points, dtype=np.float64) @ self.rotation.T + self.translation
+
+    def matrix(self) -> np.ndarray:
+        """(4, 4) homogeneous matrix of the transform."""
+        m = np.eye(4)
+        m[:3, :3] = self.scale * self.rotation
+        m[:3, 3] = self.translation
+        return m
+
+    def compose(self, inner: "Similarity") -> "Similarity":
+        """``self ∘ inner``: apply ``inner`` first."""
+        return Similarity(
+            self.scale * inner.scale,
+            self.rotation @ inner.rotation,
+            self.scale * self.rotation @ inner.translation + self.translation,
+        )
+
+    def inverse(self) -> "Similarity":
+        rt = self.rotation.T
+        return Similarity(1.0 / self.scale, rt, -(rt @ self.translation) / self.scale)
+
+    @staticmethod
+    def from_matrix(m: np.ndarray) -> "Similarity":
+        """Split a (4, 4) matrix ``[sR | t]`` with s > 0 into scale, rotation, translation."""
+        m = np.asarray(m, dtype=np.float64)
+        a = m[:3, :3]
+        s = float(np.cbrt(np.linalg.det(a)))
+        return Similarity(s, a / s, m[:3, 3])
+
+    def to_json(self) -> dict:
+        return {
+            "scale": self.scale,
+            "rotation": self.rotation.tolist(),
+            "translation": self.translation.tolist(),
+        }
+
+    @staticmethod
+    def from_json(d: dict) -> "Similarity":
+        return Similarity(d.get("scale", 1.0), d["rotation"], d["translation"])
+
+
+def is_rotation(r: np.ndarray, atol: float = 1e-4) -> bool:
+    r = np.asarray(r, dtype=np.float64)
+    return r.shape == (3, 3) and np.allclose(r.T @ r, np.eye(3), atol=atol) and np.linalg.det(r) > 0
+
+
+def rigid_inverse(m: np.ndarray) -> np.ndarray:
+    """Inverse of a (4, 4) rigid pose ``[R | t]``."""
+    out = np.eye(4)
+    out[:3, :3] = m[:3, :3].T
+    out[:3, 3] = -m[:3, :3].T @ m[:3, 3]
+    return out
+
+
+def transform_points(m: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4, 4) pose to points (N, 3) mm."""
+    return np.asarray(points, dtype=np.float64) @ m[:3, :3].T + m[:3, 3]
+
+
+def rotation_from_axis_angle(axis_angle: np.ndarray) -> np.ndarray:
+    """Rodrigues: (3,) axis * angle in radians -> (3, 3)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.asarray(axis_angle, dtype=np.float64)).as_matrix()
+
+
+def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None,
+            with_scale: bool = True) -> Similarity:
+    """Least-squares similarity with ``dst ≈ s R src + t`` (Umeyama 1991).
+
+    src, dst: (N, 3) mm, N >= 3; weights: (N,) >= 0 or None.
+    """
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / max(w.sum(), 1e-12)
+    mu_s = w @ src
+    mu_d = w @ dst
+    xs = src - mu_s
+    xd = dst - mu_d
+    cov = (xd * w[:, None]).T @ xs
+    u, d, vt = np.linalg.svd(cov)
+    e = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        e[2] = -1.0
+    r = u @ np.diag(e) @ vt
+    if with_scale:
+        var_s = float(w @ (xs**2).sum(1))
+        s = float((d * e).sum() / max(var_s, 1e-12))
+    else:
+        s = 1.0
+    t = mu_d - s * r @ mu_s
+    return Similarity(s, r, t)

@@ -117,5 +117,60 @@ def convert_units(
     typer.echo(f"wrote {out_dir} in mm (lengths x {1000 if from_units == 'm' else 10:g})")
 
 
+# `import` is a Python keyword, so the group is a sub-app registered under that name.
+import_app = typer.Typer(no_args_is_help=True, help="Import real data as v2r cases: OUT_DIR/<case>/ per group of "
+                                                    "views, plus OUT_DIR/import.json (docs/importers.md).")
+app.add_typer(import_app, name="import")
+
+
+@import_app.command("p2ilreg")
+@cli_errors
+def import_p2ilreg(
+    src: Path = typer.Argument(..., help="P2I-LReg root (folders 01 ... 21) or one patient folder"),
+    out_dir: Path = typer.Argument(..., help="folder to write the cases to"),
+    part: str = typer.Option("real", help="real | syn (synthetic frames, with ground truth)"),
+    split: str = typer.Option("test", help="train | test | all (frames of test_<part>.txt, ...)"),
+    views: int = typer.Option(3, help="consecutive frames per case (F); 1 = one view per case"),
+    patients: str = typer.Option("", help="comma-separated patient folders, e.g. 01,05 (default: all)"),
+    syn_axes: str = typer.Option("auto", help="camera axes of syn/camPose.yml and syn clouds: auto | blender | opencv"),
+    max_points: Optional[int] = typer.Option(None, help="keep at most this many points per view (default: all)"),
+    min_cloud_in_mask: float = typer.Option(0.5, help="least fraction of a cloud that must project onto its mask "
+                                                      "(0 = no check)"),
+    overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
+):
+    """Import the P2I-LReg dataset (Self-P2IR): real keyframes, or synthetic frames with ground truth."""
+    from .importers.p2ilreg import P2ILRegSettings, import_p2ilreg as run
+
+    s = P2ILRegSettings(part=part, split=split, views=views, syn_axes=syn_axes, max_points=max_points,
+                        min_cloud_in_mask=min_cloud_in_mask,
+                        patients=tuple(p for p in patients.split(",") if p.strip()))
+    typer.echo(run(src, out_dir, s, overwrite).summary())
+
+
+@import_app.command("rgbd")
+@cli_errors
+def import_rgbd(
+    src: Path = typer.Argument(..., help="folder of <stem>_depth.png|.npy|.exr, <stem>_mask.png, <stem>_rgb.png "
+                                         "and intrinsics.json|.yml"),
+    out_dir: Path = typer.Argument(..., help="folder to write the cases to"),
+    mesh: Path = typer.Option(..., help="preop liver mesh (PLY/OBJ/STL/OFF)"),
+    mesh_units: str = typer.Option("mm", help="unit of the mesh file: mm | cm | m"),
+    depth_scale: float = typer.Option(1.0, help="mm per unit of the depth files (1000 for metres, 0.1 for 0.1 mm)"),
+    views: int = typer.Option(3, help="consecutive frames per case (F); 1 = one view per case"),
+    intrinsics: Optional[Path] = typer.Option(None, help="intrinsics file (default: SRC/intrinsics.json|.yml|.yaml)"),
+    undistort: bool = typer.Option(True, help="undistort to the ideal pinhole camera when the intrinsics have "
+                                              "distortion coefficients"),
+    max_points: Optional[int] = typer.Option(None, help="keep at most this many points per view (default: all)"),
+    depth: bool = typer.Option(False, help="also write depth.npy (mm) per view"),
+    overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
+):
+    """Import a plain RGB-D capture: depth back-projected inside each mask, grouped into F-view cases."""
+    from .importers.rgbd import RGBDSettings, import_rgbd as run
+
+    s = RGBDSettings(views=views, depth_scale=depth_scale, mesh_units=mesh_units, undistort=undistort,
+                     max_points=max_points, write_depth=depth)
+    typer.echo(run(src, out_dir, mesh, s, intrinsics, overwrite).summary())
+
+
 def main():  # pragma: no cover
     sys.exit(app())

@@ -1,0 +1,133 @@
+"""Length units of imported files: read in the unit a layout declares, refuse what looks like another.
+
+A file carries no unit, so the importer knows it from the layout (P2I-LReg meshes are
+metres, its clouds millimetres) or from the user (``--mesh-units``, ``--depth-scale``).
+A wrong unit is off by 10x or 1000x, far outside what a liver can measure, so a
+plausible range of sizes in mm is enough to catch it and to name the likely unit.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from ..case import check_points, load_mesh
+from ..errors import InputError
+
+UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+UNIT_NAME = {"mm": "millimetres", "cm": "centimetres", "m": "metres"}
+
+# A whole liver is ~120-300 mm across; anything outside 30 mm - 1 m is another unit.
+LIVER_EXTENT_MM = (30.0, 1000.0)
+# A partial surface seen by a laparoscope is a few mm to a few hundred mm across.
+CLOUD_EXTENT_MM = (1.0, 2000.0)
+# Laparoscopic working distances are ~20-300 mm; median depths outside 5 mm - 5 m are another unit.
+DEPTH_MM = (5.0, 5000.0)
+
+
+def unit_scale(unit: str) -> float:
+    """mm per ``unit`` ("mm", "cm" or "m")."""
+    if unit not in UNIT_MM:
+        raise InputError(None, f"unknown length unit {unit!r} (choose from {', '.join(UNIT_MM)})")
+    return UNIT_MM[unit]
+
+
+def likely_unit(size_in_file: float, plausible_mm: tuple[float, float]) -> str | None:
+    """The unit among mm / cm / m under which ``size_in_file`` falls in ``plausible_mm``,
+    nearest the range's geometric middle when several do; None when none does."""
+    fits = [u for u, k in UNIT_MM.items() if plausible_mm[0] <= size_in_file * k <= plausible_mm[1]]
+    middle = np.sqrt(plausible_mm[0] * plausible_mm[1])
+    return min(fits, key=lambda u: abs(np.log(size_in_file * UNIT_MM[u] / middle)), default=None)
+
+
+def check_size(path: Path, size_in_file: float, unit: str, plausible_mm: tuple[float, float],
+               what: str, hint: str = "") -> None:
+    """Raise InputError when ``size_in_file`` (in ``unit``) is implausible in mm.
+
+    what: e.g. "mesh extent"; hint: how the user can state the right unit.
+    """
+    mm = size_in_file * unit_scale(unit)
+    if plausible_mm[0] <= mm <= plausible_mm[1]:
+        return
+    guess = likely_unit(size_in_file, plausible_mm)
+    looks = f"looks like {UNIT_NAME[guess]}" if guess else "fits no length unit"
+    raise InputError(path, f"{what} {size_in_file:.4g} {looks}, but {UNIT_NAME[unit]} are expected "
+                           f"({mm:.4g} mm; plausible: {plausible_mm[0]:g}-{plausible_mm[1]:g} mm)"
+                           + (f"; {hint}" if hint else ""))
+
+
+def read_mesh_mm(path: str | Path, unit: str, hint: str = "") -> trimesh.Trimesh:
+    """A triangle mesh whose file is in ``unit``, returned in mm (:func:`v2r.case.load_mesh`).
+
+    Raises InputError when the file's extent does not look like a liver in ``unit``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "missing")
+    raw = _raw_vertices(path)
+    check_size(path, float(np.ptp(raw, axis=0).max()), unit, LIVER_EXTENT_MM, "mesh extent", hint)
+    return load_mesh(path, unit_scale(unit))
+
+
+def _raw_vertices(path: Path) -> np.ndarray:
+    """(V, 3) the vertices as stored, in the file's unit."""
+    try:
+        geom = trimesh.load(str(path), process=False, skip_materials=True)
+    except Exception as e:  # trimesh raises many kinds on corrupt files
+        raise InputError(path, f"unreadable mesh ({type(e).__name__}: {e})") from None
+    if isinstance(geom, trimesh.Scene):
+        parts = [np.asarray(g.vertices) for g in geom.geometry.values()]
+        v = np.concatenate(parts) if parts else np.zeros((0, 3))
+    else:
+        v = np.asarray(geom.vertices, dtype=np.float64).reshape(-1, 3)
+    if len(v) == 0 or not np.isfinite(v).all():
+        raise InputError(path, "mesh has no vertices, or non-finite ones")
+    return v
+
+
+def read_cloud_mm(path: str | Path, unit: str = "mm", hint: str = "") -> np.ndarray:
+    """A point cloud (PLY, or the vertices of any mesh file) in ``unit``, as (N, 3) float64 mm.
+
+    Extra vertex properties (colours, normals) are ignored. Raises InputError when the
+    file is missing or unreadable, empty, non-finite, or not sized like a liver surface.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "missing")
+    try:
+        geom = trimesh.load(str(path), process=False)
+        if isinstance(geom, trimesh.Scene):  # what trimesh returns for a file with no vertices
+            parts = [np.asarray(g.vertices) for g in geom.geometry.values()]
+            pts = np.concatenate(parts) if parts else np.zeros((0, 3))
+        else:
+            pts = np.asarray(geom.vertices)
+    except Exception as e:
+        raise InputError(path, f"unreadable point cloud ({type(e).__name__}: {e})") from None
+    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    # Layouts pad clouds with (0, 0, 0) rows (the Self-P2IR loader drops them too).
+    pts = pts[~(pts == 0).all(1)]
+    if len(pts) == 0:
+        raise InputError(path, "point cloud is empty")
+    if not np.isfinite(pts).all():
+        raise InputError(path, f"point cloud has {int((~np.isfinite(pts).all(1)).sum())} point(s) with NaN or inf")
+    if len(pts) > 1:
+        check_size(path, float(np.ptp(pts, axis=0).max()), unit, CLOUD_EXTENT_MM, "point cloud extent", hint)
+    return check_points(path, pts * unit_scale(unit), "point cloud")
+
+
+def check_depth_mm(path: Path, depth_mm: np.ndarray, mask: np.ndarray, hint: str = "") -> None:
+    """Raise InputError when the median depth inside ``mask`` (mm) is not a laparoscopic distance.
+
+    depth_mm: (H, W) mm along z, 0 = none; mask: (H, W) bool.
+    """
+    d = depth_mm[mask & (depth_mm > 0)]
+    if d.size == 0:
+        raise InputError(path, "no depth > 0 inside the mask")
+    med = float(np.median(d))
+    if not DEPTH_MM[0] <= med <= DEPTH_MM[1]:
+        guess = likely_unit(med, DEPTH_MM)
+        looks = f"; the depth looks like {UNIT_NAME[guess]}" if guess else ""
+        raise InputError(path, f"median depth inside the mask is {med:.4g} mm, not a laparoscopic distance "
+                               f"({DEPTH_MM[0]:g}-{DEPTH_MM[1]:g} mm){looks}" + (f"; {hint}" if hint else ""))

@@ -66,8 +66,11 @@ def synth(
     mesh_scale: float = typer.Option(1.0, help="multiply the mesh's coordinates first (for meshes in other units)"),
     seed: int = typer.Option(0, help="random seed: same seed, same case"),
     views: int = typer.Option(3, min=1, help="number of views F"),
-    deform: str = typer.Option("smooth", help="deformation: none | smooth"),
-    amplitude: str = typer.Option("5-20", help="maximum displacement, mm (value or LOW-HIGH)"),
+    deform: str = typer.Option("smooth", help="deformation: none | smooth (RBF pushes and a bending) | "
+                                              "fem (linear elasticity: instruments pressing or lifting, "
+                                              "pneumoperitoneum pressure, posterior side held)"),
+    amplitude: Optional[str] = typer.Option(None, help="maximum displacement, mm (value or LOW-HIGH; "
+                                                       "default 5-20 for smooth, 5-30 for fem)"),
     visible_fraction: str = typer.Option("0.1-0.4", help="fraction of the surface seen (value or LOW-HIGH)"),
     width: int = typer.Option(960, min=16, help="image width, px (intrinsics scaled from the camera)"),
     height: int = typer.Option(540, min=16, help="image height, px"),
@@ -92,7 +95,7 @@ def synth(
     kw = {}
     if camera is not None:
         kw["camera"] = read_camera(camera)
-    s = SynthSettings(views=views, deform=deform, amplitude_mm=parse_range(amplitude),
+    s = SynthSettings(views=views, deform=deform, amplitude_mm=None if amplitude is None else parse_range(amplitude),
                       visible_fraction=parse_range(visible_fraction), width=width, height=height,
                       occluders=parse_range(occluders, int), noise=noise, scale=scale, max_points=max_points,
                       write_depth=depth, write_image=image, write_ignore=ignore, **kw)

@@ -16,6 +16,7 @@ from .camera import Camera, backproject_depth, look_at, pixel_grid
 from .case import Case, GroundTruth, View
 from .mesh import outward_vertex_normals, vertex_areas
 from .raycast import raycast_mesh, visible_vertices
+from .synth_fem import FemSettings, fem_deformation
 from .transform import Similarity, rigid_inverse, rotation_from_axis_angle, transform_points, umeyama
 
 # The real laparoscope of the P2ILF challenge (patient 2, MIT licence; see
@@ -24,16 +25,25 @@ from .transform import Similarity, rigid_inverse, rotation_from_axis_angle, tran
 P2ILF_CAMERA = Camera(1920, 1080, 952.06967601396957, 952.06967601396957,
                       884.47392341747241, 553.68748726315528)
 
-DEFORMATIONS = ("none", "smooth")
+DEFORMATIONS = ("none", "smooth", "fem")
+# Default maximum displacement per deformation, mm (SynthSettings.amplitude_mm = None).
+DEFAULT_AMPLITUDE_MM = {"none": (0.0, 0.0), "smooth": (5.0, 20.0), "fem": (5.0, 30.0)}
 
 
 @dataclass(frozen=True)
 class SynthSettings:
-    """How :func:`synthesize` draws a case. Ranges are (low, high), drawn uniformly."""
+    """How :func:`synthesize` draws a case. Ranges are (low, high), drawn uniformly.
+
+    deform: ``none``, ``smooth`` (RBF pushes and a bending) or ``fem`` (linear elasticity
+    under instrument and pressure loads, :mod:`v2r.synth_fem`; its loads in ``fem``).
+    amplitude_mm: the maximum displacement, mm; None = the deformation's default
+    (``DEFAULT_AMPLITUDE_MM``: 5-20 smooth, 5-30 fem).
+    """
 
     views: int = 3
     deform: str = "smooth"
-    amplitude_mm: tuple[float, float] = (5.0, 20.0)
+    amplitude_mm: tuple[float, float] | None = None
+    fem: FemSettings = FemSettings()
     visible_fraction: tuple[float, float] = (0.10, 0.40)
     distance_mm: tuple[float, float] = (80.0, 200.0)
     camera: Camera = P2ILF_CAMERA
@@ -58,6 +68,11 @@ class SynthSettings:
             raise ValueError(f"unknown deformation {self.deform!r}; choose from {', '.join(DEFORMATIONS)}")
         if self.views < 1:
             raise ValueError("views must be >= 1")
+
+    @property
+    def amplitude_range(self) -> tuple[float, float]:
+        """(low, high) mm: ``amplitude_mm`` or the deformation's default."""
+        return DEFAULT_AMPLITUDE_MM[self.deform] if self.amplitude_mm is None else tuple(self.amplitude_mm)
 
 
 # ---------------------------------------------------------------- deformation
@@ -262,9 +277,14 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
     areas = vertex_areas(mesh)
     amplitude = 0.0
     disp = np.zeros_like(x)
+    fem_meta = None
     if s.deform == "smooth":
-        amplitude = float(rng.uniform(*s.amplitude_mm))
+        amplitude = float(rng.uniform(*s.amplitude_range))
         disp = smooth_deformation(x, rng, amplitude)
+    elif s.deform == "fem":
+        amplitude = float(rng.uniform(*s.amplitude_range))
+        fem = fem_deformation(x, faces, rng, amplitude, s.fem)
+        disp, fem_meta = fem.displacement, fem.meta
     deformed_local = s.scale * (x + disp)  # the deformed, scaled liver, still in the preop frame
     dm = trimesh.Trimesh(deformed_local, faces, process=False)
     base_cam = s.camera.resized(s.width, s.height)
@@ -345,6 +365,8 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
         "scale": s.scale, "camera_distance_mm": float(dist), "visible_fraction": frac,
         "instruments": len(tools_per_view[0]), "depth_noise": noises,
     }
+    if fem_meta is not None:
+        synth_meta["fem"] = fem_meta
     notes = (f"synthetic v2r case from {source or 'a mesh'}: seed {seed}, deformation {s.deform} "
              f"({amplitude:.1f} mm max), {s.views} views, {frac:.0%} of the surface seen")
     return Case(trimesh.Trimesh(x, faces, process=False), tuple(views),

@@ -1,0 +1,37 @@
+"""v2r: visibility-aware, landmark-free 3D-2D liver registration (Vis2Reg). Lengths in mm.
+
+The public names below are imported lazily, so ``import v2r`` stays light (no torch,
+open3d or scipy until a name that needs them is used).
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_LAZY = {
+    # v2r.render: differentiable point rasterizer, compositing, visible domain
+    "PointFragments": "render", "rasterize_points": "render", "render_points": "render",
+    "soft_silhouette": "render", "front_depth": "render", "alpha_depth": "render",
+    "splat_alpha": "render", "splat_radius": "render", "point_spacing": "render",
+    "downsample_mask": "render", "visible_domain": "render",
+    # v2r.losses: the six Vis2Reg losses
+    "LossWeights": "losses", "ViewTerms": "losses", "registration_loss": "losses",
+    "chamfer_one_way": "losses", "chamfer_symmetric": "losses", "nearest_neighbors": "losses",
+    "silhouette_loss": "losses", "deformation_loss": "losses", "smoothness_loss": "losses",
+    "distance_preservation_loss": "losses", "knn_graph": "losses",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str):
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'v2r' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))

@@ -117,5 +117,48 @@ def convert_units(
     typer.echo(f"wrote {out_dir} in mm (lengths x {1000 if from_units == 'm' else 10:g})")
 
 
+@app.command()
+@cli_errors
+def register(
+    case_dir: Path = typer.Argument(..., help="case folder (docs/case-format.md)"),
+    pipeline: str = typer.Option("rigid", help="a shipped pipeline name (pipelines/*.toml) or a path to a .toml"),
+    seed: int = typer.Option(0, help="random seed: same case, pipeline and seed, same result"),
+    out: Optional[Path] = typer.Option(None, help="output folder (default CASE_DIR/v2r-out)"),
+    quiet: bool = typer.Option(False, help="no progress lines and no summary (warnings still go to stderr)"),
+    strict: bool = typer.Option(False, help="exit with code 3 when the registration has low confidence"),
+    scale: Optional[str] = typer.Option(None, help="bounded | fixed: override the pipeline's scale mode"),
+    overwrite: bool = typer.Option(False, help="replace OUT_DIR even if it holds something other than a "
+                                                "previous result"),
+):
+    """Register the preop liver to the case's views and write result.json, meshes and overlays."""
+    import time
+
+    from .case import load_case
+    from .pipeline import load_pipeline, register as run, with_overrides
+    from .report import check_out_dir, default_out_dir, summary_lines, write_outputs
+
+    t0 = time.perf_counter()
+    settings = with_overrides(load_pipeline(pipeline), scale=scale)
+    out_dir = out if out is not None else default_out_dir(case_dir)
+
+    def progress(stage: str, seconds: float):
+        if not quiet:
+            typer.echo(f"v2r register: {stage:<12s} {seconds:6.2f} s", err=True)
+
+    t = time.perf_counter()
+    case = load_case(case_dir)
+    check_out_dir(out_dir, case.path, overwrite)
+    progress("load", time.perf_counter() - t)
+    reg = run(case, settings, seed, progress)
+    result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
+    for w in reg.warnings:
+        typer.echo(f"warning: {w}", err=True)
+    if not quiet:
+        for line in summary_lines(result, out_dir, time.perf_counter() - t0):
+            typer.echo(line)
+    if strict and reg.low_confidence:
+        raise typer.Exit(3)
+
+
 def main():  # pragma: no cover
     sys.exit(app())

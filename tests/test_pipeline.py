@@ -1,0 +1,103 @@
+"""v2r.pipeline: settings from pipelines/*.toml, CLI overrides, register()."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from v2r.cli import app
+from v2r.errors import InputError
+from v2r.pipeline import (PipelineSettings, load_pipeline, register, settings_from_dict, settings_to_dict,
+                          shipped_pipelines, with_overrides)
+from v2r.rigid import RigidSettings
+
+
+def test_shipped_rigid_pipeline_loads():
+    assert "rigid" in shipped_pipelines()
+    s = load_pipeline("rigid")
+    assert isinstance(s, PipelineSettings) and s.name == "rigid" and s.mode == "rigid"
+    assert s.rigid.method == "prosac" and s.rigid.scale == "bounded" and s.rigid.scale_bounds == (0.8, 1.25)
+    # the TOML restates defaults; a loaded pipeline equals the dataclass defaults it names
+    assert s.rigid == RigidSettings()
+
+
+def test_unknown_pipeline_name_lists_the_valid_ones():
+    with pytest.raises(InputError) as e:
+        load_pipeline("rigidd")
+    msg = str(e.value)
+    assert "rigidd" in msg and "rigid" in msg.replace("rigidd", "") and "\n" not in msg
+
+
+def test_toml_file_values_and_unknown_keys(tmp_path):
+    p = tmp_path / "mine.toml"
+    p.write_text('mode = "rigid"\n[rigid]\nscale = "fixed"\nmax_samples = 1000\nvoxel_fraction = 1\n')
+    s = load_pipeline(p)
+    assert s.name == "mine" and s.rigid.scale == "fixed" and s.rigid.max_samples == 1000
+    assert s.rigid.voxel_fraction == 1.0 and isinstance(s.rigid.voxel_fraction, float)
+    assert s.rigid.normal_radius_voxels == RigidSettings().normal_radius_voxels
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[rigid]\nvoxel_fracton = 0.02\n')
+    with pytest.raises(InputError) as e:
+        load_pipeline(bad)
+    assert "voxel_fracton" in str(e.value) and "voxel_fraction" in str(e.value) and "\n" not in str(e.value)
+    bad.write_text('[rigd]\n')
+    with pytest.raises(InputError, match="rigd.*rigid"):
+        load_pipeline(bad)
+    bad.write_text('[rigid]\nmax_samples = "many"\n')
+    with pytest.raises(InputError, match="integer"):
+        load_pipeline(bad)
+    bad.write_text('[rigid]\nscale = "free"\n')
+    with pytest.raises(InputError, match="bounded, fixed"):
+        load_pipeline(bad)
+    bad.write_text('mode = "magic"\n')
+    with pytest.raises(InputError, match="valid modes: rigid"):
+        load_pipeline(bad)
+    bad.write_text('[rigid\n')
+    with pytest.raises(InputError, match="TOML"):
+        load_pipeline(bad)
+
+
+def test_settings_round_trip_and_overrides():
+    s = load_pipeline("rigid")
+    d = settings_to_dict(s)
+    assert d["rigid"]["scale_bounds"] == [0.8, 1.25]
+    assert settings_from_dict(d) == s
+    f = with_overrides(s, scale="fixed")
+    assert f.rigid.scale == "fixed" and f.rigid.bounds == (1.0, 1.0) and s.rigid.scale == "bounded"
+    with pytest.raises(InputError, match="bounded, fixed"):
+        with_overrides(s, scale="loose")
+
+
+def test_register_rigid_pipeline(small_case):
+    stages = []
+    s = replace(load_pipeline("rigid"), rigid=replace(RigidSettings(), max_samples=20000))
+    r = register(small_case, s, seed=0, progress=lambda stage, sec: stages.append((stage, sec)))
+    v = len(small_case.preop.vertices)
+    assert r.mode == "rigid" and r.pipeline == "rigid"
+    assert r.rigid_vertices.shape == (v, 3) and r.warped_vertices.shape == (v, 3)
+    np.testing.assert_array_equal(r.warped_vertices, r.rigid_vertices)
+    np.testing.assert_allclose(r.rigid_vertices, r.transform.apply(small_case.preop.vertices))
+    assert [st for st, _ in stages] == ["rigid seed"] and stages[0][1] > 0
+    assert set(r.confidence) >= {"inlier_ratio", "rms_mm", "silhouette_dice", "low_confidence"}
+    assert "rigid_seed" in r.timings and r.extra["rigid_seed"]["matches"] > 0
+
+
+def _cli_one_line_error(args):
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2
+    lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.output
+    return lines[0]
+
+
+def test_cli_unknown_pipeline_and_key_exit_2(small_case_dir, tmp_path):
+    line = _cli_one_line_error(["register", str(small_case_dir), "--pipeline", "nope", "--out", str(tmp_path / "o")])
+    assert "nope" in line and "rigid" in line
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[rigid]\nfoo = 1\n')
+    line = _cli_one_line_error(["register", str(small_case_dir), "--pipeline", str(bad), "--out", str(tmp_path / "o")])
+    assert "'foo'" in line and "scale_bounds" in line
+    line = _cli_one_line_error(["register", str(small_case_dir), "--scale", "loose", "--out", str(tmp_path / "o")])
+    assert "bounded" in line
+    assert not (tmp_path / "o").exists()

@@ -1,0 +1,274 @@
+"""v2r.rigid: features, mutual matches, PROSAC, trimmed ICP, rigid_seed()."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from v2r.metrics import rigid_errors
+from v2r.rigid import RigidSettings, rigid_seed
+from v2r.rigid.features import mls_project, voxel_downsample
+from v2r.rigid.icp import ModelSurface, residuals, trimmed_icp_point_to_plane, trimmed_icp_point_to_point, trimmed_rms
+from v2r.rigid.matches import mutual_matches
+from v2r.rigid.prosac import precheck, prosac, prosac_pool_sizes, prosac_samples, umeyama_batch
+from v2r.synth import synthesize
+from v2r.transform import Similarity, rotation_from_axis_angle, umeyama
+
+
+@pytest.fixture(scope="module")
+def rigid_settings(small_settings):
+    return replace(small_settings, deform="none", noise=False, visible_fraction=(0.25, 0.25))
+
+
+@pytest.fixture(scope="module")
+def clean_case(liver_mesh, rigid_settings):
+    """A noise-free rigid 320 x 180 case, about a quarter of the liver seen."""
+    return synthesize(liver_mesh, 21, rigid_settings)
+
+
+def _random_similarity(rng, scale=1.0):
+    return Similarity(scale, rotation_from_axis_angle(rng.normal(size=3)), rng.normal(size=3) * 50)
+
+
+# ---------------------------------------------------------------- PROSAC sampling
+
+def test_prosac_pool_grows_from_the_best_ranked_matches():
+    n, t = 200, 5000
+    pool = prosac_pool_sizes(n, t, ramp_samples=2000)
+    assert pool[0] == 3 and pool[-1] == n
+    assert (np.diff(pool) >= 0).all()
+    samples = prosac_samples(n, t, np.random.default_rng(0), ramp_samples=2000)
+    assert samples.shape == (t, 3)
+    # every sample comes from the current pool, with three distinct matches
+    assert (samples.max(1) < pool).all()
+    assert (np.sort(samples, 1)[:, 1:] != np.sort(samples, 1)[:, :-1]).all()
+    # the first samples use only the top-ranked matches; the newest pool member is in each growing sample
+    assert samples[:50].max() < 60
+    grown = np.nonzero(pool < n)[0]
+    assert (samples[grown, 2] == pool[grown] - 1).all()
+    # the best ten matches are drawn far more often early on than the worst ten
+    early = samples[:1000].ravel()
+    assert (early < 10).sum() > 10 * max((early >= n - 10).sum(), 1)
+
+
+def test_prosac_samples_are_reproducible():
+    a = prosac_samples(150, 3000, np.random.default_rng(7), ramp_samples=1000)
+    b = prosac_samples(150, 3000, np.random.default_rng(7), ramp_samples=1000)
+    c = prosac_samples(150, 3000, np.random.default_rng(8), ramp_samples=1000)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def _planted_matches(rng, n_in=25, n_out=400, inliers_first=True):
+    """Matches whose inliers are ranked first (or last) and the transform they obey."""
+    tf = _random_similarity(rng, 1.05)
+    src = rng.uniform(-80, 80, size=(n_in + n_out, 3))
+    dst = tf.apply(src)
+    dst[n_in:] = rng.uniform(-80, 80, size=(n_out, 3)) + tf.translation
+    normals = rng.normal(size=src.shape)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    dst_n = normals @ tf.rotation.T
+    dst_n[n_in:] = normals[n_in:]
+    order = np.arange(n_in + n_out) if inliers_first else np.arange(n_in + n_out)[::-1]
+    return tf, src[order], dst[order], normals[order], dst_n[order]
+
+
+PROSAC_KW = dict(scale_bounds=(0.8, 1.25), tol=2.0, min_edge=10.0, normal_tol_deg=20.0, max_samples=40000,
+                 ramp_samples=20000, confidence=0.999, keep=5, distinct_deg=5.0, distinct_mm=5.0)
+
+
+def test_prosac_finds_planted_inliers_early_when_ranked_first():
+    rng = np.random.default_rng(3)
+    tf, src, dst, sn, dn = _planted_matches(rng)
+    res = prosac(src, dst, sn, dn, np.random.default_rng(0), **PROSAC_KW)
+    best = res.hypotheses[0]
+    assert best.inliers >= 25
+    assert np.degrees(np.arccos(np.clip((np.trace(best.rotation.T @ tf.rotation) - 1) / 2, -1, 1))) < 0.5
+    assert abs(best.scale - 1.05) < 0.01
+    # Ranked first, the inliers are all-inlier samples from the very start.
+    assert best.drawn_at < 100
+    _, src2, dst2, sn2, dn2 = _planted_matches(np.random.default_rng(3), inliers_first=False)
+    late = prosac(src2, dst2, sn2, dn2, np.random.default_rng(0), **PROSAC_KW)
+    found = [h for h in late.hypotheses if h.inliers >= 25]
+    assert not found or found[0].drawn_at > 10 * best.drawn_at
+
+
+def test_prosac_is_reproducible():
+    tf, src, dst, sn, dn = _planted_matches(np.random.default_rng(4), n_in=15, n_out=300)
+    a = prosac(src, dst, sn, dn, np.random.default_rng(1), **PROSAC_KW)
+    b = prosac(src, dst, sn, dn, np.random.default_rng(1), **PROSAC_KW)
+    assert len(a.hypotheses) == len(b.hypotheses) > 0
+    for ha, hb in zip(a.hypotheses, b.hypotheses):
+        np.testing.assert_array_equal(ha.rotation, hb.rotation)
+        np.testing.assert_array_equal(ha.translation, hb.translation)
+        assert ha.scale == hb.scale and ha.sample == hb.sample
+
+
+def test_umeyama_batch_agrees_with_transform_umeyama_and_clamps_scale():
+    rng = np.random.default_rng(5)
+    src = rng.normal(size=(6, 3, 3)) * 30
+    tfs = [_random_similarity(rng, s) for s in (0.9, 1.0, 1.1, 1.2, 1.5, 0.5)]
+    dst = np.stack([t.apply(p) for t, p in zip(tfs, src)]) + rng.normal(size=src.shape) * 0.1
+    s, r, t = umeyama_batch(src, dst, (0.8, 1.25))
+    for i in range(4):
+        ref = umeyama(src[i], dst[i])
+        assert s[i] == pytest.approx(ref.scale, rel=1e-9)
+        np.testing.assert_allclose(r[i], ref.rotation, atol=1e-9)
+        np.testing.assert_allclose(t[i], ref.translation, atol=1e-7)
+    assert s[4] == 1.25 and s[5] == 0.8
+
+
+def test_precheck_enforces_scale_bounds_and_handedness():
+    rng = np.random.default_rng(6)
+    tri = np.array([[0, 0, 0], [40.0, 0, 0], [0, 30.0, 0]])
+    n = np.tile([0, 0, 1.0], (3, 1))
+    rot = rotation_from_axis_angle(rng.normal(size=3))
+
+    def check(scale, mirror=False):
+        d = tri * scale
+        dn = n.copy()
+        if mirror:
+            d = d * np.array([-1, 1, 1])
+        d = d @ rot.T
+        dn = dn @ rot.T
+        return bool(precheck(tri[None], d[None], n[None], dn[None], (0.8, 1.25), 1.0, 5.0, np.radians(20))[0])
+
+    assert check(1.0) and check(1.1) and check(0.85)
+    assert not check(1.5) and not check(0.6)
+    assert not check(1.0, mirror=True)
+
+
+# ---------------------------------------------------------------- matches and features
+
+def test_mutual_matches_keep_only_mutual_pairs_best_first():
+    rng = np.random.default_rng(0)
+    model = rng.random((50, 33))
+    perm = rng.permutation(50)[:20]
+    obs = model[perm] + rng.normal(size=(20, 33)) * np.linspace(0.001, 0.05, 20)[:, None]
+    obs = np.concatenate([obs, model[[3, 3]] + 0.2])  # two observations competing for one model point
+    m = mutual_matches(obs, model)
+    assert set(m.obs.tolist()) >= set(range(20)) - {i for i in range(20) if perm[i] == 3}
+    np.testing.assert_array_equal(m.model[m.obs < 20], perm[m.obs[m.obs < 20]])
+    assert (np.diff(m.ratio) >= 0).all()
+    # at most one of the competing observations survives, since mutuality is exact
+    assert ((m.obs >= 20).sum()) <= 1
+
+
+def test_voxel_downsample_and_mls_denoise_a_plane():
+    rng = np.random.default_rng(0)
+    p = np.c_[rng.uniform(0, 100, (20000, 2)), rng.normal(size=20000) * 0.5]
+    d, _ = voxel_downsample(p, 5.0)
+    assert 400 <= len(d) < 1000  # (100 / 5)^2 cells across, one or two deep
+    assert np.abs(d[:, 2]).std() < 0.25  # averaging tens of points per cell
+    s = mls_project(d, 12.0)
+    assert np.abs(s[:, 2]).std() < 0.5 * np.abs(d[:, 2]).std()
+
+
+# ---------------------------------------------------------------- trimmed ICP
+
+def _patch_and_outliers(case, n_out=400, seed=0):
+    obs = np.concatenate([v.points_world for v in case.views])[::4]
+    rng = np.random.default_rng(seed)
+    out = obs[rng.integers(len(obs), size=n_out)] + rng.normal(size=(n_out, 3)) * 25
+    return np.concatenate([obs, out])
+
+
+def test_trimmed_icp_recovers_a_partial_overlap(clean_case):
+    """A quarter of the liver seen, plus 15 % gross outliers, from a 4 degree / 6 mm error."""
+    case = clean_case
+    obs = _patch_and_outliers(case)
+    centre = case.preop.vertices.mean(0)
+    model = ModelSurface(case.preop.vertices - centre, case.preop.faces, 1.0, np.random.default_rng(0))
+    truth = case.gt.transform.compose(Similarity(1.0, np.eye(3), centre))  # centred model -> world
+    rng = np.random.default_rng(1)
+    axis = rng.normal(size=3)
+    init = Similarity(1.0, rotation_from_axis_angle(axis / np.linalg.norm(axis) * np.radians(4)) @ truth.rotation,
+                      truth.translation + np.array([4.0, -3.0, 3.0]))
+    kw = dict(trim=0.8, max_dist=15.0)
+    p2p = trimmed_icp_point_to_point(obs, model, init, scale_bounds=(0.8, 1.25), iterations=15, **kw)
+    p2l = trimmed_icp_point_to_plane(obs, model, p2p.pose, scale_bounds=(0.8, 1.25), kernel_mm=3.0, **kw)
+    e = rigid_errors(p2l.pose, truth)
+    assert e["rre_deg"] < 0.05 and e["rte_mm"] < 0.1 and abs(p2l.pose.scale - 1) < 1e-3
+    assert trimmed_rms(residuals(obs, model, p2l.pose, exact=True), 0.8) < 0.05
+    # without trimming, the outliers pull the fit away
+    loose = trimmed_icp_point_to_point(obs, model, init, scale_bounds=(0.8, 1.25), trim=1.0, max_dist=np.inf)
+    assert rigid_errors(loose.pose, truth)["rte_mm"] > 5 * e["rte_mm"]
+
+
+def test_a_shrunken_liver_is_never_preferred(clean_case):
+    """Scored observation -> model, a liver shrunk onto the patch fits worse than the truth,
+    and ICP started from it grows back to the true scale instead of collapsing."""
+    case = clean_case
+    obs = np.concatenate([v.points_world for v in case.views])[::3]
+    centre = case.preop.vertices.mean(0)
+    model = ModelSurface(case.preop.vertices - centre, case.preop.faces, 1.0, np.random.default_rng(0))
+    truth = case.gt.transform.compose(Similarity(1.0, np.eye(3), centre))
+    # shrink about the observations' centroid, so the small liver still sits on the patch
+    c = obs.mean(0)
+    shrunk = Similarity(0.85, truth.rotation, c + 0.85 * (truth.translation - c))
+    assert trimmed_rms(residuals(obs, model, shrunk), 0.9) > 5 * trimmed_rms(residuals(obs, model, truth), 0.9)
+    kw = dict(scale_bounds=(0.8, 1.25), trim=0.9, max_dist=20.0)
+    p2p = trimmed_icp_point_to_point(obs, model, shrunk, iterations=15, **kw)
+    p2l = trimmed_icp_point_to_plane(obs, model, p2p.pose, kernel_mm=5.0, iterations=40, **kw)
+    assert p2l.pose.scale == pytest.approx(1.0, abs=0.01)
+    assert rigid_errors(p2l.pose, truth)["rre_deg"] < 0.5
+
+
+# ---------------------------------------------------------------- rigid_seed
+
+def test_rigid_seed_registers_a_clean_case_and_is_reproducible(clean_case):
+    a = rigid_seed(clean_case, RigidSettings(), seed=3)
+    e = rigid_errors(a.transform, clean_case.gt.transform)
+    assert e["rre_deg"] < 0.2 and e["rte_mm"] < 1.0
+    assert not a.low_confidence and a.inlier_ratio > 0.95 and a.dice > 0.95
+    b = rigid_seed(clean_case, RigidSettings(), seed=3)
+    np.testing.assert_array_equal(a.transform.rotation, b.transform.rotation)
+    np.testing.assert_array_equal(a.transform.translation, b.transform.translation)
+    assert a.transform.scale == b.transform.scale
+    assert set(a.timings) >= {"features", "matching", "prosac", "refine", "total"}
+
+
+def test_true_scale_1_1_is_recovered(liver_mesh, rigid_settings):
+    case = synthesize(liver_mesh, 22, replace(rigid_settings, scale=1.1))
+    r = rigid_seed(case, RigidSettings(), seed=0)
+    assert r.transform.scale == pytest.approx(1.1, abs=0.01)
+    assert rigid_errors(r.transform, case.gt.transform)["rre_deg"] < 0.5
+    # pinned to s = 1 the same case fits worse
+    fixed = rigid_seed(case, RigidSettings(scale="fixed"), seed=0)
+    assert fixed.transform.scale == 1.0 and fixed.rms_mm > 2 * r.rms_mm
+
+
+def test_scale_stays_within_its_bounds(liver_mesh, rigid_settings):
+    """A liver shown at 0.7 of its size: the best the bounds allow is 0.8, never below."""
+    case = synthesize(liver_mesh, 23, replace(rigid_settings, scale=0.7))
+    r = rigid_seed(case, RigidSettings(), seed=0)
+    assert r.transform.scale == pytest.approx(0.8, abs=1e-9)
+    assert all(0.8 - 1e-12 <= c.transform.scale <= 1.25 + 1e-12 for c in r.candidates)
+
+
+def test_weak_init_runs_the_same_refinement_from_the_centroid(clean_case):
+    r = rigid_seed(clean_case, RigidSettings(method="weak"), seed=0)
+    assert r.method == "weak" and r.n_matches == 0 and len(r.candidates) == 1
+    assert 0.8 <= r.transform.scale <= 1.25
+
+
+def test_too_sparse_clouds_give_low_confidence(clean_case):
+    from dataclasses import replace as dc_replace
+
+    sparse = dc_replace(clean_case, views=tuple(dc_replace(v, points=v.points[::300]) for v in clean_case.views))
+    r = rigid_seed(sparse, RigidSettings(), seed=0)
+    assert r.low_confidence
+    assert any("matches" in s or "points" in s for s in r.reasons)
+
+
+def test_a_doubtful_seed_is_searched_again(clean_case):
+    """A search cut short (one sample) is low-confidence; the retry with a larger budget is
+    what finds the pose, and it only runs when the first seed is in doubt."""
+    short = RigidSettings(min_samples=1, max_samples=1, ramp_samples=1, guided_sampling=False)
+    no_retry = rigid_seed(clean_case, replace(short, retry_budget=0), seed=0)
+    assert no_retry.low_confidence and "retry" not in no_retry.timings
+    retried = rigid_seed(clean_case, replace(short, retry_budget=20000), seed=0)
+    assert "retry" in retried.timings and not retried.low_confidence
+    assert rigid_errors(retried.transform, clean_case.gt.transform)["rre_deg"] < 0.2
+    good = rigid_seed(clean_case, RigidSettings(), seed=0)
+    assert not good.low_confidence and "retry" not in good.timings

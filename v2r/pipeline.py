@@ -1,0 +1,260 @@
+"""Pipelines: named settings (``pipelines/<name>.toml``) and ``register()``.
+
+A pipeline is a mode plus one settings section per stage, each a frozen dataclass:
+
+    name = "rigid"
+    mode = "rigid"           # which fit runs after the rigid seed (see FITS)
+    [rigid]                  # RigidSettings; keys not given keep their defaults
+    scale = "bounded"
+
+``register(case, settings, seed)`` runs the rigid seed, then the mode's fit, and returns a
+:class:`Registration`. A new mode (e.g. ``tto``) adds a settings dataclass to SECTIONS, a
+field of that name to PipelineSettings, and a fit function to FITS; nothing else changes.
+Lengths in mm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+
+from .errors import InputError
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the same parser, from PyPI
+    import tomli as tomllib
+
+from .rigid import RigidSeed, RigidSettings, rigid_seed
+from .transform import Similarity
+
+PIPELINES_DIR = Path(__file__).resolve().parents[1] / "pipelines"
+
+# A progress callback receives (stage, seconds): called when a stage ends.
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class PipelineSettings:
+    """A pipeline: its name, mode, and the settings of each stage."""
+
+    name: str = "rigid"
+    mode: str = "rigid"
+    description: str = ""
+    rigid: RigidSettings = field(default_factory=RigidSettings)
+
+
+# TOML section -> settings dataclass. Keys outside these are errors.
+SECTIONS: dict[str, type] = {"rigid": RigidSettings}
+TOP_LEVEL = ("name", "mode", "description")
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """The result of :func:`register`.
+
+    transform: the rigid similarity preop → world. rigid_vertices: (V, 3) preop vertices
+    under ``transform``, world mm. warped_vertices: (V, 3) the registered liver (rigid +
+    the mode's deformation; equal to rigid_vertices for the rigid pipeline), world mm.
+    timings: seconds per stage. confidence: the rigid seed's confidence figure (JSON-ready).
+    warnings: what the user must know (low confidence, sparse clouds). extra: mode-specific
+    JSON-ready details. rigid_seed: the full rigid-seed result (candidates, counts).
+    """
+
+    mode: str
+    pipeline: str
+    transform: Similarity
+    rigid_vertices: np.ndarray
+    warped_vertices: np.ndarray
+    timings: dict
+    confidence: dict
+    warnings: tuple[str, ...]
+    extra: dict
+    rigid_seed: Optional[RigidSeed] = None
+
+    @property
+    def low_confidence(self) -> bool:
+        return bool(self.confidence.get("low_confidence", False))
+
+
+# ---------------------------------------------------------------- fits per mode
+
+def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress):
+    """The rigid pipeline stops at the seed: warped = rigid. Returns (warped, extra)."""
+    return seed_result.transform.apply(case.preop.vertices), {}
+
+
+# mode -> fit(case, settings, seed, rigid seed, progress) -> (warped (V, 3) world mm, extra dict)
+FITS: dict[str, Callable] = {"rigid": _fit_rigid}
+
+
+def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress | None = None) -> Registration:
+    """Register a case: the rigid seed, then the fit of ``settings.mode``.
+
+    case: a loaded :class:`v2r.case.Case`; seed: the only source of randomness.
+    progress(stage, seconds) is called as each stage ends.
+    """
+    if settings.mode not in FITS:
+        raise InputError(None, f"unknown mode {settings.mode!r} (valid modes: {', '.join(FITS)})")
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    rs = rigid_seed(case, settings.rigid, seed)
+    timings["rigid_seed"] = time.perf_counter() - t
+    if progress:
+        progress("rigid seed", timings["rigid_seed"])
+    rigid_vertices = rs.transform.apply(case.preop.vertices)
+
+    t = time.perf_counter()
+    warped, extra = FITS[settings.mode](case, settings, seed, rs, progress)
+    if settings.mode != "rigid":
+        timings[settings.mode] = time.perf_counter() - t
+        if progress:
+            progress(settings.mode, timings[settings.mode])
+
+    warnings = []
+    if rs.low_confidence:
+        warnings.append("low-confidence rigid seed: " + "; ".join(rs.reasons)
+                        + " (check the overlays; the registration may be wrong)")
+    extra = {"rigid_seed": {"method": rs.method, "voxel_mm": rs.voxel_mm, "observed_points": rs.n_observed,
+                            "matches": rs.n_matches, "prosac_samples": rs.samples_drawn,
+                            "timings_s": rs.timings,
+                            "candidates": [{"transform": c.transform.to_json(), "rms_mm": c.rms_mm,
+                                            "inlier_ratio": c.inlier_ratio, "silhouette_dice": c.dice}
+                                           for c in rs.candidates]},
+             **extra}
+    return Registration(settings.mode, settings.name, rs.transform, rigid_vertices, np.asarray(warped), timings,
+                        rs.confidence(), tuple(warnings), extra, rs)
+
+
+# ---------------------------------------------------------------- loading settings
+
+def shipped_pipelines(folder: Path = PIPELINES_DIR) -> list[str]:
+    """Names of the pipelines shipped in ``pipelines/``."""
+    return sorted(p.stem for p in folder.glob("*.toml")) if folder.is_dir() else []
+
+
+def _looks_like_path(text: str) -> bool:
+    return text.endswith(".toml") or "/" in text or "\\" in text
+
+
+def load_pipeline(name_or_path: str | Path) -> PipelineSettings:
+    """Settings of a shipped pipeline (``"rigid"``) or of a .toml file.
+
+    Raises InputError (one line) for an unknown name, an unreadable file, an unknown
+    key or section (listing the valid ones), or a value of the wrong type.
+    """
+    text = str(name_or_path)
+    if isinstance(name_or_path, Path) or _looks_like_path(text):
+        path = Path(name_or_path)
+        if not path.is_file():
+            raise InputError(path, "pipeline file missing")
+    else:
+        valid = shipped_pipelines()
+        if text not in valid:
+            raise InputError(None, f"unknown pipeline {text!r}; valid pipelines: {', '.join(valid) or '(none)'}"
+                                   " (or a path to a .toml file)")
+        path = PIPELINES_DIR / f"{text}.toml"
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise InputError(path, f"not valid TOML ({e})") from None
+    return settings_from_dict(data, path)
+
+
+def settings_from_dict(data: dict, path: Path | None = None) -> PipelineSettings:
+    """PipelineSettings from a parsed TOML table; unknown keys are InputErrors naming the valid ones."""
+    unknown = [k for k in data if k not in TOP_LEVEL and k not in SECTIONS]
+    if unknown:
+        raise InputError(path, f"unknown key {unknown[0]!r}; valid keys: {', '.join(TOP_LEVEL)}, "
+                               f"and sections [{'], ['.join(SECTIONS)}]")
+    top = {}
+    for k in TOP_LEVEL:
+        if k in data:
+            if not isinstance(data[k], str):
+                raise InputError(path, f"'{k}' must be a string, got {data[k]!r}")
+            top[k] = data[k]
+    if "name" not in top and path is not None:
+        top["name"] = Path(path).stem
+    mode = top.get("mode", "rigid")
+    if mode not in FITS:
+        raise InputError(path, f"unknown mode {mode!r}; valid modes: {', '.join(FITS)}")
+    sections = {}
+    for name, cls in SECTIONS.items():
+        table = data.get(name, {})
+        if not isinstance(table, dict):
+            raise InputError(path, f"'{name}' must be a table [{name}]")
+        sections[name] = section_from_dict(cls, table, path, name)
+    return PipelineSettings(**top, **sections)
+
+
+def section_from_dict(cls: type, table: dict, path: Path | None, section: str):
+    """An instance of the settings dataclass ``cls`` from a TOML table, values type-checked."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    kwargs = {}
+    for key, value in table.items():
+        if key not in hints:
+            raise InputError(path, f"unknown key {key!r} in [{section}]; valid keys: {', '.join(names)}")
+        kwargs[key] = _coerce(value, hints[key], path, f"{section}.{key}")
+    try:
+        return cls(**kwargs)
+    except ValueError as e:
+        raise InputError(path, f"[{section}]: {e}") from None
+
+
+def _coerce(value, hint, path, where: str):
+    """A TOML value as the field's type (int → float allowed, list → tuple)."""
+    origin = typing.get_origin(hint)
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, list) or len(value) != len(args):
+            raise InputError(path, f"'{where}' must be a list of {len(args)} values, got {value!r}")
+        return tuple(_coerce(v, a, path, where) for v, a in zip(value, args))
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise InputError(path, f"'{where}' must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(path, f"'{where}' must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InputError(path, f"'{where}' must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise InputError(path, f"'{where}' must be a string, got {value!r}")
+        return value
+    return value
+
+
+def with_overrides(settings: PipelineSettings, *, scale: str | None = None) -> PipelineSettings:
+    """CLI flags over the loaded settings (``--scale bounded|fixed``)."""
+    if scale is not None:
+        try:
+            settings = dataclasses.replace(settings, rigid=dataclasses.replace(settings.rigid, scale=scale))
+        except ValueError as e:
+            raise InputError(None, str(e)) from None
+    return settings
+
+
+def settings_to_dict(settings: PipelineSettings) -> dict:
+    """JSON-ready settings (tuples as lists), the inverse of :func:`settings_from_dict`."""
+    d = dataclasses.asdict(settings)
+    return _lists(d)
+
+
+def _lists(x):
+    if isinstance(x, dict):
+        return {k: _lists(v) for k, v in x.items()}
+    if isinstance(x, (tuple, list)):
+        return [_lists(v) for v in x]
+    return x

@@ -1,0 +1,251 @@
+"""Outputs of ``v2r register``: result.json, warped.ply, rigid.ply, one overlay per view.
+
+Written through :func:`v2r.atomic.atomic_dir`, so an output folder is complete or absent.
+See docs/case-format.md ("Outputs"). Lengths in mm, angles in degrees.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_dir
+from .case import write_json, write_mesh
+from .errors import InputError
+from .metrics import evaluate
+from .raycast import raycast_mesh
+
+RESULT_FORMAT = "v2r-result/1"
+
+# Overlay colours (RGB): blue-cyan and orange stay apart for the common colour deficiencies.
+MESH_RGB = (0, 170, 255)
+MASK_RGB = (255, 150, 0)
+IGNORE_RGB = (90, 90, 90)
+
+
+def default_out_dir(case_dir: Path) -> Path:
+    return Path(case_dir) / "v2r-out"
+
+
+def check_out_dir(out_dir: Path, case_dir: Path | None, overwrite: bool) -> bool:
+    """Whether writing ``out_dir`` may replace what is there.
+
+    A folder holding a previous ``result.json`` is replaced; any other non-empty folder is
+    an error unless ``overwrite``. Never the case folder itself or a folder above it.
+    """
+    out_dir = Path(out_dir)
+    if case_dir is not None:
+        o, c = out_dir.resolve(), Path(case_dir).resolve()
+        if o == c or o in c.parents:
+            raise InputError(out_dir, "the output folder would replace the case itself; choose another --out")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(out_dir, "exists and is not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite and not (out_dir / "result.json").is_file():
+        raise InputError(out_dir, "already exists, is not empty and holds no previous result.json "
+                                  "(pass --overwrite to replace it)")
+    return True
+
+
+def versions() -> dict:
+    """Versions of v2r and the libraries that shape its numbers."""
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for dist, key in (("v2r", "v2r"), ("numpy", "numpy"), ("torch", "torch"), ("open3d-cpu", "open3d"),
+                      ("open3d", "open3d"), ("scipy", "scipy")):
+        if key in out:
+            continue
+        try:
+            out[key] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def _json_safe(x):
+    """NaN/inf → None (strict JSON), numpy → Python."""
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _json_safe(x.tolist())
+    if isinstance(x, (np.floating, float)):
+        return float(x) if math.isfinite(float(x)) else None
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def result_dict(case, registration, settings, seed: int) -> dict:
+    """The content of result.json (JSON-ready)."""
+    from .pipeline import settings_to_dict
+
+    r = registration
+    metrics = evaluate(case, r.warped_vertices, r.transform)
+    out = {
+        "format": RESULT_FORMAT,
+        "case": str(case.path) if case.path is not None else case.name,
+        "mode": r.mode,
+        "pipeline": r.pipeline,
+        "seed": int(seed),
+        "transform": r.transform.to_json(),
+        "dice_per_view": metrics["dice_per_view"],
+        "dice": metrics["dice"],
+        **{k: metrics[k] for k in ("chamfer_obs_to_surface_mm", "l3d_obs_to_surface_mm2",
+                                   "chamfer_sym_visible_mm", "chamfer_sym_visible_sq_sum_mm2")},
+        "timings_s": dict(r.timings),
+        "confidence": r.confidence,
+        "low_confidence": r.low_confidence,
+        "warnings": list(r.warnings),
+        "versions": versions(),
+        "settings": settings_to_dict(settings),
+        "gt": None,
+        "extra": r.extra,
+    }
+    if case.gt is not None:
+        out["gt"] = {k: v for k, v in metrics.items()
+                     if k not in ("dice_per_view", "dice") and not k.startswith(("chamfer", "l3d"))}
+    if r.mode != "rigid":
+        rm = evaluate(case, r.rigid_vertices, r.transform)
+        out["rigid_metrics"] = {k: v for k, v in rm.items() if not k.startswith("gt_dice")}
+    return _json_safe(out)
+
+
+def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, overwrite: bool = False,
+                  progress=None) -> dict:
+    """Write result.json, warped.ply, rigid.ply and overlay_viewK.png to ``out_dir`` atomically.
+
+    Returns the result dictionary. See :func:`check_out_dir` for when a folder is replaced.
+    """
+    import time
+
+    out_dir = Path(out_dir)
+    check_out_dir(out_dir, case.path, overwrite)
+    t = time.perf_counter()
+    result = result_dict(case, registration, settings, seed)
+    faces = np.asarray(case.preop.faces)
+    with atomic_dir(out_dir, overwrite=True) as tmp:
+        write_mesh(tmp / "warped.ply", registration.warped_vertices, faces)
+        write_mesh(tmp / "rigid.ply", registration.rigid_vertices, faces)
+        for k, (view, d) in enumerate(zip(case.views, result["dice_per_view"])):
+            write_png(tmp / f"overlay_view{k}.png", overlay(view, registration.warped_vertices, faces, d))
+        result["timings_s"]["outputs"] = time.perf_counter() - t
+        write_json(tmp / "result.json", result)
+    if progress:
+        progress("outputs", result["timings_s"]["outputs"])
+    return result
+
+
+# ---------------------------------------------------------------- overlays
+
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    """An RGB (H, W, 3) uint8 image as PNG, light compression (overlays are photos, level 9
+    costs seconds and saves little)."""
+    import cv2
+
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3]):
+        raise InputError(path, "could not write image")
+
+
+def overlay(view, vertices: np.ndarray, faces: np.ndarray, dice: float | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: the posed mesh (vertices (V, 3) world mm) over the view.
+
+    Background: the view's image, else its mask in grey. The mesh's ray-cast silhouette
+    is filled semi-transparently with its visible triangle edges and outline; ignored
+    pixels are hatched; the mask's contour is drawn on top; a small legend explains it.
+    """
+    import cv2
+
+    h, w = view.mask.shape
+    if view.image is not None:
+        base = view.image.astype(np.float32)
+    else:
+        base = np.where(view.mask[..., None], 150.0, 40.0) * np.ones(3, np.float32)
+    ray = raycast_mesh(vertices, faces, view.camera)
+    hit = ray.hit
+    img = base.copy()
+    mesh_c = np.array(MESH_RGB, np.float32)
+    img[hit] = 0.68 * img[hit] + 0.32 * mesh_c
+    # Visible triangle edges: where the hit triangle changes between neighbouring pixels.
+    tri = ray.triangle
+    edge = np.zeros_like(hit)
+    edge[:, 1:] |= (tri[:, 1:] != tri[:, :-1]) & hit[:, 1:] & hit[:, :-1]
+    edge[1:, :] |= (tri[1:, :] != tri[:-1, :]) & hit[1:, :] & hit[:-1, :]
+    img[edge] = 0.7 * img[edge] + 0.3 * np.array([235.0, 245.0, 255.0], np.float32)
+    if view.ignore is not None and view.ignore.any():
+        yy, xx = np.mgrid[0:h, 0:w]
+        hatch = view.ignore & (((xx + yy) // 4) % 3 == 0)
+        img[hatch] = 0.4 * img[hatch] + 0.6 * np.array(IGNORE_RGB, np.float32)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    thick = max(1, round(max(h, w) / 480))
+    contours, _ = cv2.findContours(hit.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(img, contours, -1, MESH_RGB, thick, cv2.LINE_AA)
+    contours, _ = cv2.findContours(view.mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(img, contours, -1, MASK_RGB, thick + 1, cv2.LINE_AA)
+    _legend(img, view.name, dice, view.ignore is not None and view.ignore.any())
+    return img
+
+
+def _legend(img: np.ndarray, name: str, dice: float | None, ignored: bool) -> None:
+    """A small legend box in the top-left corner (drawn in place)."""
+    import cv2
+
+    h, w = img.shape[:2]
+    scale = max(0.3, min(0.5, w / 1900))
+    line = max(11, int(round(30 * scale)))
+    title = name + ("" if dice is None or not math.isfinite(dice) else f"  Dice {dice:.3f}")
+    rows = [(title, None), ("registered mesh", MESH_RGB), ("mask contour", MASK_RGB)]
+    if ignored:
+        rows.append(("ignored (unknown)", IGNORE_RGB))
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    width = max(cv2.getTextSize(t, font, scale, 1)[0][0] for t, _ in rows) + 2 * line
+    box = img[4:4 + line * len(rows) + 6, 4:4 + width]
+    box[:] = (0.35 * box).astype(np.uint8)
+    for i, (text, colour) in enumerate(rows):
+        y = 4 + line * (i + 1) - line // 4
+        x = 8
+        if colour is not None:
+            cv2.rectangle(img, (x, y - line // 2), (x + line // 2, y), colour, -1)
+            x += line
+        cv2.putText(img, text, (x, y), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+# ---------------------------------------------------------------- summary
+
+def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
+    """The short text ``v2r register`` prints at the end."""
+    from scipy.spatial.transform import Rotation
+
+    tf = result["transform"]
+    rv = Rotation.from_matrix(np.asarray(tf["rotation"])).as_rotvec()
+    ang = float(np.degrees(np.linalg.norm(rv)))
+    axis = rv / max(np.linalg.norm(rv), 1e-12)
+    t = tf["translation"]
+    dice = " ".join(f"{d:.3f}" if d is not None else "n/a" for d in result["dice_per_view"])
+
+    def mm(x):
+        return "n/a" if x is None else f"{x:.2f} mm"
+
+    c = result["confidence"]
+    lines = [
+        f"registered {result['case']} with pipeline {result['pipeline']} (mode {result['mode']}, "
+        f"seed {result['seed']}) in {seconds:.1f} s -> {out_dir}",
+        f"  transform: scale {tf['scale']:.4f}, rotation {ang:.2f} deg about ({axis[0]:.3f}, {axis[1]:.3f}, "
+        f"{axis[2]:.3f}), translation ({t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}) mm",
+        f"  Dice per view {dice} (mean {result['dice']:.3f}); Chamfer obs->surface "
+        f"{mm(result['chamfer_obs_to_surface_mm'])}, symmetric visible {mm(result['chamfer_sym_visible_mm'])}",
+        f"  confidence: inliers {c['inlier_ratio']:.0%}, trimmed RMS {c['rms_mm']:.2f} mm, "
+        f"silhouette Dice {c['silhouette_dice']:.3f}" + ("  [LOW CONFIDENCE]" if result["low_confidence"] else ""),
+    ]
+    g = result.get("gt")
+    if g:
+        lines.append(f"  vs gt: TRE mean {mm(g.get('tre_mean_mm'))} (seen {mm(g.get('tre_seen_mean_mm'))}, "
+                     f"unseen {mm(g.get('tre_unseen_mean_mm'))}), RRE {g.get('rre_deg', float('nan')):.3f} deg, "
+                     f"RTE {mm(g.get('rte_mm'))}, gt Dice {g.get('gt_dice', float('nan')):.3f}")
+    return lines

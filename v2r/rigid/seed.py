@@ -1,0 +1,420 @@
+"""The robust rigid seed: FPFH → mutual matches → PROSAC → trimmed ICP → mask-consistent choice.
+
+``rigid_seed(case, settings, seed)`` returns the similarity preop → world that places the
+preoperative liver on the merged observations, with a confidence figure. Internally the
+model is centred on its vertex mean (so float32 surface queries stay exact and the
+hypotheses' translations are the liver centre's position). Lengths in mm.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..mesh import outward_vertex_normals
+from ..transform import Similarity
+from .features import (FeatureCloud, merge_views, model_features, observation_features, statistical_inliers,
+                       voxel_downsample)
+from .icp import ModelSurface, residuals, trimmed_icp_point_to_plane, trimmed_icp_point_to_point, trimmed_rms
+from .matches import Matches, mutual_matches
+from .prosac import prosac
+from .silhouette import low_res_views, silhouette_agreement
+
+METHODS = ("prosac", "weak")
+SCALES = ("bounded", "fixed")
+
+
+@dataclass(frozen=True)
+class RigidSettings:
+    """How :func:`rigid_seed` works. ``*_voxels`` lengths are in voxels, which scale with
+    the liver: voxel = ``voxel_fraction`` × the preop bounding-box diagonal (mm).
+
+    method: "prosac" (the robust seed) or "weak" (the liver's centre on the observations'
+      centroid, then the same ICP: the weak-init ablation).
+    scale: "bounded" (s within ``scale_bounds``) or "fixed" (s = 1).
+    Observations: statistical outlier removal per view (``outlier_neighbours``,
+      ``outlier_std_ratio``); fewer than ``min_points`` left is flagged.
+    Features: FPFH with normals over ``normal_radius_voxels`` and descriptors over
+      ``feature_radius_voxels``. ``features_per_view``: each view's cloud separately
+      (monocular depth has a per-view scale bias, and merging biased views thickens the
+      surface, which ruins normals on a smooth liver); the matches of all views are pooled
+      and ranked together. ``smooth_radius_voxels``: MLS projection of the views before
+      FPFH (0 = off). ``model_density``: preop surface samples per voxel side.
+      Fewer than ``min_matches`` mutual matches is flagged (and PROSAC skipped).
+    PROSAC: inliers within ``inlier_tol_voxels``; samples with an edge under
+      ``min_edge_voxels`` or normal angles off by more than ``normal_tol_deg`` are
+      rejected; between ``min_samples`` and ``max_samples`` samples, the pool complete
+      after ``ramp_samples`` (PROSAC's T_N), stopping at ``confidence``;
+      ``guided_sampling``: partners drawn among matches compatible with the first;
+      ``hypotheses`` distinct ones kept (``distinct_deg`` / ``distinct_voxels`` apart).
+    Refinement: the ``refine`` best (scored observation → model) go through trimmed ICP
+      on ``icp_points`` observations at ``icp_voxels`` (``icp_iterations``
+      point-to-point, ``plane_iterations`` point-to-plane), keeping the best ``icp_trim``
+      of pairs within ``icp_max_dist_voxels``, Tukey scale ``kernel_voxels``; the winner
+      is polished on ``polish_points`` observations (``polish_iterations``). The model
+      surface is sampled every ``surface_spacing_voxels``.
+    Choice and confidence: silhouettes at ``silhouette_px`` (longer side); hypotheses
+      within ``tie_ratio`` (relative) of the best trimmed residual are near-tied and the
+      best silhouette wins. Low confidence when the inlier ratio (within ``inlier_mm``)
+      is under ``min_inlier_ratio``, the silhouette Dice under ``min_dice``, the trimmed
+      RMS over ``max_rms_mm``, or another pose ≥ ``ambiguous_deg`` away ties on residual
+      and comes within ``ambiguous_dice`` of the winner's Dice. A low-confidence seed is
+      searched again with ``retry_budget`` × the samples (0 = never).
+    """
+
+    method: str = "prosac"
+    scale: str = "bounded"
+    scale_bounds: tuple[float, float] = (0.8, 1.25)
+    # observations
+    outlier_neighbours: int = 20
+    outlier_std_ratio: float = 2.0
+    # features
+    voxel_fraction: float = 0.02
+    normal_radius_voxels: float = 2.0
+    feature_radius_voxels: float = 5.0
+    features_per_view: bool = True
+    smooth_radius_voxels: float = 1.0
+    model_density: float = 3.0
+    min_matches: int = 12
+    min_points: int = 200
+    # PROSAC
+    inlier_tol_voxels: float = 1.5
+    min_edge_voxels: float = 3.0
+    normal_tol_deg: float = 20.0
+    max_samples: int = 60000
+    min_samples: int = 8192
+    guided_sampling: bool = True
+    ramp_samples: int = 20000
+    confidence: float = 0.999
+    hypotheses: int = 24
+    distinct_deg: float = 8.0
+    distinct_voxels: float = 2.0
+    # refinement
+    refine: int = 4
+    surface_spacing_voxels: float = 0.25
+    icp_voxels: float = 0.5
+    icp_points: int = 800
+    icp_trim: float = 0.9
+    icp_max_dist_voxels: float = 3.0
+    icp_iterations: int = 10
+    plane_iterations: int = 10
+    polish_iterations: int = 30
+    polish_points: int = 2500
+    kernel_voxels: float = 1.0
+    # choice and confidence
+    silhouette_px: int = 160
+    tie_ratio: float = 0.25
+    inlier_mm: float = 3.0
+    min_inlier_ratio: float = 0.5
+    min_dice: float = 0.9
+    max_rms_mm: float = 3.0
+    ambiguous_deg: float = 10.0
+    ambiguous_dice: float = 0.02
+    retry_budget: float = 4.0
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"unknown rigid method {self.method!r} (choose from {', '.join(METHODS)})")
+        if self.scale not in SCALES:
+            raise ValueError(f"unknown scale mode {self.scale!r} (choose from {', '.join(SCALES)})")
+        lo, hi = (float(x) for x in self.scale_bounds)
+        if not 0 < lo <= 1.0 <= hi:
+            raise ValueError(f"scale_bounds must satisfy 0 < low <= 1 <= high, got {self.scale_bounds}")
+        object.__setattr__(self, "scale_bounds", (lo, hi))
+
+    @property
+    def bounds(self) -> tuple[float, float]:
+        """The scale interval in force: (1, 1) when the scale is fixed."""
+        return (1.0, 1.0) if self.scale == "fixed" else self.scale_bounds
+
+
+@dataclass(frozen=True, eq=False)
+class Candidate:
+    """A refined hypothesis. transform: preop → world; rms_mm: trimmed RMS of the
+    observation → model residuals; inlier_ratio: observations within ``inlier_mm``;
+    dice: mean low-resolution silhouette Dice; prosac_score: its PROSAC score (0 for weak)."""
+
+    transform: Similarity
+    rms_mm: float
+    inlier_ratio: float
+    dice: float
+    prosac_score: float
+
+
+@dataclass(frozen=True, eq=False)
+class RigidSeed:
+    """The rigid seed of a case.
+
+    transform: similarity preop → world. inlier_ratio: fraction of the (outlier-filtered)
+    observations within ``settings.inlier_mm`` of the posed surface; rms_mm: their trimmed
+    RMS distance (best ``icp_trim`` fraction, mm); dice: mean silhouette Dice at the
+    working resolution; low_confidence and reasons: which thresholds it missed.
+    timings: seconds per stage. candidates: the refined hypotheses, the winner first.
+    """
+
+    transform: Similarity
+    inlier_ratio: float
+    rms_mm: float
+    dice: float
+    low_confidence: bool
+    reasons: tuple[str, ...]
+    method: str
+    voxel_mm: float
+    n_observed: int
+    n_matches: int
+    samples_drawn: int
+    timings: dict = field(default_factory=dict)
+    candidates: tuple[Candidate, ...] = ()
+
+    def confidence(self) -> dict:
+        """The confidence figure as plain JSON-ready values."""
+        return {"inlier_ratio": self.inlier_ratio, "rms_mm": self.rms_mm, "silhouette_dice": self.dice,
+                "low_confidence": self.low_confidence, "reasons": list(self.reasons)}
+
+
+@dataclass(frozen=True, eq=False)
+class _Model:
+    """The preop surface, centred: vertices (V, 3) = preop − centre (mm)."""
+
+    centre: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+    surface: ModelSurface
+
+    def to_preop(self, pose: Similarity) -> Similarity:
+        """A centred-model → world pose as preop → world."""
+        return pose.compose(Similarity(1.0, np.eye(3), -self.centre))
+
+
+def _observations(case, s: RigidSettings):
+    """Merged, outlier-filtered Q: (points (N, 3) world mm, origins (N, 3), view index (N,))."""
+    pts, origins, which = [], [], []
+    for i, v in enumerate(case.views):
+        p, o = merge_views([v])
+        keep = statistical_inliers(p, s.outlier_neighbours, s.outlier_std_ratio)
+        pts.append(p[keep]), origins.append(o[keep]), which.append(np.full(int(keep.sum()), i))
+    return np.concatenate(pts), np.concatenate(origins), np.concatenate(which)
+
+
+def _observation_features(q, origins, which, voxel, s: RigidSettings) -> list[FeatureCloud]:
+    nr, fr, sr = s.normal_radius_voxels * voxel, s.feature_radius_voxels * voxel, s.smooth_radius_voxels * voxel
+    if not s.features_per_view:
+        return [observation_features(q, origins, voxel, nr, fr, sr)]
+    return [observation_features(q[which == i], origins[which == i], voxel, nr, fr, sr)
+            for i in np.unique(which) if (which == i).sum() >= 3]
+
+
+def _pooled_matches(obs: list[FeatureCloud], model: FeatureCloud):
+    """Matches of every observation cloud against the model, ranked together by ratio.
+    Returns (model points (M, 3), obs points (M, 3), model normals, obs normals, ratio (M,))."""
+    parts = []
+    for o in obs:
+        m: Matches = mutual_matches(o.features, model.features)
+        parts.append((model.points[m.model], o.points[m.obs], model.normals[m.model], o.normals[m.obs], m.ratio))
+    if not parts:
+        z = np.zeros((0, 3))
+        return z, z, z, z, np.zeros(0)
+    cat = [np.concatenate(x) for x in zip(*parts)]
+    order = np.argsort(cat[4], kind="stable")
+    return tuple(x[order] for x in cat)
+
+
+def _refine(obs: np.ndarray, model: _Model, init: Similarity, voxel: float, s: RigidSettings,
+            iterations: int, plane_iterations: int, tol_mm: float) -> Similarity:
+    """Trimmed point-to-point ICP (bounded scale), then trimmed Tukey point-to-plane."""
+    kw = dict(scale_bounds=s.bounds, trim=s.icp_trim, max_dist=s.icp_max_dist_voxels * voxel)
+    pose = init
+    if iterations > 0:
+        pose = trimmed_icp_point_to_point(obs, model.surface, pose, iterations=iterations, **kw).pose
+    return trimmed_icp_point_to_plane(obs, model.surface, pose, kernel_mm=s.kernel_voxels * voxel,
+                                      iterations=plane_iterations, tol_mm=tol_mm, **kw).pose
+
+
+def _subsample(points: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` of points (N, 3), by a fixed stride (deterministic, spread over all views)."""
+    if len(points) <= n:
+        return points
+    return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
+
+
+@dataclass(frozen=True, eq=False)
+class _Putative:
+    """Ranked matches, best first: model points / normals (M, 3) in the centred model frame,
+    observed points / normals (M, 3) world; obs: (K, 3) every observation feature point."""
+
+    src: np.ndarray
+    dst: np.ndarray
+    src_n: np.ndarray
+    dst_n: np.ndarray
+    obs: np.ndarray
+
+
+def _putative(q, origins, which, model: _Model, voxel: float, s: RigidSettings, rng, timings) -> _Putative:
+    """FPFH of P and of each view's Q, and their pooled mutual matches."""
+    t = time.perf_counter()
+    nr, fr = s.normal_radius_voxels * voxel, s.feature_radius_voxels * voxel
+    pf = model_features(model.vertices, model.faces, outward_vertex_normals(model.vertices, model.faces), voxel,
+                        nr, fr, rng, s.model_density)
+    of = _observation_features(q, origins, which, voxel, s)
+    timings["features"] = time.perf_counter() - t
+    t = time.perf_counter()
+    src, dst, src_n, dst_n, _ = _pooled_matches(of, pf)
+    timings["matching"] = time.perf_counter() - t
+    obs = np.concatenate([o.points for o in of]) if of else np.zeros((0, 3))
+    return _Putative(src, dst, src_n, dst_n, obs)
+
+
+def _hypotheses(m: _Putative, model: _Model, voxel: float, s: RigidSettings, rng, budget: float = 1.0):
+    """PROSAC hypotheses (centred model → world), the ``refine`` best by observation → model
+    score. ``budget`` multiplies the sample counts. Returns ([(pose, PROSAC score)], samples drawn)."""
+    if len(m.src) < max(s.min_matches, 3):
+        return [], 0
+    tol = s.inlier_tol_voxels * voxel
+    res = prosac(m.src, m.dst, m.src_n, m.dst_n, rng, scale_bounds=s.bounds, tol=tol,
+                 min_edge=s.min_edge_voxels * voxel, normal_tol_deg=s.normal_tol_deg,
+                 max_samples=int(budget * s.max_samples), min_samples=int(budget * s.min_samples),
+                 ramp_samples=int(budget * s.ramp_samples), confidence=s.confidence, keep=s.hypotheses,
+                 guided=s.guided_sampling, distinct_deg=s.distinct_deg, distinct_mm=s.distinct_voxels * voxel)
+    # Rank on observation → model residuals over all of Q, not on the matches alone.
+    scored = []
+    for h in res.hypotheses:
+        pose = Similarity(h.scale, h.rotation, h.translation)
+        d = residuals(m.obs, model.surface, pose)
+        scored.append((float(np.maximum(1.0 - (d / tol) ** 2, 0.0).sum()), -h.drawn_at, pose, h.score))
+    scored.sort(key=lambda x: (-x[0], -x[1]))
+    return [(pose, score) for _, _, pose, score in scored[: s.refine]], res.samples_drawn
+
+
+class _Judge:
+    """Refines hypotheses and scores them: trimmed residual, inliers, silhouette agreement."""
+
+    def __init__(self, case, model: _Model, q: np.ndarray, voxel: float, s: RigidSettings):
+        self.model, self.voxel, self.s = model, voxel, s
+        self.verts = model.vertices + model.centre
+        obs, _ = voxel_downsample(q, s.icp_voxels * voxel)
+        self.coarse_obs = _subsample(obs, s.icp_points)
+        self.polish_obs = _subsample(obs, s.polish_points)
+        self.lowres = low_res_views(case.views, s.silhouette_px)
+
+    def candidate(self, pose: Similarity, obs: np.ndarray, score: float) -> Candidate:
+        d = residuals(obs, self.model.surface, pose, exact=True)
+        preop_pose = self.model.to_preop(pose)
+        dice = float(np.mean(silhouette_agreement(preop_pose.apply(self.verts), self.model.faces, self.lowres)))
+        return Candidate(preop_pose, trimmed_rms(d, self.s.icp_trim), float((d <= self.s.inlier_mm).mean()), dice,
+                         score)
+
+    def coarse(self, hyps) -> list[tuple[Similarity, Candidate]]:
+        """Each hypothesis through a short trimmed ICP on ``icp_points`` observations."""
+        s = self.s
+        out = []
+        for pose, score in hyps:
+            fine = _refine(self.coarse_obs, self.model, pose, self.voxel, s, s.icp_iterations, s.plane_iterations,
+                           1e-2)
+            out.append((fine, self.candidate(fine, self.coarse_obs, score)))
+        return out
+
+    def polish(self, pose: Similarity, score: float) -> Candidate:
+        s = self.s
+        fine = _refine(self.polish_obs, self.model, pose, self.voxel, s, 0, s.polish_iterations, 1e-3)
+        return self.candidate(fine, self.polish_obs, score)
+
+
+def _doubts(best: Candidate, others: list[Candidate], n_obs: int, n_matches: int | None, s: RigidSettings):
+    """Why a seed may be wrong: the confidence thresholds it misses (empty if none)."""
+    reasons = []
+    if n_obs < s.min_points:
+        reasons.append(f"only {n_obs} observed points after outlier removal (clouds too sparse)")
+    if n_matches is not None and n_matches < s.min_matches:
+        reasons.append(f"only {n_matches} feature matches (clouds too sparse or featureless)")
+    if best.inlier_ratio < s.min_inlier_ratio:
+        reasons.append(f"inlier ratio {best.inlier_ratio:.2f} < {s.min_inlier_ratio:.2f}")
+    if best.dice < s.min_dice:
+        reasons.append(f"silhouette Dice {best.dice:.2f} < {s.min_dice:.2f}")
+    if best.rms_mm > s.max_rms_mm:
+        reasons.append(f"trimmed RMS {best.rms_mm:.2f} mm > {s.max_rms_mm:.2f} mm")
+    rival = _rival(best, others, s)
+    if rival is not None:
+        reasons.append(f"ambiguous: another pose {rival:.0f} deg away fits about as well (residual and masks)")
+    return reasons
+
+
+def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0) -> RigidSeed:
+    """Register the preop liver rigidly (similarity, bounded scale) to the case's observations.
+
+    case: a :class:`v2r.case.Case`; seed: drives the only randomness (model sampling and
+    PROSAC), so the same case, settings and seed give the same transform.
+    Every hypothesis is refined coarsely (``icp_points`` observations, few steps) and
+    judged; the winner is polished on up to ``polish_points`` observations. When the
+    winner misses a confidence threshold, PROSAC runs again with ``retry_budget`` times the
+    samples (a wrong seed is usually a search that ended before the right sample came) and
+    the candidates of both runs compete.
+    """
+    s = settings
+    rng = np.random.default_rng(seed)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    verts = np.asarray(case.preop.vertices, dtype=np.float64)
+    faces = np.asarray(case.preop.faces, dtype=np.int64)
+    centre = verts.mean(0)
+    voxel = float(np.linalg.norm(np.ptp(verts, 0))) * s.voxel_fraction
+    vc = verts - centre
+    model = _Model(centre, vc, faces, ModelSurface(vc, faces, s.surface_spacing_voxels * voxel, rng))
+    q, origins, which = _observations(case, s)
+    judge = _Judge(case, model, q, voxel, s)
+    timings["observations"] = time.perf_counter() - t0
+
+    weak = [(Similarity(1.0, np.eye(3), q.mean(0)), 0.0)]  # the liver centre on the observations' centroid
+    n_matches, samples, putative = None, 0, None
+    t = time.perf_counter()
+    if s.method == "prosac":
+        putative = _putative(q, origins, which, model, voxel, s, rng, timings)
+        n_matches = len(putative.src)
+        t = time.perf_counter()
+        hyps, samples = _hypotheses(putative, model, voxel, s, rng)
+        timings["prosac"] = time.perf_counter() - t
+        t = time.perf_counter()
+    refined = judge.coarse(hyps if s.method == "prosac" and hyps else weak)
+    timings["refine"] = time.perf_counter() - t
+
+    def settle(refined):
+        cands = [c for _, c in refined]
+        winner = choose(cands, s.tie_ratio)
+        k = next(i for i, c in enumerate(cands) if c is winner)
+        best = judge.polish(refined[k][0], winner.prosac_score)
+        others = [c for i, c in enumerate(cands) if i != k]
+        return best, others, _doubts(best, others, len(q), n_matches, s)
+
+    t = time.perf_counter()
+    best, others, reasons = settle(refined)
+    timings["polish"] = time.perf_counter() - t
+    if reasons and putative is not None and s.retry_budget > 0 and n_matches >= s.min_matches:
+        t = time.perf_counter()
+        more, extra = _hypotheses(putative, model, voxel, s, rng, s.retry_budget)
+        samples += extra
+        best, others, reasons = settle(refined + judge.coarse(more))
+        timings["retry"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    return RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
+                     s.method, voxel, len(q), n_matches or 0, samples, timings, (best, *others))
+
+
+def _rival(winner: Candidate, others: list[Candidate], s: RigidSettings) -> float | None:
+    """The rotation (degrees) to the nearest candidate that is a different pose
+    (≥ ``ambiguous_deg``) yet ties with the winner on residual and silhouette; None if none."""
+    from .prosac import rotation_angle_deg
+
+    angles = [rotation_angle_deg(winner.transform.rotation, c.transform.rotation) for c in others
+              if c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio) and c.dice >= winner.dice - s.ambiguous_dice]
+    angles = [a for a in angles if a >= s.ambiguous_deg]
+    return min(angles) if angles else None
+
+
+def choose(cands: list[Candidate], tie_ratio: float) -> Candidate:
+    """The winner: lowest trimmed residual, except that among hypotheses within
+    ``tie_ratio`` of it (relative), the best silhouette agreement wins."""
+    best_rms = min(c.rms_mm for c in cands)
+    tied = [c for c in cands if c.rms_mm <= best_rms * (1.0 + tie_ratio)]
+    return max(tied, key=lambda c: (round(c.dice, 6), -c.rms_mm))

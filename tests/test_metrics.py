@@ -43,6 +43,16 @@ def test_rre_rte():
     assert rte_mm([3, 4, 0], [0, 0, 0]) == 5.0
 
 
+def test_rte_at_the_centre_differs_from_the_origin():
+    from v2r.metrics import rigid_errors
+
+    gt = Similarity(1.0, np.eye(3), [0, 0, 0.0])
+    est = Similarity(1.0, rotation_from_axis_angle([0, 0, np.radians(1.0)]), [0, 0, 0.0])
+    e = rigid_errors(est, gt, centre=np.array([1000.0, 0, 0]))
+    assert e["rte_mm"] == 0.0
+    assert e["rte_centre_mm"] == pytest.approx(2 * 1000 * np.sin(np.radians(0.5)))
+
+
 def test_tre_split():
     d = np.zeros((4, 3))
     w = d + [[3, 4, 0], [3, 4, 0], [0, 0, 1], [0, 0, 1]]
@@ -61,6 +71,6 @@ def test_evaluate_at_ground_truth_and_off_it(small_case):
     shifted = Similarity(1.0, np.eye(3), [5.0, 0, 0]).compose(gt.transform)
     off = evaluate(small_case, gt.deformed + [5.0, 0, 0], shifted)
     assert off["tre_mean_mm"] == pytest.approx(5.0)
-    assert off["rte_mm"] == pytest.approx(5.0)
+    assert off["rte_mm"] == pytest.approx(5.0) and off["rte_centre_mm"] == pytest.approx(5.0)
     assert off["dice"] < at["dice"]
     assert off["chamfer_obs_to_surface_mm"] > at["chamfer_obs_to_surface_mm"]

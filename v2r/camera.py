@@ -15,13 +15,13 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-try:  # torch is a hard dependency, but keep numpy-only users of this module light
-    import torch
-except ImportError:  # pragma: no cover
-    torch = None
+import sys
 
 
 def _is_torch(x) -> bool:
+    # A tensor can only exist once torch is imported: check without importing it, so that
+    # numpy-only users (the CLI's check, the metrics) do not pay torch's import time.
+    torch = sys.modules.get("torch")
     return torch is not None and isinstance(x, torch.Tensor)
 
 
@@ -98,6 +98,8 @@ def project(points, camera: Camera):
     """
     x, y, z = points[..., 0], points[..., 1], points[..., 2]
     if _is_torch(points):
+        import torch
+
         zs = torch.where(z.abs() > 1e-9, z, torch.full_like(z, 1e-9))
         uv = torch.stack([camera.fx * x / zs + camera.cx, camera.fy * y / zs + camera.cy], -1)
     else:
@@ -111,6 +113,8 @@ def unproject(uv, z, camera: Camera):
     x = (uv[..., 0] - camera.cx) * z / camera.fx
     y = (uv[..., 1] - camera.cy) * z / camera.fy
     if _is_torch(z):
+        import torch
+
         return torch.stack([x, y, z], -1)
     return np.stack([x, y, z], -1)
 
@@ -118,6 +122,8 @@ def unproject(uv, z, camera: Camera):
 def pixel_grid(camera: Camera, like=None):
     """(H, W, 2) pixel-centre coordinates (u, v); numpy, or torch if ``like`` is a tensor."""
     if _is_torch(like):
+        import torch
+
         v, u = torch.meshgrid(torch.arange(camera.height, dtype=like.dtype),
                               torch.arange(camera.width, dtype=like.dtype), indexing="ij")
         return torch.stack([u, v], -1)

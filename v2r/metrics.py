@@ -12,6 +12,9 @@ Every figure carries its exact definition in its name (``result.json`` keys):
   ``chamfer_sym_visible_sq_sum_mm2``: the sum of the two one-way mean *squared* distances
   (PyTorch3D's ``chamfer_distance`` convention, mm²), averaged over views.
 - ``rre_deg`` = arccos((tr(R_gtᵀ R) − 1) / 2), ``rte_mm`` = ‖t − t_gt‖ (as GeoTransformer).
+  ``rte_mm`` is the error at the preop frame's *origin*, which may lie far from the liver
+  (SOFA's liver2 sits 1.4 m from it, where 0.1° of rotation error is 2.5 mm), so
+  ``rte_centre_mm`` = ‖T(c) − T_gt(c)‖ at the preop bounding-box centre c is reported too.
 - ``tre_*``: per-vertex distance between the registered and the true deformed liver.
 """
 
@@ -123,9 +126,14 @@ def rte_mm(t_est: np.ndarray, t_gt: np.ndarray) -> float:
     return float(np.linalg.norm(np.asarray(t_est) - np.asarray(t_gt)))
 
 
-def rigid_errors(est: Similarity, gt: Similarity) -> dict[str, float]:
-    return {"rre_deg": rre_deg(est.rotation, gt.rotation), "rte_mm": rte_mm(est.translation, gt.translation),
-            "scale_error": float(est.scale / gt.scale - 1.0)}
+def rigid_errors(est: Similarity, gt: Similarity, centre: np.ndarray | None = None) -> dict[str, float]:
+    """RRE (°), RTE (mm) at the origin and, given the preop centre c (3,) mm, at c; scale error."""
+    out = {"rre_deg": rre_deg(est.rotation, gt.rotation), "rte_mm": rte_mm(est.translation, gt.translation),
+           "scale_error": float(est.scale / gt.scale - 1.0)}
+    if centre is not None:
+        c = np.asarray(centre, dtype=np.float64)[None]
+        out["rte_centre_mm"] = rte_mm(est.apply(c)[0], gt.apply(c)[0])
+    return out
 
 
 def seen_vertices(vertices: np.ndarray, faces: np.ndarray, views) -> np.ndarray:
@@ -178,5 +186,6 @@ def evaluate(case, warped: np.ndarray, transform: Similarity | None = None) -> d
         out["gt_dice_per_view"] = [mesh_dice(gt_world, faces, v) for v in case.views]
         out["gt_dice"] = float(np.mean(out["gt_dice_per_view"]))
         if transform is not None:
-            out |= rigid_errors(transform, case.gt.transform)
+            v = np.asarray(case.preop.vertices)
+            out |= rigid_errors(transform, case.gt.transform, (v.min(0) + v.max(0)) / 2)
     return out

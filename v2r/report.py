@@ -247,5 +247,5 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
     if g:
         lines.append(f"  vs gt: TRE mean {mm(g.get('tre_mean_mm'))} (seen {mm(g.get('tre_seen_mean_mm'))}, "
                      f"unseen {mm(g.get('tre_unseen_mean_mm'))}), RRE {g.get('rre_deg', float('nan')):.3f} deg, "
-                     f"RTE {mm(g.get('rte_mm'))}, gt Dice {g.get('gt_dice', float('nan')):.3f}")
+                     f"RTE {mm(g.get('rte_mm'))} (at the liver centre {mm(g.get('rte_centre_mm'))}), gt Dice {g.get('gt_dice', float('nan')):.3f}")
     return lines

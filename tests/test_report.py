@@ -92,17 +92,17 @@ def test_rerun_replaces_a_previous_result_but_not_other_folders(registered, tmp_
     case, out, _ = registered
     runner = CliRunner()
     before = (out / "result.json").stat().st_mtime_ns
-    res = runner.invoke(app, ["register", str(case), "--quiet"])
+    res = runner.invoke(app, ["register", str(case), "--pipeline", "rigid", "--quiet"])
     assert res.exit_code == 0 and res.output.strip() == ""
     assert (out / "result.json").stat().st_mtime_ns != before
     other = tmp_path / "busy"
     other.mkdir()
     (other / "keep.txt").write_text("mine")
-    res = runner.invoke(app, ["register", str(case), "--out", str(other), "--quiet"])
+    res = runner.invoke(app, ["register", str(case), "--pipeline", "rigid", "--out", str(other), "--quiet"])
     assert res.exit_code == 2 and "--overwrite" in res.output and (other / "keep.txt").exists()
-    res = runner.invoke(app, ["register", str(case), "--out", str(other), "--quiet", "--overwrite"])
+    res = runner.invoke(app, ["register", str(case), "--pipeline", "rigid", "--out", str(other), "--quiet", "--overwrite"])
     assert res.exit_code == 0 and not (other / "keep.txt").exists() and (other / "result.json").exists()
-    res = runner.invoke(app, ["register", str(case), "--out", str(case), "--overwrite"])
+    res = runner.invoke(app, ["register", str(case), "--pipeline", "rigid", "--out", str(case), "--overwrite"])
     assert res.exit_code == 2 and (case / "case.json").exists()
 
 
@@ -115,11 +115,11 @@ def test_low_confidence_still_writes_outputs_and_strict_exits_3(small_case, tmp_
     sparse = replace(small_case, views=tuple(replace(v, points=v.points[::150]) for v in small_case.views))
     case = save_case(sparse, tmp_path / "sparse")
     runner = CliRunner()
-    res = runner.invoke(app, ["register", str(case), "--quiet"])
+    res = runner.invoke(app, ["register", str(case), "--pipeline", "rigid", "--quiet"])
     assert res.exit_code == 0
     assert "warning: low-confidence rigid seed" in res.output
     r = json.loads((case / "v2r-out" / "result.json").read_text())
     assert r["low_confidence"] is True and r["warnings"] and r["confidence"]["reasons"]
     assert {p.name for p in (case / "v2r-out").iterdir()} == FILES
-    res = runner.invoke(app, ["register", str(case), "--quiet", "--strict"])
+    res = runner.invoke(app, ["register", str(case), "--pipeline", "rigid", "--quiet", "--strict"])
     assert res.exit_code == 3 and "warning:" in res.output

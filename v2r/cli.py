@@ -120,11 +120,36 @@ def convert_units(
     typer.echo(f"wrote {out_dir} in mm (lengths x {1000 if from_units == 'm' else 10:g})")
 
 
+class StageProgress:
+    """Progress on stderr: one line per finished stage ``(stage, seconds)``, and a bar that
+    redraws in place for a long stage reporting ``(stage, loss, fraction=...)``."""
+
+    def __init__(self, quiet: bool):
+        self.quiet, self.live = quiet, False
+
+    def __call__(self, stage: str, value: float, fraction: float | None = None):
+        if self.quiet:
+            return
+        if fraction is None:
+            self.close()
+            typer.echo(f"v2r register: {stage:<12s} {value:6.2f} s", err=True)
+            return
+        n = int(round(24 * min(max(fraction, 0.0), 1.0)))
+        sys.stderr.write(f"\rv2r register: [{'#' * n}{'.' * (24 - n)}] {stage:<14s} loss {value:9.4f}")
+        sys.stderr.flush()
+        self.live = True
+
+    def close(self):
+        if self.live:
+            sys.stderr.write("\n")
+            self.live = False
+
+
 @app.command()
 @cli_errors
 def register(
     case_dir: Path = typer.Argument(..., help="case folder (docs/case-format.md)"),
-    pipeline: str = typer.Option("rigid", help="a shipped pipeline name (pipelines/*.toml) or a path to a .toml"),
+    pipeline: str = typer.Option("tto", help="a shipped pipeline name (pipelines/*.toml) or a path to a .toml"),
     seed: int = typer.Option(0, help="random seed: same case, pipeline and seed, same result"),
     out: Optional[Path] = typer.Option(None, help="output folder (default CASE_DIR/v2r-out)"),
     quiet: bool = typer.Option(False, help="no progress lines and no summary (warnings still go to stderr)"),
@@ -144,9 +169,7 @@ def register(
     settings = with_overrides(load_pipeline(pipeline), scale=scale)
     out_dir = out if out is not None else default_out_dir(case_dir)
 
-    def progress(stage: str, seconds: float):
-        if not quiet:
-            typer.echo(f"v2r register: {stage:<12s} {seconds:6.2f} s", err=True)
+    progress = StageProgress(quiet)
 
     t = time.perf_counter()
     case = load_case(case_dir)
@@ -154,6 +177,7 @@ def register(
     progress("load", time.perf_counter() - t)
     reg = run(case, settings, seed, progress)
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
+    progress.close()
     for w in reg.warnings:
         typer.echo(f"warning: {w}", err=True)
     if not quiet:
@@ -161,6 +185,42 @@ def register(
             typer.echo(line)
     if strict and reg.low_confidence:
         raise typer.Exit(3)
+
+
+@app.command()
+@cli_errors
+def bench(
+    cases_dir: Path = typer.Argument(..., help="a folder of cases (or one case)"),
+    pipeline: list[str] = typer.Option(["tto", "rigid"], help="pipelines to run (repeat the option); a shipped "
+                                                              "name or a .toml path"),
+    out: Path = typer.Option(Path("bench-out"), help="folder for bench.md, bench.csv, bench.json"),
+    seed: int = typer.Option(0, help="random seed of every registration"),
+    workers: int = typer.Option(1, min=1, help="cases run in parallel processes"),
+    threads: int = typer.Option(1, min=1, help="torch threads per process"),
+    bounds: bool = typer.Option(False, help="add the information bounds of cases with ground truth"),
+    limit: int = typer.Option(0, min=0, help="only the first N cases (0 = all)"),
+):
+    """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory."""
+    from .bench import find_cases, markdown, run_bench, summarize, write_tables
+    from .pipeline import load_pipeline
+
+    settings = [load_pipeline(p) for p in pipeline]
+    cases = find_cases(cases_dir)[: limit or None]
+
+    def progress(done, total, rows):
+        last = [r for r in rows if r["pipeline"] != "bound"][-len(settings):]
+        typer.echo(f"v2r bench: {done}/{total} {last[0]['case']}: "
+                   + ", ".join(f"{r['pipeline']} TRE {r.get('tre_mean_mm', float('nan')):.2f} mm "
+                               f"{r['seconds']:.1f} s" for r in last), err=True)
+
+    rows = run_bench(cases, settings, seed, workers, threads, bounds, progress)
+    summary = summarize(rows, "rigid" if "rigid" in [s.name for s in settings] else None)
+    header = (f"# v2r bench\n\n`v2r bench {cases_dir} " + " ".join(f"--pipeline {p}" for p in pipeline)
+              + f" --seed {seed} --workers {workers} --threads {threads}" + (" --bounds" if bounds else "")
+              + (f" --limit {limit}" if limit else "") + f"`: {len(cases)} cases. Lengths in mm.")
+    write_tables(out, rows, summary, header)
+    typer.echo(markdown(summary, [])[: markdown(summary, []).find("\n\n| case")])
+    typer.echo(f"wrote {out}/bench.md, bench.csv, bench.json")
 
 
 # `import` is a Python keyword, so the group is a sub-app registered under that name.

@@ -58,21 +58,47 @@ def nearest_neighbors(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(np.asarray(j, dtype=np.int64)).to(src.device)
 
 
-def chamfer_one_way(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
+def geman_mcclure(r2: torch.Tensor, scale_mm: float) -> torch.Tensor:
+    """Robust ρ of squared residuals r² (mm²): ``r² c² / (r² + c²)``, ≈ r² for r ≪ c and
+    bounded by c², so an outlier pulls no harder than c. scale_mm = c; 0 returns r²."""
+    if scale_mm <= 0:
+        return r2
+    c2 = float(scale_mm) ** 2
+    return r2 * c2 / (r2 + c2)
+
+
+def chamfer_one_way(src: torch.Tensor, dst: torch.Tensor, robust_mm: float = 0.0) -> torch.Tensor:
     """CD→(src, dst) = mean_i min_j ‖src_i − dst_j‖², mm² (scalar).
 
     src: (N, 3), dst: (M, 3), mm, same frame. Gradients reach both. An empty src gives 0.
+    robust_mm > 0 replaces the square by :func:`geman_mcclure` of that scale.
     """
     if len(src) == 0:
         return (src.sum() + dst.sum()) * 0.0
     near = torch.index_select(dst, 0, nearest_neighbors(src, dst))
-    return ((src - near) ** 2).sum(-1).mean()
+    return geman_mcclure(((src - near) ** 2).sum(-1), robust_mm).mean()
 
 
-def chamfer_symmetric(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def point_to_plane_one_way(src: torch.Tensor, dst: torch.Tensor, dst_normals: torch.Tensor,
+                           robust_mm: float = 0.0) -> torch.Tensor:
+    """mean_i (n_j · (src_i − dst_j))² with j the nearest point of dst to src_i, mm².
+
+    src: (N, 3) observed points; dst: (M, 3) model points; dst_normals: (M, 3) unit model
+    normals (no gradient needed), all in one frame, mm. Unlike the point-to-point Chamfer,
+    this has no floor at the model's point spacing, so it does not drag model points
+    tangentially towards the observations. robust_mm as :func:`chamfer_one_way`.
+    """
+    if len(src) == 0:
+        return (src.sum() + dst.sum()) * 0.0
+    j = nearest_neighbors(src, dst)
+    r = ((src - torch.index_select(dst, 0, j)) * torch.index_select(dst_normals, 0, j)).sum(-1)
+    return geman_mcclure(r * r, robust_mm).mean()
+
+
+def chamfer_symmetric(a: torch.Tensor, b: torch.Tensor, robust_mm: float = 0.0) -> torch.Tensor:
     """CD(a, b) = CD→(a, b) + CD→(b, a), mm² (PyTorch3D's ``chamfer_distance``, mean
-    reduction). a: (N, 3), b: (M, 3), both non-empty."""
-    return chamfer_one_way(a, b) + chamfer_one_way(b, a)
+    reduction). a: (N, 3), b: (M, 3), both non-empty. robust_mm as :func:`chamfer_one_way`."""
+    return chamfer_one_way(a, b, robust_mm) + chamfer_one_way(b, a, robust_mm)
 
 
 def silhouette_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor | None = None,
@@ -162,6 +188,7 @@ class ViewTerms:
     visible: (P, 3) the visible domain V_v (:func:`v2r.render.visible_domain`), may be empty.
     silhouette: (h, w) rendered soft silhouette Ŝ_v. mask: (h, w) the liver mask M_v
     (bool or float coverage). valid: (h, w) bool / float weight, or None (all pixels).
+    model_normals: (N, 3) unit normals of ``model`` (for the point-to-plane data term), or None.
     """
 
     model: torch.Tensor
@@ -170,30 +197,49 @@ class ViewTerms:
     silhouette: torch.Tensor
     mask: torch.Tensor
     valid: torch.Tensor | None = None
+    model_normals: torch.Tensor | None = None
 
 
 def registration_loss(views: Sequence[ViewTerms], points: torch.Tensor, delta: torch.Tensor,
                       knn: torch.Tensor, weights: LossWeights = LossWeights(),
-                      symmetric_3d: bool = False) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                      symmetric_3d: bool = False, data_term: str = "point",
+                      robust_mm: float = 0.0) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The Vis2Reg objective: (total, {term name: value}) with the names of :class:`LossWeights`.
 
     views: the F views' :class:`ViewTerms`. points: (N, 3) preop cloud x; delta: (N, 3)
     its displacement Δ(x), mm; knn: (N, k) :func:`knn_graph` of ``points``.
     symmetric_3d: L3D as the symmetric CD(Q_v, Ŵ_v) (the ``sym-3d`` ablation) instead of
-    the one-way CD→(Q_v, Ŵ_v).
+    the one-way CD→(Q_v, Ŵ_v). data_term: "point" (the paper's CD→) or "plane"
+    (:func:`point_to_plane_one_way`, needs ``model_normals``). robust_mm: the
+    Geman-McClure scale of the residuals of L3D and Lvis (0 = squares, the paper): the
+    splat renderer leaves small holes through which the back of the liver shows, and
+    their back-projected points sit tens of mm behind Q.
 
     Lvis averages over the views whose visible domain is non-empty (0 if none is): a view
     that sees nothing of the model has no visible-domain term, and its silhouette term
-    already pulls the model into view. Terms with weight 0 are still computed and
-    reported, but add nothing.
+    already pulls the model into view. The data terms (L3D, Lvis, Lsil) with weight 0 are
+    not computed and are reported as 0; the regularisers are always reported.
     """
     if not views:
         raise ValueError("registration_loss needs at least one view")
-    l3d = torch.stack([chamfer_symmetric(v.observed, v.model) if symmetric_3d
-                       else chamfer_one_way(v.observed, v.model) for v in views]).mean()
-    vis = [chamfer_symmetric(v.visible, v.observed) for v in views if len(v.visible) > 0]
-    vis = torch.stack(vis).mean() if vis else delta.sum() * 0.0
-    sil = torch.stack([silhouette_loss(v.silhouette, v.mask, v.valid) for v in views]).mean()
+    if data_term not in ("point", "plane"):
+        raise ValueError(f"data_term must be 'point' or 'plane', got {data_term!r}")
+
+    def data(v: ViewTerms) -> torch.Tensor:
+        if symmetric_3d:
+            return chamfer_symmetric(v.observed, v.model)
+        if data_term == "plane":
+            return point_to_plane_one_way(v.observed, v.model, v.model_normals, robust_mm)
+        return chamfer_one_way(v.observed, v.model, robust_mm)
+
+    zero = delta.sum() * 0.0
+    # A data term with weight 0 is skipped (its nearest-neighbour queries and visible
+    # domain are most of an iteration's cost) and reported as 0.
+    l3d = torch.stack([data(v) for v in views]).mean() if weights.l3d else zero
+    vis = [chamfer_symmetric(v.visible, v.observed, robust_mm) for v in views
+           if weights.vis and len(v.visible) > 0]
+    vis = torch.stack(vis).mean() if vis else zero
+    sil = torch.stack([silhouette_loss(v.silhouette, v.mask, v.valid) for v in views]).mean() if weights.sil else zero
     terms = {
         "l3d": l3d,
         "vis": vis,

@@ -33,11 +33,14 @@ except ModuleNotFoundError:  # Python 3.10: the same parser, from PyPI
 
 from .rigid import RigidSeed, RigidSettings, rigid_seed
 from .transform import Similarity
+from .peers import CPDSettings
+from .tto import TTOSettings
 
 PIPELINES_DIR = Path(__file__).resolve().parents[1] / "pipelines"
 
-# A progress callback receives (stage, seconds): called when a stage ends.
-Progress = Callable[[str, float], None]
+# A progress callback receives (stage, seconds) when a stage ends; long stages also report
+# (stage, current loss, fraction=done) as they go.
+Progress = Callable[..., None]
 
 
 @dataclass(frozen=True)
@@ -48,20 +51,24 @@ class PipelineSettings:
     mode: str = "rigid"
     description: str = ""
     rigid: RigidSettings = field(default_factory=RigidSettings)
+    tto: TTOSettings = field(default_factory=TTOSettings)
+    cpd: CPDSettings = field(default_factory=CPDSettings)
 
 
 # TOML section -> settings dataclass. Keys outside these are errors.
-SECTIONS: dict[str, type] = {"rigid": RigidSettings}
-TOP_LEVEL = ("name", "mode", "description")
+SECTIONS: dict[str, type] = {"rigid": RigidSettings, "tto": TTOSettings, "cpd": CPDSettings}
+TOP_LEVEL = ("name", "mode", "description", "base")
 
 
 @dataclass(frozen=True, eq=False)
 class Registration:
     """The result of :func:`register`.
 
-    transform: the rigid similarity preop → world. rigid_vertices: (V, 3) preop vertices
-    under ``transform``, world mm. warped_vertices: (V, 3) the registered liver (rigid +
-    the mode's deformation; equal to rigid_vertices for the rigid pipeline), world mm.
+    transform: the final rigid part of the registration, a similarity preop → world (the
+    seed's, or the mode's refinement of it). seed_transform: the rigid seed's.
+    rigid_vertices: (V, 3) preop vertices under ``seed_transform``, world mm (rigid.ply).
+    warped_vertices: (V, 3) the registered liver (rigid + the mode's deformation; equal to
+    rigid_vertices for the rigid pipeline), world mm.
     timings: seconds per stage. confidence: the rigid seed's confidence figure (JSON-ready).
     warnings: what the user must know (low confidence, sparse clouds). extra: mode-specific
     JSON-ready details. rigid_seed: the full rigid-seed result (candidates, counts).
@@ -77,6 +84,7 @@ class Registration:
     warnings: tuple[str, ...]
     extra: dict
     rigid_seed: Optional[RigidSeed] = None
+    seed_transform: Optional[Similarity] = None
 
     @property
     def low_confidence(self) -> bool:
@@ -85,39 +93,81 @@ class Registration:
 
 # ---------------------------------------------------------------- fits per mode
 
-def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress):
-    """The rigid pipeline stops at the seed: warped = rigid. Returns (warped, extra)."""
-    return seed_result.transform.apply(case.preop.vertices), {}
+@dataclass(frozen=True, eq=False)
+class Fit:
+    """What a mode's fit returns: warped (V, 3) world mm; transform: its refined rigid part
+    (None = the seed's); extra: JSON-ready details; warnings: for the user."""
+
+    warped: np.ndarray
+    transform: Optional[Similarity] = None
+    extra: dict = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
 
 
-# mode -> fit(case, settings, seed, rigid seed, progress) -> (warped (V, 3) world mm, extra dict)
-FITS: dict[str, Callable] = {"rigid": _fit_rigid}
+def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
+    """The rigid pipeline stops at the seed: warped = rigid."""
+    return Fit(seed_result.transform.apply(case.preop.vertices))
 
 
-def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress | None = None) -> Registration:
+def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
+    """Test-time optimisation from the rigid seed (v2r.tto)."""
+    from .tto import fit_tto
+
+    def step(it, total, loss):
+        if progress:
+            progress(f"tto {it}/{total}", loss, fraction=it / max(total, 1))
+
+    r = fit_tto(case, seed_result.transform, settings.tto, seed, step)
+    extra = {"tto": {"iterations": r.iterations, "stopped": r.stopped, "diverged": r.diverged,
+                     "splat_dice_per_view": r.splat_dice, "depth_corrections": r.depth_corrections,
+                     "max_displacement_mm": float(np.linalg.norm(r.displacement, axis=1).max()),
+                     "mean_displacement_mm": float(np.linalg.norm(r.displacement, axis=1).mean()),
+                     "loss_curve": r.curve}}
+    warnings = (f"TTO {r.stopped}",) if r.diverged else ()
+    return Fit(r.warped, r.transform, extra, warnings)
+
+
+def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
+    """Non-rigid Coherent Point Drift from the rigid seed (v2r.peers, the benchmark's peer)."""
+    from .peers import fit_cpd
+
+    return Fit(fit_cpd(case, seed_result.transform, settings.cpd, seed))
+
+
+# mode -> fit(case, settings, seed, rigid seed, progress) -> Fit
+FITS: dict[str, Callable] = {"rigid": _fit_rigid, "tto": _fit_tto, "cpd": _fit_cpd}
+
+
+def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress | None = None,
+             rigid: tuple[RigidSeed, float] | None = None) -> Registration:
     """Register a case: the rigid seed, then the fit of ``settings.mode``.
 
     case: a loaded :class:`v2r.case.Case`; seed: the only source of randomness.
-    progress(stage, seconds) is called as each stage ends.
+    progress(stage, seconds) is called as each stage ends. rigid: a rigid seed already
+    computed for this case, seed and ``settings.rigid``, with the seconds it took (the
+    benchmark shares one between pipelines; its time is still counted).
     """
     if settings.mode not in FITS:
         raise InputError(None, f"unknown mode {settings.mode!r} (valid modes: {', '.join(FITS)})")
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    rs = rigid_seed(case, settings.rigid, seed)
-    timings["rigid_seed"] = time.perf_counter() - t
+    if rigid is None:
+        rs = rigid_seed(case, settings.rigid, seed)
+        timings["rigid_seed"] = time.perf_counter() - t
+    else:
+        rs, timings["rigid_seed"] = rigid
     if progress:
         progress("rigid seed", timings["rigid_seed"])
     rigid_vertices = rs.transform.apply(case.preop.vertices)
 
     t = time.perf_counter()
-    warped, extra = FITS[settings.mode](case, settings, seed, rs, progress)
+    fit = FITS[settings.mode](case, settings, seed, rs, progress)
     if settings.mode != "rigid":
         timings[settings.mode] = time.perf_counter() - t
         if progress:
             progress(settings.mode, timings[settings.mode])
 
-    warnings = []
+    warnings = list(fit.warnings)
     if rs.low_confidence:
         warnings.append("low-confidence rigid seed: " + "; ".join(rs.reasons)
                         + " (check the overlays; the registration may be wrong)")
@@ -127,9 +177,10 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
                             "candidates": [{"transform": c.transform.to_json(), "rms_mm": c.rms_mm,
                                             "inlier_ratio": c.inlier_ratio, "silhouette_dice": c.dice}
                                            for c in rs.candidates]},
-             **extra}
-    return Registration(settings.mode, settings.name, rs.transform, rigid_vertices, np.asarray(warped), timings,
-                        rs.confidence(), tuple(warnings), extra, rs)
+             **fit.extra}
+    transform = fit.transform if fit.transform is not None else rs.transform
+    return Registration(settings.mode, settings.name, transform, rigid_vertices, np.asarray(fit.warped), timings,
+                        rs.confidence(), tuple(warnings), extra, rs, rs.transform)
 
 
 # ---------------------------------------------------------------- loading settings
@@ -143,7 +194,7 @@ def _looks_like_path(text: str) -> bool:
     return text.endswith(".toml") or "/" in text or "\\" in text
 
 
-def load_pipeline(name_or_path: str | Path) -> PipelineSettings:
+def load_pipeline(name_or_path: str | Path, _chain: tuple = ()) -> PipelineSettings:
     """Settings of a shipped pipeline (``"rigid"``) or of a .toml file.
 
     Raises InputError (one line) for an unknown name, an unreadable file, an unknown
@@ -165,11 +216,15 @@ def load_pipeline(name_or_path: str | Path) -> PipelineSettings:
             data = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise InputError(path, f"not valid TOML ({e})") from None
-    return settings_from_dict(data, path)
+    return settings_from_dict(data, path, _chain)
 
 
-def settings_from_dict(data: dict, path: Path | None = None) -> PipelineSettings:
-    """PipelineSettings from a parsed TOML table; unknown keys are InputErrors naming the valid ones."""
+def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ()) -> PipelineSettings:
+    """PipelineSettings from a parsed TOML table; unknown keys are InputErrors naming the valid ones.
+
+    ``base = "NAME"`` starts from another shipped pipeline (or .toml path) and changes only
+    the keys given, so an ablation states just what it ablates.
+    """
     unknown = [k for k in data if k not in TOP_LEVEL and k not in SECTIONS]
     if unknown:
         raise InputError(path, f"unknown key {unknown[0]!r}; valid keys: {', '.join(TOP_LEVEL)}, "
@@ -180,9 +235,15 @@ def settings_from_dict(data: dict, path: Path | None = None) -> PipelineSettings
             if not isinstance(data[k], str):
                 raise InputError(path, f"'{k}' must be a string, got {data[k]!r}")
             top[k] = data[k]
+    base = None
+    if "base" in top:
+        ref = top.pop("base")
+        if ref in _chain:
+            raise InputError(path, f"pipeline base {ref!r} includes itself")
+        base = load_pipeline(ref, _chain + (ref,))
     if "name" not in top and path is not None:
         top["name"] = Path(path).stem
-    mode = top.get("mode", "rigid")
+    mode = top.get("mode", base.mode if base is not None else "rigid")
     if mode not in FITS:
         raise InputError(path, f"unknown mode {mode!r}; valid modes: {', '.join(FITS)}")
     sections = {}
@@ -190,27 +251,37 @@ def settings_from_dict(data: dict, path: Path | None = None) -> PipelineSettings
         table = data.get(name, {})
         if not isinstance(table, dict):
             raise InputError(path, f"'{name}' must be a table [{name}]")
-        sections[name] = section_from_dict(cls, table, path, name)
+        sections[name] = section_from_dict(cls, table, path, name, getattr(base, name, None))
+    if base is not None:
+        top = {"description": base.description, **top}
+    top["mode"] = mode
     return PipelineSettings(**top, **sections)
 
 
-def section_from_dict(cls: type, table: dict, path: Path | None, section: str):
-    """An instance of the settings dataclass ``cls`` from a TOML table, values type-checked."""
+def section_from_dict(cls: type, table: dict, path: Path | None, section: str, start=None):
+    """An instance of the settings dataclass ``cls`` from a TOML table, values type-checked;
+    keys not given keep the values of ``start`` (default: the dataclass's defaults)."""
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
     kwargs = {}
     for key, value in table.items():
         if key not in hints:
             raise InputError(path, f"unknown key {key!r} in [{section}]; valid keys: {', '.join(names)}")
-        kwargs[key] = _coerce(value, hints[key], path, f"{section}.{key}")
+        inner = getattr(start, key, None) if start is not None else None
+        kwargs[key] = _coerce(value, hints[key], path, f"{section}.{key}", inner)
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(start, **kwargs) if start is not None else cls(**kwargs)
     except ValueError as e:
         raise InputError(path, f"[{section}]: {e}") from None
 
 
-def _coerce(value, hint, path, where: str):
-    """A TOML value as the field's type (int → float allowed, list → tuple)."""
+def _coerce(value, hint, path, where: str, start=None):
+    """A TOML value as the field's type (int → float allowed, list → tuple, table →
+    nested settings dataclass, starting from ``start``)."""
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise InputError(path, f"'{where}' must be a table [{where}]")
+        return section_from_dict(hint, value, path, where, start)
     origin = typing.get_origin(hint)
     if origin is tuple:
         args = typing.get_args(hint)

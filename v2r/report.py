@@ -95,6 +95,7 @@ def result_dict(case, registration, settings, seed: int) -> dict:
         "pipeline": r.pipeline,
         "seed": int(seed),
         "transform": r.transform.to_json(),
+        "rigid_seed_transform": (r.seed_transform or r.transform).to_json(),
         "dice_per_view": metrics["dice_per_view"],
         "dice": metrics["dice"],
         **{k: metrics[k] for k in ("chamfer_obs_to_surface_mm", "l3d_obs_to_surface_mm2",
@@ -112,7 +113,7 @@ def result_dict(case, registration, settings, seed: int) -> dict:
         out["gt"] = {k: v for k, v in metrics.items()
                      if k not in ("dice_per_view", "dice") and not k.startswith(("chamfer", "l3d"))}
     if r.mode != "rigid":
-        rm = evaluate(case, r.rigid_vertices, r.transform)
+        rm = evaluate(case, r.rigid_vertices, r.seed_transform or r.transform)
         out["rigid_metrics"] = {k: v for k, v in rm.items() if not k.startswith("gt_dice")}
     return _json_safe(out)
 
@@ -135,11 +136,45 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
         write_mesh(tmp / "rigid.ply", registration.rigid_vertices, faces)
         for k, (view, d) in enumerate(zip(case.views, result["dice_per_view"])):
             write_png(tmp / f"overlay_view{k}.png", overlay(view, registration.warped_vertices, faces, d))
+        curve = registration.extra.get("tto", {}).get("loss_curve")
+        if curve:
+            plot_loss(tmp / "loss.png", curve, f"{result['case']} — pipeline {result['pipeline']}")
         result["timings_s"]["outputs"] = time.perf_counter() - t
         write_json(tmp / "result.json", result)
     if progress:
         progress("outputs", result["timings_s"]["outputs"])
     return result
+
+
+# ---------------------------------------------------------------- plots
+
+def plot_loss(path: Path, curve: list[dict], title: str) -> None:
+    """loss.png: the total loss and each weighted term per iteration (log scale), the rigid
+    warm-up shaded."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    it = np.array([c["iteration"] for c in curve])
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    warm = [c["iteration"] for c in curve if c.get("phase") == "rigid"]
+    if warm:
+        ax.axvspan(min(warm) - 0.5, max(warm) + 0.5, color="0.92", label="rigid warm-up")
+    ax.plot(it, [c["total"] for c in curve], color="k", lw=2, label="total")
+    skip = {"iteration", "phase", "total", "max_displacement_mm"}
+    for key in [k for k in curve[-1] if k not in skip]:
+        vals = np.array([c.get(key, np.nan) for c in curve], dtype=float)
+        if np.nanmax(np.abs(vals)) > 0:
+            ax.plot(it, vals, lw=1, label=key)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss (unweighted terms; mm² for distances)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 # ---------------------------------------------------------------- overlays
@@ -243,6 +278,10 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
         f"  confidence: inliers {c['inlier_ratio']:.0%}, trimmed RMS {c['rms_mm']:.2f} mm, "
         f"silhouette Dice {c['silhouette_dice']:.3f}" + ("  [LOW CONFIDENCE]" if result["low_confidence"] else ""),
     ]
+    t = result.get("extra", {}).get("tto")
+    if t:
+        lines.append(f"  TTO: {t['iterations']} iterations, {t['stopped']}; max |Δ| {t['max_displacement_mm']:.1f} mm; "
+                     "depth scale per view " + " ".join(f"{d['scale']:.3f}" for d in t["depth_corrections"]))
     g = result.get("gt")
     if g:
         lines.append(f"  vs gt: TRE mean {mm(g.get('tre_mean_mm'))} (seen {mm(g.get('tre_seen_mean_mm'))}, "

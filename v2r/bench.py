@@ -1,0 +1,235 @@
+"""``v2r bench``: every pipeline on every case, one table.
+
+Per case and pipeline: Dice of the ray-cast registered mesh (and of the true deformed mesh,
+which a fit should not beat), Chamfer figures, TRE (mean, 95th percentile; seen and unseen
+vertices), RRE/RTE, seconds and peak memory. With ground truth, optionally the case's
+information bounds (:mod:`v2r.bounds`). Written as Markdown, CSV and JSON. Lengths in mm.
+
+Timings are wall-clock seconds of the registration alone (the rigid seed included, loading
+and outputs excluded); a rigid seed shared between pipelines is computed once and its time
+counted in each. Peak memory is the largest resident set size sampled while a case runs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import atomic_dir
+from .errors import InputError
+
+COLUMNS = ("dice", "gt_dice", "chamfer_obs_to_surface_mm", "chamfer_sym_visible_mm", "tre_mean_mm", "tre_p95_mm",
+           "tre_seen_mean_mm", "tre_seen_p95_mm", "tre_unseen_mean_mm", "tre_unseen_p95_mm", "rre_deg", "rte_mm",
+           "rte_centre_mm", "seconds", "peak_mem_mb")
+
+
+def find_cases(root: str | Path) -> list[Path]:
+    """The case folders under ``root`` (itself if it is a case), sorted by name."""
+    root = Path(root)
+    if (root / "case.json").is_file():
+        return [root]
+    if not root.is_dir():
+        raise InputError(root, "cases folder missing")
+    cases = sorted(p for p in root.iterdir() if (p / "case.json").is_file())
+    if not cases:
+        raise InputError(root, "holds no case (no sub-folder with a case.json)")
+    return cases
+
+
+class PeakMemory:
+    """Largest resident set size (MB) of this process while the block runs, sampled every 20 ms."""
+
+    def __enter__(self):
+        self.peak = _rss_mb()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self):
+        while not self._stop.wait(0.02):
+            self.peak = max(self.peak, _rss_mb())
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _rss_mb())
+
+
+def _rss_mb() -> float:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+@dataclass(frozen=True)
+class BenchJob:
+    case_dir: str
+    pipelines: tuple
+    seed: int
+    bounds: bool
+    threads: int
+
+
+def bench_case(job: BenchJob) -> list[dict]:
+    """Rows (one per pipeline, plus the bounds) for one case."""
+    import torch
+
+    from .case import load_case
+    from .metrics import evaluate
+    from .pipeline import register
+    from .rigid import rigid_seed
+
+    torch.set_num_threads(job.threads)
+    case = load_case(job.case_dir)
+    synth = case.extra.get("synth", {})
+    base = {"case": Path(job.case_dir).name, "deform": synth.get("deform", ""),
+            "liver": synth.get("source_mesh", ""), "visible_fraction": synth.get("visible_fraction")}
+    seeds: dict = {}
+    rows = []
+    for settings in job.pipelines:
+        with PeakMemory() as mem:
+            if settings.rigid not in seeds:
+                t = time.perf_counter()
+                seeds[settings.rigid] = (rigid_seed(case, settings.rigid, job.seed), time.perf_counter() - t)
+            t = time.perf_counter()
+            reg = register(case, settings, job.seed, rigid=seeds[settings.rigid])
+            seconds = time.perf_counter() - t + seeds[settings.rigid][1]
+        m = evaluate(case, reg.warped_vertices, reg.transform)
+        row = dict(base, pipeline=settings.name, seconds=seconds, peak_mem_mb=mem.peak,
+                   low_confidence=reg.low_confidence, diverged=bool(reg.extra.get("tto", {}).get("diverged", False)))
+        row |= {k: v for k, v in m.items() if not isinstance(v, list)}
+        rows.append(row)
+    if job.bounds and case.gt is not None:
+        from .bounds import information_bounds
+
+        rows.append(dict(base, pipeline="bound", **information_bounds(case)))
+    return rows
+
+
+def run_bench(case_dirs: list[Path], pipelines: list, seed: int = 0, workers: int = 1, threads: int = 1,
+              bounds: bool = False, progress=None) -> list[dict]:
+    """All rows of the benchmark; ``workers`` cases run in parallel processes with ``threads``
+    torch threads each."""
+    jobs = [BenchJob(str(c), tuple(pipelines), seed, bounds, threads) for c in case_dirs]
+    rows: list[dict] = []
+    if workers <= 1:
+        for i, j in enumerate(jobs):
+            rows += bench_case(j)
+            if progress:
+                progress(i + 1, len(jobs), rows)
+        return rows
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(workers) as ex:
+        for i, r in enumerate(ex.map(bench_case, jobs)):
+            rows += r
+            if progress:
+                progress(i + 1, len(jobs), rows)
+    return rows
+
+
+def summarize(rows: list[dict], reference: str | None = "rigid") -> list[dict]:
+    """Per pipeline: mean and median of each column over the cases, and, when the
+    ``reference`` pipeline ran too, the mean TRE as a ratio of the reference's on the same
+    cases."""
+    names = list(dict.fromkeys(r["pipeline"] for r in rows if r["pipeline"] != "bound"))
+    ref = {r["case"]: r for r in rows if r["pipeline"] == reference}
+    out = []
+    for name in names:
+        sel = [r for r in rows if r["pipeline"] == name]
+        s = {"pipeline": name, "cases": len(sel)}
+        for col in COLUMNS:
+            vals = np.array([r.get(col, np.nan) for r in sel], dtype=float)
+            s[f"{col}_mean"] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
+            s[f"{col}_median"] = float(np.nanmedian(vals)) if np.isfinite(vals).any() else float("nan")
+        if ref and all(r["case"] in ref for r in sel):
+            a = np.mean([r["tre_mean_mm"] for r in sel])
+            b = np.mean([ref[r["case"]]["tre_mean_mm"] for r in sel])
+            s["tre_ratio_to_" + reference] = float(a / b)
+            s["cases_better_than_" + reference] = int(sum(r["tre_mean_mm"] < ref[r["case"]]["tre_mean_mm"] for r in sel))
+        s["peak_mem_mb_max"] = float(np.nanmax([r.get("peak_mem_mb", np.nan) for r in sel]))
+        s["dice_above_gt"] = int(sum(r.get("dice", 0) > r.get("gt_dice", 1) + 1e-9 for r in sel))
+        out.append(s)
+    b = [r for r in rows if r["pipeline"] == "bound"]
+    if b:
+        s = {"pipeline": "bound", "cases": len(b)}
+        for k in b[0]:
+            if k.startswith("bound_"):
+                s[f"{k}_mean"] = float(np.mean([r[k] for r in b]))
+        out.append(s)
+    return out
+
+
+def markdown(summary: list[dict], rows: list[dict]) -> str:
+    """The summary table, then the per-case table."""
+
+    def f(x, nd=2):
+        return "" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+
+    ref = next((k for s in summary for k in s if k.startswith("tre_ratio_to_")), None)
+    head = ["pipeline", "cases", "Dice", "gt Dice", "CD obs→surf mm", "CD sym vis mm", "TRE mm", "TRE p95",
+            "TRE seen", "TRE unseen", "unseen p95", "RRE °", "RTE centre mm", "s/case (median)", "peak MB"]
+    if ref:
+        head += ["TRE / " + ref.removeprefix("tre_ratio_to_"), "better cases"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for s in summary:
+        if s["pipeline"] == "bound":
+            continue
+        cells = [s["pipeline"], str(s["cases"])] + [f(s[f"{c}_mean"], 3 if c.endswith("dice") else 2) for c in
+                 ("dice", "gt_dice", "chamfer_obs_to_surface_mm", "chamfer_sym_visible_mm", "tre_mean_mm",
+                  "tre_p95_mm", "tre_seen_mean_mm", "tre_unseen_mean_mm", "tre_unseen_p95_mm", "rre_deg",
+                  "rte_centre_mm")] + [f(s["seconds_median"], 1), f(s["peak_mem_mb_max"], 0)]
+        if ref:
+            cells += [f(s.get(ref), 3), f"{s.get(ref.replace('tre_ratio_to_', 'cases_better_than_'), '')}/{s['cases']}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    b = next((s for s in summary if s["pipeline"] == "bound"), None)
+    if b:
+        lines += ["", f"Information bounds (mean over {b['cases']} cases; true seen displacement extrapolated "
+                      "elastically at the true pose): full 3-D TRE "
+                      f"{f(b.get('bound_full_tre_mean_mm_mean'))} mm (unseen {f(b.get('bound_full_tre_unseen_mean_mm_mean'))}), "
+                      f"normal-only {f(b.get('bound_normal_tre_mean_mm_mean'))} mm "
+                      f"(unseen {f(b.get('bound_normal_tre_unseen_mean_mm_mean'))})."]
+    lines += ["", "| case | deform | pipeline | Dice | gt Dice | TRE mm | seen | unseen | RRE ° | RTE centre mm | s |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["pipeline"] == "bound":
+            lines.append(f"| {r['case']} | {r['deform']} | bound full / normal | | | "
+                         f"{f(r['bound_full_tre_mean_mm'])} / {f(r['bound_normal_tre_mean_mm'])} | | "
+                         f"{f(r['bound_full_tre_unseen_mean_mm'])} / {f(r['bound_normal_tre_unseen_mean_mm'])} | | | |")
+            continue
+        lines.append(f"| {r['case']} | {r['deform']} | {r['pipeline']} | {f(r.get('dice'), 3)} | {f(r.get('gt_dice'), 3)} | "
+                     f"{f(r.get('tre_mean_mm'))} | {f(r.get('tre_seen_mean_mm'))} | {f(r.get('tre_unseen_mean_mm'))} | "
+                     f"{f(r.get('rre_deg'))} | {f(r.get('rte_centre_mm'))} | {f(r['seconds'], 1)} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_tables(out_dir: str | Path, rows: list[dict], summary: list[dict], header: str = "",
+                 overwrite: bool = True) -> Path:
+    """bench.md, bench.csv (one row per case and pipeline) and bench.json in ``out_dir``."""
+    from .report import _json_safe
+
+    with atomic_dir(out_dir, overwrite=overwrite) as tmp:
+        (tmp / "bench.md").write_text((header + "\n\n" if header else "") + markdown(summary, rows))
+        keys = list(dict.fromkeys(k for r in rows for k in r))
+        with open(tmp / "bench.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: r.get(k, "") for k in keys})
+        with open(tmp / "bench.json", "w") as f:
+            json.dump(_json_safe({"summary": summary, "rows": rows}), f, indent=1)
+    return Path(out_dir)

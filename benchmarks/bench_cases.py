@@ -61,3 +61,42 @@ def ensure_case(bc: BenchCase, cache: Path, width: int = 960, height: int = 540)
 def realised_visible_fraction(folder: Path) -> float:
     with open(Path(folder) / "case.json") as f:
         return float(json.load(f)["synth"]["visible_fraction"])
+
+
+def deformed_grid(n: int, livers: list[Liver] | None = None, base_seed: int = 2000) -> list[tuple[str, Liver, str, int]]:
+    """``n`` deformed cases (name, liver, deformation, seed), cycling over livers and the
+    ``smooth`` (RBF) and ``fem`` (linear-elastic) deformations; everything else (visible
+    fraction 10-40 %, instruments, depth bias and noise) is drawn by ``v2r synth``'s defaults."""
+    livers = shared_livers() if livers is None else livers
+    out = []
+    for i in range(n):
+        liver = livers[(i // 2) % len(livers)]
+        deform = ("smooth", "fem")[i % 2]
+        out.append((f"{i:03d}-{liver.name}-{deform}", liver, deform, base_seed + i))
+    return out
+
+
+def ensure_deformed(n: int, cache: Path) -> list[Path]:
+    """Synthesize the first ``n`` cases of :func:`deformed_grid` into ``cache`` (kept across runs)."""
+    from v2r.case import save_case
+    from v2r.synth import SynthSettings, synthesize
+
+    folders = []
+    for name, liver, deform, seed in deformed_grid(n):
+        folder = Path(cache) / name
+        if not (folder / "case.json").is_file():
+            case = synthesize(liver.load(), seed, SynthSettings(deform=deform), source=liver.path.name)
+            save_case(case, folder, overwrite=True)
+        folders.append(folder)
+    return folders
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description="write the deformed benchmark cases (v2r bench CASES_DIR)")
+    ap.add_argument("--out", default="bench-out/deformed")
+    ap.add_argument("--n", type=int, default=24)
+    a = ap.parse_args()
+    for folder in ensure_deformed(a.n, Path(a.out)):
+        print(folder)

@@ -89,7 +89,7 @@ def bench_case(job: BenchJob) -> list[dict]:
     import torch
 
     from .case import load_case
-    from .metrics import evaluate
+    from .metrics import evaluate, reference_metrics
     from .pipeline import register
     from .rigid import rigid_seed
 
@@ -100,6 +100,7 @@ def bench_case(job: BenchJob) -> list[dict]:
             "liver": synth.get("source_mesh", ""), "visible_fraction": synth.get("visible_fraction")}
     seeds: dict = {}
     rows = []
+    reference = reference_metrics(case) if case.gt is not None else None
     for settings in job.pipelines:
         with PeakMemory() as mem:
             if settings.rigid not in seeds:
@@ -108,7 +109,7 @@ def bench_case(job: BenchJob) -> list[dict]:
             t = time.perf_counter()
             reg = register(case, settings, job.seed, rigid=seeds[settings.rigid])
             seconds = time.perf_counter() - t + seeds[settings.rigid][1]
-        m = evaluate(case, reg.warped_vertices, reg.transform)
+        m = evaluate(case, reg.warped_vertices, reg.transform, reference)
         row = dict(base, pipeline=settings.name, seconds=seconds, peak_mem_mb=mem.peak,
                    low_confidence=reg.low_confidence, diverged=bool(reg.extra.get("tto", {}).get("diverged", False)))
         row |= {k: v for k, v in m.items() if not isinstance(v, list)}

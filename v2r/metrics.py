@@ -82,29 +82,31 @@ def surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
     return scene.compute_distance(q).numpy().astype(np.float64)
 
 
-def visible_points(vertices: np.ndarray, faces: np.ndarray, view, cap: int = 5000) -> np.ndarray:
+def visible_points(vertices: np.ndarray, faces: np.ndarray, view, cap: int = 5000,
+                   ray=None) -> np.ndarray:
     """The visible domain of a world-frame mesh in ``view``: its ray-cast depth at the
     mask's pixels, back-projected; (≤ cap, 3) in the view's camera frame, mm.
-    Subsampled with a fixed stride so the result is deterministic."""
+    Subsampled with a fixed stride so the result is deterministic. ray: this mesh's
+    :func:`raycast_mesh` in the view, when already cast."""
     from .camera import backproject_depth
 
-    ray = raycast_mesh(vertices, faces, view.camera)
+    ray = raycast_mesh(vertices, faces, view.camera) if ray is None else ray
     pts = backproject_depth(ray.depth, view.camera, ray.hit & view.mask)
     if len(pts) > cap:
         pts = pts[np.linspace(0, len(pts) - 1, cap).astype(np.int64)]
     return pts
 
 
-def data_fit(case, warped: np.ndarray) -> dict[str, float]:
+def data_fit(case, warped: np.ndarray, rays=None) -> dict[str, float]:
     """Chamfer figures of a registered mesh (warped: (V, 3) world, mm) against the
-    observations; definitions in the module doc."""
+    observations; definitions in the module doc. rays: its per-view ray casts, if cast."""
     faces = np.asarray(case.preop.faces)
     obs = np.concatenate([v.points_world for v in case.views])
     d = surface_distances(obs, warped, faces)
     out = {"chamfer_obs_to_surface_mm": float(d.mean()), "l3d_obs_to_surface_mm2": float((d**2).mean())}
     sym, sq = [], []
-    for v in case.views:
-        vis = visible_points(warped, faces, v)
+    for i, v in enumerate(case.views):
+        vis = visible_points(warped, faces, v, ray=None if rays is None else rays[i])
         if len(vis) == 0:
             continue
         c = chamfer(v.points, vis)
@@ -168,24 +170,37 @@ def tre(warped: np.ndarray, deformed: np.ndarray, seen: np.ndarray | None = None
     return out
 
 
-def evaluate(case, warped: np.ndarray, transform: Similarity | None = None) -> dict:
+def evaluate(case, warped: np.ndarray, transform: Similarity | None = None, reference: dict | None = None) -> dict:
     """All metrics of a registered preop mesh (warped: (V, 3) world frame, mm) on ``case``.
 
     Always: per-view Dice (ray-cast) and Chamfer against the merged observations.
     With ground truth: TRE (all / seen / unseen), RRE/RTE of ``transform``, and the
     Dice of the true deformed mesh (a fit that beats it overfits the masks).
+    reference: :func:`reference_metrics` of the case, when already computed (it depends on
+    the ground truth only; computing it once saves ray casts when several meshes are scored).
     """
     faces = np.asarray(case.preop.faces)
-    out: dict = {"dice_per_view": [mesh_dice(warped, faces, v) for v in case.views]}
+    # One ray cast per view serves the Dice and the visible domain.
+    rays = [raycast_mesh(warped, faces, v.camera) for v in case.views]
+    out: dict = {"dice_per_view": [dice(r.hit, v.mask, v.valid) for r, v in zip(rays, case.views)]}
     out["dice"] = float(np.mean(out["dice_per_view"]))
-    out |= data_fit(case, warped)
+    out |= data_fit(case, warped, rays)
     if case.gt is not None:
-        gt_world = case.gt.deformed
-        seen = seen_vertices(gt_world, faces, case.views)
-        out |= tre(warped, gt_world, seen)
-        out["gt_dice_per_view"] = [mesh_dice(gt_world, faces, v) for v in case.views]
+        ref = reference_metrics(case) if reference is None else reference
+        out |= tre(warped, case.gt.deformed, ref["seen"])
+        out["gt_dice_per_view"] = list(ref["gt_dice_per_view"])
         out["gt_dice"] = float(np.mean(out["gt_dice_per_view"]))
         if transform is not None:
             v = np.asarray(case.preop.vertices)
             out |= rigid_errors(transform, case.gt.transform, (v.min(0) + v.max(0)) / 2)
     return out
+
+
+def reference_metrics(case) -> dict:
+    """What :func:`evaluate` needs of the ground truth: ``seen`` (V,) bool (the vertices
+    some view sees, :func:`seen_vertices`) and ``gt_dice_per_view`` (the true deformed
+    mesh's Dice). Requires ``case.gt``."""
+    faces = np.asarray(case.preop.faces)
+    gt_world = case.gt.deformed
+    return {"seen": seen_vertices(gt_world, faces, case.views),
+            "gt_dice_per_view": [mesh_dice(gt_world, faces, v) for v in case.views]}

@@ -15,7 +15,7 @@ import numpy as np
 from .atomic import atomic_dir
 from .case import write_json, write_mesh
 from .errors import InputError
-from .metrics import evaluate
+from .metrics import evaluate, reference_metrics
 from .raycast import raycast_mesh
 
 RESULT_FORMAT = "v2r-result/1"
@@ -87,7 +87,8 @@ def result_dict(case, registration, settings, seed: int) -> dict:
     from .pipeline import settings_to_dict
 
     r = registration
-    metrics = evaluate(case, r.warped_vertices, r.transform)
+    reference = reference_metrics(case) if case.gt is not None else None
+    metrics = evaluate(case, r.warped_vertices, r.transform, reference)
     out = {
         "format": RESULT_FORMAT,
         "case": str(case.path) if case.path is not None else case.name,
@@ -113,7 +114,7 @@ def result_dict(case, registration, settings, seed: int) -> dict:
         out["gt"] = {k: v for k, v in metrics.items()
                      if k not in ("dice_per_view", "dice") and not k.startswith(("chamfer", "l3d"))}
     if r.mode != "rigid":
-        rm = evaluate(case, r.rigid_vertices, r.seed_transform or r.transform)
+        rm = evaluate(case, r.rigid_vertices, r.seed_transform or r.transform, reference)
         out["rigid_metrics"] = {k: v for k, v in rm.items() if not k.startswith("gt_dice")}
     return _json_safe(out)
 

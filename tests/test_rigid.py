@@ -228,6 +228,30 @@ def test_rigid_seed_registers_a_clean_case_and_is_reproducible(clean_case):
     assert set(a.timings) >= {"features", "matching", "prosac", "refine", "total"}
 
 
+def test_rigid_seed_takes_external_matches_with_confidence(clean_case):
+    """Matches from elsewhere (a learned matcher) replace FPFH's: 60 % wrong ones, ranked
+    behind the right ones by confidence, still give the true pose through PROSAC + ICP."""
+    from v2r.mesh import outward_vertex_normals
+    from v2r.rigid import ExternalMatches
+
+    rng = np.random.default_rng(0)
+    gt = clean_case.gt.transform
+    v = np.asarray(clean_case.preop.vertices)
+    n = outward_vertex_normals(v, clean_case.preop.faces)
+    good = rng.choice(len(v), 40, replace=False)
+    bad_model, bad_obs = rng.choice(len(v), 60), rng.choice(len(v), 60)
+    m = ExternalMatches(np.concatenate([v[good], v[bad_model]]), np.concatenate([n[good], n[bad_model]]),
+                        gt.apply(np.concatenate([v[good], v[bad_obs]])),
+                        np.concatenate([n[good], n[bad_obs]]) @ gt.rotation.T,
+                        np.linspace(1.0, 0.1, 100), method="test")
+    r = rigid_seed(clean_case, RigidSettings(), seed=0, matches=m)
+    e = rigid_errors(r.transform, gt)
+    assert e["rre_deg"] < 0.3 and e["rte_mm"] < 1.5 and not r.low_confidence
+    assert r.method == "test" and r.n_matches == 100 and "features" not in r.timings
+    with pytest.raises(ValueError, match="prosac"):
+        rigid_seed(clean_case, RigidSettings(method="weak"), seed=0, matches=m)
+
+
 def test_true_scale_1_1_is_recovered(liver_mesh, rigid_settings):
     case = synthesize(liver_mesh, 22, replace(rigid_settings, scale=1.1))
     r = rigid_seed(case, RigidSettings(), seed=0)

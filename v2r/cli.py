@@ -124,7 +124,12 @@ def convert_units(
 @cli_errors
 def register(
     case_dir: Path = typer.Argument(..., help="case folder (docs/case-format.md)"),
-    pipeline: str = typer.Option("rigid", help="a shipped pipeline name (pipelines/*.toml) or a path to a .toml"),
+    pipeline: Optional[str] = typer.Option(None, help="a shipped pipeline name (pipelines/*.toml) or a path to a "
+                                                      ".toml (default: the shipped pipeline of --mode, else rigid)"),
+    mode: Optional[str] = typer.Option(None, help="rigid | amortized | amortized+tto: the shipped pipeline of that "
+                                                  "mode (with --pipeline: must be that pipeline's mode)"),
+    checkpoint: Optional[Path] = typer.Option(None, help="amortized modes: the network checkpoint (default: the "
+                                                         "pipeline's, else the shipped one)"),
     seed: int = typer.Option(0, help="random seed: same case, pipeline and seed, same result"),
     out: Optional[Path] = typer.Option(None, help="output folder (default CASE_DIR/v2r-out)"),
     quiet: bool = typer.Option(False, help="no progress lines and no summary (warnings still go to stderr)"),
@@ -137,11 +142,15 @@ def register(
     import time
 
     from .case import load_case
-    from .pipeline import load_pipeline, register as run, with_overrides
+    from .pipeline import load_pipeline, pipeline_for_mode, preflight, register as run, with_overrides
     from .report import check_out_dir, default_out_dir, summary_lines, write_outputs
 
     t0 = time.perf_counter()
-    settings = with_overrides(load_pipeline(pipeline), scale=scale)
+    settings = load_pipeline(pipeline if pipeline is not None else pipeline_for_mode(mode) if mode else "rigid")
+    if mode is not None and settings.mode != mode:
+        raise InputError(None, f"pipeline {settings.name!r} has mode {settings.mode!r}, not --mode {mode!r}")
+    settings = with_overrides(settings, scale=scale, checkpoint=checkpoint)
+    preflight(settings)
     out_dir = out if out is not None else default_out_dir(case_dir)
 
     def progress(stage: str, seconds: float):
@@ -161,6 +170,95 @@ def register(
             typer.echo(line)
     if strict and reg.low_confidence:
         raise typer.Exit(3)
+
+
+class _StageBars:
+    """One progress bar per training stage, its label showing the running loss."""
+
+    def __init__(self, quiet: bool):
+        self.quiet, self.stage, self.bar, self.done = quiet, None, None, 0
+
+    def __call__(self, stage: str, step: int, total: int, info: dict):
+        if self.quiet:
+            return
+        if stage != self.stage:
+            self.close()
+            self.stage, self.done = stage, step - 1
+            self.bar = typer.progressbar(length=total, label=f"{stage:<11s}", file=sys.stderr,
+                                         show_pos=True, item_show_func=lambda s: s)
+            self.bar.__enter__()
+        parts = [f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in info.items()
+                 if k in ("loss", "phase", "val_loss", "val_precision", "kept", "case")]
+        self.bar.current_item = "  ".join(parts)  # what item_show_func prints beside the bar
+        self.bar.update(step - self.done)
+        self.done = step
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.__exit__(None, None, None)
+            self.bar = None
+
+
+@app.command()
+@cli_errors
+def train(
+    out_dir: Path = typer.Argument(Path("runs/vis2reg-cpu"), help="run folder: checkpoint.pt, model.pt, "
+                                                                  "curves.png, curves.csv, train.json"),
+    config: Optional[Path] = typer.Option(None, help="training config TOML (default: training/vis2reg-cpu.toml, "
+                                                     "the shipped checkpoint's)"),
+    cache: Optional[Path] = typer.Option(None, help="where the synthetic training cases are cached "
+                                                    "(default OUT_DIR/cache)"),
+    resume: bool = typer.Option(False, help="continue the run in OUT_DIR from its checkpoint.pt"),
+    threads: int = typer.Option(1, min=1, help="torch threads (1: bit-reproducible, and on a shared 2-core "
+                                               "machine often as fast)"),
+    quiet: bool = typer.Option(False, help="no progress bars"),
+):
+    """Train the amortized network: stage 1 (matcher, supervised), stage 2 (field, self-supervised)."""
+    import time
+
+    import torch
+
+    from .amortized.training import DEFAULT_CONFIG, load_train_config, train as run
+
+    torch.set_num_threads(threads)
+    settings = load_train_config(config or DEFAULT_CONFIG)
+    bars = _StageBars(quiet)
+    t0 = time.perf_counter()
+    try:
+        model = run(settings, out_dir, cache, resume, bars)
+    finally:
+        bars.close()
+    typer.echo(f"trained {model} in {(time.perf_counter() - t0) / 60:.1f} min (curves: {out_dir / 'curves.png'})")
+
+
+@app.command()
+@cli_errors
+def compare(
+    cases_dir: Path = typer.Argument(..., help="a folder of cases (sub-folders with case.json), or one case"),
+    out: Optional[Path] = typer.Option(None, help="output folder (default CASES_DIR/v2r-compare)"),
+    methods: str = typer.Option("tto,amortized,amortized+tto", help="comma-separated: tto, amortized, "
+                                                                     "amortized+tto"),
+    checkpoint: Optional[Path] = typer.Option(None, help="the amortized network (default: the shipped one)"),
+    seed: int = typer.Option(0, help="the registrations' seed"),
+    threads: int = typer.Option(1, min=1, help="torch threads per run"),
+    isolate: bool = typer.Option(True, help="one fresh process per case and method (its own seconds and peak "
+                                            "memory); --no-isolate runs all in this process"),
+    overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
+                                               "comparison"),
+):
+    """Run TTO, amortized and amortized+tto on the same cases: table (Markdown, CSV, JSON) and plots."""
+    from .compare import CompareSettings, compare as run
+
+    try:
+        s = CompareSettings(tuple(m.strip() for m in methods.split(",") if m.strip()), seed,
+                            str(checkpoint) if checkpoint else "", threads, isolate)
+    except ValueError as e:
+        raise InputError(None, str(e)) from None
+    out_dir = out if out is not None else Path(cases_dir) / "v2r-compare"
+    run(cases_dir, out_dir, s, lambda done, total, case, method: typer.echo(
+        f"v2r compare: [{done}/{total}] {case} {method}", err=True), overwrite)
+    typer.echo((out_dir / "table.md").read_text())
+    typer.echo(f"wrote {out_dir}: table.md, results.csv, results.json, boxplots.png, time_vs_accuracy.png")
 
 
 # `import` is a Python keyword, so the group is a sub-app registered under that name.

@@ -31,6 +31,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10: the same parser, from PyPI
     import tomli as tomllib
 
+from .amortized.settings import AmortizedSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
 from .transform import Similarity
 
@@ -48,10 +49,11 @@ class PipelineSettings:
     mode: str = "rigid"
     description: str = ""
     rigid: RigidSettings = field(default_factory=RigidSettings)
+    amortized: AmortizedSettings = field(default_factory=AmortizedSettings)
 
 
 # TOML section -> settings dataclass. Keys outside these are errors.
-SECTIONS: dict[str, type] = {"rigid": RigidSettings}
+SECTIONS: dict[str, type] = {"rigid": RigidSettings, "amortized": AmortizedSettings}
 TOP_LEVEL = ("name", "mode", "description")
 
 
@@ -59,8 +61,8 @@ TOP_LEVEL = ("name", "mode", "description")
 class Registration:
     """The result of :func:`register`.
 
-    transform: the rigid similarity preop → world. rigid_vertices: (V, 3) preop vertices
-    under ``transform``, world mm. warped_vertices: (V, 3) the registered liver (rigid +
+    transform: the rigid similarity preop → world (the seed's, or the mode's refinement of
+    it). rigid_vertices: (V, 3) preop vertices under the rigid seed, world mm. warped_vertices: (V, 3) the registered liver (rigid +
     the mode's deformation; equal to rigid_vertices for the rigid pipeline), world mm.
     timings: seconds per stage. confidence: the rigid seed's confidence figure (JSON-ready).
     warnings: what the user must know (low confidence, sparse clouds). extra: mode-specific
@@ -90,8 +92,74 @@ def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSe
     return seed_result.transform.apply(case.preop.vertices), {}
 
 
-# mode -> fit(case, settings, seed, rigid seed, progress) -> (warped (V, 3) world mm, extra dict)
-FITS: dict[str, Callable] = {"rigid": _fit_rigid}
+def _amortized_network(settings: PipelineSettings):
+    from .amortized.checkpoint import load_network
+
+    return load_network(settings.amortized.checkpoint or None)
+
+
+def _seed_amortized(case, settings: PipelineSettings, seed: int) -> RigidSeed:
+    """The network's matches through the rigid seed's PROSAC + ICP (a NetworkSeed)."""
+    from .amortized.register import network_seed
+
+    return network_seed(case, _amortized_network(settings), settings.amortized, settings.rigid, seed)
+
+
+def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float) -> dict:
+    from .amortized.checkpoint import default_checkpoint
+
+    conf = seed_result.match_confidence
+    return {"checkpoint": settings.amortized.checkpoint or str(default_checkpoint()),
+            "network_matches": int(len(conf)),
+            "match_confidence_median": float(np.median(conf)) if len(conf) else None,
+            "timings_s": {**seed_result.network_timings, "field": fit_seconds}}
+
+
+def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, progress):
+    """One forward pass of the network's field at the seed."""
+    from .amortized.register import amortized_fit
+
+    fit = amortized_fit(case, _amortized_network(settings), seed_result)
+    return fit.warped, {"amortized": _amortized_extra(settings, seed_result, fit.seconds)}
+
+
+def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress):
+    """The network's output as the start of a short TTO (field and pose refined)."""
+    import dataclasses as dc
+
+    from .amortized.register import refine_with_tto
+    from .tto import TTOSettings
+
+    a = settings.amortized
+    tto = dc.replace(getattr(settings, "tto", None) or TTOSettings(), warmup_iters=a.tto_warmup_iters,
+                     iters=a.tto_iters)
+    r = refine_with_tto(case, _amortized_network(settings), seed_result, tto, seed)
+    extra = _amortized_extra(settings, seed_result, 0.0)
+    extra["tto"] = {"iterations": r.iterations, "stopped": r.stopped, "diverged": r.diverged,
+                    "seconds": r.seconds, "splat_dice": r.splat_dice}
+    return r.warped, {"amortized+tto": extra, REFINED_TRANSFORM: r.transform}
+
+
+# mode -> fit(case, settings, seed, rigid seed, progress) -> (warped (V, 3) world mm, extra dict).
+# A fit that refines the pose returns it under REFINED_TRANSFORM in extra (a Similarity).
+FITS: dict[str, Callable] = {"rigid": _fit_rigid, "amortized": _fit_amortized,
+                             "amortized+tto": _fit_amortized_tto}
+REFINED_TRANSFORM = "refined_transform"
+
+# mode -> seed(case, settings, seed) -> RigidSeed for the modes that find their own rigid seed
+# (the amortized network's matches); every other mode uses the FPFH seed.
+SEEDS: dict[str, Callable] = {"amortized": _seed_amortized, "amortized+tto": _seed_amortized}
+
+
+def _seed_fpfh(case, settings: PipelineSettings, seed: int) -> RigidSeed:
+    return rigid_seed(case, settings.rigid, seed)
+
+
+def preflight(settings: PipelineSettings) -> None:
+    """Load what the mode needs beyond the case (the amortized network) now, so that a
+    missing or incompatible file stops with its InputError before any work is done."""
+    if settings.mode in SEEDS:
+        _amortized_network(settings)
 
 
 def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress | None = None) -> Registration:
@@ -104,7 +172,7 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
         raise InputError(None, f"unknown mode {settings.mode!r} (valid modes: {', '.join(FITS)})")
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    rs = rigid_seed(case, settings.rigid, seed)
+    rs = SEEDS.get(settings.mode, _seed_fpfh)(case, settings, seed)
     timings["rigid_seed"] = time.perf_counter() - t
     if progress:
         progress("rigid seed", timings["rigid_seed"])
@@ -112,6 +180,7 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
 
     t = time.perf_counter()
     warped, extra = FITS[settings.mode](case, settings, seed, rs, progress)
+    transform = extra.pop(REFINED_TRANSFORM, rs.transform)
     if settings.mode != "rigid":
         timings[settings.mode] = time.perf_counter() - t
         if progress:
@@ -128,7 +197,7 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
                                             "inlier_ratio": c.inlier_ratio, "silhouette_dice": c.dice}
                                            for c in rs.candidates]},
              **extra}
-    return Registration(settings.mode, settings.name, rs.transform, rigid_vertices, np.asarray(warped), timings,
+    return Registration(settings.mode, settings.name, transform, rigid_vertices, np.asarray(warped), timings,
                         rs.confidence(), tuple(warnings), extra, rs)
 
 
@@ -194,26 +263,50 @@ def settings_from_dict(data: dict, path: Path | None = None) -> PipelineSettings
     return PipelineSettings(**top, **sections)
 
 
-def section_from_dict(cls: type, table: dict, path: Path | None, section: str):
-    """An instance of the settings dataclass ``cls`` from a TOML table, values type-checked."""
+def section_from_dict(cls: type, table: dict, path: Path | None, section: str, base=None):
+    """An instance of the settings dataclass ``cls`` from a TOML table, values type-checked.
+
+    Keys not in the table keep the values of ``base`` (an instance of ``cls``), or the
+    dataclass defaults. A nested settings dataclass is a sub-table ``[section.key]`` whose
+    missing keys keep that field's own default (not its class's).
+    """
     hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
+    fields_ = {f.name: f for f in dataclasses.fields(cls)}
     kwargs = {}
     for key, value in table.items():
         if key not in hints:
-            raise InputError(path, f"unknown key {key!r} in [{section}]; valid keys: {', '.join(names)}")
-        kwargs[key] = _coerce(value, hints[key], path, f"{section}.{key}")
+            raise InputError(path, f"unknown key {key!r} in [{section}]; valid keys: {', '.join(fields_)}")
+        where = f"{section}.{key}"
+        if dataclasses.is_dataclass(hints[key]):
+            if not isinstance(value, dict):
+                raise InputError(path, f"'{where}' must be a table [{where}]")
+            kwargs[key] = section_from_dict(hints[key], value, path, where, _field_default(fields_[key], base))
+        else:
+            kwargs[key] = _coerce(value, hints[key], path, where)
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except ValueError as e:
         raise InputError(path, f"[{section}]: {e}") from None
 
 
+def _field_default(f: dataclasses.Field, parent):
+    if parent is not None:
+        return getattr(parent, f.name)
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None if f.default is dataclasses.MISSING else f.default
+
+
 def _coerce(value, hint, path, where: str):
-    """A TOML value as the field's type (int → float allowed, list → tuple)."""
+    """A TOML value as the field's type (int → float allowed, list → tuple, ``tuple[X, ...]``
+    any length)."""
     origin = typing.get_origin(hint)
     if origin is tuple:
         args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            if not isinstance(value, list) or not value:
+                raise InputError(path, f"'{where}' must be a non-empty list, got {value!r}")
+            return tuple(_coerce(v, args[0], path, where) for v in value)
         if not isinstance(value, list) or len(value) != len(args):
             raise InputError(path, f"'{where}' must be a list of {len(args)} values, got {value!r}")
         return tuple(_coerce(v, a, path, where) for v, a in zip(value, args))
@@ -236,14 +329,33 @@ def _coerce(value, hint, path, where: str):
     return value
 
 
-def with_overrides(settings: PipelineSettings, *, scale: str | None = None) -> PipelineSettings:
-    """CLI flags over the loaded settings (``--scale bounded|fixed``)."""
+def with_overrides(settings: PipelineSettings, *, scale: str | None = None,
+                   checkpoint: str | Path | None = None) -> PipelineSettings:
+    """CLI flags over the loaded settings (``--scale bounded|fixed``, ``--checkpoint PATH``)."""
     if scale is not None:
         try:
             settings = dataclasses.replace(settings, rigid=dataclasses.replace(settings.rigid, scale=scale))
         except ValueError as e:
             raise InputError(None, str(e)) from None
+    if checkpoint is not None:
+        if not settings.mode.startswith("amortized"):
+            raise InputError(None, f"--checkpoint applies to the amortized modes, not to mode {settings.mode!r}")
+        settings = dataclasses.replace(settings, amortized=dataclasses.replace(settings.amortized,
+                                                                               checkpoint=str(checkpoint)))
     return settings
+
+
+def pipeline_for_mode(mode: str) -> str:
+    """The shipped pipeline of a mode: the one named like it, else the first whose mode it is."""
+    if mode not in FITS:
+        raise InputError(None, f"unknown mode {mode!r}; valid modes: {', '.join(FITS)}")
+    names = shipped_pipelines()
+    if mode in names:
+        return mode
+    for n in names:
+        if load_pipeline(n).mode == mode:
+            return n
+    raise InputError(None, f"no shipped pipeline has mode {mode!r} (pass --pipeline PATH.toml)")
 
 
 def settings_to_dict(settings: PipelineSettings) -> dict:

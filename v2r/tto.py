@@ -192,10 +192,13 @@ class TTOResult:
 
 
 def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSettings(), seed: int = 0,
-            progress=None) -> TTOResult:
+            progress=None, initial_displacement=None) -> TTOResult:
     """Fit the rigid refinement and Δ to ``case`` from ``seed_transform`` (preop -> world).
 
     progress(iteration, total, loss) is called every iteration when given.
+    initial_displacement: None, or a function (V, 3) preop points, mm -> (V, 3) Δ₀ in mm
+    (e.g. the amortized network's field): the fit starts from Δ = Δ₀ and its field learns
+    Δ − Δ₀ (the regularisers see the whole Δ).
     """
     t0 = time.perf_counter()
     torch.manual_seed(seed)  # nothing random should depend on it, but keep any stray op seeded
@@ -207,6 +210,8 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
     knn = knn_graph(x_np, settings.knn)
 
     field_ = DisplacementField.for_points(np.asarray(case.preop.vertices), settings.field, seed)
+    base = torch.zeros_like(x) if initial_displacement is None else \
+        torch.as_tensor(initial_displacement(x_np), dtype=torch.float32)
     s0 = torch.tensor(seed_transform.scale, dtype=torch.float32)
     r0 = torch.as_tensor(seed_transform.rotation, dtype=torch.float32)
     t0_ = torch.as_tensor(seed_transform.translation, dtype=torch.float32)
@@ -216,6 +221,7 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
         delta = field_(x) if with_field else torch.zeros_like(x)
         if with_field and settings.anchor_rigid:
             delta = remove_rigid_part(delta, x, *rigid_part(delta, x))
+        delta = delta + base
         world = refine(warp(x, delta, s0, r0, t0_))
         per_view = []
         for tv in targets:
@@ -296,6 +302,8 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
         dv = field_(verts)
         if settings.anchor_rigid:
             dv = remove_rigid_part(dv, verts, *rigid_part(field_(x), x))
+        if initial_displacement is not None:
+            dv = dv + torch.as_tensor(initial_displacement(verts.double().numpy()), dtype=torch.float32)
         warped = refine(warp(verts, dv, s0, r0, t0_)).double().numpy()
     transform = refine.similarity().compose(seed_transform)
     return TTOResult(transform, warped, dv.double().numpy(), curve, len(curve), stopped, diverged,

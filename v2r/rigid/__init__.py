@@ -1,5 +1,5 @@
 """The robust rigid seed (Vis2Reg's rigid stage): see :mod:`v2r.rigid.seed`."""
 
-from .seed import Candidate, RigidSeed, RigidSettings, rigid_seed
+from .seed import Candidate, ExternalMatches, RigidSeed, RigidSettings, rigid_seed
 
-__all__ = ["Candidate", "RigidSeed", "RigidSettings", "rigid_seed"]
+__all__ = ["Candidate", "ExternalMatches", "RigidSeed", "RigidSettings", "rigid_seed"]

@@ -265,7 +265,8 @@ def inlier_weights(src: np.ndarray, dst: np.ndarray, src_n: np.ndarray, dst_n: n
 def prosac(src: np.ndarray, dst: np.ndarray, src_n: np.ndarray, dst_n: np.ndarray, rng: np.random.Generator, *,
            scale_bounds: tuple[float, float], tol: float, min_edge: float, normal_tol_deg: float,
            max_samples: int, ramp_samples: int, confidence: float, keep: int, distinct_deg: float,
-           distinct_mm: float, min_samples: int = 0, guided: bool = True, chunk: int = 4096) -> ProsacResult:
+           distinct_mm: float, min_samples: int = 0, guided: bool = True, chunk: int = 4096,
+           weights: np.ndarray | None = None) -> ProsacResult:
     """Run PROSAC on matches ranked best first.
 
     src: (M, 3) model points (mm, model frame); dst: (M, 3) observed points (mm, world);
@@ -276,6 +277,8 @@ def prosac(src: np.ndarray, dst: np.ndarray, src_n: np.ndarray, dst_n: np.ndarra
     finding a better one unlikely (probability < 1 − ``confidence``). With ``guided``, the
     partners of each sample's first match come from its compatible set
     (:func:`guided_samples`); otherwise samples are PROSAC's own (:func:`prosac_samples`).
+    weights: (M,) >= 0 confidence of each match multiplying its inlier weight in the
+    score (None: all 1), so a hypothesis explaining confident matches ranks higher.
     """
     n = len(src)
     if n < SAMPLE_SIZE:
@@ -308,7 +311,7 @@ def prosac(src: np.ndarray, dst: np.ndarray, src_n: np.ndarray, dst_n: np.ndarra
         for b0 in range(0, len(sel), 512):
             sl = slice(b0, b0 + 512)
             w = inlier_weights(src, dst, src_n, dst_n, s[sl], r[sl], t[sl], tol, normal_cos)
-            score = w.sum(1)
+            score = w.sum(1) if weights is None else w @ weights
             for i in np.argsort(-score, kind="stable")[: 4 * keep]:
                 j = b0 + i
                 h = Hypothesis(float(s[j]), r[j], t[j], float(score[i]), int((w[i] > 0).sum()),

@@ -175,6 +175,27 @@ class RigidSeed:
 
 
 @dataclass(frozen=True, eq=False)
+class ExternalMatches:
+    """Putative correspondences supplied by the caller (e.g. a learned matcher), best first.
+
+    model_points, model_normals: (M, 3) preop frame, mm, outward unit normals;
+    obs_points, obs_normals: (M, 3) world frame, mm, unit normals towards the cameras;
+    confidence: (M,) in [0, 1], non-increasing (PROSAC draws from the top first) and
+    weighting each match in the hypotheses' inlier score. ``method`` names them in the result.
+    """
+
+    model_points: np.ndarray
+    model_normals: np.ndarray
+    obs_points: np.ndarray
+    obs_normals: np.ndarray
+    confidence: np.ndarray
+    method: str = "external"
+
+    def __len__(self) -> int:
+        return len(self.model_points)
+
+
+@dataclass(frozen=True, eq=False)
 class _Model:
     """The preop surface, centred: vertices (V, 3) = preop − centre (mm)."""
 
@@ -249,6 +270,7 @@ class _Putative:
     src_n: np.ndarray
     dst_n: np.ndarray
     obs: np.ndarray
+    weights: np.ndarray | None = None
 
 
 def _putative(q, origins, which, model: _Model, voxel: float, s: RigidSettings, rng, timings) -> _Putative:
@@ -266,6 +288,16 @@ def _putative(q, origins, which, model: _Model, voxel: float, s: RigidSettings, 
     return _Putative(src, dst, src_n, dst_n, obs)
 
 
+def _external_putative(matches: ExternalMatches, q: np.ndarray, model: _Model, voxel: float) -> _Putative:
+    """Caller-supplied matches in the seed's frames; hypotheses are scored on Q at ``voxel``."""
+    obs, _ = voxel_downsample(q, voxel)
+    src = np.asarray(matches.model_points, dtype=np.float64).reshape(-1, 3) - model.centre
+    return _Putative(src, np.asarray(matches.obs_points, dtype=np.float64).reshape(-1, 3),
+                     np.asarray(matches.model_normals, dtype=np.float64).reshape(-1, 3),
+                     np.asarray(matches.obs_normals, dtype=np.float64).reshape(-1, 3), obs,
+                     np.asarray(matches.confidence, dtype=np.float64).reshape(-1))
+
+
 def _hypotheses(m: _Putative, model: _Model, voxel: float, s: RigidSettings, rng, budget: float = 1.0):
     """PROSAC hypotheses (centred model → world), the ``refine`` best by observation → model
     score. ``budget`` multiplies the sample counts. Returns ([(pose, PROSAC score)], samples drawn)."""
@@ -276,7 +308,8 @@ def _hypotheses(m: _Putative, model: _Model, voxel: float, s: RigidSettings, rng
                  min_edge=s.min_edge_voxels * voxel, normal_tol_deg=s.normal_tol_deg,
                  max_samples=int(budget * s.max_samples), min_samples=int(budget * s.min_samples),
                  ramp_samples=int(budget * s.ramp_samples), confidence=s.confidence, keep=s.hypotheses,
-                 guided=s.guided_sampling, distinct_deg=s.distinct_deg, distinct_mm=s.distinct_voxels * voxel)
+                 guided=s.guided_sampling, distinct_deg=s.distinct_deg, distinct_mm=s.distinct_voxels * voxel,
+                 weights=m.weights)
     # Rank on observation → model residuals over all of Q, not on the matches alone.
     scored = []
     for h in res.hypotheses:
@@ -340,8 +373,13 @@ def _doubts(best: Candidate, others: list[Candidate], n_obs: int, n_matches: int
     return reasons
 
 
-def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0) -> RigidSeed:
+def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
+               matches: ExternalMatches | None = None) -> RigidSeed:
     """Register the preop liver rigidly (similarity, bounded scale) to the case's observations.
+
+    matches: putative correspondences from elsewhere (a learned matcher) used instead of
+    FPFH's; everything after the matching (PROSAC, ICP, the choice, the confidence and
+    its retry) is the same. ``settings.method`` must then be "prosac".
 
     case: a :class:`v2r.case.Case`; seed: drives the only randomness (model sampling and
     PROSAC), so the same case, settings and seed give the same transform.
@@ -369,14 +407,20 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0) -
     weak = [(Similarity(1.0, np.eye(3), q.mean(0)), 0.0)]  # the liver centre on the observations' centroid
     n_matches, samples, putative = None, 0, None
     t = time.perf_counter()
+    if matches is not None and s.method != "prosac":
+        raise ValueError("external matches need method 'prosac'")
     if s.method == "prosac":
-        putative = _putative(q, origins, which, model, voxel, s, rng, timings)
+        if matches is not None:
+            putative = _external_putative(matches, q, model, voxel)
+            timings["matching"] = time.perf_counter() - t
+        else:
+            putative = _putative(q, origins, which, model, voxel, s, rng, timings)
         n_matches = len(putative.src)
         t = time.perf_counter()
         hyps, samples = _hypotheses(putative, model, voxel, s, rng)
         timings["prosac"] = time.perf_counter() - t
         t = time.perf_counter()
-    refined = judge.coarse(hyps if s.method == "prosac" and hyps else weak)
+    refined = judge.coarse(hyps if putative is not None and hyps else weak)
     timings["refine"] = time.perf_counter() - t
 
     def settle(refined):
@@ -397,8 +441,9 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0) -
         best, others, reasons = settle(refined + judge.coarse(more))
         timings["retry"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
+    method = s.method if matches is None else matches.method
     return RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
-                     s.method, voxel, len(q), n_matches or 0, samples, timings, (best, *others))
+                     method, voxel, len(q), n_matches or 0, samples, timings, (best, *others))
 
 
 def _rival(winner: Candidate, others: list[Candidate], s: RigidSettings) -> float | None:

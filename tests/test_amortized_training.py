@@ -1,0 +1,123 @@
+"""v2r train: a tiny two-stage run end to end, its outputs, and an exact resume."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from v2r.errors import InputError
+
+from conftest import LIVER
+
+TINY = f"""
+[train]
+stage1_steps = 6
+stage2_rigid_steps = 2
+stage2_steps = 3
+val_every = 3
+checkpoint_every = 3
+lr_warmup = 2
+stage2_skip_doubtful = false   # a 6-step matcher has no confident seed yet
+[data]
+patients_per_liver = 2
+val_patients_per_liver = 1
+stage1_cases = 2
+stage2_cases = 2
+val_cases = 1
+width = 320
+height = 180
+[network]
+k = 8
+match_widths = [8, 8]
+dim = 16
+heads = 2
+transformer_layers = 1
+geo_dim = 8
+reg_widths = [8]
+reg_dim = 16
+[network.field]
+hidden = 16
+layers = 2
+feature_dim = 8
+[objective]
+resolution = 96
+max_points = 1500
+obs_points = 800
+[[livers]]
+name = "p2ilf-patient2"
+path = "{LIVER}"
+role = "train"
+"""
+
+
+class Stop(Exception):
+    pass
+
+
+@pytest.fixture
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def test_tiny_run_and_exact_resume(tmp_path, one_thread):
+    from v2r.amortized.checkpoint import read_checkpoint
+    from v2r.amortized.training import load_train_config, train
+
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY)
+    s = load_train_config(cfg)
+    cache = tmp_path / "cache"
+    seen = []
+    model = train(s, tmp_path / "a", cache, progress=lambda st, k, n, info: seen.append((st, k, n)))
+    assert model == tmp_path / "a" / "model.pt"
+    for name in ("checkpoint.pt", "model.pt", "curves.png", "curves.csv", "train.json"):
+        assert (tmp_path / "a" / name).is_file(), name
+    stages = {st for st, _, _ in seen}
+    assert {"cache", "stage 1", "seeds", "stage 2"} <= stages
+    assert ("stage 1", 6, 6) in seen and ("stage 2", 5, 5) in seen
+    d = read_checkpoint(model)
+    assert d["stage"] == 3 and "optimizer" not in d
+    assert d["split"]["train_patients"] == ["p2ilf-patient2-00"]
+    assert d["split"]["validation_patients"] == ["p2ilf-patient2-01"]
+    h = d["history"]
+    assert [r["step"] for r in h if r["stage"] == 1] == [1, 2, 3, 4, 5, 6]
+    assert {r["phase"] for r in h if r["stage"] == 2 and "phase" in r} == {"rigid", "joint"}
+    summary = json.loads((tmp_path / "a" / "train.json").read_text())
+    assert summary["torch_threads"] == 1 and summary["seconds"]["stage1"] > 0
+    # the cached cases of stage 2 hold no ground truth
+    stage2 = next(cache.iterdir()) / "stage2"
+    assert all(not (c / "gt").exists() for c in stage2.iterdir())
+
+    # interrupted in stage 2, after its step-3 checkpoint ...
+    def stop(st, k, n, info):
+        if st == "stage 2" and k == 4:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train(s, tmp_path / "b", cache, progress=stop)
+    with pytest.raises(InputError, match="--resume"):
+        train(s, tmp_path / "b", cache)
+    assert read_checkpoint(tmp_path / "b" / "checkpoint.pt")["step"] == 3
+    # ... and resumed: the same network as the uninterrupted run, bit for bit
+    train(s, tmp_path / "b", cache, resume=True)
+    a, b = (read_checkpoint(tmp_path / x / "model.pt")["model"] for x in "ab")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+    other = tmp_path / "other.toml"
+    other.write_text(TINY.replace("stage1_steps = 6", "stage1_steps = 7"))
+    with pytest.raises(InputError, match="other training settings"):
+        train(load_train_config(other), tmp_path / "b", cache, resume=True)
+
+
+def test_split_refuses_a_test_liver_in_training(tmp_path):
+    from v2r.amortized.training import load_train_config, prepare_data
+
+    cfg = tmp_path / "leak.toml"
+    cfg.write_text(TINY + f'\n[[livers]]\nname = "copy"\npath = "{LIVER}"\nrole = "test"\n')
+    with pytest.raises(InputError, match="same mesh"):
+        prepare_data(load_train_config(cfg), tmp_path / "cache")

@@ -1,0 +1,62 @@
+"""v2r compare and the notebook that shows it."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from v2r.cli import app
+from v2r.compare import CompareSettings, compare, find_cases
+
+from conftest import ROOT
+
+
+def test_compare_all_methods_in_process(small_case_dir, tmp_path):
+    out = tmp_path / "cmp"
+    r = compare(small_case_dir, out, CompareSettings(isolate=False))
+    for name in ("results.json", "results.csv", "table.md", "boxplots.png", "time_vs_accuracy.png"):
+        assert (out / name).is_file(), name
+    rows = r["rows"]
+    assert [row["method"] for row in rows] == ["tto", "amortized", "amortized+tto"]
+    for row in rows:
+        assert 0.0 <= row["dice"] <= 1.0 and row["tre_mean_mm"] >= 0 and row["rre_deg"] >= 0
+        assert row["tre_seen_mean_mm"] >= 0 and row["tre_unseen_p95_mm"] >= 0
+        assert row["seconds"] > 0 and row["peak_rss_mb"] > 0
+    table = (out / "table.md").read_text()
+    assert "| amortized+tto |" in table and "TRE unseen mean" in table and "gross" in table
+    assert json.loads((out / "results.json").read_text())["summary"]["tto"]["n"] == 1
+
+
+def test_compare_isolated_run_and_cli(small_case_dir, tmp_path):
+    out = tmp_path / "iso"
+    res = CliRunner().invoke(app, ["compare", str(small_case_dir.parent), "--methods", "amortized",
+                                   "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    row = json.loads((out / "results.json").read_text())["rows"][0]
+    assert row["method"] == "amortized" and row["seconds"] > 0
+    res = CliRunner().invoke(app, ["compare", str(small_case_dir), "--methods", "tto,magic", "--out",
+                                   str(tmp_path / "x")])
+    assert res.exit_code == 2 and "magic" in res.output and not (tmp_path / "x").exists()
+
+
+def test_find_cases(small_case_dir, tmp_path):
+    assert find_cases(small_case_dir) == [small_case_dir]
+    assert small_case_dir in find_cases(small_case_dir.parent)
+    with pytest.raises(Exception, match="no case"):
+        find_cases(tmp_path)
+
+
+def test_notebook_executes(small_case_dir, tmp_path):
+    """The notebook runs top to bottom on a small case (as a plain script: no Jupyter needed)."""
+    env = dict(os.environ, V2R_NB_CASES=str(small_case_dir), V2R_NB_METHODS="amortized", V2R_NB_OUT=str(tmp_path),
+               V2R_NB_ISOLATE="0", MPLBACKEND="Agg", PYTHONPATH=str(ROOT))
+    res = subprocess.run([sys.executable, str(ROOT / "notebooks" / "amortized_vs_tto.py")], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert (tmp_path / "compare" / "table.md").is_file() and (tmp_path / "overlays.png").is_file()
+    assert (tmp_path / "overlay_amortized.png").is_file() and "| amortized |" in res.stdout

@@ -1,0 +1,242 @@
+"""Training data: livers, the "patients" made from them, and the cached synthetic cases.
+
+With only a few real livers, each training liver is turned into several patients by a
+random anisotropic scaling and a smooth shape change (:func:`augment_liver`); every
+patient is one preop mesh. Patients are split, never cases: a validation patient's cases
+are all validation cases, and the test livers are not read at all (only hashed, to prove
+that no training mesh is one of them).
+
+The cache (``cache_dir``) holds, per stage, one file or folder per case, written
+atomically and skipped when present, so an interrupted build resumes:
+
+- ``stage1/NNNN.npz``: the network inputs of a case with ground truth and its
+  ground-truth correspondences (:mod:`.supervision`);
+- ``stage1-val/NNNN/``: validation cases of stage 1 (case folders, with gt/);
+- ``stage2/NNNN/`` and ``stage2-val/NNNN/``: deformed cases written *without* gt/: stage 2
+  is self-supervised and cannot read what is not there.
+
+Lengths in mm.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from ..case import Case, load_mesh, save_case
+from ..errors import InputError
+from ..synth import SynthSettings, smooth_deformation, synthesize
+from ..transform import rotation_from_axis_angle
+from .inputs import InputSettings, prepare_inputs
+from .supervision import gt_correspondences
+
+
+@dataclass(frozen=True)
+class LiverSource:
+    """A real liver mesh: name, path, scale (file units -> mm), role ("train" or "test")."""
+
+    name: str
+    path: str
+    scale: float = 1.0
+    role: str = "train"
+
+    def __post_init__(self):
+        if self.role not in ("train", "test"):
+            raise ValueError(f"liver {self.name!r}: role must be 'train' or 'test', got {self.role!r}")
+
+    def load(self, root: Path | None = None) -> trimesh.Trimesh:
+        p = Path(self.path)
+        return load_mesh(p if p.is_absolute() or root is None else Path(root) / p, self.scale)
+
+
+@dataclass(frozen=True)
+class DataSettings:
+    """What the training cases are drawn from (section ``[data]`` of a training config).
+
+    patients_per_liver: augmented patients per training liver, the liver itself included.
+    val_patients_per_liver: of those, how many are held out for validation (the last ones).
+    anisotropy: scale factors along three random orthogonal axes drawn in [1 − a, 1 + a].
+    shape_mm: (low, high) maximum displacement of a patient's smooth shape change.
+    stage1_cases / stage2_cases: cases per training patient; val_cases: per validation
+    patient and stage. stage1_deformed: fraction of stage-1 cases with a smooth
+    deformation (the matcher must cope with one). width, height: image size of the cases.
+    seed: the data's own seed.
+    """
+
+    patients_per_liver: int = 12
+    val_patients_per_liver: int = 2
+    anisotropy: float = 0.12
+    shape_mm: tuple[float, float] = (8.0, 25.0)
+    stage1_cases: int = 8
+    stage2_cases: int = 5
+    val_cases: int = 3
+    stage1_deformed: float = 0.5
+    width: int = 480
+    height: int = 270
+    seed: int = 0
+
+
+@dataclass(frozen=True, eq=False)
+class Patient:
+    """One training or validation preop mesh. base: the real liver it was made from."""
+
+    name: str
+    base: str
+    mesh: trimesh.Trimesh
+    validation: bool
+
+
+def mesh_hash(mesh: trimesh.Trimesh) -> str:
+    """sha1 of a mesh's vertices (float64, rounded to µm) and faces: its identity."""
+    h = hashlib.sha1()
+    h.update(np.round(np.asarray(mesh.vertices, dtype=np.float64), 3).tobytes())
+    h.update(np.asarray(mesh.faces, dtype=np.int64).tobytes())
+    return h.hexdigest()
+
+
+def augment_liver(mesh: trimesh.Trimesh, rng: np.random.Generator, anisotropy: float,
+                  shape_mm: tuple[float, float]) -> trimesh.Trimesh:
+    """A new liver from ``mesh``: scaled by factors in [1 − a, 1 + a] along random orthogonal
+    axes about its centre, then a smooth shape change (:func:`v2r.synth.smooth_deformation`)
+    of ``shape_mm`` maximum displacement. Same faces and vertex order."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    c = v.mean(0)
+    axis = rng.normal(size=3)
+    r = rotation_from_axis_angle(axis / np.linalg.norm(axis) * rng.uniform(0, np.pi))
+    s = rng.uniform(1 - anisotropy, 1 + anisotropy, 3)
+    v = (v - c) @ r @ np.diag(s) @ r.T + c
+    v = v + smooth_deformation(v, rng, float(rng.uniform(*shape_mm)))
+    return trimesh.Trimesh(v, np.asarray(mesh.faces), process=False)
+
+
+def make_patients(livers: list[tuple[str, trimesh.Trimesh]], s: DataSettings) -> list[Patient]:
+    """``patients_per_liver`` patients per training liver (the first is the liver itself);
+    the last ``val_patients_per_liver`` of each are validation patients."""
+    out = []
+    for li, (name, mesh) in enumerate(livers):
+        rng = np.random.default_rng([s.seed, li])
+        for k in range(s.patients_per_liver):
+            m = mesh if k == 0 else augment_liver(mesh, rng, s.anisotropy, s.shape_mm)
+            val = k >= s.patients_per_liver - s.val_patients_per_liver
+            out.append(Patient(f"{name}-{k:02d}", name, m, val))
+    return out
+
+
+def synth_settings(s: DataSettings, deform: str) -> SynthSettings:
+    return SynthSettings(deform=deform, width=s.width, height=s.height, write_image=False)
+
+
+@dataclass(frozen=True)
+class CaseSpec:
+    """One cached case: which patient, stage, deformation and synth seed."""
+
+    index: int
+    patient: int
+    stage: str
+    deform: str
+    seed: int
+
+
+def case_specs(patients: list[Patient], s: DataSettings) -> dict[str, list[CaseSpec]]:
+    """The cases of every stage, fixed by the settings: {'stage1', 'stage1-val', 'stage2', 'stage2-val'}."""
+    specs: dict[str, list[CaseSpec]] = {"stage1": [], "stage1-val": [], "stage2": [], "stage2-val": []}
+    for pi, p in enumerate(patients):
+        for stage in ("stage1", "stage2"):
+            key = stage + ("-val" if p.validation else "")
+            n = s.val_cases if p.validation else (s.stage1_cases if stage == "stage1" else s.stage2_cases)
+            for k in range(n):
+                rng = np.random.default_rng([s.seed, pi, 1 if stage == "stage1" else 2, k])
+                seed = int(rng.integers(2**31))
+                deform = "smooth" if stage == "stage2" or rng.random() < s.stage1_deformed else "none"
+                specs[key].append(CaseSpec(len(specs[key]), pi, key, deform, seed))
+    return specs
+
+
+def _atomic_npz(path: Path, arrays: dict) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def build_case(spec: CaseSpec, patient: Patient, s: DataSettings, inputs: InputSettings, folder: Path,
+               pos_radius_voxels: float, neg_radius_voxels: float) -> Path:
+    """Synthesize one cached case (see the module doc) unless it exists; returns its path."""
+    name = f"{spec.index:04d}"
+    if spec.stage == "stage1":
+        out = folder / spec.stage / f"{name}.npz"
+        if out.exists():
+            return out
+        case = synthesize(patient.mesh, spec.seed, synth_settings(s, spec.deform), source=patient.name)
+        x = prepare_inputs(case, inputs, spec.seed)
+        c = gt_correspondences(x, case.preop.vertices, case.gt, pos_radius_voxels * x.voxel_mm,
+                               neg_radius_voxels * x.voxel_mm)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_npz(out, {**x.to_npz(), "pairs": c.pairs, "model_unmatched": c.model_unmatched,
+                          "obs_unmatched": c.obs_unmatched, "model_world": c.model_world})
+        return out
+    out = folder / spec.stage / name
+    if (out / "case.json").is_file():
+        return out
+    case = synthesize(patient.mesh, spec.seed, synth_settings(s, spec.deform), source=patient.name)
+    if spec.stage.startswith("stage2"):
+        case = replace(case, gt=None, extra={"training": {"patient": patient.name, "seed": spec.seed}})
+    save_case(case, out, overwrite=True)
+    return out
+
+
+def build_cache(folder: Path, patients: list[Patient], s: DataSettings, inputs: InputSettings,
+                pos_radius_voxels: float, neg_radius_voxels: float, progress=None) -> dict[str, list[Path]]:
+    """Every cached case of every stage (built where missing). progress(done, total, name)."""
+    folder = Path(folder)
+    specs = case_specs(patients, s)
+    total = sum(len(v) for v in specs.values())
+    out: dict[str, list[Path]] = {}
+    done = 0
+    for stage, lst in specs.items():
+        out[stage] = []
+        for spec in lst:
+            out[stage].append(build_case(spec, patients[spec.patient], s, inputs, folder, pos_radius_voxels,
+                                         neg_radius_voxels))
+            done += 1
+            if progress:
+                progress(done, total, f"{stage}/{spec.index:04d}")
+    return out
+
+
+def cache_key(livers: list[tuple[str, str]], s: DataSettings, inputs: InputSettings, radii: tuple[float, float]) -> str:
+    """Identity of a cache: the training livers' hashes and every setting the cases depend on."""
+    d = {"livers": livers, "data": s.__dict__, "inputs": inputs.__dict__, "radii": radii, "format": 1}
+    return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
+
+
+def check_split(train: list[tuple[str, trimesh.Trimesh]], test: list[tuple[str, trimesh.Trimesh]]) -> None:
+    """Raise InputError if a training liver is also a test liver (by name or by mesh)."""
+    names = {n for n, _ in test}
+    hashes = {mesh_hash(m): n for n, m in test}
+    for n, m in train:
+        if n in names:
+            raise InputError(None, f"liver {n!r} is both a training and a test liver")
+        if mesh_hash(m) in hashes:
+            raise InputError(None, f"training liver {n!r} is the same mesh as test liver {hashes[mesh_hash(m)]!r}")
+
+
+def load_case_without_gt(path: Path) -> Case:
+    """A cached stage-2 case; raises if it holds ground truth (stage 2 must not see any)."""
+    from ..case import load_case
+
+    case = load_case(path)
+    if case.gt is not None:
+        raise InputError(path, "a stage-2 training case holds gt/; stage 2 is self-supervised")
+    return case

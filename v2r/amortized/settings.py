@@ -1,0 +1,37 @@
+"""Settings of the amortized pipeline modes (section ``[amortized]`` of a pipeline's TOML).
+
+Kept free of torch so that loading a pipeline stays light.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class AmortizedSettings:
+    """How ``amortized`` and ``amortized+tto`` register a case.
+
+    checkpoint: the network's checkpoint file ("" = the one shipped with v2r,
+    ``v2r/amortized/checkpoints/vis2reg-cpu.pt``). min_confidence: matches whose
+    assignment probability is below this are dropped before PROSAC. max_matches: at most
+    this many matches, the most confident. dustbin: a point whose most probable partner is
+    the dustbin proposes no match (False: its best real partner is still proposed, ranked
+    by its low confidence). tto_warmup_iters / tto_iters: the short TTO of
+    ``amortized+tto`` (rigid warm-up and joint iterations; its other settings are TTO's).
+    """
+
+    checkpoint: str = ""
+    min_confidence: float = 0.0
+    max_matches: int = 1000
+    dustbin: bool = True
+    tto_warmup_iters: int = 10
+    tto_iters: int = 60
+
+    def __post_init__(self):
+        if not 0.0 <= self.min_confidence <= 1.0:
+            raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+        if self.max_matches < 3:
+            raise ValueError(f"max_matches must be >= 3, got {self.max_matches}")
+        if self.tto_warmup_iters < 0 or self.tto_iters < 0:
+            raise ValueError("tto_warmup_iters and tto_iters must be >= 0")

@@ -1,0 +1,309 @@
+"""``v2r compare``: TTO, amortized and amortized+tto on the same cases, one table and plots.
+
+Each (case, method) runs in a fresh process by default, so its seconds and peak memory
+are its own: the process imports v2r, loads the case (and the network, as a deployment
+would once), and only the registration itself is timed. Metrics come from
+:func:`v2r.metrics.evaluate` on the registered mesh: ray-cast Dice, Chamfer, and with
+ground truth TRE (all, seen, unseen; mean and 95th percentile) and RRE / RTE, so a wrong
+pose cannot hide behind a good Dice.
+
+Outputs (written atomically): ``results.csv`` and ``results.json`` (one row per case and
+method), ``table.md`` (the summary per method and every row), ``boxplots.png`` (one box
+per method and metric) and ``time_vs_accuracy.png``. Lengths in mm, angles in degrees.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import resource
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+
+METHODS = ("tto", "amortized", "amortized+tto")
+# A registration whose rotation is this far off is a gross failure, whatever its Dice.
+GROSS_RRE_DEG = 10.0
+
+# (key, label, unit) of the figures in the summary, in order.
+FIGURES = (
+    ("dice", "Dice", ""), ("chamfer_sym_visible_mm", "CD sym. visible", "mm"),
+    ("chamfer_obs_to_surface_mm", "CD obs→surface", "mm"),
+    ("tre_mean_mm", "TRE mean", "mm"), ("tre_p95_mm", "TRE p95", "mm"),
+    ("tre_seen_mean_mm", "TRE seen mean", "mm"), ("tre_seen_p95_mm", "TRE seen p95", "mm"),
+    ("tre_unseen_mean_mm", "TRE unseen mean", "mm"), ("tre_unseen_p95_mm", "TRE unseen p95", "mm"),
+    ("rre_deg", "RRE", "°"), ("rte_centre_mm", "RTE@centre", "mm"),
+    ("seconds", "s / case", "s"), ("peak_rss_mb", "peak RSS", "MB"),
+)
+
+
+@dataclass(frozen=True)
+class CompareSettings:
+    """methods: which to run (of METHODS). seed: the registrations' seed. checkpoint: the
+    amortized network ("" = the shipped one). threads: torch threads in each run. isolate:
+    one fresh process per (case, method) (honest seconds and memory) or all in this one."""
+
+    methods: tuple[str, ...] = METHODS
+    seed: int = 0
+    checkpoint: str = ""
+    threads: int = 1
+    isolate: bool = True
+
+    def __post_init__(self):
+        bad = [m for m in self.methods if m not in METHODS]
+        if bad or not self.methods:
+            raise ValueError(f"unknown method {bad[0] if bad else '(none)'!r}; choose from {', '.join(METHODS)}")
+
+
+def find_cases(folder: str | Path) -> list[Path]:
+    """The case folders under ``folder`` (each holding case.json), sorted; ``folder`` itself if it is one."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "cases folder missing")
+    if (folder / "case.json").is_file():
+        return [folder]
+    cases = sorted(p for p in folder.iterdir() if (p / "case.json").is_file())
+    if not cases:
+        raise InputError(folder, "holds no case (no sub-folder with a case.json)")
+    return cases
+
+
+def _rss_mb() -> float:
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError):
+        return float("nan")
+
+
+def _tto_registration(case, seed: int):
+    """TTO from the FPFH rigid seed: the shipped ``tto`` pipeline when there is one, else
+    :func:`v2r.tto.fit_tto` from :func:`v2r.rigid.rigid_seed` with the default settings.
+    Returns (warped (V, 3) world mm, transform, low_confidence)."""
+    from .pipeline import load_pipeline, register, shipped_pipelines
+
+    if "tto" in shipped_pipelines():
+        r = register(case, load_pipeline("tto"), seed)
+        return r.warped_vertices, r.transform, r.low_confidence
+    from .rigid import rigid_seed
+    from .tto import TTOSettings, fit_tto
+
+    rs = rigid_seed(case, seed=seed)
+    t = fit_tto(case, rs.transform, TTOSettings(), seed)
+    return t.warped, t.transform, rs.low_confidence
+
+
+def _registration(case, method: str, seed: int, checkpoint: str):
+    if method == "tto":
+        return _tto_registration(case, seed)
+    import dataclasses
+
+    from .pipeline import load_pipeline, pipeline_for_mode, register
+
+    s = load_pipeline(pipeline_for_mode(method))
+    if checkpoint:
+        s = dataclasses.replace(s, amortized=dataclasses.replace(s.amortized, checkpoint=checkpoint))
+    r = register(case, s, seed)
+    return r.warped_vertices, r.transform, r.low_confidence
+
+
+def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", threads: int = 1) -> dict:
+    """Register one case with one method; its row of the comparison (JSON-ready)."""
+    import torch
+
+    from .case import load_case
+    from .metrics import evaluate
+
+    torch.set_num_threads(threads)
+    case = load_case(case_dir)
+    if method != "tto":  # the network is loaded once per deployment, not per case
+        from .amortized.checkpoint import load_network
+
+        load_network(checkpoint or None)
+    rss0 = _rss_mb()
+    t = time.perf_counter()
+    warped, transform, low = _registration(case, method, seed, checkpoint)
+    seconds = time.perf_counter() - t
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
+    m = evaluate(case, warped, transform)
+    row = {"case": Path(case_dir).name, "method": method, "seconds": seconds, "peak_rss_mb": peak,
+           "rss_before_mb": rss0, "low_confidence": bool(low), "threads": threads}
+    for key, _, _ in FIGURES:
+        if key in m:
+            row[key] = m[key]
+    row["gt_dice"] = m.get("gt_dice")
+    return row
+
+
+def _run_isolated(args) -> dict:
+    return run_one(*args)
+
+
+def compare(cases_dir: str | Path, out_dir: str | Path, settings: CompareSettings = CompareSettings(),
+            progress=None, overwrite: bool = False) -> dict:
+    """Run every method on every case of ``cases_dir`` and write the outputs to ``out_dir``.
+
+    progress(done, total, case, method) after each run. Returns {"rows": [...], "summary": {...}}.
+    """
+    from .atomic import atomic_dir
+
+    cases = find_cases(cases_dir)
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()) and not overwrite and not (out_dir / "results.json").is_file():
+        raise InputError(out_dir, "already exists, is not empty and holds no previous results.json "
+                                  "(pass --overwrite to replace it)")
+    if "amortized" in " ".join(settings.methods):
+        from .amortized.checkpoint import load_network
+
+        load_network(settings.checkpoint or None)  # a bad checkpoint fails now, not after the TTO runs
+    jobs = [(str(c), m, settings.seed, settings.checkpoint, settings.threads) for c in cases for m in settings.methods]
+    rows = []
+    if settings.isolate:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        for k, job in enumerate(jobs):
+            # A fresh interpreter per run: its peak memory and timings are its own.
+            with ctx.Pool(1) as pool:
+                rows.append(pool.apply(_run_isolated, (job,)))
+            if progress:
+                progress(k + 1, len(jobs), Path(job[0]).name, job[1])
+    else:
+        for k, job in enumerate(jobs):
+            rows.append(run_one(*job))
+            if progress:
+                progress(k + 1, len(jobs), Path(job[0]).name, job[1])
+    summary = summarise(rows, settings.methods)
+    result = {"format": "v2r-compare/1", "cases_dir": str(cases_dir), "settings": settings.__dict__,
+              "isolated": settings.isolate, "rows": rows, "summary": summary}
+    with atomic_dir(out_dir, overwrite=True) as tmp:
+        with open(tmp / "results.json", "w") as f:
+            json.dump(_json_safe(result), f, indent=2)
+            f.write("\n")
+        write_csv(rows, tmp / "results.csv")
+        (tmp / "table.md").write_text(markdown_table(summary, rows, settings))
+        plot_boxes(rows, settings.methods, tmp / "boxplots.png")
+        plot_time_accuracy(rows, settings.methods, tmp / "time_vs_accuracy.png")
+    return result
+
+
+def _json_safe(x):
+    if isinstance(x, dict):
+        return {str(k): _json_safe(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_safe(v) for v in x]
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def summarise(rows: list[dict], methods) -> dict:
+    """Per method: n, the mean and median of every figure over cases, and gross failures
+    (RRE > GROSS_RRE_DEG)."""
+    out = {}
+    for m in methods:
+        rs = [r for r in rows if r["method"] == m]
+        d = {"n": len(rs)}
+        for key, _, _ in FIGURES:
+            v = np.array([r.get(key, np.nan) for r in rs], dtype=float)
+            v = v[np.isfinite(v)]
+            d[key] = {"mean": float(v.mean()) if len(v) else float("nan"),
+                      "median": float(np.median(v)) if len(v) else float("nan")}
+        rre = np.array([r.get("rre_deg", np.nan) for r in rs], dtype=float)
+        d["gross_failures"] = int((rre > GROSS_RRE_DEG).sum())
+        d["low_confidence"] = int(sum(bool(r.get("low_confidence")) for r in rs))
+        out[m] = d
+    return out
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    keys = ["case", "method"] + sorted({k for r in rows for k in r} - {"case", "method"})
+    with open(path, "w") as f:
+        f.write(",".join(keys) + "\n")
+        for r in rows:
+            f.write(",".join("" if r.get(k) is None else str(r.get(k)) for k in keys) + "\n")
+
+
+def _fmt(x, digits: int = 2) -> str:
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
+def markdown_table(summary: dict, rows: list[dict], settings: CompareSettings) -> str:
+    """The summary (mean over cases, median in brackets) and every row, as Markdown."""
+    head = ["method", "n", "gross (RRE > 10°)"] + [f"{lab}{' (' + u + ')' if u else ''}" for _, lab, u in FIGURES]
+    lines = [f"Mean over cases [median]; {'one process per run' if settings.isolate else 'one process for all runs'}"
+             f", torch threads {settings.threads}, seed {settings.seed}. Dice is ray-cast; CD = Chamfer; "
+             "TRE per vertex against gt/ (seen: vertices some view sees inside its mask).", "",
+             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for m, d in summary.items():
+        cells = [m, str(d["n"]), str(d["gross_failures"])]
+        for key, _, _ in FIGURES:
+            digits = 3 if key == "dice" else 0 if key == "peak_rss_mb" else 2
+            cells.append(f"{_fmt(d[key]['mean'], digits)} [{_fmt(d[key]['median'], digits)}]")
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "Per case:", "", "| case | method | Dice | CD vis (mm) | TRE mean (mm) | TRE p95 (mm) | "
+              "TRE unseen (mm) | RRE (°) | s | peak MB |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['case']} | {r['method']} | {_fmt(r.get('dice'), 3)} | "
+                     f"{_fmt(r.get('chamfer_sym_visible_mm'))} | {_fmt(r.get('tre_mean_mm'))} | "
+                     f"{_fmt(r.get('tre_p95_mm'))} | {_fmt(r.get('tre_unseen_mean_mm'))} | {_fmt(r.get('rre_deg'))} | "
+                     f"{_fmt(r.get('seconds'))} | {_fmt(r.get('peak_rss_mb'), 0)} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_boxes(rows: list[dict], methods, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [f for f in FIGURES if f[0] not in ("chamfer_obs_to_surface_mm", "rte_centre_mm", "tre_seen_p95_mm",
+                                               "tre_unseen_p95_mm")]
+    cols = 5
+    n_rows = math.ceil(len(keys) / cols)
+    fig, axes = plt.subplots(n_rows, cols, figsize=(3.2 * cols, 3.0 * n_rows))
+    for ax, (key, label, unit) in zip(axes.flat, keys):
+        data = [[r[key] for r in rows if r["method"] == m and r.get(key) is not None and np.isfinite(r[key])]
+                for m in methods]
+        if any(data):
+            ax.boxplot([d if d else [np.nan] for d in data], showmeans=True)
+            ax.set_xticks(range(1, len(methods) + 1), methods, rotation=20, fontsize=8)
+        ax.set_title(f"{label}{' (' + unit + ')' if unit else ''}", fontsize=9)
+        if key in ("seconds", "rre_deg"):
+            ax.set_yscale("log")
+    for ax in list(axes.flat)[len(keys):]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_time_accuracy(rows: list[dict], methods, path: Path) -> None:
+    """Seconds per case against TRE mean (or Dice without ground truth), one colour per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    key = "tre_mean_mm" if any(r.get("tre_mean_mm") is not None for r in rows) else "dice"
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for i, m in enumerate(methods):
+        pts = [(r["seconds"], r[key]) for r in rows if r["method"] == m and r.get(key) is not None]
+        if not pts:
+            continue
+        x, y = np.array(pts).T
+        ax.scatter(x, y, color=f"C{i}", alpha=0.5, s=18, label=m)
+        ax.scatter([np.median(x)], [np.median(y)], color=f"C{i}", s=120, marker="*", edgecolor="k")
+    ax.set_xscale("log")
+    ax.set_xlabel("seconds per case (log)")
+    ax.set_ylabel("TRE mean (mm)" if key == "tre_mean_mm" else "Dice")
+    ax.set_title("time vs accuracy (stars: medians)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

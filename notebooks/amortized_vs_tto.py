@@ -14,10 +14,11 @@
 # with `python notebooks/amortized_vs_tto.py`) registers the shipped example cases with
 # the three methods of `v2r compare`:
 #
-# - **tto**: the FPFH rigid seed, then the per-case optimisation of the six losses;
+# - **tto**: the default pipeline: the FPFH rigid seed, then the per-case optimisation;
 # - **amortized**: the trained network, one forward pass (its matches seed PROSAC + ICP,
 #   its field warps the liver);
-# - **amortized+tto**: the network's output as the start of a short TTO.
+# - **amortized+tto**: the network's output as the start of a short TTO (the tto
+#   pipeline's, with fewer iterations).
 #
 # It shows the comparison table, the box plots, time against accuracy, and the overlays
 # of each method on one case. Dice is reported beside TRE/RRE: Dice alone hides gross
@@ -75,7 +76,7 @@ for name in ("boxplots.png", "time_vs_accuracy.png"):
 
 # %%
 from v2r.case import load_case
-from v2r.compare import find_cases
+from v2r.bench import find_cases
 from v2r.metrics import evaluate
 from v2r.pipeline import load_pipeline, pipeline_for_mode, register
 from v2r.report import overlay, write_png
@@ -84,14 +85,9 @@ case_dir = find_cases(CASES)[0]
 case = load_case(case_dir)
 faces = case.preop.faces
 panels = []
-for method in METHODS:
-    if method == "tto":
-        from v2r.compare import _tto_registration
-
-        warped, transform, _ = _tto_registration(case, 0)
-    else:
-        reg = register(case, load_pipeline(pipeline_for_mode(method)), 0)
-        warped, transform = reg.warped_vertices, reg.transform
+for method in METHODS:  # each method is its shipped pipeline: tto, amortized, amortized-tto
+    reg = register(case, load_pipeline(pipeline_for_mode(method)), 0)
+    warped, transform = reg.warped_vertices, reg.transform
     m = evaluate(case, warped, transform)
     img = overlay(case.views[0], warped, faces, m["dice_per_view"][0])
     write_png(OUT / f"overlay_{method}.png", img)

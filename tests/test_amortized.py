@@ -236,6 +236,24 @@ def test_self_supervised_objective_trains_only_the_field_side(small_case, small_
 
 # ---------------------------------------------------------------- register and compare
 
+def test_fit_tto_starts_from_the_initial_displacement(small_case):
+    """amortized+tto's hand-over: with no iterations, TTO returns exactly Δ₀ and its warp."""
+    import dataclasses
+
+    from v2r.pipeline import load_pipeline
+    from v2r.tto import fit_tto
+
+    s = dataclasses.replace(load_pipeline("tto").tto, warmup_iters=0, iters=0, resolution=96, max_points=1500,
+                            obs_points=800)
+    shift = np.array([1.0, -2.0, 0.5])
+    r = fit_tto(small_case, small_case.gt.transform, s, 0, initial_displacement=lambda p: np.tile(shift, (len(p), 1)))
+    r0 = fit_tto(small_case, small_case.gt.transform, s, 0)
+    assert np.abs(r0.displacement).max() == 0.0
+    np.testing.assert_allclose(r.displacement, np.tile(shift, (len(r.displacement), 1)), atol=1e-6)
+    moved = np.linalg.norm(r.warped - r0.warped, axis=1)
+    np.testing.assert_allclose(moved, r.transform.scale * np.linalg.norm(shift), rtol=1e-4)
+
+
 def test_shipped_checkpoint_loads():
     path = default_checkpoint()
     assert path.is_file() and path.stat().st_size < 20 * 2**20
@@ -274,6 +292,9 @@ def test_register_amortized_bad_input_exit_2(small_case_dir, tmp_path):
 
     base = ["register", str(small_case_dir), "--out", str(tmp_path / "o")]
     assert "checkpoint missing" in one_line(base + ["--mode", "amortized", "--checkpoint", str(tmp_path / "x.pt")])
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a checkpoint" * 100)
+    assert "corrupt.pt" in one_line(base + ["--mode", "amortized+tto", "--checkpoint", str(corrupt)])
     assert "amortized modes" in one_line(base + ["--checkpoint", str(tmp_path / "x.pt")])
     assert "valid modes" in one_line(base + ["--mode", "magic"])
     assert "not --mode" in one_line(base + ["--mode", "amortized", "--pipeline", "rigid"])

@@ -10,8 +10,9 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
+from v2r.bench import find_cases
 from v2r.cli import app
-from v2r.compare import CompareSettings, compare, find_cases
+from v2r.compare import CompareSettings, compare
 
 from conftest import ROOT
 

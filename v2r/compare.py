@@ -14,9 +14,7 @@ per method and metric) and ``time_vs_accuracy.png``. Lengths in mm, angles in de
 
 from __future__ import annotations
 
-import json
 import math
-import os
 import resource
 import time
 from dataclasses import dataclass
@@ -24,7 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from .bench import _rss_mb, find_cases
+from .case import write_json
 from .errors import InputError
+from .report import _json_safe
 
 METHODS = ("tto", "amortized", "amortized+tto")
 # A registration whose rotation is this far off is a gross failure, whatever its Dice.
@@ -60,55 +61,13 @@ class CompareSettings:
             raise ValueError(f"unknown method {bad[0] if bad else '(none)'!r}; choose from {', '.join(METHODS)}")
 
 
-def find_cases(folder: str | Path) -> list[Path]:
-    """The case folders under ``folder`` (each holding case.json), sorted; ``folder`` itself if it is one."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise InputError(folder, "cases folder missing")
-    if (folder / "case.json").is_file():
-        return [folder]
-    cases = sorted(p for p in folder.iterdir() if (p / "case.json").is_file())
-    if not cases:
-        raise InputError(folder, "holds no case (no sub-folder with a case.json)")
-    return cases
-
-
-def _rss_mb() -> float:
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except (OSError, ValueError):
-        return float("nan")
-
-
-def _tto_registration(case, seed: int):
-    """TTO from the FPFH rigid seed: the shipped ``tto`` pipeline when there is one, else
-    :func:`v2r.tto.fit_tto` from :func:`v2r.rigid.rigid_seed` with the default settings.
-    Returns (warped (V, 3) world mm, transform, low_confidence)."""
-    from .pipeline import load_pipeline, register, shipped_pipelines
-
-    if "tto" in shipped_pipelines():
-        r = register(case, load_pipeline("tto"), seed)
-        return r.warped_vertices, r.transform, r.low_confidence
-    from .rigid import rigid_seed
-    from .tto import TTOSettings, fit_tto
-
-    rs = rigid_seed(case, seed=seed)
-    t = fit_tto(case, rs.transform, TTOSettings(), seed)
-    return t.warped, t.transform, rs.low_confidence
-
-
 def _registration(case, method: str, seed: int, checkpoint: str):
-    if method == "tto":
-        return _tto_registration(case, seed)
-    import dataclasses
-
-    from .pipeline import load_pipeline, pipeline_for_mode, register
+    """Register with the shipped pipeline of ``method`` (``tto`` for TTO, from the FPFH seed).
+    Returns (warped (V, 3) world mm, transform, low_confidence)."""
+    from .pipeline import load_pipeline, pipeline_for_mode, register, with_overrides
 
     s = load_pipeline(pipeline_for_mode(method))
-    if checkpoint:
-        s = dataclasses.replace(s, amortized=dataclasses.replace(s.amortized, checkpoint=checkpoint))
-    r = register(case, s, seed)
+    r = register(case, with_overrides(s, checkpoint=checkpoint or None), seed)
     return r.warped_vertices, r.transform, r.low_confidence
 
 
@@ -182,24 +141,12 @@ def compare(cases_dir: str | Path, out_dir: str | Path, settings: CompareSetting
     result = {"format": "v2r-compare/1", "cases_dir": str(cases_dir), "settings": settings.__dict__,
               "isolated": settings.isolate, "rows": rows, "summary": summary}
     with atomic_dir(out_dir, overwrite=True) as tmp:
-        with open(tmp / "results.json", "w") as f:
-            json.dump(_json_safe(result), f, indent=2)
-            f.write("\n")
+        write_json(tmp / "results.json", _json_safe(result))
         write_csv(rows, tmp / "results.csv")
         (tmp / "table.md").write_text(markdown_table(summary, rows, settings))
         plot_boxes(rows, settings.methods, tmp / "boxplots.png")
         plot_time_accuracy(rows, settings.methods, tmp / "time_vs_accuracy.png")
     return result
-
-
-def _json_safe(x):
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def summarise(rows: list[dict], methods) -> dict:

@@ -34,11 +34,14 @@ except ModuleNotFoundError:  # Python 3.10: the same parser, from PyPI
 from .amortized.settings import AmortizedSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
 from .transform import Similarity
+from .peers import CPDSettings
+from .tto import TTOSettings
 
 PIPELINES_DIR = Path(__file__).resolve().parents[1] / "pipelines"
 
-# A progress callback receives (stage, seconds): called when a stage ends.
-Progress = Callable[[str, float], None]
+# A progress callback receives (stage, seconds) when a stage ends; long stages also report
+# (stage, current loss, fraction=done) as they go.
+Progress = Callable[..., None]
 
 
 @dataclass(frozen=True)
@@ -49,21 +52,26 @@ class PipelineSettings:
     mode: str = "rigid"
     description: str = ""
     rigid: RigidSettings = field(default_factory=RigidSettings)
+    tto: TTOSettings = field(default_factory=TTOSettings)
+    cpd: CPDSettings = field(default_factory=CPDSettings)
     amortized: AmortizedSettings = field(default_factory=AmortizedSettings)
 
 
 # TOML section -> settings dataclass. Keys outside these are errors.
-SECTIONS: dict[str, type] = {"rigid": RigidSettings, "amortized": AmortizedSettings}
-TOP_LEVEL = ("name", "mode", "description")
+SECTIONS: dict[str, type] = {"rigid": RigidSettings, "tto": TTOSettings, "cpd": CPDSettings,
+                             "amortized": AmortizedSettings}
+TOP_LEVEL = ("name", "mode", "description", "base")
 
 
 @dataclass(frozen=True, eq=False)
 class Registration:
     """The result of :func:`register`.
 
-    transform: the rigid similarity preop → world (the seed's, or the mode's refinement of
-    it). rigid_vertices: (V, 3) preop vertices under the rigid seed, world mm. warped_vertices: (V, 3) the registered liver (rigid +
-    the mode's deformation; equal to rigid_vertices for the rigid pipeline), world mm.
+    transform: the final rigid part of the registration, a similarity preop → world (the
+    seed's, or the mode's refinement of it). seed_transform: the rigid seed's.
+    rigid_vertices: (V, 3) preop vertices under ``seed_transform``, world mm (rigid.ply).
+    warped_vertices: (V, 3) the registered liver (rigid + the mode's deformation; equal to
+    rigid_vertices for the rigid pipeline), world mm.
     timings: seconds per stage. confidence: the rigid seed's confidence figure (JSON-ready).
     warnings: what the user must know (low confidence, sparse clouds). extra: mode-specific
     JSON-ready details. rigid_seed: the full rigid-seed result (candidates, counts).
@@ -79,6 +87,7 @@ class Registration:
     warnings: tuple[str, ...]
     extra: dict
     rigid_seed: Optional[RigidSeed] = None
+    seed_transform: Optional[Similarity] = None
 
     @property
     def low_confidence(self) -> bool:
@@ -87,9 +96,54 @@ class Registration:
 
 # ---------------------------------------------------------------- fits per mode
 
-def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress):
-    """The rigid pipeline stops at the seed: warped = rigid. Returns (warped, extra)."""
-    return seed_result.transform.apply(case.preop.vertices), {}
+@dataclass(frozen=True, eq=False)
+class Fit:
+    """What a mode's fit returns: warped (V, 3) world mm; transform: its refined rigid part
+    (None = the seed's); extra: JSON-ready details; warnings: for the user."""
+
+    warped: np.ndarray
+    transform: Optional[Similarity] = None
+    extra: dict = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+
+def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
+    """The rigid pipeline stops at the seed: warped = rigid."""
+    return Fit(seed_result.transform.apply(case.preop.vertices))
+
+
+def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
+    """Test-time optimisation from the rigid seed (v2r.tto)."""
+    from .tto import fit_tto
+
+    return _tto_fit(fit_tto(case, seed_result.transform, settings.tto, seed, _tto_progress(progress)))
+
+
+def _tto_progress(progress):
+    """fit_tto's progress(iteration, total, loss) as a pipeline Progress bar."""
+
+    def step(it, total, loss):
+        if progress:
+            progress(f"tto {it}/{total}", loss, fraction=it / max(total, 1))
+    return step
+
+
+def _tto_fit(r, extra: dict | None = None) -> Fit:
+    """A :class:`v2r.tto.TTOResult` as a Fit: its details under ``extra["tto"]``."""
+    norms = np.linalg.norm(r.displacement, axis=1)
+    tto = {"iterations": r.iterations, "stopped": r.stopped, "diverged": r.diverged,
+           "splat_dice_per_view": r.splat_dice, "depth_corrections": r.depth_corrections,
+           "max_displacement_mm": float(norms.max()), "mean_displacement_mm": float(norms.mean()),
+           "seconds": r.seconds, "loss_curve": r.curve}
+    warnings = (f"TTO {r.stopped}",) if r.diverged else ()
+    return Fit(r.warped, r.transform, {**(extra or {}), "tto": tto}, warnings)
+
+
+def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
+    """Non-rigid Coherent Point Drift from the rigid seed (v2r.peers, the benchmark's peer)."""
+    from .peers import fit_cpd
+
+    return Fit(fit_cpd(case, seed_result.transform, settings.cpd, seed))
 
 
 def _amortized_network(settings: PipelineSettings):
@@ -115,44 +169,30 @@ def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float
             "timings_s": {**seed_result.network_timings, "field": fit_seconds}}
 
 
-def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, progress):
+def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
     """One forward pass of the network's field at the seed."""
     from .amortized.register import amortized_fit
 
     fit = amortized_fit(case, _amortized_network(settings), seed_result)
-    return fit.warped, {"amortized": _amortized_extra(settings, seed_result, fit.seconds)}
+    return Fit(fit.warped, extra={"amortized": _amortized_extra(settings, seed_result, fit.seconds)})
 
 
-def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress):
-    """The network's output as the start of a short TTO (field and pose refined)."""
-    import dataclasses as dc
-
+def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
+    """The network's output (pose and field) as the start of a short TTO (``settings.tto``)."""
     from .amortized.register import refine_with_tto
-    from .tto import TTOSettings
 
-    a = settings.amortized
-    tto = dc.replace(getattr(settings, "tto", None) or TTOSettings(), warmup_iters=a.tto_warmup_iters,
-                     iters=a.tto_iters)
-    r = refine_with_tto(case, _amortized_network(settings), seed_result, tto, seed)
-    extra = _amortized_extra(settings, seed_result, 0.0)
-    extra["tto"] = {"iterations": r.iterations, "stopped": r.stopped, "diverged": r.diverged,
-                    "seconds": r.seconds, "splat_dice": r.splat_dice}
-    return r.warped, {"amortized+tto": extra, REFINED_TRANSFORM: r.transform}
+    r = refine_with_tto(case, _amortized_network(settings), seed_result, settings.tto, seed,
+                        _tto_progress(progress))
+    return _tto_fit(r, {"amortized": _amortized_extra(settings, seed_result, 0.0)})
 
 
-# mode -> fit(case, settings, seed, rigid seed, progress) -> (warped (V, 3) world mm, extra dict).
-# A fit that refines the pose returns it under REFINED_TRANSFORM in extra (a Similarity).
-FITS: dict[str, Callable] = {"rigid": _fit_rigid, "amortized": _fit_amortized,
-                             "amortized+tto": _fit_amortized_tto}
-REFINED_TRANSFORM = "refined_transform"
+# mode -> fit(case, settings, seed, rigid seed, progress) -> Fit
+FITS: dict[str, Callable] = {"rigid": _fit_rigid, "tto": _fit_tto, "cpd": _fit_cpd,
+                             "amortized": _fit_amortized, "amortized+tto": _fit_amortized_tto}
 
-# mode -> seed(case, settings, seed) -> RigidSeed for the modes that find their own rigid seed
-# (the amortized network's matches); every other mode uses the FPFH seed.
+# mode -> seed(case, settings, seed) -> RigidSeed for the modes that find their own rigid
+# seed (the amortized network's matches); every other mode uses the FPFH seed.
 SEEDS: dict[str, Callable] = {"amortized": _seed_amortized, "amortized+tto": _seed_amortized}
-
-
-def _seed_fpfh(case, settings: PipelineSettings, seed: int) -> RigidSeed:
-    return rigid_seed(case, settings.rigid, seed)
 
 
 def preflight(settings: PipelineSettings) -> None:
@@ -162,31 +202,40 @@ def preflight(settings: PipelineSettings) -> None:
         _amortized_network(settings)
 
 
-def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress | None = None) -> Registration:
+def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress | None = None,
+             rigid: tuple[RigidSeed, float] | None = None) -> Registration:
     """Register a case: the rigid seed, then the fit of ``settings.mode``.
 
     case: a loaded :class:`v2r.case.Case`; seed: the only source of randomness.
-    progress(stage, seconds) is called as each stage ends.
+    progress(stage, seconds) is called as each stage ends. rigid: a rigid seed already
+    computed for this case, seed and ``settings.rigid``, with the seconds it took (the
+    benchmark shares one between pipelines; its time is still counted); the amortized
+    modes ignore it and seed from the network's matches.
     """
     if settings.mode not in FITS:
         raise InputError(None, f"unknown mode {settings.mode!r} (valid modes: {', '.join(FITS)})")
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    rs = SEEDS.get(settings.mode, _seed_fpfh)(case, settings, seed)
-    timings["rigid_seed"] = time.perf_counter() - t
+    if settings.mode in SEEDS:
+        rs = SEEDS[settings.mode](case, settings, seed)
+        timings["rigid_seed"] = time.perf_counter() - t
+    elif rigid is None:
+        rs = rigid_seed(case, settings.rigid, seed)
+        timings["rigid_seed"] = time.perf_counter() - t
+    else:
+        rs, timings["rigid_seed"] = rigid
     if progress:
         progress("rigid seed", timings["rigid_seed"])
     rigid_vertices = rs.transform.apply(case.preop.vertices)
 
     t = time.perf_counter()
-    warped, extra = FITS[settings.mode](case, settings, seed, rs, progress)
-    transform = extra.pop(REFINED_TRANSFORM, rs.transform)
+    fit = FITS[settings.mode](case, settings, seed, rs, progress)
     if settings.mode != "rigid":
         timings[settings.mode] = time.perf_counter() - t
         if progress:
             progress(settings.mode, timings[settings.mode])
 
-    warnings = []
+    warnings = list(fit.warnings)
     if rs.low_confidence:
         warnings.append("low-confidence rigid seed: " + "; ".join(rs.reasons)
                         + " (check the overlays; the registration may be wrong)")
@@ -196,9 +245,10 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
                             "candidates": [{"transform": c.transform.to_json(), "rms_mm": c.rms_mm,
                                             "inlier_ratio": c.inlier_ratio, "silhouette_dice": c.dice}
                                            for c in rs.candidates]},
-             **extra}
-    return Registration(settings.mode, settings.name, transform, rigid_vertices, np.asarray(warped), timings,
-                        rs.confidence(), tuple(warnings), extra, rs)
+             **fit.extra}
+    transform = fit.transform if fit.transform is not None else rs.transform
+    return Registration(settings.mode, settings.name, transform, rigid_vertices, np.asarray(fit.warped), timings,
+                        rs.confidence(), tuple(warnings), extra, rs, rs.transform)
 
 
 # ---------------------------------------------------------------- loading settings
@@ -212,7 +262,7 @@ def _looks_like_path(text: str) -> bool:
     return text.endswith(".toml") or "/" in text or "\\" in text
 
 
-def load_pipeline(name_or_path: str | Path) -> PipelineSettings:
+def load_pipeline(name_or_path: str | Path, _chain: tuple = ()) -> PipelineSettings:
     """Settings of a shipped pipeline (``"rigid"``) or of a .toml file.
 
     Raises InputError (one line) for an unknown name, an unreadable file, an unknown
@@ -234,11 +284,15 @@ def load_pipeline(name_or_path: str | Path) -> PipelineSettings:
             data = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise InputError(path, f"not valid TOML ({e})") from None
-    return settings_from_dict(data, path)
+    return settings_from_dict(data, path, _chain)
 
 
-def settings_from_dict(data: dict, path: Path | None = None) -> PipelineSettings:
-    """PipelineSettings from a parsed TOML table; unknown keys are InputErrors naming the valid ones."""
+def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ()) -> PipelineSettings:
+    """PipelineSettings from a parsed TOML table; unknown keys are InputErrors naming the valid ones.
+
+    ``base = "NAME"`` starts from another shipped pipeline (or .toml path) and changes only
+    the keys given, so an ablation states just what it ablates.
+    """
     unknown = [k for k in data if k not in TOP_LEVEL and k not in SECTIONS]
     if unknown:
         raise InputError(path, f"unknown key {unknown[0]!r}; valid keys: {', '.join(TOP_LEVEL)}, "
@@ -249,9 +303,15 @@ def settings_from_dict(data: dict, path: Path | None = None) -> PipelineSettings
             if not isinstance(data[k], str):
                 raise InputError(path, f"'{k}' must be a string, got {data[k]!r}")
             top[k] = data[k]
+    base = None
+    if "base" in top:
+        ref = top.pop("base")
+        if ref in _chain:
+            raise InputError(path, f"pipeline base {ref!r} includes itself")
+        base = load_pipeline(ref, _chain + (ref,))
     if "name" not in top and path is not None:
         top["name"] = Path(path).stem
-    mode = top.get("mode", "rigid")
+    mode = top.get("mode", base.mode if base is not None else "rigid")
     if mode not in FITS:
         raise InputError(path, f"unknown mode {mode!r}; valid modes: {', '.join(FITS)}")
     sections = {}
@@ -259,47 +319,46 @@ def settings_from_dict(data: dict, path: Path | None = None) -> PipelineSettings
         table = data.get(name, {})
         if not isinstance(table, dict):
             raise InputError(path, f"'{name}' must be a table [{name}]")
-        sections[name] = section_from_dict(cls, table, path, name)
+        sections[name] = section_from_dict(cls, table, path, name, getattr(base, name, None))
+    if base is not None:
+        top = {"description": base.description, **top}
+    top["mode"] = mode
     return PipelineSettings(**top, **sections)
 
 
-def section_from_dict(cls: type, table: dict, path: Path | None, section: str, base=None):
-    """An instance of the settings dataclass ``cls`` from a TOML table, values type-checked.
-
-    Keys not in the table keep the values of ``base`` (an instance of ``cls``), or the
-    dataclass defaults. A nested settings dataclass is a sub-table ``[section.key]`` whose
-    missing keys keep that field's own default (not its class's).
-    """
+def section_from_dict(cls: type, table: dict, path: Path | None, section: str, start=None):
+    """An instance of the settings dataclass ``cls`` from a TOML table, values type-checked;
+    keys not given keep the values of ``start`` (default: the dataclass's defaults). A
+    nested settings dataclass is a sub-table ``[section.key]`` whose missing keys keep
+    ``start``'s values, or that field's own default (not its class's)."""
     hints = typing.get_type_hints(cls)
     fields_ = {f.name: f for f in dataclasses.fields(cls)}
     kwargs = {}
     for key, value in table.items():
         if key not in hints:
             raise InputError(path, f"unknown key {key!r} in [{section}]; valid keys: {', '.join(fields_)}")
-        where = f"{section}.{key}"
-        if dataclasses.is_dataclass(hints[key]):
-            if not isinstance(value, dict):
-                raise InputError(path, f"'{where}' must be a table [{where}]")
-            kwargs[key] = section_from_dict(hints[key], value, path, where, _field_default(fields_[key], base))
-        else:
-            kwargs[key] = _coerce(value, hints[key], path, where)
+        inner = getattr(start, key) if start is not None else _field_default(fields_[key])
+        kwargs[key] = _coerce(value, hints[key], path, f"{section}.{key}", inner)
     try:
-        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
+        return dataclasses.replace(start, **kwargs) if start is not None else cls(**kwargs)
     except ValueError as e:
         raise InputError(path, f"[{section}]: {e}") from None
 
 
-def _field_default(f: dataclasses.Field, parent):
-    if parent is not None:
-        return getattr(parent, f.name)
+def _field_default(f: dataclasses.Field):
+    """A dataclass field's own default (None when it has none)."""
     if f.default_factory is not dataclasses.MISSING:
         return f.default_factory()
     return None if f.default is dataclasses.MISSING else f.default
 
 
-def _coerce(value, hint, path, where: str):
+def _coerce(value, hint, path, where: str, start=None):
     """A TOML value as the field's type (int → float allowed, list → tuple, ``tuple[X, ...]``
-    any length)."""
+    any length, table → nested settings dataclass, starting from ``start``)."""
+    if dataclasses.is_dataclass(hint):
+        if not isinstance(value, dict):
+            raise InputError(path, f"'{where}' must be a table [{where}]")
+        return section_from_dict(hint, value, path, where, start)
     origin = typing.get_origin(hint)
     if origin is tuple:
         args = typing.get_args(hint)

@@ -14,13 +14,12 @@
 - ``register.py``: amortized registration of a case (network seed, field, + TTO).
 - ``settings.py``: the ``[amortized]`` pipeline section.
 
-Public names are imported lazily, so ``import v2r.amortized`` (and loading a pipeline)
-does not import torch.
+Public names are imported lazily, so ``import v2r.amortized`` does not import torch.
 """
 
 from __future__ import annotations
 
-import importlib
+from ..lazy import lazy_attributes
 
 _LAZY = {
     "AmortizedSettings": "settings",
@@ -39,14 +38,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name: str):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'v2r.amortized' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
+__getattr__, __dir__ = lazy_attributes(__name__, _LAZY)

@@ -309,6 +309,16 @@ def validate_stage2(net: Vis2RegNet, objs: list, s: TrainSettings, rigid_only: b
 
 # ---------------------------------------------------------------- the run
 
+def _descend(loss: torch.Tensor, opt, params, clip: float) -> None:
+    """One gradient step on ``loss`` with the gradient norm clipped to ``clip``; a non-finite
+    loss (a degenerate render: nothing in view) is skipped so it cannot poison the weights."""
+    opt.zero_grad()
+    if torch.isfinite(loss):
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, clip)
+        opt.step()
+
+
 def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = None, resume: bool = False,
           progress: Progress | None = None) -> Path:
     """Train (or resume) a run into ``out_dir``; returns the path of ``model.pt``.
@@ -367,10 +377,7 @@ def _run_stage1(net, s: TrainSettings, data: TrainingData, state: RunState, ckpt
     ema = None
     for step in range(state.step, s.stage1_steps):
         loss, _ = _stage1_loss(net, data.stage1[data_order(s.seed, 1, step, n)])
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, s.grad_clip)
-        opt.step()
+        _descend(loss, opt, params, s.grad_clip)
         sched.step()
         value = float(loss.detach())
         ema = value if ema is None else 0.98 * ema + 0.02 * value
@@ -414,11 +421,7 @@ def _run_stage2(net, s: TrainSettings, data: TrainingData, state: RunState, ckpt
         rigid_only = step < s.stage2_rigid_steps
         loss, terms, _ = self_supervised_loss(net, objs[data_order(s.seed, 2, step, len(objs))], s.objective,
                                               rigid_only)
-        opt.zero_grad()
-        if torch.isfinite(loss):  # a degenerate render (nothing in view) must not poison the weights
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(params, s.grad_clip)
-            opt.step()
+        _descend(loss, opt, params, s.grad_clip)
         sched.step()
         value = float(loss.detach())
         ema = value if ema is None else 0.95 * ema + 0.05 * value

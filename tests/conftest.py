@@ -56,3 +56,11 @@ def small_case(small_case_dir):
 @pytest.fixture(autouse=True, scope="session")
 def _headless():
     os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """One torch thread: deterministic, and on a small shared machine faster than several."""
+    import torch
+
+    torch.set_num_threads(1)

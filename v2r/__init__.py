@@ -6,7 +6,7 @@ open3d or scipy until a name that needs them is used).
 
 from __future__ import annotations
 
-import importlib
+from .lazy import lazy_attributes
 
 _LAZY = {
     # v2r.render: differentiable point rasterizer, compositing, visible domain
@@ -24,14 +24,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name: str):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'v2r' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f".{module}", __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__():
-    return sorted(set(globals()) | set(_LAZY))
+__getattr__, __dir__ = lazy_attributes(__name__, _LAZY)

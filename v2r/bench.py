@@ -90,7 +90,7 @@ def bench_case(job: BenchJob) -> list[dict]:
 
     from .case import load_case
     from .metrics import evaluate, reference_metrics
-    from .pipeline import register
+    from .pipeline import SEEDS, register
     from .rigid import rigid_seed
 
     torch.set_num_threads(job.threads)
@@ -103,12 +103,14 @@ def bench_case(job: BenchJob) -> list[dict]:
     reference = reference_metrics(case) if case.gt is not None else None
     for settings in job.pipelines:
         with PeakMemory() as mem:
-            if settings.rigid not in seeds:
+            own_seed = settings.mode in SEEDS  # the amortized modes seed from the network's matches
+            if not own_seed and settings.rigid not in seeds:
                 t = time.perf_counter()
                 seeds[settings.rigid] = (rigid_seed(case, settings.rigid, job.seed), time.perf_counter() - t)
+            shared = None if own_seed else seeds[settings.rigid]
             t = time.perf_counter()
-            reg = register(case, settings, job.seed, rigid=seeds[settings.rigid])
-            seconds = time.perf_counter() - t + seeds[settings.rigid][1]
+            reg = register(case, settings, job.seed, rigid=shared)
+            seconds = time.perf_counter() - t + (shared[1] if shared else 0.0)
         m = evaluate(case, reg.warped_vertices, reg.transform, reference)
         row = dict(base, pipeline=settings.name, seconds=seconds, peak_mem_mb=mem.peak,
                    low_confidence=reg.low_confidence, diverged=bool(reg.extra.get("tto", {}).get("diverged", False)))

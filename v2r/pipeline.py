@@ -31,6 +31,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10: the same parser, from PyPI
     import tomli as tomllib
 
+from .amortized.settings import AmortizedSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
 from .transform import Similarity
 from .peers import CPDSettings
@@ -53,10 +54,12 @@ class PipelineSettings:
     rigid: RigidSettings = field(default_factory=RigidSettings)
     tto: TTOSettings = field(default_factory=TTOSettings)
     cpd: CPDSettings = field(default_factory=CPDSettings)
+    amortized: AmortizedSettings = field(default_factory=AmortizedSettings)
 
 
 # TOML section -> settings dataclass. Keys outside these are errors.
-SECTIONS: dict[str, type] = {"rigid": RigidSettings, "tto": TTOSettings, "cpd": CPDSettings}
+SECTIONS: dict[str, type] = {"rigid": RigidSettings, "tto": TTOSettings, "cpd": CPDSettings,
+                             "amortized": AmortizedSettings}
 TOP_LEVEL = ("name", "mode", "description", "base")
 
 
@@ -113,18 +116,27 @@ def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
     """Test-time optimisation from the rigid seed (v2r.tto)."""
     from .tto import fit_tto
 
+    return _tto_fit(fit_tto(case, seed_result.transform, settings.tto, seed, _tto_progress(progress)))
+
+
+def _tto_progress(progress):
+    """fit_tto's progress(iteration, total, loss) as a pipeline Progress bar."""
+
     def step(it, total, loss):
         if progress:
             progress(f"tto {it}/{total}", loss, fraction=it / max(total, 1))
+    return step
 
-    r = fit_tto(case, seed_result.transform, settings.tto, seed, step)
-    extra = {"tto": {"iterations": r.iterations, "stopped": r.stopped, "diverged": r.diverged,
-                     "splat_dice_per_view": r.splat_dice, "depth_corrections": r.depth_corrections,
-                     "max_displacement_mm": float(np.linalg.norm(r.displacement, axis=1).max()),
-                     "mean_displacement_mm": float(np.linalg.norm(r.displacement, axis=1).mean()),
-                     "loss_curve": r.curve}}
+
+def _tto_fit(r, extra: dict | None = None) -> Fit:
+    """A :class:`v2r.tto.TTOResult` as a Fit: its details under ``extra["tto"]``."""
+    norms = np.linalg.norm(r.displacement, axis=1)
+    tto = {"iterations": r.iterations, "stopped": r.stopped, "diverged": r.diverged,
+           "splat_dice_per_view": r.splat_dice, "depth_corrections": r.depth_corrections,
+           "max_displacement_mm": float(norms.max()), "mean_displacement_mm": float(norms.mean()),
+           "seconds": r.seconds, "loss_curve": r.curve}
     warnings = (f"TTO {r.stopped}",) if r.diverged else ()
-    return Fit(r.warped, r.transform, extra, warnings)
+    return Fit(r.warped, r.transform, {**(extra or {}), "tto": tto}, warnings)
 
 
 def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
@@ -134,8 +146,60 @@ def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
     return Fit(fit_cpd(case, seed_result.transform, settings.cpd, seed))
 
 
+def _amortized_network(settings: PipelineSettings):
+    from .amortized.checkpoint import load_network
+
+    return load_network(settings.amortized.checkpoint or None)
+
+
+def _seed_amortized(case, settings: PipelineSettings, seed: int) -> RigidSeed:
+    """The network's matches through the rigid seed's PROSAC + ICP (a NetworkSeed)."""
+    from .amortized.register import network_seed
+
+    return network_seed(case, _amortized_network(settings), settings.amortized, settings.rigid, seed)
+
+
+def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float) -> dict:
+    from .amortized.checkpoint import default_checkpoint
+
+    conf = seed_result.match_confidence
+    return {"checkpoint": settings.amortized.checkpoint or str(default_checkpoint()),
+            "network_matches": int(len(conf)),
+            "match_confidence_median": float(np.median(conf)) if len(conf) else None,
+            "timings_s": {**seed_result.network_timings, "field": fit_seconds}}
+
+
+def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
+    """One forward pass of the network's field at the seed."""
+    from .amortized.register import amortized_fit
+
+    fit = amortized_fit(case, _amortized_network(settings), seed_result)
+    return Fit(fit.warped, extra={"amortized": _amortized_extra(settings, seed_result, fit.seconds)})
+
+
+def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
+    """The network's output (pose and field) as the start of a short TTO (``settings.tto``)."""
+    from .amortized.register import refine_with_tto
+
+    r = refine_with_tto(case, _amortized_network(settings), seed_result, settings.tto, seed,
+                        _tto_progress(progress))
+    return _tto_fit(r, {"amortized": _amortized_extra(settings, seed_result, 0.0)})
+
+
 # mode -> fit(case, settings, seed, rigid seed, progress) -> Fit
-FITS: dict[str, Callable] = {"rigid": _fit_rigid, "tto": _fit_tto, "cpd": _fit_cpd}
+FITS: dict[str, Callable] = {"rigid": _fit_rigid, "tto": _fit_tto, "cpd": _fit_cpd,
+                             "amortized": _fit_amortized, "amortized+tto": _fit_amortized_tto}
+
+# mode -> seed(case, settings, seed) -> RigidSeed for the modes that find their own rigid
+# seed (the amortized network's matches); every other mode uses the FPFH seed.
+SEEDS: dict[str, Callable] = {"amortized": _seed_amortized, "amortized+tto": _seed_amortized}
+
+
+def preflight(settings: PipelineSettings) -> None:
+    """Load what the mode needs beyond the case (the amortized network) now, so that a
+    missing or incompatible file stops with its InputError before any work is done."""
+    if settings.mode in SEEDS:
+        _amortized_network(settings)
 
 
 def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress | None = None,
@@ -145,13 +209,17 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     case: a loaded :class:`v2r.case.Case`; seed: the only source of randomness.
     progress(stage, seconds) is called as each stage ends. rigid: a rigid seed already
     computed for this case, seed and ``settings.rigid``, with the seconds it took (the
-    benchmark shares one between pipelines; its time is still counted).
+    benchmark shares one between pipelines; its time is still counted); the amortized
+    modes ignore it and seed from the network's matches.
     """
     if settings.mode not in FITS:
         raise InputError(None, f"unknown mode {settings.mode!r} (valid modes: {', '.join(FITS)})")
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    if rigid is None:
+    if settings.mode in SEEDS:
+        rs = SEEDS[settings.mode](case, settings, seed)
+        timings["rigid_seed"] = time.perf_counter() - t
+    elif rigid is None:
         rs = rigid_seed(case, settings.rigid, seed)
         timings["rigid_seed"] = time.perf_counter() - t
     else:
@@ -260,14 +328,16 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
 
 def section_from_dict(cls: type, table: dict, path: Path | None, section: str, start=None):
     """An instance of the settings dataclass ``cls`` from a TOML table, values type-checked;
-    keys not given keep the values of ``start`` (default: the dataclass's defaults)."""
+    keys not given keep the values of ``start`` (default: the dataclass's defaults). A
+    nested settings dataclass is a sub-table ``[section.key]`` whose missing keys keep
+    ``start``'s values, or that field's own default (not its class's)."""
     hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
+    fields_ = {f.name: f for f in dataclasses.fields(cls)}
     kwargs = {}
     for key, value in table.items():
         if key not in hints:
-            raise InputError(path, f"unknown key {key!r} in [{section}]; valid keys: {', '.join(names)}")
-        inner = getattr(start, key, None) if start is not None else None
+            raise InputError(path, f"unknown key {key!r} in [{section}]; valid keys: {', '.join(fields_)}")
+        inner = getattr(start, key) if start is not None else _field_default(fields_[key])
         kwargs[key] = _coerce(value, hints[key], path, f"{section}.{key}", inner)
     try:
         return dataclasses.replace(start, **kwargs) if start is not None else cls(**kwargs)
@@ -275,9 +345,16 @@ def section_from_dict(cls: type, table: dict, path: Path | None, section: str, s
         raise InputError(path, f"[{section}]: {e}") from None
 
 
+def _field_default(f: dataclasses.Field):
+    """A dataclass field's own default (None when it has none)."""
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None if f.default is dataclasses.MISSING else f.default
+
+
 def _coerce(value, hint, path, where: str, start=None):
-    """A TOML value as the field's type (int → float allowed, list → tuple, table →
-    nested settings dataclass, starting from ``start``)."""
+    """A TOML value as the field's type (int → float allowed, list → tuple, ``tuple[X, ...]``
+    any length, table → nested settings dataclass, starting from ``start``)."""
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
             raise InputError(path, f"'{where}' must be a table [{where}]")
@@ -285,6 +362,10 @@ def _coerce(value, hint, path, where: str, start=None):
     origin = typing.get_origin(hint)
     if origin is tuple:
         args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            if not isinstance(value, list) or not value:
+                raise InputError(path, f"'{where}' must be a non-empty list, got {value!r}")
+            return tuple(_coerce(v, args[0], path, where) for v in value)
         if not isinstance(value, list) or len(value) != len(args):
             raise InputError(path, f"'{where}' must be a list of {len(args)} values, got {value!r}")
         return tuple(_coerce(v, a, path, where) for v, a in zip(value, args))
@@ -307,14 +388,33 @@ def _coerce(value, hint, path, where: str, start=None):
     return value
 
 
-def with_overrides(settings: PipelineSettings, *, scale: str | None = None) -> PipelineSettings:
-    """CLI flags over the loaded settings (``--scale bounded|fixed``)."""
+def with_overrides(settings: PipelineSettings, *, scale: str | None = None,
+                   checkpoint: str | Path | None = None) -> PipelineSettings:
+    """CLI flags over the loaded settings (``--scale bounded|fixed``, ``--checkpoint PATH``)."""
     if scale is not None:
         try:
             settings = dataclasses.replace(settings, rigid=dataclasses.replace(settings.rigid, scale=scale))
         except ValueError as e:
             raise InputError(None, str(e)) from None
+    if checkpoint is not None:
+        if not settings.mode.startswith("amortized"):
+            raise InputError(None, f"--checkpoint applies to the amortized modes, not to mode {settings.mode!r}")
+        settings = dataclasses.replace(settings, amortized=dataclasses.replace(settings.amortized,
+                                                                               checkpoint=str(checkpoint)))
     return settings
+
+
+def pipeline_for_mode(mode: str) -> str:
+    """The shipped pipeline of a mode: the one named like it, else the first whose mode it is."""
+    if mode not in FITS:
+        raise InputError(None, f"unknown mode {mode!r}; valid modes: {', '.join(FITS)}")
+    names = shipped_pipelines()
+    if mode in names:
+        return mode
+    for n in names:
+        if load_pipeline(n).mode == mode:
+            return n
+    raise InputError(None, f"no shipped pipeline has mode {mode!r} (pass --pipeline PATH.toml)")
 
 
 def settings_to_dict(settings: PipelineSettings) -> dict:

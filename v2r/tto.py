@@ -275,6 +275,36 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: i
     return np.asarray(b @ vertices), b
 
 
+def sample_normals(vertices: np.ndarray, faces: np.ndarray, bary) -> torch.Tensor:
+    """(N, 3) float32 unit outward normals at the samples of :func:`surface_samples`
+    (``bary`` its (N, V) barycentric matrix), preop frame."""
+    from .mesh import outward_vertex_normals
+
+    n = np.asarray(bary @ outward_vertex_normals(vertices, faces))
+    return torch.as_tensor(n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12), dtype=torch.float32)
+
+
+def view_terms(world: torch.Tensor, targets: list[ViewTarget], s: TTOSettings, spacing: float,
+               normals_world: torch.Tensor | None = None, observed: list | None = None) -> list[ViewTerms]:
+    """Render the warped model points (N, 3) world mm into every view: the loss inputs.
+
+    spacing: the points' spacing in world mm (sets the splat radius). normals_world: (N, 3)
+    their unit normals, world frame (needed by ``data_term = "plane"``). observed: per view
+    the (M, 3) observed cloud to use instead of ``targets[i].points`` (depth-corrected).
+    """
+    views = []
+    for i, tv in enumerate(targets):
+        pc = to_camera(world, tv.camera_from_world)
+        obs = tv.points if observed is None else observed[i]
+        radius = splat_radius(pc, tv.camera, spacing, s.splat_scale)
+        sil, depth, _ = render_points(pc, tv.camera, radius, s.points_per_pixel)
+        vis = (visible_domain(depth, sil, tv.mask, tv.camera, gate=s.gate, valid=tv.valid) if s.weights.vis
+               else pc[:0])
+        normals = normals_world @ tv.camera_from_world[:3, :3].T if s.data_term == "plane" else None
+        views.append(ViewTerms(pc, obs, vis, sil, tv.mask, tv.valid, normals))
+    return views
+
+
 def sparse_torch(m, dtype=torch.float32) -> torch.Tensor:
     """A scipy sparse matrix as a torch sparse COO tensor."""
     c = m.tocoo()
@@ -421,11 +451,15 @@ class Deformation(torch.nn.Module):
 
 
 def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSettings(), seed: int = 0,
-            progress=None) -> TTOResult:
+            progress=None, initial_displacement=None) -> TTOResult:
     """Fit the rigid refinement, depth corrections and Δ to ``case`` from ``seed_transform``.
 
     seed_transform: preop -> world similarity (the rigid seed). progress(iteration,
     total, loss) is called every iteration when given.
+    initial_displacement: None, or a function (N, 3) preop points, mm -> (N, 3) Δ₀ in mm
+    (e.g. the amortized network's field): the fit starts from Δ = Δ₀ (the rigid warm-up
+    included) and its deformation learns Δ − Δ₀; the losses and the elastic energy see
+    the whole Δ, the rigid anchoring only the learned part.
     """
     t_start = time.perf_counter()
     s = settings
@@ -452,17 +486,19 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
         energy_norm = float(elastic.settings.young_kpa * elastic.node_volumes.sum())
     deform = Deformation(s.deformation, verts_np, s, elastic, seed)
     deform.anchor_points = x
+    base_x = base_v = base_u = None
+    if initial_displacement is not None:
+        def base(p): return torch.as_tensor(np.asarray(initial_displacement(p)), dtype=torch.float32)
+
+        base_x, base_v = base(x_np), base(verts_np)
+        base_u = base(np.asarray(elastic.nodes, dtype=np.float64)) if elastic is not None else None
     interp_x = interp_v = None
     if s.deformation == "nodes":
         interp_x = sparse_torch(bary @ elastic.interp)
         interp_v = sparse_torch(elastic.interp)
     # Model normals for the point-to-plane term: the preop's outward normals, carried by the
     # current rotation (the deformation's effect on normals is second order).
-    from .mesh import outward_vertex_normals
-
-    n_samples = np.asarray(bary @ outward_vertex_normals(verts_np, faces_np))
-    normals0 = torch.as_tensor(n_samples / np.linalg.norm(n_samples, axis=1, keepdims=True).clip(1e-12),
-                               dtype=torch.float32)
+    normals0 = sample_normals(verts_np, faces_np, bary)
 
     depth_base = 1.0
     if s.depth_scale == "absolute":
@@ -486,19 +522,12 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
             delta, u = deform(x, interp_x)
         else:
             delta, u = torch.zeros_like(x), None
+        delta, u = _plus(delta, base_x), u if u is None else _plus(u, base_u)
         world = refine(warp(x, delta, s0, r0, t0))
         _, r_ref = refine.parts()
         normals_world = normals0 @ (r_ref @ r0).T
-        views = []
-        for i, tv in enumerate(targets):
-            pc = to_camera(world, tv.camera_from_world)
-            obs = depth_cal(i, tv.points, tv.rays) if calibrate else tv.points
-            radius = splat_radius(pc, tv.camera, spacing, s.splat_scale)
-            sil, depth, _ = render_points(pc, tv.camera, radius, s.points_per_pixel)
-            vis = (visible_domain(depth, sil, tv.mask, tv.camera, gate=s.gate, valid=tv.valid) if s.weights.vis
-                   else pc[:0])
-            normals = normals_world @ tv.camera_from_world[:3, :3].T if s.data_term == "plane" else None
-            views.append(ViewTerms(pc, obs, vis, sil, tv.mask, tv.valid, normals))
+        observed = [depth_cal(i, tv.points, tv.rays) for i, tv in enumerate(targets)] if calibrate else None
+        views = view_terms(world, targets, s, spacing, normals_world, observed)
         total, terms = registration_loss(views, x, delta, knn, s.weights, s.symmetric_l3d, s.data_term, s.robust_mm)
         if s.elastic_weight > 0 and u is not None:
             terms["elastic"] = elastic.energy(u) / energy_norm
@@ -576,10 +605,16 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
         splat_dice = [dice(v.silhouette.numpy() >= 0.5, v.mask.numpy() >= 0.5,
                            None if v.valid is None else v.valid.numpy() >= 0.5) for v in views]
         d_all, _ = deform(verts, interp_v)
+        d_all = _plus(d_all, base_v)
         warped = refine(warp(verts, d_all, s0, r0, t0)).double().numpy()
     transform = refine.similarity().compose(seed_transform)
     return TTOResult(transform, warped, d_all.double().numpy(), curve, len(curve), stopped, diverged,
                      splat_dice, depth_cal.to_json(), time.perf_counter() - t_start)
+
+
+def _plus(a: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:
+    """a + b, or a when b is None (an optional initial displacement)."""
+    return a if b is None else a + b
 
 
 def _snapshot(*modules):

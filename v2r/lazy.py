@@ -1,0 +1,24 @@
+"""Lazily imported public names of a package (so importing it stays light)."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+
+def lazy_attributes(package: str, table: dict[str, str]):
+    """Module-level ``(__getattr__, __dir__)`` for ``package`` whose public names are
+    imported from their submodule on first use; table: name -> submodule (relative)."""
+
+    def __getattr__(name: str):
+        module = table.get(name)
+        if module is None:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        value = getattr(importlib.import_module(f".{module}", package), name)
+        setattr(sys.modules[package], name, value)
+        return value
+
+    def __dir__():
+        return sorted(set(vars(sys.modules[package])) | set(table))
+
+    return __getattr__, __dir__

@@ -274,7 +274,10 @@ def test_register_amortized_writes_all_outputs_and_is_deterministic(small_case_d
     assert {"result.json", "warped.ply", "rigid.ply", "overlay_view0.png", "overlay_view2.png"} <= names
     r = json.loads((out / "result.json").read_text())
     assert r["mode"] == "amortized" and r["pipeline"] == "amortized" and r["gt"]["tre_mean_mm"] is not None
-    assert r["extra"]["rigid_seed"]["method"] == "network" and r["extra"]["amortized"]["network_matches"] > 0
+    am = r["extra"]["amortized"]
+    assert am["network_matches"] > 0
+    # On this small case the network's seed is doubtful and the FPFH seed is taken instead.
+    assert r["extra"]["rigid_seed"]["method"] == ("prosac" if am["fallback"] else "network")
     assert r["settings"]["amortized"]["checkpoint"] == ""
     res = CliRunner().invoke(app, ["register", str(small_case_dir), "--pipeline", "amortized", "--out",
                                    str(tmp_path / "b"), "--quiet", "--checkpoint", str(default_checkpoint())])
@@ -319,3 +322,29 @@ def test_training_config_loads_and_refuses_unknown_keys(tmp_path):
     s = load_train_config(ok)
     assert s.network.match_widths == (8, 8) and s.network.field.hidden == 32
     assert s.network.field.feature_dim == NetworkSettings().field.feature_dim  # the field's own default kept
+
+
+def test_a_doubtful_network_seed_falls_back_to_the_fpfh_seed(small_case, monkeypatch):
+    """Low confidence from the network's matches: the FPFH seed is computed and taken if
+    it is confident; with fallback off, the network's seed stands."""
+    from dataclasses import replace as dc_replace
+
+    import v2r.amortized.register as reg
+    from v2r.amortized.checkpoint import load_network
+    from v2r.amortized.settings import AmortizedSettings
+    from v2r.rigid import rigid_seed
+
+    calls = []
+
+    def fake(case, settings, seed=0, matches=None):
+        calls.append("network" if matches is not None else "fpfh")
+        rs = rigid_seed(case, settings, seed, matches=matches)
+        return dc_replace(rs, low_confidence=matches is not None)
+
+    monkeypatch.setattr(reg, "rigid_seed", fake)
+    net = load_network(None)
+    s = reg.network_seed(small_case, net, AmortizedSettings(), seed=0)
+    assert calls == ["network", "fpfh"] and s.fallback and not s.low_confidence
+    calls.clear()
+    s = reg.network_seed(small_case, net, AmortizedSettings(fallback=False), seed=0)
+    assert calls == ["network"] and not s.fallback and s.low_confidence

@@ -163,3 +163,25 @@ def test_tto_lowers_unseen_tre_on_a_fem_case(liver_mesh, small_settings, tto, on
     after = evaluate(case, r.warped)
     assert after["tre_unseen_mean_mm"] < start["tre_unseen_mean_mm"] - 0.5, (start, after)
     assert after["tre_mean_mm"] < start["tre_mean_mm"] - 0.5
+
+
+def test_register_cli_writes_the_tto_outputs_and_reports_divergence(small_case_dir, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from v2r.cli import app
+
+    toml = tmp_path / "tiny.toml"
+    toml.write_text('name = "tiny"\nbase = "tto"\n\n[tto]\nmax_points = 1500\nobs_points = 800\nresolution = 96\n'
+                    'warmup_iters = 5\niters = 20\nelastic_vertices = 600\nmax_displacement_mm = 0.05\n')
+    out = tmp_path / "o"
+    res = CliRunner().invoke(app, ["register", str(small_case_dir), "--pipeline", str(toml), "--out", str(out),
+                                   "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    assert {"result.json", "warped.ply", "rigid.ply", "loss.png", "overlay_view0.png"} <= {p.name for p in out.iterdir()}
+    r = json.loads((out / "result.json").read_text())
+    t = r["extra"]["tto"]
+    assert t["diverged"] and "diverged" in t["stopped"] and len(t["loss_curve"]) == t["iterations"] < 25
+    assert any("diverged" in w for w in r["warnings"]) and "warning: TTO diverged" in res.output
+    assert len(t["depth_corrections"]) == 3 and r["rigid_metrics"]["tre_mean_mm"] > 0

@@ -125,7 +125,7 @@ class StageProgress:
     redraws in place for a long stage reporting ``(stage, loss, fraction=...)``."""
 
     def __init__(self, quiet: bool):
-        self.quiet, self.live = quiet, False
+        self.quiet, self.live, self.last = quiet, False, -1
 
     def __call__(self, stage: str, value: float, fraction: float | None = None):
         if self.quiet:
@@ -135,9 +135,15 @@ class StageProgress:
             typer.echo(f"v2r register: {stage:<12s} {value:6.2f} s", err=True)
             return
         n = int(round(24 * min(max(fraction, 0.0), 1.0)))
-        sys.stderr.write(f"\rv2r register: [{'#' * n}{'.' * (24 - n)}] {stage:<14s} loss {value:9.4f}")
-        sys.stderr.flush()
-        self.live = True
+        line = f"v2r register: [{'#' * n}{'.' * (24 - n)}] {stage:<14s} loss {value:9.4f}"
+        if sys.stderr.isatty():
+            sys.stderr.write("\r" + line)
+            sys.stderr.flush()
+            self.live = True
+        elif n != self.last:
+            # A log file gets one line per 1/24 of the stage, not one per iteration.
+            typer.echo(line, err=True)
+        self.last = n
 
     def close(self):
         if self.live:
@@ -163,9 +169,16 @@ def register(
     scale: Optional[str] = typer.Option(None, help="bounded | fixed: override the pipeline's scale mode"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR even if it holds something other than a "
                                                 "previous result"),
+    threads: int = typer.Option(0, min=0, help="torch threads (0 = torch's default); with 1 the result is "
+                                               "bit-identical run to run"),
 ):
     """Register the preop liver to the case's views and write result.json, meshes and overlays."""
     import time
+
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
 
     from .case import load_case
     from .pipeline import load_pipeline, pipeline_for_mode, preflight, register as run, with_overrides

@@ -28,7 +28,7 @@ class CPDSettings:
     alpha: float = 2.0
     beta_mm: float = 40.0
     w: float = 0.05
-    max_points: int = 2500
+    max_points: int = 1200
     max_iterations: int = 60
     tolerance: float = 1e-4
 

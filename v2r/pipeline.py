@@ -166,6 +166,7 @@ def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float
     return {"checkpoint": settings.amortized.checkpoint or str(default_checkpoint()),
             "network_matches": int(len(conf)),
             "match_confidence_median": float(np.median(conf)) if len(conf) else None,
+            "fallback": bool(getattr(seed_result, "fallback", False)),
             "timings_s": {**seed_result.network_timings, "field": fit_seconds}}
 
 

@@ -33,12 +33,15 @@ class NetworkSeed(RigidSeed):
     """A :class:`v2r.rigid.RigidSeed` found from the network's matches, with what it saw.
 
     inputs: the network's P and Q. match_confidence: (K,) confidence of the matches given
-    to PROSAC. network_timings: seconds of the input sampling and the matcher's forward pass.
+    to PROSAC. network_timings: seconds of the input sampling and the matcher's forward pass
+    (and of the FPFH fallback). fallback: True when the pose is the FPFH seed's, the
+    network's being doubtful.
     """
 
     inputs: NetworkInputs | None = None
     match_confidence: np.ndarray = field(default_factory=lambda: np.zeros(0))
     network_timings: dict = field(default_factory=dict)
+    fallback: bool = False
 
 
 def network_matches(net: Vis2RegNet, x: NetworkInputs, settings: AmortizedSettings) -> ExternalMatches:
@@ -61,8 +64,17 @@ def network_seed(case, net: Vis2RegNet, settings: AmortizedSettings = AmortizedS
     t2 = time.perf_counter()
     rs = rigid_seed(case, replace(rigid, method="prosac"), seed, matches=matches)
     timings = {"inputs": t1 - t0, "match": t2 - t1}
+    fallback = False
+    if settings.fallback and rs.low_confidence:
+        # A learned matcher fails on livers unlike its training set, and a wrong pose can
+        # still score a fair Dice; the FPFH seed does not share its failure modes.
+        t3 = time.perf_counter()
+        fpfh = rigid_seed(case, rigid, seed)
+        timings["fallback"] = time.perf_counter() - t3
+        if not fpfh.low_confidence:
+            rs, fallback = fpfh, True
     return NetworkSeed(**{f.name: getattr(rs, f.name) for f in fields(RigidSeed)}, inputs=x,
-                       match_confidence=matches.confidence, network_timings=timings)
+                       match_confidence=matches.confidence, network_timings=timings, fallback=fallback)
 
 
 def network_displacement(net: Vis2RegNet, x: NetworkInputs, pose: Similarity, points: np.ndarray) -> np.ndarray:

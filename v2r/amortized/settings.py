@@ -17,7 +17,10 @@ class AmortizedSettings:
     assignment probability is below this are dropped before PROSAC. max_matches: at most
     this many matches, the most confident. dustbin: a point whose most probable partner is
     the dustbin proposes no match (False: its best real partner is still proposed, ranked
-    by its low confidence). The short TTO of ``amortized+tto`` is the pipeline's
+    by its low confidence). fallback: when the seed from the network's matches has low
+    confidence (:attr:`v2r.rigid.RigidSeed.low_confidence`), the FPFH seed is computed too
+    and taken if it is confident (``extra.amortized.fallback`` says so); the network's
+    field then works from that pose. The short TTO of ``amortized+tto`` is the pipeline's
     ``[tto]`` section (``pipelines/amortized-tto.toml``: the default ``tto`` pipeline's,
     with fewer iterations).
     """
@@ -26,6 +29,7 @@ class AmortizedSettings:
     min_confidence: float = 0.0
     max_matches: int = 1000
     dustbin: bool = True
+    fallback: bool = True
 
     def __post_init__(self):
         if not 0.0 <= self.min_confidence <= 1.0:

@@ -1,0 +1,68 @@
+"""v2r bench, the CPD peer and the information bounds, on the small synthetic case."""
+
+import csv
+import json
+import shutil
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from v2r.bench import find_cases, markdown, run_bench, summarize, write_tables
+from v2r.bounds import information_bounds
+from v2r.cli import app
+from v2r.metrics import evaluate
+from v2r.peers import CPDSettings, fit_cpd
+from v2r.pipeline import load_pipeline
+
+
+def test_cpd_moves_the_posed_liver_onto_the_clouds(small_case):
+    posed = small_case.gt.transform.apply(small_case.preop.vertices)
+    warped = fit_cpd(small_case, small_case.gt.transform, CPDSettings(max_points=400, max_iterations=20))
+    assert warped.shape == posed.shape and np.isfinite(warped).all()
+    before, after = evaluate(small_case, posed), evaluate(small_case, warped)
+    assert after["chamfer_obs_to_surface_mm"] < before["chamfer_obs_to_surface_mm"]
+    # deterministic: same seed, same subsets
+    again = fit_cpd(small_case, small_case.gt.transform, CPDSettings(max_points=400, max_iterations=20))
+    np.testing.assert_array_equal(again, warped)
+
+
+def test_information_bounds_beat_the_rigid_pose(small_case):
+    b = information_bounds(small_case)
+    rigid = evaluate(small_case, small_case.gt.transform.apply(small_case.preop.vertices))
+    assert 0 < b["bound_full_tre_mean_mm"] <= b["bound_normal_tre_mean_mm"] + 0.5
+    assert b["bound_full_tre_mean_mm"] < rigid["tre_mean_mm"]
+    assert b["bound_full_tre_unseen_mean_mm"] < rigid["tre_unseen_mean_mm"]
+
+
+def test_run_bench_rows_summary_and_tables(small_case_dir, tmp_path):
+    cases = tmp_path / "cases"
+    shutil.copytree(small_case_dir, cases / "a")
+    rigid = load_pipeline("rigid")
+    cpd = replace(load_pipeline("cpd"), cpd=CPDSettings(max_points=300, max_iterations=10))
+    rows = run_bench(find_cases(cases), [rigid, cpd], bounds=True)
+    assert [r["pipeline"] for r in rows] == ["rigid", "cpd", "bound"]
+    for r in rows[:2]:
+        assert r["seconds"] > 0 and r["peak_mem_mb"] > 0 and np.isfinite(r["tre_mean_mm"])
+        assert 0 < r["dice"] <= 1 and r["gt_dice"] > 0.9
+    summary = summarize(rows, "rigid")
+    by = {s["pipeline"]: s for s in summary}
+    assert by["rigid"]["tre_ratio_to_rigid"] == 1.0
+    assert by["cpd"]["tre_ratio_to_rigid"] == pytest.approx(rows[1]["tre_mean_mm"] / rows[0]["tre_mean_mm"])
+    assert "bound_normal_tre_mean_mm_mean" in by["bound"]
+    md = markdown(summary, rows)
+    assert "| cpd |" in md and "Information bounds" in md and "TRE / rigid" in md
+    out = write_tables(tmp_path / "out", rows, summary, "# header")
+    assert (out / "bench.md").read_text().startswith("# header")
+    with open(out / "bench.csv") as f:
+        assert len(list(csv.DictReader(f))) == 3
+    assert len(json.loads((out / "bench.json").read_text())["rows"]) == 3
+
+
+def test_bench_cli(small_case_dir, tmp_path):
+    res = CliRunner().invoke(app, ["bench", str(small_case_dir), "--pipeline", "rigid", "--out", str(tmp_path / "b")])
+    assert res.exit_code == 0, res.output
+    assert "| rigid | 1 |" in res.output and (tmp_path / "b" / "bench.md").exists()
+    res = CliRunner().invoke(app, ["bench", str(small_case_dir), "--pipeline", "nope", "--out", str(tmp_path / "c")])
+    assert res.exit_code == 2 and "nope" in res.output and not (tmp_path / "c").exists()

@@ -293,6 +293,12 @@ def test_splat_radius_follows_the_spacing():
     # a regular grid is hole-free at the default radius
     s, _, _ = render_points(pts, cam, r)
     assert (s[8:56, 8:56] > 0.5).all()
+    # a point thrown next to the camera plane gets a bounded splat, and still renders
+    grazing = torch.cat([pts, torch.tensor([[0.0, 0.0, 1e-4]])])
+    rg = splat_radius(grazing, cam, spacing_mm=spacing)
+    assert rg[-1] == pytest.approx(0.1 * 64) and (rg[:-1] == r).all()
+    sil, _, _ = render_points(grazing, cam, rg)
+    assert sil.shape == (64, 64)
 
 
 def test_public_api_is_lazy():

@@ -109,7 +109,12 @@ def bench_case(job: BenchJob) -> list[dict]:
                 seeds[settings.rigid] = (rigid_seed(case, settings.rigid, job.seed), time.perf_counter() - t)
             shared = None if own_seed else seeds[settings.rigid]
             t = time.perf_counter()
-            reg = register(case, settings, job.seed, rigid=shared)
+            try:
+                reg = register(case, settings, job.seed, rigid=shared)
+            except Exception as e:  # noqa: BLE001 - one failing pipeline must not void the others' rows
+                rows.append(dict(base, pipeline=settings.name, seconds=time.perf_counter() - t,
+                                 error=f"{type(e).__name__}: {e}"[:300]))
+                continue
             seconds = time.perf_counter() - t + (shared[1] if shared else 0.0)
         m = evaluate(case, reg.warped_vertices, reg.transform, reference)
         row = dict(base, pipeline=settings.name, seconds=seconds, peak_mem_mb=mem.peak,
@@ -154,16 +159,17 @@ def summarize(rows: list[dict], reference: str | None = "rigid") -> list[dict]:
     out = []
     for name in names:
         sel = [r for r in rows if r["pipeline"] == name]
-        s = {"pipeline": name, "cases": len(sel)}
+        s = {"pipeline": name, "cases": len(sel), "errors": sum("error" in r for r in sel)}
         for col in COLUMNS:
             vals = np.array([r.get(col, np.nan) for r in sel], dtype=float)
             s[f"{col}_mean"] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
             s[f"{col}_median"] = float(np.nanmedian(vals)) if np.isfinite(vals).any() else float("nan")
         if ref and all(r["case"] in ref for r in sel):
-            a = np.mean([r["tre_mean_mm"] for r in sel])
-            b = np.mean([ref[r["case"]]["tre_mean_mm"] for r in sel])
+            ok = [r for r in sel if "error" not in r and "error" not in ref[r["case"]]]
+            a = np.mean([r["tre_mean_mm"] for r in ok]) if ok else np.nan
+            b = np.mean([ref[r["case"]]["tre_mean_mm"] for r in ok]) if ok else np.nan
             s["tre_ratio_to_" + reference] = float(a / b)
-            s["cases_better_than_" + reference] = int(sum(r["tre_mean_mm"] < ref[r["case"]]["tre_mean_mm"] for r in sel))
+            s["cases_better_than_" + reference] = int(sum(r["tre_mean_mm"] < ref[r["case"]]["tre_mean_mm"] for r in ok))
         s["peak_mem_mb_max"] = float(np.nanmax([r.get("peak_mem_mb", np.nan) for r in sel]))
         s["dice_above_gt"] = int(sum(r.get("dice", 0) > r.get("gt_dice", 1) + 1e-9 for r in sel))
         out.append(s)
@@ -192,7 +198,7 @@ def markdown(summary: list[dict], rows: list[dict]) -> str:
     for s in summary:
         if s["pipeline"] == "bound":
             continue
-        cells = [s["pipeline"], str(s["cases"])] + [f(s[f"{c}_mean"], 3 if c.endswith("dice") else 2) for c in
+        cells = [s["pipeline"] + (f" ({s['errors']} failed)" if s.get("errors") else ""), str(s["cases"])] + [f(s[f"{c}_mean"], 3 if c.endswith("dice") else 2) for c in
                  ("dice", "gt_dice", "chamfer_obs_to_surface_mm", "chamfer_sym_visible_mm", "tre_mean_mm",
                   "tre_p95_mm", "tre_seen_mean_mm", "tre_unseen_mean_mm", "tre_unseen_p95_mm", "rre_deg",
                   "rte_centre_mm")] + [f(s["seconds_median"], 1), f(s["peak_mem_mb_max"], 0)]

@@ -70,14 +70,16 @@ class PointFragments(NamedTuple):
 
 
 def splat_radius(points: torch.Tensor, camera: Camera, spacing_mm: float | None = None,
-                 scale: float = 1.0, min_radius: float = 0.75) -> torch.Tensor:
+                 scale: float = 1.0, min_radius: float = 0.75, max_fraction: float = 0.1) -> torch.Tensor:
     """Per-point splat radii (pixels) that close the holes between neighbouring points.
 
     points: (N, 3) camera frame, mm (gradients ignored).
     spacing_mm: the cloud's mean sampling spacing, mm (:func:`point_spacing`); None:
         computed from ``points``. Compute it once on the preop cloud and pass it in when
         rendering the same cloud repeatedly: it does not change with the pose.
-    Returns (N,), the points' dtype: ``max(scale * spacing_mm * f / z, min_radius)``,
+    Returns (N,), the points' dtype: ``max(scale * spacing_mm * f / z, min_radius)``, capped at
+    ``max_fraction`` of the image's longer side (a point that an optimisation step throws
+    next to the camera plane would otherwise splat a window of millions of pixels),
     f = max(fx, fy): the mean spacing projected at each point's own depth, so near parts
     of the surface get wider splats than far ones (one radius for all either leaves holes
     near the camera, where the occluded back of the liver then shows through, or blurs
@@ -95,7 +97,8 @@ def splat_radius(points: torch.Tensor, camera: Camera, spacing_mm: float | None 
     if spacing_mm is None:
         spacing_mm = point_spacing(pts)
     z = pts[:, 2].clamp(min=1e-6)
-    return (scale * float(spacing_mm) * max(camera.fx, camera.fy) / z).clamp(min=min_radius)
+    cap = max(max_fraction * max(camera.width, camera.height), min_radius)
+    return (scale * float(spacing_mm) * max(camera.fx, camera.fy) / z).clamp(min=min_radius, max=cap)
 
 
 def point_spacing(points, k: int = 8) -> float:

@@ -476,9 +476,7 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
 
     elastic = None
     if s.deformation == "nodes" or s.elastic_weight > 0:
-        from .elastic import elastic_model
-
-        from .elastic import ElasticSettings
+        from .elastic import ElasticSettings, elastic_model
 
         elastic = elastic_model(verts_np, faces_np, ElasticSettings(
             young_kpa=s.young_kpa, poisson=s.poisson, max_surface_vertices=s.elastic_vertices,

@@ -13,6 +13,20 @@ SHARED_DATA = ROOT.parent / "shared" / "data"
 LIVER = CASES / "p2ilf-rigid" / "preop.ply"
 
 
+def cli_one_line_error(args) -> str:
+    """Run the CLI with ``args``; assert exit code 2 and a single ``error: ...`` line, no
+    traceback; return that line."""
+    from typer.testing import CliRunner
+
+    from v2r.cli import app
+
+    res = CliRunner().invoke(app, args)
+    lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
+    assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: "), res.output
+    assert "Traceback" not in res.output
+    return lines[0]
+
+
 def shared_mesh(rel: str) -> Path:
     """A mesh from ../shared/data; tests that need it fail loudly if it is missing."""
     p = SHARED_DATA / rel

@@ -22,6 +22,8 @@ from v2r.errors import InputError
 from v2r.field import FieldSettings
 from v2r.transform import rotation_from_axis_angle
 
+from conftest import cli_one_line_error
+
 
 def tiny_settings(**kw) -> NetworkSettings:
     """A network small enough for unit tests (same architecture, narrow)."""
@@ -287,20 +289,14 @@ def test_register_amortized_writes_all_outputs_and_is_deterministic(small_case_d
 
 
 def test_register_amortized_bad_input_exit_2(small_case_dir, tmp_path):
-    def one_line(args):
-        res = CliRunner().invoke(app, args)
-        lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
-        assert res.exit_code == 2 and len(lines) == 1 and lines[0].startswith("error: "), res.output
-        return lines[0]
-
     base = ["register", str(small_case_dir), "--out", str(tmp_path / "o")]
-    assert "checkpoint missing" in one_line(base + ["--mode", "amortized", "--checkpoint", str(tmp_path / "x.pt")])
+    assert "checkpoint missing" in cli_one_line_error(base + ["--mode", "amortized", "--checkpoint", str(tmp_path / "x.pt")])
     corrupt = tmp_path / "corrupt.pt"
     corrupt.write_bytes(b"not a checkpoint" * 100)
-    assert "corrupt.pt" in one_line(base + ["--mode", "amortized+tto", "--checkpoint", str(corrupt)])
-    assert "amortized modes" in one_line(base + ["--checkpoint", str(tmp_path / "x.pt")])
-    assert "valid modes" in one_line(base + ["--mode", "magic"])
-    assert "not --mode" in one_line(base + ["--mode", "amortized", "--pipeline", "rigid"])
+    assert "corrupt.pt" in cli_one_line_error(base + ["--mode", "amortized+tto", "--checkpoint", str(corrupt)])
+    assert "amortized modes" in cli_one_line_error(base + ["--checkpoint", str(tmp_path / "x.pt")])
+    assert "valid modes" in cli_one_line_error(base + ["--mode", "magic"])
+    assert "not --mode" in cli_one_line_error(base + ["--mode", "amortized", "--pipeline", "rigid"])
     assert not (tmp_path / "o").exists()
 
 

@@ -4,13 +4,13 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
-from v2r.cli import app
 from v2r.errors import InputError
 from v2r.pipeline import (PipelineSettings, load_pipeline, register, settings_from_dict, settings_to_dict,
                           shipped_pipelines, with_overrides)
 from v2r.rigid import RigidSettings
+
+from conftest import cli_one_line_error
 
 
 def test_shipped_rigid_pipeline_loads():
@@ -83,21 +83,13 @@ def test_register_rigid_pipeline(small_case):
     assert "rigid_seed" in r.timings and r.extra["rigid_seed"]["matches"] > 0
 
 
-def _cli_one_line_error(args):
-    res = CliRunner().invoke(app, args)
-    assert res.exit_code == 2
-    lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.output
-    return lines[0]
-
-
 def test_cli_unknown_pipeline_and_key_exit_2(small_case_dir, tmp_path):
-    line = _cli_one_line_error(["register", str(small_case_dir), "--pipeline", "nope", "--out", str(tmp_path / "o")])
+    line = cli_one_line_error(["register", str(small_case_dir), "--pipeline", "nope", "--out", str(tmp_path / "o")])
     assert "nope" in line and "rigid" in line
     bad = tmp_path / "bad.toml"
     bad.write_text('[rigid]\nfoo = 1\n')
-    line = _cli_one_line_error(["register", str(small_case_dir), "--pipeline", str(bad), "--out", str(tmp_path / "o")])
+    line = cli_one_line_error(["register", str(small_case_dir), "--pipeline", str(bad), "--out", str(tmp_path / "o")])
     assert "'foo'" in line and "scale_bounds" in line
-    line = _cli_one_line_error(["register", str(small_case_dir), "--scale", "loose", "--out", str(tmp_path / "o")])
+    line = cli_one_line_error(["register", str(small_case_dir), "--scale", "loose", "--out", str(tmp_path / "o")])
     assert "bounded" in line
     assert not (tmp_path / "o").exists()

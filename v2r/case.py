@@ -186,9 +186,10 @@ def check_points(path: Path, pts: np.ndarray, what: str = "cloud") -> np.ndarray
     return pts
 
 
-def read_points(path: Path, length_scale: float = 1.0) -> np.ndarray:
-    """Read a point cloud (PLY; vertices of any mesh file) as (N, 3) float64, mm.
-    ``length_scale`` converts the file's unit to mm (1000 for metres)."""
+def read_vertices(path: str | Path) -> np.ndarray:
+    """The vertices of a point-cloud or mesh file (PLY, or any format trimesh reads) as
+    (N, 3) float64 in the file's own unit, unchecked; InputError when missing or unreadable."""
+    path = Path(path)
     if not path.is_file():
         raise InputError(path, "missing")
     try:
@@ -200,7 +201,13 @@ def read_points(path: Path, length_scale: float = 1.0) -> np.ndarray:
             pts = np.asarray(geom.vertices)
     except Exception as e:  # trimesh raises many kinds on corrupt files
         raise InputError(path, f"unreadable point cloud ({type(e).__name__}: {e})") from None
-    return check_points(path, pts * length_scale, "point cloud")
+    return np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+
+
+def read_points(path: Path, length_scale: float = 1.0) -> np.ndarray:
+    """Read a point cloud (PLY; vertices of any mesh file) as (N, 3) float64, mm.
+    ``length_scale`` converts the file's unit to mm (1000 for metres)."""
+    return check_points(path, read_vertices(path) * length_scale, "point cloud")
 
 
 def load_mesh(path: str | Path, length_scale: float = 1.0) -> trimesh.Trimesh:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ..case import check_points, load_mesh
+from ..case import check_points, load_mesh, read_vertices
 from ..errors import InputError
 
 UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -94,18 +94,7 @@ def read_cloud_mm(path: str | Path, unit: str = "mm", hint: str = "") -> np.ndar
     file is missing or unreadable, empty, non-finite, or not sized like a liver surface.
     """
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "missing")
-    try:
-        geom = trimesh.load(str(path), process=False)
-        if isinstance(geom, trimesh.Scene):  # what trimesh returns for a file with no vertices
-            parts = [np.asarray(g.vertices) for g in geom.geometry.values()]
-            pts = np.concatenate(parts) if parts else np.zeros((0, 3))
-        else:
-            pts = np.asarray(geom.vertices)
-    except Exception as e:
-        raise InputError(path, f"unreadable point cloud ({type(e).__name__}: {e})") from None
-    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    pts = read_vertices(path)
     # Layouts pad clouds with (0, 0, 0) rows (the Self-P2IR loader drops them too).
     pts = pts[~(pts == 0).all(1)]
     if len(pts) == 0:

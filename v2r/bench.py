@@ -26,7 +26,7 @@ from .errors import InputError
 
 COLUMNS = ("dice", "gt_dice", "chamfer_obs_to_surface_mm", "chamfer_sym_visible_mm", "tre_mean_mm", "tre_p95_mm",
            "tre_seen_mean_mm", "tre_seen_p95_mm", "tre_unseen_mean_mm", "tre_unseen_p95_mm", "rre_deg", "rte_mm",
-           "rte_centre_mm", "seconds", "peak_mem_mb")
+           "rte_centre_mm", "tre_target_mean_mm", "tre_target_p95_mm", "seconds", "peak_mem_mb")
 
 
 def find_cases(root: str | Path) -> list[Path]:
@@ -82,6 +82,7 @@ class BenchJob:
     seed: int
     bounds: bool
     threads: int
+    init: str = "seed"
 
 
 def bench_case(job: BenchJob) -> list[dict]:
@@ -89,9 +90,10 @@ def bench_case(job: BenchJob) -> list[dict]:
     import torch
 
     from .case import load_case
-    from .metrics import evaluate, reference_metrics
+    from .metrics import evaluate, interpolated_displacement, reference_metrics, target_errors
     from .pipeline import SEEDS, register
     from .rigid import rigid_seed
+    from .rigid.seed import seed_from
 
     torch.set_num_threads(job.threads)
     case = load_case(job.case_dir)
@@ -103,10 +105,18 @@ def bench_case(job: BenchJob) -> list[dict]:
     reference = reference_metrics(case) if case.gt is not None else None
     for settings in job.pipelines:
         with PeakMemory() as mem:
-            own_seed = settings.mode in SEEDS  # the amortized modes seed from the network's matches
+            # the amortized modes seed from the network's matches (``v2r bench`` refuses them --init truth)
+            own_seed = settings.mode in SEEDS
             if not own_seed and settings.rigid not in seeds:
                 t = time.perf_counter()
-                seeds[settings.rigid] = (rigid_seed(case, settings.rigid, job.seed), time.perf_counter() - t)
+                if job.init == "truth":
+                    if case.gt is None:
+                        raise InputError(case.path, "--init truth needs gt/transform.json")
+                    s0 = seed_from(case, case.gt.transform, settings.rigid, refine=False, seed=job.seed,
+                                   method="truth")
+                else:
+                    s0 = rigid_seed(case, settings.rigid, job.seed)
+                seeds[settings.rigid] = (s0, time.perf_counter() - t)
             shared = None if own_seed else seeds[settings.rigid]
             t = time.perf_counter()
             try:
@@ -117,6 +127,8 @@ def bench_case(job: BenchJob) -> list[dict]:
                 continue
             seconds = time.perf_counter() - t + (shared[1] if shared else 0.0)
         m = evaluate(case, reg.warped_vertices, reg.transform, reference)
+        m |= target_errors(case, reg.transform, reg.displacement_at or interpolated_displacement(
+            case.preop.vertices, reg.transform.inverse().apply(reg.warped_vertices) - case.preop.vertices))
         row = dict(base, pipeline=settings.name, seconds=seconds, peak_mem_mb=mem.peak,
                    low_confidence=reg.low_confidence, diverged=bool(reg.extra.get("tto", {}).get("diverged", False)))
         row |= {k: v for k, v in m.items() if not isinstance(v, list)}
@@ -129,10 +141,11 @@ def bench_case(job: BenchJob) -> list[dict]:
 
 
 def run_bench(case_dirs: list[Path], pipelines: list, seed: int = 0, workers: int = 1, threads: int = 1,
-              bounds: bool = False, progress=None) -> list[dict]:
+              bounds: bool = False, progress=None, init: str = "seed") -> list[dict]:
     """All rows of the benchmark; ``workers`` cases run in parallel processes with ``threads``
-    torch threads each."""
-    jobs = [BenchJob(str(c), tuple(pipelines), seed, bounds, threads) for c in case_dirs]
+    torch threads each. init: "seed" (each pipeline's rigid seed) or "truth" (exactly the
+    case's gt/transform.json, no refinement: the error of the fit alone)."""
+    jobs = [BenchJob(str(c), tuple(pipelines), seed, bounds, threads, init) for c in case_dirs]
     rows: list[dict] = []
     if workers <= 1:
         for i, j in enumerate(jobs):
@@ -191,7 +204,7 @@ def markdown(summary: list[dict], rows: list[dict]) -> str:
 
     ref = next((k for s in summary for k in s if k.startswith("tre_ratio_to_")), None)
     head = ["pipeline", "cases", "Dice", "gt Dice", "CD obs→surf mm", "CD sym vis mm", "TRE mm", "TRE p95",
-            "TRE seen", "TRE unseen", "unseen p95", "RRE °", "RTE centre mm", "s/case (median)", "peak MB"]
+            "TRE seen", "TRE unseen", "unseen p95", "TRE targets", "RRE °", "RTE centre mm", "s/case (median)", "peak MB"]
     if ref:
         head += ["TRE / " + ref.removeprefix("tre_ratio_to_"), "better cases"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -200,7 +213,8 @@ def markdown(summary: list[dict], rows: list[dict]) -> str:
             continue
         cells = [s["pipeline"] + (f" ({s['errors']} failed)" if s.get("errors") else ""), str(s["cases"])] + [f(s[f"{c}_mean"], 3 if c.endswith("dice") else 2) for c in
                  ("dice", "gt_dice", "chamfer_obs_to_surface_mm", "chamfer_sym_visible_mm", "tre_mean_mm",
-                  "tre_p95_mm", "tre_seen_mean_mm", "tre_unseen_mean_mm", "tre_unseen_p95_mm", "rre_deg",
+                  "tre_p95_mm", "tre_seen_mean_mm", "tre_unseen_mean_mm", "tre_unseen_p95_mm", "tre_target_mean_mm",
+                  "rre_deg",
                   "rte_centre_mm")] + [f(s["seconds_median"], 1), f(s["peak_mem_mb_max"], 0)]
         if ref:
             cells += [f(s.get(ref), 3), f"{s.get(ref.replace('tre_ratio_to_', 'cases_better_than_'), '')}/{s['cases']}"]
@@ -212,17 +226,19 @@ def markdown(summary: list[dict], rows: list[dict]) -> str:
                       f"{f(b.get('bound_full_tre_mean_mm_mean'))} mm (unseen {f(b.get('bound_full_tre_unseen_mean_mm_mean'))}), "
                       f"normal-only {f(b.get('bound_normal_tre_mean_mm_mean'))} mm "
                       f"(unseen {f(b.get('bound_normal_tre_unseen_mean_mm_mean'))})."]
-    lines += ["", "| case | deform | pipeline | Dice | gt Dice | TRE mm | seen | unseen | RRE ° | RTE centre mm | s |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", "| case | deform | pipeline | Dice | gt Dice | TRE mm | seen | unseen | targets | RRE ° | RTE centre mm "
+                  "| s | low conf. |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["pipeline"] == "bound":
             lines.append(f"| {r['case']} | {r['deform']} | bound full / normal | | | "
                          f"{f(r['bound_full_tre_mean_mm'])} / {f(r['bound_normal_tre_mean_mm'])} | | "
-                         f"{f(r['bound_full_tre_unseen_mean_mm'])} / {f(r['bound_normal_tre_unseen_mean_mm'])} | | | |")
+                         f"{f(r['bound_full_tre_unseen_mean_mm'])} / {f(r['bound_normal_tre_unseen_mean_mm'])} | | | | | |")
             continue
         lines.append(f"| {r['case']} | {r['deform']} | {r['pipeline']} | {f(r.get('dice'), 3)} | {f(r.get('gt_dice'), 3)} | "
                      f"{f(r.get('tre_mean_mm'))} | {f(r.get('tre_seen_mean_mm'))} | {f(r.get('tre_unseen_mean_mm'))} | "
-                     f"{f(r.get('rre_deg'))} | {f(r.get('rte_centre_mm'))} | {f(r['seconds'], 1)} |")
+                     f"{f(r.get('tre_target_mean_mm'))} | {f(r.get('rre_deg'))} | {f(r.get('rte_centre_mm'))} | "
+                     f"{f(r['seconds'], 1)} | {'yes' if r.get('low_confidence') else ''} |")
     return "\n".join(lines) + "\n"
 
 

@@ -66,10 +66,14 @@ class View:
 @dataclass(frozen=True, eq=False)
 class GroundTruth:
     """Synthetic cases only. transform: the true similarity preop -> world (rigid part);
-    deformed: (V, 3) preop vertices under the true deformation, world frame, mm."""
+    deformed: (V, 3) preop vertices under the true deformation, world frame, mm.
+    targets: (T, 3) subsurface targets inside the preop volume, preop frame, mm, or None;
+    targets_deformed: (T, 3) the same targets under the true deformation, world frame, mm."""
 
     transform: Similarity
     deformed: np.ndarray
+    targets: np.ndarray | None = None
+    targets_deformed: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -328,7 +332,13 @@ def load_case(path: str | Path, from_units: str | None = None) -> Case:
         deformed = read_points(dp, k)
         if len(deformed) != len(preop.vertices):
             raise InputError(dp, f"has {len(deformed)} vertices, preop has {len(preop.vertices)}")
-        gt = GroundTruth(tf, deformed)
+        targets = targets_deformed = None
+        tp, tdp = path / "gt" / "targets.ply", path / "gt" / "targets_deformed.ply"
+        if tp.is_file() or tdp.is_file():
+            targets, targets_deformed = read_points(tp, k), read_points(tdp, k)
+            if len(targets) != len(targets_deformed):
+                raise InputError(tdp, f"has {len(targets_deformed)} points, targets.ply has {len(targets)}")
+        gt = GroundTruth(tf, deformed, targets, targets_deformed)
     extra = {k: v for k, v in meta.items() if k not in ("format", "units", "preop", "views", "notes")}
     return Case(preop, views, gt, str(meta.get("notes", "")), path, extra)
 
@@ -390,6 +400,9 @@ def write_case_to(folder: Path, case: Case, preop_name: str = "preop.ply") -> No
         (folder / "gt").mkdir()
         write_json(folder / "gt" / "transform.json", case.gt.transform.to_json())
         write_mesh(folder / "gt" / "deformed.ply", case.gt.deformed, case.preop.faces)
+        if case.gt.targets is not None:
+            write_points(folder / "gt" / "targets.ply", case.gt.targets)
+            write_points(folder / "gt" / "targets_deformed.ply", case.gt.targets_deformed)
 
 
 def save_case(case: Case, path: str | Path, overwrite: bool = False) -> Path:

@@ -171,6 +171,10 @@ def register(
                                                 "previous result"),
     threads: int = typer.Option(0, min=0, help="torch threads (0 = torch's default); with 1 the result is "
                                                "bit-identical run to run"),
+    init: Optional[Path] = typer.Option(None, help="start from this pose instead of the global rigid search: a "
+                                                   "JSON similarity preop -> world in gt/transform.json's schema, "
+                                                   "or a result.json (e.g. the previous frame's); ICP still "
+                                                   "refines it"),
 ):
     """Register the preop liver to the case's views and write result.json, meshes and overlays."""
     import time
@@ -190,6 +194,11 @@ def register(
         raise InputError(None, f"pipeline {settings.name!r} has mode {settings.mode!r}, not --mode {mode!r}")
     settings = with_overrides(settings, scale=scale, checkpoint=checkpoint)
     preflight(settings)
+    start = None
+    if init is not None:
+        from .transform import read_transform
+
+        start = read_transform(init)
     out_dir = out if out is not None else default_out_dir(case_dir)
 
     progress = StageProgress(quiet)
@@ -198,7 +207,7 @@ def register(
     case = load_case(case_dir)
     check_out_dir(out_dir, case.path, overwrite)
     progress("load", time.perf_counter() - t)
-    reg = run(case, settings, seed, progress)
+    reg = run(case, settings, seed, progress, init=start)
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
     progress.close()
     for w in reg.warnings:
@@ -311,12 +320,24 @@ def bench(
     threads: int = typer.Option(1, min=1, help="torch threads per process"),
     bounds: bool = typer.Option(False, help="add the information bounds of cases with ground truth"),
     limit: int = typer.Option(0, min=0, help="only the first N cases (0 = all)"),
+    init: str = typer.Option("seed", help="seed | truth: start every pipeline from its rigid seed, or exactly "
+                                          "at gt/transform.json (the error of the fit alone; the 'rigid' row is "
+                                          "then the true pose)"),
 ):
     """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory."""
     from .bench import find_cases, markdown, run_bench, summarize, write_tables
     from .pipeline import load_pipeline
 
+    if init not in ("seed", "truth"):
+        raise InputError(None, f"--init must be seed or truth, got {init!r}")
     settings = [load_pipeline(p) for p in pipeline]
+    if init == "truth":
+        from .pipeline import SEEDS
+
+        own = [st.name for st in settings if st.mode in SEEDS]
+        if own:
+            raise InputError(None, f"--init truth: pipeline {own[0]!r} seeds itself from its network; "
+                                   "bench it from its own seed")
     cases = find_cases(cases_dir)[: limit or None]
 
     def progress(done, total, rows):
@@ -325,11 +346,12 @@ def bench(
                    + ", ".join(f"{r['pipeline']} TRE {r.get('tre_mean_mm', float('nan')):.2f} mm "
                                f"{r['seconds']:.1f} s" for r in last), err=True)
 
-    rows = run_bench(cases, settings, seed, workers, threads, bounds, progress)
+    rows = run_bench(cases, settings, seed, workers, threads, bounds, progress, init=init)
     summary = summarize(rows, "rigid" if "rigid" in [s.name for s in settings] else None)
     header = (f"# v2r bench\n\n`v2r bench {cases_dir} " + " ".join(f"--pipeline {p}" for p in pipeline)
               + f" --seed {seed} --workers {workers} --threads {threads}" + (" --bounds" if bounds else "")
-              + (f" --limit {limit}" if limit else "") + f"`: {len(cases)} cases. Lengths in mm.")
+              + (f" --limit {limit}" if limit else "") + (f" --init {init}" if init != "seed" else "")
+              + f"`: {len(cases)} cases. Lengths in mm.")
     write_tables(out, rows, summary, header)
     typer.echo(markdown(summary, [])[: markdown(summary, []).find("\n\n| case")])
     typer.echo(f"wrote {out}/bench.md, bench.csv, bench.json")

@@ -8,32 +8,12 @@ in [−1, 1] and Δ comes back in mm. The warp is ``x̂ = sR(x + Δ(x)) + t``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
-
-@dataclass(frozen=True)
-class FieldSettings:
-    """Architecture of :class:`DisplacementField`.
-
-    hidden, layers: width and number of sine layers. omega0: SIREN frequency of the
-    hidden layers; first_omega0: of the first layer (30 in the SIREN paper; lower values
-    give a smoother, better extrapolating field). pe_frequencies: NeRF-style octaves
-    of the positional encoding (0 = raw coordinates only). feature_dim: width of the
-    optional per-point feature f(x). out_scale: the last layer's initial weight scale
-    (0 = Δ ≡ 0 at the start, the paper's identity initialisation).
-    """
-
-    hidden: int = 128
-    layers: int = 3
-    omega0: float = 30.0
-    first_omega0: float = 30.0
-    pe_frequencies: int = 4
-    feature_dim: int = 0
-    out_scale: float = 0.0
+from .field_settings import FieldSettings
 
 
 def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:

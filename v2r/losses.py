@@ -28,17 +28,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-
-@dataclass(frozen=True)
-class LossWeights:
-    """λ of each term (the paper's defaults). A pipeline setting, not a constant."""
-
-    l3d: float = 0.5
-    vis: float = 1.2
-    sil: float = 1.0
-    deform: float = 0.1
-    smooth: float = 0.1
-    topo: float = 0.3
+from .loss_weights import LossWeights
 
 
 TERMS = tuple(f.name for f in fields(LossWeights))

@@ -170,6 +170,36 @@ def tre(warped: np.ndarray, deformed: np.ndarray, seen: np.ndarray | None = None
     return out
 
 
+def interpolated_displacement(preop_vertices: np.ndarray, displacement: np.ndarray, k: int = 8):
+    """Δ at any preop points from Δ known at the vertices only (V, 3) mm: inverse-distance
+    weights over the ``k`` nearest vertices. The stand-in for fits that do not define their
+    deformation inside the volume; returns a function (N, 3) preop mm -> (N, 3) mm."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(np.asarray(preop_vertices, dtype=np.float64))
+    disp = np.asarray(displacement, dtype=np.float64)
+
+    def at(points):
+        d, i = tree.query(np.asarray(points, dtype=np.float64), k=min(k, len(disp)))
+        w = 1.0 / np.maximum(d, 1e-6) ** 2
+        return (disp[i] * w[..., None]).sum(1) / w.sum(1, keepdims=True)
+    return at
+
+
+def target_errors(case, transform: Similarity, displacement_at) -> dict:
+    """TRE at the subsurface targets of ``case.gt`` (tumour / vessel stand-ins), mm.
+
+    The registered target is ``transform.apply(t + Δ(t))`` with Δ = ``displacement_at``
+    (preop frame, mm), the same map as the registered surface. Empty if the case has no targets."""
+    if case.gt is None or case.gt.targets is None:
+        return {}
+    t = np.asarray(case.gt.targets, dtype=np.float64)
+    d = np.zeros_like(t) if displacement_at is None else np.asarray(displacement_at(t), dtype=np.float64)
+    e = np.linalg.norm(transform.apply(t + d) - case.gt.targets_deformed, axis=1)
+    return {"tre_target_mean_mm": float(e.mean()), "tre_target_p95_mm": float(np.percentile(e, 95)),
+            "targets": int(len(e))}
+
+
 def evaluate(case, warped: np.ndarray, transform: Similarity | None = None, reference: dict | None = None) -> dict:
     """All metrics of a registered preop mesh (warped: (V, 3) world frame, mm) on ``case``.
 

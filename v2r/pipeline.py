@@ -33,6 +33,7 @@ except ModuleNotFoundError:  # Python 3.10: the same parser, from PyPI
 
 from .amortized.settings import AmortizedSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
+from .rigid.seed import seed_from
 from .transform import Similarity
 from .peers import CPDSettings
 from .tto import TTOSettings
@@ -88,6 +89,7 @@ class Registration:
     extra: dict
     rigid_seed: Optional[RigidSeed] = None
     seed_transform: Optional[Similarity] = None
+    displacement_at: Optional[Callable] = None
 
     @property
     def low_confidence(self) -> bool:
@@ -99,24 +101,71 @@ class Registration:
 @dataclass(frozen=True, eq=False)
 class Fit:
     """What a mode's fit returns: warped (V, 3) world mm; transform: its refined rigid part
-    (None = the seed's); extra: JSON-ready details; warnings: for the user."""
+    (None = the seed's); extra: JSON-ready details; warnings: for the user. displacement_at:
+    the deformation as a function (N, 3) preop points, mm -> (N, 3) Δ, mm, inside the volume
+    too, with ``warped = transform.apply(vertices + Δ(vertices))``; None where the mode gives
+    Δ at the vertices only. doubts: reasons the result may be wrong (they make it low-confidence)."""
 
     warped: np.ndarray
     transform: Optional[Similarity] = None
     extra: dict = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    displacement_at: Optional[Callable] = None
+    doubts: tuple[str, ...] = ()
 
 
 def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
     """The rigid pipeline stops at the seed: warped = rigid."""
-    return Fit(seed_result.transform.apply(case.preop.vertices))
+    return Fit(seed_result.transform.apply(case.preop.vertices), displacement_at=np.zeros_like)
 
 
 def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
-    """Test-time optimisation from the rigid seed (v2r.tto)."""
+    """Test-time optimisation from the rigid seed (v2r.tto), from the best of its distinct
+    candidate poses by the data (:func:`choose_start`)."""
     from .tto import fit_tto
 
-    return _tto_fit(fit_tto(case, seed_result.transform, settings.tto, seed, _tto_progress(progress)))
+    start, choice, doubts = choose_start(case, seed_result, settings.tto, seed)
+    fit = _tto_fit(fit_tto(case, start, settings.tto, seed, _tto_progress(progress)))
+    fit.extra["tto"]["start"] = choice
+    return dataclasses.replace(fit, doubts=doubts, warnings=fit.warnings + doubts)
+
+
+def choose_start(case, seed_result: RigidSeed, s, seed: int = 0):
+    """The start pose of the fit: the rigid seed's winner, or another of its candidates that
+    the data prefer.
+
+    Up to ``s.candidates`` candidates at least ``s.candidate_deg`` apart in rotation each get
+    the fit's rigid warm-up (silhouettes with the ignore logic, robust surface distance and
+    per-view depth consistency: the fit's own objective, without the deformation); the lowest
+    final loss wins. When the runner-up comes within ``s.candidate_margin`` (relative) of it,
+    the choice is doubtful and said so. Returns (pose, JSON-ready record, doubts).
+    """
+    from .rigid.prosac import rotation_angle_deg
+    from .tto import fit_tto
+
+    kept = []
+    for c in seed_result.candidates or ():
+        if len(kept) >= s.candidates:
+            break
+        if all(rotation_angle_deg(c.transform.rotation, k.transform.rotation) >= s.candidate_deg for k in kept):
+            kept.append(c)
+    if len(kept) <= 1:
+        return seed_result.transform, {"candidates_tried": 1, "chosen": 0}, ()
+    probe = dataclasses.replace(s, iters=0)
+    losses = []
+    for c in kept:
+        r = fit_tto(case, c.transform, probe, seed)
+        losses.append(min(p["total"] for p in r.curve) if r.curve else float("inf"))
+    order = np.argsort(losses, kind="stable")
+    best, second = int(order[0]), int(order[1])
+    record = {"candidates_tried": len(kept), "chosen": best, "warmup_losses": [float(x) for x in losses],
+              "rotation_from_seed_deg": [float(rotation_angle_deg(c.transform.rotation, kept[0].transform.rotation))
+                                         for c in kept]}
+    doubts = ()
+    if losses[second] <= losses[best] * (1.0 + s.candidate_margin):
+        doubts = (f"ambiguous start: candidate poses {record['rotation_from_seed_deg'][second]:.0f} deg apart fit the "
+                  f"views about equally (loss {losses[best]:.4g} vs {losses[second]:.4g})",)
+    return kept[best].transform, record, doubts
 
 
 def _tto_progress(progress):
@@ -136,7 +185,7 @@ def _tto_fit(r, extra: dict | None = None) -> Fit:
            "max_displacement_mm": float(norms.max()), "mean_displacement_mm": float(norms.mean()),
            "seconds": r.seconds, "loss_curve": r.curve}
     warnings = (f"TTO {r.stopped}",) if r.diverged else ()
-    return Fit(r.warped, r.transform, {**(extra or {}), "tto": tto}, warnings)
+    return Fit(r.warped, r.transform, {**(extra or {}), "tto": tto}, warnings, r.displacement_at)
 
 
 def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
@@ -204,20 +253,28 @@ def preflight(settings: PipelineSettings) -> None:
 
 
 def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress | None = None,
-             rigid: tuple[RigidSeed, float] | None = None) -> Registration:
+             rigid: tuple[RigidSeed, float] | None = None, init: Similarity | None = None) -> Registration:
     """Register a case: the rigid seed, then the fit of ``settings.mode``.
 
     case: a loaded :class:`v2r.case.Case`; seed: the only source of randomness.
     progress(stage, seconds) is called as each stage ends. rigid: a rigid seed already
     computed for this case, seed and ``settings.rigid``, with the seconds it took (the
     benchmark shares one between pipelines; its time is still counted); the amortized
-    modes ignore it and seed from the network's matches.
+    modes ignore it and seed from the network's matches. init: a starting pose preop → world
+    (``v2r register --init``) that replaces the global search; the seed's local refinement
+    (trimmed ICP) still polishes it.
     """
     if settings.mode not in FITS:
         raise InputError(None, f"unknown mode {settings.mode!r} (valid modes: {', '.join(FITS)})")
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    if settings.mode in SEEDS:
+    if init is not None:
+        if settings.mode in SEEDS:
+            raise InputError(None, f"--init replaces the rigid search, which mode {settings.mode!r} does with its "
+                                   "network; use it with the rigid, tto or cpd modes")
+        rs = seed_from(case, init, settings.rigid, refine=True, seed=seed, method="init")
+        timings["rigid_seed"] = time.perf_counter() - t
+    elif settings.mode in SEEDS:
         rs = SEEDS[settings.mode](case, settings, seed)
         timings["rigid_seed"] = time.perf_counter() - t
     elif rigid is None:
@@ -248,8 +305,11 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
                                            for c in rs.candidates]},
              **fit.extra}
     transform = fit.transform if fit.transform is not None else rs.transform
+    confidence = rs.confidence()
+    if fit.doubts:
+        confidence = {**confidence, "low_confidence": True, "reasons": confidence["reasons"] + list(fit.doubts)}
     return Registration(settings.mode, settings.name, transform, rigid_vertices, np.asarray(fit.warped), timings,
-                        rs.confidence(), tuple(warnings), extra, rs, rs.transform)
+                        confidence, tuple(warnings), extra, rs, rs.transform, fit.displacement_at)
 
 
 # ---------------------------------------------------------------- loading settings

@@ -37,7 +37,9 @@ class SynthSettings:
     deform: ``none``, ``smooth`` (RBF pushes and a bending) or ``fem`` (linear elasticity
     under instrument and pressure loads, :mod:`v2r.synth_fem`; its loads in ``fem``).
     amplitude_mm: the maximum displacement, mm; None = the deformation's default
-    (``DEFAULT_AMPLITUDE_MM``: 5-20 smooth, 5-30 fem).
+    (``DEFAULT_AMPLITUDE_MM``: 5-20 smooth, 5-30 fem). targets: subsurface targets drawn
+    inside the volume and written to ``gt/targets.ply`` / ``gt/targets_deformed.ply``
+    (0 = none).
     """
 
     views: int = 3
@@ -62,6 +64,7 @@ class SynthSettings:
     write_depth: bool = False
     write_image: bool = True
     write_ignore: bool = True
+    targets: int = 64
 
     def __post_init__(self):
         if self.deform not in DEFORMATIONS:
@@ -77,40 +80,73 @@ class SynthSettings:
 
 # ---------------------------------------------------------------- deformation
 
-def remove_rigid_part(x: np.ndarray, disp: np.ndarray) -> np.ndarray:
-    """The displacement left after removing its best rigid fit (x + disp ≈ R x + t)."""
+def remove_rigid_part(x: np.ndarray, disp: np.ndarray, inside: np.ndarray | None = None,
+                      inside_disp: np.ndarray | None = None):
+    """The displacement left after removing its best rigid fit (x + disp ≈ R x + t).
+
+    inside, inside_disp: (T, 3) further points (e.g. subsurface targets) and their
+    displacement: the same rigid motion (fitted on ``x`` alone) is removed from them too,
+    and the function returns (disp', inside_disp')."""
     fit = umeyama(x, x + disp, with_scale=False)
     # x + d' = fit^-1 (x + disp): what remains when the rigid motion is undone.
-    return fit.inverse().apply(x + disp) - x
+    out = fit.inverse().apply(x + disp) - x
+    if inside is None:
+        return out
+    return out, fit.inverse().apply(inside + inside_disp) - inside
 
 
-def smooth_deformation(vertices: np.ndarray, rng: np.random.Generator, amplitude_mm: float) -> np.ndarray:
+def interior_targets(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, count: int = 64,
+                     margin_fraction: float = 0.05) -> np.ndarray:
+    """(count, 3) points inside the closed surface, at least ``margin_fraction`` of the
+    bounding-box diagonal (and 5 mm) from it: stand-ins for tumours and vessels, preop mm."""
+    from .synth_fem import _inside, _surface_distance
+
+    x = np.asarray(vertices, dtype=np.float64)
+    lo, hi = x.min(0), x.max(0)
+    margin = max(5.0, margin_fraction * float(np.linalg.norm(hi - lo)))
+    found = np.zeros((0, 3))
+    for _ in range(20):
+        p = rng.uniform(lo, hi, size=(20 * count, 3))
+        p = p[_inside(x, faces, p)]
+        p = p[_surface_distance(x, faces, p) >= margin]
+        found = np.concatenate([found, p])
+        if len(found) >= count:
+            return found[:count]
+    raise ValueError(f"found only {len(found)} points {margin:.1f} mm inside the surface (a thin or open mesh?)")
+
+
+def smooth_deformation(vertices: np.ndarray, rng: np.random.Generator, amplitude_mm: float,
+                       inside: np.ndarray | None = None):
     """A smooth, organ-scale displacement field at the vertices, (V, 3) mm.
 
     Gaussian RBF pushes and pulls (σ ≈ 15-30 % of the liver's diagonal) plus a
     low-order bending (a quadratic sag along a random axis). The rigid part is
     removed, so the ground-truth pose is the best rigid fit, and the maximum
-    displacement is scaled to ``amplitude_mm``.
+    displacement is scaled to ``amplitude_mm``. inside: (T, 3) further points (subsurface
+    targets): the same field is evaluated there, and (disp, inside_disp) is returned.
     """
     x = np.asarray(vertices, dtype=np.float64)
+    pts = x if inside is None else np.concatenate([x, np.asarray(inside, dtype=np.float64)])
     c = x.mean(0)
     diag = float(np.linalg.norm(np.ptp(x, 0)))
-    disp = np.zeros_like(x)
+    disp = np.zeros_like(pts)
     for _ in range(int(rng.integers(2, 5))):
         centre = x[rng.integers(len(x))]
         sigma = diag * rng.uniform(0.15, 0.30)
         a = rng.normal(size=3)
         a *= rng.uniform(0.5, 1.0) / np.linalg.norm(a)
-        w = np.exp(-((x - centre) ** 2).sum(1) / (2 * sigma**2))
+        w = np.exp(-((pts - centre) ** 2).sum(1) / (2 * sigma**2))
         disp += w[:, None] * a
     e = rng.normal(size=3)
     e /= np.linalg.norm(e)
     b = np.cross(e, rng.normal(size=3))
     b /= np.linalg.norm(b)
-    s = (x - c) @ e / (0.5 * diag)
+    s = (pts - c) @ e / (0.5 * diag)
     disp += rng.uniform(0.3, 0.8) * (s**2)[:, None] * b
-    disp = remove_rigid_part(x, disp)
-    return disp * (amplitude_mm / max(np.linalg.norm(disp, axis=1).max(), 1e-9))
+    n = len(x)
+    d, d_in = remove_rigid_part(x, disp[:n], pts[n:], disp[n:])
+    k = amplitude_mm / max(np.linalg.norm(d, axis=1).max(), 1e-9)
+    return d * k if inside is None else (d * k, d_in * k)
 
 
 # ---------------------------------------------------------------- occluders and noise
@@ -278,13 +314,21 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
     amplitude = 0.0
     disp = np.zeros_like(x)
     fem_meta = None
+    # Subsurface targets from their own generator, so the rest of the case does not depend on them.
+    targets = interior_targets(x, faces, np.random.default_rng([seed, 7]), s.targets) if s.targets else None
+    target_disp = np.zeros_like(targets) if targets is not None else None
     if s.deform == "smooth":
         amplitude = float(rng.uniform(*s.amplitude_range))
-        disp = smooth_deformation(x, rng, amplitude)
+        if targets is None:
+            disp = smooth_deformation(x, rng, amplitude)
+        else:
+            disp, target_disp = smooth_deformation(x, rng, amplitude, targets)
     elif s.deform == "fem":
         amplitude = float(rng.uniform(*s.amplitude_range))
-        fem = fem_deformation(x, faces, rng, amplitude, s.fem)
+        fem = fem_deformation(x, faces, rng, amplitude, s.fem, targets)
         disp, fem_meta = fem.displacement, fem.meta
+        if targets is not None:
+            target_disp = fem.target_displacement
     deformed_local = s.scale * (x + disp)  # the deformed, scaled liver, still in the preop frame
     dm = trimesh.Trimesh(deformed_local, faces, process=False)
     base_cam = s.camera.resized(s.width, s.height)
@@ -369,5 +413,6 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
         synth_meta["fem"] = fem_meta
     notes = (f"synthetic v2r case from {source or 'a mesh'}: seed {seed}, deformation {s.deform} "
              f"({amplitude:.1f} mm max), {s.views} views, {frac:.0%} of the surface seen")
+    targets_world = None if targets is None else gt_tf.apply(targets + target_disp)
     return Case(trimesh.Trimesh(x, faces, process=False), tuple(views),
-                GroundTruth(gt_tf, deformed_world), notes, None, {"synth": synth_meta})
+                GroundTruth(gt_tf, deformed_world, targets, targets_world), notes, None, {"synth": synth_meta})

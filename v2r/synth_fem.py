@@ -75,6 +75,7 @@ class FemDeformation:
     fixed: np.ndarray
     patch: np.ndarray
     meta: dict
+    target_displacement: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------- the volume mesh
@@ -266,7 +267,7 @@ def _pressure_load(vol: _Volume, facets: np.ndarray) -> np.ndarray:
 
 
 def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, amplitude_mm: float,
-                    settings: FemSettings = FemSettings()) -> FemDeformation:
+                    settings: FemSettings = FemSettings(), targets: np.ndarray | None = None) -> FemDeformation:
     """Draw loads and a material, solve linear elasticity, and return the vertex displacement.
 
     vertices: (V, 3) float64 preop frame, mm; faces: (F, 3). The anterior direction is drawn
@@ -275,6 +276,9 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
     lifting out along its normal (tilted). Each load's response is solved once (one
     factorisation) and the responses are mixed with drawn shares; the mix, its rigid part
     removed, is scaled to ``amplitude_mm``. Deterministic for a generator state.
+    targets: (T, 3) points inside the volume, preop mm: the volume solution is interpolated
+    there (P1 in the tetrahedra) and returned, rigid part and scale treated as the
+    vertices', as ``target_displacement``.
     """
     import scipy.sparse.linalg as sla
 
@@ -344,18 +348,26 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
     # SPD system: symmetric-mode SuperLU on a minimum-degree order of A + Aᵀ fills in least.
     lu = sla.splu(k[free][:, free].tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                   options={"SymmetricMode": True})
-    responses = []
+    responses, at_targets = [], []
     for load in loads:
         u = np.zeros(k.shape[0])
         u[free] = lu.solve(load[free])
         responses.append(_at_vertices(vol, u[nodal].T))
+        if targets is not None:
+            at_targets.append(_at_points(vol, u[nodal].T, targets))
     raw = np.zeros_like(x)
+    raw_t = None if targets is None else np.zeros_like(targets, dtype=np.float64)
     coef = []
-    for r, share in zip(responses, shares):
+    for j, (r, share) in enumerate(zip(responses, shares)):
         c = share / max(float(np.linalg.norm(r, axis=1).max()), 1e-12)
         raw += c * r
+        if targets is not None:
+            raw_t += c * at_targets[j]
         coef.append(c)
-    disp = remove_rigid_part(x, raw)
+    if targets is None:
+        disp, disp_t = remove_rigid_part(x, raw), None
+    else:
+        disp, disp_t = remove_rigid_part(x, raw, np.asarray(targets, dtype=np.float64), raw_t)
     scale = amplitude_mm / max(float(np.linalg.norm(disp, axis=1).max()), 1e-12)
     # The equivalent physical loads: linear elasticity scales its displacement with them.
     patch_meta = [{"kind": kind, "radius_mm": r_p, "force_n": scale * c,
@@ -365,7 +377,30 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
             "patches": patch_meta,
             "pressure_kpa": scale * coef[len(patches)] if len(coef) > len(patches) else 0.0,
             "volume_nodes": int(len(vol.nodes)), "volume_tets": int(len(vol.tets))}
-    return FemDeformation(disp * scale, raw * scale, fixed, patch, meta)
+    return FemDeformation(disp * scale, raw * scale, fixed, patch, meta,
+                          None if disp_t is None else disp_t * scale)
+
+
+def _at_points(vol: _Volume, u_nodes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(T, 3) the P1 interpolation of the nodal field (n, 3) at points inside the tetrahedra
+    (barycentric in the containing tet; a point in no tet takes its nearest node's value)."""
+    from scipy.spatial import cKDTree as _Tree
+
+    p = np.asarray(points, dtype=np.float64)
+    try:
+        elem = np.asarray(vol.mesh.element_finder()(*p.T), dtype=np.int64)
+    except ValueError:  # skfem raises when a point lies in no element
+        elem = np.full(len(p), -1)
+    out = u_nodes[_Tree(vol.nodes).query(p)[1]].copy()
+    ok = elem >= 0
+    if ok.any():
+        t = np.asarray(vol.mesh.t)[:, elem[ok]].T  # (k, 4) node indices of skfem's elements
+        a = vol.nodes[t]  # (k, 4, 3)
+        m = np.transpose(a[:, 1:] - a[:, :1], (0, 2, 1))  # (k, 3, 3)
+        lam = np.linalg.solve(m, (p[ok] - a[:, 0])[..., None])[..., 0]
+        w = np.concatenate([1 - lam.sum(1, keepdims=True), lam], axis=1)
+        out[ok] = (u_nodes[t] * w[..., None]).sum(1)
+    return out
 
 
 def _at_vertices(vol: _Volume, u_nodes: np.ndarray) -> np.ndarray:

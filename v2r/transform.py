@@ -120,3 +120,46 @@ def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None,
         s = 1.0
     t = mu_d - s * r @ mu_s
     return Similarity(s, r, t)
+
+
+def read_transform(path) -> Similarity:
+    """A similarity preop → world (mm) from a JSON file: ``gt/transform.json``'s schema
+    (``scale``, ``rotation``, ``translation``) or a ``result.json`` (its ``transform``).
+
+    Raises InputError (one line naming the file) for a missing, unreadable or malformed file,
+    a rotation that is not a proper rotation, or a scale that is not positive and finite.
+    """
+    import json
+    from pathlib import Path
+
+    from .errors import InputError
+
+    path = Path(path)
+    try:
+        with open(path) as f:
+            d = json.load(f)
+    except FileNotFoundError:
+        raise InputError(path, "transform file missing") from None
+    except (OSError, ValueError, RecursionError) as e:
+        raise InputError(path, f"not valid JSON ({type(e).__name__})") from None
+    if isinstance(d, dict) and isinstance(d.get("transform"), dict):
+        d = d["transform"]
+    if not isinstance(d, dict) or "rotation" not in d or "translation" not in d:
+        raise InputError(path, "needs 'rotation' (3 x 3) and 'translation' (3, mm), and optionally 'scale'")
+    try:
+        r = np.asarray(d["rotation"], dtype=np.float64)
+        t = np.asarray(d["translation"], dtype=np.float64)
+        scale = d.get("scale", 1.0)
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)):
+            raise ValueError("scale must be a number")
+        scale = float(scale)
+    except (TypeError, ValueError) as e:
+        raise InputError(path, f"malformed transform ({e})") from None
+    if r.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(r).all() and np.isfinite(t).all()):
+        raise InputError(path, "rotation must be 3 x 3 and translation 3 finite numbers (mm)")
+    if not is_rotation(r, atol=1e-3):
+        raise InputError(path, "rotation is not a proper rotation matrix (orthonormal, det +1)")
+    if not (np.isfinite(scale) and 0 < scale):
+        raise InputError(path, f"scale must be positive and finite, got {scale}")
+    return Similarity(scale, r, t)
+

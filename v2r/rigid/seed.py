@@ -446,6 +446,35 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
                      method, voxel, len(q), n_matches or 0, samples, timings, (best, *others))
 
 
+def seed_from(case, transform: Similarity, settings: RigidSettings = RigidSettings(), refine: bool = True,
+              seed: int = 0, method: str = "given") -> RigidSeed:
+    """A rigid seed at a given pose (``v2r register --init``, ``v2r bench --init truth``),
+    in place of the global search.
+
+    transform: preop → world similarity to start from (e.g. the previous frame's result or
+    a manual alignment). refine: polish it with the seed's trimmed point-to-plane ICP (the
+    local refinement stays on); False keeps it exactly. The confidence figure is computed
+    as for a searched seed, without the ambiguity test (there are no rivals).
+    """
+    s = settings
+    rng = np.random.default_rng(seed)
+    t0 = time.perf_counter()
+    verts = np.asarray(case.preop.vertices, dtype=np.float64)
+    faces = np.asarray(case.preop.faces, dtype=np.int64)
+    centre = verts.mean(0)
+    voxel = float(np.linalg.norm(np.ptp(verts, 0))) * s.voxel_fraction
+    vc = verts - centre
+    model = _Model(centre, vc, faces, ModelSurface(vc, faces, s.surface_spacing_voxels * voxel, rng))
+    q, _, _ = _observations(case, s)
+    judge = _Judge(case, model, q, voxel, s)
+    pose = transform.compose(Similarity(1.0, np.eye(3), centre))  # the centred model's pose
+    best = judge.polish(pose, 0.0) if refine else judge.candidate(pose, judge.polish_obs, 0.0)
+    reasons = _doubts(best, [], len(q), None, s)
+    timings = {"total": time.perf_counter() - t0}
+    return RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
+                     method, voxel, len(q), 0, 0, timings, (best,))
+
+
 def _rival(winner: Candidate, others: list[Candidate], s: RigidSettings) -> float | None:
     """The rotation (degrees) to the nearest candidate that is a different pose
     (≥ ``ambiguous_deg``) yet ties with the winner on residual and silhouette; None if none."""

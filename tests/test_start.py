@@ -1,0 +1,124 @@
+"""Where a fit starts (issue 12): ``--init``, the fit from the true pose, and seeds that fail grossly.
+
+Small synthetic cases from the shipped liver; each fit is shrunk as in test_tto.py.
+"""
+
+from dataclasses import replace
+
+import json
+
+import numpy as np
+import pytest
+
+from v2r.metrics import evaluate, rigid_errors
+from v2r.pipeline import choose_start, load_pipeline, register
+from v2r.rigid.prosac import rotation_angle_deg
+from v2r.rigid.seed import seed_from
+from v2r.transform import Similarity, read_transform, rotation_from_axis_angle
+
+from conftest import CASES, cli_one_line_error
+
+
+def perturbed(tf: Similarity, deg: float, mm: float, axis=(0.3, -0.8, 0.5)) -> Similarity:
+    """``tf`` rotated by ``deg`` about its posed centroid's axis and shifted by ``mm``."""
+    a = np.asarray(axis, float)
+    r = rotation_from_axis_angle(np.radians(deg) * a / np.linalg.norm(a))
+    return Similarity(tf.scale, r @ tf.rotation, tf.translation + mm * np.array([0.6, 0.0, 0.8]))
+
+
+def small_tto(s, **kw):
+    base = dict(max_points=1500, obs_points=800, resolution=96, warmup_iters=10, iters=40, patience=1000,
+                elastic_vertices=600)
+    return replace(s, **(base | kw))
+
+
+@pytest.mark.parametrize("deg,mm", [(0.0, 0.0), (3.0, 4.0), (-4.0, 6.0)])
+def test_init_reproduces_a_given_pose_on_a_rigid_case(deg, mm):
+    """Started near the true pose of the shipped rigid case, --init and the rigid pipeline end
+    at it: the local refinement stays on and the global search is skipped."""
+    from v2r.case import load_case
+
+    case = load_case(CASES / "p2ilf-rigid")
+    start = perturbed(case.gt.transform, deg, mm)
+    reg = register(case, load_pipeline("rigid"), 0, init=start)
+    err = rigid_errors(reg.transform, case.gt.transform, case.preop.vertices.mean(0))
+    assert reg.rigid_seed.method == "init" and reg.rigid_seed.samples_drawn == 0
+    assert err["rre_deg"] < 0.6 and err["rte_centre_mm"] < 2.0, err
+
+
+def test_init_cli_reads_a_result_or_gt_transform_and_refuses_bad_files(tmp_path):
+    from typer.testing import CliRunner
+
+    from v2r.cli import app
+
+    gt = CASES / "p2ilf-rigid" / "gt" / "transform.json"
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["register", str(CASES / "p2ilf-rigid"), "--pipeline", "rigid", "--init", str(gt),
+                                   "--out", str(out), "--quiet", "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    result = json.loads((out / "result.json").read_text())
+    assert result["extra"]["rigid_seed"]["method"] == "init"
+    # a result.json is a valid --init too, and gives the same pose again
+    again = read_transform(out / "result.json")
+    assert rotation_angle_deg(again.rotation, read_transform(gt).rotation) < 0.6
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"rotation": [[1, 0, 0], [0, 1, 0], [0, 0, -1]], "translation": [0, 0, 0]}))
+    line = cli_one_line_error(["register", str(CASES / "p2ilf-rigid"), "--pipeline", "rigid", "--init", str(bad),
+                               "--out", str(tmp_path / "o2")])
+    assert "bad.json" in line and "rotation" in line
+    assert not (tmp_path / "o2").exists()
+
+
+@pytest.fixture(scope="module")
+def fem_case(liver_mesh, small_settings):
+    from v2r.synth import synthesize
+
+    return synthesize(liver_mesh, 5, replace(small_settings, deform="fem", amplitude_mm=(12.0, 12.0)), source="p2ilf")
+
+
+@pytest.mark.slow
+def test_from_the_true_pose_a_small_fem_case_does_not_get_worse(fem_case):
+    """The default fit started exactly at the true rigid pose (``v2r bench --init truth``)
+    ends no worse than that pose by more than 0.5 mm of mean TRE, on the surface and at the
+    subsurface targets."""
+    from v2r.metrics import target_errors
+
+    s = load_pipeline("tto")
+    s = replace(s, tto=small_tto(s.tto))
+    truth = seed_from(fem_case, fem_case.gt.transform, s.rigid, refine=False)
+    start = evaluate(fem_case, fem_case.gt.transform.apply(fem_case.preop.vertices), fem_case.gt.transform)
+    reg = register(fem_case, s, 0, rigid=(truth, 0.0))
+    end = evaluate(fem_case, reg.warped_vertices, reg.transform)
+    assert end["tre_mean_mm"] <= start["tre_mean_mm"] + 0.5, (start["tre_mean_mm"], end["tre_mean_mm"])
+    t0 = target_errors(fem_case, fem_case.gt.transform, np.zeros_like)
+    t1 = target_errors(fem_case, reg.transform, reg.displacement_at)
+    assert t1["targets"] >= 50 and t1["tre_target_mean_mm"] <= t0["tre_target_mean_mm"] + 0.5, (t0, t1)
+
+
+def _flipped(tf: Similarity, centre: np.ndarray) -> Similarity:
+    """``tf`` turned 180° about the posed liver's centre (a grossly wrong seed)."""
+    r = rotation_from_axis_angle(np.pi * np.array([0.0, 1.0, 0.0]))
+    c = tf.apply(centre[None])[0]
+    return Similarity(tf.scale, r @ tf.rotation, r @ (tf.translation - c) + c)
+
+
+def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(small_case):
+    s = load_pipeline("tto")
+    tto = small_tto(s.tto, candidates=3)
+    centre = small_case.preop.vertices.mean(0)
+    flipped = seed_from(small_case, _flipped(small_case.gt.transform, centre), s.rigid, refine=False)
+    near = seed_from(small_case, perturbed(small_case.gt.transform, 3.0, 3.0), s.rigid, refine=False)
+    seed = replace(flipped, candidates=(flipped.candidates[0], near.candidates[0]))
+    start, record, doubts = choose_start(small_case, seed, tto, 0)
+    assert record["candidates_tried"] == 2 and record["chosen"] == 1, record
+    assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0
+    assert not doubts
+
+
+def test_a_flipped_seed_with_no_alternative_is_flagged(small_case):
+    s = load_pipeline("rigid")
+    centre = small_case.preop.vertices.mean(0)
+    seed = seed_from(small_case, _flipped(small_case.gt.transform, centre), s.rigid, refine=True)
+    reg = register(small_case, s, 0, rigid=(seed, 0.0))
+    assert reg.low_confidence and reg.confidence["reasons"], reg.confidence
+    assert any("low-confidence" in w for w in reg.warnings)

@@ -1,0 +1,317 @@
+"""The fit's objective on one case: the views at the working resolution, the preop surface
+samples, and :class:`Problem`, which holds what is optimised and evaluates the loss.
+
+``Problem.loss`` renders the warped model points into every view and combines the data
+terms and priors: the one definition that :func:`v2r.tto.fit.fit_tto` minimises (and that
+the amortized trainer shares through :func:`prepare_views` / :func:`view_terms`). Lengths in mm.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+from ..field import warp
+from ..losses import ViewTerms, knn_graph, registration_loss
+from ..render import downsample_mask, point_spacing, render_points, splat_radius, visible_domain
+from ..transform import Similarity
+from .parts import Deformation, DepthCalibration, RigidRefinement, plus, sparse_torch, to_camera
+from .settings import TTOSettings
+
+
+@dataclass(frozen=True, eq=False)
+class ViewTarget:
+    """One view at the working resolution.
+
+    camera: working-resolution camera. camera_from_world: (4, 4) float32 tensor.
+    mask: (h, w) float32 liver coverage in [0, 1] (area-averaged). valid: (h, w) float32
+    weight of the silhouette term (0 where the liver may be hidden), or None. points:
+    (M, 3) float32 observed cloud, this camera's frame, mm. rays: (M, 2) its x/z, y/z.
+    """
+
+    camera: Camera
+    camera_from_world: torch.Tensor
+    mask: torch.Tensor
+    valid: torch.Tensor | None
+    points: torch.Tensor
+    rays: torch.Tensor
+
+
+def robust_valid(mask: np.ndarray, closing_fraction: float) -> np.ndarray:
+    """(H, W) bool: pixels whose silhouette is trusted when no ignore mask is given.
+
+    Outside the mask, the pixels that a closing with a disk of ``closing_fraction`` of the
+    image width adds (holes and narrow notches, where an instrument may hide the liver)
+    are not trusted; everything else is. The mask's own pixels always count, so missing
+    coverage inside the mask is penalised fully.
+    """
+    import cv2
+
+    m = np.asarray(mask, np.uint8)
+    d = max(3, int(round(closing_fraction * m.shape[1])) | 1)
+    closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d)))
+    return ~((closed > 0) & (m == 0))
+
+
+def dilate_mask(mask: np.ndarray, radius_px: float) -> np.ndarray:
+    """(H, W) bool: ``mask`` grown by ``radius_px`` pixels (Euclidean distance transform)."""
+    import cv2
+
+    if radius_px <= 0:
+        return np.asarray(mask, bool)
+    outside = cv2.distanceTransform((~np.asarray(mask, bool)).astype(np.uint8), cv2.DIST_L2, 5)
+    return outside <= radius_px
+
+
+def prepare_views(case, settings: TTOSettings, rng: np.random.Generator,
+                  splat_radius_mm: float = 0.0, seed_points_world: np.ndarray | None = None) -> list[ViewTarget]:
+    """The case's views at the working resolution, clouds denoised and subsampled.
+
+    splat_radius_mm, seed_points_world: with ``silhouette_dilation``, the expected splat
+    radius (mm) and the seed-posed model points (N, 3) world, which give its size in pixels.
+    """
+    out = []
+    for v in case.views:
+        cam = v.camera.scaled_to(settings.resolution)
+        full_mask = v.mask
+        if settings.silhouette_dilation > 0 and seed_points_world is not None:
+            z = np.median((seed_points_world @ v.camera.camera_from_world[:3, :3].T + v.camera.camera_from_world[:3, 3])[:, 2])
+            r_full = splat_radius_mm * max(v.camera.fx, v.camera.fy) / max(z, 1e-6)
+            full_mask = dilate_mask(v.mask, settings.silhouette_dilation * r_full)
+        mask = torch.from_numpy(downsample_mask(full_mask, cam.size))
+        if v.ignore is not None:
+            valid_full = ~v.ignore
+        elif settings.silhouette == "robust":
+            valid_full = robust_valid(v.mask, settings.closing_fraction)
+        else:
+            valid_full = None
+        valid = None if valid_full is None else torch.from_numpy(
+            (downsample_mask(valid_full, cam.size) > 0.999).astype(np.float32))
+        q = v.points
+        if settings.outlier_removal:
+            from ..rigid.features import statistical_inliers
+
+            q = q[statistical_inliers(q)]
+        if len(q) > settings.obs_points:
+            q = q[np.sort(rng.choice(len(q), settings.obs_points, replace=False))]
+        qt = torch.as_tensor(q, dtype=torch.float32)
+        out.append(ViewTarget(cam, torch.as_tensor(cam.camera_from_world, dtype=torch.float32), mask, valid,
+                              qt, qt[:, :2] / qt[:, 2:3]))
+    return out
+
+
+def surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int):
+    """An even sampling of the preop surface, the points the losses see.
+
+    Returns (points (N, 3) mm, B): B is the (N, V) sparse barycentric matrix with
+    ``points = B @ vertices``, so a displacement known at the vertices is known at the
+    samples. Even (Poisson-disk-like) samples rather than the vertices: the splat radius
+    follows the mean spacing, so a clumpy or coarse vertex set renders a silhouette too
+    large (28 % too large for a 1170-vertex liver) and the silhouette term then shrinks
+    and shifts the liver.
+    """
+    import scipy.sparse as sp
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    pts, fidx = trimesh.sample.sample_surface_even(mesh, count, seed=seed)
+    tri = np.asarray(faces)[fidx]
+    bary = trimesh.triangles.points_to_barycentric(np.asarray(vertices)[tri], pts)
+    bary = np.clip(bary, 0.0, 1.0)
+    bary /= bary.sum(1, keepdims=True)
+    n = len(pts)
+    b = sp.csr_matrix((bary.ravel(), (np.repeat(np.arange(n), 3), tri.ravel())), shape=(n, len(vertices)))
+    return np.asarray(b @ vertices), b
+
+
+def sample_normals(vertices: np.ndarray, faces: np.ndarray, bary) -> torch.Tensor:
+    """(N, 3) float32 unit outward normals at the samples of :func:`surface_samples`
+    (``bary`` its (N, V) barycentric matrix), preop frame."""
+    from ..mesh import outward_vertex_normals
+
+    n = np.asarray(bary @ outward_vertex_normals(vertices, faces))
+    return torch.as_tensor(n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12), dtype=torch.float32)
+
+
+def view_terms(world: torch.Tensor, targets: list[ViewTarget], s: TTOSettings, spacing: float,
+               normals_world: torch.Tensor | None = None, observed: list | None = None,
+               data_world: torch.Tensor | None = None) -> list[ViewTerms]:
+    """Render the warped model points (N, 3) world mm into every view: the loss inputs.
+
+    spacing: the points' spacing in world mm (sets the splat radius). normals_world: (N, 3)
+    their unit normals, world frame (needed by ``data_term = "plane"``). observed: per view
+    the (M, 3) observed cloud to use instead of ``targets[i].points`` (depth-corrected).
+    data_world: (N, 3) the same points for the surface data terms only (e.g. with the
+    pose's gradient stopped); None = ``world``.
+    """
+    views = []
+    for i, tv in enumerate(targets):
+        pc = to_camera(world, tv.camera_from_world)
+        obs = tv.points if observed is None else observed[i]
+        radius = splat_radius(pc, tv.camera, spacing, s.splat_scale)
+        sil, depth, _ = render_points(pc, tv.camera, radius, s.points_per_pixel)
+        vis = (visible_domain(depth, sil, tv.mask, tv.camera, gate=s.gate, valid=tv.valid) if s.weights.vis
+               else pc[:0])
+        normals = normals_world @ tv.camera_from_world[:3, :3].T if s.data_term == "plane" else None
+        pd = pc if data_world is None else to_camera(data_world, tv.camera_from_world)
+        views.append(ViewTerms(pd, obs, vis, sil, tv.mask, tv.valid, normals))
+    return views
+
+
+class Problem:
+    """One case's fit objective and what it optimises, from a seed pose.
+
+    Built once per fit: the even surface samples x (N, 3) preop mm with their barycentric
+    link to the vertices, the views at the working resolution, the elastic model (when
+    the settings use it) and the three modules that are optimised — :class:`RigidRefinement`
+    (``refine``), :class:`DepthCalibration` (``depth``) and :class:`Deformation` (``deform``).
+    :meth:`loss` is the objective; :meth:`warped` and :meth:`displacement_at` read the
+    result out. ``seed_transform`` is the pose the refinement is relative to (with
+    ``depth_scale = "absolute"`` the seed's scale is dropped about the posed centroid).
+    initial_displacement: None, or a function (N, 3) preop mm -> (N, 3) Δ₀ mm that the
+    deformation adds to (the amortized network's field).
+    """
+
+    def __init__(self, case, seed_transform: Similarity, settings: TTOSettings, seed: int = 0,
+                 initial_displacement=None):
+        s = self.settings = settings
+        rng = np.random.default_rng(seed)
+        verts_np = np.asarray(case.preop.vertices, dtype=np.float64)
+        faces_np = np.asarray(case.preop.faces)
+        x_np, bary = surface_samples(verts_np, faces_np, s.max_points, seed)
+        self.x = torch.as_tensor(x_np, dtype=torch.float32)
+        self.vertices = torch.as_tensor(verts_np, dtype=torch.float32)
+        self.spacing = point_spacing(x_np) * seed_transform.scale
+        self.targets = prepare_views(case, s, rng, self.spacing * s.splat_scale, seed_transform.apply(x_np))
+        self.knn = knn_graph(x_np, s.knn)
+
+        self.elastic = None
+        if s.deformation == "nodes" or s.elastic_weight > 0:
+            from ..elastic import ElasticSettings, elastic_model
+
+            self.elastic = elastic_model(verts_np, faces_np, ElasticSettings(
+                young_kpa=s.young_kpa, poisson=s.poisson, max_surface_vertices=s.elastic_vertices,
+                coarse_vertices=s.elastic_vertices))
+            self.energy_norm = float(self.elastic.settings.young_kpa * self.elastic.node_volumes.sum())
+        self.deform = Deformation(s.deformation, verts_np, s, self.elastic, seed, anchor_points=self.x)
+        self.initial_displacement = initial_displacement
+        self.base_x = self.base_v = self.base_u = None
+        if initial_displacement is not None:
+            def base(p): return torch.as_tensor(np.asarray(initial_displacement(p)), dtype=torch.float32)
+
+            self.base_x, self.base_v = base(x_np), base(verts_np)
+            self.base_u = base(np.asarray(self.elastic.nodes, dtype=np.float64)) if self.elastic is not None else None
+        self.interp_x = self.interp_v = None
+        if s.deformation == "nodes":
+            self.interp_x = sparse_torch(bary @ self.elastic.interp)
+            self.interp_v = sparse_torch(self.elastic.interp)
+        # Model normals for the point-to-plane term: the preop's outward normals, carried by the
+        # current rotation (the deformation's effect on normals is second order).
+        self.normals0 = sample_normals(verts_np, faces_np, bary)
+
+        if s.depth_scale == "absolute":
+            # The preop liver is metric: its scale is 1, and the seed's scale (which soaks up
+            # depth bias and deformation alike) is dropped, keeping the posed centroid in place;
+            # the views' depth scales start at 1 (the depth is metric in expectation).
+            c = x_np.mean(0)
+            seed_transform = Similarity(1.0, seed_transform.rotation,
+                                        seed_transform.apply(c[None])[0] - seed_transform.rotation @ c)
+        self.seed_transform = seed_transform
+        self.s0 = torch.tensor(seed_transform.scale, dtype=torch.float32)
+        self.r0 = torch.as_tensor(seed_transform.rotation, dtype=torch.float32)
+        self.t0 = torch.as_tensor(seed_transform.translation, dtype=torch.float32)
+        self.refine = RigidRefinement(seed_transform.apply(x_np).mean(0),
+                                      0.0 if s.depth_scale == "absolute" else s.max_scale_change)
+        self.depth = DepthCalibration(len(self.targets), s.depth_scale, 1.0, s.depth_scale_bound,
+                                      s.depth_tilt_bound, s.depth_tilt)
+        self.pose_anchor = (torch.zeros(3), torch.zeros(3))
+
+    @property
+    def modules(self) -> tuple[torch.nn.Module, ...]:
+        return self.deform, self.refine, self.depth
+
+    def rigid_groups(self) -> list[dict]:
+        """Optimiser parameter groups of the rigid refinement and the depth corrections."""
+        s = self.settings
+        return [{"params": [self.refine.omega], "lr": s.lr_rotation},
+                {"params": [self.refine.delta], "lr": s.lr_translation},
+                {"params": [self.refine.sigma], "lr": s.lr_scale},
+                {"params": [self.depth.alpha] + ([self.depth.tilts] if self.depth.tilts is not None else []),
+                 "lr": s.lr_depth if s.calibrates_depth else 0.0}]
+
+    def anchor_pose(self) -> None:
+        """Centre the pose prior on the current pose (``pose_prior_from = "warmup"``)."""
+        self.pose_anchor = (self.refine.omega.detach().clone(), self.refine.delta.detach().clone())
+
+    def loss(self, with_deformation: bool):
+        """The objective at the current parameters.
+
+        Returns (total (), {term: float}, Δ (N, 3) at the samples mm, the per-view
+        :class:`v2r.losses.ViewTerms`). Without the deformation (the rigid warm-up) Δ is
+        the initial displacement alone, and the pose prior is off when it is centred on the
+        warm-up's end.
+        """
+        s, x = self.settings, self.x
+        if with_deformation:
+            delta, u = self.deform(x, self.interp_x)
+        else:
+            delta, u = torch.zeros_like(x), None
+        delta, u = plus(delta, self.base_x), u if u is None else plus(u, self.base_u)
+        warped = warp(x, delta, self.s0, self.r0, self.t0)
+        world = self.refine(warped)
+        # "silhouette": in the joint phase the surface data shape Δ but cannot move the pose,
+        # which a rigid motion of the whole liver would otherwise take up for free.
+        data_world = self.refine(warped, detach=True) if with_deformation and s.pose_from == "silhouette" else None
+        _, r_ref = self.refine.parts()
+        if data_world is not None:
+            r_ref = r_ref.detach()
+        normals_world = self.normals0 @ (r_ref @ self.r0).T
+        observed = ([self.depth(i, tv.points, tv.rays) for i, tv in enumerate(self.targets)]
+                    if s.calibrates_depth else None)
+        views = view_terms(world, self.targets, s, self.spacing, normals_world, observed, data_world)
+        total, terms = registration_loss(views, x, delta, self.knn, s.weights, s.symmetric_l3d, s.data_term,
+                                         s.robust_mm)
+        if s.elastic_weight > 0 and u is not None:
+            terms["elastic"] = self.elastic.energy(u) / self.energy_norm
+            total = total + s.elastic_weight * terms["elastic"]
+        if s.pose_prior_weight > 0 and (with_deformation or s.pose_prior_from == "start"):
+            # The start pose is believed to within a few degrees and mm: a rigid motion of the
+            # whole liver must be paid for by the data, not be free as it is for the elastic prior.
+            w0, d0 = self.pose_anchor
+            terms["pose_prior"] = (((self.refine.omega - w0) ** 2).sum() / math.radians(s.pose_prior_deg) ** 2
+                                   + ((self.refine.delta - d0) ** 2).sum() / s.pose_prior_mm ** 2)
+            total = total + s.pose_prior_weight * terms["pose_prior"]
+        if s.depth_prior_weight > 0 and s.calibrates_depth:
+            terms["depth_prior"] = (self.depth.scales() ** 2).mean() / s.depth_prior_sigma ** 2
+            total = total + s.depth_prior_weight * terms["depth_prior"]
+        return total, {k: float(v.detach()) for k, v in terms.items()}, delta, views
+
+    def transform(self) -> Similarity:
+        """The refined similarity preop -> world."""
+        return self.refine.similarity().compose(self.seed_transform)
+
+    @torch.no_grad()
+    def vertex_displacement(self) -> torch.Tensor:
+        """(V, 3) Δ at the preop vertices, preop frame, mm."""
+        d, _ = self.deform(self.vertices, self.interp_v)
+        return plus(d, self.base_v)
+
+    @torch.no_grad()
+    def warped(self) -> np.ndarray:
+        """(V, 3) the registered vertices, world mm."""
+        d = self.vertex_displacement()
+        return self.refine(warp(self.vertices, d, self.s0, self.r0, self.t0)).double().numpy()
+
+    def displacement_at(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) Δ at any preop points (inside the volume too), preop frame mm; only for
+        ``deformation = "siren"`` (the node model's link is to the surface)."""
+        with torch.no_grad():
+            p = np.asarray(points, dtype=np.float64)
+            d, _ = self.deform(torch.as_tensor(p, dtype=torch.float32))
+            if self.initial_displacement is not None:
+                d = d + torch.as_tensor(np.asarray(self.initial_displacement(p)), dtype=torch.float32)
+            return d.double().numpy()

@@ -1,0 +1,142 @@
+"""Settings of the per-case fit (pipeline section ``[tto]``), free of torch so that a
+pipeline loads without it. Lengths in mm, angles in degrees unless a name says rad."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from ..field_settings import FieldSettings
+from ..loss_weights import LossWeights
+
+DEFORMATIONS = ("siren", "nodes")
+DATA_TERMS = ("point", "plane")
+DEPTH_SCALES = ("none", "relative", "absolute")
+SILHOUETTES = ("full", "robust")
+POSE_FROM = ("all", "silhouette")
+POSE_PRIOR_FROM = ("start", "warmup")
+
+
+@dataclass(frozen=True)
+class TTOSettings:
+    """The per-case optimisation (pipeline section ``[tto]``).
+
+    Deformation. deformation: "siren" (the paper's field Δ(x) = SIREN(PE(x))) or "nodes"
+    (free displacements of the elastic model's nodes). elastic_weight: λ of the elastic
+    energy, normalised as ``E(u) / (Young's modulus · volume)``, i.e. a mean ½ strain²
+    (0 = off; with "siren" the field is evaluated at the nodes). elastic_vertices: surfaces
+    with more vertices are decimated to about this many before tetrahedralisation (fewer
+    nodes, faster). young_kpa, poisson: the material (only ν shapes the prior; E cancels
+    in the normalisation). anchor_rigid: subtract the deformation's best-fitting rigid
+    motion, so the refinement alone carries the pose.
+
+    Pose. Elasticity is blind to rigid motion, so a rotation of the whole liver can take up
+    a deformed patch's local rotation for free (the drift of ``docs/tto.md``).
+    pose_prior_weight: λ of a prior on the rigid refinement, ``|ω − ω₀|² / σ_R² + |δ − δ₀|² /
+    σ_t²`` with σ_R = ``pose_prior_deg`` and σ_t = ``pose_prior_mm`` (0 = off);
+    pose_prior_from: its centre, the "start" pose or the pose at the end of the rigid
+    "warmup" (then the warm-up moves the pose freely). pose_from: "all" (every term moves the
+    pose) or "silhouette" (in the joint phase the surface data shape Δ only).
+    Start: candidates: how many of the rigid seed's distinct candidate poses (at least
+    ``candidate_deg`` apart) get the rigid warm-up, the lowest final loss starting the fit
+    (1 = the seed's winner only); when the runner-up comes within ``candidate_margin``
+    (relative) the result is low-confidence.
+
+    Data. data_term: "point" (the paper's squared point-to-point CD→) or "plane" (squared
+    point-to-plane distance to the nearest model point's normal). robust_mm: Geman-McClure
+    scale of the data residuals, mm (0 = plain squares). depth_scale: "none"; "relative"
+    (a per-view depth scale, mean-free across the views, the liver's similarity scale
+    carrying the common part); "absolute" (the preop liver is metric, so its scale is
+    pinned at 1, the seed's scale dropped about the posed centroid, and each view's depth
+    gets its own scale, starting at 1). depth_tilt: a per-view tilt of the depth across the
+    image too. depth_scale_bound / depth_tilt_bound bound them (fractions of the depth).
+    depth_prior_weight: λ of a prior ``mean_v a_v² / depth_prior_sigma²`` on the depth
+    scales (a deformation along the line of sight looks like a depth scale; the prior says
+    how large a bias to believe). outlier_removal: statistical outlier removal on each Q_v
+    first (the paper denoises Q).
+
+    Silhouette. silhouette: "full" (every pixel, or the case's ignore mask) or "robust"
+    (also, without an ignore mask, leave out the holes and notches of the mask that a
+    closing with a disk of ``closing_fraction`` of the image width fills).
+    silhouette_dilation: the splat silhouette's 0.5 contour lies ~0.7 splat radii outside
+    the outermost points, so the mask is dilated by this many splat radii before it is
+    compared (0 = the paper; without it Lsil shrinks the liver, by ~12 % of the area for a
+    small silhouette).
+
+    Rendering. max_points: preop points rendered and fitted (all vertices if the mesh has
+    no more). resolution: the longer side of the working images, pixels. points_per_pixel:
+    K. splat_scale: splat radius in units of the projected point spacing. obs_points:
+    observed points kept per view. gate / symmetric_l3d: the paper's ablations.
+
+    Schedule. warmup_iters, iters; lr_field (SIREN) or lr_nodes (mm per step); rigid
+    refinement lr_rotation (rad), lr_translation (mm), lr_scale (log) and lr_depth;
+    max_scale_change bounds the scale to exp(±·) of the seed's; grad_clip (field
+    parameters); patience / min_improvement: early stopping on the smoothed loss;
+    max_displacement_mm: |Δ| beyond this counts as divergence. knn: neighbours of the
+    kNN regularisers. weights: the paper's six λ.
+    """
+
+    deformation: str = "siren"
+    elastic_weight: float = 0.0
+    elastic_vertices: int = 5000
+    young_kpa: float = 4.0
+    poisson: float = 0.45
+    anchor_rigid: bool = False
+    pose_prior_weight: float = 0.0
+    pose_prior_deg: float = 2.0
+    pose_prior_mm: float = 3.0
+    pose_prior_from: str = "start"
+    pose_from: str = "all"
+    candidates: int = 1
+    candidate_deg: float = 10.0
+    candidate_margin: float = 0.05
+    data_term: str = "point"
+    robust_mm: float = 0.0
+    depth_scale: str = "none"
+    depth_tilt: bool = False
+    depth_scale_bound: float = 0.1
+    depth_tilt_bound: float = 0.05
+    depth_prior_weight: float = 0.0
+    depth_prior_sigma: float = 0.02
+    outlier_removal: bool = False
+    silhouette: str = "full"
+    closing_fraction: float = 0.1
+    silhouette_dilation: float = 0.0
+    max_points: int = 6000
+    resolution: int = 160
+    points_per_pixel: int = 16
+    splat_scale: float = 1.0
+    obs_points: int = 3000
+    gate: bool = True
+    symmetric_l3d: bool = False
+    warmup_iters: int = 30
+    iters: int = 170
+    lr_field: float = 1e-4
+    lr_nodes: float = 0.3
+    lr_rotation: float = 2e-3
+    lr_translation: float = 0.3
+    lr_scale: float = 1e-3
+    lr_depth: float = 2e-2
+    weight_decay: float = 0.0
+    max_scale_change: float = 0.1
+    grad_clip: float = 1.0
+    patience: int = 25
+    min_improvement: float = 2e-3
+    max_displacement_mm: float = 60.0
+    knn: int = 8
+    weights: LossWeights = field(default_factory=LossWeights)
+    field: FieldSettings = field(default_factory=FieldSettings)
+
+    def __post_init__(self):
+        for name, value, valid in (("deformation", self.deformation, DEFORMATIONS),
+                                   ("data_term", self.data_term, DATA_TERMS),
+                                   ("depth_scale", self.depth_scale, DEPTH_SCALES),
+                                   ("silhouette", self.silhouette, SILHOUETTES),
+                                   ("pose_from", self.pose_from, POSE_FROM),
+                                   ("pose_prior_from", self.pose_prior_from, POSE_PRIOR_FROM)):
+            if value not in valid:
+                raise ValueError(f"{name} {value!r} is not one of {', '.join(valid)}")
+
+    @property
+    def calibrates_depth(self) -> bool:
+        """Whether the views' depth gets a correction."""
+        return self.depth_scale != "none" or self.depth_tilt

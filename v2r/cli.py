@@ -210,6 +210,26 @@ def register(
         raise typer.Exit(3)
 
 
+@app.command()
+@cli_errors
+def warp(
+    result_dir: Path = typer.Argument(..., help="a v2r register output folder (holds deformation.npz)"),
+    input_path: Path = typer.Argument(..., metavar="INPUT", help="geometry in the preop frame, mm: mesh or cloud "
+                                      "(.ply .obj .stl .off .vtk .vtu .vtp .xyz), landmarks .csv (x,y,z[,label]) "
+                                      "or .json"),
+    out: Optional[Path] = typer.Option(None, help="output file, same format (default "
+                                                  "RESULT_DIR/<stem>_warped<suffix>)"),
+    overwrite: bool = typer.Option(False, help="replace OUT if it exists"),
+):
+    """Map preop geometry (tumour, vessels, landmarks) through the registration: rigid part and deformation."""
+    from .warp import warp_file
+
+    r = warp_file(result_dir, input_path, out, overwrite)
+    if r.warning:
+        typer.echo(f"warning: {r.warning}", err=True)
+    typer.echo(f"warped {r.n_points} points of {input_path} -> {r.out} (world frame, mm)")
+
+
 class _StageBars:
     """One progress bar per training stage, its label showing the running loss."""
 

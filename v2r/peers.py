@@ -9,6 +9,7 @@ unseen liver is carried only by the kernel. Lengths in mm.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -33,11 +34,26 @@ class CPDSettings:
     tolerance: float = 1e-4
 
 
-def fit_cpd(case, seed_transform, settings: CPDSettings = CPDSettings(), seed: int = 0) -> np.ndarray:
-    """(V, 3) world mm: the seed-posed preop vertices moved by CPD onto ∪ Q_v.
+class CPDFit(NamedTuple):
+    """warped: (V, 3) world mm. displacement_at: Δ at any preop points, (N, 3) mm -> (N, 3)
+    mm, preop frame: CPD's kernel interpolant G(T(x), Y) W (a world-frame motion) taken back
+    through the seed's rotation and scale, so ``T(x + Δ(x)) = T(x) + G W``."""
 
-    The displacement found at a subset of vertices is carried to the others by the same
-    Gaussian kernel CPD uses (its own interpolant, G(x, y) W).
+    warped: np.ndarray
+    displacement_at: Callable[[np.ndarray], np.ndarray]
+
+
+def fit_cpd(case, seed_transform, settings: CPDSettings = CPDSettings(), seed: int = 0) -> np.ndarray:
+    """(V, 3) world mm: the seed-posed preop vertices moved by CPD onto ∪ Q_v (:func:`fit_cpd_field`)."""
+    return fit_cpd_field(case, seed_transform, settings, seed).warped
+
+
+def fit_cpd_field(case, seed_transform, settings: CPDSettings = CPDSettings(), seed: int = 0) -> CPDFit:
+    """CPD from the seed: the warped vertices and the displacement anywhere.
+
+    The displacement found at a subset of vertices is carried to the others (and to any
+    point inside the liver) by the same Gaussian kernel CPD uses (its own interpolant,
+    G(x, y) W).
     """
     try:
         from pycpd import DeformableRegistration
@@ -59,5 +75,13 @@ def fit_cpd(case, seed_transform, settings: CPDSettings = CPDSettings(), seed: i
     # points; the other vertices get the same kernel's interpolant G(x, Y) W.
     from scipy.spatial.distance import cdist
 
-    g = np.exp(-cdist(posed, y, "sqeuclidean") / (2.0 * settings.beta_mm**2))
-    return posed + g @ reg.W
+    w = np.asarray(reg.W)
+    tf = seed_transform
+
+    def motion(world: np.ndarray) -> np.ndarray:
+        return np.exp(-cdist(world, y, "sqeuclidean") / (2.0 * settings.beta_mm**2)) @ w
+
+    def displacement_at(points: np.ndarray) -> np.ndarray:
+        return motion(tf.apply(points)) @ tf.rotation / tf.scale
+
+    return CPDFit(posed + motion(posed), displacement_at)

@@ -75,6 +75,9 @@ class Registration:
     timings: seconds per stage. confidence: the rigid seed's confidence figure (JSON-ready).
     warnings: what the user must know (low confidence, sparse clouds). extra: mode-specific
     JSON-ready details. rigid_seed: the full rigid-seed result (candidates, counts).
+    displacement_at: the mode's Δ anywhere, (N, 3) preop points mm -> (N, 3) Δ mm, so that
+    ``transform(x + Δ(x))`` maps preop geometry (:class:`v2r.deformation.VolumeDeformation`);
+    None when there is no deformation (the rigid pipeline).
     """
 
     mode: str
@@ -88,6 +91,7 @@ class Registration:
     extra: dict
     rigid_seed: Optional[RigidSeed] = None
     seed_transform: Optional[Similarity] = None
+    displacement_at: Optional[Callable] = None
 
     @property
     def low_confidence(self) -> bool:
@@ -99,12 +103,15 @@ class Registration:
 @dataclass(frozen=True, eq=False)
 class Fit:
     """What a mode's fit returns: warped (V, 3) world mm; transform: its refined rigid part
-    (None = the seed's); extra: JSON-ready details; warnings: for the user."""
+    (None = the seed's); extra: JSON-ready details; warnings: for the user;
+    displacement_at: Δ at any preop points, (N, 3) mm -> (N, 3) mm, with
+    ``warped = transform(vertices + displacement_at(vertices))`` (None = no deformation)."""
 
     warped: np.ndarray
     transform: Optional[Similarity] = None
     extra: dict = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    displacement_at: Optional[Callable] = None
 
 
 def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
@@ -136,14 +143,15 @@ def _tto_fit(r, extra: dict | None = None) -> Fit:
            "max_displacement_mm": float(norms.max()), "mean_displacement_mm": float(norms.mean()),
            "seconds": r.seconds, "loss_curve": r.curve}
     warnings = (f"TTO {r.stopped}",) if r.diverged else ()
-    return Fit(r.warped, r.transform, {**(extra or {}), "tto": tto}, warnings)
+    return Fit(r.warped, r.transform, {**(extra or {}), "tto": tto}, warnings, r.displacement_at)
 
 
 def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
     """Non-rigid Coherent Point Drift from the rigid seed (v2r.peers, the benchmark's peer)."""
-    from .peers import fit_cpd
+    from .peers import fit_cpd_field
 
-    return Fit(fit_cpd(case, seed_result.transform, settings.cpd, seed))
+    r = fit_cpd_field(case, seed_result.transform, settings.cpd, seed)
+    return Fit(r.warped, displacement_at=r.displacement_at)
 
 
 def _amortized_network(settings: PipelineSettings):
@@ -175,7 +183,8 @@ def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, pro
     from .amortized.register import amortized_fit
 
     fit = amortized_fit(case, _amortized_network(settings), seed_result)
-    return Fit(fit.warped, extra={"amortized": _amortized_extra(settings, seed_result, fit.seconds)})
+    return Fit(fit.warped, extra={"amortized": _amortized_extra(settings, seed_result, fit.seconds)},
+               displacement_at=fit.displacement_at)
 
 
 def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
@@ -249,7 +258,7 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
              **fit.extra}
     transform = fit.transform if fit.transform is not None else rs.transform
     return Registration(settings.mode, settings.name, transform, rigid_vertices, np.asarray(fit.warped), timings,
-                        rs.confidence(), tuple(warnings), extra, rs, rs.transform)
+                        rs.confidence(), tuple(warnings), extra, rs, rs.transform, fit.displacement_at)
 
 
 # ---------------------------------------------------------------- loading settings

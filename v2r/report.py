@@ -119,28 +119,95 @@ def result_dict(case, registration, settings, seed: int) -> dict:
     return _json_safe(out)
 
 
+# Every file of a result folder: frame, units, content (result.json's "files", the README).
+OUTPUT_FILES = {
+    "result.json": "format v2r-result/1: transform (similarity preop -> world, mm), metrics (mm, degrees), "
+                   "confidence, warnings, timings (s), settings, and this list",
+    "warped.ply": "the registered liver, world frame (view0's camera), mm: s R (x + Δ(x)) + t at the preop vertices",
+    "rigid.ply": "the preop liver at the rigid seed's pose, world frame, mm",
+    "warped.vtp": "warped.ply as VTK PolyData (ParaView, 3D Slicer), world frame, mm; point data "
+                  "displacement_mm (Δ, preop frame) and displacement_magnitude_mm",
+    "deformation.npz": "format v2r-deformation/1: tetrahedral mesh of the preop volume (nodes in the preop frame, "
+                       "mm, the first V the preop vertices), Δ at its nodes (preop frame, mm), the similarity; "
+                       "x_world = s R (x + Δ(x)) + t, P1 inside, nearest surface point outside (v2r warp)",
+    "deformation.vtu": "the same volume mesh as VTK unstructured grid (tetrahedra), preop frame, mm; point data "
+                       "displacement_mm (Δ) and displacement_magnitude_mm",
+    "transform.txt": "4 x 4 homogeneous preop -> world matrix [s R | t] (mm), then its inverse",
+    "transform.tfm": "ITK text transform (3D Slicer): world -> preop, ITK's fixed -> moving (resampling) "
+                     "direction, LPS as the mesh files are read; Slicer applies its inverse to models",
+    "report.html": "self-contained page: 3-D view (world frame, mm), overlays, metrics, confidence, warnings, timings",
+    "overlay_viewK.png": "view K's image with the registered mesh's ray-cast silhouette and the mask contour (pixels)",
+    "loss.png": "TTO modes: the loss terms per iteration",
+}
+
+
 def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, overwrite: bool = False,
-                  progress=None) -> dict:
-    """Write result.json, warped.ply, rigid.ply and overlay_viewK.png to ``out_dir`` atomically.
+                  progress=None, plotlyjs: str = "inline") -> dict:
+    """Write every output (``OUTPUT_FILES``) to ``out_dir`` atomically.
 
     Returns the result dictionary. See :func:`check_out_dir` for when a folder is replaced.
+    plotlyjs: "inline" (a self-contained report.html) or the relative path of a shared
+    plotly.min.js (the many reports of a benchmark).
     """
     import time
+
+    from .deformation import OUTSIDE_WARN_MM, VolumeDeformation
+    from .exports import write_itk_transform, write_transform_txt, write_vtp
+    from .html_report import write_report
 
     out_dir = Path(out_dir)
     check_out_dir(out_dir, case.path, overwrite)
     t = time.perf_counter()
     result = result_dict(case, registration, settings, seed)
     faces = np.asarray(case.preop.faces)
+    vertices = np.asarray(case.preop.vertices, dtype=np.float64)
+    volume = VolumeDeformation.build(vertices, faces, registration.transform, registration.displacement_at)
+    surface = volume.warp(vertices)
+    gap = float(np.linalg.norm(surface.points - registration.warped_vertices, axis=1).max())
+    if gap > OUTSIDE_WARN_MM:
+        result["warnings"].append(f"deformation.npz maps the preop vertices up to {gap:.3f} mm away from "
+                                  "warped.ply (the mode's displacement_at disagrees with its warped vertices)")
+    norm = np.linalg.norm(surface.displacement, axis=1)
+    result["deformation"] = {
+        "file": "deformation.npz", "format": "v2r-deformation/1", "volume_mesh": "deformation.vtu",
+        "convention": "x_world = s R (x + Δ(x)) + t with (s, R, t) = transform; Δ in the preop frame, mm, "
+                      "given at the nodes of a tetrahedral mesh of the preop volume (whose nodes include every "
+                      "preop vertex), P1 interpolated inside, the nearest surface point's outside",
+        "source": "zero (rigid)" if registration.displacement_at is None else f"the {registration.mode} fit's field",
+        "nodes": int(len(volume.nodes)), "tets": int(len(volume.tets)),
+        "max_displacement_mm": float(np.linalg.norm(volume.displacement, axis=1).max()),
+        "surface_gap_to_warped_mm": gap}
+    files = {}
+    for n, d in OUTPUT_FILES.items():
+        if n == "overlay_viewK.png":
+            files |= {f"overlay_view{k}.png": d.replace("view K", f"view {k}") for k in range(len(case.views))}
+        elif n != "loss.png" or registration.extra.get("tto", {}).get("loss_curve"):
+            files[n] = d
+    result["files"] = files
+    result["transform_files"] = {
+        "transform.txt": "rows 1-4: preop -> world (x_world = M [x, 1]); rows 5-8: world -> preop; mm",
+        "transform.tfm": "ITK AffineTransform_double_3_3 of world -> preop (fixed = world, moving = preop: "
+                         "ITK's resampling direction); coordinates as in the files, which ITK and 3D Slicer "
+                         "read as LPS"}
     with atomic_dir(out_dir, overwrite=True) as tmp:
         write_mesh(tmp / "warped.ply", registration.warped_vertices, faces)
         write_mesh(tmp / "rigid.ply", registration.rigid_vertices, faces)
-        for k, (view, d) in enumerate(zip(case.views, result["dice_per_view"])):
-            write_png(tmp / f"overlay_view{k}.png", overlay(view, registration.warped_vertices, faces, d))
+        write_vtp(tmp / "warped.vtp", registration.warped_vertices, faces,
+                  {"displacement_mm": surface.displacement, "displacement_magnitude_mm": norm})
+        volume.save(tmp / "deformation.npz")
+        volume.write_vtu(tmp / "deformation.vtu")
+        write_transform_txt(tmp / "transform.txt", registration.transform)
+        write_itk_transform(tmp / "transform.tfm", registration.transform)
+        overlays = [overlay(view, registration.warped_vertices, faces, d)
+                    for view, d in zip(case.views, result["dice_per_view"])]
+        for k, img in enumerate(overlays):
+            write_png(tmp / f"overlay_view{k}.png", img)
         curve = registration.extra.get("tto", {}).get("loss_curve")
         if curve:
             plot_loss(tmp / "loss.png", curve, f"{result['case']} — pipeline {result['pipeline']}")
         result["timings_s"]["outputs"] = time.perf_counter() - t
+        result = _json_safe(result)
+        write_report(tmp / "report.html", case, registration, result, overlays, norm, files, plotlyjs)
         write_json(tmp / "result.json", result)
     if progress:
         progress("outputs", result["timings_s"]["outputs"])
@@ -150,8 +217,10 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
 # ---------------------------------------------------------------- plots
 
 def plot_loss(path: Path, curve: list[dict], title: str) -> None:
-    """loss.png: the total loss and each weighted term per iteration (log scale), the rigid
-    warm-up shaded."""
+    """loss.png: the total loss and each term per iteration (log scale), the rigid warm-up
+    shaded. A term that is zero throughout is left out, and so are a term's values below
+    1e-6 of its own peak (the exact zeros of the deformation terms during the warm-up, and
+    round-off floors), which would otherwise stretch the axis down to ~1e-14."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -166,8 +235,9 @@ def plot_loss(path: Path, curve: list[dict], title: str) -> None:
     skip = {"iteration", "phase", "total", "max_displacement_mm"}
     for key in [k for k in curve[-1] if k not in skip]:
         vals = np.array([c.get(key, np.nan) for c in curve], dtype=float)
-        if np.nanmax(np.abs(vals)) > 0:
-            ax.plot(it, vals, lw=1, label=key)
+        peak = np.nanmax(np.abs(vals)) if np.isfinite(vals).any() else 0.0
+        if peak > 0:
+            ax.plot(it, np.where(np.abs(vals) > 1e-6 * peak, vals, np.nan), lw=1, label=key)
     ax.set_yscale("log")
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss (unweighted terms; mm² for distances)")

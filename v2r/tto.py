@@ -406,6 +406,7 @@ class TTOResult:
     splat_dice: list
     depth_corrections: list
     seconds: float
+    displacement_at: object = None  # (N, 3) preop mm -> (N, 3) Δ mm, the trained deformation anywhere
 
 
 class Deformation(torch.nn.Module):
@@ -606,8 +607,11 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
         d_all = _plus(d_all, base_v)
         warped = refine(warp(verts, d_all, s0, r0, t0)).double().numpy()
     transform = refine.similarity().compose(seed_transform)
+    from .deformation import module_displacement_at
+
     return TTOResult(transform, warped, d_all.double().numpy(), curve, len(curve), stopped, diverged,
-                     splat_dice, depth_cal.to_json(), time.perf_counter() - t_start)
+                     splat_dice, depth_cal.to_json(), time.perf_counter() - t_start,
+                     module_displacement_at(deform, initial_displacement))
 
 
 def _plus(a: torch.Tensor, b: torch.Tensor | None) -> torch.Tensor:

@@ -91,11 +91,13 @@ def network_displacement(net: Vis2RegNet, x: NetworkInputs, pose: Similarity, po
 @dataclass(frozen=True, eq=False)
 class AmortizedFit:
     """warped: (V, 3) world mm; displacement: (V, 3) Δ at the vertices, preop frame, mm;
-    seconds: of the field's forward pass."""
+    seconds: of the field's forward pass; displacement_at: the network's Δ at any preop
+    points (N, 3) mm (the same field, its features propagated from P to the points)."""
 
     warped: np.ndarray
     displacement: np.ndarray
     seconds: float
+    displacement_at: object = None
 
 
 def amortized_fit(case, net: Vis2RegNet, seed_result: NetworkSeed) -> AmortizedFit:
@@ -106,7 +108,8 @@ def amortized_fit(case, net: Vis2RegNet, seed_result: NetworkSeed) -> AmortizedF
     tf = seed_result.transform
     warped = warp(torch.as_tensor(verts), torch.as_tensor(disp), torch.tensor(tf.scale, dtype=torch.float64),
                   torch.as_tensor(tf.rotation), torch.as_tensor(tf.translation)).numpy()
-    return AmortizedFit(warped, disp, time.perf_counter() - t)
+    return AmortizedFit(warped, disp, time.perf_counter() - t,
+                        lambda p: network_displacement(net, seed_result.inputs, tf, p))
 
 
 def refine_with_tto(case, net: Vis2RegNet, seed_result: NetworkSeed, tto_settings, seed: int = 0, progress=None):

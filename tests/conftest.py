@@ -78,3 +78,32 @@ def _one_torch_thread():
     import torch
 
     torch.set_num_threads(1)
+
+
+TINY_TTO = ('name = "tiny"\nbase = "tto"\n\n[tto]\nmax_points = 1500\nobs_points = 800\nresolution = 96\n'
+            'warmup_iters = 5\niters = 25\nelastic_vertices = 600\n')
+
+
+@pytest.fixture(scope="session")
+def tto_result_dir(small_case_dir, tmp_path_factory):
+    """``v2r register`` with a tiny TTO pipeline on the small case: its output folder (do not modify)."""
+    from typer.testing import CliRunner
+
+    from v2r.cli import app
+
+    root = tmp_path_factory.mktemp("tto-result")
+    toml = root / "tiny.toml"
+    toml.write_text(TINY_TTO)
+    out = root / "out"
+    res = CliRunner().invoke(app, ["register", str(small_case_dir), "--pipeline", str(toml), "--out", str(out),
+                                   "--threads", "1", "--quiet"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def artifact_dir() -> Path:
+    """Where tests keep what a person may want to look at (screenshots): $V2R_TEST_ARTIFACTS,
+    else tmp/test-artifacts in the repository (ignored by git)."""
+    d = Path(os.environ.get("V2R_TEST_ARTIFACTS") or ROOT / "tmp" / "test-artifacts")
+    d.mkdir(parents=True, exist_ok=True)
+    return d

@@ -20,9 +20,13 @@ from conftest import ROOT
 def test_compare_all_methods_in_process(small_case_dir, tmp_path):
     out = tmp_path / "cmp"
     r = compare(small_case_dir, out, CompareSettings(isolate=False))
-    for name in ("results.json", "results.csv", "table.md", "boxplots.png", "time_vs_accuracy.png"):
+    for name in ("results.json", "results.csv", "table.md", "boxplots.png", "time_vs_accuracy.png", "index.html",
+                 "plotly.min.js"):
         assert (out / name).is_file(), name
     rows = r["rows"]
+    index = (out / "index.html").read_text()
+    for row in rows:  # every run's report, linked from the index
+        assert (out / row["report"]).is_file() and f'href="{row["report"]}"' in index
     assert [row["method"] for row in rows] == ["tto", "amortized", "amortized+tto"]
     for row in rows:
         assert 0.0 <= row["dice"] <= 1.0 and row["tre_mean_mm"] >= 0 and row["rre_deg"] >= 0

@@ -11,7 +11,8 @@ from typer.testing import CliRunner
 from v2r.cli import app
 from v2r.transform import Similarity
 
-FILES = {"result.json", "warped.ply", "rigid.ply", "overlay_view0.png", "overlay_view1.png", "overlay_view2.png"}
+FILES = {"result.json", "warped.ply", "rigid.ply", "overlay_view0.png", "overlay_view1.png", "overlay_view2.png",
+         "warped.vtp", "deformation.npz", "deformation.vtu", "transform.txt", "transform.tfm", "report.html"}
 
 
 @pytest.fixture(scope="module")

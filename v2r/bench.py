@@ -12,8 +12,11 @@ counted in each. Peak memory is the largest resident set size sampled while a ca
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import shutil
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -82,6 +85,39 @@ class BenchJob:
     seed: int
     bounds: bool
     threads: int
+    reports_dir: str = ""
+
+
+def report_path(case: str, pipeline: str) -> str:
+    """Where a run's output folder (report.html and the rest) lies inside a bench or compare folder."""
+    return f"cases/{case}/{pipeline}"
+
+
+def write_run_outputs(reports_dir: str, case, reg, settings, seed: int) -> str:
+    """The full ``v2r register`` outputs of one run under ``reports_dir`` (its report.html
+    sharing the folder's plotly.min.js); returns the report's path relative to the folder."""
+    from .report import write_outputs
+
+    rel = report_path(case.name, settings.name)
+    write_outputs(Path(reports_dir) / rel, case, reg, settings, seed, overwrite=True,
+                  plotlyjs="../" * (rel.count("/") + 1) + "plotly.min.js")
+    return f"{rel}/report.html"
+
+
+@contextlib.contextmanager
+def report_staging(out_dir: str | Path | None):
+    """A temporary folder beside ``out_dir`` that collects the per-run outputs until
+    :func:`write_tables` moves them in (None when ``out_dir`` is None: no reports)."""
+    if out_dir is None:
+        yield None
+        return
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.runs-", dir=out_dir.parent))
+    try:
+        yield tmp
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def bench_case(job: BenchJob) -> list[dict]:
@@ -120,6 +156,8 @@ def bench_case(job: BenchJob) -> list[dict]:
         row = dict(base, pipeline=settings.name, seconds=seconds, peak_mem_mb=mem.peak,
                    low_confidence=reg.low_confidence, diverged=bool(reg.extra.get("tto", {}).get("diverged", False)))
         row |= {k: v for k, v in m.items() if not isinstance(v, list)}
+        if job.reports_dir:
+            row["report"] = write_run_outputs(job.reports_dir, case, reg, settings, job.seed)
         rows.append(row)
     if job.bounds and case.gt is not None:
         from .bounds import information_bounds
@@ -129,10 +167,10 @@ def bench_case(job: BenchJob) -> list[dict]:
 
 
 def run_bench(case_dirs: list[Path], pipelines: list, seed: int = 0, workers: int = 1, threads: int = 1,
-              bounds: bool = False, progress=None) -> list[dict]:
+              bounds: bool = False, progress=None, reports_dir: str | Path | None = None) -> list[dict]:
     """All rows of the benchmark; ``workers`` cases run in parallel processes with ``threads``
-    torch threads each."""
-    jobs = [BenchJob(str(c), tuple(pipelines), seed, bounds, threads) for c in case_dirs]
+    torch threads each. reports_dir: where each run's outputs go (:func:`report_staging`)."""
+    jobs = [BenchJob(str(c), tuple(pipelines), seed, bounds, threads, str(reports_dir or "")) for c in case_dirs]
     rows: list[dict] = []
     if workers <= 1:
         for i, j in enumerate(jobs):
@@ -227,11 +265,17 @@ def markdown(summary: list[dict], rows: list[dict]) -> str:
 
 
 def write_tables(out_dir: str | Path, rows: list[dict], summary: list[dict], header: str = "",
-                 overwrite: bool = True) -> Path:
-    """bench.md, bench.csv (one row per case and pipeline) and bench.json in ``out_dir``."""
+                 overwrite: bool = True, reports: str | Path | None = None) -> Path:
+    """bench.md, bench.csv (one row per case and pipeline), bench.json and tre_vs_seen.png in
+    ``out_dir``; with ``reports`` (the staging folder of :func:`report_staging`) also the
+    runs' outputs under ``cases/`` and ``index.html`` linking their reports."""
     from .report import _json_safe
 
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
+        figures = ["tre_vs_seen.png"] if plot_tre_vs_seen(rows, tmp / "tre_vs_seen.png") else []
+        if reports is not None:
+            move_runs(reports, tmp)
+            write_bench_index(tmp / "index.html", rows, header, figures)
         (tmp / "bench.md").write_text((header + "\n\n" if header else "") + markdown(summary, rows))
         keys = list(dict.fromkeys(k for r in rows for k in r))
         with open(tmp / "bench.csv", "w", newline="") as f:
@@ -242,3 +286,79 @@ def write_tables(out_dir: str | Path, rows: list[dict], summary: list[dict], hea
         with open(tmp / "bench.json", "w") as f:
             json.dump(_json_safe({"summary": summary, "rows": rows}), f, indent=1)
     return Path(out_dir)
+
+
+def move_runs(staging: str | Path, folder: Path) -> None:
+    """The runs' outputs from the staging folder into ``folder/cases``, with the one
+    plotly.min.js their reports share."""
+    from .html_report import write_plotlyjs
+
+    src = Path(staging) / "cases"
+    if src.is_dir():
+        shutil.move(str(src), str(folder / "cases"))
+    write_plotlyjs(folder / "plotly.min.js")
+
+
+def write_bench_index(path: Path, rows: list[dict], header: str, figures: list[str]) -> None:
+    """index.html: one row per case and pipeline, linking its report."""
+    import html
+
+    from .html_report import report_link, write_index
+
+    def f(x, nd=2):
+        return "" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
+
+    head = ["case", "pipeline", "Dice", "TRE mean mm", "TRE unseen mm", "RRE °", "seen fraction", "s", "report"]
+    out = []
+    for r in rows:
+        if r["pipeline"] == "bound":
+            continue
+        out.append([html.escape(r["case"]), html.escape(r["pipeline"]), f(r.get("dice"), 3), f(r.get("tre_mean_mm")),
+                    f(r.get("tre_unseen_mean_mm")), f(r.get("rre_deg")), f(r.get("seen_vertex_fraction"), 3),
+                    f(r.get("seconds"), 1),
+                    report_link(r["report"], "report") if r.get("report") else html.escape(r.get("error", ""))])
+    intro = html.escape(header.replace("# v2r bench", "").replace("`", "").strip())
+    write_index(path, "v2r bench", intro, head, out, figures, ["bench.md", "bench.csv", "bench.json"])
+
+
+def plot_tre_vs_seen(rows: list[dict], path: Path) -> bool:
+    """tre_vs_seen.png: per case, the mean TRE (left) and its ratio to the rigid seed's (right,
+    when the rigid pipeline ran) against the fraction of the liver's vertices that some view
+    sees, one colour per pipeline. Does the fit gain more where more is seen? False (and no
+    file) without ground truth."""
+    runs = [r for r in rows if r["pipeline"] != "bound" and r.get("tre_mean_mm") is not None
+            and r.get("seen_vertex_fraction") is not None and "error" not in r]
+    if not runs:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(r["pipeline"] for r in runs))
+    rigid = {r["case"]: r["tre_mean_mm"] for r in runs if r["pipeline"] == "rigid"}
+    panels = 2 if rigid and len(names) > 1 else 1
+    fig, axes = plt.subplots(1, panels, figsize=(6.2 * panels, 4.4), squeeze=False)
+    for i, name in enumerate(names):
+        sel = [r for r in runs if r["pipeline"] == name]
+        x = np.array([100 * r["seen_vertex_fraction"] for r in sel])
+        axes[0, 0].scatter(x, [r["tre_mean_mm"] for r in sel], s=22, color=f"C{i}", alpha=0.75, label=name)
+        if panels == 2 and name != "rigid":
+            keep = [(xx, r["tre_mean_mm"] / rigid[r["case"]]) for xx, r in zip(x, sel) if rigid.get(r["case"])]
+            if keep:
+                xs, ys = np.array(keep).T
+                axes[0, 1].scatter(xs, ys, s=22, color=f"C{i}", alpha=0.75, label=name)
+    axes[0, 0].set_xlabel("seen vertices (% of the liver)")
+    axes[0, 0].set_ylabel("TRE mean (mm)")
+    axes[0, 0].set_title("TRE against how much of the liver is seen", fontsize=10)
+    axes[0, 0].legend(fontsize=7)
+    if panels == 2:
+        axes[0, 1].axhline(1.0, color="0.5", lw=1, ls="--")
+        axes[0, 1].set_xlabel("seen vertices (% of the liver)")
+        axes[0, 1].set_ylabel("TRE / TRE of the rigid seed")
+        axes[0, 1].set_title("gain over the rigid seed (below 1: better)", fontsize=10)
+        axes[0, 1].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True

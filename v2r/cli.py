@@ -316,7 +316,8 @@ def compare(
     run(cases_dir, out_dir, s, lambda done, total, case, method: typer.echo(
         f"v2r compare: [{done}/{total}] {case} {method}", err=True), overwrite)
     typer.echo((out_dir / "table.md").read_text())
-    typer.echo(f"wrote {out_dir}: table.md, results.csv, results.json, boxplots.png, time_vs_accuracy.png")
+    typer.echo(f"wrote {out_dir}: table.md, results.csv, results.json, boxplots.png, time_vs_accuracy.png, "
+               "index.html, cases/")
 
 
 @app.command()
@@ -331,9 +332,11 @@ def bench(
     threads: int = typer.Option(1, min=1, help="torch threads per process"),
     bounds: bool = typer.Option(False, help="add the information bounds of cases with ground truth"),
     limit: int = typer.Option(0, min=0, help="only the first N cases (0 = all)"),
+    reports: bool = typer.Option(True, help="also write every run's outputs (report.html, ...) under "
+                                            "OUT/cases/ and an index.html linking them"),
 ):
     """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory."""
-    from .bench import find_cases, markdown, run_bench, summarize, write_tables
+    from .bench import find_cases, markdown, report_staging, run_bench, summarize, write_tables
     from .pipeline import load_pipeline
 
     settings = [load_pipeline(p) for p in pipeline]
@@ -345,14 +348,15 @@ def bench(
                    + ", ".join(f"{r['pipeline']} TRE {r.get('tre_mean_mm', float('nan')):.2f} mm "
                                f"{r['seconds']:.1f} s" for r in last), err=True)
 
-    rows = run_bench(cases, settings, seed, workers, threads, bounds, progress)
-    summary = summarize(rows, "rigid" if "rigid" in [s.name for s in settings] else None)
-    header = (f"# v2r bench\n\n`v2r bench {cases_dir} " + " ".join(f"--pipeline {p}" for p in pipeline)
-              + f" --seed {seed} --workers {workers} --threads {threads}" + (" --bounds" if bounds else "")
-              + (f" --limit {limit}" if limit else "") + f"`: {len(cases)} cases. Lengths in mm.")
-    write_tables(out, rows, summary, header)
+    with report_staging(out if reports else None) as staging:
+        rows = run_bench(cases, settings, seed, workers, threads, bounds, progress, staging)
+        summary = summarize(rows, "rigid" if "rigid" in [s.name for s in settings] else None)
+        header = (f"# v2r bench\n\n`v2r bench {cases_dir} " + " ".join(f"--pipeline {p}" for p in pipeline)
+                  + f" --seed {seed} --workers {workers} --threads {threads}" + (" --bounds" if bounds else "")
+                  + (f" --limit {limit}" if limit else "") + f"`: {len(cases)} cases. Lengths in mm.")
+        write_tables(out, rows, summary, header, reports=staging)
     typer.echo(markdown(summary, [])[: markdown(summary, []).find("\n\n| case")])
-    typer.echo(f"wrote {out}/bench.md, bench.csv, bench.json")
+    typer.echo(f"wrote {out}/bench.md, bench.csv, bench.json" + (", index.html, cases/" if reports else ""))
 
 
 # `import` is a Python keyword, so the group is a sub-app registered under that name.

@@ -9,7 +9,9 @@ pose cannot hide behind a good Dice.
 
 Outputs (written atomically): ``results.csv`` and ``results.json`` (one row per case and
 method), ``table.md`` (the summary per method and every row), ``boxplots.png`` (one box
-per method and metric) and ``time_vs_accuracy.png``. Lengths in mm, angles in degrees.
+per method and metric some case has), ``time_vs_accuracy.png``, every run's
+``v2r register`` outputs under ``cases/<case>/<method>/`` and ``index.html`` linking their
+``report.html``. Lengths in mm, angles in degrees.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench import _rss_mb, find_cases
+from .bench import _rss_mb, find_cases, move_runs, report_staging, write_run_outputs
 from .case import write_json
 from .errors import InputError
 from .report import _json_safe
@@ -63,16 +65,17 @@ class CompareSettings:
 
 def _registration(case, method: str, seed: int, checkpoint: str):
     """Register with the shipped pipeline of ``method`` (``tto`` for TTO, from the FPFH seed).
-    Returns (warped (V, 3) world mm, transform, low_confidence)."""
+    Returns (the Registration, its settings)."""
     from .pipeline import load_pipeline, pipeline_for_mode, register, with_overrides
 
-    s = load_pipeline(pipeline_for_mode(method))
-    r = register(case, with_overrides(s, checkpoint=checkpoint or None), seed)
-    return r.warped_vertices, r.transform, r.low_confidence
+    s = with_overrides(load_pipeline(pipeline_for_mode(method)), checkpoint=checkpoint or None)
+    return register(case, s, seed), s
 
 
-def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", threads: int = 1) -> dict:
-    """Register one case with one method; its row of the comparison (JSON-ready)."""
+def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", threads: int = 1,
+            reports_dir: str = "") -> dict:
+    """Register one case with one method; its row of the comparison (JSON-ready). With
+    ``reports_dir`` the run's outputs are written there too (after the clock stops)."""
     import torch
 
     from .case import load_case
@@ -86,16 +89,18 @@ def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", thr
         load_network(checkpoint or None)
     rss0 = _rss_mb()
     t = time.perf_counter()
-    warped, transform, low = _registration(case, method, seed, checkpoint)
+    reg, settings = _registration(case, method, seed, checkpoint)
     seconds = time.perf_counter() - t
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
-    m = evaluate(case, warped, transform)
+    m = evaluate(case, reg.warped_vertices, reg.transform)
     row = {"case": Path(case_dir).name, "method": method, "seconds": seconds, "peak_rss_mb": peak,
-           "rss_before_mb": rss0, "low_confidence": bool(low), "threads": threads}
+           "rss_before_mb": rss0, "low_confidence": bool(reg.low_confidence), "threads": threads}
     for key, _, _ in FIGURES:
         if key in m:
             row[key] = m[key]
     row["gt_dice"] = m.get("gt_dice")
+    if reports_dir:
+        row["report"] = write_run_outputs(reports_dir, case, reg, settings, seed)
     return row
 
 
@@ -109,8 +114,6 @@ def compare(cases_dir: str | Path, out_dir: str | Path, settings: CompareSetting
 
     progress(done, total, case, method) after each run. Returns {"rows": [...], "summary": {...}}.
     """
-    from .atomic import atomic_dir
-
     cases = find_cases(cases_dir)
     out_dir = Path(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()) and not overwrite and not (out_dir / "results.json").is_file():
@@ -120,7 +123,15 @@ def compare(cases_dir: str | Path, out_dir: str | Path, settings: CompareSetting
         from .amortized.checkpoint import load_network
 
         load_network(settings.checkpoint or None)  # a bad checkpoint fails now, not after the TTO runs
-    jobs = [(str(c), m, settings.seed, settings.checkpoint, settings.threads) for c in cases for m in settings.methods]
+    with report_staging(out_dir) as staging:
+        return _compare(cases_dir, cases, out_dir, settings, progress, staging)
+
+
+def _compare(cases_dir, cases, out_dir: Path, settings: CompareSettings, progress, staging: Path) -> dict:
+    from .atomic import atomic_dir
+
+    jobs = [(str(c), m, settings.seed, settings.checkpoint, settings.threads, str(staging))
+            for c in cases for m in settings.methods]
     rows = []
     if settings.isolate:
         import multiprocessing as mp
@@ -146,7 +157,25 @@ def compare(cases_dir: str | Path, out_dir: str | Path, settings: CompareSetting
         (tmp / "table.md").write_text(markdown_table(summary, rows, settings))
         plot_boxes(rows, settings.methods, tmp / "boxplots.png")
         plot_time_accuracy(rows, settings.methods, tmp / "time_vs_accuracy.png")
+        move_runs(staging, tmp)
+        write_compare_index(tmp / "index.html", rows, settings)
     return result
+
+
+def write_compare_index(path: Path, rows: list[dict], settings: CompareSettings) -> None:
+    """index.html: one row per case and method, linking its report, beside the tables and plots."""
+    import html
+
+    from .html_report import report_link, write_index
+
+    head = ["case", "method", "Dice", "CD vis (mm)", "TRE mean (mm)", "TRE unseen (mm)", "RRE (°)", "s", "report"]
+    out = [[html.escape(r["case"]), html.escape(r["method"]), _fmt(r.get("dice"), 3),
+            _fmt(r.get("chamfer_sym_visible_mm")), _fmt(r.get("tre_mean_mm")), _fmt(r.get("tre_unseen_mean_mm")),
+            _fmt(r.get("rre_deg")), _fmt(r.get("seconds")), report_link(r["report"], "report") if r.get("report") else ""]
+           for r in rows]
+    write_index(path, "v2r compare", f"methods {html.escape(', '.join(settings.methods))}, seed {settings.seed}, "
+                f"torch threads {settings.threads}. Lengths in mm.", head, out,
+                ["boxplots.png", "time_vs_accuracy.png"], ["table.md", "results.csv", "results.json"])
 
 
 def summarise(rows: list[dict], methods) -> dict:
@@ -203,17 +232,21 @@ def markdown_table(summary: dict, rows: list[dict], settings: CompareSettings) -
     return "\n".join(lines) + "\n"
 
 
-def plot_boxes(rows: list[dict], methods, path: Path) -> None:
+def plot_boxes(rows: list[dict], methods, path: Path) -> list[str]:
+    """boxplots.png: one panel per figure that some row has, one box per method. Returns the
+    keys of the panels drawn."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    # Only the figures some case has: without ground truth there is no TRE or RRE to draw.
     keys = [f for f in FIGURES if f[0] not in ("chamfer_obs_to_surface_mm", "rte_centre_mm", "tre_seen_p95_mm",
-                                               "tre_unseen_p95_mm")]
-    cols = 5
+                                               "tre_unseen_p95_mm")
+            and any(r.get(f[0]) is not None and np.isfinite(r[f[0]]) for r in rows)]
+    cols = min(5, max(len(keys), 1))
     n_rows = math.ceil(len(keys) / cols)
-    fig, axes = plt.subplots(n_rows, cols, figsize=(3.2 * cols, 3.0 * n_rows))
+    fig, axes = plt.subplots(n_rows, cols, figsize=(3.2 * cols, 3.0 * n_rows), squeeze=False)
     for ax, (key, label, unit) in zip(axes.flat, keys):
         data = [[r[key] for r in rows if r["method"] == m and r.get(key) is not None and np.isfinite(r[key])]
                 for m in methods]
@@ -228,6 +261,7 @@ def plot_boxes(rows: list[dict], methods, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return [k for k, _, _ in keys]
 
 
 def plot_time_accuracy(rows: list[dict], methods, path: Path) -> None:

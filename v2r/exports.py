@@ -30,7 +30,7 @@ def write_transform_txt(path: str | Path, transform: Similarity) -> None:
     """``transform.txt``: the 4 × 4 homogeneous preop -> world matrix (mm) and its inverse,
     each as 4 rows of 4 numbers, with ``#`` comments (``numpy.loadtxt`` reads the 8 rows)."""
     m = transform.matrix()
-    inv = transform.inverse().matrix()
+    inv = np.linalg.inv(m)  # exact, also for a rotation orthonormal only to float32 round-off
     lines = ["# v2r registration: x_world = M @ [x_preop, 1], millimetres (world = view0's camera frame,",
              "# OpenCV axes x right, y down, z forward). M = [s R | t], the similarity of result.json's",
              "# 'transform' (the deformation Δ is not in it: see deformation.npz).",
@@ -55,8 +55,8 @@ def write_itk_transform(path: str | Path, transform: Similarity) -> None:
     ``AffineTransform_double_3_3``, Parameters = the 9 matrix entries row by row and the 3
     translations, FixedParameters = the centre (0, 0, 0).
     """
-    inv = transform.inverse()
-    a = inv.scale * inv.rotation
+    inv = np.linalg.inv(transform.matrix())
+    a, t = inv[:3, :3], inv[:3, 3]
     try:
         import SimpleITK as sitk
     except ImportError:
@@ -64,11 +64,11 @@ def write_itk_transform(path: str | Path, transform: Similarity) -> None:
     if sitk is not None:
         tx = sitk.AffineTransform(3)
         tx.SetMatrix(a.ravel().tolist())
-        tx.SetTranslation(inv.translation.tolist())
+        tx.SetTranslation(t.tolist())
         tx.SetCenter((0.0, 0.0, 0.0))
         sitk.WriteTransform(tx, str(path))
         return
-    params = " ".join(f"{x:.17g}" for x in list(a.ravel()) + list(inv.translation))
+    params = " ".join(f"{x:.17g}" for x in list(a.ravel()) + list(t))
     Path(path).write_text("#Insight Transform File V1.0\n#Transform 0\n"
                           f"Transform: {ITK_CLASS}\nParameters: {params}\nFixedParameters: 0 0 0\n")
 

@@ -216,11 +216,12 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
 
 # ---------------------------------------------------------------- plots
 
-def plot_loss(path: Path, curve: list[dict], title: str) -> None:
+def plot_loss(path: Path, curve: list[dict], title: str) -> tuple[list[str], float]:
     """loss.png: the total loss and each term per iteration (log scale), the rigid warm-up
     shaded. A term that is zero throughout is left out, and so are a term's values below
     1e-6 of its own peak (the exact zeros of the deformation terms during the warm-up, and
-    round-off floors), which would otherwise stretch the axis down to ~1e-14."""
+    round-off floors), which would otherwise stretch the axis down to ~1e-14. Returns the
+    curves drawn and the bottom of the y axis."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -239,13 +240,16 @@ def plot_loss(path: Path, curve: list[dict], title: str) -> None:
         if peak > 0:
             ax.plot(it, np.where(np.abs(vals) > 1e-6 * peak, vals, np.nan), lw=1, label=key)
     ax.set_yscale("log")
+    drawn = [ln.get_label() for ln in ax.get_lines()]
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss (unweighted terms; mm² for distances)")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     fig.savefig(path)
+    low = ax.get_ylim()[0]
     plt.close(fig)
+    return drawn, low
 
 
 # ---------------------------------------------------------------- overlays

@@ -1,0 +1,212 @@
+"""v2r warp and the files for 3D Slicer / ParaView, on a tiny TTO registration of the small case."""
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from v2r.cli import app
+from v2r.deformation import VolumeDeformation
+from v2r.transform import Similarity
+
+from conftest import cli_one_line_error
+
+
+def _warp(*args):
+    res = CliRunner().invoke(app, ["warp", *map(str, args)])
+    assert res.exit_code == 0, res.output
+    return res
+
+
+def _interior(result_dir, n=20):
+    vd = VolumeDeformation.load(result_dir / "deformation.npz")
+    return vd, vd.nodes[vd.n_surface:][:: max(1, (len(vd.nodes) - vd.n_surface) // n)][:n]
+
+
+def test_warping_preop_reproduces_warped_ply(tto_result_dir, small_case_dir, tmp_path):
+    out = tmp_path / "w.ply"
+    res = _warp(tto_result_dir, small_case_dir / "preop.ply", "--out", out)
+    assert "warning" not in res.output and "world frame, mm" in res.output
+    got = trimesh.load(out, process=False)
+    ref = trimesh.load(tto_result_dir / "warped.ply", process=False)
+    np.testing.assert_array_equal(got.faces, ref.faces)
+    assert np.abs(got.vertices - ref.vertices).max() < 0.01
+    r = json.loads((tto_result_dir / "result.json").read_text())
+    assert r["deformation"]["max_displacement_mm"] > 0.05  # a real deformation, not the rigid pose
+    assert r["deformation"]["surface_gap_to_warped_mm"] < 0.01
+
+
+def test_landmarks_csv_inside_and_outside(tto_result_dir, small_case_dir, tmp_path):
+    vd, inner = _interior(tto_result_dir, 5)
+    from v2r.mesh import outward_vertex_normals
+
+    v = np.asarray(trimesh.load(small_case_dir / "preop.ply", process=False).vertices)
+    n = outward_vertex_normals(v, vd.faces)
+    outside = v[:2] + 8.0 * n[:2]
+    rows = ["x,y,z,label"] + [f"{p[0]},{p[1]},{p[2]},inner{i}" for i, p in enumerate(inner)] \
+        + [f"{p[0]},{p[1]},{p[2]},outer{i}" for i, p in enumerate(outside)]
+    (tmp_path / "lm.csv").write_text("\n".join(rows) + "\n")
+    res = _warp(tto_result_dir, tmp_path / "lm.csv")
+    assert "warning: 2 of 7 points lie outside the preop volume" in res.output
+    out = tto_result_dir / "lm_warped.csv"
+    try:
+        lines = out.read_text().splitlines()
+    finally:
+        out.unlink()
+    assert lines[0] == "x,y,z,label" and lines[1].endswith(",inner0") and lines[-1].endswith(",outer1")
+    got = np.array([[float(c) for c in ln.split(",")[:3]] for ln in lines[1:]])
+    # Inside: the nodes' own Δ (the fit's field evaluated there when the result was written).
+    np.testing.assert_allclose(got[:5], vd.transform.apply(inner + vd.displacement[vd.n_surface:][
+        :: max(1, (len(vd.nodes) - vd.n_surface) // 5)][:5]), atol=1e-5)
+    assert np.linalg.norm(got[:5] - vd.transform.apply(inner), axis=1).max() > 0.01  # deformed, not just posed
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".stl", ".off", ".vtk", ".vtu", ".vtp", ".xyz"])
+def test_mesh_and_cloud_formats_keep_their_format(tto_result_dir, small_case_dir, tmp_path, suffix):
+    import meshio
+
+    preop = trimesh.load(small_case_dir / "preop.ply", process=False)
+    src = tmp_path / f"liver{suffix}"
+    if suffix in (".obj", ".stl", ".off"):
+        preop.export(src)
+    elif suffix == ".xyz":
+        np.savetxt(src, np.c_[preop.vertices, np.arange(len(preop.vertices))])
+    elif suffix == ".vtp":
+        from v2r.exports import write_vtp
+
+        write_vtp(src, preop.vertices, preop.faces, {"label": np.arange(len(preop.vertices), dtype=float)})
+    else:
+        meshio.write(src, meshio.Mesh(preop.vertices, [("triangle", preop.faces)]))
+    out = tmp_path / f"out{suffix}"
+    _warp(tto_result_dir, src, "--out", out)
+    from v2r.warp import read_geometry
+
+    before, after = read_geometry(src).points, read_geometry(out).points
+    vd = VolumeDeformation.load(tto_result_dir / "deformation.npz")
+    np.testing.assert_allclose(after, vd.apply(before), atol=1e-4 if suffix in (".stl", ".xyz") else 1e-6)
+    if suffix == ".xyz":
+        np.testing.assert_array_equal(np.loadtxt(out)[:, 3], np.arange(len(preop.vertices)))
+
+
+def test_point_cloud_ply_and_json(tto_result_dir, tmp_path):
+    vd, inner = _interior(tto_result_dir, 4)
+    trimesh.PointCloud(inner).export(tmp_path / "c.ply")
+    _warp(tto_result_dir, tmp_path / "c.ply", "--out", tmp_path / "cw.ply")
+    np.testing.assert_allclose(trimesh.load(tmp_path / "cw.ply").vertices, vd.apply(inner), atol=1e-4)
+    # A 3D Slicer markups file in RAS: coordinates negated in x and y against the preop file.
+    ras = inner * [-1, -1, 1]
+    doc = {"markups": [{"type": "Fiducial", "coordinateSystem": "RAS",
+                        "controlPoints": [{"label": f"T{i}", "position": p.tolist()} for i, p in enumerate(ras)]}]}
+    (tmp_path / "m.mrk.json").write_text(json.dumps(doc))
+    _warp(tto_result_dir, tmp_path / "m.mrk.json", "--out", tmp_path / "mw.json")
+    back = json.loads((tmp_path / "mw.json").read_text())["markups"][0]
+    assert back["coordinateSystem"] == "RAS" and back["controlPoints"][1]["label"] == "T1"
+    got = np.array([cp["position"] for cp in back["controlPoints"]]) * [-1, -1, 1]
+    np.testing.assert_allclose(got, vd.apply(inner), atol=1e-6)
+    (tmp_path / "p.json").write_text(json.dumps({"points": [{"x": 1.0 * inner[0, 0], "y": inner[0, 1],
+                                                             "z": inner[0, 2], "name": "a"}, inner[1].tolist()]}))
+    _warp(tto_result_dir, tmp_path / "p.json", "--out", tmp_path / "pw.json")
+    pw = json.loads((tmp_path / "pw.json").read_text())["points"]
+    assert pw[0]["name"] == "a"
+    np.testing.assert_allclose([[pw[0]["x"], pw[0]["y"], pw[0]["z"]], pw[1]], vd.apply(inner[:2]), atol=1e-6)
+
+
+def test_warp_bad_input_is_one_line(tto_result_dir, small_case_dir, tmp_path):
+    (tmp_path / "a.dxf").write_text("x")
+    assert "unknown format" in cli_one_line_error(["warp", str(tto_result_dir), str(tmp_path / "a.dxf")])
+    assert "deformation.npz" in cli_one_line_error(["warp", str(small_case_dir), str(small_case_dir / "preop.ply"),
+                                                    "--out", str(tmp_path / "x.ply")])
+    (tmp_path / "bad.csv").write_text("x,y,z\n1,2\n")
+    assert "row 2" in cli_one_line_error(["warp", str(tto_result_dir), str(tmp_path / "bad.csv"),
+                                          "--out", str(tmp_path / "o.csv")])
+    (tmp_path / "taken.ply").write_text("keep")
+    assert "--overwrite" in cli_one_line_error(["warp", str(tto_result_dir), str(small_case_dir / "preop.ply"),
+                                                "--out", str(tmp_path / "taken.ply")])
+    assert (tmp_path / "taken.ply").read_text() == "keep"
+    assert "keeps the input's format" in cli_one_line_error(["warp", str(tto_result_dir),
+                                                             str(small_case_dir / "preop.ply"), "--out",
+                                                             str(tmp_path / "o.obj")])
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+# ---------------------------------------------------------------- files for Slicer and ParaView
+
+def test_result_json_names_every_file(tto_result_dir):
+    r = json.loads((tto_result_dir / "result.json").read_text())
+    on_disk = {p.name for p in tto_result_dir.iterdir()}
+    assert set(r["files"]) == on_disk
+    assert {"deformation.npz", "deformation.vtu", "warped.vtp", "transform.txt", "transform.tfm",
+            "report.html", "loss.png"} <= on_disk
+    assert r["deformation"]["file"] == "deformation.npz" and "P1" in r["deformation"]["convention"]
+    assert "fixed" in r["transform_files"]["transform.tfm"] and "LPS" in r["transform_files"]["transform.tfm"]
+
+
+def test_transform_txt_and_itk_files_read_back(tto_result_dir):
+    import SimpleITK as sitk
+
+    from v2r.exports import read_transform_txt
+
+    r = json.loads((tto_result_dir / "result.json").read_text())
+    tf = Similarity.from_json(r["transform"])
+    m, inv = read_transform_txt(tto_result_dir / "transform.txt")
+    np.testing.assert_allclose(m, tf.matrix(), atol=1e-12)
+    np.testing.assert_allclose(m @ inv, np.eye(4), atol=1e-9)
+    itk = sitk.ReadTransform(str(tto_result_dir / "transform.tfm"))
+    p = np.array([12.0, -30.0, 45.0])
+    # ITK's direction: fixed (world) -> moving (preop).
+    np.testing.assert_allclose(itk.TransformPoint(tf.apply(p[None])[0].tolist()), p, atol=1e-9)
+
+
+def test_itk_text_without_simpleitk_matches_its_writer(tmp_path, monkeypatch):
+    import builtins
+
+    import SimpleITK as sitk
+
+    from v2r.exports import write_itk_transform
+
+    tf = Similarity(0.97, np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0] * [1, 1, 1], [5, 6, 7])
+    if np.linalg.det(tf.rotation) < 0:
+        tf = Similarity(0.97, -tf.rotation, tf.translation)
+    write_itk_transform(tmp_path / "lib.tfm", tf)
+    real = builtins.__import__
+
+    def no_sitk(name, *a, **k):
+        if name == "SimpleITK":
+            raise ImportError(name)
+        return real(name, *a, **k)
+    monkeypatch.setattr(builtins, "__import__", no_sitk)
+    write_itk_transform(tmp_path / "hand.tfm", tf)
+    monkeypatch.undo()
+    a, b = sitk.ReadTransform(str(tmp_path / "lib.tfm")), sitk.ReadTransform(str(tmp_path / "hand.tfm"))
+    for p in ([0, 0, 0], [10, -20, 30]):
+        np.testing.assert_allclose(a.TransformPoint(p), b.TransformPoint(p), atol=1e-9)
+
+
+def test_vtu_and_vtp_read_back_with_meshio_and_vtk(tto_result_dir):
+    import meshio
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader, vtkXMLUnstructuredGridReader
+
+    vd = VolumeDeformation.load(tto_result_dir / "deformation.npz")
+    m = meshio.read(tto_result_dir / "deformation.vtu")
+    np.testing.assert_array_equal(m.points, vd.nodes)
+    np.testing.assert_array_equal(m.cells_dict["tetra"], vd.tets)
+    np.testing.assert_array_equal(m.point_data["displacement_mm"], vd.displacement)
+    r = vtkXMLUnstructuredGridReader()
+    r.SetFileName(str(tto_result_dir / "deformation.vtu"))
+    r.Update()
+    grid = r.GetOutput()
+    assert grid.GetNumberOfCells() == len(vd.tets) and grid.GetCellType(0) == 10  # VTK_TETRA
+    np.testing.assert_allclose(vtk_to_numpy(grid.GetPointData().GetArray("displacement_mm")), vd.displacement)
+    p = vtkXMLPolyDataReader()
+    p.SetFileName(str(tto_result_dir / "warped.vtp"))
+    p.Update()
+    poly = p.GetOutput()
+    ref = trimesh.load(tto_result_dir / "warped.ply", process=False)
+    np.testing.assert_allclose(vtk_to_numpy(poly.GetPoints().GetData()), ref.vertices, atol=1e-6)
+    cells = vtk_to_numpy(poly.GetPolys().GetConnectivityArray()).reshape(-1, 3)
+    np.testing.assert_array_equal(cells, ref.faces)
+    d = vtk_to_numpy(poly.GetPointData().GetArray("displacement_mm"))
+    np.testing.assert_allclose(d, vd.displacement[: vd.n_surface], atol=1e-6)

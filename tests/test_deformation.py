@@ -117,3 +117,17 @@ def test_cpd_field_reproduces_its_vertices(small_case):
     r = fit_cpd_field(small_case, small_case.gt.transform, CPDSettings(max_points=300, max_iterations=10))
     v = np.asarray(small_case.preop.vertices)
     np.testing.assert_allclose(small_case.gt.transform.apply(v + r.displacement_at(v)), r.warped, atol=1e-8)
+
+
+def test_target_tre_through_the_volume_deformation(affine):
+    from v2r.metrics import target_tre
+
+    vd, field = affine
+    targets = _interior_points(vd, 50, seed=3)
+    true = TF.apply(targets + field(targets))
+    t = target_tre(vd.apply(targets), true)
+    assert t["targets"] == 50 and t["target_tre_max_mm"] < 1e-6
+    shifted = target_tre(vd.apply(targets), true + [3.0, 4.0, 0.0])
+    assert shifted["target_tre_mean_mm"] == pytest.approx(5.0) and shifted["target_tre_p95_mm"] == pytest.approx(5.0)
+    with pytest.raises(ValueError):
+        target_tre(true[:3], true)

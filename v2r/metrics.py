@@ -16,6 +16,8 @@ Every figure carries its exact definition in its name (``result.json`` keys):
   (SOFA's liver2 sits 1.4 m from it, where 0.1° of rotation error is 2.5 mm), so
   ``rte_centre_mm`` = ‖T(c) − T_gt(c)‖ at the preop bounding-box centre c is reported too.
 - ``tre_*``: per-vertex distance between the registered and the true deformed liver.
+- ``target_tre_*``: distance between predicted and true positions of subsurface targets
+  (:func:`target_tre`).
 """
 
 from __future__ import annotations
@@ -167,6 +169,22 @@ def tre(warped: np.ndarray, deformed: np.ndarray, seen: np.ndarray | None = None
         seen = np.asarray(seen, bool)
         out |= _summary(d[seen], "tre_seen") | _summary(d[~seen], "tre_unseen")
         out["seen_vertex_fraction"] = float(seen.mean())
+    return out
+
+
+def target_tre(predicted: np.ndarray, true: np.ndarray) -> dict[str, float]:
+    """TRE of subsurface targets: predicted (N, 3) and true (N, 3) positions, world frame, mm,
+    in the same order. The prediction should come from the registration's volume
+    deformation, ``VolumeDeformation.build(...).apply(targets_preop)`` (:mod:`v2r.deformation`,
+    the implementation ``v2r warp`` uses), so the benchmark scores what a user would get.
+    Returns ``target_tre_{mean,median,p95,max}_mm`` and ``targets`` (N)."""
+    p, t = np.asarray(predicted, dtype=np.float64), np.asarray(true, dtype=np.float64)
+    if p.shape != t.shape or p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"predicted {p.shape} and true {t.shape} must be the same (N, 3)")
+    d = np.linalg.norm(p - t, axis=1)
+    out = _summary(d, "target_tre")
+    out["target_tre_max_mm"] = float(d.max()) if len(d) else float("nan")
+    out["targets"] = int(len(d))
     return out
 
 

@@ -131,3 +131,18 @@ def test_target_tre_through_the_volume_deformation(affine):
     assert shifted["target_tre_mean_mm"] == pytest.approx(5.0) and shifted["target_tre_p95_mm"] == pytest.approx(5.0)
     with pytest.raises(ValueError):
         target_tre(true[:3], true)
+
+
+def test_delaunay_fallback_keeps_the_surface_exact(liver_mesh, monkeypatch, affine):
+    """A surface TetGen refuses gets the carved Delaunay mesh: the vertices still map exactly
+    (through the triangles) and interior nodes carry their own values."""
+    import v2r.deformation as d
+
+    _, field = affine
+    monkeypatch.setattr(d, "_tetgen_exact", lambda *a: None)
+    monkeypatch.setattr(d, "_MESHES", type(d._MESHES)())
+    vd = VolumeDeformation.build(liver_mesh.vertices, liver_mesh.faces, TF, field)
+    v = np.asarray(liver_mesh.vertices)
+    np.testing.assert_allclose(vd.apply(v), TF.apply(v + field(v)), atol=1e-5)
+    inner = vd.nodes[len(v):][::50]
+    np.testing.assert_allclose(vd.displacement_at(inner)[0], field(inner), atol=1e-9)

@@ -1,7 +1,8 @@
-"""Outputs of ``v2r register``: result.json, warped.ply, rigid.ply, one overlay per view.
+"""Outputs of ``v2r register``: result.json, the meshes, the volume deformation, the
+transform files, one overlay per view, loss.png and report.html (``OUTPUT_FILES``).
 
 Written through :func:`v2r.atomic.atomic_dir`, so an output folder is complete or absent.
-See docs/case-format.md ("Outputs"). Lengths in mm, angles in degrees.
+See docs/outputs.md and docs/case-format.md ("Outputs"). Lengths in mm, angles in degrees.
 """
 
 from __future__ import annotations

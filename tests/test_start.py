@@ -81,7 +81,8 @@ def test_from_the_true_pose_a_small_fem_case_does_not_get_worse(fem_case):
     """The default fit started exactly at the true rigid pose (``v2r bench --init truth``)
     ends no worse than that pose by more than 0.5 mm of mean TRE, on the surface and at the
     subsurface targets."""
-    from v2r.metrics import target_errors
+    from v2r.deformation import VolumeDeformation
+    from v2r.metrics import target_tre
 
     s = load_pipeline("tto")
     s = replace(s, tto=small_tto(s.tto))
@@ -90,9 +91,11 @@ def test_from_the_true_pose_a_small_fem_case_does_not_get_worse(fem_case):
     reg = register(fem_case, s, 0, rigid=(truth, 0.0))
     end = evaluate(fem_case, reg.warped_vertices, reg.transform)
     assert end["tre_mean_mm"] <= start["tre_mean_mm"] + 0.5, (start["tre_mean_mm"], end["tre_mean_mm"])
-    t0 = target_errors(fem_case, fem_case.gt.transform, np.zeros_like)
-    t1 = target_errors(fem_case, reg.transform, reg.displacement_at)
-    assert t1["targets"] >= 50 and t1["tre_target_mean_mm"] <= t0["tre_target_mean_mm"] + 0.5, (t0, t1)
+    gt, faces = fem_case.gt, fem_case.preop.faces
+    t0 = target_tre(gt.transform.apply(gt.targets), gt.targets_deformed)
+    vd = VolumeDeformation.build(fem_case.preop.vertices, faces, reg.transform, reg.displacement_at)
+    t1 = target_tre(vd.apply(gt.targets), gt.targets_deformed)
+    assert t1["targets"] >= 50 and t1["target_tre_mean_mm"] <= t0["target_tre_mean_mm"] + 0.5, (t0, t1)
 
 
 def _flipped(tf: Similarity, centre: np.ndarray) -> Similarity:

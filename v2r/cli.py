@@ -219,6 +219,26 @@ def register(
         raise typer.Exit(3)
 
 
+@app.command()
+@cli_errors
+def warp(
+    result_dir: Path = typer.Argument(..., help="a v2r register output folder (holds deformation.npz)"),
+    input_path: Path = typer.Argument(..., metavar="INPUT", help="geometry in the preop frame, mm: mesh or cloud "
+                                      "(.ply .obj .stl .off .vtk .vtu .vtp .xyz), landmarks .csv (x,y,z[,label]) "
+                                      "or .json"),
+    out: Optional[Path] = typer.Option(None, help="output file, same format (default "
+                                                  "RESULT_DIR/<stem>_warped<suffix>)"),
+    overwrite: bool = typer.Option(False, help="replace OUT if it exists"),
+):
+    """Map preop geometry (tumour, vessels, landmarks) through the registration: rigid part and deformation."""
+    from .warp import warp_file
+
+    r = warp_file(result_dir, input_path, out, overwrite)
+    if r.warning:
+        typer.echo(f"warning: {r.warning}", err=True)
+    typer.echo(f"warped {r.n_points} points of {input_path} -> {r.out} (world frame, mm)")
+
+
 class _StageBars:
     """One progress bar per training stage, its label showing the running loss."""
 
@@ -305,7 +325,8 @@ def compare(
     run(cases_dir, out_dir, s, lambda done, total, case, method: typer.echo(
         f"v2r compare: [{done}/{total}] {case} {method}", err=True), overwrite)
     typer.echo((out_dir / "table.md").read_text())
-    typer.echo(f"wrote {out_dir}: table.md, results.csv, results.json, boxplots.png, time_vs_accuracy.png")
+    typer.echo(f"wrote {out_dir}: table.md, results.csv, results.json, boxplots.png, time_vs_accuracy.png, "
+               "index.html, cases/")
 
 
 @app.command()
@@ -323,9 +344,11 @@ def bench(
     init: str = typer.Option("seed", help="seed | truth: start every pipeline from its rigid seed, or exactly "
                                           "at gt/transform.json (the error of the fit alone; the 'rigid' row is "
                                           "then the true pose)"),
+    reports: bool = typer.Option(True, help="also write every run's outputs (report.html, ...) under "
+                                            "OUT/cases/ and an index.html linking them"),
 ):
     """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory."""
-    from .bench import find_cases, markdown, run_bench, summarize, write_tables
+    from .bench import find_cases, markdown, report_staging, run_bench, summarize, write_tables
     from .pipeline import load_pipeline
 
     if init not in ("seed", "truth"):
@@ -346,15 +369,16 @@ def bench(
                    + ", ".join(f"{r['pipeline']} TRE {r.get('tre_mean_mm', float('nan')):.2f} mm "
                                f"{r['seconds']:.1f} s" for r in last), err=True)
 
-    rows = run_bench(cases, settings, seed, workers, threads, bounds, progress, init=init)
-    summary = summarize(rows, "rigid" if "rigid" in [s.name for s in settings] else None)
-    header = (f"# v2r bench\n\n`v2r bench {cases_dir} " + " ".join(f"--pipeline {p}" for p in pipeline)
-              + f" --seed {seed} --workers {workers} --threads {threads}" + (" --bounds" if bounds else "")
-              + (f" --limit {limit}" if limit else "") + (f" --init {init}" if init != "seed" else "")
-              + f"`: {len(cases)} cases. Lengths in mm.")
-    write_tables(out, rows, summary, header)
+    with report_staging(out if reports else None) as staging:
+        rows = run_bench(cases, settings, seed, workers, threads, bounds, progress, init=init, reports_dir=staging)
+        summary = summarize(rows, "rigid" if "rigid" in [s.name for s in settings] else None)
+        header = (f"# v2r bench\n\n`v2r bench {cases_dir} " + " ".join(f"--pipeline {p}" for p in pipeline)
+                  + f" --seed {seed} --workers {workers} --threads {threads}" + (" --bounds" if bounds else "")
+                  + (f" --limit {limit}" if limit else "") + (f" --init {init}" if init != "seed" else "")
+                  + f"`: {len(cases)} cases. Lengths in mm.")
+        write_tables(out, rows, summary, header, reports=staging)
     typer.echo(markdown(summary, [])[: markdown(summary, []).find("\n\n| case")])
-    typer.echo(f"wrote {out}/bench.md, bench.csv, bench.json")
+    typer.echo(f"wrote {out}/bench.md, bench.csv, bench.json" + (", index.html, cases/" if reports else ""))
 
 
 # `import` is a Python keyword, so the group is a sub-app registered under that name.

@@ -16,6 +16,8 @@ Every figure carries its exact definition in its name (``result.json`` keys):
   (SOFA's liver2 sits 1.4 m from it, where 0.1° of rotation error is 2.5 mm), so
   ``rte_centre_mm`` = ‖T(c) − T_gt(c)‖ at the preop bounding-box centre c is reported too.
 - ``tre_*``: per-vertex distance between the registered and the true deformed liver.
+- ``target_tre_*``: distance between predicted and true positions of subsurface targets
+  (:func:`target_tre`).
 """
 
 from __future__ import annotations
@@ -170,34 +172,20 @@ def tre(warped: np.ndarray, deformed: np.ndarray, seen: np.ndarray | None = None
     return out
 
 
-def interpolated_displacement(preop_vertices: np.ndarray, displacement: np.ndarray, k: int = 8):
-    """Δ at any preop points from Δ known at the vertices only (V, 3) mm: inverse-distance
-    weights over the ``k`` nearest vertices. The stand-in for fits that do not define their
-    deformation inside the volume; returns a function (N, 3) preop mm -> (N, 3) mm."""
-    from scipy.spatial import cKDTree
-
-    tree = cKDTree(np.asarray(preop_vertices, dtype=np.float64))
-    disp = np.asarray(displacement, dtype=np.float64)
-
-    def at(points):
-        d, i = tree.query(np.asarray(points, dtype=np.float64), k=min(k, len(disp)))
-        w = 1.0 / np.maximum(d, 1e-6) ** 2
-        return (disp[i] * w[..., None]).sum(1) / w.sum(1, keepdims=True)
-    return at
-
-
-def target_errors(case, transform: Similarity, displacement_at) -> dict:
-    """TRE at the subsurface targets of ``case.gt`` (tumour / vessel stand-ins), mm.
-
-    The registered target is ``transform.apply(t + Δ(t))`` with Δ = ``displacement_at``
-    (preop frame, mm), the same map as the registered surface. Empty if the case has no targets."""
-    if case.gt is None or case.gt.targets is None:
-        return {}
-    t = np.asarray(case.gt.targets, dtype=np.float64)
-    d = np.zeros_like(t) if displacement_at is None else np.asarray(displacement_at(t), dtype=np.float64)
-    e = np.linalg.norm(transform.apply(t + d) - case.gt.targets_deformed, axis=1)
-    return {"tre_target_mean_mm": float(e.mean()), "tre_target_p95_mm": float(np.percentile(e, 95)),
-            "targets": int(len(e))}
+def target_tre(predicted: np.ndarray, true: np.ndarray) -> dict[str, float]:
+    """TRE of subsurface targets: predicted (N, 3) and true (N, 3) positions, world frame, mm,
+    in the same order. The prediction should come from the registration's volume
+    deformation, ``VolumeDeformation.build(...).apply(targets_preop)`` (:mod:`v2r.deformation`,
+    the implementation ``v2r warp`` uses), so the benchmark scores what a user would get.
+    Returns ``target_tre_{mean,median,p95,max}_mm`` and ``targets`` (N)."""
+    p, t = np.asarray(predicted, dtype=np.float64), np.asarray(true, dtype=np.float64)
+    if p.shape != t.shape or p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"predicted {p.shape} and true {t.shape} must be the same (N, 3)")
+    d = np.linalg.norm(p - t, axis=1)
+    out = _summary(d, "target_tre")
+    out["target_tre_max_mm"] = float(d.max()) if len(d) else float("nan")
+    out["targets"] = int(len(d))
+    return out
 
 
 def evaluate(case, warped: np.ndarray, transform: Similarity | None = None, reference: dict | None = None) -> dict:

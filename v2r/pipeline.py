@@ -76,6 +76,9 @@ class Registration:
     timings: seconds per stage. confidence: the rigid seed's confidence figure (JSON-ready).
     warnings: what the user must know (low confidence, sparse clouds). extra: mode-specific
     JSON-ready details. rigid_seed: the full rigid-seed result (candidates, counts).
+    displacement_at: the mode's Δ anywhere, (N, 3) preop points mm -> (N, 3) Δ mm, so that
+    ``transform(x + Δ(x))`` maps preop geometry (:class:`v2r.deformation.VolumeDeformation`);
+    None when there is no deformation (the rigid pipeline).
     """
 
     mode: str
@@ -103,8 +106,8 @@ class Fit:
     """What a mode's fit returns: warped (V, 3) world mm; transform: its refined rigid part
     (None = the seed's); extra: JSON-ready details; warnings: for the user. displacement_at:
     the deformation as a function (N, 3) preop points, mm -> (N, 3) Δ, mm, inside the volume
-    too, with ``warped = transform.apply(vertices + Δ(vertices))``; None where the mode gives
-    Δ at the vertices only. doubts: reasons the result may be wrong (they make it low-confidence)."""
+    too, with ``warped = transform.apply(vertices + Δ(vertices))``; None = no deformation.
+    doubts: reasons the result may be wrong (they make it low-confidence)."""
 
     warped: np.ndarray
     transform: Optional[Similarity] = None
@@ -116,7 +119,7 @@ class Fit:
 
 def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
     """The rigid pipeline stops at the seed: warped = rigid."""
-    return Fit(seed_result.transform.apply(case.preop.vertices), displacement_at=np.zeros_like)
+    return Fit(seed_result.transform.apply(case.preop.vertices))
 
 
 def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
@@ -190,9 +193,10 @@ def _tto_fit(r, extra: dict | None = None) -> Fit:
 
 def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
     """Non-rigid Coherent Point Drift from the rigid seed (v2r.peers, the benchmark's peer)."""
-    from .peers import fit_cpd
+    from .peers import fit_cpd_field
 
-    return Fit(fit_cpd(case, seed_result.transform, settings.cpd, seed))
+    r = fit_cpd_field(case, seed_result.transform, settings.cpd, seed)
+    return Fit(r.warped, displacement_at=r.displacement_at)
 
 
 def _amortized_network(settings: PipelineSettings):
@@ -224,7 +228,8 @@ def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, pro
     from .amortized.register import amortized_fit
 
     fit = amortized_fit(case, _amortized_network(settings), seed_result)
-    return Fit(fit.warped, extra={"amortized": _amortized_extra(settings, seed_result, fit.seconds)})
+    return Fit(fit.warped, extra={"amortized": _amortized_extra(settings, seed_result, fit.seconds)},
+               displacement_at=fit.displacement_at)
 
 
 def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:

@@ -31,7 +31,7 @@ class TTOResult:
     resolution. depth_corrections: per view {scale, tilt_x, tilt_y}. stopped: why the
     loop ended. diverged: True when a NaN or an exploding Δ stopped it.
     displacement_at: a function (N, 3) preop points, mm -> (N, 3) Δ there, mm, defined inside
-    the volume too (None for ``deformation = "nodes"``, whose link is to the surface only)."""
+    the volume too (:meth:`v2r.tto.problem.Problem.displacement_at`)."""
 
     transform: Similarity
     warped: np.ndarray
@@ -134,7 +134,7 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
         warped = problem.warped()
     return TTOResult(problem.transform(), warped, displacement, curve, len(curve), stopped, diverged,
                      splat_dice, problem.depth.to_json(), time.perf_counter() - t_start,
-                     problem.displacement_at if s.deformation == "siren" else None)
+                     problem.displacement_at)
 
 
 def _snapshot(*modules):

@@ -307,11 +307,21 @@ class Problem:
         return self.refine(warp(self.vertices, d, self.s0, self.r0, self.t0)).double().numpy()
 
     def displacement_at(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) Δ at any preop points (inside the volume too), preop frame mm; only for
-        ``deformation = "siren"`` (the node model's link is to the surface)."""
+        """(N, 3) Δ at any preop points (N, 3) mm, inside the volume too, preop frame mm.
+
+        "siren": the field at the points, with the module's own rigid-part removal (its
+        rigid part comes from the nodes or anchor points, not from the query points).
+        "nodes": the node displacements interpolated in the elastic model's tet mesh
+        (:func:`v2r.elastic.surface_link`, which extrapolates linearly a little outside it).
+        The initial displacement Δ₀ is added as in the loss."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        interp = None
+        if self.deform.kind == "nodes":
+            from ..elastic import surface_link
+
+            interp = sparse_torch(surface_link(p, self.elastic.nodes, self.elastic.tets)[0])
         with torch.no_grad():
-            p = np.asarray(points, dtype=np.float64)
-            d, _ = self.deform(torch.as_tensor(p, dtype=torch.float32))
+            d, _ = self.deform(torch.as_tensor(p, dtype=torch.float32), interp)
             if self.initial_displacement is not None:
                 d = d + torch.as_tensor(np.asarray(self.initial_displacement(p)), dtype=torch.float32)
-            return d.double().numpy()
+        return d.double().numpy()

@@ -1,0 +1,93 @@
+"""The issue-12 accuracy figures from two ``v2r bench`` runs over the same cases: one with
+``--init truth`` (the fit alone, started exactly at the true rigid pose) and one from each
+pipeline's own rigid seed (with ``--bounds``).
+
+    v2r bench CASES --init truth --pipeline rigid --pipeline tto ... --out bench-out/truth
+    v2r bench CASES --bounds --pipeline rigid --pipeline tto ... --out bench-out/seed
+    python -m benchmarks.accuracy bench-out/truth bench-out/seed
+
+Prints, per pipeline: from the truth, the mean surface / target TRE as a ratio of the true
+pose's and the cases worse than it by more than 0.5 mm; from the seed, the same against the
+seed on the cases whose seed is sound (RRE < 10°), the gross seed failures repaired (final
+RRE < 10°) and, of those not repaired, how many are flagged low-confidence; and the mean TRE
+over all cases against the aim (halfway from the true pose's TRE to the normal-only
+information bound). Lengths in mm.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+GROSS_DEG = 10.0
+TOLERANCE_MM = 0.5
+
+
+def rows(folder: Path) -> list[dict]:
+    return json.loads((Path(folder) / "bench.json").read_text())["rows"]
+
+
+def by(rows_: list[dict], pipeline: str) -> dict[str, dict]:
+    return {r["case"]: r for r in rows_ if r["pipeline"] == pipeline and "error" not in r}
+
+
+def target(r: dict):
+    """A row's mean target TRE (bench.json rows before the merge named it tre_target_mean_mm)."""
+    return r.get("target_tre_mean_mm", r.get("tre_target_mean_mm"))
+
+
+def mean(xs) -> float:
+    xs = [x for x in xs if x is not None and np.isfinite(x)]
+    return float(np.mean(xs)) if xs else float("nan")
+
+
+def report(truth_dir: Path, seed_dir: Path) -> str:
+    tr, sd = rows(truth_dir), rows(seed_dir)
+    pipelines = [p for p in dict.fromkeys(r["pipeline"] for r in sd) if p not in ("rigid", "bound")]
+    truth_pose, seed = by(tr, "rigid"), by(sd, "rigid")
+    bounds = {r["case"]: r for r in sd if r["pipeline"] == "bound"}
+    cases = sorted(set(truth_pose) & set(seed))
+    sound = [c for c in cases if seed[c]["rre_deg"] < GROSS_DEG]
+    gross = [c for c in cases if c not in sound]
+    t_true = mean(truth_pose[c]["tre_mean_mm"] for c in cases)
+    b_norm = mean(bounds[c]["bound_normal_tre_mean_mm"] for c in cases if c in bounds)
+    aim = 0.5 * (t_true + b_norm)
+    out = [f"{len(cases)} cases ({len(sound)} with a sound seed, {len(gross)} gross seed failures: "
+           f"{', '.join(gross) or 'none'}). True rigid pose: surface TRE {t_true:.2f} mm, targets "
+           f"{mean(target(truth_pose[c]) for c in cases):.2f} mm; seed (sound cases) "
+           f"{mean(seed[c]['tre_mean_mm'] for c in sound):.2f} mm; normal-only bound {b_norm:.2f} mm; "
+           f"aim (halfway) {aim:.2f} mm.", "",
+           "| pipeline | from truth: TRE | / true pose | targets / true pose | worse > 0.5 mm | from seed (sound): TRE "
+           "| / seed | targets / seed | worse > 0.5 mm | gross repaired | unrepaired flagged | all cases: TRE | "
+           "targets | vs aim |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for p in pipelines:
+        ft, fs = by(tr, p), by(sd, p)
+        ct = [c for c in cases if c in ft]
+        cs = [c for c in sound if c in fs]
+        tt = mean(ft[c]["tre_mean_mm"] for c in ct)
+        ratio_t = tt / mean(truth_pose[c]["tre_mean_mm"] for c in ct)
+        tgt_t = mean(target(ft[c]) for c in ct) / mean(target(truth_pose[c]) for c in ct)
+        worse_t = sum(ft[c]["tre_mean_mm"] > truth_pose[c]["tre_mean_mm"] + TOLERANCE_MM for c in ct)
+        ts = mean(fs[c]["tre_mean_mm"] for c in cs)
+        ratio_s = ts / mean(seed[c]["tre_mean_mm"] for c in cs)
+        tgt_s = mean(target(fs[c]) for c in cs) / mean(target(seed[c]) for c in cs)
+        worse_s = sum(fs[c]["tre_mean_mm"] > seed[c]["tre_mean_mm"] + TOLERANCE_MM for c in cs)
+        repaired = [c for c in gross if c in fs and fs[c]["rre_deg"] < GROSS_DEG]
+        unrepaired = [c for c in gross if c in fs and c not in repaired]
+        flagged = sum(bool(fs[c].get("low_confidence")) for c in unrepaired)
+        ta = mean(fs[c]["tre_mean_mm"] for c in cases if c in fs)
+        tga = mean(target(fs[c]) for c in cases if c in fs)
+        out.append(f"| {p} | {tt:.2f} | {ratio_t:.3f} | {tgt_t:.3f} | {worse_t}/{len(ct)} | {ts:.2f} | {ratio_s:.3f} | "
+                   f"{tgt_s:.3f} | {worse_s}/{len(cs)} | {len(repaired)}/{len(gross)} | {flagged}/{len(unrepaired)} | "
+                   f"{ta:.2f} | {tga:.2f} | {ta - aim:+.2f} |")
+    return "\n".join(out) + "\n"
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 3:
+        sys.exit("usage: python -m benchmarks.accuracy TRUTH_BENCH_DIR SEED_BENCH_DIR")
+    print(report(Path(sys.argv[1]), Path(sys.argv[2])))

@@ -125,3 +125,17 @@ def test_a_flipped_seed_with_no_alternative_is_flagged(small_case):
     reg = register(small_case, s, 0, rigid=(seed, 0.0))
     assert reg.low_confidence and reg.confidence["reasons"], reg.confidence
     assert any("low-confidence" in w for w in reg.warnings)
+
+
+def test_a_distinct_pose_that_ties_on_residual_and_inliers_is_ambiguous_whatever_its_dice():
+    """A pose 45° away that fits the points as well is a doubt even when the masks favour the
+    winner a little (Dice barely moves under gross errors); a rival that fits clearly worse is not."""
+    from v2r.rigid.seed import Candidate, RigidSettings, _rival
+
+    s = RigidSettings()
+    r = rotation_from_axis_angle(np.radians(45.0) * np.array([0.0, 0.0, 1.0]))
+    win = Candidate(Similarity(1.0, np.eye(3), np.zeros(3)), 1.75, 0.82, 0.970, 1.0)
+    tied = Candidate(Similarity(1.0, r, np.zeros(3)), 1.77, 0.815, 0.935, 1.0)
+    worse = Candidate(Similarity(1.0, r, np.zeros(3)), 2.40, 0.70, 0.935, 1.0)
+    assert _rival(win, [tied], s) == pytest.approx(45.0, abs=1e-6)
+    assert _rival(win, [worse], s) is None

@@ -60,7 +60,9 @@ class RigidSettings:
       best silhouette wins. Low confidence when the inlier ratio (within ``inlier_mm``)
       is under ``min_inlier_ratio``, the silhouette Dice under ``min_dice``, the trimmed
       RMS over ``max_rms_mm``, or another pose ≥ ``ambiguous_deg`` away ties on residual
-      and comes within ``ambiguous_dice`` of the winner's Dice. A low-confidence seed is
+      and comes within ``ambiguous_dice`` of the winner's Dice or within
+      ``ambiguous_inliers`` of its inlier ratio (Dice barely moves under a gross error:
+      a pose 45° off can lose only 0.035 of it). A low-confidence seed is
       searched again with ``retry_budget`` × the samples (0 = never).
     """
 
@@ -112,6 +114,7 @@ class RigidSettings:
     max_rms_mm: float = 3.0
     ambiguous_deg: float = 10.0
     ambiguous_dice: float = 0.02
+    ambiguous_inliers: float = 0.03
     retry_budget: float = 4.0
 
     def __post_init__(self):
@@ -369,7 +372,8 @@ def _doubts(best: Candidate, others: list[Candidate], n_obs: int, n_matches: int
         reasons.append(f"trimmed RMS {best.rms_mm:.2f} mm > {s.max_rms_mm:.2f} mm")
     rival = _rival(best, others, s)
     if rival is not None:
-        reasons.append(f"ambiguous: another pose {rival:.0f} deg away fits about as well (residual and masks)")
+        reasons.append(f"ambiguous: another pose {rival:.0f} deg away fits about as well (residual, and masks or "
+                       "inliers)")
     return reasons
 
 
@@ -477,11 +481,14 @@ def seed_from(case, transform: Similarity, settings: RigidSettings = RigidSettin
 
 def _rival(winner: Candidate, others: list[Candidate], s: RigidSettings) -> float | None:
     """The rotation (degrees) to the nearest candidate that is a different pose
-    (≥ ``ambiguous_deg``) yet ties with the winner on residual and silhouette; None if none."""
+    (≥ ``ambiguous_deg``) yet ties with the winner on residual and on silhouette or inliers;
+    None if none."""
     from .prosac import rotation_angle_deg
 
     angles = [rotation_angle_deg(winner.transform.rotation, c.transform.rotation) for c in others
-              if c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio) and c.dice >= winner.dice - s.ambiguous_dice]
+              if c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio)
+              and (c.dice >= winner.dice - s.ambiguous_dice
+                   or abs(c.inlier_ratio - winner.inlier_ratio) <= s.ambiguous_inliers)]
     angles = [a for a in angles if a >= s.ambiguous_deg]
     return min(angles) if angles else None
 

@@ -377,6 +377,19 @@ def _doubts(best: Candidate, others: list[Candidate], n_obs: int, n_matches: int
     return reasons
 
 
+def _setup(case, s: RigidSettings, rng: np.random.Generator):
+    """What every seed works on: the centred model, the voxel (mm), the merged filtered
+    observations (points, origins, view index) and the judge of poses."""
+    verts = np.asarray(case.preop.vertices, dtype=np.float64)
+    faces = np.asarray(case.preop.faces, dtype=np.int64)
+    centre = verts.mean(0)
+    voxel = float(np.linalg.norm(np.ptp(verts, 0))) * s.voxel_fraction
+    vc = verts - centre
+    model = _Model(centre, vc, faces, ModelSurface(vc, faces, s.surface_spacing_voxels * voxel, rng))
+    obs = _observations(case, s)
+    return model, voxel, obs, _Judge(case, model, obs[0], voxel, s)
+
+
 def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
                matches: ExternalMatches | None = None) -> RigidSeed:
     """Register the preop liver rigidly (similarity, bounded scale) to the case's observations.
@@ -398,14 +411,7 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
 
-    verts = np.asarray(case.preop.vertices, dtype=np.float64)
-    faces = np.asarray(case.preop.faces, dtype=np.int64)
-    centre = verts.mean(0)
-    voxel = float(np.linalg.norm(np.ptp(verts, 0))) * s.voxel_fraction
-    vc = verts - centre
-    model = _Model(centre, vc, faces, ModelSurface(vc, faces, s.surface_spacing_voxels * voxel, rng))
-    q, origins, which = _observations(case, s)
-    judge = _Judge(case, model, q, voxel, s)
+    model, voxel, (q, origins, which), judge = _setup(case, s, rng)
     timings["observations"] = time.perf_counter() - t0
 
     weak = [(Similarity(1.0, np.eye(3), q.mean(0)), 0.0)]  # the liver centre on the observations' centroid
@@ -463,15 +469,8 @@ def seed_from(case, transform: Similarity, settings: RigidSettings = RigidSettin
     s = settings
     rng = np.random.default_rng(seed)
     t0 = time.perf_counter()
-    verts = np.asarray(case.preop.vertices, dtype=np.float64)
-    faces = np.asarray(case.preop.faces, dtype=np.int64)
-    centre = verts.mean(0)
-    voxel = float(np.linalg.norm(np.ptp(verts, 0))) * s.voxel_fraction
-    vc = verts - centre
-    model = _Model(centre, vc, faces, ModelSurface(vc, faces, s.surface_spacing_voxels * voxel, rng))
-    q, _, _ = _observations(case, s)
-    judge = _Judge(case, model, q, voxel, s)
-    pose = transform.compose(Similarity(1.0, np.eye(3), centre))  # the centred model's pose
+    model, voxel, (q, _, _), judge = _setup(case, s, rng)
+    pose = transform.compose(Similarity(1.0, np.eye(3), model.centre))  # the centred model's pose
     best = judge.polish(pose, 0.0) if refine else judge.candidate(pose, judge.polish_obs, 0.0)
     reasons = _doubts(best, [], len(q), None, s)
     timings = {"total": time.perf_counter() - t0}

@@ -9,7 +9,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = ROOT / "cases"
-SHARED_DATA = ROOT.parent / "shared" / "data"
+DATA = Path(__file__).resolve().parent / "data"  # third-party files the tests need (README.md there)
 LIVER = CASES / "p2ilf-rigid" / "preop.ply"
 
 
@@ -27,12 +27,12 @@ def cli_one_line_error(args) -> str:
     return lines[0]
 
 
-def shared_mesh(rel: str) -> Path:
-    """A mesh from ../shared/data; tests that need it fail loudly if it is missing."""
-    p = SHARED_DATA / rel
-    if not p.exists():
-        pytest.fail(f"{p} is missing: the real liver meshes of ../shared/data are needed for this test")
+def data_file(rel: str) -> Path:
+    """A file shipped under tests/data (licence and SOURCE.txt beside it)."""
+    p = DATA / rel
+    assert p.is_file(), f"{p} is missing from the repository"
     return p
+
 
 
 @pytest.fixture(scope="session")

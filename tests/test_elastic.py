@@ -6,7 +6,7 @@ from v2r import elastic as el
 from v2r.field import rigid_part
 from v2r.mesh import outward_vertex_normals
 
-from conftest import shared_mesh
+from conftest import data_file
 
 
 @pytest.fixture(scope="module")
@@ -285,7 +285,7 @@ def test_a_self_intersecting_surface_falls_back_to_decimation(tmp_path, monkeypa
     """The SOFA liver has self-intersections TetGen refuses; the decimated surface is accepted."""
     from v2r.case import load_mesh
 
-    mesh = load_mesh(shared_mesh("sofa-liver/liver-smooth.obj"), 200.0 / 6.39)
+    mesh = load_mesh(data_file("sofa-liver/liver-smooth.obj"), 200.0 / 6.39)
     monkeypatch.chdir(tmp_path)
     m = el.elastic_model(mesh.vertices, mesh.faces)
     assert list(tmp_path.iterdir()) == []  # TetGen's scratch files went elsewhere

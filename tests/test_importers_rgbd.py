@@ -17,7 +17,7 @@ from v2r.importers.rgbd import RGBDSettings, import_rgbd
 from v2r.importers.undistort import fold_radius
 from v2r.metrics import dice, silhouette, surface_distances
 
-from conftest import LIVER, shared_mesh
+from conftest import LIVER, data_file
 from rgbd_fixture import P2ILF_DISTORTION, make_capture
 
 
@@ -97,8 +97,8 @@ def test_depth_formats_and_scale(fmt, unit_mm, scale, capture, tmp_path, liver_m
 
 def test_intrinsics_files_agree(tmp_path):
     """P2ILF JSON (strings, named k1..k3), OpenCV YAML, ROS-style YAML and a K + list JSON."""
-    cam = json.loads(shared_mesh("p2ilf-patient2/camera.json").read_text())
-    ref = read_intrinsics(shared_mesh("p2ilf-patient2/camera.json"))
+    cam = json.loads(data_file("p2ilf-patient2/camera.json").read_text())
+    ref = read_intrinsics(data_file("p2ilf-patient2/camera.json"))
     np.testing.assert_allclose(ref.distortion, [float(cam["k1"]), float(cam["k2"]), 0, 0, float(cam["k3"])])
     assert ref.distorted and (ref.camera.width, ref.camera.height) == (1920, 1080)
     k, d = ref.camera.K, ref.distortion

@@ -11,7 +11,7 @@ from v2r.synth import SynthSettings, synthesize
 from v2r.synth_fem import FemSettings, fem_deformation, volume_mesh
 from v2r.transform import umeyama
 
-from conftest import LIVER, shared_mesh
+from conftest import LIVER, data_file
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +102,7 @@ def test_the_volume_mesh_keeps_every_vertex_even_when_self_intersecting():
     """Delaunay + inside tests: no TetGen, so the SOFA liver's self-intersections are fine."""
     from v2r.case import load_mesh
 
-    mesh = load_mesh(shared_mesh("sofa-liver/liver-smooth.obj"), 200.0 / 6.39)
+    mesh = load_mesh(data_file("sofa-liver/liver-smooth.obj"), 200.0 / 6.39)
     nodes, tets, vertex_node = volume_mesh(mesh.vertices, mesh.faces)
     np.testing.assert_array_equal(nodes[: len(mesh.vertices)], mesh.vertices)
     assert (vertex_node >= 0).mean() > 0.99 and len(nodes) > len(mesh.vertices)

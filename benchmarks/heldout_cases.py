@@ -27,13 +27,14 @@ def main():
     ap.add_argument("--per-liver", type=int, default=8)
     ap.add_argument("--seed", type=int, default=7000)
     ap.add_argument("--config", default=str(ROOT / "training" / "vis2reg-cpu.toml"))
+    ap.add_argument("--data-dir", default=str(ROOT.parent / "shared" / "data"), help="the config's liver folder")
     a = ap.parse_args()
 
     from v2r.amortized.training import load_train_config
     from v2r.case import save_case
     from v2r.synth import SynthSettings, synthesize
 
-    test = [lv for lv in load_train_config(a.config).livers if lv.role == "test"]
+    test = [lv for lv in load_train_config(a.config, a.data_dir).livers if lv.role == "test"]
     out = Path(a.out)
     for li, lv in enumerate(test):
         mesh = lv.load()

@@ -198,6 +198,7 @@ def test_bad_checkpoints_are_input_errors(tmp_path):
         load_network(tmp_path / "unknown.pt")
 
 
+@pytest.mark.slow
 def test_tiny_training_run_lowers_the_assignment_loss(small_case):
     torch.manual_seed(0)
     s = tiny_settings()
@@ -267,6 +268,7 @@ def test_shipped_checkpoint_loads():
     load_network(path)
 
 
+@pytest.mark.slow
 def test_register_amortized_writes_all_outputs_and_is_deterministic(small_case_dir, tmp_path):
     res = CliRunner().invoke(app, ["register", str(small_case_dir), "--mode", "amortized", "--out",
                                    str(tmp_path / "a"), "--quiet"])
@@ -320,6 +322,7 @@ def test_training_config_loads_and_refuses_unknown_keys(tmp_path):
     assert s.network.field.feature_dim == NetworkSettings().field.feature_dim  # the field's own default kept
 
 
+@pytest.mark.slow
 def test_a_doubtful_network_seed_falls_back_to_the_fpfh_seed(small_case, monkeypatch):
     """Low confidence from the network's matches: the FPFH seed is computed and taken if
     it is confident; with fallback off, the network's seed stands."""

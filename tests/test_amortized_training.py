@@ -64,6 +64,7 @@ def one_thread():
     torch.set_num_threads(n)
 
 
+@pytest.mark.slow
 def test_tiny_run_and_exact_resume(tmp_path, one_thread):
     from v2r.amortized.checkpoint import read_checkpoint
     from v2r.amortized.training import load_train_config, train

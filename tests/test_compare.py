@@ -17,6 +17,7 @@ from v2r.compare import CompareSettings, compare
 from conftest import ROOT
 
 
+@pytest.mark.slow
 def test_compare_all_methods_in_process(small_case_dir, tmp_path):
     out = tmp_path / "cmp"
     r = compare(small_case_dir, out, CompareSettings(isolate=False))
@@ -33,6 +34,7 @@ def test_compare_all_methods_in_process(small_case_dir, tmp_path):
     assert json.loads((out / "results.json").read_text())["summary"]["tto"]["n"] == 1
 
 
+@pytest.mark.slow
 def test_compare_isolated_run_and_cli(small_case_dir, tmp_path):
     out = tmp_path / "iso"
     res = CliRunner().invoke(app, ["compare", str(small_case_dir.parent), "--methods", "amortized",
@@ -52,6 +54,7 @@ def test_find_cases(small_case_dir, tmp_path):
         find_cases(tmp_path)
 
 
+@pytest.mark.slow
 def test_notebook_executes(small_case_dir, tmp_path):
     """The notebook runs top to bottom on a small case (as a plain script: no Jupyter needed)."""
     env = dict(os.environ, V2R_NB_CASES=str(small_case_dir), V2R_NB_METHODS="amortized", V2R_NB_OUT=str(tmp_path),

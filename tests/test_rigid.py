@@ -285,6 +285,7 @@ def test_too_sparse_clouds_give_low_confidence(clean_case):
     assert any("matches" in s or "points" in s for s in r.reasons)
 
 
+@pytest.mark.slow
 def test_a_doubtful_seed_is_searched_again(clean_case):
     """A search cut short (one sample) is low-confidence; the retry with a larger budget is
     what finds the pose, and it only runs when the first seed is in doubt."""

@@ -23,6 +23,7 @@ def _draw(mesh, seed, amplitude=15.0, **kw):
     return fem_deformation(mesh.vertices, mesh.faces, np.random.default_rng(seed), amplitude, FemSettings(**kw))
 
 
+@pytest.mark.slow
 def test_same_seed_same_deformation(liver_mesh, small_settings, fem_case):
     a, b, c = _draw(liver_mesh, 1), _draw(liver_mesh, 1), _draw(liver_mesh, 2)
     np.testing.assert_array_equal(a.displacement, b.displacement)
@@ -39,6 +40,7 @@ def test_fem_ground_truth_renders_onto_the_mask(fem_case):
         assert dice(sil, v.mask, v.valid) >= 0.99
 
 
+@pytest.mark.slow
 def test_fem_amplitude_is_drawn_in_its_range_and_reported(liver_mesh, small_settings, fem_case):
     meta = fem_case.extra["synth"]
     assert meta["deform"] == "fem" and SynthSettings(deform="fem").amplitude_range == (5.0, 30.0)
@@ -53,6 +55,7 @@ def test_fem_amplitude_is_drawn_in_its_range_and_reported(liver_mesh, small_sett
     assert all(8.0 <= a <= 9.0 for a in amps)
 
 
+@pytest.mark.slow
 def test_fem_displacement_is_smooth_and_without_rigid_part(liver_mesh):
     x = liver_mesh.vertices
     e = liver_mesh.edges_unique
@@ -110,6 +113,7 @@ def test_the_volume_mesh_keeps_every_vertex_even_when_self_intersecting():
     assert vol == pytest.approx(abs(mesh.volume), rel=0.05)
 
 
+@pytest.mark.slow
 def test_cli_synth_fem(tmp_path):
     out = tmp_path / "f"
     r = CliRunner().invoke(app, ["synth", str(out), "--mesh", str(LIVER), "--seed", "3", "--width", "240",

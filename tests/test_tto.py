@@ -44,6 +44,7 @@ def fit(small_case, tto, one_thread):
     return fit_tto(small_case, small_case.gt.transform, small(tto), seed=0)
 
 
+@pytest.mark.slow
 def test_fit_lowers_the_data_terms_and_keeps_the_field_bounded(fit):
     first, last = fit.curve[0], min(fit.curve, key=lambda c: c["total"])
     assert last["total"] < 0.8 * first["total"]
@@ -54,6 +55,7 @@ def test_fit_lowers_the_data_terms_and_keeps_the_field_bounded(fit):
     assert fit.warped.shape == fit.displacement.shape and len(fit.curve) == fit.iterations == 50
 
 
+@pytest.mark.slow
 def test_fixed_seed_reproduces_the_fit_bit_for_bit(small_case, tto, fit, one_thread):
     again = fit_tto(small_case, small_case.gt.transform, small(tto), seed=0)
     np.testing.assert_array_equal(again.warped, fit.warped)
@@ -98,6 +100,7 @@ def test_ablation_pipelines_change_exactly_their_switch():
     assert p.field.omega0 == 30.0 and p.elastic_weight == 0 and p.data_term == "point" and p.depth_scale == "none"
 
 
+@pytest.mark.slow
 def test_switches_act_on_the_fit(small_case, one_thread):
     paper = small(load_pipeline("vis2reg-paper").tto, iters=5, warmup_iters=2)
     on = fit_tto(small_case, small_case.gt.transform, paper, seed=0)
@@ -129,6 +132,7 @@ def test_ignore_mask_is_left_out_of_the_silhouette_term(small_case, tto, one_thr
     assert r.splat_dice[0] == 1.0  # every pixel skipped: nothing to disagree with
 
 
+@pytest.mark.slow
 def test_depth_calibration_recovers_an_injected_scale(liver_mesh, small_settings, tto, one_thread):
     clean = synthesize(liver_mesh, 3, replace(small_settings, deform="none", noise=False, occluders=(0, 0)))
     views = list(clean.views)
@@ -145,6 +149,7 @@ def test_depth_calibration_recovers_an_injected_scale(liver_mesh, small_settings
     assert abs(scales.mean() - 1) < 0.015, scales
 
 
+@pytest.mark.slow
 def test_tto_lowers_unseen_tre_on_a_fem_case(liver_mesh, small_settings, tto, one_thread):
     """From a seed off by a typical rigid-seed error (4°, 5 mm; the benchmark's seeds are
     off by 5° and 7 mm on average) on a biomechanically deformed case."""
@@ -165,6 +170,7 @@ def test_tto_lowers_unseen_tre_on_a_fem_case(liver_mesh, small_settings, tto, on
     assert after["tre_mean_mm"] < start["tre_mean_mm"] - 0.5
 
 
+@pytest.mark.slow
 def test_register_cli_writes_the_tto_outputs_and_reports_divergence(small_case_dir, tmp_path):
     import json
 

@@ -244,6 +244,9 @@ def train(
                                                                   "curves.png, curves.csv, train.json"),
     config: Optional[Path] = typer.Option(None, help="training config TOML (default: training/vis2reg-cpu.toml, "
                                                      "the shipped checkpoint's)"),
+    data_dir: Optional[Path] = typer.Option(None, help="folder the config's relative liver paths are read from "
+                                                       "(the shipped config's: ../shared/data of the repository); "
+                                                       "default: the config's folder"),
     cache: Optional[Path] = typer.Option(None, help="where the synthetic training cases are cached "
                                                     "(default OUT_DIR/cache)"),
     resume: bool = typer.Option(False, help="continue the run in OUT_DIR from its checkpoint.pt"),
@@ -259,7 +262,7 @@ def train(
     from .amortized.training import DEFAULT_CONFIG, load_train_config, train as run
 
     torch.set_num_threads(threads)
-    settings = load_train_config(config or DEFAULT_CONFIG)
+    settings = load_train_config(config or DEFAULT_CONFIG, data_dir)
     bars = _StageBars(quiet)
     t0 = time.perf_counter()
     try:

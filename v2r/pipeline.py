@@ -35,9 +35,10 @@ from .amortized.settings import AmortizedSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
 from .transform import Similarity
 from .peers import CPDSettings
+from .resources import shipped_dir
 from .tto import TTOSettings
 
-PIPELINES_DIR = Path(__file__).resolve().parents[1] / "pipelines"
+PIPELINES_DIR = shipped_dir("pipelines")
 
 # A progress callback receives (stage, seconds) when a stage ends; long stages also report
 # (stage, current loss, fraction=done) as they go.

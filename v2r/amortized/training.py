@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from ..errors import InputError
+from ..resources import shipped_dir
 from ..tto import TTOSettings
 from .checkpoint import read_checkpoint, save_checkpoint
 from .correspondences import mutual_matches
@@ -44,8 +45,7 @@ from .register import network_seed
 from .settings import AmortizedSettings
 from .supervision import assignment_loss, match_precision
 
-REPO = Path(__file__).resolve().parents[2]
-DEFAULT_CONFIG = REPO / "training" / "vis2reg-cpu.toml"
+DEFAULT_CONFIG = shipped_dir("training") / "vis2reg-cpu.toml"
 
 # progress(stage, step, total, info): info holds "loss" (and whatever else is known)
 Progress = Callable[[str, int, int, dict], None]
@@ -96,13 +96,15 @@ class TrainSettings:
 
 # ---------------------------------------------------------------- config files
 
-def load_train_config(path: str | Path) -> TrainSettings:
+def load_train_config(path: str | Path, data_dir: str | Path | None = None) -> TrainSettings:
     """TrainSettings from a TOML file; unknown keys and bad values are InputErrors.
 
     Sections: ``[train]`` (the scalar keys of TrainSettings), ``[data]``, ``[network]`` (with
     nested ``[network.inputs]`` and ``[network.field]``), ``[objective]`` (TTOSettings),
-    and ``[[livers]]`` entries (name, path, scale, role). Liver paths are relative to the
-    file's folder.
+    and ``[[livers]]`` entries (name, path, scale, role). Relative liver paths are read
+    from ``data_dir`` (``v2r train --data-dir``; the shipped config's are relative to
+    ``../shared/data`` of the repository), else from the file's folder. Whether the
+    files exist is checked by :func:`check_liver_files`, when they are needed.
     """
     from ..pipeline import section_from_dict, tomllib
 
@@ -124,7 +126,8 @@ def load_train_config(path: str | Path) -> TrainSettings:
             raise InputError(path, f"[[livers]] entry {i} needs 'name' and 'path'")
         lv = section_from_dict(LiverSource, d, path, "livers")
         p = Path(lv.path)
-        livers.append(dataclasses.replace(lv, path=str(p if p.is_absolute() else (path.parent / p).resolve())))
+        root = Path(data_dir) if data_dir is not None else path.parent
+        livers.append(dataclasses.replace(lv, path=str(p if p.is_absolute() else (root / p).resolve())))
     train_table = data.get("train", {})
     for k in ("livers", "data", "network", "objective"):
         if k in train_table:
@@ -319,6 +322,14 @@ def _descend(loss: torch.Tensor, opt, params, clip: float) -> None:
         opt.step()
 
 
+def check_liver_files(s: TrainSettings) -> None:
+    """InputError naming the first liver whose mesh file is missing."""
+    for lv in s.livers:
+        if not Path(lv.path).is_file():
+            raise InputError(lv.path, f"missing (liver {lv.name!r}; relative liver paths are read from "
+                                      "--data-dir, else from the config's folder)")
+
+
 def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = None, resume: bool = False,
           progress: Progress | None = None) -> Path:
     """Train (or resume) a run into ``out_dir``; returns the path of ``model.pt``.
@@ -327,6 +338,7 @@ def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = 
     between runs with the same data settings). resume: continue from ``out_dir/checkpoint.pt``
     (it must have been written with the same settings).
     """
+    check_liver_files(s)
     out = Path(out_dir)
     ckpt_path = out / "checkpoint.pt"
     net = Vis2RegNet(s.network, s.seed)

@@ -190,7 +190,7 @@ BAD = {
     "unreadable depth": (lambda s: (s / "frame2_depth.npy").write_bytes(b"not numpy"), [], "frame2_depth.npy",
                          "unreadable depth array"),
     "no frames": (lambda s: [p.unlink() for p in s.glob("*_*.*")], [], "cap", "no frame found"),
-    "bad depth scale": (lambda s: None, ["--depth-scale", "-1"], "", "depth scale must be a number > 0"),
+    "bad depth scale": (lambda s: None, ["--depth-scale", "-1"], "--depth-scale", "-1.0 is outside (0, inf)"),
     "bad mesh unit": (lambda s: None, ["--mesh-units", "inch"], "", "unknown mesh unit 'inch'"),
 }
 

@@ -31,10 +31,10 @@ def test_unknown_pipeline_name_lists_the_valid_ones():
 
 def test_toml_file_values_and_unknown_keys(tmp_path):
     p = tmp_path / "mine.toml"
-    p.write_text('mode = "rigid"\n[rigid]\nscale = "fixed"\nmax_samples = 1000\nvoxel_fraction = 1\n')
+    p.write_text('mode = "rigid"\n[rigid]\nscale = "fixed"\nmax_samples = 1000\nfeature_radius_voxels = 6\n')
     s = load_pipeline(p)
     assert s.name == "mine" and s.rigid.scale == "fixed" and s.rigid.max_samples == 1000
-    assert s.rigid.voxel_fraction == 1.0 and isinstance(s.rigid.voxel_fraction, float)
+    assert s.rigid.feature_radius_voxels == 6.0 and isinstance(s.rigid.feature_radius_voxels, float)
     assert s.rigid.normal_radius_voxels == RigidSettings().normal_radius_voxels
     bad = tmp_path / "bad.toml"
     bad.write_text('[rigid]\nvoxel_fracton = 0.02\n')

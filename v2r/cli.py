@@ -9,9 +9,12 @@ from typing import Optional
 
 import typer
 
+from .cli_support import SEED_RANGE, OneLineErrors, in_range, parse_range, setting_range
 from .errors import InputError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+# Options are range-checked as they are parsed: a setting's range is its dataclass's
+# (``RANGES``); a usage error is one line, exit 2 (OneLineErrors).
+app = typer.Typer(cls=OneLineErrors, add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="v2r: visibility-aware 3D-2D registration of a preoperative liver to laparoscopic views (mm).")
 
 
@@ -33,18 +36,6 @@ def cli_errors(fn):
     return wrapper
 
 
-def parse_range(text: str, cast=float) -> tuple:
-    """'0.1-0.4' or '0.25' -> (low, high)."""
-    try:
-        parts = [cast(p) for p in text.split("-", 1)] if "-" in text.lstrip("-") else [cast(text)] * 2
-    except ValueError:
-        raise InputError(None, f"expected a number or a range LOW-HIGH, got {text!r}") from None
-    lo, hi = parts
-    if lo > hi:
-        raise InputError(None, f"range {text!r} has low > high")
-    return lo, hi
-
-
 @app.command()
 @cli_errors
 def check(case_dir: Path = typer.Argument(..., help="case folder (docs/case-format.md)")):
@@ -63,23 +54,33 @@ def check(case_dir: Path = typer.Argument(..., help="case folder (docs/case-form
 def synth(
     out_dir: Path = typer.Argument(..., help="folder to write the case to"),
     mesh: Path = typer.Option(..., help="preop liver mesh (PLY/OBJ/STL/OFF, mm)"),
-    mesh_scale: float = typer.Option(1.0, help="multiply the mesh's coordinates first (for meshes in other units)"),
-    seed: int = typer.Option(0, help="random seed: same seed, same case"),
-    views: int = typer.Option(3, min=1, help="number of views F"),
+    mesh_scale: float = typer.Option(1.0, callback=in_range("(0, inf)"),
+                                     help="multiply the mesh's coordinates first (for meshes in other units)"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE), help="random seed: same seed, same case"),
+    views: int = typer.Option(3, callback=setting_range("synth:SynthSettings", "views"), help="number of views F"),
     deform: str = typer.Option("smooth", help="deformation: none | smooth (RBF pushes and a bending) | "
                                               "fem (linear elasticity: instruments pressing or lifting, "
                                               "pneumoperitoneum pressure, posterior side held)"),
-    amplitude: Optional[str] = typer.Option(None, help="maximum displacement, mm (value or LOW-HIGH; "
-                                                       "default 5-20 for smooth, 5-30 for fem)"),
-    visible_fraction: str = typer.Option("0.1-0.4", help="fraction of the surface seen (value or LOW-HIGH)"),
-    width: int = typer.Option(960, min=16, help="image width, px (intrinsics scaled from the camera)"),
-    height: int = typer.Option(540, min=16, help="image height, px"),
+    # LOW-HIGH options arrive parsed, as (low, high) tuples
+    amplitude: Optional[str] = typer.Option(None, callback=setting_range("synth:SynthSettings", "amplitude_mm", parse_range),
+                                            help="maximum displacement, mm (value or LOW-HIGH; "
+                                                 "default 5-20 for smooth, 5-30 for fem)"),
+    visible_fraction: str = typer.Option("0.1-0.4", callback=setting_range("synth:SynthSettings", "visible_fraction",
+                                                                           parse_range),
+                                         help="fraction of the surface seen (value or LOW-HIGH)"),
+    width: int = typer.Option(960, callback=setting_range("synth:SynthSettings", "width"),
+                              help="image width, px (intrinsics scaled from the camera)"),
+    height: int = typer.Option(540, callback=setting_range("synth:SynthSettings", "height"), help="image height, px"),
     camera: Optional[Path] = typer.Option(None, help="camera.json with the intrinsics to use "
                                                      "(default: the P2ILF laparoscope, 1920 x 1080)"),
-    occluders: str = typer.Option("0-2", help="number of instruments (value or LOW-HIGH)"),
+    occluders: str = typer.Option("0-2", callback=setting_range("synth:SynthSettings", "occluders",
+                                                                lambda t: parse_range(t, int)),
+                                  help="number of instruments (value or LOW-HIGH)"),
     noise: bool = typer.Option(True, help="monocular-style depth noise, bias and outliers"),
-    scale: float = typer.Option(1.0, help="true scale of the similarity transform"),
-    max_points: int = typer.Option(8000, help="points kept per view"),
+    scale: float = typer.Option(1.0, callback=setting_range("synth:SynthSettings", "scale"),
+                                help="true scale of the similarity transform"),
+    max_points: int = typer.Option(8000, callback=setting_range("synth:SynthSettings", "max_points"),
+                                   help="points kept per view"),
     depth: bool = typer.Option(False, help="also write depth.npy"),
     image: bool = typer.Option(True, help="write a shaded image.png"),
     ignore: bool = typer.Option(True, help="write ignore.png where instruments hide the liver"),
@@ -95,9 +96,8 @@ def synth(
     kw = {}
     if camera is not None:
         kw["camera"] = read_camera(camera)
-    s = SynthSettings(views=views, deform=deform, amplitude_mm=None if amplitude is None else parse_range(amplitude),
-                      visible_fraction=parse_range(visible_fraction), width=width, height=height,
-                      occluders=parse_range(occluders, int), noise=noise, scale=scale, max_points=max_points,
+    s = SynthSettings(views=views, deform=deform, amplitude_mm=amplitude, visible_fraction=visible_fraction,
+                      width=width, height=height, occluders=occluders, noise=noise, scale=scale, max_points=max_points,
                       write_depth=depth, write_image=image, write_ignore=ignore, **kw)
     case = synthesize(m, seed, s, source=mesh.name)
     save_case(case, out_dir, overwrite=overwrite)
@@ -162,15 +162,16 @@ def register(
                                                   "pipeline's mode)"),
     checkpoint: Optional[Path] = typer.Option(None, help="amortized modes: the network checkpoint (default: the "
                                                          "pipeline's, else the shipped one)"),
-    seed: int = typer.Option(0, help="random seed: same case, pipeline and seed, same result"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE),
+                             help="random seed: same case, pipeline and seed, same result"),
     out: Optional[Path] = typer.Option(None, help="output folder (default CASE_DIR/v2r-out)"),
     quiet: bool = typer.Option(False, help="no progress lines and no summary (warnings still go to stderr)"),
     strict: bool = typer.Option(False, help="exit with code 3 when the registration has low confidence"),
     scale: Optional[str] = typer.Option(None, help="bounded | fixed: override the pipeline's scale mode"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR even if it holds something other than a "
                                                 "previous result"),
-    threads: int = typer.Option(0, min=0, help="torch threads (0 = torch's default); with 1 the result is "
-                                               "bit-identical run to run"),
+    threads: int = typer.Option(0, callback=in_range("[0, 256]"), help="torch threads (0 = torch's default); "
+                                                                      "with 1 the result is bit-identical run to run"),
 ):
     """Register the preop liver to the case's views and write result.json, meshes and overlays."""
     import time
@@ -250,8 +251,8 @@ def train(
     cache: Optional[Path] = typer.Option(None, help="where the synthetic training cases are cached "
                                                     "(default OUT_DIR/cache)"),
     resume: bool = typer.Option(False, help="continue the run in OUT_DIR from its checkpoint.pt"),
-    threads: int = typer.Option(1, min=1, help="torch threads (1: bit-reproducible, and on a shared 2-core "
-                                               "machine often as fast)"),
+    threads: int = typer.Option(1, callback=in_range("[1, 256]"), help="torch threads (1: bit-reproducible, and on "
+                                                                      "a shared 2-core machine often as fast)"),
     quiet: bool = typer.Option(False, help="no progress bars"),
 ):
     """Train the amortized network: stage 1 (matcher, supervised), stage 2 (field, self-supervised)."""
@@ -280,8 +281,8 @@ def compare(
     methods: str = typer.Option("tto,amortized,amortized+tto", help="comma-separated: tto, amortized, "
                                                                      "amortized+tto"),
     checkpoint: Optional[Path] = typer.Option(None, help="the amortized network (default: the shipped one)"),
-    seed: int = typer.Option(0, help="the registrations' seed"),
-    threads: int = typer.Option(1, min=1, help="torch threads per run"),
+    seed: int = typer.Option(0, callback=setting_range("compare:CompareSettings", "seed"), help="the registrations' seed"),
+    threads: int = typer.Option(1, callback=setting_range("compare:CompareSettings", "threads"), help="torch threads per run"),
     isolate: bool = typer.Option(True, help="one fresh process per case and method (its own seconds and peak "
                                             "memory); --no-isolate runs all in this process"),
     overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
@@ -309,11 +310,11 @@ def bench(
     pipeline: list[str] = typer.Option(["tto", "rigid"], help="pipelines to run (repeat the option); a shipped "
                                                               "name or a .toml path"),
     out: Path = typer.Option(Path("bench-out"), help="folder for bench.md, bench.csv, bench.json"),
-    seed: int = typer.Option(0, help="random seed of every registration"),
-    workers: int = typer.Option(1, min=1, help="cases run in parallel processes"),
-    threads: int = typer.Option(1, min=1, help="torch threads per process"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE), help="random seed of every registration"),
+    workers: int = typer.Option(1, callback=in_range("[1, 256]"), help="cases run in parallel processes"),
+    threads: int = typer.Option(1, callback=in_range("[1, 256]"), help="torch threads per process"),
     bounds: bool = typer.Option(False, help="add the information bounds of cases with ground truth"),
-    limit: int = typer.Option(0, min=0, help="only the first N cases (0 = all)"),
+    limit: int = typer.Option(0, callback=in_range("[0, inf)"), help="only the first N cases (0 = all)"),
 ):
     """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory."""
     from .bench import find_cases, markdown, run_bench, summarize, write_tables
@@ -351,12 +352,15 @@ def import_p2ilreg(
     out_dir: Path = typer.Argument(..., help="folder to write the cases to"),
     part: str = typer.Option("real", help="real | syn (synthetic frames, with ground truth)"),
     split: str = typer.Option("test", help="train | test | all (frames of test_<part>.txt, ...)"),
-    views: int = typer.Option(3, help="consecutive frames per case (F); 1 = one view per case"),
+    views: int = typer.Option(3, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "views"),
+                              help="consecutive frames per case (F); 1 = one view per case"),
     patients: str = typer.Option("", help="comma-separated patient folders, e.g. 01,05 (default: all)"),
     syn_axes: str = typer.Option("auto", help="camera axes of syn/camPose.yml and syn clouds: auto | blender | opencv"),
-    max_points: Optional[int] = typer.Option(None, help="keep at most this many points per view (default: all)"),
-    min_cloud_in_mask: float = typer.Option(0.5, help="least fraction of a cloud that must project onto its mask "
-                                                      "(0 = no check)"),
+    max_points: Optional[int] = typer.Option(None, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "max_points"),
+                                             help="keep at most this many points per view (default: all)"),
+    min_cloud_in_mask: float = typer.Option(0.5, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "min_cloud_in_mask"),
+                                            help="least fraction of a cloud that must project onto its mask "
+                                                 "(0 = no check)"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
 ):
     """Import the P2I-LReg dataset (Self-P2IR): real keyframes, or synthetic frames with ground truth."""
@@ -376,12 +380,15 @@ def import_rgbd(
     out_dir: Path = typer.Argument(..., help="folder to write the cases to"),
     mesh: Path = typer.Option(..., help="preop liver mesh (PLY/OBJ/STL/OFF)"),
     mesh_units: str = typer.Option("mm", help="unit of the mesh file: mm | cm | m"),
-    depth_scale: float = typer.Option(1.0, help="mm per unit of the depth files (1000 for metres, 0.1 for 0.1 mm)"),
-    views: int = typer.Option(3, help="consecutive frames per case (F); 1 = one view per case"),
+    depth_scale: float = typer.Option(1.0, callback=setting_range("importers.rgbd:RGBDSettings", "depth_scale"),
+                                      help="mm per unit of the depth files (1000 for metres, 0.1 for 0.1 mm)"),
+    views: int = typer.Option(3, callback=setting_range("importers.rgbd:RGBDSettings", "views"),
+                              help="consecutive frames per case (F); 1 = one view per case"),
     intrinsics: Optional[Path] = typer.Option(None, help="intrinsics file (default: SRC/intrinsics.json|.yml|.yaml)"),
     undistort: bool = typer.Option(True, help="undistort to the ideal pinhole camera when the intrinsics have "
                                               "distortion coefficients"),
-    max_points: Optional[int] = typer.Option(None, help="keep at most this many points per view (default: all)"),
+    max_points: Optional[int] = typer.Option(None, callback=setting_range("importers.rgbd:RGBDSettings", "max_points"),
+                                             help="keep at most this many points per view (default: all)"),
     depth: bool = typer.Option(False, help="also write depth.npy (mm) per view"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
 ):

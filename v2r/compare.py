@@ -55,6 +55,11 @@ class CompareSettings:
     threads: int = 1
     isolate: bool = True
 
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "seed": "[0, 4294967295]", "threads": "[1, 256]"
+    }
+
     def __post_init__(self):
         bad = [m for m in self.methods if m not in METHODS]
         if bad or not self.methods:

@@ -58,6 +58,12 @@ class ElasticSettings:
     coarse_vertices: int = 2000
     radius_edge_ratio: float = 2.0
 
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "young_kpa": "(0, inf)", "poisson": "[0, 0.5)", "max_surface_vertices": "[4, inf)",
+        "coarse_vertices": "[4, inf)", "radius_edge_ratio": "(0, inf)"
+    }
+
     def __post_init__(self):
         if not 0.0 <= self.poisson < 0.5:
             raise ValueError(f"poisson must be in [0, 0.5), got {self.poisson}")

@@ -34,6 +34,11 @@ class FieldSettings:
     pe_frequencies: int = 4
     feature_dim: int = 0
     out_scale: float = 0.0
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "hidden": "[1, 4096]", "layers": "[1, 32]", "omega0": "(0, 1000]", "first_omega0": "(0, 1000]",
+        "pe_frequencies": "[0, 16]", "feature_dim": "[0, 4096]", "out_scale": "[0, inf)"
+    }
 
 
 def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:

@@ -39,6 +39,11 @@ class LossWeights:
     deform: float = 0.1
     smooth: float = 0.1
     topo: float = 0.3
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "l3d": "[0, inf)", "vis": "[0, inf)", "sil": "[0, inf)", "deform": "[0, inf)", "smooth": "[0, inf)",
+        "topo": "[0, inf)"
+    }
 
 
 TERMS = tuple(f.name for f in fields(LossWeights))

@@ -31,6 +31,11 @@ class CPDSettings:
     max_points: int = 1200
     max_iterations: int = 60
     tolerance: float = 1e-4
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "alpha": "(0, inf)", "beta_mm": "(0, inf)", "w": "[0, 1)", "max_points": "[3, 100000]",
+        "max_iterations": "[1, inf)", "tolerance": "(0, inf)"
+    }
 
 
 def fit_cpd(case, seed_transform, settings: CPDSettings = CPDSettings(), seed: int = 0) -> np.ndarray:

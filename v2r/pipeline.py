@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
@@ -25,17 +24,12 @@ from typing import Callable, Optional
 import numpy as np
 
 from .errors import InputError
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10: the same parser, from PyPI
-    import tomli as tomllib
-
 from .amortized.settings import AmortizedSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
 from .transform import Similarity
 from .peers import CPDSettings
 from .resources import shipped_dir
+from .settings_check import read_toml, section_from_dict
 from .tto import TTOSettings
 
 PIPELINES_DIR = shipped_dir("pipelines")
@@ -268,7 +262,8 @@ def load_pipeline(name_or_path: str | Path, _chain: tuple = ()) -> PipelineSetti
     """Settings of a shipped pipeline (``"rigid"``) or of a .toml file.
 
     Raises InputError (one line) for an unknown name, an unreadable file, an unknown
-    key or section (listing the valid ones), or a value of the wrong type.
+    key or section (listing the valid ones), or a value of the wrong type or outside its
+    range (``RANGES`` of each settings dataclass, :mod:`v2r.settings_check`).
     """
     text = str(name_or_path)
     if isinstance(name_or_path, Path) or _looks_like_path(text):
@@ -281,12 +276,7 @@ def load_pipeline(name_or_path: str | Path, _chain: tuple = ()) -> PipelineSetti
             raise InputError(None, f"unknown pipeline {text!r}; valid pipelines: {', '.join(valid) or '(none)'}"
                                    " (or a path to a .toml file)")
         path = PIPELINES_DIR / f"{text}.toml"
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise InputError(path, f"not valid TOML ({e})") from None
-    return settings_from_dict(data, path, _chain)
+    return settings_from_dict(read_toml(path, "pipeline file"), path, _chain)
 
 
 def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ()) -> PipelineSettings:
@@ -326,68 +316,6 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
         top = {"description": base.description, **top}
     top["mode"] = mode
     return PipelineSettings(**top, **sections)
-
-
-def section_from_dict(cls: type, table: dict, path: Path | None, section: str, start=None):
-    """An instance of the settings dataclass ``cls`` from a TOML table, values type-checked;
-    keys not given keep the values of ``start`` (default: the dataclass's defaults). A
-    nested settings dataclass is a sub-table ``[section.key]`` whose missing keys keep
-    ``start``'s values, or that field's own default (not its class's)."""
-    hints = typing.get_type_hints(cls)
-    fields_ = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in table.items():
-        if key not in hints:
-            raise InputError(path, f"unknown key {key!r} in [{section}]; valid keys: {', '.join(fields_)}")
-        inner = getattr(start, key) if start is not None else _field_default(fields_[key])
-        kwargs[key] = _coerce(value, hints[key], path, f"{section}.{key}", inner)
-    try:
-        return dataclasses.replace(start, **kwargs) if start is not None else cls(**kwargs)
-    except ValueError as e:
-        raise InputError(path, f"[{section}]: {e}") from None
-
-
-def _field_default(f: dataclasses.Field):
-    """A dataclass field's own default (None when it has none)."""
-    if f.default_factory is not dataclasses.MISSING:
-        return f.default_factory()
-    return None if f.default is dataclasses.MISSING else f.default
-
-
-def _coerce(value, hint, path, where: str, start=None):
-    """A TOML value as the field's type (int → float allowed, list → tuple, ``tuple[X, ...]``
-    any length, table → nested settings dataclass, starting from ``start``)."""
-    if dataclasses.is_dataclass(hint):
-        if not isinstance(value, dict):
-            raise InputError(path, f"'{where}' must be a table [{where}]")
-        return section_from_dict(hint, value, path, where, start)
-    origin = typing.get_origin(hint)
-    if origin is tuple:
-        args = typing.get_args(hint)
-        if len(args) == 2 and args[1] is Ellipsis:
-            if not isinstance(value, list) or not value:
-                raise InputError(path, f"'{where}' must be a non-empty list, got {value!r}")
-            return tuple(_coerce(v, args[0], path, where) for v in value)
-        if not isinstance(value, list) or len(value) != len(args):
-            raise InputError(path, f"'{where}' must be a list of {len(args)} values, got {value!r}")
-        return tuple(_coerce(v, a, path, where) for v, a in zip(value, args))
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise InputError(path, f"'{where}' must be true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise InputError(path, f"'{where}' must be an integer, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InputError(path, f"'{where}' must be a number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise InputError(path, f"'{where}' must be a string, got {value!r}")
-        return value
-    return value
 
 
 def with_overrides(settings: PipelineSettings, *, scale: str | None = None,

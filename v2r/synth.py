@@ -63,6 +63,15 @@ class SynthSettings:
     write_image: bool = True
     write_ignore: bool = True
 
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "views": "[1, 100]", "amplitude_mm": "[0, 500]", "visible_fraction": "(0, 1]",
+        "distance_mm": "(0, inf)", "width": "[16, 8192]", "height": "[16, 8192]", "occluders": "[0, 10]",
+        "noise_sigma_mm": "[0, inf)", "depth_bias": "[0, 1)", "depth_tilt": "[0, 1)",
+        "outlier_fraction": "[0, 1)", "view_motion_mm": "[0, inf)", "view_motion_deg": "[0, 180]",
+        "scale": "(0, 10]", "max_points": "[1, inf)"
+    }
+
     def __post_init__(self):
         if self.deform not in DEFORMATIONS:
             raise ValueError(f"unknown deformation {self.deform!r}; choose from {', '.join(DEFORMATIONS)}")

@@ -55,6 +55,12 @@ class FemSettings:
     tilt_deg: float = 30.0
     pressure_probability: float = 0.5
     pressure_share: tuple[float, float] = (0.3, 1.0)
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "spacing": "(0, 0.5]", "young_kpa": "(0, inf)", "poisson": "[0, 0.5)", "patches": "[0, 10]",
+        "patch_radius": "(0, 1]", "fixed_fraction": "(0, 1)", "pull_probability": "[0, 1]",
+        "tilt_deg": "[0, 90]", "pressure_probability": "[0, 1]", "pressure_share": "[0, inf)"
+    }
 
 
 @dataclass(frozen=True, eq=False)

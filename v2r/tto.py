@@ -136,6 +136,20 @@ class TTOSettings:
     weights: LossWeights = field(default_factory=LossWeights)
     field: FieldSettings = field(default_factory=FieldSettings)
 
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "elastic_weight": "[0, inf)", "elastic_vertices": "[10, inf)", "young_kpa": "(0, inf)",
+        "poisson": "[0, 0.5)", "robust_mm": "[0, inf)", "depth_scale_bound": "[0, 1)",
+        "depth_tilt_bound": "[0, 1)", "closing_fraction": "[0, 1]", "silhouette_dilation": "[0, 10]",
+        "max_points": "[16, inf)", "resolution": "[16, 4096]", "points_per_pixel": "[1, 128]",
+        "splat_scale": "(0, 10]", "obs_points": "[1, inf)", "warmup_iters": "[0, inf)", "iters": "[0, inf)",
+        "lr_field": "[0, inf)", "lr_nodes": "[0, inf)", "lr_rotation": "[0, inf)",
+        "lr_translation": "[0, inf)", "lr_scale": "[0, inf)", "lr_depth": "[0, inf)",
+        "weight_decay": "[0, inf)", "max_scale_change": "[0, 1]", "grad_clip": "(0, inf)",
+        "patience": "[1, inf)", "min_improvement": "[0, 1)", "max_displacement_mm": "(0, inf)",
+        "knn": "[1, 64]"
+    }
+
     def __post_init__(self):
         for name, value, valid in (("deformation", self.deformation, DEFORMATIONS),
                                    ("data_term", self.data_term, DATA_TERMS),

@@ -47,6 +47,11 @@ class LiverSource:
     scale: float = 1.0
     role: str = "train"
 
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "scale": "(0, inf)"
+    }
+
     def __post_init__(self):
         if self.role not in ("train", "test"):
             raise ValueError(f"liver {self.name!r}: role must be 'train' or 'test', got {self.role!r}")
@@ -81,6 +86,13 @@ class DataSettings:
     width: int = 480
     height: int = 270
     seed: int = 0
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "patients_per_liver": "[1, inf)", "val_patients_per_liver": "[0, inf)", "anisotropy": "[0, 1)",
+        "shape_mm": "[0, inf)", "stage1_cases": "[0, inf)", "stage2_cases": "[0, inf)",
+        "val_cases": "[0, inf)", "stage1_deformed": "[0, 1]", "width": "[16, 8192]", "height": "[16, 8192]",
+        "seed": "[0, 4294967295]"
+    }
 
 
 @dataclass(frozen=True, eq=False)

@@ -46,6 +46,13 @@ class InputSettings:
     outlier_std_ratio: float = 2.0
     node_voxels: float = 3.0
     fpfh_radius_voxels: float = 4.0
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "voxel_fraction": "(0, 0.5]", "model_density": "(0, 100]", "max_model_points": "[16, inf)",
+        "max_observed_points": "[16, inf)", "normal_radius_voxels": "(0, inf)",
+        "smooth_radius_voxels": "[0, inf)", "outlier_neighbours": "[1, 1000]",
+        "outlier_std_ratio": "(0, inf)", "node_voxels": "(0, inf)", "fpfh_radius_voxels": "[0, inf)"
+    }
 
     @property
     def feature_dim(self) -> int:

@@ -75,6 +75,14 @@ class NetworkSettings:
     reg_widths: tuple[int, ...] = (32, 32, 64)
     reg_dim: int = 64
     field: FieldSettings = field(default_factory=_default_field)
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "k": "[1, 128]", "match_widths": "[1, 4096]", "dim": "[1, 4096]", "heads": "[1, 64]",
+        "transformer_layers": "[0, 32]", "geo_dim": "[1, 4096]", "angle_k": "[1, 64]",
+        "sigma_d_voxels": "(0, inf)", "sigma_a_deg": "(0, 180]", "sinkhorn_iters": "[1, 1000]",
+        "sinkhorn_grad_iters": "[0, 1000]", "temperature": "(0, inf)", "reg_widths": "[1, 4096]",
+        "reg_dim": "[1, 4096]"
+    }
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -31,6 +31,11 @@ class AmortizedSettings:
     dustbin: bool = True
     fallback: bool = True
 
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "min_confidence": "[0, 1]", "max_matches": "[3, inf)"
+    }
+
     def __post_init__(self):
         if not 0.0 <= self.min_confidence <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")

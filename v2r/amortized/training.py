@@ -33,6 +33,7 @@ import torch
 
 from ..errors import InputError
 from ..resources import shipped_dir
+from ..settings_check import read_toml, section_from_dict
 from ..tto import TTOSettings
 from .checkpoint import read_checkpoint, save_checkpoint
 from .correspondences import mutual_matches
@@ -89,6 +90,13 @@ class TrainSettings:
     grad_clip: float = 1.0
     val_every: int = 250
     checkpoint_every: int = 250
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "seed": "[0, 4294967295]", "stage1_steps": "[0, inf)", "stage1_lr": "[0, inf)",
+        "lr_warmup": "[0, inf)", "pos_radius_voxels": "(0, inf)", "neg_radius_voxels": "(0, inf)",
+        "stage2_rigid_steps": "[0, inf)", "stage2_steps": "[0, inf)", "stage2_lr": "[0, inf)",
+        "grad_clip": "(0, inf)", "val_every": "[1, inf)", "checkpoint_every": "[1, inf)"
+    }
 
     def to_dict(self) -> dict:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -106,16 +114,8 @@ def load_train_config(path: str | Path, data_dir: str | Path | None = None) -> T
     ``../shared/data`` of the repository), else from the file's folder. Whether the
     files exist is checked by :func:`check_liver_files`, when they are needed.
     """
-    from ..pipeline import section_from_dict, tomllib
-
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "training config missing")
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise InputError(path, f"not valid TOML ({e})") from None
+    data = read_toml(path, "training config")
     known = ("train", "data", "network", "objective", "livers")
     unknown = [k for k in data if k not in known]
     if unknown:

@@ -83,6 +83,12 @@ class P2ILRegSettings:
     pose_tolerance_mm: float = 5.0
     seed: int = 0
 
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "views": "[1, inf)", "max_points": "[1, inf)", "min_cloud_in_mask": "[0, 1]",
+        "pose_tolerance_mm": "(0, inf)", "seed": "[0, 4294967295]"
+    }
+
     def __post_init__(self):
         for name, value, allowed in (("part", self.part, PARTS), ("split", self.split, SPLITS),
                                      ("syn_axes", self.syn_axes, AXES)):

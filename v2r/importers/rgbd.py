@@ -56,6 +56,11 @@ class RGBDSettings:
     write_depth: bool = False
     seed: int = 0
 
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "views": "[1, inf)", "depth_scale": "(0, inf)", "max_points": "[1, inf)", "seed": "[0, 4294967295]"
+    }
+
     def __post_init__(self):
         if self.views < 1:
             raise InputError(None, f"views must be >= 1, got {self.views}")

@@ -114,6 +114,24 @@ class RigidSettings:
     ambiguous_dice: float = 0.02
     retry_budget: float = 4.0
 
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "scale_bounds": "(0, inf)", "outlier_neighbours": "[1, 1000]", "outlier_std_ratio": "(0, inf)",
+        "voxel_fraction": "(0, 0.5]", "normal_radius_voxels": "(0, inf)",
+        "feature_radius_voxels": "(0, inf)", "smooth_radius_voxels": "[0, inf)", "model_density": "(0, 100]",
+        "min_matches": "[3, inf)", "min_points": "[0, inf)", "inlier_tol_voxels": "(0, inf)",
+        "min_edge_voxels": "[0, inf)", "normal_tol_deg": "(0, 180]", "max_samples": "[1, inf)",
+        "min_samples": "[1, inf)", "ramp_samples": "[1, inf)", "confidence": "(0, 1)",
+        "hypotheses": "[1, inf)", "distinct_deg": "[0, 180]", "distinct_voxels": "[0, inf)",
+        "refine": "[1, inf)", "surface_spacing_voxels": "(0, inf)", "icp_voxels": "(0, inf)",
+        "icp_points": "[3, inf)", "icp_trim": "(0, 1]", "icp_max_dist_voxels": "(0, inf)",
+        "icp_iterations": "[0, inf)", "plane_iterations": "[0, inf)", "polish_iterations": "[0, inf)",
+        "polish_points": "[3, inf)", "kernel_voxels": "(0, inf)", "silhouette_px": "[16, 4096]",
+        "tie_ratio": "[0, inf)", "inlier_mm": "(0, inf)", "min_inlier_ratio": "[0, 1]", "min_dice": "[0, 1]",
+        "max_rms_mm": "(0, inf)", "ambiguous_deg": "[0, 180]", "ambiguous_dice": "[0, 1]",
+        "retry_budget": "[0, inf)"
+    }
+
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"unknown rigid method {self.method!r} (choose from {', '.join(METHODS)})")

@@ -1,0 +1,113 @@
+"""v2r.settings_check: every settings dataclass states each numeric field's range, and the
+loaders and the CLI refuse what lies outside, naming the key."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+
+from conftest import cli_one_line_error
+from v2r.errors import InputError
+from v2r.settings_check import interval, range_errors, range_problem, section_from_dict, unranged_fields
+
+
+def settings_classes():
+    from v2r.amortized.dataset import DataSettings, LiverSource
+    from v2r.amortized.inputs import InputSettings
+    from v2r.amortized.network import NetworkSettings
+    from v2r.amortized.settings import AmortizedSettings
+    from v2r.amortized.training import TrainSettings
+    from v2r.compare import CompareSettings
+    from v2r.elastic import ElasticSettings
+    from v2r.field import FieldSettings
+    from v2r.importers.p2ilreg import P2ILRegSettings
+    from v2r.importers.rgbd import RGBDSettings
+    from v2r.losses import LossWeights
+    from v2r.peers import CPDSettings
+    from v2r.rigid import RigidSettings
+    from v2r.synth import SynthSettings
+    from v2r.synth_fem import FemSettings
+    from v2r.tto import TTOSettings
+
+    return [RigidSettings, TTOSettings, LossWeights, FieldSettings, CPDSettings, AmortizedSettings, InputSettings,
+            NetworkSettings, TrainSettings, DataSettings, LiverSource, SynthSettings, FemSettings, RGBDSettings,
+            P2ILRegSettings, CompareSettings, ElasticSettings]
+
+
+@pytest.mark.parametrize("cls", settings_classes(), ids=lambda c: c.__name__)
+def test_every_numeric_field_has_a_range_and_the_defaults_lie_in_it(cls):
+    assert unranged_fields(cls) == []
+    default = cls(name="x", path="x") if cls.__name__ == "LiverSource" else cls()
+    assert range_errors(default) == []
+
+
+def test_every_shipped_pipeline_lies_in_range():
+    from v2r.pipeline import load_pipeline, shipped_pipelines
+
+    for name in shipped_pipelines():
+        assert range_errors(load_pipeline(name)) == [], name
+
+
+def test_intervals():
+    iv = interval("(0, 1]")
+    assert 1 in iv and 0.5 in iv and 0 not in iv and math.nan not in iv and True not in iv
+    assert math.inf not in interval("[0, inf)") and 10**30 in interval("[0, inf)")
+    assert range_problem((0.5, 2.0), "[0, 1]") == "2.0 is outside [0, 1]"
+    with pytest.raises(ValueError):
+        interval("0, 1")
+
+
+# One test per class of bad number: zero, negative, NaN, above a bound, a bool for a number.
+@pytest.mark.parametrize("section, key, value, where", [
+    ("rigid", "voxel_fraction", 0.0, "(0, 0.5]"),
+    ("rigid", "voxel_fraction", math.nan, "nan is outside"),
+    ("rigid", "icp_trim", 1.5, "(0, 1]"),
+    ("rigid", "outlier_neighbours", 0, "[1, 1000]"),
+    ("rigid", "silhouette_px", 0, "[16, 4096]"),
+    ("rigid", "max_samples", -5, "[1, inf)"),
+    ("tto", "iters", -3, "[0, inf)"),
+    ("tto", "lr_field", math.nan, "nan is outside"),
+    ("tto", "max_points", 0, "[16, inf)"),
+])
+def test_pipeline_values_out_of_range_name_the_key(tmp_path, section, key, value, where):
+    from v2r.pipeline import load_pipeline
+
+    p = tmp_path / "bad.toml"
+    text = "nan" if isinstance(value, float) and math.isnan(value) else repr(value)
+    p.write_text(f'mode = "rigid"\n[{section}]\n{key} = {text}\n')
+    with pytest.raises(InputError) as e:
+        load_pipeline(p)
+    assert str(e.value).startswith(f"{p}: [{section}] {key}: ") and where in str(e.value), str(e.value)
+    # the CLI prints the same line and exits 2 before any work
+    line = cli_one_line_error(["register", "cases/p2ilf-rigid", "--pipeline", str(p), "--out", str(tmp_path / "o")])
+    assert line == f"error: {e.value}"
+    assert not (tmp_path / "o").exists()
+
+
+def test_nested_tables_and_training_configs_are_range_checked(tmp_path):
+    from v2r.amortized.training import load_train_config
+    from v2r.pipeline import load_pipeline
+
+    p = tmp_path / "w.toml"
+    p.write_text('mode = "tto"\n[tto.weights]\nsil = -1\n')
+    with pytest.raises(InputError, match=r"\[tto.weights\] sil: -1.0 is outside \[0, inf\)"):
+        load_pipeline(p)
+    t = tmp_path / "t.toml"
+    t.write_text("[network.field]\nhidden = 0\n")
+    with pytest.raises(InputError, match=r"\[network.field\] hidden: 0 is outside"):
+        load_train_config(t)
+    t.write_text("[data]\nshape_mm = [8.0, -1.0]\n")
+    with pytest.raises(InputError, match=r"\[data\] shape_mm: -1.0 is outside"):
+        load_train_config(t)
+
+
+def test_section_from_dict_keeps_the_start_and_checks_only_types_and_ranges():
+    from v2r.rigid import RigidSettings
+
+    s = section_from_dict(RigidSettings, {"icp_trim": 0.8}, None, "rigid", RigidSettings(refine=2))
+    assert s.icp_trim == 0.8 and s.refine == 2
+    with pytest.raises(InputError, match="must be a number"):
+        section_from_dict(RigidSettings, {"icp_trim": True}, None, "rigid")
+    assert dataclasses.replace(s) == s

@@ -1,0 +1,120 @@
+"""The CLI's contract, apart from its commands: every usage error is one line
+``error: <option>: <problem>`` with exit code 2 (typer's boxed usage message is not), options
+are range-checked as they are parsed (before any work), and SIGTERM ends a run the way
+Ctrl-C does, so its temporary outputs are removed (:mod:`v2r.outdir`).
+"""
+
+from __future__ import annotations
+
+import importlib
+import signal
+import sys
+
+import typer
+from typer.core import TyperGroup
+
+from .errors import InputError
+from .settings_check import range_problem, ranges_of
+
+SEED_RANGE = "[0, 4294967295]"  # numpy and torch both take it
+
+# click's exceptions as this typer raises them (recent typers vendor click as typer._click)
+_click = sys.modules[typer.BadParameter.__module__]
+_NO_ARGS = getattr(_click, "NoArgsIsHelpError", ())  # click >= 8.2: called with no arguments
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived: unwinds like KeyboardInterrupt (``finally`` and ``atomic_dir`` clean up)."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
+
+
+def usage_line(e) -> str:
+    """One line for a click usage error, naming the option or argument it is about."""
+    param = getattr(e, "param", None)
+    if isinstance(e, _click.BadParameter) and param is not None:
+        option = getattr(param, "param_type_name", "") == "option" and param.opts
+        name = (max(param.opts, key=len) if option
+                else getattr(param, "human_readable_name", None) or (param.name or "").upper())
+        problem = "missing" if isinstance(e, _click.MissingParameter) else " ".join(e.message.split())
+        return f"{name}: {problem}"
+    return " ".join(e.format_message().split())
+
+
+class OneLineErrors(TyperGroup):
+    """The app's group: click's usage errors as one line each, exit 2; SIGTERM handled."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        previous = _install(signal.SIGTERM, _on_sigterm)
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except _NO_ARGS as e:
+            e.show()  # the help text, as asked for by calling with no arguments
+            code = e.exit_code
+        except _click.ClickException as e:
+            typer.echo(f"error: {usage_line(e)}", err=True)
+            code = 2
+        except typer.Abort:
+            typer.echo("error: interrupted", err=True)
+            code = 130
+        except Terminated:
+            typer.echo("error: terminated (SIGTERM); no output was left half-written", err=True)
+            code = 128 + signal.SIGTERM
+        finally:
+            _install(signal.SIGTERM, previous)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+def _install(sig, handler):
+    """signal.signal where allowed (only the main thread may), returning the previous handler."""
+    try:
+        return signal.signal(sig, handler)
+    except (ValueError, TypeError):
+        return None
+
+
+def in_range(spec, parse=None):
+    """A typer callback refusing an option value outside the interval ``spec`` (text, or a
+    function giving it); ``parse`` converts the text first (e.g. a ``LOW-HIGH`` range)."""
+
+    def check(value):
+        if value is None:
+            return value
+        try:
+            v = parse(value) if parse is not None else value
+        except InputError as e:
+            raise typer.BadParameter(e.problem) from None
+        problem = range_problem(v, spec() if callable(spec) else spec)
+        if problem:
+            raise typer.BadParameter(problem)
+        return v
+
+    return check
+
+
+def setting_range(cls: str, name: str, parse=None):
+    """:func:`in_range` with the range of field ``name`` of the settings dataclass ``cls``
+    (``"module:Class"`` under v2r, imported when the option is parsed: ``v2r --help`` stays
+    light), the range stated once, in its ``RANGES``."""
+
+    def spec():
+        module, _, qual = cls.partition(":")
+        return ranges_of(getattr(importlib.import_module(f"v2r.{module}"), qual))[name]
+
+    return in_range(spec, parse)
+
+
+def parse_range(text: str, cast=float) -> tuple:
+    """'0.1-0.4' or '0.25' -> (low, high)."""
+    try:
+        parts = [cast(p) for p in text.split("-", 1)] if "-" in text.lstrip("-") else [cast(text)] * 2
+    except ValueError:
+        raise InputError(None, f"expected a number or a range LOW-HIGH, got {text!r}") from None
+    lo, hi = parts
+    if lo > hi:
+        raise InputError(None, f"range {text!r} has low > high")
+    return lo, hi

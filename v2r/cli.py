@@ -11,6 +11,7 @@ import typer
 
 from .cli_support import SEED_RANGE, OneLineErrors, in_range, parse_range, setting_range
 from .errors import InputError
+from .outdir import claim
 
 # Options are range-checked as they are parsed: a setting's range is its dataclass's
 # (``RANGES``); a usage error is one line, exit 2 (OneLineErrors).
@@ -92,6 +93,7 @@ def synth(
 
     if deform not in DEFORMATIONS:
         raise InputError(None, f"unknown deformation {deform!r} (choose from {', '.join(DEFORMATIONS)})")
+    claim(out_dir, inputs=(mesh, camera), overwrite=overwrite)
     m = load_mesh(mesh, mesh_scale)
     kw = {}
     if camera is not None:
@@ -115,6 +117,7 @@ def convert_units(
     """Rewrite a case given in metres (or cm) in millimetres."""
     from .case import load_case, save_case
 
+    claim(out_dir, inputs=(case_dir,), overwrite=overwrite)
     case = load_case(case_dir, from_units=from_units)
     save_case(case, out_dir, overwrite=overwrite)
     typer.echo(f"wrote {out_dir} in mm (lengths x {1000 if from_units == 'm' else 10:g})")
@@ -183,7 +186,7 @@ def register(
 
     from .case import load_case
     from .pipeline import load_pipeline, pipeline_for_mode, preflight, register as run, with_overrides
-    from .report import check_out_dir, default_out_dir, summary_lines, write_outputs
+    from .report import claim_out_dir, default_out_dir, summary_lines, write_outputs
 
     t0 = time.perf_counter()
     settings = load_pipeline(pipeline if pipeline is not None else pipeline_for_mode(mode) if mode else "tto")
@@ -192,12 +195,12 @@ def register(
     settings = with_overrides(settings, scale=scale, checkpoint=checkpoint)
     preflight(settings)
     out_dir = out if out is not None else default_out_dir(case_dir)
+    claim_out_dir(out_dir, case_dir, overwrite)
 
     progress = StageProgress(quiet)
 
     t = time.perf_counter()
     case = load_case(case_dir)
-    check_out_dir(out_dir, case.path, overwrite)
     progress("load", time.perf_counter() - t)
     reg = run(case, settings, seed, progress)
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
@@ -264,6 +267,7 @@ def train(
 
     torch.set_num_threads(threads)
     settings = load_train_config(config or DEFAULT_CONFIG, data_dir)
+    claim(out_dir, overwrite=True)  # the location, and one run at a time (train() has its own resume rules)
     bars = _StageBars(quiet)
     t0 = time.perf_counter()
     try:
@@ -297,6 +301,7 @@ def compare(
     except ValueError as e:
         raise InputError(None, str(e)) from None
     out_dir = out if out is not None else Path(cases_dir) / "v2r-compare"
+    claim(out_dir, overwrite=True)  # the location, and one run at a time (compare() has its own replace rules)
     run(cases_dir, out_dir, s, lambda done, total, case, method: typer.echo(
         f"v2r compare: [{done}/{total}] {case} {method}", err=True), overwrite)
     typer.echo((out_dir / "table.md").read_text())
@@ -321,6 +326,7 @@ def bench(
     from .pipeline import load_pipeline
 
     settings = [load_pipeline(p) for p in pipeline]
+    claim(out, overwrite=True)  # the location, and one run at a time
     cases = find_cases(cases_dir)[: limit or None]
 
     def progress(done, total, rows):
@@ -369,6 +375,7 @@ def import_p2ilreg(
     s = P2ILRegSettings(part=part, split=split, views=views, syn_axes=syn_axes, max_points=max_points,
                         min_cloud_in_mask=min_cloud_in_mask,
                         patients=tuple(p for p in patients.split(",") if p.strip()))
+    claim(out_dir, inputs=(src,), overwrite=overwrite)
     typer.echo(run(src, out_dir, s, overwrite).summary())
 
 
@@ -397,6 +404,7 @@ def import_rgbd(
 
     s = RGBDSettings(views=views, depth_scale=depth_scale, mesh_units=mesh_units, undistort=undistort,
                      max_points=max_points, write_depth=depth)
+    claim(out_dir, inputs=(src, mesh, intrinsics), overwrite=overwrite)
     typer.echo(run(src, out_dir, mesh, s, intrinsics, overwrite).summary())
 
 

@@ -14,6 +14,7 @@ import typer
 from typer.core import TyperGroup
 
 from .errors import InputError
+from .outdir import release
 from .settings_check import range_problem, ranges_of
 
 SEED_RANGE = "[0, 4294967295]"  # numpy and torch both take it
@@ -50,6 +51,7 @@ class OneLineErrors(TyperGroup):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         previous = _install(signal.SIGTERM, _on_sigterm)
+        code = 1
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except _NO_ARGS as e:
@@ -65,6 +67,7 @@ class OneLineErrors(TyperGroup):
             typer.echo("error: terminated (SIGTERM); no output was left half-written", err=True)
             code = 128 + signal.SIGTERM
         finally:
+            release(ok=code in (0, None))  # the output folders the command claimed (v2r.outdir)
             _install(signal.SIGTERM, previous)
         sys.exit(code if isinstance(code, int) else 0)
 

@@ -16,6 +16,7 @@ from .atomic import atomic_dir
 from .case import write_json, write_mesh
 from .errors import InputError
 from .metrics import evaluate, reference_metrics
+from .outdir import check_location, check_not_an_input, check_replaceable, claim
 from .raycast import raycast_mesh
 
 RESULT_FORMAT = "v2r-result/1"
@@ -30,23 +31,30 @@ def default_out_dir(case_dir: Path) -> Path:
     return Path(case_dir) / "v2r-out"
 
 
-def check_out_dir(out_dir: Path, case_dir: Path | None, overwrite: bool) -> bool:
-    """Whether writing ``out_dir`` may replace what is there.
+def _holds_result(out_dir: Path) -> bool:
+    return (Path(out_dir) / "result.json").is_file()
 
-    A folder holding a previous ``result.json`` is replaced; any other non-empty folder is
-    an error unless ``overwrite``. Never the case folder itself or a folder above it.
-    """
-    out_dir = Path(out_dir)
-    if case_dir is not None:
-        o, c = out_dir.resolve(), Path(case_dir).resolve()
-        if o == c or o in c.parents:
-            raise InputError(out_dir, "the output folder would replace the case itself; choose another --out")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(out_dir, "exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite and not (out_dir / "result.json").is_file():
-        raise InputError(out_dir, "already exists, is not empty and holds no previous result.json "
-                                  "(pass --overwrite to replace it)")
+
+def _out_rules(out_dir: Path, case_dir: Path | None, overwrite: bool) -> dict:
+    """What an output folder of ``register`` may be: not the case, nor anything in it except
+    the default ``CASE_DIR/v2r-out``; a folder holding a previous result.json is replaced,
+    any other non-empty folder only with ``overwrite``."""
+    return {"inputs": (case_dir,), "overwrite": overwrite, "replaceable": _holds_result,
+            "allowed_inside": default_out_dir(case_dir) if case_dir is not None else None}
+
+
+def check_out_dir(out_dir: Path, case_dir: Path | None, overwrite: bool) -> bool:
+    """Whether ``out_dir`` may receive the outputs (InputError if not; see ``_out_rules``)."""
+    r = _out_rules(out_dir, case_dir, overwrite)
+    check_location(out_dir)
+    check_not_an_input(out_dir, r["inputs"], r["allowed_inside"])
+    check_replaceable(out_dir, overwrite, r["replaceable"])
     return True
+
+
+def claim_out_dir(out_dir: Path, case_dir: Path, overwrite: bool) -> Path:
+    """:func:`check_out_dir`, then hold ``out_dir`` for this run (:func:`v2r.outdir.claim`)."""
+    return claim(out_dir, **_out_rules(out_dir, case_dir, overwrite))
 
 
 def versions() -> dict:

@@ -124,15 +124,29 @@ def test_robust_valid_distrusts_notches_but_not_open_background():
 
 
 def test_ignore_mask_is_left_out_of_the_silhouette_term(small_case, tto, one_thread):
-    """Ignored pixels do not count: marking the whole image as ignored zeroes Lsil."""
+    """Ignored pixels do not count: behind an all-ignoring ignore.png, view 0's mask can be
+    anything without changing the fit, its splat Dice is unknown (not 1.0), and with every
+    view blind Lsil is zero throughout; without the ignore mask the same change does matter."""
     v0 = small_case.views[0]
-    assert any(v.ignore is not None for v in small_case.views)  # synth wrote the instruments
-    blind = replace(small_case, views=(replace(v0, ignore=np.ones_like(v0.mask)),) + small_case.views[1:])
-    r = fit_tto(blind, small_case.gt.transform, small(tto, iters=2, warmup_iters=1), seed=0)
-    assert r.splat_dice[0] == 1.0  # every pixel skipped: nothing to disagree with
+    s = small(tto, iters=3, warmup_iters=1)
+
+    def with_view0(**kw):
+        return replace(small_case, views=(replace(v0, **kw),) + small_case.views[1:])
+
+    everything = np.ones_like(v0.mask)
+    blind = fit_tto(with_view0(ignore=everything), small_case.gt.transform, s, seed=0)
+    blind_inverted = fit_tto(with_view0(ignore=everything, mask=~v0.mask), small_case.gt.transform, s, seed=0)
+    np.testing.assert_array_equal(blind.warped, blind_inverted.warped)
+    assert np.isnan(blind.splat_dice[0]) and all(0 < d <= 1 for d in blind.splat_dice[1:])
+    seeing = fit_tto(small_case, small_case.gt.transform, s, seed=0)
+    inverted = fit_tto(with_view0(mask=~v0.mask, ignore=None), small_case.gt.transform, s, seed=0)
+    assert np.abs(seeing.warped - inverted.warped).max() > 1e-3
+    all_blind = replace(small_case, views=tuple(replace(v, ignore=np.ones_like(v.mask)) for v in small_case.views))
+    r = fit_tto(all_blind, small_case.gt.transform, s, seed=0)
+    assert all(c["sil"] == 0.0 for c in r.curve) and len(r.curve) == 4
+    assert all(c["sil"] > 0.0 for c in seeing.curve)
 
 
-@pytest.mark.slow
 def test_depth_calibration_recovers_an_injected_scale(liver_mesh, small_settings, tto, one_thread):
     clean = synthesize(liver_mesh, 3, replace(small_settings, deform="none", noise=False, occluders=(0, 0)))
     views = list(clean.views)

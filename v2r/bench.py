@@ -229,7 +229,7 @@ def markdown(summary: list[dict], rows: list[dict]) -> str:
 def write_tables(out_dir: str | Path, rows: list[dict], summary: list[dict], header: str = "",
                  overwrite: bool = True) -> Path:
     """bench.md, bench.csv (one row per case and pipeline) and bench.json in ``out_dir``."""
-    from .report import _json_safe
+    from .jsonio import json_safe
 
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         (tmp / "bench.md").write_text((header + "\n\n" if header else "") + markdown(summary, rows))
@@ -240,5 +240,5 @@ def write_tables(out_dir: str | Path, rows: list[dict], summary: list[dict], hea
             for r in rows:
                 w.writerow({k: r.get(k, "") for k in keys})
         with open(tmp / "bench.json", "w") as f:
-            json.dump(_json_safe({"summary": summary, "rows": rows}), f, indent=1)
+            json.dump(json_safe({"summary": summary, "rows": rows}), f, indent=1)
     return Path(out_dir)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +17,12 @@ import trimesh
 
 from .atomic import atomic_dir
 from .camera import Camera, backproject_depth
+from .decoding import check_image, check_pixels, load_npy
 from .errors import InputError
+from .jsonio import read_json, write_json
+from .plausibility import check_case, check_mesh
 from .transform import Similarity, is_rotation, transform_points
+from .units import UNIT_MM
 
 FORMAT = "v2r-case/1"
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
@@ -75,7 +79,8 @@ class GroundTruth:
 @dataclass(frozen=True, eq=False)
 class Case:
     """preop: the preoperative surface (vertices in mm, its own frame).
-    views: the F views. gt: ground truth or None. path: the folder it came from."""
+    views: the F views. gt: ground truth or None. path: the folder it came from.
+    warnings: what :mod:`v2r.plausibility` found doubtful when it was loaded."""
 
     preop: trimesh.Trimesh
     views: tuple[View, ...]
@@ -83,6 +88,7 @@ class Case:
     notes: str = ""
     path: Path | None = None
     extra: dict = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:
@@ -91,25 +97,14 @@ class Case:
 
 # ---------------------------------------------------------------- readers
 
-def read_json(path: Path) -> dict:
-    if not path.is_file():
-        raise InputError(path, "missing")
-    try:
-        with open(path) as f:
-            d = json.load(f)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(path, f"not valid JSON ({e})") from None
-    if not isinstance(d, dict):
-        raise InputError(path, "expected a JSON object")
-    return d
-
-
 def _finite_number(path: Path, d: dict, key: str, positive: bool = False) -> float:
     if key not in d:
         raise InputError(path, f"missing '{key}'")
+    if isinstance(d[key], bool):  # JSON true would be read as 1
+        raise InputError(path, f"'{key}' is not a number: {json.dumps(d[key])}")
     try:
         x = float(d[key])
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(path, f"'{key}' is not a number: {d[key]!r}") from None
     if not math.isfinite(x):
         raise InputError(path, f"'{key}' is not finite: {d[key]!r}")
@@ -126,6 +121,7 @@ def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
     h = _finite_number(path, d, "height", positive=True)
     if w != int(w) or h != int(h):
         raise InputError(path, f"width and height must be whole pixels, got {w:g} x {h:g}")
+    check_pixels(path, int(w), int(h), "camera")
     vals = {k: _finite_number(path, d, k, positive=k in ("fx", "fy")) for k in ("fx", "fy", "cx", "cy")}
     pose = np.eye(4)
     if d.get("world_from_camera") is not None:
@@ -147,6 +143,7 @@ def read_mask(path: Path, size: tuple[int, int], what: str = "mask") -> np.ndarr
 
     if not path.is_file():
         raise InputError(path, "missing")
+    check_image(path, size, what, png=True)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(path, "unreadable image")
@@ -164,6 +161,7 @@ def read_image(path: Path, size: tuple[int, int]) -> np.ndarray:
     """Read an RGB(A) or gray image as (H, W, 3) uint8 RGB."""
     import cv2
 
+    check_image(path, size, "image")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(path, "unreadable image")
@@ -215,7 +213,9 @@ def load_mesh(path: str | Path, length_scale: float = 1.0) -> trimesh.Trimesh:
 
     ``length_scale`` converts the file's unit to mm (1000 for metres).
 
-    Raises InputError when missing, unreadable, faceless, non-finite, or in metres.
+    Raises InputError when missing, unreadable, faceless, non-finite, in metres, or not a
+    plausible surface (face indices out of range, fewer than 4 faces, flat:
+    :func:`v2r.plausibility.check_mesh`, whose warnings go to ``mesh.metadata["warnings"]``).
     """
     path = Path(path)
     if not path.is_file():
@@ -240,7 +240,11 @@ def load_mesh(path: str | Path, length_scale: float = 1.0) -> trimesh.Trimesh:
         raise InputError(path, "mesh has NaN or inf vertex coordinates")
     if np.ptp(v, axis=0).max() < METRES_EXTENT:
         raise InputError(path, metres_hint(f"mesh extent {np.ptp(v, axis=0).max():.3g}"))
-    return trimesh.Trimesh(v.astype(np.float64), np.asarray(mesh.faces, dtype=np.int64), process=False)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    warnings = check_mesh(path, v, faces)
+    out = trimesh.Trimesh(v.astype(np.float64), faces, process=False)
+    out.metadata["warnings"] = warnings
+    return out
 
 
 def load_view(folder: Path, name: str, length_scale: float = 1.0) -> View:
@@ -253,12 +257,7 @@ def load_view(folder: Path, name: str, length_scale: float = 1.0) -> View:
     depth = None
     if (folder / "depth.npy").exists():
         p = folder / "depth.npy"
-        try:
-            depth = np.load(p, allow_pickle=False)
-        except Exception as e:
-            raise InputError(p, f"unreadable depth map ({e})") from None
-        if depth.shape != cam.size:
-            raise InputError(p, f"depth is {depth.shape} but the camera is {cam.size} (height, width)")
+        depth = load_npy(p, cam.size, "depth")
         if not np.issubdtype(depth.dtype, np.floating) or not np.isfinite(depth).all():
             raise InputError(p, "depth must be finite floats in mm (0 = no depth)")
         if (depth < 0).any():
@@ -282,7 +281,19 @@ def load_view(folder: Path, name: str, length_scale: float = 1.0) -> View:
     return View(name, cam, mask, points, depth, image, ignore)
 
 
-UNIT_SCALE = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+UNIT_SCALE = UNIT_MM
+# Names a view may not have: gt/ holds the ground truth, v2r-out/ is register's default output.
+RESERVED = ("gt", "v2r-out")
+
+
+def case_entry(meta_path: Path, what: str, name) -> str:
+    """A name from case.json: a file or folder directly inside the case folder. A name with
+    a separator, '..' or an absolute path is refused (a case never reads outside its folder
+    through case.json; symbolic links inside it are followed, docs/case-format.md)."""
+    if not isinstance(name, str) or name in ("", ".", "..") or any(c in name for c in "/\\\0"):
+        raise InputError(meta_path, f"{what} {name!r} must name a file or folder directly inside the case folder "
+                                    "(no '/', '..' or absolute path)")
+    return name
 
 
 def load_case(path: str | Path, from_units: str | None = None) -> Case:
@@ -307,11 +318,17 @@ def load_case(path: str | Path, from_units: str | None = None) -> Case:
     if from_units is not None and from_units not in UNIT_SCALE:
         raise InputError(None, f"unknown unit {from_units!r} (choose from {', '.join(UNIT_SCALE)})")
     k = UNIT_SCALE[from_units or "mm"]
-    preop_name = meta.get("preop", "preop.ply")
-    preop = load_mesh(path / str(preop_name), k)
+    preop_name = case_entry(meta_path, "preop", meta.get("preop", "preop.ply"))
+    preop = load_mesh(path / preop_name, k)
     names = meta.get("views")
     if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
         raise InputError(meta_path, "'views' must be a non-empty list of view folder names")
+    for n in names:
+        case_entry(meta_path, "view", n)
+        if n in RESERVED:
+            raise InputError(meta_path, f"view name {n!r} is reserved (for {'the ground truth' if n == 'gt' else 'outputs'})")
+        if names.count(n) > 1:
+            raise InputError(meta_path, f"view {n!r} is listed {names.count(n)} times")
     views = tuple(load_view(path / n, n, k) for n in names)
     gt = None
     if (path / "gt").is_dir():
@@ -330,7 +347,9 @@ def load_case(path: str | Path, from_units: str | None = None) -> Case:
             raise InputError(dp, f"has {len(deformed)} vertices, preop has {len(preop.vertices)}")
         gt = GroundTruth(tf, deformed)
     extra = {k: v for k, v in meta.items() if k not in ("format", "units", "preop", "views", "notes")}
-    return Case(preop, views, gt, str(meta.get("notes", "")), path, extra)
+    case = Case(preop, views, gt, str(meta.get("notes", "")), path, extra)
+    warnings = [*preop.metadata.get("warnings", []), *check_case(case, k)]
+    return replace(case, warnings=tuple(warnings)) if warnings else case
 
 
 # ---------------------------------------------------------------- writers
@@ -359,12 +378,6 @@ def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
     """Binary PLY mesh, vertices in mm, vertex order and faces as given."""
     trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False).export(
         str(path), file_type="ply")
-
-
-def write_json(path: Path, d: dict) -> None:
-    with open(path, "w") as f:
-        json.dump(d, f, indent=2)
-        f.write("\n")
 
 
 def write_case_to(folder: Path, case: Case, preop_name: str = "preop.ply") -> None:

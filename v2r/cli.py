@@ -47,6 +47,8 @@ def check(case_dir: Path = typer.Argument(..., help="case folder (docs/case-form
     case = load_case(case_dir)
     for line in describe_case(case):
         typer.echo(line)
+    for w in case.warnings:
+        typer.echo(f"warning: {w}", err=True)
     typer.echo("ok")
 
 
@@ -103,6 +105,8 @@ def synth(
                       write_depth=depth, write_image=image, write_ignore=ignore, **kw)
     case = synthesize(m, seed, s, source=mesh.name)
     save_case(case, out_dir, overwrite=overwrite)
+    for w in (*m.metadata.get("warnings", ()), *case.warnings):
+        typer.echo(f"warning: {w}", err=True)
     typer.echo(f"wrote {out_dir}: {case.notes}")
 
 

@@ -23,9 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from .bench import _rss_mb, find_cases
-from .case import write_json
 from .errors import InputError
-from .report import _json_safe
+from .jsonio import json_safe, write_json
 
 METHODS = ("tto", "amortized", "amortized+tto")
 # A registration whose rotation is this far off is a gross failure, whatever its Dice.
@@ -146,7 +145,7 @@ def compare(cases_dir: str | Path, out_dir: str | Path, settings: CompareSetting
     result = {"format": "v2r-compare/1", "cases_dir": str(cases_dir), "settings": settings.__dict__,
               "isolated": settings.isolate, "rows": rows, "summary": summary}
     with atomic_dir(out_dir, overwrite=True) as tmp:
-        write_json(tmp / "results.json", _json_safe(result))
+        write_json(tmp / "results.json", json_safe(result))
         write_csv(rows, tmp / "results.csv")
         (tmp / "table.md").write_text(markdown_table(summary, rows, settings))
         plot_boxes(rows, settings.methods, tmp / "boxplots.png")

@@ -29,14 +29,24 @@ from .transform import Similarity
 
 
 def dice(pred: np.ndarray, target: np.ndarray, valid: np.ndarray | None = None) -> float:
-    """Dice of two (H, W) bool masks over the ``valid`` pixels (all if None). Two empty masks give 1."""
+    """Dice of two (H, W) bool masks over the ``valid`` pixels (all if None). Two empty masks
+    give 1; NaN when no pixel is valid (nothing is known, so nothing agrees or disagrees)."""
     pred = np.asarray(pred, bool)
     target = np.asarray(target, bool)
     if valid is not None:
+        if not np.any(valid):
+            return float("nan")
         pred = pred & valid
         target = target & valid
     denom = pred.sum() + target.sum()
     return 1.0 if denom == 0 else float(2.0 * (pred & target).sum() / denom)
+
+
+def mean_known(values) -> float:
+    """Mean of the finite values (the views whose Dice is known); NaN when there is none."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if len(v) else float("nan")
 
 
 def silhouette(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> np.ndarray:
@@ -183,13 +193,13 @@ def evaluate(case, warped: np.ndarray, transform: Similarity | None = None, refe
     # One ray cast per view serves the Dice and the visible domain.
     rays = [raycast_mesh(warped, faces, v.camera) for v in case.views]
     out: dict = {"dice_per_view": [dice(r.hit, v.mask, v.valid) for r, v in zip(rays, case.views)]}
-    out["dice"] = float(np.mean(out["dice_per_view"]))
+    out["dice"] = mean_known(out["dice_per_view"])  # views with no known pixel are left out
     out |= data_fit(case, warped, rays)
     if case.gt is not None:
         ref = reference_metrics(case) if reference is None else reference
         out |= tre(warped, case.gt.deformed, ref["seen"])
         out["gt_dice_per_view"] = list(ref["gt_dice_per_view"])
-        out["gt_dice"] = float(np.mean(out["gt_dice_per_view"]))
+        out["gt_dice"] = mean_known(out["gt_dice_per_view"])
         if transform is not None:
             v = np.asarray(case.preop.vertices)
             out |= rigid_errors(transform, case.gt.transform, (v.min(0) + v.max(0)) / 2)

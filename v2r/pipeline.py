@@ -231,7 +231,7 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
         if progress:
             progress(settings.mode, timings[settings.mode])
 
-    warnings = list(fit.warnings)
+    warnings = [*case.warnings, *fit.warnings]
     if rs.low_confidence:
         warnings.append("low-confidence rigid seed: " + "; ".join(rs.reasons)
                         + " (check the overlays; the registration may be wrong)")

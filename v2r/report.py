@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_dir
-from .case import write_json, write_mesh
+from .case import write_mesh
 from .errors import InputError
+from .jsonio import json_safe, write_json
 from .metrics import evaluate, reference_metrics
 from .outdir import check_location, check_not_an_input, check_replaceable, claim
 from .raycast import raycast_mesh
@@ -73,23 +74,6 @@ def versions() -> dict:
     return out
 
 
-def _json_safe(x):
-    """NaN/inf → None (strict JSON), numpy → Python."""
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
 def result_dict(case, registration, settings, seed: int) -> dict:
     """The content of result.json (JSON-ready)."""
     from .pipeline import settings_to_dict
@@ -124,7 +108,7 @@ def result_dict(case, registration, settings, seed: int) -> dict:
     if r.mode != "rigid":
         rm = evaluate(case, r.rigid_vertices, r.seed_transform or r.transform, reference)
         out["rigid_metrics"] = {k: v for k, v in rm.items() if not k.startswith("gt_dice")}
-    return _json_safe(out)
+    return json_safe(out)
 
 
 def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, overwrite: bool = False,
@@ -271,10 +255,13 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
     ang = float(np.degrees(np.linalg.norm(rv)))
     axis = rv / max(np.linalg.norm(rv), 1e-12)
     t = tf["translation"]
-    dice = " ".join(f"{d:.3f}" if d is not None else "n/a" for d in result["dice_per_view"])
+    def num(x, fmt=".3f"):
+        return "n/a" if x is None else format(x, fmt)
 
     def mm(x):
         return "n/a" if x is None else f"{x:.2f} mm"
+
+    dice = " ".join(num(d) for d in result["dice_per_view"])
 
     c = result["confidence"]
     lines = [
@@ -282,10 +269,10 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
         f"seed {result['seed']}) in {seconds:.1f} s -> {out_dir}",
         f"  transform: scale {tf['scale']:.4f}, rotation {ang:.2f} deg about ({axis[0]:.3f}, {axis[1]:.3f}, "
         f"{axis[2]:.3f}), translation ({t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}) mm",
-        f"  Dice per view {dice} (mean {result['dice']:.3f}); Chamfer obs->surface "
+        f"  Dice per view {dice} (mean {num(result['dice'])}); Chamfer obs->surface "
         f"{mm(result['chamfer_obs_to_surface_mm'])}, symmetric visible {mm(result['chamfer_sym_visible_mm'])}",
         f"  confidence: inliers {c['inlier_ratio']:.0%}, trimmed RMS {c['rms_mm']:.2f} mm, "
-        f"silhouette Dice {c['silhouette_dice']:.3f}" + ("  [LOW CONFIDENCE]" if result["low_confidence"] else ""),
+        f"silhouette Dice {num(c['silhouette_dice'])}" + ("  [LOW CONFIDENCE]" if result["low_confidence"] else ""),
     ]
     t = result.get("extra", {}).get("tto")
     if t:
@@ -295,5 +282,5 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
     if g:
         lines.append(f"  vs gt: TRE mean {mm(g.get('tre_mean_mm'))} (seen {mm(g.get('tre_seen_mean_mm'))}, "
                      f"unseen {mm(g.get('tre_unseen_mean_mm'))}), RRE {g.get('rre_deg', float('nan')):.3f} deg, "
-                     f"RTE {mm(g.get('rte_mm'))} (at the liver centre {mm(g.get('rte_centre_mm'))}), gt Dice {g.get('gt_dice', float('nan')):.3f}")
+                     f"RTE {mm(g.get('rte_mm'))} (at the liver centre {mm(g.get('rte_centre_mm'))}), gt Dice {num(g.get('gt_dice'))}")
     return lines

@@ -17,7 +17,7 @@ from .case import Case, GroundTruth, View
 from .mesh import outward_vertex_normals, vertex_areas
 from .raycast import raycast_mesh, visible_vertices
 from .synth_fem import FemSettings, fem_deformation
-from .transform import Similarity, rigid_inverse, rotation_from_axis_angle, transform_points, umeyama
+from .transform import Similarity, rigid_inverse, rotation_from_axis_angle, transform_points, without_rigid_motion
 
 # The real laparoscope of the P2ILF challenge (patient 2, MIT licence; see
 # docs/data-sources.md): 1920 x 1080, focal 952.07 px. Its lens distortion
@@ -28,6 +28,8 @@ P2ILF_CAMERA = Camera(1920, 1080, 952.06967601396957, 952.06967601396957,
 DEFORMATIONS = ("none", "smooth", "fem")
 # Default maximum displacement per deformation, mm (SynthSettings.amplitude_mm = None).
 DEFAULT_AMPLITUDE_MM = {"none": (0.0, 0.0), "smooth": (5.0, 20.0), "fem": (5.0, 30.0)}
+# How far the seen fraction may fall from the drawn target before the case says so.
+VISIBLE_TOLERANCE = 0.1
 
 
 @dataclass(frozen=True)
@@ -86,13 +88,6 @@ class SynthSettings:
 
 # ---------------------------------------------------------------- deformation
 
-def remove_rigid_part(x: np.ndarray, disp: np.ndarray) -> np.ndarray:
-    """The displacement left after removing its best rigid fit (x + disp ≈ R x + t)."""
-    fit = umeyama(x, x + disp, with_scale=False)
-    # x + d' = fit^-1 (x + disp): what remains when the rigid motion is undone.
-    return fit.inverse().apply(x + disp) - x
-
-
 def smooth_deformation(vertices: np.ndarray, rng: np.random.Generator, amplitude_mm: float) -> np.ndarray:
     """A smooth, organ-scale displacement field at the vertices, (V, 3) mm.
 
@@ -118,7 +113,7 @@ def smooth_deformation(vertices: np.ndarray, rng: np.random.Generator, amplitude
     b /= np.linalg.norm(b)
     s = (x - c) @ e / (0.5 * diag)
     disp += rng.uniform(0.3, 0.8) * (s**2)[:, None] * b
-    disp = remove_rigid_part(x, disp)
+    disp = without_rigid_motion(x, disp)
     return disp * (amplitude_mm / max(np.linalg.norm(disp, axis=1).max(), 1e-9))
 
 
@@ -378,5 +373,11 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
         synth_meta["fem"] = fem_meta
     notes = (f"synthetic v2r case from {source or 'a mesh'}: seed {seed}, deformation {s.deform} "
              f"({amplitude:.1f} mm max), {s.views} views, {frac:.0%} of the surface seen")
+    warnings = ()
+    if abs(frac - target) > VISIBLE_TOLERANCE:
+        # The camera distances bound what can be seen: say so rather than hand over another case.
+        warnings = (f"{frac:.0%} of the surface is seen, not the {target:.0%} asked for (--visible-fraction "
+                    f"{s.visible_fraction[0]:g}-{s.visible_fraction[1]:g}): cameras {s.distance_mm[0]:g}-"
+                    f"{s.distance_mm[1]:g} mm off the surface cannot see more or less",)
     return Case(trimesh.Trimesh(x, faces, process=False), tuple(views),
-                GroundTruth(gt_tf, deformed_world), notes, None, {"synth": synth_meta})
+                GroundTruth(gt_tf, deformed_world), notes, None, {"synth": synth_meta}, warnings)

@@ -27,6 +27,7 @@ import scipy.sparse as sp
 from scipy.spatial import Delaunay, cKDTree
 
 from .mesh import outward_vertex_normals
+from .transform import without_rigid_motion
 
 
 @dataclass(frozen=True)
@@ -284,8 +285,6 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
     """
     import scipy.sparse.linalg as sla
 
-    from .synth import remove_rigid_part  # synth imports this module: import at call time
-
     s = settings
     x = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -361,7 +360,7 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
         c = share / max(float(np.linalg.norm(r, axis=1).max()), 1e-12)
         raw += c * r
         coef.append(c)
-    disp = remove_rigid_part(x, raw)
+    disp = without_rigid_motion(x, raw)
     scale = amplitude_mm / max(float(np.linalg.norm(disp, axis=1).max()), 1e-12)
     # The equivalent physical loads: linear elasticity scales its displacement with them.
     patch_meta = [{"kind": kind, "radius_mm": r_p, "force_n": scale * c,

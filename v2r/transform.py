@@ -120,3 +120,11 @@ def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None,
         s = 1.0
     t = mu_d - s * r @ mu_s
     return Similarity(s, r, t)
+
+
+def without_rigid_motion(x: np.ndarray, disp: np.ndarray) -> np.ndarray:
+    """(V, 3) mm: the displacement ``disp`` of points ``x`` (V, 3) left after removing its best
+    rigid fit (x + disp ≈ R x + t)."""
+    fit = umeyama(x, x + disp, with_scale=False)
+    # x + d' = fit^-1 (x + disp): what remains when the rigid motion is undone.
+    return fit.inverse().apply(x + disp) - x

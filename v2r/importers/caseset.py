@@ -16,7 +16,8 @@ from typing import Iterable, Sequence, TypeVar
 import numpy as np
 
 from ..atomic import atomic_dir
-from ..case import Case, write_case_to, write_json
+from ..case import Case, write_case_to
+from ..jsonio import write_json
 from ..errors import InputError
 
 T = TypeVar("T")

@@ -16,7 +16,6 @@ Accepted files (pixels, OpenCV pinhole convention of :mod:`v2r.camera`):
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera
+from ..decoding import check_pixels
 from ..errors import InputError
+from ..jsonio import read_json
 
 K_KEYS = ("K", "camera_matrix", "cameraMatrix", "cam_K")
 DIST_KEYS = ("dist", "distortion", "dist_coeffs", "distortion_coefficients", "distCoeffs", "D")
@@ -47,38 +48,74 @@ class Intrinsics:
         return bool(np.any(self.distortion != 0))
 
 
+# YAML files of captures are small; a bigger one is not a calibration or pose file.
+MAX_YAML_BYTES = 16 * 2**20
+
+
 def read_yaml(path: str | Path, strings: bool = False):
     """Parse a YAML file (Python-style flow dicts included). ``strings``: keep every scalar
-    a string (so keys such as ``00012`` are not read as octal numbers)."""
+    a string (so keys such as ``00012`` are not read as octal numbers).
+
+    Bounded: at most ``MAX_YAML_BYTES``, no anchors or aliases (a few lines of aliases
+    expand to billions of nodes), nesting as deep as Python's recursion allows."""
     import yaml
 
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "missing")
+    if path.stat().st_size > MAX_YAML_BYTES:
+        raise InputError(path, f"is larger than a YAML calibration or pose file may be ({MAX_YAML_BYTES // 2**20} MB)")
+
+    base = yaml.BaseLoader if strings else yaml.SafeLoader
+
+    class Loader(base):
+        def compose_node(self, parent, index):
+            if self.check_event(yaml.AliasEvent):
+                raise yaml.composer.ComposerError(None, None, "YAML aliases (*name) are not accepted",
+                                                  self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+
     try:
-        with open(path) as f:
-            return yaml.load(f, Loader=yaml.BaseLoader if strings else yaml.SafeLoader)
+        with open(path, encoding="utf-8") as f:
+            return yaml.load(f, Loader=Loader)
+    except RecursionError:
+        raise InputError(path, "not valid YAML (nested too deeply)") from None
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
         raise InputError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
 
 
 def _number(path: Path, value, what: str) -> float:
+    if isinstance(value, bool):  # JSON / YAML true would be read as 1
+        raise InputError(path, f"{what} is not a number: {value!r}")
     try:
         x = float(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(path, f"{what} is not a number: {value!r}") from None
     if not math.isfinite(x):
         raise InputError(path, f"{what} is not finite: {value!r}")
     return x
 
 
+def _holds_bool(value) -> bool:
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, bool):
+            return True
+        if isinstance(v, (list, tuple)):
+            stack += v
+    return False
+
+
 def _matrix(path: Path, value, what: str) -> np.ndarray:
     """Nested lists, a flat list, or ``{rows, cols, data}`` -> float64 array."""
     if isinstance(value, dict) and "data" in value:
         value = value["data"]
+    if _holds_bool(value):  # true would be read as 1
+        raise InputError(path, f"'{what}' must be numbers, got {value!r}")
     try:
         a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputError(path, f"'{what}' must be numbers, got {value!r}") from None
     if not np.isfinite(a).all():
         raise InputError(path, f"'{what}' has non-finite values")
@@ -120,6 +157,7 @@ def intrinsics_from_dict(path: str | Path, d: dict) -> Intrinsics:
             raise InputError(path, f"'{key}' must be a whole number of pixels > 0, got {val!r}")
         size.append(int(x))
     w, h = size
+    check_pixels(path, w, h, "camera")
     key, val = _first(d, K_KEYS)
     if key is not None:
         cam = camera_from_k(path, _matrix(path, val, key), w, h)
@@ -174,11 +212,7 @@ def read_intrinsics(path: str | Path) -> Intrinsics:
     if not path.is_file():
         raise InputError(path, "missing")
     if path.suffix.lower() == ".json":
-        try:
-            d = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise InputError(path, f"not valid JSON ({e})") from None
-        return intrinsics_from_dict(path, d)
+        return intrinsics_from_dict(path, read_json(path))
     if path.suffix.lower() in (".yml", ".yaml"):
         with open(path, errors="replace") as f:
             head = f.readline()

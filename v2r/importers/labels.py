@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..decoding import check_image
 from ..errors import InputError
 
 ENCODINGS = ("nonzero", "zero")
@@ -33,6 +34,7 @@ def read_label(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "missing")
+    check_image(path, what="label", png=True)  # from the header: PNG, within the pixel budget
     try:
         with Image.open(path) as im:
             mode = im.mode

@@ -28,6 +28,7 @@ import numpy as np
 
 from ..camera import backproject_depth
 from ..case import Case, View, read_image
+from ..decoding import check_image, load_npy
 from ..errors import InputError
 from .caseset import ImportedCase, ImportReport, natural_key, subsample, windows, write_case_set
 from .intrinsics import Intrinsics, read_intrinsics
@@ -148,19 +149,19 @@ def _read_exr(path: Path) -> np.ndarray:
     raise InputError(path, f"no depth channel (Z, Y, R or depth) among {sorted(ch)}")
 
 
-def read_depth(path: Path, depth_scale: float = 1.0) -> np.ndarray:
-    """(H, W) float32 depth along z in mm (file value x ``depth_scale``); 0 = no depth."""
+def read_depth(path: Path, depth_scale: float = 1.0, size: tuple[int, int] | None = None) -> np.ndarray:
+    """(H, W) float32 depth along z in mm (file value x ``depth_scale``); 0 = no depth.
+    size: the expected (H, W), checked from the file's header before it is decoded."""
     import cv2
 
     suffix = path.suffix.lower()
     if suffix == ".npy":
-        try:
-            raw = np.load(path, allow_pickle=False)
-        except Exception:  # numpy raises several kinds (and misleading texts) on a bad file
-            raise InputError(path, "unreadable depth array (not a valid .npy file)") from None
+        raw = load_npy(path, size, "depth array", against="the intrinsics are for")
     elif suffix == ".exr":
+        check_image(path, size, "depth", against="the intrinsics are for")
         raw = _read_exr(path)
     else:
+        check_image(path, size, "depth", png=True, against="the intrinsics are for")
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if raw is None:
             raise InputError(path, "unreadable image")
@@ -185,8 +186,9 @@ def frame_view(frame: RGBDFrame, intr: Intrinsics, umap: UndistortMap | None, na
                s: RGBDSettings) -> View:
     """One frame as a View: undistorted (when ``umap``), depth back-projected inside the mask."""
     cam = intr.camera
-    depth = read_depth(frame.depth, s.depth_scale)
+    depth = read_depth(frame.depth, s.depth_scale, cam.size)
     _check_size(frame.depth, depth.shape, cam.size, "depth")
+    check_image(frame.mask, cam.size, "mask", png=True, against="the intrinsics are for")
     mask = liver_mask(frame.mask, "nonzero")
     _check_size(frame.mask, mask.shape, cam.size, "mask")
     image = read_image(frame.rgb, cam.size) if frame.rgb is not None else None
@@ -207,9 +209,24 @@ def frame_view(frame: RGBDFrame, intr: Intrinsics, umap: UndistortMap | None, na
     return View(name, cam, mask, pts, depth if s.write_depth else None, image, ignore)
 
 
+# Undistortion may leave the corners of the ideal image without a source pixel; a
+# calibration that leaves most of it empty (k1 = 1e6, a sign error) is not a laparoscope's.
+MAX_OUTSIDE = 0.5
+
+
+def checked_undistort_map(intr: Intrinsics, path: Path) -> UndistortMap:
+    """The undistortion map of ``intr``; InputError when most ideal pixels have no source."""
+    umap = undistort_map(intr.camera, intr.distortion)
+    outside = float(umap.outside.mean())
+    if outside > MAX_OUTSIDE:
+        raise InputError(path, f"the distortion coefficients {np.round(intr.distortion, 6).tolist()} leave "
+                               f"{outside:.0%} of the undistorted image without a source pixel: not a plausible "
+                               "lens calibration (check their values and order: k1 k2 p1 p2 k3 ...)")
+    return umap
+
+
 def iter_cases(groups, intr: Intrinsics, preop, src: Path, s: RGBDSettings,
-               meta: dict) -> Iterator[ImportedCase]:
-    umap = undistort_map(intr.camera, intr.distortion) if intr.distorted and s.undistort else None
+               meta: dict, umap: UndistortMap | None = None) -> Iterator[ImportedCase]:
     for i, frames in enumerate(groups):
         views = tuple(frame_view(f, intr, umap, f"view{j}", s) for j, f in enumerate(frames))
         stems = [f.stem for f in frames]
@@ -232,9 +249,10 @@ def import_rgbd(src: str | Path, out_dir: str | Path, mesh: str | Path, settings
     preop = read_mesh_mm(mesh, settings.mesh_units, "pass --mesh-units (mm, cm or m)")
     groups, left = windows(frames, settings.views)
     undistorted = intr.distorted and settings.undistort
+    umap = checked_undistort_map(intr, intr_path) if undistorted else None
     meta = {"source": str(src), "intrinsics": str(intr_path), "depth_scale_mm": settings.depth_scale,
             "distortion": intr.distortion.tolist(), "undistorted": undistorted}
     manifest = {"importer": "rgbd", "source": str(src), "mesh": str(mesh), "intrinsics": str(intr_path),
                 "settings": asdict(settings)}
-    return write_case_set(iter_cases(groups, intr, preop, src, settings, meta), out_dir, manifest, overwrite,
+    return write_case_set(iter_cases(groups, intr, preop, src, settings, meta, umap), out_dir, manifest, overwrite,
                           [f.stem for f in left])

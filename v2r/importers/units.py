@@ -3,7 +3,8 @@
 A file carries no unit, so the importer knows it from the layout (P2I-LReg meshes are
 metres, its clouds millimetres) or from the user (``--mesh-units``, ``--depth-scale``).
 A wrong unit is off by 10x or 1000x, far outside what a liver can measure, so a
-plausible range of sizes in mm is enough to catch it and to name the likely unit.
+plausible range of sizes in mm is enough to catch it and to name the likely unit (the
+ranges and units themselves: :mod:`v2r.units`).
 """
 
 from __future__ import annotations
@@ -15,47 +16,8 @@ import trimesh
 
 from ..case import check_points, load_mesh, read_vertices
 from ..errors import InputError
-
-UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
-UNIT_NAME = {"mm": "millimetres", "cm": "centimetres", "m": "metres"}
-
-# A whole liver is ~120-300 mm across; anything outside 30 mm - 1 m is another unit.
-LIVER_EXTENT_MM = (30.0, 1000.0)
-# A partial surface seen by a laparoscope is a few mm to a few hundred mm across.
-CLOUD_EXTENT_MM = (1.0, 2000.0)
-# Laparoscopic working distances are ~20-300 mm; median depths outside 5 mm - 5 m are another unit.
-DEPTH_MM = (5.0, 5000.0)
-
-
-def unit_scale(unit: str) -> float:
-    """mm per ``unit`` ("mm", "cm" or "m")."""
-    if unit not in UNIT_MM:
-        raise InputError(None, f"unknown length unit {unit!r} (choose from {', '.join(UNIT_MM)})")
-    return UNIT_MM[unit]
-
-
-def likely_unit(size_in_file: float, plausible_mm: tuple[float, float]) -> str | None:
-    """The unit among mm / cm / m under which ``size_in_file`` falls in ``plausible_mm``,
-    nearest the range's geometric middle when several do; None when none does."""
-    fits = [u for u, k in UNIT_MM.items() if plausible_mm[0] <= size_in_file * k <= plausible_mm[1]]
-    middle = np.sqrt(plausible_mm[0] * plausible_mm[1])
-    return min(fits, key=lambda u: abs(np.log(size_in_file * UNIT_MM[u] / middle)), default=None)
-
-
-def check_size(path: Path, size_in_file: float, unit: str, plausible_mm: tuple[float, float],
-               what: str, hint: str = "") -> None:
-    """Raise InputError when ``size_in_file`` (in ``unit``) is implausible in mm.
-
-    what: e.g. "mesh extent"; hint: how the user can state the right unit.
-    """
-    mm = size_in_file * unit_scale(unit)
-    if plausible_mm[0] <= mm <= plausible_mm[1]:
-        return
-    guess = likely_unit(size_in_file, plausible_mm)
-    looks = f"looks like {UNIT_NAME[guess]}" if guess else "fits no length unit"
-    raise InputError(path, f"{what} {size_in_file:.4g} {looks}, but {UNIT_NAME[unit]} are expected "
-                           f"({mm:.4g} mm; plausible: {plausible_mm[0]:g}-{plausible_mm[1]:g} mm)"
-                           + (f"; {hint}" if hint else ""))
+from ..units import (CLOUD_EXTENT_MM, DEPTH_MM, LIVER_EXTENT_MM, UNIT_MM, UNIT_NAME, check_size,  # noqa: F401
+                     likely_unit, unit_scale)
 
 
 def read_mesh_mm(path: str | Path, unit: str, hint: str = "") -> trimesh.Trimesh:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..mesh import outward_vertex_normals
+from ..metrics import mean_known
 from ..transform import Similarity
 from .features import (FeatureCloud, merge_views, model_features, observation_features, statistical_inliers,
                        voxel_downsample)
@@ -352,7 +353,8 @@ class _Judge:
     def candidate(self, pose: Similarity, obs: np.ndarray, score: float) -> Candidate:
         d = residuals(obs, self.model.surface, pose, exact=True)
         preop_pose = self.model.to_preop(pose)
-        dice = float(np.mean(silhouette_agreement(preop_pose.apply(self.verts), self.model.faces, self.lowres)))
+        # views whose pixels are all ignored say nothing; with none known the Dice is NaN
+        dice = mean_known(silhouette_agreement(preop_pose.apply(self.verts), self.model.faces, self.lowres))
         return Candidate(preop_pose, trimmed_rms(d, self.s.icp_trim), float((d <= self.s.inlier_mm).mean()), dice,
                          score)
 
@@ -381,7 +383,10 @@ def _doubts(best: Candidate, others: list[Candidate], n_obs: int, n_matches: int
         reasons.append(f"only {n_matches} feature matches (clouds too sparse or featureless)")
     if best.inlier_ratio < s.min_inlier_ratio:
         reasons.append(f"inlier ratio {best.inlier_ratio:.2f} < {s.min_inlier_ratio:.2f}")
-    if best.dice < s.min_dice:
+    if np.isnan(best.dice):
+        reasons.append("no view has a known silhouette pixel (ignore.png covers everything): the masks cannot "
+                       "confirm the pose")
+    elif best.dice < s.min_dice:
         reasons.append(f"silhouette Dice {best.dice:.2f} < {s.min_dice:.2f}")
     if best.rms_mm > s.max_rms_mm:
         reasons.append(f"trimmed RMS {best.rms_mm:.2f} mm > {s.max_rms_mm:.2f} mm")
@@ -480,4 +485,4 @@ def choose(cands: list[Candidate], tie_ratio: float) -> Candidate:
     ``tie_ratio`` of it (relative), the best silhouette agreement wins."""
     best_rms = min(c.rms_mm for c in cands)
     tied = [c for c in cands if c.rms_mm <= best_rms * (1.0 + tie_ratio)]
-    return max(tied, key=lambda c: (round(c.dice, 6), -c.rms_mm))
+    return max(tied, key=lambda c: (round(c.dice, 6) if np.isfinite(c.dice) else -1.0, -c.rms_mm))

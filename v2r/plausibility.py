@@ -1,0 +1,112 @@
+"""Is a well-formed case plausible? Errors where nothing sensible can come out, warnings
+where the result is doubtful.
+
+:func:`v2r.case.load_case` calls :func:`check_case` on every case it loads, so ``v2r check``
+and ``v2r register`` agree; warnings are kept in ``Case.warnings`` (``check`` prints them,
+``register`` puts them on stderr and in ``result.json``). Lengths in mm.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .units import CLOUD_EXTENT_MM, DEPTH_MM, LIVER_EXTENT_MM, UNIT_NAME, likely_unit
+
+# A liver is a closed surface: its thinnest principal extent is far above 2 % of its largest.
+FLAT_RATIO = 0.02
+# Vertices on no face farther than this fraction of the surface's diagonal outside its box.
+FAR_UNREFERENCED = 0.1
+# A cloud that spans more than this many times the preop's extent is in another unit.
+CLOUD_OVER_PREOP = 3.0
+
+
+def check_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> list[str]:
+    """InputError for a mesh no liver can be (out-of-range face indices, fewer than 4
+    faces, flat); warnings for vertices on no face far from the surface.
+
+    vertices: (V, 3) mm; faces: (F, 3) int indices.
+    """
+    faces = np.asarray(faces)
+    n = len(vertices)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise InputError(path, f"faces must be triangles, got shape {faces.shape}")
+    bad = (faces < 0) | (faces >= n)
+    if bad.any():
+        i = int(np.nonzero(bad.any(1))[0][0])
+        raise InputError(path, f"face {i} refers to vertex {int(faces[i][bad[i]][0])}, but the mesh has {n} "
+                               f"vertices (indices 0-{n - 1})")
+    if len(faces) < 4:
+        raise InputError(path, f"mesh has {len(faces)} face(s): a liver surface is a closed triangle mesh")
+    used = np.zeros(n, bool)
+    used[faces.ravel()] = True
+    x = vertices[used]
+    sv = np.linalg.svd(x - x.mean(0), compute_uv=False)
+    if sv[2] < FLAT_RATIO * sv[0]:
+        raise InputError(path, f"mesh is flat (thinnest principal extent {sv[2] / sv[0]:.1%} of the largest): "
+                               "a liver surface is a closed 3-D mesh")
+    warnings = []
+    if not used.all():
+        lo, hi = x.min(0), x.max(0)
+        diag = float(np.linalg.norm(hi - lo))
+        out = np.maximum(np.maximum(lo - vertices[~used], vertices[~used] - hi), 0.0)
+        far = np.linalg.norm(out, axis=1)
+        if far.max() > FAR_UNREFERENCED * diag:
+            warnings.append(f"{path}: {int((far > FAR_UNREFERENCED * diag).sum())} vertices on no face lie up to "
+                            f"{far.max():.0f} mm outside the surface; they widen its bounding box (the voxel "
+                            "sizes follow it); remove them")
+    return warnings
+
+
+def _unit_hint(size_mm: float, k: float, plausible: tuple[float, float]) -> str:
+    """'; the files look like <unit>' for a size whose file value (size_mm / k) fits a unit."""
+    guess = likely_unit(size_mm / k, plausible)
+    if guess is None:
+        return ""
+    if k != 1.0:
+        return f"; as written, the files look like {UNIT_NAME[guess]}"
+    return (f"; the files look like {UNIT_NAME[guess]}: "
+            f"convert the case with `v2r convert-units CASE_DIR OUT_DIR --from {guess}`" if guess != "mm" else "")
+
+
+def check_case(case, length_scale: float = 1.0) -> list[str]:
+    """InputError for what no registration can use; returns warnings for doubtful input.
+
+    length_scale: mm per file unit the case was read with (``convert-units --from``), so
+    a unit mistake can be named.
+    """
+    path = case.path or Path("case")
+    meta = path / "case.json"
+    preop = np.asarray(case.preop.vertices)
+    extent = float(np.ptp(preop, axis=0).max())
+    if not LIVER_EXTENT_MM[0] <= extent <= LIVER_EXTENT_MM[1]:
+        raise InputError(meta, f"the preop is {extent:.4g} mm across, not a liver's size (plausible: "
+                               f"{LIVER_EXTENT_MM[0]:g}-{LIVER_EXTENT_MM[1]:g} mm)"
+                               + _unit_hint(extent, length_scale, LIVER_EXTENT_MM))
+    warnings = []
+    seen = {}
+    for v in case.views:
+        where = path / v.name
+        ext = float(np.ptp(v.points, axis=0).max()) if len(v.points) > 1 else 0.0
+        if len(v.points) > 1 and not CLOUD_EXTENT_MM[0] <= ext <= CLOUD_EXTENT_MM[1]:
+            raise InputError(where, f"the cloud is {ext:.4g} mm across, not a laparoscopic view's size "
+                                    f"(plausible: {CLOUD_EXTENT_MM[0]:g}-{CLOUD_EXTENT_MM[1]:g} mm)"
+                                    + _unit_hint(ext, length_scale, CLOUD_EXTENT_MM))
+        if ext > CLOUD_OVER_PREOP * extent:
+            raise InputError(where, f"the cloud is {ext:.4g} mm across, {ext / extent:.1f} x the preop's "
+                                    f"{extent:.4g} mm: cloud and preop are in different units")
+        z = float(np.median(v.points[:, 2]))
+        if not DEPTH_MM[0] <= z <= DEPTH_MM[1]:
+            raise InputError(where, f"the cloud's median depth is {z:.4g} mm, not a laparoscopic distance "
+                                    f"(plausible: {DEPTH_MM[0]:g}-{DEPTH_MM[1]:g} mm)"
+                                    + _unit_hint(z, length_scale, DEPTH_MM))
+        if v.ignore is not None and v.ignore.all():
+            warnings.append(f"{where / 'ignore.png'}: covers every pixel, so the view's silhouette is unknown "
+                            "(its Dice is not reported and it gives no silhouette term)")
+        key = (v.camera.size, v.mask.tobytes(), v.points.tobytes())
+        if key in seen:
+            warnings.append(f"{where}: identical to {seen[key]} (same mask and points): it adds nothing")
+        seen.setdefault(key, v.name)
+    return warnings

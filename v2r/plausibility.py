@@ -79,7 +79,7 @@ def check_case(case, length_scale: float = 1.0) -> list[str]:
     """
     path = case.path or Path("case")
     meta = path / "case.json"
-    preop = np.asarray(case.preop.vertices)
+    preop = np.asarray(case.preop.vertices)[np.unique(np.asarray(case.preop.faces))]  # the surface's vertices
     extent = float(np.ptp(preop, axis=0).max())
     if not LIVER_EXTENT_MM[0] <= extent <= LIVER_EXTENT_MM[1]:
         raise InputError(meta, f"the preop is {extent:.4g} mm across, not a liver's size (plausible: "

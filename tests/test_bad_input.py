@@ -1,0 +1,247 @@
+"""The contract on bad input, one regression test per class of the issue-13 probe: one line
+``error: <file>: <problem>``, exit 2, nothing written; a doubtful input a warning on stderr
+and in result.json. (Output locations: tests/test_outdir.py; setting ranges:
+tests/test_settings_check.py; random and mutated bytes: tests/test_fuzz.py.)"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import struct
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+from typer.testing import CliRunner
+
+from conftest import CASES, LIVER, cli_one_line_error
+from v2r.cli import app
+from v2r.decoding import MAX_PIXELS
+
+CASE = CASES / "p2ilf-rigid"
+
+
+@pytest.fixture
+def case(tmp_path) -> Path:
+    """A copy of the shipped rigid case to damage."""
+    shutil.copytree(CASE, tmp_path / "case")
+    return tmp_path / "case"
+
+
+def forged_png(path: Path, width: int, height: int) -> None:
+    """A PNG whose header declares width x height pixels (gray, 8-bit) with almost no data."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + chunk(b"IEND", b""))
+
+
+def _meta(case: Path, **kw) -> None:
+    m = json.loads((case / "case.json").read_text())
+    m.update(kw)
+    (case / "case.json").write_text(json.dumps(m))
+
+
+def _register(case: Path, out: Path, *args):
+    return CliRunner().invoke(app, ["register", str(case), "--pipeline", "rigid", "--out", str(out), "--quiet", *args])
+
+
+# ---------------------------------------------------------------- bounded decoding
+
+@pytest.fixture(scope="module")
+def rgbd_capture(tmp_path_factory, liver_mesh):
+    from rgbd_fixture import make_capture
+
+    folder = tmp_path_factory.mktemp("rgbd") / "cap"
+    make_capture(folder, liver_mesh, n=1, size=(135, 240))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def p2ilreg(tmp_path_factory, liver_mesh):
+    from p2ilreg_fixture import Spec, make_patient
+
+    root = tmp_path_factory.mktemp("p2ilreg") / "ds"
+    make_patient(root, liver_mesh, "01", Spec(real_train=0, real_test=3, syn_train=0, syn_test=0))
+    return root
+
+
+def test_declared_image_sizes_are_read_before_decoding(case, tmp_path, rgbd_capture, p2ilreg):
+    """A PNG declaring 60000 x 60000 pixels, in check, register and both importers; and a
+    mask whose header differs from the camera is refused before it is decoded."""
+    forged_png(case / "view0" / "mask.png", 60000, 60000)
+    for args in (["check", str(case)], ["register", str(case), "--pipeline", "rigid", "--out", str(tmp_path / "o")]):
+        line = cli_one_line_error(args)
+        assert "mask.png: mask declares 60000 x 60000 pixels, more than v2r decodes" in line, line
+    forged_png(case / "view0" / "mask.png", 961, 540)
+    assert "mask is 961 x 540 but the camera is 960 x 540" in cli_one_line_error(["check", str(case)])
+    src = tmp_path / "cap"
+    shutil.copytree(rgbd_capture, src)
+    forged_png(next(src.glob("*_mask.png")), 60000, 60000)
+    line = cli_one_line_error(["import", "rgbd", str(src), str(tmp_path / "r"), "--mesh", str(LIVER), "--views", "1"])
+    assert "_mask.png: mask declares 60000 x 60000 pixels" in line, line
+    ds = tmp_path / "ds"
+    shutil.copytree(p2ilreg, ds)
+    label = next((ds / "01" / "real" / "labels").rglob("label.png"))
+    forged_png(label, 60000, 60000)
+    line = cli_one_line_error(["import", "p2ilreg", str(ds), str(tmp_path / "p")])
+    assert "label.png: label declares 60000 x 60000 pixels" in line, line
+    assert not any((tmp_path / n).exists() for n in ("o", "r", "p"))
+    assert 8000 * 8000 > MAX_PIXELS  # a real 20000 x 20000 PNG is refused by the same header check
+
+
+def test_depth_arrays_are_checked_from_their_header(case):
+    np.save(case / "view0" / "depth.npy", np.zeros((2, 3), np.float32))
+    assert "depth is (2, 3) but the camera is (540, 960)" in cli_one_line_error(["check", str(case)])
+    header = {"descr": "<f4", "fortran_order": False, "shape": (100000, 100000)}
+    with open(case / "view0" / "depth.npy", "wb") as f:
+        np.lib.format.write_array_header_1_0(f, header)
+    assert "declares shape (100000, 100000), more than v2r reads" in cli_one_line_error(["check", str(case)])
+
+
+def test_json_is_bounded_and_strict(case):
+    """Deep nesting, a 5000-digit integer, NaN, duplicate keys: one line each, no traceback."""
+    meta = case / "case.json"
+    good = meta.read_text()
+    for text, problem in (("[" * 100000 + "]" * 100000, "nested deeper than"),
+                          (good[:-2] + ', "x": ' + "9" * 5000 + "}", "an integer of 5000 digits"),
+                          (good[:-2] + ', "x": NaN}', "NaN is not a JSON number"),
+                          (good[:-2] + ', "views": ["view0"]}', "duplicate key 'views'")):
+        meta.write_text(text)
+        line = cli_one_line_error(["check", str(case)])
+        assert line.startswith(f"error: {meta}: not valid JSON") and problem in line, line
+
+
+# ---------------------------------------------------------------- meshes
+
+def _ply(path: Path, vertices, faces) -> None:
+    trimesh.Trimesh(np.asarray(vertices, float), np.asarray(faces), process=False).export(str(path))
+
+
+def test_face_indices_are_validated(case, tmp_path, rgbd_capture, liver_mesh):
+    """Out of range crashed check and register; negative wrapped to another vertex; import
+    rgbd copied such a mesh into a case. Now all refuse it, naming the face."""
+    v, f = liver_mesh.vertices, liver_mesh.faces.copy()
+    for bad, problem in ((len(v) + 5, f"refers to vertex {len(v) + 5}"), (-1, "refers to vertex -1")):
+        f2 = f.copy()
+        f2[7, 1] = bad
+        _ply(case / "preop.ply", v, f2)
+        for args in (["check", str(case)], ["register", str(case), "--pipeline", "rigid", "--out", str(tmp_path / "o")],
+                     ["import", "rgbd", str(rgbd_capture), str(tmp_path / "r"), "--mesh", str(case / "preop.ply"),
+                      "--views", "1"]):
+            line = cli_one_line_error(args)
+            assert "preop.ply: face 7 " in line and problem in line and f"has {len(v)} vertices" in line, line
+    assert not (tmp_path / "o").exists() and not (tmp_path / "r").exists()
+
+
+def test_surfaces_no_liver_can_be(case, liver_mesh):
+    v = liver_mesh.vertices
+    _ply(case / "preop.ply", v[:3], [[0, 1, 2]])
+    assert "mesh has 1 face(s)" in cli_one_line_error(["check", str(case)])
+    flat = v.copy()
+    flat[:, 2] = flat[:, 2] * 1e-3 + 50.0
+    _ply(case / "preop.ply", flat, liver_mesh.faces)
+    assert "mesh is flat" in cli_one_line_error(["check", str(case)])
+    far = np.vstack([v, [[5000.0, 0.0, 0.0]]])
+    _ply(case / "preop.ply", far, liver_mesh.faces)
+    shutil.rmtree(case / "gt")  # its vertex count is the preop's
+    r = CliRunner().invoke(app, ["check", str(case)])
+    assert r.exit_code == 0 and "warning:" in r.stderr and "1 vertices on no face lie up to" in r.stderr, r.output
+
+
+# ---------------------------------------------------------------- plausibility
+
+def test_unit_mixups_are_refused(case, tmp_path):
+    """convert-units --from m on a case already in mm (a 200 m liver); a preop 1000 x too
+    large or in cm; a cloud in other units than the preop."""
+    line = cli_one_line_error(["convert-units", str(case), str(tmp_path / "m"), "--from", "m"])
+    assert "the preop is" in line and "not a liver's size" in line and "look like millimetres" in line, line
+    assert not (tmp_path / "m").exists()
+    preop = trimesh.load(str(CASE / "preop.ply"), process=False)
+    for k, unit in ((1000.0, None), (0.1, "centimetres")):
+        _ply(case / "preop.ply", preop.vertices * k, preop.faces)
+        line = cli_one_line_error(["check", str(case)])
+        assert "not a liver's size" in line and (unit is None or unit in line), line
+    _ply(case / "preop.ply", preop.vertices, preop.faces)
+    pts = trimesh.load(str(CASE / "view1" / "points.ply")).vertices
+    trimesh.PointCloud(pts * 10.0).export(str(case / "view1" / "points.ply"))
+    line = cli_one_line_error(["check", str(case)])
+    assert "view1" in line and ("different units" in line or "not a laparoscopic" in line), line
+
+
+def test_true_is_not_a_number(case, tmp_path, rgbd_capture):
+    cam = json.loads((case / "view0" / "camera.json").read_text())
+    (case / "view0" / "camera.json").write_text(json.dumps({**cam, "fx": True}))
+    assert "camera.json: 'fx' is not a number: true" in cli_one_line_error(["check", str(case)])
+    src = tmp_path / "cap"
+    shutil.copytree(rgbd_capture, src)
+    intr = json.loads((src / "intrinsics.json").read_text())
+    (src / "intrinsics.json").write_text(json.dumps({**intr, "fy": True}))
+    line = cli_one_line_error(["import", "rgbd", str(src), str(tmp_path / "r"), "--mesh", str(LIVER), "--views", "1"])
+    assert "intrinsics.json: 'fy' is not a number" in line, line
+
+
+def test_an_implausible_lens_is_refused(tmp_path, rgbd_capture):
+    src = tmp_path / "cap"
+    shutil.copytree(rgbd_capture, src)
+    intr = json.loads((src / "intrinsics.json").read_text())
+    (src / "intrinsics.json").write_text(json.dumps({**intr, "k1": "1e6"}))
+    line = cli_one_line_error(["import", "rgbd", str(src), str(tmp_path / "r"), "--mesh", str(LIVER), "--views", "1"])
+    assert "without a source pixel: not a plausible lens calibration" in line, line
+    assert not (tmp_path / "r").exists()
+
+
+def test_repeated_views_and_lossy_masks(case):
+    _meta(case, views=["view0", "view1", "view0"])
+    assert "view 'view0' is listed 2 times" in cli_one_line_error(["check", str(case)])
+    _meta(case, views=["view0", "view1", "view2"])
+    shutil.rmtree(case / "view2")
+    shutil.copytree(case / "view1", case / "view2")
+    r = CliRunner().invoke(app, ["check", str(case)])
+    assert r.exit_code == 0 and "view2: identical to view1" in r.stderr, r.output
+    mask = cv2.imread(str(case / "view0" / "mask.png"), cv2.IMREAD_UNCHANGED)
+    ok, jpeg = cv2.imencode(".jpg", mask)
+    (case / "view0" / "mask.png").write_bytes(jpeg.tobytes())
+    assert "mask is a JPEG file, not a PNG" in cli_one_line_error(["check", str(case)])
+
+
+@pytest.mark.slow
+def test_a_view_without_known_pixels_reports_no_dice(case, tmp_path):
+    """ignore.png covering everything: that view's Dice is null (not 1.000 from zero known
+    pixels), a warning says so, and with every view blind the seed is low-confidence."""
+    cv2.imwrite(str(case / "view0" / "ignore.png"), np.full((540, 960), 255, np.uint8))
+    r = _register(case, tmp_path / "o")
+    assert r.exit_code == 0, r.output
+    res = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert res["dice_per_view"][0] is None and all(0.9 < d <= 1 for d in res["dice_per_view"][1:])
+    assert any("ignore.png: covers every pixel" in w for w in res["warnings"]) and "covers every pixel" in r.stderr
+    for k in (1, 2):
+        cv2.imwrite(str(case / f"view{k}" / "ignore.png"), np.full((540, 960), 255, np.uint8))
+    r = _register(case, tmp_path / "o")
+    res = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert res["dice"] is None and res["confidence"]["silhouette_dice"] is None and res["low_confidence"]
+    assert any("no view has a known silhouette pixel" in w for w in res["warnings"])
+
+
+# ---------------------------------------------------------------- paths in case.json
+
+def test_case_json_names_stay_inside_the_case(case, tmp_path):
+    """Policy (docs/case-format.md): case.json names files and folders directly inside the
+    case ('..', separators and absolute paths refused); symbolic links are followed."""
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    shutil.copy(case / "preop.ply", outside / "preop.ply")
+    for key, value in (("preop", "../elsewhere/preop.ply"), ("preop", str(outside / "preop.ply")),
+                       ("views", ["view0", "../case/view1"]), ("views", ["gt"])):
+        _meta(case, **{key: value})
+        line = cli_one_line_error(["check", str(case)])
+        assert line.startswith(f"error: {case / 'case.json'}: ") and (
+            "directly inside the case folder" in line or "reserved" in line), line
+    _meta(case, preop="linked.ply", views=["view0", "view1", "view2"])
+    (case / "linked.ply").symlink_to(outside / "preop.ply")
+    r = CliRunner().invoke(app, ["check", str(case)])
+    assert r.exit_code == 0 and r.output.strip().endswith("ok"), r.output

@@ -17,7 +17,7 @@ import trimesh
 
 from .atomic import atomic_dir
 from .camera import Camera, backproject_depth
-from .decoding import check_image, check_pixels, load_npy
+from .decoding import check_pixels, decode_image, load_npy
 from .errors import InputError
 from .jsonio import read_json, write_json
 from .plausibility import check_case, check_mesh
@@ -139,14 +139,9 @@ def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
 
 def read_mask(path: Path, size: tuple[int, int], what: str = "mask") -> np.ndarray:
     """Read an 8-bit single-channel PNG; non-zero = True. size: (H, W) expected."""
-    import cv2
-
     if not path.is_file():
         raise InputError(path, "missing")
-    check_image(path, size, what, png=True)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(path, "unreadable image")
+    img = decode_image(path, what, size, png=True)
     if img.ndim != 2:
         raise InputError(path, f"{what} must be a single-channel 8-bit image, got {img.shape[2]} channels")
     if img.dtype != np.uint8:
@@ -159,16 +154,14 @@ def read_mask(path: Path, size: tuple[int, int], what: str = "mask") -> np.ndarr
 
 def read_image(path: Path, size: tuple[int, int]) -> np.ndarray:
     """Read an RGB(A) or gray image as (H, W, 3) uint8 RGB."""
-    import cv2
-
-    check_image(path, size, "image")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(path, "unreadable image")
-    if img.shape[:2] != tuple(size):
-        raise InputError(path, f"image is {img.shape[1]} x {img.shape[0]} but the camera is "
-                               f"{size[1]} x {size[0]} (width x height)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    img = decode_image(path, "image", size)
+    if img.dtype != np.uint8:  # 16-bit: keep the high byte, as OpenCV's colour reading does
+        img = (img >> 8).astype(np.uint8) if img.dtype == np.uint16 else np.clip(img, 0, 255).astype(np.uint8)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.shape[2] != 3:
+        img = img[..., :3] if img.shape[2] == 4 else np.repeat(img[..., :1], 3, axis=2)
+    return np.ascontiguousarray(img)
 
 
 def check_points(path: Path, pts: np.ndarray, what: str = "cloud") -> np.ndarray:

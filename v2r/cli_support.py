@@ -6,9 +6,12 @@ Ctrl-C does, so its temporary outputs are removed (:mod:`v2r.outdir`).
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import logging
 import signal
 import sys
+import warnings
 
 import typer
 from typer.core import TyperGroup
@@ -18,6 +21,7 @@ from .outdir import release
 from .settings_check import range_problem, ranges_of
 
 SEED_RANGE = "[0, 4294967295]"  # numpy and torch both take it
+QUIET_LOGGERS = ("trimesh",)
 
 # click's exceptions as this typer raises them (recent typers vendor click as typer._click)
 _click = sys.modules[typer.BadParameter.__module__]
@@ -44,6 +48,24 @@ def usage_line(e) -> str:
     return " ".join(e.format_message().split())
 
 
+@contextlib.contextmanager
+def quiet_libraries():
+    """The CLI speaks for itself: Python warnings and the log records of the libraries it
+    reads files with (trimesh logs a traceback for a file it cannot parse) would add lines
+    to its one-line errors."""
+    loggers = [logging.getLogger(name) for name in QUIET_LOGGERS]
+    saved = [(lg, lg.level) for lg in loggers]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for lg in loggers:
+            lg.setLevel(logging.CRITICAL + 1)
+        try:
+            yield
+        finally:
+            for lg, level in saved:
+                lg.setLevel(level)
+
+
 class OneLineErrors(TyperGroup):
     """The app's group: click's usage errors as one line each, exit 2; SIGTERM handled."""
 
@@ -53,7 +75,8 @@ class OneLineErrors(TyperGroup):
         previous = _install(signal.SIGTERM, _on_sigterm)
         code = 1
         try:
-            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+            with quiet_libraries():
+                code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except _NO_ARGS as e:
             e.show()  # the help text, as asked for by calling with no arguments
             code = e.exit_code

@@ -113,6 +113,28 @@ def check_image(path: str | Path, size: tuple[int, int] | None = None, what: str
     return h, w
 
 
+def decode_image(path: str | Path, what: str = "image", size: tuple[int, int] | None = None, png: bool = False,
+                 against: str = "the camera is") -> np.ndarray:
+    """Decode an image after :func:`check_image`, with Pillow (which raises, where OpenCV's
+    codecs print to stderr): (H, W) for gray (uint8, or uint16 for 16-bit), (H, W, C) for
+    colour, channels in RGB(A) order; a palette image is expanded to its colours."""
+    from PIL import Image, UnidentifiedImageError
+
+    check_image(path, size, what, png, against)
+    try:
+        with Image.open(path) as im:
+            if im.mode in ("P", "PA"):
+                im = im.convert("RGBA" if "transparency" in im.info or im.mode == "PA" else "RGB")
+            elif im.mode == "1":
+                im = im.convert("L")
+            elif im.mode.startswith("I;16"):
+                im = im.convert("I;16")
+            arr = np.asarray(im)
+    except (OSError, UnidentifiedImageError, ValueError, SyntaxError, struct.error, EOFError) as e:
+        raise InputError(path, f"unreadable {what} ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+    return arr
+
+
 def load_npy(path: str | Path, shape: tuple[int, ...] | None = None, what: str = "array",
              max_elements: int = MAX_PIXELS, against: str = "the camera is") -> np.ndarray:
     """A ``.npy`` array, its header checked first: no pickles, at most ``max_elements``
@@ -129,7 +151,7 @@ def load_npy(path: str | Path, shape: tuple[int, ...] | None = None, what: str =
                 raise ValueError(f"unknown .npy version {version}")
     except FileNotFoundError:
         raise InputError(path, "missing") from None
-    except (OSError, ValueError, SyntaxError, TypeError, struct.error, EOFError):
+    except Exception:  # numpy's header parser raises many kinds (ValueError, SyntaxError, TokenError, ...)
         raise InputError(path, f"unreadable {what} (not a valid .npy file)") from None
     if dtype.hasobject:
         raise InputError(path, f"{what} holds Python objects; v2r reads numbers only")

@@ -43,9 +43,9 @@ def check_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> list[str]
     used = np.zeros(n, bool)
     used[faces.ravel()] = True
     x = vertices[used]
-    sv = np.linalg.svd(x - x.mean(0), compute_uv=False)
-    if sv[2] < FLAT_RATIO * sv[0]:
-        raise InputError(path, f"mesh is flat (thinnest principal extent {sv[2] / sv[0]:.1%} of the largest): "
+    sv = np.pad(np.linalg.svd(x - x.mean(0), compute_uv=False), (0, 3))[:3]  # fewer than 3 vertices: 0s
+    if not sv[2] >= FLAT_RATIO * sv[0] or sv[0] == 0:
+        raise InputError(path, f"mesh is flat (thinnest principal extent {sv[2] / max(sv[0], 1e-300):.1%} of the largest): "
                                "a liver surface is a closed 3-D mesh")
     warnings = []
     if not used.all():

@@ -186,10 +186,15 @@ def _read_opencv_yaml(path: Path) -> dict:
     """The nodes of a ``cv::FileStorage`` YAML file that describe a camera, as a plain dict."""
     import cv2
 
+    def refused(e: Exception) -> InputError:
+        cause = e.__cause__ or e  # OpenCV's parse errors can surface as SystemError wrapping cv2.error
+        lines = str(cause).strip().splitlines()
+        return InputError(path, f"not a readable OpenCV YAML file ({lines[-1] if lines else type(cause).__name__})")
+
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
-        raise InputError(path, f"not a readable OpenCV YAML file ({str(e).strip().splitlines()[-1]})") from None
+    except (cv2.error, SystemError) as e:
+        raise refused(e) from None
     try:
         out = {}
         for key in K_KEYS + DIST_KEYS + WIDTH_KEYS + HEIGHT_KEYS + ("fx", "fy", "cx", "cy", "skew"):
@@ -202,6 +207,8 @@ def _read_opencv_yaml(path: Path) -> dict:
             else:
                 out[key] = node.real()
         return out
+    except (cv2.error, SystemError) as e:
+        raise refused(e) from None
     finally:
         fs.release()
 

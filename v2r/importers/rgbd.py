@@ -28,7 +28,7 @@ import numpy as np
 
 from ..camera import backproject_depth
 from ..case import Case, View, read_image
-from ..decoding import check_image, load_npy
+from ..decoding import check_image, decode_image, load_npy
 from ..errors import InputError
 from .caseset import ImportedCase, ImportReport, natural_key, subsample, windows, write_case_set
 from .intrinsics import Intrinsics, read_intrinsics
@@ -152,8 +152,6 @@ def _read_exr(path: Path) -> np.ndarray:
 def read_depth(path: Path, depth_scale: float = 1.0, size: tuple[int, int] | None = None) -> np.ndarray:
     """(H, W) float32 depth along z in mm (file value x ``depth_scale``); 0 = no depth.
     size: the expected (H, W), checked from the file's header before it is decoded."""
-    import cv2
-
     suffix = path.suffix.lower()
     if suffix == ".npy":
         raw = load_npy(path, size, "depth array", against="the intrinsics are for")
@@ -161,10 +159,7 @@ def read_depth(path: Path, depth_scale: float = 1.0, size: tuple[int, int] | Non
         check_image(path, size, "depth", against="the intrinsics are for")
         raw = _read_exr(path)
     else:
-        check_image(path, size, "depth", png=True, against="the intrinsics are for")
-        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if raw is None:
-            raise InputError(path, "unreadable image")
+        raw = decode_image(path, "depth", size, png=True, against="the intrinsics are for")
         if raw.dtype == np.uint8:
             raise InputError(path, "8-bit depth PNG: 256 levels cannot hold a depth in mm; write 16-bit PNG, .npy or .exr")
     if raw.ndim != 2 or not (np.issubdtype(raw.dtype, np.floating) or np.issubdtype(raw.dtype, np.integer)):

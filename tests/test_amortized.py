@@ -233,8 +233,23 @@ def test_self_supervised_objective_trains_only_the_field_side(small_case, small_
     total.backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in net.field.parameters())
     assert all(p.grad is None for p in net.matching_encoder.parameters())
-    r, _, dr = self_supervised_loss(net, obj, tto, rigid_only=True)
-    assert torch.isfinite(r)
+
+    # The rigid warm-up: with a non-zero Δ, rigid_only replaces it by its best-fitting rigid motion.
+    from v2r.amortized.objective import rigid_displacement
+    from v2r.field import remove_rigid_part, rigid_part
+
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for p in net.field.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.05)
+    with torch.no_grad():
+        full, _, d_full = self_supervised_loss(net, obj, tto)
+        r, _, d_rigid = self_supervised_loss(net, obj, tto, rigid_only=True)
+    size = float(d_full.abs().max())
+    assert size > 0.1 and torch.isfinite(r) and float(r) != float(full)
+    torch.testing.assert_close(d_rigid, rigid_displacement(d_full, obj.points))
+    assert float(remove_rigid_part(d_rigid, obj.points, *rigid_part(d_rigid, obj.points)).abs().max()) < 1e-3 * size
+    assert float((d_full - d_rigid).abs().max()) > 0.05 * size  # the full Δ was not rigid: something was removed
 
 
 # ---------------------------------------------------------------- register and compare
@@ -281,7 +296,7 @@ def test_register_amortized_writes_all_outputs_and_is_deterministic(small_case_d
     am = r["extra"]["amortized"]
     assert am["network_matches"] > 0
     # On this small case the network's seed is doubtful and the FPFH seed is taken instead.
-    assert r["extra"]["rigid_seed"]["method"] == ("prosac" if am["fallback"] else "network")
+    assert am["fallback"] is True and r["extra"]["rigid_seed"]["method"] == "prosac"
     assert r["settings"]["amortized"]["checkpoint"] == ""
     res = CliRunner().invoke(app, ["register", str(small_case_dir), "--pipeline", "amortized", "--out",
                                    str(tmp_path / "b"), "--quiet", "--checkpoint", str(default_checkpoint())])

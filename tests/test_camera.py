@@ -34,19 +34,21 @@ def test_raycast_depth_backprojects_onto_a_plane():
     np.testing.assert_allclose(pts[:, 2], 100 + 0.2 * pts[:, 0], atol=1e-3)
 
 
-def test_raycast_hits_the_pixel_a_point_projects_to():
-    """A small triangle around a 3-D point is hit exactly at the pixel the point projects to."""
-    p = np.array([3.0, -2.0, 80.0])
-    uv, _ = project(p[None], CAM)
-    u, v = np.round(uv[0]).astype(int)
-    # a triangle of ~0.3 px around the point
+@pytest.mark.parametrize("u, v", [(37, 21), (5, 40), (60, 3)])
+def test_raycast_hits_the_pixel_a_point_projects_to(u, v):
+    """A small triangle (~0.3 px) around the 3-D point on pixel (u, v)'s centre ray is hit at
+    exactly that pixel; moved half a pixel off the centre, it is hit nowhere."""
+    p = unproject(np.array([[u, v]], float), np.array([80.0]), CAM)[0]
     e = 0.15 * 80.0 / CAM.fx
-    tri = np.array([p + [-e, -e, 0], p + [e, -e, 0], p + [0, e, 0]])
-    ray = raycast_mesh(tri, np.array([[0, 1, 2]]), CAM)
-    hits = np.argwhere(ray.hit)
-    assert len(hits) <= 1
-    if len(hits):
-        assert tuple(hits[0]) == (v, u)
+
+    def hits(centre):
+        tri = np.array([centre + [-e, -e, 0], centre + [e, -e, 0], centre + [0, e, 0]])
+        return np.argwhere(raycast_mesh(tri, np.array([[0, 1, 2]]), CAM).hit)
+
+    np.testing.assert_array_equal(hits(p), [[v, u]])
+    assert len(hits(p + [0.5 * 80.0 / CAM.fx, 0.0, 0.0])) == 0
+    uv, _ = project(p[None], CAM)
+    np.testing.assert_allclose(uv[0], [u, v], atol=1e-9)
 
 
 def test_resize_keeps_pixel_edges():

@@ -77,8 +77,9 @@ PROSAC_KW = dict(scale_bounds=(0.8, 1.25), tol=2.0, min_edge=10.0, normal_tol_de
                  ramp_samples=20000, confidence=0.999, keep=5, distinct_deg=5.0, distinct_mm=5.0)
 
 
-def test_prosac_finds_planted_inliers_early_when_ranked_first():
-    rng = np.random.default_rng(3)
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_prosac_finds_planted_inliers_early_when_ranked_first(seed):
+    rng = np.random.default_rng(seed)
     tf, src, dst, sn, dn = _planted_matches(rng)
     res = prosac(src, dst, sn, dn, np.random.default_rng(0), **PROSAC_KW)
     best = res.hypotheses[0]
@@ -87,10 +88,11 @@ def test_prosac_finds_planted_inliers_early_when_ranked_first():
     assert abs(best.scale - 1.05) < 0.01
     # Ranked first, the inliers are all-inlier samples from the very start.
     assert best.drawn_at < 100
-    _, src2, dst2, sn2, dn2 = _planted_matches(np.random.default_rng(3), inliers_first=False)
+    # Ranked last, PROSAC still finds them, but only once its growing pool reaches them.
+    _, src2, dst2, sn2, dn2 = _planted_matches(np.random.default_rng(seed), inliers_first=False)
     late = prosac(src2, dst2, sn2, dn2, np.random.default_rng(0), **PROSAC_KW)
     found = [h for h in late.hypotheses if h.inliers >= 25]
-    assert not found or found[0].drawn_at > 10 * best.drawn_at
+    assert found and found[0].drawn_at > 100 * max(best.drawn_at, 1)
 
 
 def test_prosac_is_reproducible():

@@ -57,9 +57,15 @@ def test_fit_lowers_the_data_terms_and_keeps_the_field_bounded(fit):
 
 @pytest.mark.slow
 def test_fixed_seed_reproduces_the_fit_bit_for_bit(small_case, tto, fit, one_thread):
+    """Same case, settings and seed: the same fit, whatever state torch's global generator is
+    in (the fit draws only from its own seeded generators); another seed: another fit."""
+    torch.manual_seed(12345)
+    torch.rand(7)
     again = fit_tto(small_case, small_case.gt.transform, small(tto), seed=0)
     np.testing.assert_array_equal(again.warped, fit.warped)
     assert [c["total"] for c in again.curve] == [c["total"] for c in fit.curve]
+    other = fit_tto(small_case, small_case.gt.transform, small(tto), seed=1)
+    assert np.abs(other.warped - fit.warped).max() > 1e-3
 
 
 def test_divergence_stops_at_the_best_iterate_and_says_so(small_case, tto, one_thread):

@@ -477,7 +477,6 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
     """
     t_start = time.perf_counter()
     s = settings
-    torch.manual_seed(seed)  # nothing random should depend on it, but keep any stray op seeded
     rng = np.random.default_rng(seed)
     verts_np = np.asarray(case.preop.vertices, dtype=np.float64)
     faces_np = np.asarray(case.preop.faces)

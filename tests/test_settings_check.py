@@ -5,10 +5,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import shutil
 
 import pytest
 
-from conftest import cli_one_line_error
+from conftest import ROOT, cli_one_line_error
 from v2r.errors import InputError
 from v2r.settings_check import interval, range_errors, range_problem, section_from_dict, unranged_fields
 
@@ -111,3 +112,30 @@ def test_section_from_dict_keeps_the_start_and_checks_only_types_and_ranges():
     with pytest.raises(InputError, match="must be a number"):
         section_from_dict(RigidSettings, {"icp_trim": True}, None, "rigid")
     assert dataclasses.replace(s) == s
+
+
+@pytest.mark.parametrize("args, line", [
+    (["register", "cases/p2ilf-rigid", "--threads", "-1"], "error: --threads: -1 is outside [0, 256]"),
+    (["register", "cases/p2ilf-rigid", "--seed", "abc"], "error: --seed: "),
+    (["register", "cases/p2ilf-rigid", "--seed", "-1"], "error: --seed: -1 is outside [0, 4294967295]"),
+    (["synth", "o", "--mesh", "m.ply", "--views", "0"], "error: --views: 0 is outside [1, 100]"),
+    (["synth", "o", "--mesh", "m.ply", "--max-points", "0"], "error: --max-points: 0 is outside [1, inf)"),
+    (["synth", "o", "--mesh", "m.ply", "--scale", "0"], "error: --scale: 0.0 is outside (0, 10]"),
+    (["synth", "o", "--mesh", "m.ply", "--scale", "-1"], "error: --scale: -1.0 is outside (0, 10]"),
+    (["synth", "o", "--mesh", "m.ply", "--mesh-scale", "-1"], "error: --mesh-scale: -1.0 is outside (0, inf)"),
+    (["synth", "o", "--mesh", "m.ply", "--visible-fraction", "nan"], "error: --visible-fraction: nan is outside (0, 1]"),
+    (["synth", "o", "--mesh", "m.ply", "--amplitude", "5-2"], "error: --amplitude: range '5-2' has low > high"),
+    (["synth", "o"], "error: --mesh: missing"),
+    (["register"], "error: CASE_DIR: missing"),
+    (["register", "cases/p2ilf-rigid", "--frob"], "error: No such option: --frob"),
+    (["bench", "cases", "--workers", "0"], "error: --workers: 0 is outside [1, 256]"),
+    (["import", "rgbd", "a", "b", "--mesh", "m.ply", "--depth-scale", "0"], "error: --depth-scale: 0.0 is outside (0, inf)"),
+])
+def test_usage_errors_are_one_line_naming_the_option(tmp_path, monkeypatch, args, line):
+    """No usage box: every option is range-checked as it is parsed, before any work."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "cases").mkdir()
+    shutil.copytree(ROOT / "cases" / "p2ilf-rigid", tmp_path / "cases" / "p2ilf-rigid")
+    got = cli_one_line_error(args)
+    assert got.startswith(line), got
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cases"]

@@ -71,6 +71,13 @@ def _unit_hint(size_mm: float, k: float, plausible: tuple[float, float]) -> str:
             f"convert the case with `v2r convert-units CASE_DIR OUT_DIR --from {guess}`" if guess != "mm" else "")
 
 
+def _require(where: Path, size_mm: float, plausible: tuple[float, float], text: str, k: float) -> None:
+    """InputError unless ``size_mm`` is in ``plausible``; ``text`` states it ({} = the size)."""
+    if not plausible[0] <= size_mm <= plausible[1]:
+        raise InputError(where, text.format(f"{size_mm:.4g}") + f" (plausible: {plausible[0]:g}-{plausible[1]:g} mm)"
+                         + _unit_hint(size_mm, k, plausible))
+
+
 def check_case(case, length_scale: float = 1.0) -> list[str]:
     """InputError for what no registration can use; returns warnings for doubtful input.
 
@@ -81,27 +88,20 @@ def check_case(case, length_scale: float = 1.0) -> list[str]:
     meta = path / "case.json"
     preop = np.asarray(case.preop.vertices)[np.unique(np.asarray(case.preop.faces))]  # the surface's vertices
     extent = float(np.ptp(preop, axis=0).max())
-    if not LIVER_EXTENT_MM[0] <= extent <= LIVER_EXTENT_MM[1]:
-        raise InputError(meta, f"the preop is {extent:.4g} mm across, not a liver's size (plausible: "
-                               f"{LIVER_EXTENT_MM[0]:g}-{LIVER_EXTENT_MM[1]:g} mm)"
-                               + _unit_hint(extent, length_scale, LIVER_EXTENT_MM))
+    _require(meta, extent, LIVER_EXTENT_MM, "the preop is {} mm across, not a liver's size", length_scale)
     warnings = []
     seen = {}
     for v in case.views:
         where = path / v.name
         ext = float(np.ptp(v.points, axis=0).max()) if len(v.points) > 1 else 0.0
-        if len(v.points) > 1 and not CLOUD_EXTENT_MM[0] <= ext <= CLOUD_EXTENT_MM[1]:
-            raise InputError(where, f"the cloud is {ext:.4g} mm across, not a laparoscopic view's size "
-                                    f"(plausible: {CLOUD_EXTENT_MM[0]:g}-{CLOUD_EXTENT_MM[1]:g} mm)"
-                                    + _unit_hint(ext, length_scale, CLOUD_EXTENT_MM))
+        if len(v.points) > 1:
+            _require(where, ext, CLOUD_EXTENT_MM, "the cloud is {} mm across, not a laparoscopic view's size",
+                     length_scale)
         if ext > CLOUD_OVER_PREOP * extent:
             raise InputError(where, f"the cloud is {ext:.4g} mm across, {ext / extent:.1f} x the preop's "
                                     f"{extent:.4g} mm: cloud and preop are in different units")
-        z = float(np.median(v.points[:, 2]))
-        if not DEPTH_MM[0] <= z <= DEPTH_MM[1]:
-            raise InputError(where, f"the cloud's median depth is {z:.4g} mm, not a laparoscopic distance "
-                                    f"(plausible: {DEPTH_MM[0]:g}-{DEPTH_MM[1]:g} mm)"
-                                    + _unit_hint(z, length_scale, DEPTH_MM))
+        _require(where, float(np.median(v.points[:, 2])), DEPTH_MM,
+                 "the cloud's median depth is {} mm, not a laparoscopic distance", length_scale)
         if v.ignore is not None and v.ignore.all():
             warnings.append(f"{where / 'ignore.png'}: covers every pixel, so the view's silhouette is unknown "
                             "(its Dice is not reported and it gives no silhouette term)")

@@ -65,7 +65,8 @@ def synth(
                                               "fem (linear elasticity: instruments pressing or lifting, "
                                               "pneumoperitoneum pressure, posterior side held)"),
     # LOW-HIGH options arrive parsed, as (low, high) tuples
-    amplitude: Optional[str] = typer.Option(None, callback=setting_range("synth:SynthSettings", "amplitude_mm", parse_range),
+    amplitude: Optional[str] = typer.Option(None, callback=setting_range("synth:SynthSettings", "amplitude_mm",
+                                                                         parse_range),
                                             help="maximum displacement, mm (value or LOW-HIGH; "
                                                  "default 5-20 for smooth, 5-30 for fem)"),
     visible_fraction: str = typer.Option("0.1-0.4", callback=setting_range("synth:SynthSettings", "visible_fraction",

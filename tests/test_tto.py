@@ -44,6 +44,7 @@ def fit(small_case, tto, one_thread):
     return fit_tto(small_case, small_case.gt.transform, small(tto), seed=0)
 
 
+@pytest.mark.slow
 def test_fit_lowers_the_data_terms_and_keeps_the_field_bounded(fit):
     first, last = fit.curve[0], min(fit.curve, key=lambda c: c["total"])
     assert last["total"] < 0.8 * first["total"]
@@ -54,10 +55,17 @@ def test_fit_lowers_the_data_terms_and_keeps_the_field_bounded(fit):
     assert fit.warped.shape == fit.displacement.shape and len(fit.curve) == fit.iterations == 50
 
 
+@pytest.mark.slow
 def test_fixed_seed_reproduces_the_fit_bit_for_bit(small_case, tto, fit, one_thread):
+    """Same case, settings and seed: the same fit, whatever state torch's global generator is
+    in (the fit draws only from its own seeded generators); another seed: another fit."""
+    torch.manual_seed(12345)
+    torch.rand(7)
     again = fit_tto(small_case, small_case.gt.transform, small(tto), seed=0)
     np.testing.assert_array_equal(again.warped, fit.warped)
     assert [c["total"] for c in again.curve] == [c["total"] for c in fit.curve]
+    other = fit_tto(small_case, small_case.gt.transform, small(tto), seed=1)
+    assert np.abs(other.warped - fit.warped).max() > 1e-3
 
 
 def test_divergence_stops_at_the_best_iterate_and_says_so(small_case, tto, one_thread):
@@ -98,6 +106,7 @@ def test_ablation_pipelines_change_exactly_their_switch():
     assert p.field.omega0 == 30.0 and p.elastic_weight == 0 and p.data_term == "point" and p.depth_scale == "none"
 
 
+@pytest.mark.slow
 def test_switches_act_on_the_fit(small_case, one_thread):
     paper = small(load_pipeline("vis2reg-paper").tto, iters=5, warmup_iters=2)
     on = fit_tto(small_case, small_case.gt.transform, paper, seed=0)
@@ -121,12 +130,27 @@ def test_robust_valid_distrusts_notches_but_not_open_background():
 
 
 def test_ignore_mask_is_left_out_of_the_silhouette_term(small_case, tto, one_thread):
-    """Ignored pixels do not count: marking the whole image as ignored zeroes Lsil."""
+    """Ignored pixels do not count: behind an all-ignoring ignore.png, view 0's mask can be
+    anything without changing the fit, its splat Dice is unknown (not 1.0), and with every
+    view blind Lsil is zero throughout; without the ignore mask the same change does matter."""
     v0 = small_case.views[0]
-    assert any(v.ignore is not None for v in small_case.views)  # synth wrote the instruments
-    blind = replace(small_case, views=(replace(v0, ignore=np.ones_like(v0.mask)),) + small_case.views[1:])
-    r = fit_tto(blind, small_case.gt.transform, small(tto, iters=2, warmup_iters=1), seed=0)
-    assert r.splat_dice[0] == 1.0  # every pixel skipped: nothing to disagree with
+    s = small(tto, iters=3, warmup_iters=1)
+
+    def with_view0(**kw):
+        return replace(small_case, views=(replace(v0, **kw),) + small_case.views[1:])
+
+    everything = np.ones_like(v0.mask)
+    blind = fit_tto(with_view0(ignore=everything), small_case.gt.transform, s, seed=0)
+    blind_inverted = fit_tto(with_view0(ignore=everything, mask=~v0.mask), small_case.gt.transform, s, seed=0)
+    np.testing.assert_array_equal(blind.warped, blind_inverted.warped)
+    assert np.isnan(blind.splat_dice[0]) and all(0 < d <= 1 for d in blind.splat_dice[1:])
+    seeing = fit_tto(small_case, small_case.gt.transform, s, seed=0)
+    inverted = fit_tto(with_view0(mask=~v0.mask, ignore=None), small_case.gt.transform, s, seed=0)
+    assert np.abs(seeing.warped - inverted.warped).max() > 1e-3
+    all_blind = replace(small_case, views=tuple(replace(v, ignore=np.ones_like(v.mask)) for v in small_case.views))
+    r = fit_tto(all_blind, small_case.gt.transform, s, seed=0)
+    assert all(c["sil"] == 0.0 for c in r.curve) and len(r.curve) == 4
+    assert all(c["sil"] > 0.0 for c in seeing.curve)
 
 
 def test_depth_calibration_recovers_an_injected_scale(liver_mesh, small_settings, tto, one_thread):
@@ -145,6 +169,7 @@ def test_depth_calibration_recovers_an_injected_scale(liver_mesh, small_settings
     assert abs(scales.mean() - 1) < 0.015, scales
 
 
+@pytest.mark.slow
 def test_tto_lowers_unseen_tre_on_a_fem_case(liver_mesh, small_settings, tto, one_thread):
     """From a seed off by a typical rigid-seed error (4°, 5 mm; the benchmark's seeds are
     off by 5° and 7 mm on average) on a biomechanically deformed case."""
@@ -165,6 +190,7 @@ def test_tto_lowers_unseen_tre_on_a_fem_case(liver_mesh, small_settings, tto, on
     assert after["tre_mean_mm"] < start["tre_mean_mm"] - 0.5
 
 
+@pytest.mark.slow
 def test_register_cli_writes_the_tto_outputs_and_reports_divergence(small_case_dir, tmp_path):
     import json
 

@@ -292,7 +292,7 @@ def write_tables(out_dir: str | Path, rows: list[dict], summary: list[dict], hea
     """bench.md, bench.csv (one row per case and pipeline), bench.json and tre_vs_seen.png in
     ``out_dir``; with ``reports`` (the staging folder of :func:`report_staging`) also the
     runs' outputs under ``cases/`` and ``index.html`` linking their reports."""
-    from .report import _json_safe
+    from .jsonio import json_safe
 
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         figures = ["tre_vs_seen.png"] if plot_tre_vs_seen(rows, tmp / "tre_vs_seen.png") else []
@@ -307,7 +307,7 @@ def write_tables(out_dir: str | Path, rows: list[dict], summary: list[dict], hea
             for r in rows:
                 w.writerow({k: r.get(k, "") for k in keys})
         with open(tmp / "bench.json", "w") as f:
-            json.dump(_json_safe({"summary": summary, "rows": rows}), f, indent=1)
+            json.dump(json_safe({"summary": summary, "rows": rows}), f, indent=1)
     return Path(out_dir)
 
 

@@ -9,9 +9,13 @@ from typing import Optional
 
 import typer
 
+from .cli_support import SEED_RANGE, OneLineErrors, in_range, parse_range, setting_range
 from .errors import InputError
+from .outdir import claim
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+# Options are range-checked as they are parsed: a setting's range is its dataclass's
+# (``RANGES``); a usage error is one line, exit 2 (OneLineErrors).
+app = typer.Typer(cls=OneLineErrors, add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="v2r: visibility-aware 3D-2D registration of a preoperative liver to laparoscopic views (mm).")
 
 
@@ -33,18 +37,6 @@ def cli_errors(fn):
     return wrapper
 
 
-def parse_range(text: str, cast=float) -> tuple:
-    """'0.1-0.4' or '0.25' -> (low, high)."""
-    try:
-        parts = [cast(p) for p in text.split("-", 1)] if "-" in text.lstrip("-") else [cast(text)] * 2
-    except ValueError:
-        raise InputError(None, f"expected a number or a range LOW-HIGH, got {text!r}") from None
-    lo, hi = parts
-    if lo > hi:
-        raise InputError(None, f"range {text!r} has low > high")
-    return lo, hi
-
-
 @app.command()
 @cli_errors
 def check(case_dir: Path = typer.Argument(..., help="case folder (docs/case-format.md)")):
@@ -55,6 +47,8 @@ def check(case_dir: Path = typer.Argument(..., help="case folder (docs/case-form
     case = load_case(case_dir)
     for line in describe_case(case):
         typer.echo(line)
+    for w in case.warnings:
+        typer.echo(f"warning: {w}", err=True)
     typer.echo("ok")
 
 
@@ -63,23 +57,34 @@ def check(case_dir: Path = typer.Argument(..., help="case folder (docs/case-form
 def synth(
     out_dir: Path = typer.Argument(..., help="folder to write the case to"),
     mesh: Path = typer.Option(..., help="preop liver mesh (PLY/OBJ/STL/OFF, mm)"),
-    mesh_scale: float = typer.Option(1.0, help="multiply the mesh's coordinates first (for meshes in other units)"),
-    seed: int = typer.Option(0, help="random seed: same seed, same case"),
-    views: int = typer.Option(3, min=1, help="number of views F"),
+    mesh_scale: float = typer.Option(1.0, callback=in_range("(0, inf)"),
+                                     help="multiply the mesh's coordinates first (for meshes in other units)"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE), help="random seed: same seed, same case"),
+    views: int = typer.Option(3, callback=setting_range("synth:SynthSettings", "views"), help="number of views F"),
     deform: str = typer.Option("smooth", help="deformation: none | smooth (RBF pushes and a bending) | "
                                               "fem (linear elasticity: instruments pressing or lifting, "
                                               "pneumoperitoneum pressure, posterior side held)"),
-    amplitude: Optional[str] = typer.Option(None, help="maximum displacement, mm (value or LOW-HIGH; "
-                                                       "default 5-20 for smooth, 5-30 for fem)"),
-    visible_fraction: str = typer.Option("0.1-0.4", help="fraction of the surface seen (value or LOW-HIGH)"),
-    width: int = typer.Option(960, min=16, help="image width, px (intrinsics scaled from the camera)"),
-    height: int = typer.Option(540, min=16, help="image height, px"),
+    # LOW-HIGH options arrive parsed, as (low, high) tuples
+    amplitude: Optional[str] = typer.Option(None, callback=setting_range("synth:SynthSettings", "amplitude_mm",
+                                                                         parse_range),
+                                            help="maximum displacement, mm (value or LOW-HIGH; "
+                                                 "default 5-20 for smooth, 5-30 for fem)"),
+    visible_fraction: str = typer.Option("0.1-0.4", callback=setting_range("synth:SynthSettings", "visible_fraction",
+                                                                           parse_range),
+                                         help="fraction of the surface seen (value or LOW-HIGH)"),
+    width: int = typer.Option(960, callback=setting_range("synth:SynthSettings", "width"),
+                              help="image width, px (intrinsics scaled from the camera)"),
+    height: int = typer.Option(540, callback=setting_range("synth:SynthSettings", "height"), help="image height, px"),
     camera: Optional[Path] = typer.Option(None, help="camera.json with the intrinsics to use "
                                                      "(default: the P2ILF laparoscope, 1920 x 1080)"),
-    occluders: str = typer.Option("0-2", help="number of instruments (value or LOW-HIGH)"),
+    occluders: str = typer.Option("0-2", callback=setting_range("synth:SynthSettings", "occluders",
+                                                                lambda t: parse_range(t, int)),
+                                  help="number of instruments (value or LOW-HIGH)"),
     noise: bool = typer.Option(True, help="monocular-style depth noise, bias and outliers"),
-    scale: float = typer.Option(1.0, help="true scale of the similarity transform"),
-    max_points: int = typer.Option(8000, help="points kept per view"),
+    scale: float = typer.Option(1.0, callback=setting_range("synth:SynthSettings", "scale"),
+                                help="true scale of the similarity transform"),
+    max_points: int = typer.Option(8000, callback=setting_range("synth:SynthSettings", "max_points"),
+                                   help="points kept per view"),
     depth: bool = typer.Option(False, help="also write depth.npy"),
     image: bool = typer.Option(True, help="write a shaded image.png"),
     ignore: bool = typer.Option(True, help="write ignore.png where instruments hide the liver"),
@@ -91,16 +96,18 @@ def synth(
 
     if deform not in DEFORMATIONS:
         raise InputError(None, f"unknown deformation {deform!r} (choose from {', '.join(DEFORMATIONS)})")
+    claim(out_dir, inputs=(mesh, camera), overwrite=overwrite)
     m = load_mesh(mesh, mesh_scale)
     kw = {}
     if camera is not None:
         kw["camera"] = read_camera(camera)
-    s = SynthSettings(views=views, deform=deform, amplitude_mm=None if amplitude is None else parse_range(amplitude),
-                      visible_fraction=parse_range(visible_fraction), width=width, height=height,
-                      occluders=parse_range(occluders, int), noise=noise, scale=scale, max_points=max_points,
+    s = SynthSettings(views=views, deform=deform, amplitude_mm=amplitude, visible_fraction=visible_fraction,
+                      width=width, height=height, occluders=occluders, noise=noise, scale=scale, max_points=max_points,
                       write_depth=depth, write_image=image, write_ignore=ignore, **kw)
     case = synthesize(m, seed, s, source=mesh.name)
     save_case(case, out_dir, overwrite=overwrite)
+    for w in (*m.metadata.get("warnings", ()), *case.warnings):
+        typer.echo(f"warning: {w}", err=True)
     typer.echo(f"wrote {out_dir}: {case.notes}")
 
 
@@ -115,6 +122,7 @@ def convert_units(
     """Rewrite a case given in metres (or cm) in millimetres."""
     from .case import load_case, save_case
 
+    claim(out_dir, inputs=(case_dir,), overwrite=overwrite)
     case = load_case(case_dir, from_units=from_units)
     save_case(case, out_dir, overwrite=overwrite)
     typer.echo(f"wrote {out_dir} in mm (lengths x {1000 if from_units == 'm' else 10:g})")
@@ -162,15 +170,16 @@ def register(
                                                   "pipeline's mode)"),
     checkpoint: Optional[Path] = typer.Option(None, help="amortized modes: the network checkpoint (default: the "
                                                          "pipeline's, else the shipped one)"),
-    seed: int = typer.Option(0, help="random seed: same case, pipeline and seed, same result"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE),
+                             help="random seed: same case, pipeline and seed, same result"),
     out: Optional[Path] = typer.Option(None, help="output folder (default CASE_DIR/v2r-out)"),
     quiet: bool = typer.Option(False, help="no progress lines and no summary (warnings still go to stderr)"),
     strict: bool = typer.Option(False, help="exit with code 3 when the registration has low confidence"),
     scale: Optional[str] = typer.Option(None, help="bounded | fixed: override the pipeline's scale mode"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR even if it holds something other than a "
                                                 "previous result"),
-    threads: int = typer.Option(0, min=0, help="torch threads (0 = torch's default); with 1 the result is "
-                                               "bit-identical run to run"),
+    threads: int = typer.Option(0, callback=in_range("[0, 256]"), help="torch threads (0 = torch's default); "
+                                                                      "with 1 the result is bit-identical run to run"),
     init: Optional[Path] = typer.Option(None, help="start from this pose instead of the global rigid search: a "
                                                    "JSON similarity preop -> world in gt/transform.json's schema, "
                                                    "or a result.json (e.g. the previous frame's); ICP still "
@@ -186,7 +195,7 @@ def register(
 
     from .case import load_case
     from .pipeline import load_pipeline, pipeline_for_mode, preflight, register as run, with_overrides
-    from .report import check_out_dir, default_out_dir, summary_lines, write_outputs
+    from .report import claim_out_dir, default_out_dir, summary_lines, write_outputs
 
     t0 = time.perf_counter()
     settings = load_pipeline(pipeline if pipeline is not None else pipeline_for_mode(mode) if mode else "tto")
@@ -200,12 +209,12 @@ def register(
 
         start = read_transform(init)
     out_dir = out if out is not None else default_out_dir(case_dir)
+    claim_out_dir(out_dir, case_dir, overwrite)
 
     progress = StageProgress(quiet)
 
     t = time.perf_counter()
     case = load_case(case_dir)
-    check_out_dir(out_dir, case.path, overwrite)
     progress("load", time.perf_counter() - t)
     reg = run(case, settings, seed, progress, init=start)
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
@@ -273,11 +282,14 @@ def train(
                                                                   "curves.png, curves.csv, train.json"),
     config: Optional[Path] = typer.Option(None, help="training config TOML (default: training/vis2reg-cpu.toml, "
                                                      "the shipped checkpoint's)"),
+    data_dir: Optional[Path] = typer.Option(None, help="folder the config's relative liver paths are read from "
+                                                       "(the shipped config's: ../shared/data of the repository); "
+                                                       "default: the config's folder"),
     cache: Optional[Path] = typer.Option(None, help="where the synthetic training cases are cached "
                                                     "(default OUT_DIR/cache)"),
     resume: bool = typer.Option(False, help="continue the run in OUT_DIR from its checkpoint.pt"),
-    threads: int = typer.Option(1, min=1, help="torch threads (1: bit-reproducible, and on a shared 2-core "
-                                               "machine often as fast)"),
+    threads: int = typer.Option(1, callback=in_range("[1, 256]"), help="torch threads (1: bit-reproducible, and on "
+                                                                      "a shared 2-core machine often as fast)"),
     quiet: bool = typer.Option(False, help="no progress bars"),
 ):
     """Train the amortized network: stage 1 (matcher, supervised), stage 2 (field, self-supervised)."""
@@ -288,7 +300,8 @@ def train(
     from .amortized.training import DEFAULT_CONFIG, load_train_config, train as run
 
     torch.set_num_threads(threads)
-    settings = load_train_config(config or DEFAULT_CONFIG)
+    settings = load_train_config(config or DEFAULT_CONFIG, data_dir)
+    claim(out_dir, overwrite=True)  # the location, and one run at a time (train() has its own resume rules)
     bars = _StageBars(quiet)
     t0 = time.perf_counter()
     try:
@@ -306,8 +319,8 @@ def compare(
     methods: str = typer.Option("tto,amortized,amortized+tto", help="comma-separated: tto, amortized, "
                                                                      "amortized+tto"),
     checkpoint: Optional[Path] = typer.Option(None, help="the amortized network (default: the shipped one)"),
-    seed: int = typer.Option(0, help="the registrations' seed"),
-    threads: int = typer.Option(1, min=1, help="torch threads per run"),
+    seed: int = typer.Option(0, callback=setting_range("compare:CompareSettings", "seed"), help="the registrations' seed"),
+    threads: int = typer.Option(1, callback=setting_range("compare:CompareSettings", "threads"), help="torch threads per run"),
     isolate: bool = typer.Option(True, help="one fresh process per case and method (its own seconds and peak "
                                             "memory); --no-isolate runs all in this process"),
     overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
@@ -322,6 +335,7 @@ def compare(
     except ValueError as e:
         raise InputError(None, str(e)) from None
     out_dir = out if out is not None else Path(cases_dir) / "v2r-compare"
+    claim(out_dir, overwrite=True)  # the location, and one run at a time (compare() has its own replace rules)
     run(cases_dir, out_dir, s, lambda done, total, case, method: typer.echo(
         f"v2r compare: [{done}/{total}] {case} {method}", err=True), overwrite)
     typer.echo((out_dir / "table.md").read_text())
@@ -336,11 +350,11 @@ def bench(
     pipeline: list[str] = typer.Option(["tto", "rigid"], help="pipelines to run (repeat the option); a shipped "
                                                               "name or a .toml path"),
     out: Path = typer.Option(Path("bench-out"), help="folder for bench.md, bench.csv, bench.json"),
-    seed: int = typer.Option(0, help="random seed of every registration"),
-    workers: int = typer.Option(1, min=1, help="cases run in parallel processes"),
-    threads: int = typer.Option(1, min=1, help="torch threads per process"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE), help="random seed of every registration"),
+    workers: int = typer.Option(1, callback=in_range("[1, 256]"), help="cases run in parallel processes"),
+    threads: int = typer.Option(1, callback=in_range("[1, 256]"), help="torch threads per process"),
     bounds: bool = typer.Option(False, help="add the information bounds of cases with ground truth"),
-    limit: int = typer.Option(0, min=0, help="only the first N cases (0 = all)"),
+    limit: int = typer.Option(0, callback=in_range("[0, inf)"), help="only the first N cases (0 = all)"),
     init: str = typer.Option("seed", help="seed | truth: start every pipeline from its rigid seed, or exactly "
                                           "at gt/transform.json (the error of the fit alone; the 'rigid' row is "
                                           "then the true pose)"),
@@ -361,6 +375,7 @@ def bench(
         if own:
             raise InputError(None, f"--init truth: pipeline {own[0]!r} seeds itself from its network; "
                                    "bench it from its own seed")
+    claim(out, overwrite=True)  # the location, and one run at a time
     cases = find_cases(cases_dir)[: limit or None]
 
     def progress(done, total, rows):
@@ -394,12 +409,15 @@ def import_p2ilreg(
     out_dir: Path = typer.Argument(..., help="folder to write the cases to"),
     part: str = typer.Option("real", help="real | syn (synthetic frames, with ground truth)"),
     split: str = typer.Option("test", help="train | test | all (frames of test_<part>.txt, ...)"),
-    views: int = typer.Option(3, help="consecutive frames per case (F); 1 = one view per case"),
+    views: int = typer.Option(3, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "views"),
+                              help="consecutive frames per case (F); 1 = one view per case"),
     patients: str = typer.Option("", help="comma-separated patient folders, e.g. 01,05 (default: all)"),
     syn_axes: str = typer.Option("auto", help="camera axes of syn/camPose.yml and syn clouds: auto | blender | opencv"),
-    max_points: Optional[int] = typer.Option(None, help="keep at most this many points per view (default: all)"),
-    min_cloud_in_mask: float = typer.Option(0.5, help="least fraction of a cloud that must project onto its mask "
-                                                      "(0 = no check)"),
+    max_points: Optional[int] = typer.Option(None, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "max_points"),
+                                             help="keep at most this many points per view (default: all)"),
+    min_cloud_in_mask: float = typer.Option(0.5, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "min_cloud_in_mask"),
+                                            help="least fraction of a cloud that must project onto its mask "
+                                                 "(0 = no check)"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
 ):
     """Import the P2I-LReg dataset (Self-P2IR): real keyframes, or synthetic frames with ground truth."""
@@ -408,6 +426,7 @@ def import_p2ilreg(
     s = P2ILRegSettings(part=part, split=split, views=views, syn_axes=syn_axes, max_points=max_points,
                         min_cloud_in_mask=min_cloud_in_mask,
                         patients=tuple(p for p in patients.split(",") if p.strip()))
+    claim(out_dir, inputs=(src,), overwrite=overwrite)
     typer.echo(run(src, out_dir, s, overwrite).summary())
 
 
@@ -419,12 +438,15 @@ def import_rgbd(
     out_dir: Path = typer.Argument(..., help="folder to write the cases to"),
     mesh: Path = typer.Option(..., help="preop liver mesh (PLY/OBJ/STL/OFF)"),
     mesh_units: str = typer.Option("mm", help="unit of the mesh file: mm | cm | m"),
-    depth_scale: float = typer.Option(1.0, help="mm per unit of the depth files (1000 for metres, 0.1 for 0.1 mm)"),
-    views: int = typer.Option(3, help="consecutive frames per case (F); 1 = one view per case"),
+    depth_scale: float = typer.Option(1.0, callback=setting_range("importers.rgbd:RGBDSettings", "depth_scale"),
+                                      help="mm per unit of the depth files (1000 for metres, 0.1 for 0.1 mm)"),
+    views: int = typer.Option(3, callback=setting_range("importers.rgbd:RGBDSettings", "views"),
+                              help="consecutive frames per case (F); 1 = one view per case"),
     intrinsics: Optional[Path] = typer.Option(None, help="intrinsics file (default: SRC/intrinsics.json|.yml|.yaml)"),
     undistort: bool = typer.Option(True, help="undistort to the ideal pinhole camera when the intrinsics have "
                                               "distortion coefficients"),
-    max_points: Optional[int] = typer.Option(None, help="keep at most this many points per view (default: all)"),
+    max_points: Optional[int] = typer.Option(None, callback=setting_range("importers.rgbd:RGBDSettings", "max_points"),
+                                             help="keep at most this many points per view (default: all)"),
     depth: bool = typer.Option(False, help="also write depth.npy (mm) per view"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
 ):
@@ -433,6 +455,7 @@ def import_rgbd(
 
     s = RGBDSettings(views=views, depth_scale=depth_scale, mesh_units=mesh_units, undistort=undistort,
                      max_points=max_points, write_depth=depth)
+    claim(out_dir, inputs=(src, mesh, intrinsics), overwrite=overwrite)
     typer.echo(run(src, out_dir, mesh, s, intrinsics, overwrite).summary())
 
 

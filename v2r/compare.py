@@ -27,7 +27,7 @@ import numpy as np
 from .bench import _rss_mb, find_cases, move_runs, report_staging, write_run_outputs
 from .case import write_json
 from .errors import InputError
-from .report import _json_safe
+from .jsonio import json_safe, write_json
 
 METHODS = ("tto", "amortized", "amortized+tto")
 # A registration whose rotation is this far off is a gross failure, whatever its Dice.
@@ -56,6 +56,11 @@ class CompareSettings:
     checkpoint: str = ""
     threads: int = 1
     isolate: bool = True
+
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "seed": "[0, 4294967295]", "threads": "[1, 256]"
+    }
 
     def __post_init__(self):
         bad = [m for m in self.methods if m not in METHODS]
@@ -152,7 +157,7 @@ def _compare(cases_dir, cases, out_dir: Path, settings: CompareSettings, progres
     result = {"format": "v2r-compare/1", "cases_dir": str(cases_dir), "settings": settings.__dict__,
               "isolated": settings.isolate, "rows": rows, "summary": summary}
     with atomic_dir(out_dir, overwrite=True) as tmp:
-        write_json(tmp / "results.json", _json_safe(result))
+        write_json(tmp / "results.json", json_safe(result))
         write_csv(rows, tmp / "results.csv")
         (tmp / "table.md").write_text(markdown_table(summary, rows, settings))
         plot_boxes(rows, settings.methods, tmp / "boxplots.png")

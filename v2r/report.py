@@ -14,9 +14,11 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_dir
-from .case import write_json, write_mesh
+from .case import write_mesh
 from .errors import InputError
+from .jsonio import json_safe, write_json
 from .metrics import evaluate, reference_metrics
+from .outdir import check_location, check_not_an_input, check_replaceable, claim
 from .raycast import raycast_mesh
 
 RESULT_FORMAT = "v2r-result/1"
@@ -31,23 +33,30 @@ def default_out_dir(case_dir: Path) -> Path:
     return Path(case_dir) / "v2r-out"
 
 
-def check_out_dir(out_dir: Path, case_dir: Path | None, overwrite: bool) -> bool:
-    """Whether writing ``out_dir`` may replace what is there.
+def _holds_result(out_dir: Path) -> bool:
+    return (Path(out_dir) / "result.json").is_file()
 
-    A folder holding a previous ``result.json`` is replaced; any other non-empty folder is
-    an error unless ``overwrite``. Never the case folder itself or a folder above it.
-    """
-    out_dir = Path(out_dir)
-    if case_dir is not None:
-        o, c = out_dir.resolve(), Path(case_dir).resolve()
-        if o == c or o in c.parents:
-            raise InputError(out_dir, "the output folder would replace the case itself; choose another --out")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(out_dir, "exists and is not a folder")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite and not (out_dir / "result.json").is_file():
-        raise InputError(out_dir, "already exists, is not empty and holds no previous result.json "
-                                  "(pass --overwrite to replace it)")
+
+def _out_rules(out_dir: Path, case_dir: Path | None, overwrite: bool) -> dict:
+    """What an output folder of ``register`` may be: not the case, nor anything in it except
+    the default ``CASE_DIR/v2r-out``; a folder holding a previous result.json is replaced,
+    any other non-empty folder only with ``overwrite``."""
+    return {"inputs": (case_dir,), "overwrite": overwrite, "replaceable": _holds_result,
+            "allowed_inside": default_out_dir(case_dir) if case_dir is not None else None}
+
+
+def check_out_dir(out_dir: Path, case_dir: Path | None, overwrite: bool) -> bool:
+    """Whether ``out_dir`` may receive the outputs (InputError if not; see ``_out_rules``)."""
+    r = _out_rules(out_dir, case_dir, overwrite)
+    check_location(out_dir)
+    check_not_an_input(out_dir, r["inputs"], r["allowed_inside"])
+    check_replaceable(out_dir, overwrite, r["replaceable"])
     return True
+
+
+def claim_out_dir(out_dir: Path, case_dir: Path, overwrite: bool) -> Path:
+    """:func:`check_out_dir`, then hold ``out_dir`` for this run (:func:`v2r.outdir.claim`)."""
+    return claim(out_dir, **_out_rules(out_dir, case_dir, overwrite))
 
 
 def versions() -> dict:
@@ -64,23 +73,6 @@ def versions() -> dict:
         except metadata.PackageNotFoundError:
             pass
     return out
-
-
-def _json_safe(x):
-    """NaN/inf → None (strict JSON), numpy → Python."""
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
 
 
 def result_dict(case, registration, settings, seed: int) -> dict:
@@ -117,7 +109,7 @@ def result_dict(case, registration, settings, seed: int) -> dict:
     if r.mode != "rigid":
         rm = evaluate(case, r.rigid_vertices, r.seed_transform or r.transform, reference)
         out["rigid_metrics"] = {k: v for k, v in rm.items() if not k.startswith("gt_dice")}
-    return _json_safe(out)
+    return json_safe(out)
 
 
 # Every file of a result folder: frame, units, content (result.json's "files", the README).
@@ -207,7 +199,7 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
         if curve:
             plot_loss(tmp / "loss.png", curve, f"{result['case']} — pipeline {result['pipeline']}")
         result["timings_s"]["outputs"] = time.perf_counter() - t
-        result = _json_safe(result)
+        result = json_safe(result)
         write_report(tmp / "report.html", case, registration, result, overlays, norm, files, plotlyjs)
         write_json(tmp / "result.json", result)
     if progress:
@@ -338,10 +330,13 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
     ang = float(np.degrees(np.linalg.norm(rv)))
     axis = rv / max(np.linalg.norm(rv), 1e-12)
     t = tf["translation"]
-    dice = " ".join(f"{d:.3f}" if d is not None else "n/a" for d in result["dice_per_view"])
+    def num(x, fmt=".3f"):
+        return "n/a" if x is None else format(x, fmt)
 
     def mm(x):
         return "n/a" if x is None else f"{x:.2f} mm"
+
+    dice = " ".join(num(d) for d in result["dice_per_view"])
 
     c = result["confidence"]
     lines = [
@@ -349,10 +344,10 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
         f"seed {result['seed']}) in {seconds:.1f} s -> {out_dir}",
         f"  transform: scale {tf['scale']:.4f}, rotation {ang:.2f} deg about ({axis[0]:.3f}, {axis[1]:.3f}, "
         f"{axis[2]:.3f}), translation ({t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}) mm",
-        f"  Dice per view {dice} (mean {result['dice']:.3f}); Chamfer obs->surface "
+        f"  Dice per view {dice} (mean {num(result['dice'])}); Chamfer obs->surface "
         f"{mm(result['chamfer_obs_to_surface_mm'])}, symmetric visible {mm(result['chamfer_sym_visible_mm'])}",
         f"  confidence: inliers {c['inlier_ratio']:.0%}, trimmed RMS {c['rms_mm']:.2f} mm, "
-        f"silhouette Dice {c['silhouette_dice']:.3f}" + ("  [LOW CONFIDENCE]" if result["low_confidence"] else ""),
+        f"silhouette Dice {num(c['silhouette_dice'])}" + ("  [LOW CONFIDENCE]" if result["low_confidence"] else ""),
     ]
     t = result.get("extra", {}).get("tto")
     if t:
@@ -362,5 +357,5 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
     if g:
         lines.append(f"  vs gt: TRE mean {mm(g.get('tre_mean_mm'))} (seen {mm(g.get('tre_seen_mean_mm'))}, "
                      f"unseen {mm(g.get('tre_unseen_mean_mm'))}), RRE {g.get('rre_deg', float('nan')):.3f} deg, "
-                     f"RTE {mm(g.get('rte_mm'))} (at the liver centre {mm(g.get('rte_centre_mm'))}), gt Dice {g.get('gt_dice', float('nan')):.3f}")
+                     f"RTE {mm(g.get('rte_mm'))} (at the liver centre {mm(g.get('rte_centre_mm'))}), gt Dice {num(g.get('gt_dice'))}")
     return lines

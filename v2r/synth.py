@@ -17,7 +17,7 @@ from .case import Case, GroundTruth, View
 from .mesh import outward_vertex_normals, vertex_areas
 from .raycast import raycast_mesh, visible_vertices
 from .synth_fem import FemSettings, fem_deformation
-from .transform import Similarity, rigid_inverse, rotation_from_axis_angle, transform_points, umeyama
+from .transform import Similarity, rigid_inverse, rotation_from_axis_angle, transform_points, without_rigid_motion
 
 # The real laparoscope of the P2ILF challenge (patient 2, MIT licence; see
 # docs/data-sources.md): 1920 x 1080, focal 952.07 px. Its lens distortion
@@ -28,6 +28,8 @@ P2ILF_CAMERA = Camera(1920, 1080, 952.06967601396957, 952.06967601396957,
 DEFORMATIONS = ("none", "smooth", "fem")
 # Default maximum displacement per deformation, mm (SynthSettings.amplitude_mm = None).
 DEFAULT_AMPLITUDE_MM = {"none": (0.0, 0.0), "smooth": (5.0, 20.0), "fem": (5.0, 30.0)}
+# How far the seen fraction may fall from the drawn target before the case says so.
+VISIBLE_TOLERANCE = 0.1
 
 
 @dataclass(frozen=True)
@@ -66,6 +68,15 @@ class SynthSettings:
     write_ignore: bool = True
     targets: int = 64
 
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "views": "[1, 100]", "amplitude_mm": "[0, 500]", "visible_fraction": "(0, 1]",
+        "distance_mm": "(0, inf)", "width": "[16, 8192]", "height": "[16, 8192]", "occluders": "[0, 10]",
+        "noise_sigma_mm": "[0, inf)", "depth_bias": "[0, 1)", "depth_tilt": "[0, 1)",
+        "outlier_fraction": "[0, 1)", "view_motion_mm": "[0, inf)", "view_motion_deg": "[0, 180]",
+        "scale": "(0, 10]", "max_points": "[1, inf)", "targets": "[0, 10000]"
+    }
+
     def __post_init__(self):
         if self.deform not in DEFORMATIONS:
             raise ValueError(f"unknown deformation {self.deform!r}; choose from {', '.join(DEFORMATIONS)}")
@@ -79,21 +90,6 @@ class SynthSettings:
 
 
 # ---------------------------------------------------------------- deformation
-
-def remove_rigid_part(x: np.ndarray, disp: np.ndarray, inside: np.ndarray | None = None,
-                      inside_disp: np.ndarray | None = None):
-    """The displacement left after removing its best rigid fit (x + disp ≈ R x + t).
-
-    inside, inside_disp: (T, 3) further points (e.g. subsurface targets) and their
-    displacement: the same rigid motion (fitted on ``x`` alone) is removed from them too,
-    and the function returns (disp', inside_disp')."""
-    fit = umeyama(x, x + disp, with_scale=False)
-    # x + d' = fit^-1 (x + disp): what remains when the rigid motion is undone.
-    out = fit.inverse().apply(x + disp) - x
-    if inside is None:
-        return out
-    return out, fit.inverse().apply(inside + inside_disp) - inside
-
 
 def interior_targets(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, count: int = 64,
                      margin_fraction: float = 0.05) -> np.ndarray:
@@ -144,7 +140,7 @@ def smooth_deformation(vertices: np.ndarray, rng: np.random.Generator, amplitude
     s = (pts - c) @ e / (0.5 * diag)
     disp += rng.uniform(0.3, 0.8) * (s**2)[:, None] * b
     n = len(x)
-    d, d_in = remove_rigid_part(x, disp[:n], pts[n:], disp[n:])
+    d, d_in = without_rigid_motion(x, disp[:n], pts[n:], disp[n:])
     k = amplitude_mm / max(np.linalg.norm(d, axis=1).max(), 1e-9)
     return d * k if inside is None else (d * k, d_in * k)
 
@@ -414,5 +410,11 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
     notes = (f"synthetic v2r case from {source or 'a mesh'}: seed {seed}, deformation {s.deform} "
              f"({amplitude:.1f} mm max), {s.views} views, {frac:.0%} of the surface seen")
     targets_world = None if targets is None else gt_tf.apply(targets + target_disp)
+    warnings = ()
+    if abs(frac - target) > VISIBLE_TOLERANCE:
+        # The camera distances bound what can be seen: say so rather than hand over another case.
+        warnings = (f"{frac:.0%} of the surface is seen, not the {target:.0%} asked for (--visible-fraction "
+                    f"{s.visible_fraction[0]:g}-{s.visible_fraction[1]:g}): cameras {s.distance_mm[0]:g}-"
+                    f"{s.distance_mm[1]:g} mm off the surface cannot see more or less",)
     return Case(trimesh.Trimesh(x, faces, process=False), tuple(views),
-                GroundTruth(gt_tf, deformed_world, targets, targets_world), notes, None, {"synth": synth_meta})
+                GroundTruth(gt_tf, deformed_world, targets, targets_world), notes, None, {"synth": synth_meta}, warnings)

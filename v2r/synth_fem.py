@@ -27,6 +27,7 @@ import scipy.sparse as sp
 from scipy.spatial import Delaunay, cKDTree
 
 from .mesh import outward_vertex_normals
+from .transform import without_rigid_motion
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,12 @@ class FemSettings:
     tilt_deg: float = 30.0
     pressure_probability: float = 0.5
     pressure_share: tuple[float, float] = (0.3, 1.0)
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "spacing": "(0, 0.5]", "young_kpa": "(0, inf)", "poisson": "[0, 0.5)", "patches": "[0, 10]",
+        "patch_radius": "(0, 1]", "fixed_fraction": "(0, 1)", "pull_probability": "[0, 1]",
+        "tilt_deg": "[0, 90]", "pressure_probability": "[0, 1]", "pressure_share": "[0, inf)"
+    }
 
 
 @dataclass(frozen=True, eq=False)
@@ -282,8 +289,6 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
     """
     import scipy.sparse.linalg as sla
 
-    from .synth import remove_rigid_part  # synth imports this module: import at call time
-
     s = settings
     x = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -365,9 +370,9 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
             raw_t += c * at_targets[j]
         coef.append(c)
     if targets is None:
-        disp, disp_t = remove_rigid_part(x, raw), None
+        disp, disp_t = without_rigid_motion(x, raw), None
     else:
-        disp, disp_t = remove_rigid_part(x, raw, np.asarray(targets, dtype=np.float64), raw_t)
+        disp, disp_t = without_rigid_motion(x, raw, np.asarray(targets, dtype=np.float64), raw_t)
     scale = amplitude_mm / max(float(np.linalg.norm(disp, axis=1).max()), 1e-12)
     # The equivalent physical loads: linear elasticity scales its displacement with them.
     patch_meta = [{"kind": kind, "radius_mm": r_p, "force_n": scale * c,

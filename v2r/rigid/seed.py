@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..mesh import outward_vertex_normals
+from ..metrics import mean_known
 from ..transform import Similarity
 from .features import (FeatureCloud, merge_views, model_features, observation_features, statistical_inliers,
                        voxel_downsample)
@@ -116,6 +117,24 @@ class RigidSettings:
     ambiguous_dice: float = 0.02
     ambiguous_inliers: float = 0.03
     retry_budget: float = 4.0
+
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "scale_bounds": "(0, inf)", "outlier_neighbours": "[1, 1000]", "outlier_std_ratio": "(0, inf)",
+        "voxel_fraction": "(0, 0.5]", "normal_radius_voxels": "(0, inf)",
+        "feature_radius_voxels": "(0, inf)", "smooth_radius_voxels": "[0, inf)", "model_density": "(0, 100]",
+        "min_matches": "[3, inf)", "min_points": "[0, inf)", "inlier_tol_voxels": "(0, inf)",
+        "min_edge_voxels": "[0, inf)", "normal_tol_deg": "(0, 180]", "max_samples": "[1, inf)",
+        "min_samples": "[1, inf)", "ramp_samples": "[1, inf)", "confidence": "(0, 1)",
+        "hypotheses": "[1, inf)", "distinct_deg": "[0, 180]", "distinct_voxels": "[0, inf)",
+        "refine": "[1, inf)", "surface_spacing_voxels": "(0, inf)", "icp_voxels": "(0, inf)",
+        "icp_points": "[3, inf)", "icp_trim": "(0, 1]", "icp_max_dist_voxels": "(0, inf)",
+        "icp_iterations": "[0, inf)", "plane_iterations": "[0, inf)", "polish_iterations": "[0, inf)",
+        "polish_points": "[3, inf)", "kernel_voxels": "(0, inf)", "silhouette_px": "[16, 4096]",
+        "tie_ratio": "[0, inf)", "inlier_mm": "(0, inf)", "min_inlier_ratio": "[0, 1]", "min_dice": "[0, 1]",
+        "max_rms_mm": "(0, inf)", "ambiguous_deg": "[0, 180]", "ambiguous_dice": "[0, 1]", "ambiguous_inliers": "[0, 1]",
+        "retry_budget": "[0, inf)"
+    }
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -337,7 +356,8 @@ class _Judge:
     def candidate(self, pose: Similarity, obs: np.ndarray, score: float) -> Candidate:
         d = residuals(obs, self.model.surface, pose, exact=True)
         preop_pose = self.model.to_preop(pose)
-        dice = float(np.mean(silhouette_agreement(preop_pose.apply(self.verts), self.model.faces, self.lowres)))
+        # views whose pixels are all ignored say nothing; with none known the Dice is NaN
+        dice = mean_known(silhouette_agreement(preop_pose.apply(self.verts), self.model.faces, self.lowres))
         return Candidate(preop_pose, trimmed_rms(d, self.s.icp_trim), float((d <= self.s.inlier_mm).mean()), dice,
                          score)
 
@@ -366,7 +386,10 @@ def _doubts(best: Candidate, others: list[Candidate], n_obs: int, n_matches: int
         reasons.append(f"only {n_matches} feature matches (clouds too sparse or featureless)")
     if best.inlier_ratio < s.min_inlier_ratio:
         reasons.append(f"inlier ratio {best.inlier_ratio:.2f} < {s.min_inlier_ratio:.2f}")
-    if best.dice < s.min_dice:
+    if np.isnan(best.dice):
+        reasons.append("no view has a known silhouette pixel (ignore.png covers everything): the masks cannot "
+                       "confirm the pose")
+    elif best.dice < s.min_dice:
         reasons.append(f"silhouette Dice {best.dice:.2f} < {s.min_dice:.2f}")
     if best.rms_mm > s.max_rms_mm:
         reasons.append(f"trimmed RMS {best.rms_mm:.2f} mm > {s.max_rms_mm:.2f} mm")
@@ -497,4 +520,4 @@ def choose(cands: list[Candidate], tie_ratio: float) -> Candidate:
     ``tie_ratio`` of it (relative), the best silhouette agreement wins."""
     best_rms = min(c.rms_mm for c in cands)
     tied = [c for c in cands if c.rms_mm <= best_rms * (1.0 + tie_ratio)]
-    return max(tied, key=lambda c: (round(c.dice, 6), -c.rms_mm))
+    return max(tied, key=lambda c: (round(c.dice, 6) if np.isfinite(c.dice) else -1.0, -c.rms_mm))

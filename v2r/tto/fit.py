@@ -61,7 +61,6 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
     """
     t_start = time.perf_counter()
     s = settings
-    torch.manual_seed(seed)  # nothing random should depend on it, but keep any stray op seeded
     problem = Problem(case, seed_transform, s, seed, initial_displacement)
     curve: list[dict] = []
     stopped, diverged = "finished", False

@@ -282,8 +282,10 @@ class Problem:
             # The start pose is believed to within a few degrees and mm: a rigid motion of the
             # whole liver must be paid for by the data, not be free as it is for the elastic prior.
             w0, d0 = self.pose_anchor
-            terms["pose_prior"] = (((self.refine.omega - w0) ** 2).sum() / math.radians(s.pose_prior_deg) ** 2
-                                   + ((self.refine.delta - d0) ** 2).sum() / s.pose_prior_mm ** 2)
+            prior = ((self.refine.omega - w0) ** 2).sum() / math.radians(s.pose_prior_deg) ** 2
+            if s.pose_prior_mm > 0:
+                prior = prior + ((self.refine.delta - d0) ** 2).sum() / s.pose_prior_mm ** 2
+            terms["pose_prior"] = prior
             total = total + s.pose_prior_weight * terms["pose_prior"]
         if s.depth_prior_weight > 0 and s.calibrates_depth:
             terms["depth_prior"] = (self.depth.scales() ** 2).mean() / s.depth_prior_sigma ** 2

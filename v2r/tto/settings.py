@@ -32,7 +32,8 @@ class TTOSettings:
     Pose. Elasticity is blind to rigid motion, so a rotation of the whole liver can take up
     a deformed patch's local rotation for free (the drift of ``docs/tto.md``).
     pose_prior_weight: λ of a prior on the rigid refinement, ``|ω − ω₀|² / σ_R² + |δ − δ₀|² /
-    σ_t²`` with σ_R = ``pose_prior_deg`` and σ_t = ``pose_prior_mm`` (0 = off);
+    σ_t²`` with σ_R = ``pose_prior_deg`` and σ_t = ``pose_prior_mm`` (0 = off; σ_t = 0: no
+    translation term — the seed's translation errors, from biased depth, must stay free);
     pose_prior_from: its centre, the "start" pose or the pose at the end of the rigid
     "warmup" (then the warm-up moves the pose freely). pose_from: "all" (every term moves the
     pose) or "silhouette" (in the joint phase the surface data shape Δ only).
@@ -125,6 +126,23 @@ class TTOSettings:
     knn: int = 8
     weights: LossWeights = field(default_factory=LossWeights)
     field: FieldSettings = field(default_factory=FieldSettings)
+
+    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    RANGES = {
+        "elastic_weight": "[0, inf)", "elastic_vertices": "[10, inf)", "young_kpa": "(0, inf)",
+        "poisson": "[0, 0.5)", "pose_prior_weight": "[0, inf)", "pose_prior_deg": "(0, 180]",
+        "pose_prior_mm": "[0, inf)", "candidates": "[1, 16]", "candidate_deg": "[0, 180]",
+        "candidate_margin": "[0, 1]", "robust_mm": "[0, inf)", "depth_scale_bound": "[0, 1)",
+        "depth_tilt_bound": "[0, 1)", "depth_prior_weight": "[0, inf)", "depth_prior_sigma": "(0, 1)",
+        "closing_fraction": "[0, 1]", "silhouette_dilation": "[0, 10]",
+        "max_points": "[16, inf)", "resolution": "[16, 4096]", "points_per_pixel": "[1, 128]",
+        "splat_scale": "(0, 10]", "obs_points": "[1, inf)", "warmup_iters": "[0, inf)", "iters": "[0, inf)",
+        "lr_field": "[0, inf)", "lr_nodes": "[0, inf)", "lr_rotation": "[0, inf)",
+        "lr_translation": "[0, inf)", "lr_scale": "[0, inf)", "lr_depth": "[0, inf)",
+        "weight_decay": "[0, inf)", "max_scale_change": "[0, 1]", "grad_clip": "(0, inf)",
+        "patience": "[1, inf)", "min_improvement": "[0, 1)", "max_displacement_mm": "(0, inf)",
+        "knn": "[1, 64]"
+    }
 
     def __post_init__(self):
         for name, value, valid in (("deformation", self.deformation, DEFORMATIONS),

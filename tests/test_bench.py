@@ -17,6 +17,7 @@ from v2r.peers import CPDSettings, fit_cpd
 from v2r.pipeline import load_pipeline
 
 
+@pytest.mark.slow
 def test_cpd_moves_the_posed_liver_onto_the_clouds(small_case):
     posed = small_case.gt.transform.apply(small_case.preop.vertices)
     warped = fit_cpd(small_case, small_case.gt.transform, CPDSettings(max_points=400, max_iterations=20))
@@ -28,6 +29,7 @@ def test_cpd_moves_the_posed_liver_onto_the_clouds(small_case):
     np.testing.assert_array_equal(again, warped)
 
 
+@pytest.mark.slow
 def test_information_bounds_beat_the_rigid_pose(small_case):
     b = information_bounds(small_case)
     rigid = evaluate(small_case, small_case.gt.transform.apply(small_case.preop.vertices))
@@ -36,6 +38,7 @@ def test_information_bounds_beat_the_rigid_pose(small_case):
     assert b["bound_full_tre_unseen_mean_mm"] < rigid["tre_unseen_mean_mm"]
 
 
+@pytest.mark.slow
 def test_run_bench_rows_summary_and_tables(small_case_dir, tmp_path):
     cases = tmp_path / "cases"
     shutil.copytree(small_case_dir, cases / "a")

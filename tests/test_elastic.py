@@ -136,6 +136,7 @@ def test_extrapolate_recovers_a_field_from_its_sources(model, liver_mesh):
     assert np.linalg.norm(soft - u, axis=1).max() < 0.02 * amp
 
 
+@pytest.mark.slow
 def test_extrapolate_beats_the_rigid_and_zero_guesses_on_unseen_vertices(model, liver_mesh):
     """On three fields (seeds 3-5), every extrapolation beats the better of the zero and the
     rigid guess on the unseen vertices, and on average by more than 20 % (measured: unseen

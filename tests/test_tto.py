@@ -153,6 +153,7 @@ def test_ignore_mask_is_left_out_of_the_silhouette_term(small_case, tto, one_thr
     assert all(c["sil"] > 0.0 for c in seeing.curve)
 
 
+@pytest.mark.slow
 def test_depth_calibration_recovers_an_injected_scale(liver_mesh, small_settings, tto, one_thread):
     clean = synthesize(liver_mesh, 3, replace(small_settings, deform="none", noise=False, occluders=(0, 0)))
     views = list(clean.views)

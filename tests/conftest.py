@@ -73,6 +73,12 @@ def _headless():
 
 
 @pytest.fixture(autouse=True, scope="session")
+def _patient_cache_in_tmp(tmp_path_factory):
+    """The CLI's default patient cache (~/.cache/v2r) goes to a temporary folder in tests."""
+    os.environ["V2R_CACHE"] = str(tmp_path_factory.mktemp("v2r-cache"))
+
+
+@pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread():
     """One torch thread: deterministic, and on a small shared machine faster than several."""
     import torch

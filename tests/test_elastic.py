@@ -230,9 +230,12 @@ def test_remove_rigid_modes_removes_exactly_a_translation_and_small_rotation(mod
 
 
 def test_cache_returns_the_same_model(liver_mesh, model, tmp_path, monkeypatch):
+    from v2r import cache
+
     assert el.elastic_model(liver_mesh.vertices, liver_mesh.faces) is model
     s = el.ElasticSettings(young_kpa=2.0)
-    a = el.elastic_model(liver_mesh.vertices, liver_mesh.faces, s, cache_dir=tmp_path)
+    with cache.use(cache.Cache(tmp_path)):
+        a = el.elastic_model(liver_mesh.vertices, liver_mesh.faces, s)
     assert a is not model and len(list(tmp_path.glob("elastic-*.npz"))) == 1
     # the stiffness scales with E
     assert abs(a.stiffness - 0.5 * model.stiffness).max() < 1e-12 * abs(model.stiffness).max()
@@ -242,7 +245,9 @@ def test_cache_returns_the_same_model(liver_mesh, model, tmp_path, monkeypatch):
         raise AssertionError("rebuilt instead of read from the cache")
 
     monkeypatch.setattr(el, "tetrahedralize", no_tetgen)
-    b = el.elastic_model(liver_mesh.vertices, liver_mesh.faces, s, cache_dir=tmp_path)
+    with cache.use(cache.Cache(tmp_path)), cache.recording() as record:
+        b = el.elastic_model(liver_mesh.vertices, liver_mesh.faces, s)
+    assert record == {"elastic": "hit"} and b.settings == s and b.key == a.key
     np.testing.assert_array_equal(b.nodes, a.nodes)
     assert (b.stiffness != a.stiffness).nnz == 0 and (b.interp != a.interp).nnz == 0
     # another mesh is another key

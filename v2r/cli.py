@@ -171,6 +171,9 @@ def register(
                                                 "previous result"),
     threads: int = typer.Option(0, min=0, help="torch threads (0 = torch's default); with 1 the result is "
                                                "bit-identical run to run"),
+    cache: Optional[Path] = typer.Option(None, help="patient cache folder (default $V2R_CACHE, else "
+                                                    "~/.cache/v2r; see `v2r prepare`)"),
+    no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the patient cache"),
 ):
     """Register the preop liver to the case's views and write result.json, meshes and overlays."""
     import time
@@ -180,6 +183,7 @@ def register(
 
         torch.set_num_threads(threads)
 
+    from . import cache as patient_cache
     from .case import load_case
     from .pipeline import load_pipeline, pipeline_for_mode, preflight, register as run, with_overrides
     from .report import check_out_dir, default_out_dir, summary_lines, write_outputs
@@ -198,7 +202,8 @@ def register(
     case = load_case(case_dir)
     check_out_dir(out_dir, case.path, overwrite)
     progress("load", time.perf_counter() - t)
-    reg = run(case, settings, seed, progress)
+    with patient_cache.use(_patient_cache(cache, no_cache)):
+        reg = run(case, settings, seed, progress)
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
     progress.close()
     for w in reg.warnings:
@@ -208,6 +213,47 @@ def register(
             typer.echo(line)
     if strict and reg.low_confidence:
         raise typer.Exit(3)
+
+
+def _patient_cache(folder: Path | None, off: bool):
+    """The on-disk patient cache of ``--cache`` / ``--no-cache`` (None when off)."""
+    from .cache import Cache, default_root
+
+    if off:
+        return None
+    root = Path(folder) if folder is not None else default_root()
+    if root.exists() and not root.is_dir():
+        raise InputError(root, "the patient cache must be a folder")
+    return Cache(root)
+
+
+@app.command()
+@cli_errors
+def prepare(
+    preop: Path = typer.Argument(..., help="preop liver mesh (PLY/OBJ/STL/OFF, mm), e.g. CASE_DIR/preop.ply"),
+    out: Optional[Path] = typer.Option(None, help="cache folder (default $V2R_CACHE, else ~/.cache/v2r)"),
+    pipeline: Optional[str] = typer.Option(None, help="the pipeline that will register against it (default tto)"),
+    seed: int = typer.Option(0, help="the seed the registrations will use (the samples depend on it)"),
+):
+    """Prepare a patient once: everything that depends only on the preop mesh, into the cache."""
+    import time
+
+    import numpy as np
+
+    from . import cache as patient_cache
+    from .case import load_mesh
+    from .pipeline import load_pipeline, prepare as run
+
+    settings = load_pipeline(pipeline or "tto")
+    mesh = load_mesh(preop)
+    store = _patient_cache(out, False)
+    t = time.perf_counter()
+    with patient_cache.use(store):
+        items = run(np.asarray(mesh.vertices), np.asarray(mesh.faces), settings, seed)
+    typer.echo(f"prepared {preop} for pipeline {settings.name}, seed {seed}, in {time.perf_counter() - t:.1f} s "
+               f"-> {store.root}")
+    for name, status in items.items():
+        typer.echo(f"  {name}: {status}")
 
 
 class _StageBars:

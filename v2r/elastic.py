@@ -22,18 +22,17 @@ displacements through :func:`remove_rigid_modes` before (or while) penalising th
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import os
 import tempfile
-from collections import OrderedDict
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 import torch
 import trimesh
 from scipy.spatial import cKDTree
+
+from .cache import Kind, clear_memory, content_key, fetch, sparse_from_arrays, sparse_to_arrays
 
 YOUNG_KPA = 4.0
 POISSON = 0.45
@@ -171,46 +170,27 @@ def _to_torch_sparse(mat: sp.spmatrix, dtype, device) -> torch.Tensor:
 
 # ---------------------------------------------------------------- building it
 
-_MEMORY: OrderedDict[str, ElasticModel] = OrderedDict()
-_MEMORY_SIZE = 8
-
-
 def mesh_key(vertices: np.ndarray, faces: np.ndarray, settings: ElasticSettings) -> str:
-    """Content hash of a surface and the settings: the cache key of its model."""
-    h = hashlib.sha1()
-    h.update(np.ascontiguousarray(vertices, dtype=np.float64).tobytes())
-    h.update(np.ascontiguousarray(faces, dtype=np.int64).tobytes())
-    h.update(repr(settings).encode())
-    return h.hexdigest()[:20]
+    """Content hash of a surface and the settings (``ElasticModel.key``)."""
+    return content_key(np.ascontiguousarray(vertices, dtype=np.float64),
+                       np.ascontiguousarray(faces, dtype=np.int64), settings)
 
 
-def elastic_model(vertices: np.ndarray, faces: np.ndarray, settings: ElasticSettings = ElasticSettings(),
-                  cache_dir: str | Path | None = None) -> ElasticModel:
+def elastic_model(vertices: np.ndarray, faces: np.ndarray,
+                  settings: ElasticSettings = ElasticSettings()) -> ElasticModel:
     """The elastic model of a preop surface, built once per content hash.
 
-    vertices: (V, 3) float64, preop frame, mm; faces: (F, 3) int. Models are kept in memory
-    (the last few meshes) and, when ``cache_dir`` is given, as ``elastic-<key>.npz`` there.
+    vertices: (V, 3) float64, preop frame, mm; faces: (F, 3) int. Kept in memory and in
+    the active patient cache (:mod:`v2r.cache`, kind ``elastic``).
     """
-    key = mesh_key(vertices, faces, settings)
-    if key in _MEMORY:
-        _MEMORY.move_to_end(key)
-        return _MEMORY[key]
-    path = Path(cache_dir) / f"elastic-{key}.npz" if cache_dir is not None else None
-    if path is not None and path.is_file():
-        model = _load(path, settings, key)
-    else:
-        model = _build(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), settings, key)
-        if path is not None:
-            _save(model, path)
-    _MEMORY[key] = model
-    while len(_MEMORY) > _MEMORY_SIZE:
-        _MEMORY.popitem(last=False)
-    return model
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    return fetch(ELASTIC, (v, f, settings), lambda: _build(v, f, settings, mesh_key(v, f, settings)))
 
 
 def clear_cache() -> None:
-    """Forget the in-memory models (the on-disk cache is left alone)."""
-    _MEMORY.clear()
+    """Forget the in-memory preop items (the on-disk cache is left alone)."""
+    clear_memory()
 
 
 def _build(v: np.ndarray, f: np.ndarray, s: ElasticSettings, key: str) -> ElasticModel:
@@ -220,21 +200,22 @@ def _build(v: np.ndarray, f: np.ndarray, s: ElasticSettings, key: str) -> Elasti
     return ElasticModel(nodes, tets, stiffness, interp, vols, surface_nodes, s, key)
 
 
-def _save(m: ElasticModel, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    k, p = m.stiffness, m.interp
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, nodes=m.nodes, tets=m.tets, node_volumes=m.node_volumes, surface_nodes=m.surface_nodes,
-             k_data=k.data, k_indices=k.indices, k_indptr=k.indptr, k_shape=k.shape,
-             p_data=p.data, p_indices=p.indices, p_indptr=p.indptr, p_shape=p.shape)
-    tmp.replace(path)  # a half-written file is never read as a cache hit
+def _encode(m: ElasticModel) -> dict[str, np.ndarray]:
+    s = m.settings
+    return {"nodes": m.nodes, "tets": m.tets, "node_volumes": m.node_volumes, "surface_nodes": m.surface_nodes,
+            "material": np.array([s.young_kpa, s.poisson, s.radius_edge_ratio]),
+            "sizes": np.array([s.max_surface_vertices, s.coarse_vertices]), "key": np.array(m.key),
+            **sparse_to_arrays("k", m.stiffness), **sparse_to_arrays("p", m.interp)}
 
 
-def _load(path: Path, s: ElasticSettings, key: str) -> ElasticModel:
-    d = np.load(path)
-    k = sp.csr_matrix((d["k_data"], d["k_indices"], d["k_indptr"]), shape=tuple(d["k_shape"]))
-    p = sp.csr_matrix((d["p_data"], d["p_indices"], d["p_indptr"]), shape=tuple(d["p_shape"]))
-    return ElasticModel(d["nodes"], d["tets"], k, p, d["node_volumes"], d["surface_nodes"], s, key)
+def _decode(d: dict[str, np.ndarray]) -> ElasticModel:
+    e, nu, ratio = (float(x) for x in d["material"])
+    s = ElasticSettings(e, nu, int(d["sizes"][0]), int(d["sizes"][1]), ratio)
+    return ElasticModel(d["nodes"], d["tets"], sparse_from_arrays("k", d), sparse_from_arrays("p", d),
+                        d["node_volumes"], d["surface_nodes"], s, str(d["key"]))
+
+
+ELASTIC = Kind("elastic", 1, _encode, _decode)
 
 
 def tetrahedralize(vertices: np.ndarray, faces: np.ndarray,

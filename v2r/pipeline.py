@@ -196,6 +196,42 @@ FITS: dict[str, Callable] = {"rigid": _fit_rigid, "tto": _fit_tto, "cpd": _fit_c
 SEEDS: dict[str, Callable] = {"amortized": _seed_amortized, "amortized+tto": _seed_amortized}
 
 
+def _prepare_rigid(vertices, faces, settings: PipelineSettings, seed: int) -> None:
+    from .rigid.seed import prepare_rigid
+
+    prepare_rigid(vertices, faces, settings.rigid, seed)
+
+
+def _prepare_tto(vertices, faces, settings: PipelineSettings, seed: int) -> None:
+    from .tto import elastic_settings, surface_samples
+
+    s = settings.tto
+    surface_samples(vertices, faces, s.max_points, seed)
+    if s.deformation == "nodes" or s.elastic_weight > 0:
+        from .elastic import elastic_model
+
+        elastic_model(vertices, faces, elastic_settings(s))
+
+
+# mode -> what it derives from the preop alone (the patient cache, v2r.cache); a mode not
+# listed prepares the FPFH rigid seed, which every mode may run (the amortized ones fall back to it).
+PREPARES: dict[str, tuple[Callable, ...]] = {
+    "rigid": (_prepare_rigid,), "cpd": (_prepare_rigid,), "amortized": (_prepare_rigid,),
+    "tto": (_prepare_rigid, _prepare_tto), "amortized+tto": (_prepare_rigid, _prepare_tto)}
+
+
+def prepare(vertices: np.ndarray, faces: np.ndarray, settings: PipelineSettings, seed: int = 0) -> dict[str, str]:
+    """Build every preop-only item that ``register`` with these settings and seed uses into
+    the active patient cache (``v2r prepare``). vertices: (V, 3) preop mm; faces: (F, 3).
+    Returns {item: status} (see :func:`v2r.cache.recording`)."""
+    from . import cache
+
+    with cache.recording() as record:
+        for step in PREPARES.get(settings.mode, (_prepare_rigid,)):
+            step(vertices, faces, settings, seed)
+    return dict(record)
+
+
 def preflight(settings: PipelineSettings) -> None:
     """Load what the mode needs beyond the case (the amortized network) now, so that a
     missing or incompatible file stops with its InputError before any work is done."""
@@ -215,6 +251,16 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     """
     if settings.mode not in FITS:
         raise InputError(None, f"unknown mode {settings.mode!r} (valid modes: {', '.join(FITS)})")
+    from . import cache
+
+    with cache.recording() as record:
+        reg = _register(case, settings, seed, progress, rigid)
+    root = cache.active()
+    reg.extra["cache"] = {"dir": None if root is None else str(root.root), "items": dict(record)}
+    return reg
+
+
+def _register(case, settings: PipelineSettings, seed: int, progress, rigid) -> Registration:
     timings: dict[str, float] = {}
     t = time.perf_counter()
     if settings.mode in SEEDS:

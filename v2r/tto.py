@@ -252,6 +252,14 @@ def prepare_views(case, settings: TTOSettings, rng: np.random.Generator,
 
 
 def surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int):
+    """:func:`even_surface_samples` through the patient cache (:mod:`v2r.cache`)."""
+    from .cache import fetch
+
+    v, f = np.asarray(vertices), np.asarray(faces)
+    return fetch(SURFACE_SAMPLES, (v, f, int(count), int(seed)), lambda: even_surface_samples(v, f, count, seed))
+
+
+def even_surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int):
     """An even sampling of the preop surface, the points the losses see.
 
     Returns (points (N, 3) mm, B): B is the (N, V) sparse barycentric matrix with
@@ -273,6 +281,24 @@ def surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: i
     n = len(pts)
     b = sp.csr_matrix((bary.ravel(), (np.repeat(np.arange(n), 3), tri.ravel())), shape=(n, len(vertices)))
     return np.asarray(b @ vertices), b
+
+
+def _samples_kind():
+    from .cache import Kind, sparse_from_arrays, sparse_to_arrays
+
+    return Kind("surface-samples", 1, lambda it: {"points": it[0], **sparse_to_arrays("bary", it[1])},
+                lambda d: (d["points"], sparse_from_arrays("bary", d)))
+
+
+SURFACE_SAMPLES = _samples_kind()
+
+
+def elastic_settings(s: TTOSettings):
+    """The :class:`v2r.elastic.ElasticSettings` of the TTO's elastic model."""
+    from .elastic import ElasticSettings
+
+    return ElasticSettings(young_kpa=s.young_kpa, poisson=s.poisson, max_surface_vertices=s.elastic_vertices,
+                           coarse_vertices=s.elastic_vertices)
 
 
 def sample_normals(vertices: np.ndarray, faces: np.ndarray, bary) -> torch.Tensor:
@@ -476,11 +502,9 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
 
     elastic = None
     if s.deformation == "nodes" or s.elastic_weight > 0:
-        from .elastic import ElasticSettings, elastic_model
+        from .elastic import elastic_model
 
-        elastic = elastic_model(verts_np, faces_np, ElasticSettings(
-            young_kpa=s.young_kpa, poisson=s.poisson, max_surface_vertices=s.elastic_vertices,
-            coarse_vertices=s.elastic_vertices))
+        elastic = elastic_model(verts_np, faces_np, elastic_settings(s))
         energy_norm = float(elastic.settings.young_kpa * elastic.node_volumes.sum())
     deform = Deformation(s.deformation, verts_np, s, elastic, seed)
     deform.anchor_points = x

@@ -29,22 +29,20 @@ class ModelSurface:
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, spacing: float, rng: np.random.Generator):
+        self._setup(vertices, faces, *plane_samples(vertices, faces, spacing, rng), spacing)
+
+    @classmethod
+    def from_samples(cls, vertices: np.ndarray, faces: np.ndarray, samples: np.ndarray, sample_normals: np.ndarray,
+                     spacing: float) -> "ModelSurface":
+        """The surface from the samples :func:`plane_samples` drew before (the patient cache)."""
+        self = cls.__new__(cls)
+        self._setup(vertices, faces, samples, sample_normals, spacing)
+        return self
+
+    def _setup(self, vertices, faces, samples, sample_normals, spacing):
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.faces = np.asarray(faces, dtype=np.int64)
-        tri = self.vertices[self.faces]
-        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        area = 0.5 * np.linalg.norm(cross, axis=1)
-        normals = cross / np.maximum(2.0 * area[:, None], 1e-12)
-        n = max(int(np.ceil(area.sum() / spacing**2)), len(self.faces))
-        # Every face gets its centroid, the rest is spread by area, so thin faces are not lost.
-        extra = rng.choice(len(self.faces), n - len(self.faces), p=area / area.sum())
-        f = np.concatenate([np.arange(len(self.faces)), np.sort(extra)])
-        r1 = np.sqrt(rng.random(len(f)))
-        r2 = rng.random(len(f))
-        w = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], 1)
-        w[: len(self.faces)] = 1.0 / 3.0
-        self.samples = np.einsum("nk,nkd->nd", w, tri[f])
-        self.sample_normals = normals[f]
+        self.samples, self.sample_normals = samples, sample_normals
         self.spacing = float(spacing)
         self.tree = cKDTree(self.samples)
         self._scene = None
@@ -80,6 +78,27 @@ class ModelSurface:
                                       o3d.core.Tensor(np.ascontiguousarray(self.faces, dtype=np.uint32)))
         q = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
         return self._scene.compute_distance(q).numpy().astype(np.float64)
+
+
+def plane_samples(vertices: np.ndarray, faces: np.ndarray, spacing: float,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Samples of a triangle surface, about one per ``spacing``² mm², with their triangles'
+    unit normals: (N, 3) mm, (N, 3). Every face gets its centroid, the rest is spread by
+    area, so thin faces are not lost."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    normals = cross / np.maximum(2.0 * area[:, None], 1e-12)
+    n = max(int(np.ceil(area.sum() / spacing**2)), len(faces))
+    extra = rng.choice(len(faces), n - len(faces), p=area / area.sum())
+    f = np.concatenate([np.arange(len(faces)), np.sort(extra)])
+    r1 = np.sqrt(rng.random(len(f)))
+    r2 = rng.random(len(f))
+    w = np.stack([1 - r1, r1 * (1 - r2), r1 * r2], 1)
+    w[: len(faces)] = 1.0 / 3.0
+    return np.einsum("nk,nkd->nd", w, tri[f]), normals[f]
 
 
 def residuals(obs: np.ndarray, surface: ModelSurface, pose: Similarity, exact: bool = False) -> np.ndarray:

@@ -13,11 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..cache import Kind, fetch_random
 from ..mesh import outward_vertex_normals
 from ..transform import Similarity
 from .features import (FeatureCloud, merge_views, model_features, observation_features, statistical_inliers,
                        voxel_downsample)
-from .icp import ModelSurface, residuals, trimmed_icp_point_to_plane, trimmed_icp_point_to_point, trimmed_rms
+from .icp import ModelSurface, plane_samples, residuals, trimmed_icp_point_to_plane, trimmed_icp_point_to_point, trimmed_rms
 from .matches import Matches, mutual_matches
 from .prosac import prosac
 from .silhouette import low_res_views, silhouette_agreement
@@ -209,6 +210,49 @@ class _Model:
         return pose.compose(Similarity(1.0, np.eye(3), -self.centre))
 
 
+# Preop-only items of the patient cache (v2r.cache): drawn from the seed's generator, so
+# each carries the generator's state after it and PROSAC's draws stay the same on a hit.
+RIGID_SURFACE = Kind("rigid-surface", 1,
+                     lambda it: {"samples": it[0][0], "normals": it[0][1], "rng_after": np.array(it[1])},
+                     lambda d: ((d["samples"], d["normals"]), str(d["rng_after"])))
+RIGID_FEATURES = Kind("rigid-features", 1,
+                      lambda it: {"points": it[0].points, "normals": it[0].normals, "features": it[0].features,
+                                  "rng_after": np.array(it[1])},
+                      lambda d: (FeatureCloud(d["points"], d["normals"], d["features"]), str(d["rng_after"])))
+
+
+def preop_model(vertices: np.ndarray, faces: np.ndarray, s: RigidSettings,
+                rng: np.random.Generator) -> tuple[_Model, float]:
+    """The centred model and its sampled surface (a patient-cache item), and the voxel, mm."""
+    verts = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    centre = verts.mean(0)
+    voxel = float(np.linalg.norm(np.ptp(verts, 0))) * s.voxel_fraction
+    vc = verts - centre
+    spacing = s.surface_spacing_voxels * voxel
+    samples, normals = fetch_random(RIGID_SURFACE, (vc, faces, spacing), rng,
+                                    lambda r: plane_samples(vc, faces, spacing, r))
+    return _Model(centre, vc, faces, ModelSurface.from_samples(vc, faces, samples, normals, spacing)), voxel
+
+
+def _model_features(model: _Model, voxel: float, s: RigidSettings, rng) -> FeatureCloud:
+    """P's FPFH (a patient-cache item)."""
+    nr, fr = s.normal_radius_voxels * voxel, s.feature_radius_voxels * voxel
+    return fetch_random(RIGID_FEATURES, (model.vertices, model.faces, voxel, nr, fr, s.model_density), rng,
+                        lambda r: model_features(model.vertices, model.faces,
+                                                 outward_vertex_normals(model.vertices, model.faces), voxel,
+                                                 nr, fr, r, s.model_density))
+
+
+def prepare_rigid(vertices: np.ndarray, faces: np.ndarray, settings: RigidSettings = RigidSettings(),
+                  seed: int = 0) -> None:
+    """Build the rigid seed's preop items for ``seed`` into the patient cache (``v2r prepare``)."""
+    rng = np.random.default_rng(seed)
+    model, voxel = preop_model(vertices, faces, settings, rng)
+    if settings.method == "prosac":
+        _model_features(model, voxel, settings, rng)
+
+
 def _observations(case, s: RigidSettings):
     """Merged, outlier-filtered Q: (points (N, 3) world mm, origins (N, 3), view index (N,))."""
     pts, origins, which = [], [], []
@@ -276,9 +320,7 @@ class _Putative:
 def _putative(q, origins, which, model: _Model, voxel: float, s: RigidSettings, rng, timings) -> _Putative:
     """FPFH of P and of each view's Q, and their pooled mutual matches."""
     t = time.perf_counter()
-    nr, fr = s.normal_radius_voxels * voxel, s.feature_radius_voxels * voxel
-    pf = model_features(model.vertices, model.faces, outward_vertex_normals(model.vertices, model.faces), voxel,
-                        nr, fr, rng, s.model_density)
+    pf = _model_features(model, voxel, s, rng)
     of = _observation_features(q, origins, which, voxel, s)
     timings["features"] = time.perf_counter() - t
     t = time.perf_counter()
@@ -394,12 +436,7 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
 
-    verts = np.asarray(case.preop.vertices, dtype=np.float64)
-    faces = np.asarray(case.preop.faces, dtype=np.int64)
-    centre = verts.mean(0)
-    voxel = float(np.linalg.norm(np.ptp(verts, 0))) * s.voxel_fraction
-    vc = verts - centre
-    model = _Model(centre, vc, faces, ModelSurface(vc, faces, s.surface_spacing_voxels * voxel, rng))
+    model, voxel = preop_model(case.preop.vertices, case.preop.faces, s, rng)
     q, origins, which = _observations(case, s)
     judge = _Judge(case, model, q, voxel, s)
     timings["observations"] = time.perf_counter() - t0

@@ -1,0 +1,123 @@
+"""v2r.cache: the patient cache (reuse, stale and corrupt entries rebuilt), v2r prepare."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from v2r import cache
+from v2r.cli import app
+
+KIND = cache.Kind("test-item", 1, lambda x: {"x": x}, lambda d: d["x"])
+
+# A TTO pipeline cut short: the test is about what is prepared and reused, not the fit.
+TINY_TTO = """base = "tto"
+[tto]
+warmup_iters = 1
+iters = 2
+max_points = 800
+obs_points = 300
+resolution = 64
+"""
+
+
+def test_fetch_reuses_and_rebuilds_what_cannot_be_trusted(tmp_path):
+    built = []
+
+    def build():
+        built.append(1)
+        return np.arange(5.0)
+
+    store = cache.Cache(tmp_path)
+    with cache.use(store), cache.recording() as rec:
+        a = cache.fetch(KIND, ("mesh", 1), build)
+        assert rec == {"test-item": "miss"} and len(built) == 1
+        cache.clear_memory()
+        b = cache.fetch(KIND, ("mesh", 1), build)
+        assert rec == {"test-item": "hit"} and len(built) == 1
+        np.testing.assert_array_equal(a, b)
+        assert cache.fetch(KIND, ("mesh", 1), build) is b and rec == {"test-item": "memory"}
+    (path,) = tmp_path.glob("test-item-*.npz")
+    assert not list(tmp_path.glob(".*"))  # no temporary file left behind
+
+    for damage, why in ((lambda p: p.write_bytes(p.read_bytes()[:50]), "unreadable"),
+                        (lambda p: _rewrite(p, x=np.arange(5.0) + 1), "corrupt"),
+                        (lambda p: _rewrite(p, meta={"version": 0}), "stale")):
+        damage(path)
+        cache.clear_memory()
+        with cache.use(store), cache.recording() as rec:
+            c = cache.fetch(KIND, ("mesh", 1), build)
+        assert rec["test-item"].startswith(f"rebuilt: {why}"), rec
+        np.testing.assert_array_equal(c, a)
+        cache.clear_memory()
+        with cache.use(store), cache.recording() as rec:
+            cache.fetch(KIND, ("mesh", 1), build)
+        assert rec == {"test-item": "hit"}  # the rebuilt entry is sound again
+    assert len(built) == 4
+    cache.clear_memory()
+
+
+def _rewrite(path, x=None, meta=None):
+    """Rewrite an entry with another array or other metadata, keeping the rest."""
+    with np.load(path) as z:
+        d = {k: z[k] for k in z.files}
+    m = json.loads(str(d["__meta__"]))
+    m.update(meta or {})
+    d["__meta__"] = np.array(json.dumps(m))
+    if x is not None:
+        d["x"] = x
+    with open(path, "wb") as f:
+        np.savez(f, **d)
+
+
+def test_fetch_random_leaves_the_generator_where_building_would():
+    kind = cache.Kind("test-random", 1, lambda it: {"x": it[0], "s": np.array(it[1])},
+                      lambda d: (d["x"], str(d["s"])))
+    r1, r2 = np.random.default_rng(3), np.random.default_rng(3)
+    a = cache.fetch_random(kind, ("k",), r1, lambda r: r.random(4))
+    b = cache.fetch_random(kind, ("k",), r2, lambda r: pytest.fail("built twice"))  # from memory
+    np.testing.assert_array_equal(a, b)
+    assert r1.random() == r2.random()
+    cache.clear_memory()
+
+
+def test_prepare_then_register_reuses_it_and_rebuilds_a_corrupt_entry(small_case_dir, tmp_path):
+    import torch
+
+    torch.set_num_threads(1)
+    case = tmp_path / "case"
+    shutil.copytree(small_case_dir, case)
+    tiny = tmp_path / "tiny.toml"
+    tiny.write_text(TINY_TTO)
+    store = tmp_path / "cache"
+    runner = CliRunner()
+    cache.clear_memory()
+    res = runner.invoke(app, ["prepare", str(case / "preop.ply"), "--out", str(store), "--pipeline", str(tiny)])
+    assert res.exit_code == 0, res.output
+    names = {"rigid-surface", "rigid-features", "surface-samples", "elastic"}
+    assert {n for n in names if list(store.glob(f"{n}-*.npz"))} == names, list(store.iterdir())
+
+    def register(out, *extra):
+        cache.clear_memory()  # a new process would start with an empty memory
+        r = runner.invoke(app, ["register", str(case), "--pipeline", str(tiny), "--out", str(out), "--quiet",
+                                "--cache", str(store), *extra])
+        assert r.exit_code == 0, r.output
+        return json.loads((out / "result.json").read_text())
+
+    first = register(tmp_path / "a")
+    assert first["extra"]["cache"] == {"dir": str(store), "items": {n: "hit" for n in names}}
+    (elastic,) = store.glob("elastic-*.npz")
+    elastic.write_bytes(elastic.read_bytes()[: len(elastic.read_bytes()) // 2])
+    second = register(tmp_path / "b")
+    items = second["extra"]["cache"]["items"]
+    assert items["elastic"].startswith("rebuilt: unreadable") and items["surface-samples"] == "hit"
+    # what was rebuilt is what was read: the same registration, bit for bit (one thread)
+    assert (tmp_path / "a" / "warped.ply").read_bytes() == (tmp_path / "b" / "warped.ply").read_bytes()
+    third = register(tmp_path / "c", "--no-cache")
+    assert third["extra"]["cache"] == {"dir": None, "items": {n: "off" for n in items}}
+    assert (tmp_path / "a" / "warped.ply").read_bytes() == (tmp_path / "c" / "warped.ply").read_bytes()
+    cache.clear_memory()

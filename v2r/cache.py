@@ -1,0 +1,244 @@
+"""The patient cache: what depends only on the preop mesh, computed once per content hash.
+
+In per-patient planning one preop liver is registered to many cases (frames, views,
+operations). Everything a stage derives from the preop alone (and from the settings that
+shape it) is an *item* of a :class:`Kind`: the TTO's surface samples, the rigid seed's
+model surface and FPFH, the elastic model (TetGen mesh, stiffness). :func:`fetch` returns
+an item from, in order, this process's memory, the active on-disk :class:`Cache`, or by
+building it (and then storing it in both).
+
+On disk an item is one ``<kind>-<key>.npz`` whose ``key`` hashes the item's inputs (the
+mesh's bytes, the settings' repr, the seed or random state) with :data:`FORMAT` and the
+kind's own version; the file holds a ``__meta__`` record with those and a SHA-256 digest
+of the arrays. An entry that fails to read, or whose format, version, key or digest does
+not match, is rebuilt and rewritten, never trusted. Entries are written to a temporary
+file in the same folder and renamed into place, so a reader never sees half an entry.
+
+Which cache is active is a context (:func:`use`): ``v2r register`` and ``v2r prepare`` use
+``~/.cache/v2r`` (``V2R_CACHE`` overrides it; ``--no-cache`` turns the disk off); the
+library alone keeps items in memory only. :func:`recording` collects what each fetch did
+(``memory``, ``hit``, ``miss``, ``rebuilt: <why>``, ``off``), which ``register`` writes to
+``result.json`` (``extra.cache``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import hashlib
+import io
+import json
+import os
+import tempfile
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+# Bump when the file layout changes: every older entry is then rebuilt.
+FORMAT = 1
+MEMORY_ITEMS = 16
+
+
+@dataclass(frozen=True)
+class Kind:
+    """A kind of item: its file-name prefix, its version (bump when the item's content or
+    the code that builds it changes), and how it becomes arrays and back."""
+
+    name: str
+    version: int
+    encode: Callable[[Any], dict[str, np.ndarray]]
+    decode: Callable[[dict[str, np.ndarray]], Any]
+
+
+def default_root() -> Path:
+    """``$V2R_CACHE``, else ``~/.cache/v2r``."""
+    env = os.environ.get("V2R_CACHE")
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "v2r"
+
+
+def content_key(*parts) -> str:
+    """A hex digest of ``parts``: numpy arrays by dtype, shape and bytes; anything else by repr."""
+    h = hashlib.sha256()
+    for p in parts:
+        if isinstance(p, np.ndarray):
+            a = np.ascontiguousarray(p)
+            h.update(f"array {a.dtype.str} {a.shape}".encode())
+            h.update(a.tobytes())
+        else:
+            h.update(f"repr {p!r}".encode())
+        h.update(b"\0")
+    return h.hexdigest()[:24]
+
+
+def _digest(arrays: dict[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name} {a.dtype.str} {a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+class Cache:
+    """An on-disk store of items under ``root`` (one ``.npz`` per item)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root)
+
+    def path(self, kind: Kind, key: str) -> Path:
+        return self.root / f"{kind.name}-{key}.npz"
+
+    def read(self, kind: Kind, key: str) -> tuple[dict[str, np.ndarray] | None, str]:
+        """(arrays, "hit"), or (None, "miss") without an entry, or (None, "rebuilt: <why>")
+        for an entry that cannot be trusted."""
+        path = self.path(kind, key)
+        if not path.is_file():
+            return None, "miss"
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+            meta = json.loads(str(arrays.pop("__meta__")))
+        except Exception as e:  # noqa: BLE001 - a truncated or foreign file is simply not an entry
+            return None, f"rebuilt: unreadable ({type(e).__name__})"
+        expected = {"format": FORMAT, "kind": kind.name, "version": kind.version, "key": key}
+        for k, v in expected.items():
+            if meta.get(k) != v:
+                return None, f"rebuilt: stale ({k} {meta.get(k)!r} != {v!r})"
+        if meta.get("digest") != _digest(arrays):
+            return None, "rebuilt: corrupt (digest mismatch)"
+        return arrays, "hit"
+
+    def write(self, kind: Kind, key: str, arrays: dict[str, np.ndarray]) -> Path:
+        """Store an item atomically (temporary file in the same folder, then a rename)."""
+        meta = {"format": FORMAT, "kind": kind.name, "version": kind.version, "key": key,
+                "digest": _digest(arrays)}
+        self.root.mkdir(parents=True, exist_ok=True)
+        buf = io.BytesIO()
+        np.savez(buf, __meta__=np.array(json.dumps(meta)), **arrays)
+        path = self.path(kind, key)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=self.root)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(buf.getbuffer())
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+        return path
+
+
+_ACTIVE: contextvars.ContextVar[Cache | None] = contextvars.ContextVar("v2r_cache", default=None)
+_RECORD: contextvars.ContextVar[dict | None] = contextvars.ContextVar("v2r_cache_record", default=None)
+_MEMORY: OrderedDict[tuple[str, str], Any] = OrderedDict()
+
+
+@contextlib.contextmanager
+def use(cache: Cache | None):
+    """Make ``cache`` (None: memory only) the one :func:`fetch` reads and writes."""
+    token = _ACTIVE.set(cache)
+    try:
+        yield cache
+    finally:
+        _ACTIVE.reset(token)
+
+
+@contextlib.contextmanager
+def recording():
+    """Collect ``{kind name: status}`` of every :func:`fetch` inside the block."""
+    record: dict[str, str] = {}
+    token = _RECORD.set(record)
+    try:
+        yield record
+    finally:
+        _RECORD.reset(token)
+
+
+def active() -> Cache | None:
+    """The on-disk cache :func:`fetch` uses now (None: memory only)."""
+    return _ACTIVE.get()
+
+
+def clear_memory() -> None:
+    """Forget the items kept in this process (the disk is left alone)."""
+    _MEMORY.clear()
+
+
+def fetch(kind: Kind, key_parts: tuple, build: Callable[[], Any]) -> Any:
+    """The item of ``kind`` for inputs ``key_parts``, built by ``build()`` only when neither
+    memory nor the active cache holds a sound copy."""
+    key = content_key(FORMAT, kind.name, kind.version, *key_parts)
+    cache = _ACTIVE.get()
+    mem_key = (kind.name, key)
+    if mem_key in _MEMORY:
+        _MEMORY.move_to_end(mem_key)
+        _note(kind, "memory")
+        return _MEMORY[mem_key]
+    status = "off"
+    item = None
+    if cache is not None:
+        arrays, status = cache.read(kind, key)
+        if arrays is not None:
+            try:
+                item = kind.decode(arrays)
+            except Exception as e:  # noqa: BLE001 - arrays that do not make the item: rebuild
+                status = f"rebuilt: undecodable ({type(e).__name__})"
+    if item is None:
+        item = build()
+        if cache is not None:
+            cache.write(kind, key, kind.encode(item))
+    _note(kind, status)
+    _MEMORY[mem_key] = item
+    while len(_MEMORY) > MEMORY_ITEMS:
+        _MEMORY.popitem(last=False)
+    return item
+
+
+def _note(kind: Kind, status: str) -> None:
+    record = _RECORD.get()
+    if record is not None:
+        record[kind.name] = status
+
+
+# ---------------------------------------------------------------- codecs shared by the kinds
+
+def rng_state(rng: np.random.Generator) -> str:
+    """A numpy Generator's state as JSON (part of a key, or stored with an item)."""
+    return json.dumps(rng.bit_generator.state, sort_keys=True)
+
+
+def set_rng_state(rng: np.random.Generator, state: str) -> None:
+    rng.bit_generator.state = json.loads(state)
+
+
+def fetch_random(kind: Kind, key_parts: tuple, rng: np.random.Generator,
+                 build: Callable[[np.random.Generator], Any]) -> Any:
+    """:func:`fetch` for an item drawn from ``rng``: the key includes the state before, the
+    item carries the state after, and ``rng`` is left in that state whether the item was
+    built or read, so later draws are the same either way. ``kind`` must encode and decode
+    ``(item, state_after)`` pairs."""
+
+    def make():
+        item = build(rng)
+        return item, rng_state(rng)
+
+    item, after = fetch(kind, (*key_parts, rng_state(rng)), make)
+    set_rng_state(rng, after)
+    return item
+
+
+def sparse_to_arrays(prefix: str, m) -> dict[str, np.ndarray]:
+    """A scipy CSR matrix as ``<prefix>_data / _indices / _indptr / _shape`` arrays."""
+    m = m.tocsr()
+    return {f"{prefix}_data": m.data, f"{prefix}_indices": m.indices, f"{prefix}_indptr": m.indptr,
+            f"{prefix}_shape": np.asarray(m.shape, dtype=np.int64)}
+
+
+def sparse_from_arrays(prefix: str, d: dict[str, np.ndarray]):
+    import scipy.sparse as sp
+
+    return sp.csr_matrix((d[f"{prefix}_data"], d[f"{prefix}_indices"], d[f"{prefix}_indptr"]),
+                         shape=tuple(int(x) for x in d[f"{prefix}_shape"]))

@@ -154,7 +154,8 @@ class StageProgress:
 @app.command()
 @cli_errors
 def register(
-    case_dir: Path = typer.Argument(..., help="case folder (docs/case-format.md)"),
+    case_dirs: list[Path] = typer.Argument(..., help="case folder(s) (docs/case-format.md); several (or a shell "
+                                                     "glob) run in this one process, each to its own output folder"),
     pipeline: Optional[str] = typer.Option(None, help="a shipped pipeline name (pipelines/*.toml) or a path to a "
                                                       ".toml (default: the shipped pipeline of --mode, else tto)"),
     mode: Optional[str] = typer.Option(None, help="rigid | tto | cpd | amortized | amortized+tto: the shipped "
@@ -163,9 +164,10 @@ def register(
     checkpoint: Optional[Path] = typer.Option(None, help="amortized modes: the network checkpoint (default: the "
                                                          "pipeline's, else the shipped one)"),
     seed: int = typer.Option(0, help="random seed: same case, pipeline and seed, same result"),
-    out: Optional[Path] = typer.Option(None, help="output folder (default CASE_DIR/v2r-out)"),
+    out: Optional[Path] = typer.Option(None, help="output folder (default CASE_DIR/v2r-out; with several cases, "
+                                                  "OUT/<case folder name>)"),
     quiet: bool = typer.Option(False, help="no progress lines and no summary (warnings still go to stderr)"),
-    strict: bool = typer.Option(False, help="exit with code 3 when the registration has low confidence"),
+    strict: bool = typer.Option(False, help="exit with code 3 when a registration has low confidence"),
     scale: Optional[str] = typer.Option(None, help="bounded | fixed: override the pipeline's scale mode"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR even if it holds something other than a "
                                                 "previous result"),
@@ -175,7 +177,12 @@ def register(
                                                     "~/.cache/v2r; see `v2r prepare`)"),
     no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the patient cache"),
 ):
-    """Register the preop liver to the case's views and write result.json, meshes and overlays."""
+    """Register the preop liver to each case's views and write result.json, meshes and overlays.
+
+    Exit status: 0 every case registered; 1 a case failed with an unexpected error; 2 bad
+    input (an option, or a case's files: its `error:` line names the file); 3 with
+    --strict, every case registered but some with low confidence.
+    """
     import time
 
     if threads:
@@ -183,10 +190,7 @@ def register(
 
         torch.set_num_threads(threads)
 
-    from . import cache as patient_cache
-    from .case import load_case
-    from .pipeline import load_pipeline, pipeline_for_mode, preflight, register as run, with_overrides
-    from .report import check_out_dir, default_out_dir, summary_lines, write_outputs
+    from .pipeline import load_pipeline, pipeline_for_mode, preflight, with_overrides
 
     t0 = time.perf_counter()
     settings = load_pipeline(pipeline if pipeline is not None else pipeline_for_mode(mode) if mode else "tto")
@@ -194,15 +198,71 @@ def register(
         raise InputError(None, f"pipeline {settings.name!r} has mode {settings.mode!r}, not --mode {mode!r}")
     settings = with_overrides(settings, scale=scale, checkpoint=checkpoint)
     preflight(settings)
-    out_dir = out if out is not None else default_out_dir(case_dir)
+    outs = _out_dirs(case_dirs, out)
+    store = _patient_cache(cache, no_cache)
+    job = dict(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store)
+    if len(case_dirs) == 1:
+        result, low = _register_case(case_dirs[0], outs[0], t0=t0, **job)
+        if strict and low:
+            raise typer.Exit(3)
+        return
+    rows = []
+    for i, (case_dir, out_dir) in enumerate(zip(case_dirs, outs)):
+        if not quiet:
+            typer.echo(f"v2r register: [{i + 1}/{len(case_dirs)}] {case_dir}", err=True)
+        t = time.perf_counter()
+        try:
+            result, low = _register_case(case_dir, out_dir, t0=t, **job)
+            rows.append(_batch_row(case_dir, out_dir, "low confidence" if low else "ok", time.perf_counter() - t,
+                                   result))
+        except InputError as e:
+            typer.echo(f"error: {e}", err=True)
+            rows.append(_batch_row(case_dir, out_dir, "bad input", time.perf_counter() - t))
+        except Exception as e:  # noqa: BLE001 - one failing case must not stop the others
+            typer.echo(f"error: {case_dir}: {type(e).__name__}: {e}", err=True)
+            rows.append(_batch_row(case_dir, out_dir, "failed", time.perf_counter() - t))
+    for line in _batch_summary(rows, time.perf_counter() - t0):
+        typer.echo(line)
+    status = [r["status"] for r in rows]
+    code = 2 if "bad input" in status else 1 if "failed" in status else \
+        3 if strict and "low confidence" in status else 0
+    if code:
+        raise typer.Exit(code)
+
+
+def _out_dirs(case_dirs: list[Path], out: Path | None) -> list[Path]:
+    """Each case's output folder: CASE/v2r-out, or --out for one case, or OUT/<case name> for several."""
+    from .report import default_out_dir
+
+    if len(case_dirs) == 1:
+        return [out if out is not None else default_out_dir(case_dirs[0])]
+    if out is None:
+        return [default_out_dir(c) for c in case_dirs]
+    names = [Path(c).resolve().name for c in case_dirs]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise InputError(out, f"several cases are named {twice[0]!r}: their outputs would share "
+                              f"{out / twice[0]} (give each its default CASE/v2r-out by leaving out --out)")
+    return [out / n for n in names]
+
+
+def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite: bool, quiet: bool, store,
+                   t0: float):
+    """Load, register and write one case; prints its progress, warnings and summary.
+    Returns (result dict, low confidence)."""
+    import time
+
+    from . import cache as patient_cache
+    from .case import load_case
+    from .pipeline import register as run
+    from .report import check_out_dir, summary_lines, write_outputs
 
     progress = StageProgress(quiet)
-
     t = time.perf_counter()
     case = load_case(case_dir)
     check_out_dir(out_dir, case.path, overwrite)
     progress("load", time.perf_counter() - t)
-    with patient_cache.use(_patient_cache(cache, no_cache)):
+    with patient_cache.use(store):
         reg = run(case, settings, seed, progress)
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
     progress.close()
@@ -211,8 +271,30 @@ def register(
     if not quiet:
         for line in summary_lines(result, out_dir, time.perf_counter() - t0):
             typer.echo(line)
-    if strict and reg.low_confidence:
-        raise typer.Exit(3)
+    return result, reg.low_confidence
+
+
+def _batch_row(case_dir: Path, out_dir: Path, status: str, seconds: float, result: dict | None = None) -> dict:
+    gt = (result or {}).get("gt") or {}
+    return {"case": str(case_dir), "status": status, "seconds": seconds,
+            "dice": (result or {}).get("dice"), "tre_mean_mm": gt.get("tre_mean_mm"),
+            "out": str(out_dir) if result is not None else ""}
+
+
+def _batch_summary(rows: list[dict], seconds: float) -> list[str]:
+    """The table printed after several cases: one row per case, failures included."""
+
+    def f(x, nd=3):
+        return "" if x is None else f"{x:.{nd}f}"
+
+    ok = sum(r["status"] in ("ok", "low confidence") for r in rows)
+    lines = [f"registered {ok} of {len(rows)} cases in {seconds:.1f} s "
+             f"({seconds / max(len(rows), 1):.1f} s per case)",
+             "| case | status | s | Dice | TRE mm | output |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['case']} | {r['status']} | {r['seconds']:.1f} | {f(r['dice'])} | "
+                     f"{f(r['tre_mean_mm'], 2)} | {r['out']} |")
+    return lines
 
 
 def _patient_cache(folder: Path | None, off: bool):

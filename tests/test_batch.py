@@ -1,0 +1,51 @@
+"""v2r register with several cases in one process: own output folders, a failing case in
+the middle is one error line and a summary row, the rest go on, and the exit status."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+from typer.testing import CliRunner
+
+from v2r.cli import app
+
+
+def _cases(small_case_dir, root):
+    for name in ("a", "b", "c"):
+        shutil.copytree(small_case_dir, root / name)
+    (root / "b" / "view1" / "points.ply").write_bytes(b"ply\nnot really\n")  # b is broken
+    return [root / n for n in ("a", "b", "c")]
+
+
+def test_a_failing_case_in_the_middle_does_not_stop_the_others(small_case_dir, tmp_path):
+    cases = _cases(small_case_dir, tmp_path / "cases")
+    res = CliRunner().invoke(app, ["register", *map(str, cases), "--pipeline", "rigid", "--out",
+                                   str(tmp_path / "out")])
+    assert res.exit_code == 2, res.output
+    errors = [ln for ln in res.output.splitlines() if ln.startswith("error: ")]
+    assert len(errors) == 1 and "points.ply" in errors[0] and "Traceback" not in res.output
+    for name in ("a", "c"):
+        r = json.loads((tmp_path / "out" / name / "result.json").read_text())
+        assert r["case"].endswith(name) and r["pipeline"] == "rigid"
+    assert not (tmp_path / "out" / "b").exists()  # nothing half-written for the failing case
+    table = [ln for ln in res.output.splitlines() if ln.startswith("| ")]
+    assert [row.split(" | ")[1] for row in table[1:]] == ["ok", "bad input", "ok"], table
+    assert "registered 2 of 3 cases" in res.output
+
+
+def test_batch_default_outputs_and_exit_codes(small_case_dir, tmp_path):
+    root = tmp_path / "cases"
+    cases = _cases(small_case_dir, root)
+    shutil.rmtree(cases[1])
+    shutil.copytree(small_case_dir, cases[1])  # all sound now
+    res = CliRunner().invoke(app, ["register", *map(str, cases), "--pipeline", "rigid", "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert all((c / "v2r-out" / "result.json").is_file() for c in cases)
+    # two cases of the same name cannot share OUT/<name>: refused before any work
+    other = tmp_path / "elsewhere" / "a"
+    shutil.copytree(small_case_dir, other)
+    res = CliRunner().invoke(app, ["register", str(cases[0]), str(other), "--pipeline", "rigid", "--out",
+                                   str(tmp_path / "o")])
+    assert res.exit_code == 2 and res.output.count("error: ") == 1 and "named 'a'" in res.output
+    assert not (tmp_path / "o").exists()

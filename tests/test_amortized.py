@@ -269,7 +269,7 @@ def test_shipped_checkpoint_loads():
 
 def test_register_amortized_writes_all_outputs_and_is_deterministic(small_case_dir, tmp_path):
     res = CliRunner().invoke(app, ["register", str(small_case_dir), "--mode", "amortized", "--out",
-                                   str(tmp_path / "a"), "--quiet"])
+                                   str(tmp_path / "a"), "--quiet", "--threads", "1"])
     assert res.exit_code == 0, res.output
     out = tmp_path / "a"
     names = {p.name for p in out.iterdir()}
@@ -282,7 +282,8 @@ def test_register_amortized_writes_all_outputs_and_is_deterministic(small_case_d
     assert r["extra"]["rigid_seed"]["method"] == ("prosac" if am["fallback"] else "network")
     assert r["settings"]["amortized"]["checkpoint"] == ""
     res = CliRunner().invoke(app, ["register", str(small_case_dir), "--pipeline", "amortized", "--out",
-                                   str(tmp_path / "b"), "--quiet", "--checkpoint", str(default_checkpoint())])
+                                   str(tmp_path / "b"), "--quiet", "--threads", "1",
+                                   "--checkpoint", str(default_checkpoint())])
     assert res.exit_code == 0, res.output
     a, b = ((tmp_path / d / "warped.ply").read_bytes() for d in "ab")
     assert a == b  # same case, checkpoint and seed: the same mesh

@@ -49,3 +49,24 @@ def test_batch_default_outputs_and_exit_codes(small_case_dir, tmp_path):
                                    str(tmp_path / "o")])
     assert res.exit_code == 2 and res.output.count("error: ") == 1 and "named 'a'" in res.output
     assert not (tmp_path / "o").exists()
+
+
+def test_threads_come_from_the_free_cores(monkeypatch):
+    import torch
+
+    from v2r import threads
+
+    assert 1 <= threads.free_cores() <= threads.usable_cores() and threads.busy_cores() >= 0
+    monkeypatch.setattr(threads, "usable_cores", lambda: 4)
+    monkeypatch.setattr(threads, "busy_cores", lambda: 3)
+    assert threads.free_cores() == 1
+    monkeypatch.setattr(threads, "busy_cores", lambda: 9)
+    assert threads.free_cores() == 1  # never fewer than one
+    monkeypatch.setattr(threads, "busy_cores", lambda: 1)
+    assert threads.free_cores() == 3
+    before = torch.get_num_threads()
+    try:
+        assert threads.choose_threads(0) == 3 and torch.get_num_threads() == 3
+        assert threads.choose_threads(2) == 2 and torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -86,9 +86,6 @@ def test_fetch_random_leaves_the_generator_where_building_would():
 
 
 def test_prepare_then_register_reuses_it_and_rebuilds_a_corrupt_entry(small_case_dir, tmp_path):
-    import torch
-
-    torch.set_num_threads(1)
     case = tmp_path / "case"
     shutil.copytree(small_case_dir, case)
     tiny = tmp_path / "tiny.toml"
@@ -104,7 +101,7 @@ def test_prepare_then_register_reuses_it_and_rebuilds_a_corrupt_entry(small_case
     def register(out, *extra):
         cache.clear_memory()  # a new process would start with an empty memory
         r = runner.invoke(app, ["register", str(case), "--pipeline", str(tiny), "--out", str(out), "--quiet",
-                                "--cache", str(store), *extra])
+                                "--threads", "1", "--cache", str(store), *extra])
         assert r.exit_code == 0, r.output
         return json.loads((out / "result.json").read_text())
 

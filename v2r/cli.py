@@ -171,8 +171,9 @@ def register(
     scale: Optional[str] = typer.Option(None, help="bounded | fixed: override the pipeline's scale mode"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR even if it holds something other than a "
                                                 "previous result"),
-    threads: int = typer.Option(0, min=0, help="torch threads (0 = torch's default); with 1 the result is "
-                                               "bit-identical run to run"),
+    threads: int = typer.Option(0, min=0, help="torch threads (0 = the cores no other process keeps busy, "
+                                               "chosen as each case starts); with 1 the result is bit-identical "
+                                               "run to run"),
     cache: Optional[Path] = typer.Option(None, help="patient cache folder (default $V2R_CACHE, else "
                                                     "~/.cache/v2r; see `v2r prepare`)"),
     no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the patient cache"),
@@ -185,11 +186,6 @@ def register(
     """
     import time
 
-    if threads:
-        import torch
-
-        torch.set_num_threads(threads)
-
     from .pipeline import load_pipeline, pipeline_for_mode, preflight, with_overrides
 
     t0 = time.perf_counter()
@@ -200,7 +196,7 @@ def register(
     preflight(settings)
     outs = _out_dirs(case_dirs, out)
     store = _patient_cache(cache, no_cache)
-    job = dict(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store)
+    job = dict(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store, threads=threads)
     if len(case_dirs) == 1:
         result, low = _register_case(case_dirs[0], outs[0], t0=t0, **job)
         if strict and low:
@@ -247,7 +243,7 @@ def _out_dirs(case_dirs: list[Path], out: Path | None) -> list[Path]:
 
 
 def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite: bool, quiet: bool, store,
-                   t0: float):
+                   threads: int, t0: float):
     """Load, register and write one case; prints its progress, warnings and summary.
     Returns (result dict, low confidence)."""
     import time
@@ -256,14 +252,17 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     from .case import load_case
     from .pipeline import register as run
     from .report import check_out_dir, summary_lines, write_outputs
+    from .threads import choose_threads
 
     progress = StageProgress(quiet)
     t = time.perf_counter()
     case = load_case(case_dir)
     check_out_dir(out_dir, case.path, overwrite)
     progress("load", time.perf_counter() - t)
+    n_threads = choose_threads(threads)
     with patient_cache.use(store):
         reg = run(case, settings, seed, progress)
+    reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores"}
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
     progress.close()
     for w in reg.warnings:

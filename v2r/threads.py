@@ -1,0 +1,56 @@
+"""How many torch threads to use: the cores nobody else is using.
+
+torch's intra-op pool is sized to the machine's cores by default, and on a shared machine
+that is the wrong figure: when another process keeps a core busy, a 2-thread pool waits
+for time slices at every parallel op and runs several times slower than one thread
+(measured on the 2-core machine: the rasterizer's median went from 34 to 691 ms).
+:func:`free_cores` counts the cores this process may run on (its CPU affinity) minus
+those other processes keep busy right now (the kernel's run queue, ``/proc/loadavg``).
+The 1-minute load average is not used: it lags, and still counts a process that has
+just ended (the previous case of a benchmark run).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity, else the machine's count)."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):
+        return max(os.cpu_count() or 1, 1)
+
+
+def busy_cores(samples: int = 5, interval_s: float = 0.005) -> int:
+    """Cores other processes keep busy: the median, over a few samples ``interval_s``
+    apart, of the tasks running (``/proc/loadavg``'s fourth field), this process excluded.
+    0 where the kernel does not tell (not Linux)."""
+    counts = []
+    for i in range(samples):
+        try:
+            with open("/proc/loadavg") as f:
+                counts.append(int(f.read().split()[3].split("/")[0]) - 1)  # minus ourselves
+        except (OSError, IndexError, ValueError):
+            return 0
+        if i + 1 < samples:
+            time.sleep(interval_s)
+    return max(sorted(counts)[len(counts) // 2], 0)
+
+
+def free_cores() -> int:
+    """Cores not busy with other work, at least 1."""
+    n = usable_cores()
+    return min(max(n - busy_cores(), 1), n)
+
+
+def choose_threads(requested: int = 0) -> int:
+    """Set torch's intra-op threads to ``requested`` if > 0, else to :func:`free_cores`;
+    returns the count."""
+    import torch
+
+    n = requested if requested > 0 else free_cores()
+    torch.set_num_threads(n)
+    return n

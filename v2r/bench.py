@@ -129,11 +129,22 @@ def bench_case(job: BenchJob) -> list[dict]:
 
 
 def run_bench(case_dirs: list[Path], pipelines: list, seed: int = 0, workers: int = 1, threads: int = 1,
-              bounds: bool = False, progress=None) -> list[dict]:
+              bounds: bool = False, progress=None, executor=None) -> list[dict]:
     """All rows of the benchmark; ``workers`` cases run in parallel processes with ``threads``
-    torch threads each."""
+    torch threads each, or, with ``executor`` (:class:`v2r.executors.ExecutorSettings`)
+    of kind "ray", one Ray task per case asking for ``threads`` CPUs."""
     jobs = [BenchJob(str(c), tuple(pipelines), seed, bounds, threads) for c in case_dirs]
     rows: list[dict] = []
+    if executor is not None and executor.kind == "ray":
+        from .executors import run_jobs
+
+        def arrived(done, total, case_rows):
+            rows.extend(case_rows)
+            if progress:
+                progress(done, total, rows)
+
+        run_jobs(bench_case, jobs, executor, cpus=threads, progress=arrived)
+        return rows
     if workers <= 1:
         for i, j in enumerate(jobs):
             rows += bench_case(j)

@@ -410,6 +410,12 @@ def compare(
                                             "memory); --no-isolate runs all in this process"),
     overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
                                                "comparison"),
+    executor: str = typer.Option("local", help="local (fresh processes here) | ray (one Ray task per run)"),
+    address: Optional[str] = typer.Option(None, help="--executor ray: the cluster (auto, HOST:6379, "
+                                                     "ray://HOST:10001); default a local instance"),
+    workers: int = typer.Option(1, min=1, help="--executor ray without --address: CPUs of the local instance"),
+    ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
+                                                "(no shared folder needed)"),
 ):
     """Run TTO, amortized and amortized+tto on the same cases: table (Markdown, CSV, JSON) and plots."""
     from .compare import CompareSettings, compare as run
@@ -419,9 +425,10 @@ def compare(
                             str(checkpoint) if checkpoint else "", threads, isolate)
     except ValueError as e:
         raise InputError(None, str(e)) from None
+    ex = _executor(executor, address, workers, ship_cases)
     out_dir = out if out is not None else Path(cases_dir) / "v2r-compare"
     run(cases_dir, out_dir, s, lambda done, total, case, method: typer.echo(
-        f"v2r compare: [{done}/{total}] {case} {method}", err=True), overwrite)
+        f"v2r compare: [{done}/{total}] {case} {method}", err=True), overwrite, ex)
     typer.echo((out_dir / "table.md").read_text())
     typer.echo(f"wrote {out_dir}: table.md, results.csv, results.json, boxplots.png, time_vs_accuracy.png")
 
@@ -438,11 +445,18 @@ def bench(
     threads: int = typer.Option(1, min=1, help="torch threads per process"),
     bounds: bool = typer.Option(False, help="add the information bounds of cases with ground truth"),
     limit: int = typer.Option(0, min=0, help="only the first N cases (0 = all)"),
+    executor: str = typer.Option("local", help="local (a process pool of --workers) | ray (one Ray task per case, "
+                                               "--threads CPUs each)"),
+    address: Optional[str] = typer.Option(None, help="--executor ray: the cluster (auto, HOST:6379, "
+                                                     "ray://HOST:10001); default a local instance of --workers CPUs"),
+    ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
+                                                "(no shared folder needed)"),
 ):
     """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory."""
     from .bench import find_cases, markdown, run_bench, summarize, write_tables
     from .pipeline import load_pipeline
 
+    ex = _executor(executor, address, workers, ship_cases)
     settings = [load_pipeline(p) for p in pipeline]
     cases = find_cases(cases_dir)[: limit or None]
 
@@ -452,14 +466,27 @@ def bench(
                    + ", ".join(f"{r['pipeline']} TRE {r.get('tre_mean_mm', float('nan')):.2f} mm "
                                f"{r['seconds']:.1f} s" for r in last), err=True)
 
-    rows = run_bench(cases, settings, seed, workers, threads, bounds, progress)
+    rows = run_bench(cases, settings, seed, workers, threads, bounds, progress, ex)
     summary = summarize(rows, "rigid" if "rigid" in [s.name for s in settings] else None)
     header = (f"# v2r bench\n\n`v2r bench {cases_dir} " + " ".join(f"--pipeline {p}" for p in pipeline)
               + f" --seed {seed} --workers {workers} --threads {threads}" + (" --bounds" if bounds else "")
-              + (f" --limit {limit}" if limit else "") + f"`: {len(cases)} cases. Lengths in mm.")
+              + (f" --limit {limit}" if limit else "") + (f" --executor {executor}" if executor != "local" else "")
+              + f"`: {len(cases)} cases. Lengths in mm.")
     write_tables(out, rows, summary, header)
     typer.echo(markdown(summary, [])[: markdown(summary, []).find("\n\n| case")])
     typer.echo(f"wrote {out}/bench.md, bench.csv, bench.json")
+
+
+def _executor(kind: str, address: str | None, workers: int, ship_cases: bool):
+    """--executor / --address / --ship-cases as ExecutorSettings, checked before any work."""
+    from .executors import ExecutorSettings, check_available
+
+    try:
+        ex = ExecutorSettings(kind, address, workers, ship_cases)
+    except ValueError as e:
+        raise InputError(None, str(e)) from None
+    check_available(ex)
+    return ex
 
 
 # `import` is a Python keyword, so the group is a sub-app registered under that name.

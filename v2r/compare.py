@@ -99,15 +99,29 @@ def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", thr
     return row
 
 
-def _run_isolated(args) -> dict:
-    return run_one(*args)
+@dataclass(frozen=True)
+class CompareJob:
+    """One run: a case, a method and the settings of :func:`run_one`."""
+
+    case_dir: str
+    method: str
+    seed: int = 0
+    checkpoint: str = ""
+    threads: int = 1
+
+
+def _run_job(job: CompareJob) -> dict:
+    return run_one(job.case_dir, job.method, job.seed, job.checkpoint, job.threads)
 
 
 def compare(cases_dir: str | Path, out_dir: str | Path, settings: CompareSettings = CompareSettings(),
-            progress=None, overwrite: bool = False) -> dict:
+            progress=None, overwrite: bool = False, executor=None) -> dict:
     """Run every method on every case of ``cases_dir`` and write the outputs to ``out_dir``.
 
-    progress(done, total, case, method) after each run. Returns {"rows": [...], "summary": {...}}.
+    progress(done, total, case, method) after each run. executor: None or a
+    :class:`v2r.executors.ExecutorSettings`; of kind "ray", each run is a Ray task asking
+    for ``settings.threads`` CPUs (in a fresh worker process when ``settings.isolate``).
+    Returns {"rows": [...], "summary": {...}}.
     """
     from .atomic import atomic_dir
 
@@ -120,25 +134,34 @@ def compare(cases_dir: str | Path, out_dir: str | Path, settings: CompareSetting
         from .amortized.checkpoint import load_network
 
         load_network(settings.checkpoint or None)  # a bad checkpoint fails now, not after the TTO runs
-    jobs = [(str(c), m, settings.seed, settings.checkpoint, settings.threads) for c in cases for m in settings.methods]
+    jobs = [CompareJob(str(c), m, settings.seed, settings.checkpoint, settings.threads)
+            for c in cases for m in settings.methods]
     rows = []
-    if settings.isolate:
+    if executor is not None and executor.kind == "ray":
+        from .executors import run_jobs
+
+        rows = run_jobs(_run_job, jobs, executor, cpus=settings.threads, fresh_process=settings.isolate,
+                        progress=progress and (lambda k, n, row: progress(k, n, row["case"], row["method"])))
+    elif settings.isolate:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         for k, job in enumerate(jobs):
             # A fresh interpreter per run: its peak memory and timings are its own.
             with ctx.Pool(1) as pool:
-                rows.append(pool.apply(_run_isolated, (job,)))
+                rows.append(pool.apply(_run_job, (job,)))
             if progress:
-                progress(k + 1, len(jobs), Path(job[0]).name, job[1])
+                progress(k + 1, len(jobs), Path(job.case_dir).name, job.method)
     else:
         for k, job in enumerate(jobs):
-            rows.append(run_one(*job))
+            rows.append(_run_job(job))
             if progress:
-                progress(k + 1, len(jobs), Path(job[0]).name, job[1])
+                progress(k + 1, len(jobs), Path(job.case_dir).name, job.method)
     summary = summarise(rows, settings.methods)
+    import dataclasses
+
     result = {"format": "v2r-compare/1", "cases_dir": str(cases_dir), "settings": settings.__dict__,
+              "executor": dataclasses.asdict(executor) if executor is not None else {"kind": "local"},
               "isolated": settings.isolate, "rows": rows, "summary": summary}
     with atomic_dir(out_dir, overwrite=True) as tmp:
         write_json(tmp / "results.json", _json_safe(result))

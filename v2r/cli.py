@@ -177,6 +177,8 @@ def register(
     cache: Optional[Path] = typer.Option(None, help="patient cache folder (default $V2R_CACHE, else "
                                                     "~/.cache/v2r; see `v2r prepare`)"),
     no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the patient cache"),
+    device: str = typer.Option("cpu", help="auto | cpu | cuda: where the amortized network runs (the TTO runs "
+                                           "on the CPU for now; see v2r/device.py)"),
 ):
     """Register the preop liver to each case's views and write result.json, meshes and overlays.
 
@@ -193,10 +195,16 @@ def register(
     if mode is not None and settings.mode != mode:
         raise InputError(None, f"pipeline {settings.name!r} has mode {settings.mode!r}, not --mode {mode!r}")
     settings = with_overrides(settings, scale=scale, checkpoint=checkpoint)
+    from .device import resolve_device
+
+    dev = resolve_device(device)
     preflight(settings)
+    if dev.type != "cpu" and "tto" in settings.mode:
+        typer.echo(f"warning: --device {device}: the TTO still runs on the CPU (only the network moves)", err=True)
     outs = _out_dirs(case_dirs, out)
     store = _patient_cache(cache, no_cache)
-    job = dict(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store, threads=threads)
+    job = dict(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store, threads=threads,
+               device=dev)
     if len(case_dirs) == 1:
         result, low = _register_case(case_dirs[0], outs[0], t0=t0, **job)
         if strict and low:
@@ -243,7 +251,7 @@ def _out_dirs(case_dirs: list[Path], out: Path | None) -> list[Path]:
 
 
 def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite: bool, quiet: bool, store,
-                   threads: int, t0: float):
+                   threads: int, device, t0: float):
     """Load, register and write one case; prints its progress, warnings and summary.
     Returns (result dict, low confidence)."""
     import time
@@ -259,9 +267,12 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     case = load_case(case_dir)
     check_out_dir(out_dir, case.path, overwrite)
     progress("load", time.perf_counter() - t)
+    from .device import use as on_device
+
     n_threads = choose_threads(threads)
-    with patient_cache.use(store):
+    with patient_cache.use(store), on_device(device):
         reg = run(case, settings, seed, progress)
+    reg.extra["device"] = str(device)
     reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores"}
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
     progress.close()

@@ -131,10 +131,10 @@ def rigid_part(delta: torch.Tensor, x: torch.Tensor, weights: torch.Tensor | Non
     r = x - c
     d = delta - t
     # ω × r = −[r]× ω: normal equations Σ w [r]×ᵀ[r]× ω = Σ w r × d
-    rr = (w[:, None, None] * (torch.eye(3, dtype=x.dtype) * (r * r).sum(1)[:, None, None]
+    rr = (w[:, None, None] * (torch.eye(3, dtype=x.dtype, device=x.device) * (r * r).sum(1)[:, None, None]
                               - r[:, :, None] * r[:, None, :])).sum(0)
     rhs = (w[:, None] * torch.linalg.cross(r, d)).sum(0)
-    omega = torch.linalg.solve(rr + 1e-9 * torch.eye(3, dtype=x.dtype), rhs)
+    omega = torch.linalg.solve(rr + 1e-9 * torch.eye(3, dtype=x.dtype, device=x.device), rhs)
     return t, omega, c
 
 

@@ -148,8 +148,9 @@ def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
 
 def _amortized_network(settings: PipelineSettings):
     from .amortized.checkpoint import load_network
+    from .device import current
 
-    return load_network(settings.amortized.checkpoint or None)
+    return load_network(settings.amortized.checkpoint or None).to(current())
 
 
 def _seed_amortized(case, settings: PipelineSettings, seed: int) -> RigidSeed:

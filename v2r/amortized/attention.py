@@ -57,7 +57,7 @@ class GeometricStructureEmbedding(nn.Module):
         r = self.w_d(sinusoidal_embedding(rho / self.sigma_d, self.dim))
         k = min(self.angle_k, m - 1)
         if k > 0:
-            far = rho + torch.diag(torch.full((m,), float("inf"), dtype=rho.dtype))
+            far = rho + torch.diag(torch.full((m,), float("inf"), dtype=rho.dtype, device=rho.device))
             nn_idx = torch.topk(far, k, dim=1, largest=False).indices  # (M, k)
             ref = torch.gather(off, 1, nn_idx[..., None].expand(-1, -1, 3))  # (M, k, 3): p_x - p_i
             a, b = ref[:, None, :, :], off[:, :, None, :]

@@ -39,7 +39,7 @@ def mutual_matches(log_assignment: torch.Tensor, min_confidence: float = 0.0,
     the real rows and columns only, so a pair the dustbin outbids is still proposed, at
     its (low) confidence: more matches for PROSAC, ranked behind the confident ones.
     """
-    z = log_assignment.detach()
+    z = log_assignment.detach().cpu()
     m, n = z.shape[0] - 1, z.shape[1] - 1
     best_col = (z[:m] if dustbin else z[:m, :n]).argmax(dim=1)  # (M,) in [0, N]
     best_row = (z[:, :n] if dustbin else z[:m, :n]).argmax(dim=0)  # (N,) in [0, M]

@@ -117,14 +117,15 @@ class TensorInputs:
     voxel_mm: float
 
 
-def as_tensors(x: NetworkInputs, k: int) -> TensorInputs:
-    """The network's tensors for one case; the kNN graphs are built here (part of the forward cost)."""
+def as_tensors(x: NetworkInputs, k: int, device="cpu") -> TensorInputs:
+    """The network's tensors for one case on ``device``; the kNN graphs are built here (part
+    of the forward cost)."""
     def t(a, dtype=torch.float32):
-        return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
+        return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=device)
 
     p, q = t(x.model_points), t(x.obs_points)
-    return TensorInputs(p, t(x.model_normals), q, t(x.obs_normals), spatial_knn(x.model_points, k),
-                        spatial_knn(x.obs_points, k),
+    return TensorInputs(p, t(x.model_normals), q, t(x.obs_normals), spatial_knn(x.model_points, k).to(device),
+                        spatial_knn(x.obs_points, k).to(device),
                         t(x.model_nodes, torch.long), t(x.model_to_node, torch.long), t(x.obs_nodes, torch.long),
                         t(x.obs_to_node, torch.long), t(x.model_features), t(x.obs_features), t(x.centre),
                         float(x.half_extent), float(x.voxel_mm))
@@ -244,7 +245,7 @@ class Vis2RegNet(nn.Module):
     def posed(points_preop: torch.Tensor, t: TensorInputs, pose: Similarity) -> torch.Tensor:
         """(N, 3) preop mm -> the world frame of the seed pose, normalised about the posed box
         centre: s R (x − c) / h."""
-        r = torch.as_tensor(pose.rotation, dtype=points_preop.dtype)
+        r = torch.as_tensor(pose.rotation, dtype=points_preop.dtype, device=points_preop.device)
         return pose.scale * (points_preop - t.centre.to(points_preop.dtype)) @ r.T / t.half_extent
 
     def registration_features(self, t: TensorInputs, pose: Similarity) -> torch.Tensor:
@@ -255,8 +256,10 @@ class Vis2RegNet(nn.Module):
         the camera frame means the same to every case (depth is +z), so what the network
         learns about "towards the observations" carries over to livers it never saw.
         """
-        r = torch.as_tensor(pose.rotation, dtype=torch.float32)
-        c_world = torch.as_tensor(pose.apply(t.centre.double().numpy()[None])[0], dtype=torch.float32)
+        dev = t.obs_points.device
+        r = torch.as_tensor(pose.rotation, dtype=torch.float32, device=dev)
+        c_world = torch.as_tensor(pose.apply(t.centre.double().cpu().numpy()[None])[0], dtype=torch.float32,
+                                  device=dev)
         xq = (t.obs_points - c_world) / t.half_extent
         return self.registration_encoder(self.posed(t.model_points, t, pose), t.model_normals @ r.T, t.model_knn,
                                          xq, t.obs_normals, t.obs_knn)
@@ -272,5 +275,5 @@ class Vis2RegNet(nn.Module):
         idx, w = interp
         f = (features[idx] * w[..., None]).sum(1)
         d_world = self.field(self.posed(queries, t, pose), f) * t.half_extent
-        r = torch.as_tensor(pose.rotation, dtype=d_world.dtype)
+        r = torch.as_tensor(pose.rotation, dtype=d_world.dtype, device=d_world.device)
         return d_world @ r / pose.scale

@@ -44,9 +44,14 @@ class NetworkSeed(RigidSeed):
     fallback: bool = False
 
 
+def _device(net: Vis2RegNet):
+    """The device the network's weights are on (``net.to(device)``; v2r.device)."""
+    return next(net.parameters()).device
+
+
 def network_matches(net: Vis2RegNet, x: NetworkInputs, settings: AmortizedSettings) -> ExternalMatches:
     """The matcher's mutual nearest neighbours between P and Q, most confident first."""
-    t = as_tensors(x, net.settings.k)
+    t = as_tensors(x, net.settings.k, _device(net))
     with torch.no_grad():
         z = net.match(t)
     m = mutual_matches(z, settings.min_confidence, settings.max_matches, settings.dustbin)
@@ -79,13 +84,14 @@ def network_seed(case, net: Vis2RegNet, settings: AmortizedSettings = AmortizedS
 
 def network_displacement(net: Vis2RegNet, x: NetworkInputs, pose: Similarity, points: np.ndarray) -> np.ndarray:
     """Δ (V, 3) mm of the network's field at preop points (V, 3) mm, Q seen through ``pose``."""
-    t = as_tensors(x, net.settings.k)
+    dev = _device(net)
+    t = as_tensors(x, net.settings.k, dev)
     idx, w = interpolation_weights(x.model_points, points)
     with torch.no_grad():
         f = net.registration_features(t, pose)
-        d = net.displacement(t, f, torch.as_tensor(points, dtype=torch.float32),
-                             (torch.from_numpy(idx), torch.from_numpy(w)), pose)
-    return d.double().numpy()
+        d = net.displacement(t, f, torch.as_tensor(points, dtype=torch.float32, device=dev),
+                             (torch.from_numpy(idx).to(dev), torch.from_numpy(w).to(dev)), pose)
+    return d.double().cpu().numpy()
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,0 +1,50 @@
+"""v2r.device: --device auto|cpu|cuda (the CPU path is the one these tests check)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from v2r.device import current, resolve_device, use
+from v2r.errors import InputError
+
+from conftest import cli_one_line_error
+
+
+def test_resolve_device():
+    assert resolve_device("cpu") == torch.device("cpu")
+    assert resolve_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(InputError, match="auto, cpu, cuda"):
+        resolve_device("gpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError, match="no CUDA GPU"):
+            resolve_device("cuda")
+    assert current() == torch.device("cpu")
+    with use(torch.device("cpu")) as d:
+        assert current() == d
+
+
+def test_cli_device_errors_are_one_line(small_case_dir, tmp_path):
+    assert "choose from auto, cpu, cuda" in cli_one_line_error(
+        ["register", str(small_case_dir), "--device", "tpu", "--out", str(tmp_path / "o")])
+    if not torch.cuda.is_available():
+        assert "no CUDA GPU" in cli_one_line_error(
+            ["register", str(small_case_dir), "--device", "cuda", "--out", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_network_follows_its_device(small_case):
+    """The network's inputs go where its weights are; on the CPU the matches are unchanged."""
+    import numpy as np
+
+    from v2r.amortized.checkpoint import load_network
+    from v2r.amortized.inputs import prepare_inputs
+    from v2r.amortized.register import network_matches
+    from v2r.amortized.settings import AmortizedSettings
+
+    net = load_network()
+    x = prepare_inputs(small_case, net.settings.inputs, 0)
+    a = network_matches(net, x, AmortizedSettings())
+    b = network_matches(net.to(resolve_device("cpu")), x, AmortizedSettings())
+    np.testing.assert_array_equal(a.model_points, b.model_points)
+    np.testing.assert_array_equal(a.confidence, b.confidence)

@@ -36,6 +36,7 @@ backward pass accumulates gradients of points shared by several pixels
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -139,11 +140,18 @@ def rasterize_points(points: torch.Tensor, camera: Camera, radius: float | torch
     pixel, and written once into their slot. No Python loop over points or pixels. Ties
     in z are broken by point index.
     """
+    return rasterize_compact(points, camera, radius, points_per_pixel).dense(int(points_per_pixel))
+
+
+def rasterize_compact(points: torch.Tensor, camera: Camera, radius: float | torch.Tensor | None = None,
+                      points_per_pixel: int = 16) -> "CompactFragments":
+    """:func:`rasterize_points`' fragments at the covered pixels only (:class:`CompactFragments`):
+    the same arguments, checks and values, without the (H, W, K) buffers."""
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must be (N, 3), got {tuple(points.shape)}")
     if not points.is_floating_point():
         raise TypeError("points must be a floating-point tensor")
-    h, w, k = camera.height, camera.width, int(points_per_pixel)
+    k = int(points_per_pixel)
     if k < 1:
         raise ValueError("points_per_pixel must be >= 1")
     dtype, device = points.dtype, points.device
@@ -157,35 +165,119 @@ def rasterize_points(points: torch.Tensor, camera: Camera, radius: float | torch
             raise ValueError(f"radius must be a float or ({len(points)},), got {tuple(radius.shape)}")
         if not bool((radius > 0).all()):
             raise ValueError("radius must be > 0 pixels")
-        rad = radius
     else:
         if not float(radius) > 0:
             raise ValueError(f"radius must be > 0 pixels, got {radius}")
         radius = float(radius)
+    return _compact(points, camera, radius, k)
+
+
+class CompactFragments:
+    """:class:`PointFragments` of the covered pixels only (the rasterizer's own layout).
+
+    pixels: (P,) int64 flat indices ``v * W + u`` of the pixels some point covers, increasing.
+    idx, zbuf, dists: (P, K'), as PointFragments' (H, W, K) at those pixels, K' <= K the
+    most fragments any pixel holds (the slots beyond are empty in the dense layout).
+    radius: as PointFragments'. size: (H, W). r2: (P, K') squared radius per slot, -1
+    where empty, with per-point radii (else None). front: (P,) z of each pixel's front-most
+    fragment, mm. ``idx`` and ``zbuf`` are built when first read.
+
+    The compositing functions (:func:`soft_silhouette`, :func:`front_depth`,
+    :func:`alpha_depth`, :func:`splat_alpha`) work on the last axis, so they take these
+    too and give (P,) values; :meth:`image` puts them into the (H, W) image. On a liver
+    that covers half the image this is less than half the work of the dense (H, W, K)
+    layout, with the same values bit for bit: each pixel's slots are the same numbers in
+    the same order, and the slots left out are transparent.
+    """
+
+    def __init__(self, pixels, dists, r2, radius, size, slot, points_index, z, front):
+        self.pixels, self.dists, self.r2, self.radius, self.size = pixels, dists, r2, radius, size
+        self._slot, self._pt, self._z, self.front = slot, points_index, z, front
+        self._idx = self._zbuf = None
+
+    def _spread(self, values, fill):
+        shape = self.dists.shape
+        return torch.full((shape[0] * shape[1],), fill, dtype=values.dtype, device=values.device).index_copy_(
+            0, self._slot, values).view(shape)
+
+    @property
+    def idx(self) -> torch.Tensor:
+        if self._idx is None:
+            self._idx = self._spread(self._pt, -1)
+        return self._idx
+
+    @property
+    def zbuf(self) -> torch.Tensor:
+        if self._zbuf is None:
+            self._zbuf = self._spread(torch.index_select(self._z, 0, self._pt), -1.0)
+        return self._zbuf
+
+    def image(self, rows: torch.Tensor) -> torch.Tensor:
+        """(H, W) image with per-pixel values ``rows`` (P,) at the covered pixels, 0 elsewhere."""
+        h, w = self.size
+        return torch.zeros(h * w, dtype=rows.dtype, device=rows.device).index_copy(0, self.pixels, rows).view(h, w)
+
+    def dense(self, k: int | None = None) -> PointFragments:
+        """The (H, W, K) :class:`PointFragments` (K = ``k``, at least the columns held)."""
+        (h, w), kk = self.size, self.dists.shape[1]
+        k = max(kk, k or kk)
+
+        def spread(x, fill):
+            if kk < k:
+                x = torch.cat([x, torch.full((len(x), k - kk), fill, dtype=x.dtype, device=x.device)], 1)
+            return torch.full((h * w, k), fill, dtype=x.dtype, device=x.device).index_copy_(0, self.pixels, x)
+
+        return PointFragments(spread(self.idx, -1).view(h, w, k), spread(self.zbuf, -1.0).view(h, w, k),
+                              spread(self.dists, -1.0).view(h, w, k), self.radius)
+
+
+def _compact(points: torch.Tensor, camera: Camera, radius, k: int) -> CompactFragments:
+    """The fragments of :func:`rasterize_points` (its checks done) at the covered pixels."""
+    h, w = camera.height, camera.width
+    dtype, device = points.dtype, points.device
+    if isinstance(radius, torch.Tensor):
+        rad = radius
+    else:
         rad = torch.full((len(points),), radius, dtype=dtype, device=device)
     uv, z = project(points, camera)
-    pix, pt, rank = _fragment_slots(uv.detach().cpu().numpy(), z.detach().cpu().numpy(),
-                                    rad.cpu().numpy(), h, w, k)
+    pix, pt, rank, counts = _fragment_slots(uv.detach().cpu().numpy(), z.detach().cpu().numpy(),
+                                            rad.cpu().numpy(), h, w, k)
+    # Rows: the covered pixels in increasing order. Columns: as many as the fullest pixel
+    # needs (K at most); the missing ones are empty slots, which the compositing treats as
+    # transparent, so no value changes.
+    pixels = np.flatnonzero(counts)
+    k = int(min(k, counts.max())) if len(pixels) else 1
+    row_of = np.zeros(h * w, np.int64)
+    row_of[pixels] = np.arange(len(pixels)) * k
+    slot_np = row_of[pix] + rank
     # The differentiable part: gather the kept points once and recompute exactly the d²
     # that selected them (same operations, same dtype). index_select / index_copy_ rather
     # than advanced indexing: same values, several times faster on CPU, both ways.
     pt_t = torch.from_numpy(pt).to(device)
-    slot = torch.from_numpy(pix * k + rank).to(device)
-    # Pixel centres from the flat index; float division is exact here (indices << 2^52)
-    # and much faster than integer division.
-    row = np.floor((pix + 0.5) / w)
-    pu = torch.from_numpy(pix - row * w).to(device=device, dtype=dtype)
-    pv = torch.from_numpy(row).to(device=device, dtype=dtype)
-    du = torch.index_select(uv[:, 0], 0, pt_t) - pu
-    dv = torch.index_select(uv[:, 1], 0, pt_t) - pv
-    size = h * w * k
+    slot = torch.from_numpy(slot_np).to(device)
+    cols, rows = _pixel_centres(h, w, uv.dtype)
+    du = torch.index_select(uv[:, 0], 0, pt_t) - torch.from_numpy(cols[pix]).to(device)
+    dv = torch.index_select(uv[:, 1], 0, pt_t) - torch.from_numpy(rows[pix]).to(device)
+    size = len(pixels) * k
+    shape = (len(pixels), k)
     # Written in place into fresh buffers (no clone); autograd records index_copy_.
-    idx = torch.full((size,), -1, dtype=torch.long, device=device).index_copy_(0, slot, pt_t)
     dists = torch.full((size,), -1.0, dtype=dtype, device=device).index_copy_(0, slot, du * du + dv * dv)
-    zbuf = torch.full((size,), -1.0, dtype=dtype, device=device).index_copy_(
-        0, slot, torch.index_select(z, 0, pt_t))
-    shape = (h, w, k)
-    return PointFragments(idx.view(shape), zbuf.view(shape), dists.view(shape), radius)
+    r2 = None
+    if isinstance(radius, torch.Tensor):
+        r2 = torch.full((size,), -1.0, dtype=dtype, device=device).index_copy_(
+            0, slot, torch.index_select(radius * radius, 0, pt_t)).view(shape)
+    front = torch.index_select(z, 0, torch.from_numpy(pt[rank == 0]).to(device))
+    return CompactFragments(torch.from_numpy(pixels).to(device), dists.view(shape), r2, radius, (h, w), slot,
+                            pt_t, z, front)
+
+
+@functools.lru_cache(maxsize=16)
+def _pixel_centres(h: int, w: int, dtype: torch.dtype) -> tuple[np.ndarray, np.ndarray]:
+    """(h w,) column u and row v of each flat pixel index, in the points' dtype (exact:
+    small integers)."""
+    np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
+    flat = np.arange(h * w)
+    return (flat % w).astype(np_dtype), (flat // w).astype(np_dtype)
 
 
 # Above this many window sizes the z-ordered points are cut into this many equal chunks
@@ -198,7 +290,7 @@ def _fragment_slots(uv: np.ndarray, z: np.ndarray, rad: np.ndarray, h: int, w: i
 
     uv: (N, 2) projections, z: (N,), rad: (N,) radii in pixels, all of the points' dtype.
     Returns three (M,) int64: flat pixel index v w + u, point index, rank (< k) in the
-    pixel's z order.
+    pixel's z order; and (h w,) int64 candidates per pixel (before the cap at k).
 
     numpy, not torch: this part has no gradient, and numpy's nonzero, its radix sort of
     small integers and its small-array ops are several times faster here; it runs on
@@ -221,7 +313,7 @@ def _fragment_slots(uv: np.ndarray, z: np.ndarray, rad: np.ndarray, h: int, w: i
         ok &= (u0 + side > 0) & (u0 < w) & (v0 + side > 0) & (v0 < h)
     cand = np.flatnonzero(ok)
     if len(cand) == 0:
-        return empty, empty, empty
+        return empty, empty, empty, np.zeros(h * w, np.int64)
     # z order, ties by index. Radii from splat_radius fall with z, so runs of equal window
     # size are long and few: each run is one dense (P, S, S) block, and the concatenated
     # candidates stay in z order.
@@ -255,7 +347,7 @@ def _fragment_slots(uv: np.ndarray, z: np.ndarray, rad: np.ndarray, h: int, w: i
     pix = np.concatenate(pix_parts).astype(np.int64)
     pt = np.concatenate(pt_parts)
     if len(pix) == 0:
-        return empty, empty, empty
+        return empty, empty, empty, np.zeros(h * w, np.int64)
     n_pix = h * w
     # A stable sort by pixel keeps the z order within each pixel. numpy radix-sorts
     # 16-bit keys; beyond, torch's stable integer sort beats numpy's.
@@ -272,7 +364,7 @@ def _fragment_slots(uv: np.ndarray, z: np.ndarray, rad: np.ndarray, h: int, w: i
     if counts.max() > k:
         keep = rank < k
         pix, pt, rank = pix[keep], pt[keep], rank[keep]
-    return pix, pt, rank
+    return pix, pt, rank, counts
 
 
 # ---------------------------------------------------------------- compositing
@@ -331,16 +423,43 @@ class _SoftSilhouette(torch.autograd.Function):
         return g, None, None
 
 
+class _CompactSilhouette(torch.autograd.Function):
+    """:class:`_SoftSilhouette` on the rasterizer's own compact buffers, whose empty slots
+    hold d = -1 and r² = -1: their alpha is 1 - (-1)/(-1) = 0 exactly, so no mask is
+    needed, and the gradient they get is never read (the buffers' empty slots are
+    constants; only the filled ones reach the points). Same values, bit for bit."""
+
+    @staticmethod
+    def forward(ctx, dists, r2):
+        om = 1.0 - (1.0 - dists / r2).clamp_(0.0, 1.0)
+        ctx.save_for_backward(om, r2)
+        return 1.0 - torch.prod(om, dim=-1)
+
+    @staticmethod
+    def backward(ctx, grad):
+        om, r2 = ctx.saved_tensors
+        ones = torch.ones_like(om[..., :1])
+        before = torch.cat([ones, torch.cumprod(om[..., :-1], dim=-1)], dim=-1)
+        after = torch.cat([torch.cumprod(om[..., 1:].flip(-1), dim=-1).flip(-1), ones], dim=-1)
+        return (before * after).mul_(grad[..., None]).div_(r2).neg_(), None
+
+
 def soft_silhouette(fragments: PointFragments) -> torch.Tensor:
-    """(H, W) soft silhouette ``S = 1 - prod_k (1 - alpha_k)`` in [0, 1]; 0 on empty pixels.
+    """(H, W) soft silhouette ``S = 1 - prod_k (1 - alpha_k)`` in [0, 1]; 0 on empty pixels
+    ((P,) at the covered pixels for :class:`CompactFragments`).
 
     Gradient to ``fragments.dists`` (hence to the points' projections), none to the radius.
     """
+    if getattr(fragments, "r2", None) is not None:
+        return _CompactSilhouette.apply(fragments.dists, fragments.r2)
     return _SoftSilhouette.apply(fragments.dists, fragments.idx, _fragment_r2(fragments))
 
 
 def front_depth(fragments: PointFragments) -> torch.Tensor:
-    """(H, W) z of the front-most fragment, mm; 0 on empty pixels. Gradient to that point's z."""
+    """(H, W) z of the front-most fragment, mm; 0 on empty pixels. Gradient to that point's z.
+    ((P,) at the covered pixels for :class:`CompactFragments`.)"""
+    if isinstance(fragments, CompactFragments):
+        return fragments.front
     z = fragments.zbuf[..., 0]
     return torch.where(fragments.idx[..., 0] >= 0, z, torch.zeros_like(z))
 
@@ -363,8 +482,9 @@ def alpha_depth(fragments: PointFragments) -> torch.Tensor:
 
 def render_points(points: torch.Tensor, camera: Camera, radius: float | torch.Tensor | None = None,
                   points_per_pixel: int = 16, depth: str = "front"
-                  ) -> tuple[torch.Tensor, torch.Tensor, PointFragments]:
-    """Rasterize and composite: (silhouette (H, W) in [0, 1], depth (H, W) mm, fragments).
+                  ) -> tuple[torch.Tensor, torch.Tensor, CompactFragments]:
+    """Rasterize and composite: (silhouette (H, W) in [0, 1], depth (H, W) mm, fragments
+    at the covered pixels, :class:`CompactFragments`; ``.dense()`` gives PointFragments).
 
     points: (N, 3) camera frame, mm. radius: pixels, float or (N,) (None: :func:`splat_radius`).
     depth: "front" (:func:`front_depth`, the default and what the losses use) or "alpha"
@@ -379,9 +499,9 @@ def render_points(points: torch.Tensor, camera: Camera, radius: float | torch.Te
     """
     if depth not in DEPTH_MODES:
         raise ValueError(f"unknown depth mode {depth!r}; choose from {', '.join(DEPTH_MODES)}")
-    frags = rasterize_points(points, camera, radius, points_per_pixel)
+    frags = rasterize_compact(points, camera, radius, points_per_pixel)
     d = front_depth(frags) if depth == "front" else alpha_depth(frags)
-    return soft_silhouette(frags), d, frags
+    return frags.image(soft_silhouette(frags)), frags.image(d), frags
 
 
 # ---------------------------------------------------------------- masks and the visible domain

@@ -203,6 +203,10 @@ def register(
         typer.echo(f"warning: --device {device}: the TTO still runs on the CPU (only the network moves)", err=True)
     outs = _out_dirs(case_dirs, out)
     store = _patient_cache(cache, no_cache)
+    if "tto" in settings.mode:
+        from . import prewarm
+
+        prewarm.start("torch._dynamo", "matplotlib.pyplot")
     job = dict(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store, threads=threads,
                device=dev)
     if len(case_dirs) == 1:
@@ -272,6 +276,9 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     n_threads = choose_threads(threads)
     with patient_cache.use(store), on_device(device):
         reg = run(case, settings, seed, progress)
+    from .prewarm import wait
+
+    wait()  # the outputs' plots need matplotlib
     reg.extra["device"] = str(device)
     reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores"}
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)

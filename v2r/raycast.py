@@ -6,6 +6,8 @@ never the differentiable point splats.
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,13 +42,40 @@ def _scene(vertices_cam: np.ndarray, faces: np.ndarray):
     return scene
 
 
+# The last few casts, by content: the outputs of ``v2r register`` cast the same mesh into
+# the same views for the Dice, the visible domain and the overlays.
+_RECENT: OrderedDict[str, RaycastImage] = OrderedDict()
+_RECENT_SIZE = 6
+
+
 def raycast_mesh(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> RaycastImage:
     """Ray-cast a mesh given in the world frame into ``camera``.
 
     vertices: (V, 3) world frame, mm; faces: (F, 3) int. One ray per pixel centre
     in the case-format convention (Open3D casts through (u + 1/2, v + 1/2), so K
-    is shifted by half a pixel to match).
+    is shifted by half a pixel to match). The result's arrays are read-only: a cast of
+    the same mesh into the same camera is returned from a small memo.
     """
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    h = hashlib.sha1(v.tobytes())
+    h.update(f.tobytes())
+    h.update(repr((camera.K.tolist(), camera.width, camera.height,
+                   np.asarray(camera.camera_from_world).tolist())).encode())
+    key = h.hexdigest()
+    if key in _RECENT:
+        _RECENT.move_to_end(key)
+        return _RECENT[key]
+    out = _cast(v, f, camera)
+    for a in (out.depth, out.hit, out.triangle, out.normal, out.barycentric):
+        a.flags.writeable = False
+    _RECENT[key] = out
+    while len(_RECENT) > _RECENT_SIZE:
+        _RECENT.popitem(last=False)
+    return out
+
+
+def _cast(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> RaycastImage:
     import open3d as o3d
 
     vc = transform_points(camera.camera_from_world, vertices)

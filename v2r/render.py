@@ -355,10 +355,14 @@ def _fragment_slots(uv: np.ndarray, z: np.ndarray, rad: np.ndarray, h: int, w: i
         perm = np.argsort(pix.astype(np.uint16), kind="stable")
     else:
         perm = torch.sort(torch.from_numpy(pix.astype(np.int32)), stable=True).indices.numpy()
-    # One gather of (pixel, point) packed in an int64 instead of two.
-    packed = (pix << 32) | pt
-    packed = packed[perm]
-    pix, pt = packed >> 32, packed & 0xFFFFFFFF
+    # One gather of (pixel, point) packed in one integer instead of two (32 bits when both
+    # fit in 16: half the memory traffic).
+    if n_pix <= 2**16 and len(uv) <= 2**16:
+        packed = ((pix.astype(np.uint32) << 16) | pt.astype(np.uint32))[perm]
+        pix, pt = (packed >> 16).astype(np.int64), (packed & 0xFFFF).astype(np.int64)
+    else:
+        packed = ((pix << 32) | pt)[perm]
+        pix, pt = packed >> 32, packed & 0xFFFFFFFF
     counts = np.bincount(pix, minlength=n_pix)
     rank = np.arange(len(pix)) - (np.cumsum(counts) - counts)[pix]
     if counts.max() > k:
@@ -531,7 +535,10 @@ def downsample_mask(mask, size: tuple[int, int]):
 
 
 def _as_bool(x, threshold: float, shape) -> torch.Tensor:
-    t = x if isinstance(x, torch.Tensor) else torch.as_tensor(np.asarray(x))
+    if not isinstance(x, torch.Tensor):
+        a = np.asarray(x)
+        x = torch.as_tensor(a if a.flags.writeable else a.copy())  # e.g. a memoised ray cast
+    t = x
     t = t.detach()
     if t.shape != shape:
         raise ValueError(f"expected an image of shape {tuple(shape)}, got {tuple(t.shape)}")

@@ -21,7 +21,9 @@ figure is the median of ``--runs`` (wall-clock seconds unless said otherwise):
   command then picks its threads from the free cores (no ``--threads``).
 
 It prints a Markdown table (and writes it to ``--out``) with the load average before and
-after: on a shared machine compare the ratios, taken within this one run.
+after: on a shared machine compare the ratios, taken within this one run. Whole-command
+rows also give the CPU seconds (user + system) of the processes: with one thread that is
+the work done, which another job's load changes far less than the wall clock.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import signal
 import statistics
@@ -73,11 +76,22 @@ def env_for(tree: Path, cache: Path | None = None) -> dict:
     return env
 
 
+# CPU seconds (user + system) of the last command run by timed(): with one thread, the
+# work done, which another job's load changes far less than the wall clock.
+LAST_CPU = [0.0]
+
+
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def timed(cmd: list[str], env: dict, cwd: Path) -> float:
-    t = time.perf_counter()
+    c, t = _children_cpu(), time.perf_counter()
     r = subprocess.run(cmd, env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     if r.returncode != 0:
         raise SystemExit(f"failed ({r.returncode}): {' '.join(cmd)}\n{r.stderr[-2000:]}")
+    LAST_CPU[0] = _children_cpu() - c
     return time.perf_counter() - t
 
 
@@ -145,8 +159,12 @@ def main(argv=None) -> None:
     load0 = os.getloadavg()
     rows: dict[str, dict[str, list[float]]] = {}
 
-    def add(what, version, value):
+    cpu: dict[str, dict[str, list[float]]] = {}
+
+    def add(what, version, value, with_cpu=False):
         rows.setdefault(what, {}).setdefault(version, []).append(value)
+        if with_cpu:
+            cpu.setdefault(what, {}).setdefault(version, []).append(LAST_CPU[0])
 
     try:
         print(f"base {args.base} at {base}; load average {load0[0]:.2f}", file=sys.stderr)
@@ -154,7 +172,7 @@ def main(argv=None) -> None:
             for version, tree in trees.items():
                 cache = tmp / f"cache-{version}-{run}"  # empty: cold
                 wall, t = register(tree, tmp / f"out-{version}", cache, "--threads", str(args.threads))
-                add(f"whole command, cold, {args.threads} thread(s)", version, wall)
+                add(f"whole command, cold, {args.threads} thread(s)", version, wall, True)
                 add("rigid seed", version, t["rigid_seed"])
                 add("TTO", version, t["tto"])
                 add("outputs (ray-cast Dice, overlays, plots)", version, t["outputs"])
@@ -162,34 +180,40 @@ def main(argv=None) -> None:
                 if args.threads != 1:
                     wall1, t1 = register(tree, tmp / f"out-{version}", tmp / f"cache1-{version}-{run}",
                                          "--threads", "1")
-                    add("whole command, cold, 1 thread", version, wall1)
+                    add("whole command, cold, 1 thread", version, wall1, True)
                     add("TTO, 1 thread", version, t1["tto"])
                 for name, extra in (("--pipeline rigid", ("--pipeline", "rigid")),
                                     ("--mode amortized", ("--mode", "amortized"))):
                     wall_m, _ = register(tree, tmp / f"out-{version}", tmp / f"cachem-{version}-{run}",
                                          "--threads", str(args.threads), *extra)
-                    add(f"{name}, whole command, cold", version, wall_m)
+                    add(f"{name}, whole command, cold", version, wall_m, True)
                 if version == "new":
                     # the cache the cold runs filled: the patient is now prepared
                     wall, _ = register(tree, tmp / "out-new", cache, "--threads", str(args.threads))
-                    add(f"whole command, prepared, {args.threads} thread(s)", "new", wall)
+                    add(f"whole command, prepared, {args.threads} thread(s)", "new", wall, True)
                 print(f"run {run + 1}/{args.runs} {version}: cold {rows[f'whole command, cold, {args.threads} thread(s)'][version][-1]:.1f} s",
                       file=sys.stderr, flush=True)
-        rows[f"whole command, prepared, {args.threads} thread(s)"]["base"] = \
-            rows[f"whole command, cold, {args.threads} thread(s)"]["base"]
+        for table in (rows, cpu):
+            table[f"whole command, prepared, {args.threads} thread(s)"]["base"] = \
+                table[f"whole command, cold, {args.threads} thread(s)"]["base"]
 
         cases = make_batch(args.batch, tmp / "batch")
         for version, tree in trees.items():
             if version == "base":
-                total = sum(timed([sys.executable, "-m", "v2r", "register", str(c), "--out", str(tmp / "b" / c.name),
-                                   "--quiet", "--threads", str(args.threads)], env_for(tree), tree) for c in cases)
+                total, total_cpu = 0.0, 0.0
+                for c in cases:
+                    total += timed([sys.executable, "-m", "v2r", "register", str(c), "--out", str(tmp / "b" / c.name),
+                                    "--quiet", "--threads", str(args.threads)], env_for(tree), tree)
+                    total_cpu += LAST_CPU[0]
+                LAST_CPU[0] = total_cpu
             else:
                 cache = tmp / "cache-batch"
                 timed([sys.executable, "-m", "v2r", "prepare", str(cases[0] / "preop.ply"), "--out", str(cache)],
                       env_for(tree), tree)
                 total = timed([sys.executable, "-m", "v2r", "register", *map(str, cases), "--out", str(tmp / "n"),
                                "--quiet", "--threads", str(args.threads), "--cache", str(cache)], env_for(tree), tree)
-            add(f"batch of {args.batch} cases of one patient, per case", version, total / len(cases))
+            LAST_CPU[0] /= len(cases)
+            add(f"batch of {args.batch} cases of one patient, per case", version, total / len(cases), True)
             print(f"batch {version}: {total:.1f} s", file=sys.stderr)
 
         for _ in range(2):
@@ -208,7 +232,7 @@ def main(argv=None) -> None:
                 extra = ("--threads", "2") if version == "base" else ()
                 wall, _ = register(tree, tmp / f"out-{version}", tmp / f"cache-{version}-0", *extra)
                 add("whole command, another process busy (base: 2 threads; new: threads from free cores, prepared)",
-                    version, wall)
+                    version, wall, True)
     finally:
         subprocess.run(["git", "worktree", "remove", "--force", str(base)], cwd=ROOT, check=False,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -220,10 +244,16 @@ def main(argv=None) -> None:
              f"medians ({args.runs} runs of each command, {args.raster_runs} rasterizer steps), base = {args.base}, "
              f"new = this tree; {os.cpu_count()} cores; load average {load0[0]:.2f} before, {load1[0]:.2f} after "
              "(a shared machine: compare the ratios). Seconds unless said otherwise.", "",
-             "| what | base | new | base / new |", "|---|---|---|---|"]
+             "| what | base | new | base / new | base CPU s | new CPU s | CPU base / new |", "|---|---|---|---|---|---|---|"]
     for what, by in rows.items():
         b, n = med(by.get("base", [])), med(by.get("new", []))
-        lines.append(f"| {what} | {b:.2f} | {n:.2f} | {b / n:.2f} |")
+        cells = f"| {what} | {b:.2f} | {n:.2f} | {b / n:.2f} |"
+        if what in cpu:
+            cb, cn = med(cpu[what].get("base", [])), med(cpu[what].get("new", []))
+            cells += f" {cb:.2f} | {cn:.2f} | {cb / cn:.2f} |"
+        else:
+            cells += " | | |"
+        lines.append(cells)
     text = "\n".join(lines) + "\n"
     print(text, flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -65,8 +65,8 @@ def test_threads_come_from_the_free_cores(monkeypatch):
     monkeypatch.setattr(threads, "busy_cores", lambda: 1)
     assert threads.free_cores() == 3
     before = torch.get_num_threads()
-    try:
-        assert threads.choose_threads(0) == 3 and torch.get_num_threads() == 3
-        assert threads.choose_threads(2) == 2 and torch.get_num_threads() == 2
-    finally:
-        torch.set_num_threads(before)
+    with threads.torch_threads(0) as n:
+        assert n == 3 and torch.get_num_threads() == 3
+    with threads.torch_threads(2) as n:
+        assert n == 2 and torch.get_num_threads() == 2
+    assert torch.get_num_threads() == before  # the caller's setting is back

@@ -203,10 +203,6 @@ def register(
         typer.echo(f"warning: --device {device}: the TTO still runs on the CPU (only the network moves)", err=True)
     outs = _out_dirs(case_dirs, out)
     store = _patient_cache(cache, no_cache)
-    if "tto" in settings.mode:
-        from . import prewarm
-
-        prewarm.start("torch._dynamo", "matplotlib.pyplot")
     job = dict(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store, threads=threads,
                device=dev)
     if len(case_dirs) == 1:
@@ -264,7 +260,7 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     from .case import load_case
     from .pipeline import register as run
     from .report import check_out_dir, summary_lines, write_outputs
-    from .threads import choose_threads
+    from .threads import torch_threads
 
     progress = StageProgress(quiet)
     t = time.perf_counter()
@@ -273,12 +269,8 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     progress("load", time.perf_counter() - t)
     from .device import use as on_device
 
-    n_threads = choose_threads(threads)
-    with patient_cache.use(store), on_device(device):
+    with torch_threads(threads) as n_threads, patient_cache.use(store), on_device(device):
         reg = run(case, settings, seed, progress)
-    from .prewarm import wait
-
-    wait()  # the outputs' plots need matplotlib
     reg.extra["device"] = str(device)
     reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores"}
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)

@@ -114,10 +114,8 @@ def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSe
 
 def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
     """Test-time optimisation from the rigid seed (v2r.tto)."""
-    from .prewarm import wait
     from .tto import fit_tto
 
-    wait("torch._dynamo")  # torch.optim imports it; never in two threads at once
     return _tto_fit(fit_tto(case, seed_result.transform, settings.tto, seed, _tto_progress(progress)))
 
 
@@ -184,9 +182,7 @@ def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, pro
 def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
     """The network's output (pose and field) as the start of a short TTO (``settings.tto``)."""
     from .amortized.register import refine_with_tto
-    from .prewarm import wait
 
-    wait("torch._dynamo")
     r = refine_with_tto(case, _amortized_network(settings), seed_result, settings.tto, seed,
                         _tto_progress(progress))
     return _tto_fit(r, {"amortized": _amortized_extra(settings, seed_result, 0.0)})

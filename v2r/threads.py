@@ -46,11 +46,23 @@ def free_cores() -> int:
     return min(max(n - busy_cores(), 1), n)
 
 
-def choose_threads(requested: int = 0) -> int:
-    """Set torch's intra-op threads to ``requested`` if > 0, else to :func:`free_cores`;
-    returns the count."""
-    import torch
+class torch_threads:
+    """``with torch_threads(requested) as n:`` torch's intra-op threads are ``requested``
+    if > 0, else :func:`free_cores`, inside the block, and as before after it (a caller
+    in the same process, e.g. a test, keeps its own setting)."""
 
-    n = requested if requested > 0 else free_cores()
-    torch.set_num_threads(n)
-    return n
+    def __init__(self, requested: int = 0):
+        self.requested = requested
+
+    def __enter__(self) -> int:
+        import torch
+
+        self.before = torch.get_num_threads()
+        n = self.requested if self.requested > 0 else free_cores()
+        torch.set_num_threads(n)
+        return n
+
+    def __exit__(self, *exc):
+        import torch
+
+        torch.set_num_threads(self.before)

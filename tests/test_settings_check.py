@@ -126,7 +126,7 @@ def test_section_from_dict_keeps_the_start_and_checks_only_types_and_ranges():
     (["synth", "o", "--mesh", "m.ply", "--visible-fraction", "nan"], "error: --visible-fraction: nan is outside (0, 1]"),
     (["synth", "o", "--mesh", "m.ply", "--amplitude", "5-2"], "error: --amplitude: range '5-2' has low > high"),
     (["synth", "o"], "error: --mesh: missing"),
-    (["register"], "error: CASE_DIR: missing"),
+    (["register"], "error: CASE_DIRS: missing"),
     (["register", "cases/p2ilf-rigid", "--frob"], "error: No such option: --frob"),
     (["bench", "cases", "--workers", "0"], "error: --workers: 0 is outside [1, 256]"),
     (["import", "rgbd", "a", "b", "--mesh", "m.ply", "--depth-scale", "0"], "error: --depth-scale: 0.0 is outside (0, inf)"),

@@ -162,7 +162,8 @@ class StageProgress:
 @app.command()
 @cli_errors
 def register(
-    case_dir: Path = typer.Argument(..., help="case folder (docs/case-format.md)"),
+    case_dirs: list[Path] = typer.Argument(..., help="case folder(s) (docs/case-format.md); several (or a shell "
+                                                     "glob) run in this one process, each to its own output folder"),
     pipeline: Optional[str] = typer.Option(None, help="a shipped pipeline name (pipelines/*.toml) or a path to a "
                                                       ".toml (default: the shipped pipeline of --mode, else tto)"),
     mode: Optional[str] = typer.Option(None, help="rigid | tto | cpd | amortized | amortized+tto: the shipped "
@@ -172,51 +173,129 @@ def register(
                                                          "pipeline's, else the shipped one)"),
     seed: int = typer.Option(0, callback=in_range(SEED_RANGE),
                              help="random seed: same case, pipeline and seed, same result"),
-    out: Optional[Path] = typer.Option(None, help="output folder (default CASE_DIR/v2r-out)"),
+    out: Optional[Path] = typer.Option(None, help="output folder (default CASE_DIR/v2r-out; with several cases, "
+                                                  "OUT/<case folder name>)"),
     quiet: bool = typer.Option(False, help="no progress lines and no summary (warnings still go to stderr)"),
-    strict: bool = typer.Option(False, help="exit with code 3 when the registration has low confidence"),
+    strict: bool = typer.Option(False, help="exit with code 3 when a registration has low confidence"),
     scale: Optional[str] = typer.Option(None, help="bounded | fixed: override the pipeline's scale mode"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR even if it holds something other than a "
                                                 "previous result"),
-    threads: int = typer.Option(0, callback=in_range("[0, 256]"), help="torch threads (0 = torch's default); "
-                                                                      "with 1 the result is bit-identical run to run"),
+    threads: int = typer.Option(0, callback=in_range("[0, 256]"),
+                                help="torch threads (0 = the cores no other process keeps busy, chosen as each "
+                                     "case starts); with 1 the result is bit-identical run to run"),
     init: Optional[Path] = typer.Option(None, help="start from this pose instead of the global rigid search: a "
                                                    "JSON similarity preop -> world in gt/transform.json's schema, "
                                                    "or a result.json (e.g. the previous frame's); ICP still "
                                                    "refines it"),
+    cache: Optional[Path] = typer.Option(None, help="patient cache folder (default $V2R_CACHE, else "
+                                                    "~/.cache/v2r; see `v2r prepare`)"),
+    no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the patient cache"),
+    device: str = typer.Option("cpu", help="auto | cpu | cuda: where the amortized network runs (the TTO runs "
+                                           "on the CPU for now; see v2r/device.py)"),
 ):
-    """Register the preop liver to the case's views and write result.json, meshes and overlays."""
+    """Register the preop liver to each case's views and write result.json, meshes and overlays.
+
+    Exit status: 0 every case registered; 1 a case failed with an unexpected error; 2 bad
+    input (an option, or a case's files: its `error:` line names the file); 3 with
+    --strict, every case registered but some with low confidence.
+    """
     import time
 
-    if threads:
-        import torch
-
-        torch.set_num_threads(threads)
-
-    from .case import load_case
-    from .pipeline import load_pipeline, pipeline_for_mode, preflight, register as run, with_overrides
-    from .report import claim_out_dir, default_out_dir, summary_lines, write_outputs
+    from .pipeline import load_pipeline, pipeline_for_mode, preflight, with_overrides
 
     t0 = time.perf_counter()
     settings = load_pipeline(pipeline if pipeline is not None else pipeline_for_mode(mode) if mode else "tto")
     if mode is not None and settings.mode != mode:
         raise InputError(None, f"pipeline {settings.name!r} has mode {settings.mode!r}, not --mode {mode!r}")
     settings = with_overrides(settings, scale=scale, checkpoint=checkpoint)
+    from .device import resolve_device
+
+    dev = resolve_device(device)
     preflight(settings)
     start = None
     if init is not None:
         from .transform import read_transform
 
         start = read_transform(init)
-    out_dir = out if out is not None else default_out_dir(case_dir)
-    claim_out_dir(out_dir, case_dir, overwrite)
+    if dev.type != "cpu" and "tto" in settings.mode:
+        typer.echo(f"warning: --device {device}: the TTO still runs on the CPU (only the network moves)", err=True)
+    outs = _out_dirs(case_dirs, out)
+    from .report import check_out_dir
+
+    for case_dir, out_dir in zip(case_dirs, outs):  # every output location, before any work
+        check_out_dir(out_dir, case_dir, overwrite)
+    store = _patient_cache(cache, no_cache)
+    job = dict(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store, threads=threads,
+               device=dev, init=start)
+    if len(case_dirs) == 1:
+        result, low = _register_case(case_dirs[0], outs[0], t0=t0, **job)
+        if strict and low:
+            raise typer.Exit(3)
+        return
+    rows = []
+    for i, (case_dir, out_dir) in enumerate(zip(case_dirs, outs)):
+        if not quiet:
+            typer.echo(f"v2r register: [{i + 1}/{len(case_dirs)}] {case_dir}", err=True)
+        t = time.perf_counter()
+        try:
+            result, low = _register_case(case_dir, out_dir, t0=t, **job)
+            rows.append(_batch_row(case_dir, out_dir, "low confidence" if low else "ok", time.perf_counter() - t,
+                                   result))
+        except InputError as e:
+            typer.echo(f"error: {e}", err=True)
+            rows.append(_batch_row(case_dir, out_dir, "bad input", time.perf_counter() - t))
+        except Exception as e:  # noqa: BLE001 - one failing case must not stop the others
+            typer.echo(f"error: {case_dir}: {type(e).__name__}: {e}", err=True)
+            rows.append(_batch_row(case_dir, out_dir, "failed", time.perf_counter() - t))
+    for line in _batch_summary(rows, time.perf_counter() - t0):
+        typer.echo(line)
+    status = [r["status"] for r in rows]
+    code = 2 if "bad input" in status else 1 if "failed" in status else \
+        3 if strict and "low confidence" in status else 0
+    if code:
+        raise typer.Exit(code)
+
+
+def _out_dirs(case_dirs: list[Path], out: Path | None) -> list[Path]:
+    """Each case's output folder: CASE/v2r-out, or --out for one case, or OUT/<case name> for several."""
+    from .report import default_out_dir
+
+    if len(case_dirs) == 1:
+        return [out if out is not None else default_out_dir(case_dirs[0])]
+    if out is None:
+        return [default_out_dir(c) for c in case_dirs]
+    names = [Path(c).resolve().name for c in case_dirs]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise InputError(out, f"several cases are named {twice[0]!r}: their outputs would share "
+                              f"{out / twice[0]} (give each its default CASE/v2r-out by leaving out --out)")
+    return [out / n for n in names]
+
+
+def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite: bool, quiet: bool, store,
+                   threads: int, device, t0: float, init=None):
+    """Load, register and write one case; prints its progress, warnings and summary.
+    Returns (result dict, low confidence)."""
+    import time
+
+    from . import cache as patient_cache
+    from .case import load_case
+    from .pipeline import register as run
+    from .report import claim_out_dir, summary_lines, write_outputs
+    from .threads import torch_threads
+
+    claim_out_dir(out_dir, case_dir, overwrite)  # held for the whole run
 
     progress = StageProgress(quiet)
-
     t = time.perf_counter()
     case = load_case(case_dir)
     progress("load", time.perf_counter() - t)
-    reg = run(case, settings, seed, progress, init=start)
+    from .device import use as on_device
+
+    with torch_threads(threads) as n_threads, patient_cache.use(store), on_device(device):
+        reg = run(case, settings, seed, progress, init=init)
+    reg.extra["device"] = str(device)
+    reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores"}
     result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
     progress.close()
     for w in reg.warnings:
@@ -224,8 +303,71 @@ def register(
     if not quiet:
         for line in summary_lines(result, out_dir, time.perf_counter() - t0):
             typer.echo(line)
-    if strict and reg.low_confidence:
-        raise typer.Exit(3)
+    return result, reg.low_confidence
+
+
+def _batch_row(case_dir: Path, out_dir: Path, status: str, seconds: float, result: dict | None = None) -> dict:
+    gt = (result or {}).get("gt") or {}
+    return {"case": str(case_dir), "status": status, "seconds": seconds,
+            "dice": (result or {}).get("dice"), "tre_mean_mm": gt.get("tre_mean_mm"),
+            "out": str(out_dir) if result is not None else ""}
+
+
+def _batch_summary(rows: list[dict], seconds: float) -> list[str]:
+    """The table printed after several cases: one row per case, failures included."""
+
+    def f(x, nd=3):
+        return "" if x is None else f"{x:.{nd}f}"
+
+    ok = sum(r["status"] in ("ok", "low confidence") for r in rows)
+    lines = [f"registered {ok} of {len(rows)} cases in {seconds:.1f} s "
+             f"({seconds / max(len(rows), 1):.1f} s per case)",
+             "| case | status | s | Dice | TRE mm | output |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['case']} | {r['status']} | {r['seconds']:.1f} | {f(r['dice'])} | "
+                     f"{f(r['tre_mean_mm'], 2)} | {r['out']} |")
+    return lines
+
+
+def _patient_cache(folder: Path | None, off: bool):
+    """The on-disk patient cache of ``--cache`` / ``--no-cache`` (None when off)."""
+    from .cache import Cache, default_root
+
+    if off:
+        return None
+    root = Path(folder) if folder is not None else default_root()
+    if root.exists() and not root.is_dir():
+        raise InputError(root, "the patient cache must be a folder")
+    return Cache(root)
+
+
+@app.command()
+@cli_errors
+def prepare(
+    preop: Path = typer.Argument(..., help="preop liver mesh (PLY/OBJ/STL/OFF, mm), e.g. CASE_DIR/preop.ply"),
+    out: Optional[Path] = typer.Option(None, help="cache folder (default $V2R_CACHE, else ~/.cache/v2r)"),
+    pipeline: Optional[str] = typer.Option(None, help="the pipeline that will register against it (default tto)"),
+    seed: int = typer.Option(0, help="the seed the registrations will use (the samples depend on it)"),
+):
+    """Prepare a patient once: everything that depends only on the preop mesh, into the cache."""
+    import time
+
+    import numpy as np
+
+    from . import cache as patient_cache
+    from .case import load_mesh
+    from .pipeline import load_pipeline, prepare as run
+
+    settings = load_pipeline(pipeline or "tto")
+    mesh = load_mesh(preop)
+    store = _patient_cache(out, False)
+    t = time.perf_counter()
+    with patient_cache.use(store):
+        items = run(np.asarray(mesh.vertices), np.asarray(mesh.faces), settings, seed)
+    typer.echo(f"prepared {preop} for pipeline {settings.name}, seed {seed}, in {time.perf_counter() - t:.1f} s "
+               f"-> {store.root}")
+    for name, status in items.items():
+        typer.echo(f"  {name}: {status}")
 
 
 @app.command()
@@ -325,6 +467,12 @@ def compare(
                                             "memory); --no-isolate runs all in this process"),
     overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
                                                "comparison"),
+    executor: str = typer.Option("local", help="local (fresh processes here) | ray (one Ray task per run)"),
+    address: Optional[str] = typer.Option(None, help="--executor ray: the cluster (auto, HOST:6379, "
+                                                     "ray://HOST:10001); default a local instance"),
+    workers: int = typer.Option(1, min=1, help="--executor ray without --address: CPUs of the local instance"),
+    ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
+                                                "(no shared folder needed)"),
 ):
     """Run TTO, amortized and amortized+tto on the same cases: table (Markdown, CSV, JSON) and plots."""
     from .compare import CompareSettings, compare as run
@@ -334,10 +482,11 @@ def compare(
                             str(checkpoint) if checkpoint else "", threads, isolate)
     except ValueError as e:
         raise InputError(None, str(e)) from None
+    ex = _executor(executor, address, workers, ship_cases)
     out_dir = out if out is not None else Path(cases_dir) / "v2r-compare"
     claim(out_dir, overwrite=True)  # the location, and one run at a time (compare() has its own replace rules)
     run(cases_dir, out_dir, s, lambda done, total, case, method: typer.echo(
-        f"v2r compare: [{done}/{total}] {case} {method}", err=True), overwrite)
+        f"v2r compare: [{done}/{total}] {case} {method}", err=True), overwrite, ex)
     typer.echo((out_dir / "table.md").read_text())
     typer.echo(f"wrote {out_dir}: table.md, results.csv, results.json, boxplots.png, time_vs_accuracy.png, "
                "index.html, cases/")
@@ -360,6 +509,12 @@ def bench(
                                           "then the true pose)"),
     reports: bool = typer.Option(True, help="also write every run's outputs (report.html, ...) under "
                                             "OUT/cases/ and an index.html linking them"),
+    executor: str = typer.Option("local", help="local (a process pool of --workers) | ray (one Ray task per case, "
+                                               "--threads CPUs each)"),
+    address: Optional[str] = typer.Option(None, help="--executor ray: the cluster (auto, HOST:6379, "
+                                                     "ray://HOST:10001); default a local instance of --workers CPUs"),
+    ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
+                                                "(no shared folder needed)"),
 ):
     """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory."""
     from .bench import find_cases, markdown, report_staging, run_bench, summarize, write_tables
@@ -367,6 +522,7 @@ def bench(
 
     if init not in ("seed", "truth"):
         raise InputError(None, f"--init must be seed or truth, got {init!r}")
+    ex = _executor(executor, address, workers, ship_cases)
     settings = [load_pipeline(p) for p in pipeline]
     if init == "truth":
         from .pipeline import SEEDS
@@ -385,15 +541,29 @@ def bench(
                                f"{r['seconds']:.1f} s" for r in last), err=True)
 
     with report_staging(out if reports else None) as staging:
-        rows = run_bench(cases, settings, seed, workers, threads, bounds, progress, init=init, reports_dir=staging)
+        rows = run_bench(cases, settings, seed, workers, threads, bounds, progress, init=init, reports_dir=staging,
+                         executor=ex)
         summary = summarize(rows, "rigid" if "rigid" in [s.name for s in settings] else None)
         header = (f"# v2r bench\n\n`v2r bench {cases_dir} " + " ".join(f"--pipeline {p}" for p in pipeline)
                   + f" --seed {seed} --workers {workers} --threads {threads}" + (" --bounds" if bounds else "")
                   + (f" --limit {limit}" if limit else "") + (f" --init {init}" if init != "seed" else "")
+                  + (f" --executor {executor}" if executor != "local" else "")
                   + f"`: {len(cases)} cases. Lengths in mm.")
         write_tables(out, rows, summary, header, reports=staging)
     typer.echo(markdown(summary, [])[: markdown(summary, []).find("\n\n| case")])
     typer.echo(f"wrote {out}/bench.md, bench.csv, bench.json" + (", index.html, cases/" if reports else ""))
+
+
+def _executor(kind: str, address: str | None, workers: int, ship_cases: bool):
+    """--executor / --address / --ship-cases as ExecutorSettings, checked before any work."""
+    from .executors import ExecutorSettings, check_available
+
+    try:
+        ex = ExecutorSettings(kind, address, workers, ship_cases)
+    except ValueError as e:
+        raise InputError(None, str(e)) from None
+    check_available(ex)
+    return ex
 
 
 # `import` is a Python keyword, so the group is a sub-app registered under that name.

@@ -40,7 +40,8 @@ from .settings import (DATA_TERMS, DEFORMATIONS, DEPTH_SCALES, POSE_FROM, POSE_P
 __getattr__, __dir__ = lazy_attributes(__name__, {
     "fit_tto": "fit", "TTOResult": "fit",
     "Problem": "problem", "ViewTarget": "problem", "prepare_views": "problem", "view_terms": "problem",
-    "surface_samples": "problem", "sample_normals": "problem", "robust_valid": "problem",
+    "surface_samples": "problem", "even_surface_samples": "problem", "elastic_settings": "problem",
+    "SURFACE_SAMPLES": "problem", "sample_normals": "problem", "robust_valid": "problem",
     "dilate_mask": "problem",
     "RigidRefinement": "parts", "DepthCalibration": "parts", "Deformation": "parts",
     "axis_angle_to_matrix": "parts", "to_camera": "parts", "sparse_torch": "parts",
@@ -48,5 +49,5 @@ __getattr__, __dir__ = lazy_attributes(__name__, {
 
 __all__ = ["TTOSettings", "DEFORMATIONS", "DATA_TERMS", "DEPTH_SCALES", "SILHOUETTES", "POSE_FROM",
            "POSE_PRIOR_FROM", "fit_tto", "TTOResult", "Problem", "ViewTarget", "prepare_views", "view_terms",
-           "surface_samples", "sample_normals", "robust_valid", "dilate_mask", "RigidRefinement",
+           "surface_samples", "even_surface_samples", "elastic_settings", "SURFACE_SAMPLES", "sample_normals", "robust_valid", "dilate_mask", "RigidRefinement",
            "DepthCalibration", "Deformation", "axis_angle_to_matrix", "to_camera", "sparse_torch"]

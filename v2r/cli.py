@@ -188,6 +188,7 @@ def register(
     """
     import time
 
+    from .device import resolve_device
     from .pipeline import load_pipeline, pipeline_for_mode, preflight, with_overrides
 
     t0 = time.perf_counter()
@@ -195,8 +196,6 @@ def register(
     if mode is not None and settings.mode != mode:
         raise InputError(None, f"pipeline {settings.name!r} has mode {settings.mode!r}, not --mode {mode!r}")
     settings = with_overrides(settings, scale=scale, checkpoint=checkpoint)
-    from .device import resolve_device
-
     dev = resolve_device(device)
     preflight(settings)
     if dev.type != "cpu" and "tto" in settings.mode:
@@ -258,6 +257,7 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
 
     from . import cache as patient_cache
     from .case import load_case
+    from .device import use as on_device
     from .pipeline import register as run
     from .report import check_out_dir, summary_lines, write_outputs
     from .threads import torch_threads
@@ -267,8 +267,6 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     case = load_case(case_dir)
     check_out_dir(out_dir, case.path, overwrite)
     progress("load", time.perf_counter() - t)
-    from .device import use as on_device
-
     with torch_threads(threads) as n_threads, patient_cache.use(store), on_device(device):
         reg = run(case, settings, seed, progress)
     reg.extra["device"] = str(device)

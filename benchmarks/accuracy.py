@@ -35,8 +35,8 @@ def by(rows_: list[dict], pipeline: str) -> dict[str, dict]:
 
 
 def target(r: dict):
-    """A row's mean target TRE (bench.json rows before the merge named it tre_target_mean_mm)."""
-    return r.get("target_tre_mean_mm", r.get("tre_target_mean_mm"))
+    """A row's mean TRE at the subsurface targets (None for a case without them)."""
+    return r.get("target_tre_mean_mm")
 
 
 def mean(xs) -> float:

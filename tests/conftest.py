@@ -27,6 +27,16 @@ def cli_one_line_error(args) -> str:
     return lines[0]
 
 
+def small_tto(settings, **kw):
+    """A pipeline's TTO settings (:class:`v2r.tto.TTOSettings`) shrunk for a test: few samples,
+    a coarse working resolution, few iterations, so that a fit takes a second or two."""
+    from dataclasses import replace
+
+    base = dict(max_points=1500, obs_points=800, resolution=96, warmup_iters=10, iters=40, patience=1000,
+                elastic_vertices=600)
+    return replace(settings, **(base | kw))
+
+
 def data_file(rel: str) -> Path:
     """A file shipped under tests/data (licence and SOURCE.txt beside it)."""
     p = DATA / rel

@@ -16,7 +16,7 @@ from v2r.rigid.prosac import rotation_angle_deg
 from v2r.rigid.seed import seed_from
 from v2r.transform import Similarity, read_transform, rotation_from_axis_angle
 
-from conftest import CASES, cli_one_line_error
+from conftest import CASES, cli_one_line_error, small_tto
 
 
 def perturbed(tf: Similarity, deg: float, mm: float, axis=(0.3, -0.8, 0.5)) -> Similarity:
@@ -24,12 +24,6 @@ def perturbed(tf: Similarity, deg: float, mm: float, axis=(0.3, -0.8, 0.5)) -> S
     a = np.asarray(axis, float)
     r = rotation_from_axis_angle(np.radians(deg) * a / np.linalg.norm(a))
     return Similarity(tf.scale, r @ tf.rotation, tf.translation + mm * np.array([0.6, 0.0, 0.8]))
-
-
-def small_tto(s, **kw):
-    base = dict(max_points=1500, obs_points=800, resolution=96, warmup_iters=10, iters=40, patience=1000,
-                elastic_vertices=600)
-    return replace(s, **(base | kw))
 
 
 @pytest.mark.parametrize("deg,mm", [(0.0, 0.0), (3.0, 4.0), (-4.0, 6.0)])

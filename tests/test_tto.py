@@ -17,12 +17,7 @@ from v2r.pipeline import load_pipeline, settings_to_dict
 from v2r.synth import synthesize
 from v2r.tto import TTOSettings, fit_tto, robust_valid
 
-
-def small(settings: TTOSettings, **kw) -> TTOSettings:
-    """A pipeline's TTO settings shrunk for a test."""
-    base = dict(max_points=1500, obs_points=800, resolution=96, warmup_iters=10, iters=40, patience=1000,
-                elastic_vertices=600)
-    return replace(settings, **(base | kw))
+from conftest import small_tto as small
 
 
 @pytest.fixture(scope="module")

@@ -40,6 +40,9 @@ def test_fetch_reuses_and_rebuilds_what_cannot_be_trusted(tmp_path):
         b = cache.fetch(KIND, ("mesh", 1), build)
         assert rec == {"test-item": "hit"} and len(built) == 1
         np.testing.assert_array_equal(a, b)
+        # a second stage taking the same item from memory does not hide where it came from
+        assert cache.fetch(KIND, ("mesh", 1), build) is b and rec == {"test-item": "hit"}
+    with cache.use(store), cache.recording() as rec:
         assert cache.fetch(KIND, ("mesh", 1), build) is b and rec == {"test-item": "memory"}
     (path,) = tmp_path.glob("test-item-*.npz")
     assert not list(tmp_path.glob(".*"))  # no temporary file left behind

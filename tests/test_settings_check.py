@@ -71,6 +71,8 @@ def test_intervals():
     ("tto", "iters", -3, "[0, inf)"),
     ("tto", "lr_field", math.nan, "nan is outside"),
     ("tto", "max_points", 0, "[16, inf)"),
+    ("elastic_icp", "data_stiffness", 0.0, "(0, inf)"),
+    ("elastic_icp", "iters", -1, "[0, 1000]"),
 ])
 def test_pipeline_values_out_of_range_name_the_key(tmp_path, section, key, value, where):
     from v2r.pipeline import load_pipeline

@@ -198,8 +198,10 @@ def fetch(kind: Kind, key_parts: tuple, build: Callable[[], Any]) -> Any:
 
 
 def _note(kind: Kind, status: str) -> None:
+    """Record where the item came from; a later fetch of it from memory (another stage using
+    the same item) does not hide that."""
     record = _RECORD.get()
-    if record is not None:
+    if record is not None and not (status == "memory" and kind.name in record):
         record[kind.name] = status
 
 

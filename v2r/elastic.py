@@ -388,7 +388,7 @@ def remove_rigid_modes(u_nodes, nodes, weights=None):
 # the elasticity determine alone (their stiffness is orders of magnitude above) and gives rigid modes that
 # nothing observes (a tangential slide under normal-only data) their least-norm value
 # instead of a singular system.
-_EPS = 1e-9
+RIDGE = 1e-9
 
 
 def _constraint_rows(model: ElasticModel, vertex_ids: np.ndarray, directions: np.ndarray | None) -> sp.csr_matrix:
@@ -398,17 +398,17 @@ def _constraint_rows(model: ElasticModel, vertex_ids: np.ndarray, directions: np
         return sp.kron(p, sp.identity(3), format="csr")
     d = np.asarray(directions, dtype=np.float64)
     blocks = [sp.diags(d[:, c]) @ p for c in range(3)]  # (m, n) each: n_c P
-    return _permute_cols(sp.hstack(blocks, format="csr"), model.n_nodes)
+    return node_major_columns(sp.hstack(blocks, format="csr"), model.n_nodes)
 
 
-def _permute_cols(c: sp.csr_matrix, n: int) -> sp.csr_matrix:
+def node_major_columns(c: sp.csr_matrix, n: int) -> sp.csr_matrix:
     """Columns ``comp * n + j`` -> ``3 j + comp`` (component-major to node-major)."""
     coo = c.tocoo()
     comp, j = np.divmod(coo.col, n)
     return sp.csr_matrix((coo.data, (coo.row, 3 * j + comp)), shape=c.shape)
 
 
-def _rigid_rows(model: ElasticModel) -> sp.csr_matrix:
+def rigid_rows(model: ElasticModel) -> sp.csr_matrix:
     """G (6, 3n): G @ u_flat = the linearised rigid part of the preop-vertex displacement
     P u (uniform vertex weights): its sum and its moment Σ (x_i − c) × (P u)_i, rows scaled
     to unit norm (the constraint G u = 0 is unchanged; its Schur complement is better
@@ -436,7 +436,7 @@ def _spd_factor(a: sp.spmatrix):
                           options={"SymmetricMode": True})
 
 
-def _solve_spd(a: sp.spmatrix, b: np.ndarray, g: sp.spmatrix | None = None, d: np.ndarray | None = None) -> np.ndarray:
+def solve_spd(a: sp.spmatrix, b: np.ndarray, g: sp.spmatrix | None = None, d: np.ndarray | None = None) -> np.ndarray:
     """u of min ½ uᵀ a u − bᵀ u, a SPD, optionally subject to a few rows g u = d (Schur
     complement on the one factorisation: r + 1 solves for r rows)."""
     lu = _spd_factor(a)
@@ -484,10 +484,10 @@ def elastic_solve(model: ElasticModel, vertex_ids, values, directions=None, weig
     k = model.stiffness
     n3 = k.shape[0]
     k0 = float(k.diagonal().mean())
-    kr = (k + _EPS * k0 * sp.identity(n3, format="csr")).tocsr()
+    kr = (k + RIDGE * k0 * sp.identity(n3, format="csr")).tocsr()
     c = _constraint_rows(model, ids, directions)
     rhs = vals.reshape(-1)
-    g = _rigid_rows(model) if rigid_free else None
+    g = rigid_rows(model) if rigid_free else None
     if hard and (len(np.unique(ids)) != len(ids) or (model.surface_nodes[ids] < 0).any()):
         raise ValueError("hard constraints need distinct vertices that are nodes of the model; "
                          "use soft constraints (hard=False) on a decimated model")
@@ -499,7 +499,7 @@ def elastic_solve(model: ElasticModel, vertex_ids, values, directions=None, weig
         u[fixed] = rhs
         a = kr[free][:, free].tocsc()
         b = -(kr[free][:, fixed] @ rhs)
-        u[free] = _solve_spd(a, b) if g is None else _solve_spd(a, b, g[:, free], -(g[:, fixed] @ rhs))
+        u[free] = solve_spd(a, b) if g is None else solve_spd(a, b, g[:, free], -(g[:, fixed] @ rhs))
     elif hard:
         rows, d = (c, rhs) if g is None else (sp.vstack([c, g]), np.concatenate([rhs, np.zeros(6)]))
         u = _kkt(kr, np.zeros(n3), rows, d)
@@ -508,7 +508,7 @@ def elastic_solve(model: ElasticModel, vertex_ids, values, directions=None, weig
         w_rows = np.repeat(w, 3) if directions is None else w
         a = (kr + c.T @ sp.diags(w_rows * k0) @ c).tocsc()
         b = c.T @ (w_rows * k0 * rhs)
-        u = _solve_spd(a, b) if g is None else _solve_spd(a, b, g, np.zeros(6))
+        u = solve_spd(a, b) if g is None else solve_spd(a, b, g, np.zeros(6))
     return np.asarray(u).reshape(-1, 3)
 
 

@@ -25,6 +25,7 @@ import numpy as np
 
 from .errors import InputError
 from .amortized.settings import AmortizedSettings
+from .elastic_icp import ElasticICPSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
 from .rigid.seed import seed_from
 from .transform import Similarity
@@ -51,11 +52,12 @@ class PipelineSettings:
     tto: TTOSettings = field(default_factory=TTOSettings)
     cpd: CPDSettings = field(default_factory=CPDSettings)
     amortized: AmortizedSettings = field(default_factory=AmortizedSettings)
+    elastic_icp: ElasticICPSettings = field(default_factory=ElasticICPSettings)
 
 
 # TOML section -> settings dataclass. Keys outside these are errors.
 SECTIONS: dict[str, type] = {"rigid": RigidSettings, "tto": TTOSettings, "cpd": CPDSettings,
-                             "amortized": AmortizedSettings}
+                             "amortized": AmortizedSettings, "elastic_icp": ElasticICPSettings}
 TOP_LEVEL = ("name", "mode", "description", "base")
 
 
@@ -123,9 +125,23 @@ def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
     from .tto import fit_tto
 
     start, choice, doubts = choose_start(case, seed_result, settings.tto, seed)
-    fit = _tto_fit(fit_tto(case, start, settings.tto, seed, _tto_progress(progress)))
+    r = fit_tto(case, start, settings.tto, seed, _tto_progress(progress))
+    fit = _tto_fit(r)
     fit.extra["tto"]["start"] = choice
+    fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, seed)
     return dataclasses.replace(fit, doubts=doubts, warnings=fit.warnings + doubts)
+
+
+def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, seed: int) -> Fit:
+    """With ``[elastic_icp] iters > 0``: the fit's deformation replaced by elastic ICP's at
+    the fit's pose and depth scales (:mod:`v2r.elastic_icp`); otherwise ``fit`` unchanged."""
+    if s.iters == 0:
+        return fit
+    from .elastic_icp import elastic_icp
+
+    e = elastic_icp(case, fit.transform, s, depth_corrections, seed)
+    return dataclasses.replace(fit, warped=e.warped, displacement_at=e.displacement_at,
+                               extra={**fit.extra, "elastic_icp": e.to_json()})
 
 
 def choose_start(case, seed_result: RigidSeed, s, seed: int = 0):
@@ -261,6 +277,10 @@ def _prepare_tto(vertices, faces, settings: PipelineSettings, seed: int) -> None
         from .elastic import elastic_model
 
         elastic_model(vertices, faces, elastic_settings(s))
+    if settings.elastic_icp.iters:
+        from .elastic_icp import preop_items
+
+        preop_items(vertices, faces, settings.elastic_icp, seed)
 
 
 # mode -> what it derives from the preop alone (the patient cache, v2r.cache); a mode not

@@ -1,0 +1,102 @@
+"""Elastic ICP (issue 12): the seen deformation carried into the unseen liver by the elastic
+model, at a given pose. A small FEM case from the shipped liver, and the shipped rigid case."""
+
+import dataclasses
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from v2r.elastic_icp import ElasticICPSettings, elastic_icp
+from v2r.metrics import target_tre, visible_points
+
+from conftest import CASES
+
+
+@pytest.fixture(scope="module")
+def fem_case(liver_mesh, small_settings):
+    from v2r.synth import synthesize
+
+    return synthesize(liver_mesh, 5, replace(small_settings, deform="fem", amplitude_mm=(12.0, 12.0)), source="p2ilf")
+
+
+def clean_views(case, depth_factor: float = 1.0):
+    """``case`` with each view's cloud replaced by the true deformed surface it sees (ray-cast,
+    no noise), its depth multiplied by ``depth_factor``."""
+    views = tuple(dataclasses.replace(v, points=depth_factor * visible_points(case.gt.deformed, case.preop.faces, v,
+                                                                              cap=3000))
+                  for v in case.views)
+    return dataclasses.replace(case, views=views)
+
+
+def mean_tre(case, warped):
+    return float(np.linalg.norm(warped - case.gt.deformed, axis=1).mean())
+
+
+def test_from_the_true_pose_and_exact_clouds_it_reaches_the_information_bound(fem_case):
+    """With noise-free clouds at the true pose, the fit is what the normal-only information
+    bound assumes (the seen surface's normal displacement carried by the elastic prior): it
+    ends within 10 % of that bound, far below the rigid pose's TRE, inside the liver too."""
+    from v2r.bounds import information_bounds
+
+    case, gt = clean_views(fem_case), fem_case.gt
+    r = elastic_icp(case, gt.transform, ElasticICPSettings(iters=6))
+    rigid = mean_tre(case, gt.transform.apply(case.preop.vertices))
+    bound = information_bounds(case)["bound_normal_tre_mean_mm"]
+    assert mean_tre(case, r.warped) <= min(1.1 * bound, 0.6 * rigid), (rigid, bound, mean_tre(case, r.warped))
+    t_rigid = target_tre(gt.transform.apply(gt.targets), gt.targets_deformed)["target_tre_mean_mm"]
+    t_fit = target_tre(gt.transform.apply(gt.targets + r.displacement_at(gt.targets)),
+                       gt.targets_deformed)["target_tre_mean_mm"]
+    assert t_fit <= 0.7 * t_rigid, (t_rigid, t_fit)
+    assert r.iterations >= 2 and r.rms_mm[-1] < 0.3 * r.rms_mm[0]
+
+
+def test_the_fits_depth_corrections_are_applied_and_reported(fem_case):
+    """Exact clouds pushed 3 % deeper: with the correction the fit before found (here the exact
+    one) the result is the unbiased one's; with ``depth_from = "none"`` the bias is taken up as
+    deformation and the result is worse."""
+    gt = fem_case.gt
+    biased, clean = clean_views(fem_case, 1.03), clean_views(fem_case)
+    s = ElasticICPSettings(iters=6)
+    fix = [{"scale": 1 / 1.03, "tilt_x": 0.0, "tilt_y": 0.0}] * len(biased.views)
+    corrected = elastic_icp(biased, gt.transform, s, fix)
+    reference = elastic_icp(clean, gt.transform, s)
+    raw = elastic_icp(biased, gt.transform, replace(s, depth_from="none"), fix)
+    assert corrected.depth_corrections == fix and raw.depth_corrections[0]["scale"] == 1.0
+    assert abs(mean_tre(biased, corrected.warped) - mean_tre(clean, reference.warped)) < 0.05
+    assert mean_tre(biased, raw.warped) > mean_tre(clean, reference.warped) + 0.2
+
+
+def test_the_displacement_has_no_rigid_part_and_the_pose_is_kept(fem_case):
+    """Rigid motion stays with the pose: the fitted Δ at the preop vertices has no best-fit
+    translation or rotation (the ground truth's convention), and the pose is returned unchanged."""
+    from v2r.field import rigid_part
+
+    gt = fem_case.gt
+    r = elastic_icp(fem_case, gt.transform, ElasticICPSettings(iters=3))
+    t, omega, _ = rigid_part(torch.as_tensor(r.displacement),
+                             torch.as_tensor(fem_case.preop.vertices, dtype=torch.float64))
+    scale = float(np.abs(r.displacement).max())
+    assert scale > 0.5
+    assert float(t.norm()) < 1e-3 * scale and float(omega.norm()) * 100.0 < 1e-2 * scale, (t, omega)
+    assert r.transform is gt.transform
+
+
+def test_a_rigid_case_at_its_true_pose_is_barely_deformed():
+    """On the shipped rigid case (no deformation in the ground truth, but the synthetic depth
+    errors: a bias of up to 3 % and noise of 0.5-1.5 mm), the fit at the true pose takes up
+    part of the depth error as deformation, and no more than 1 mm on average (measured: 0.66)."""
+    from v2r.case import load_case
+
+    case = load_case(CASES / "p2ilf-rigid")
+    r = elastic_icp(case, case.gt.transform, ElasticICPSettings(iters=4))
+    rigid = mean_tre(case, case.gt.transform.apply(case.preop.vertices))
+    assert mean_tre(case, r.warped) <= rigid + 1.0, (rigid, mean_tre(case, r.warped))
+
+
+def test_the_same_case_gives_the_same_fit(fem_case):
+    gt = fem_case.gt
+    a = elastic_icp(fem_case, gt.transform, ElasticICPSettings(iters=2))
+    b = elastic_icp(fem_case, gt.transform, ElasticICPSettings(iters=2))
+    assert np.array_equal(a.u, b.u) and a.depth_corrections == b.depth_corrections

@@ -1,0 +1,225 @@
+"""Elastic ICP: the deformation of the seen liver carried into the unseen one by the
+linear-elastic model, solved by Gauss-Newton on the observed clouds (issue 12).
+
+The pose comes from the fit before it (the TTO's silhouettes and clouds); this stage then
+finds the node displacements ``u`` of :class:`v2r.elastic.ElasticModel` that minimise
+
+    ½ uᵀ K u  +  ½ β k0 Σ_i ρ( n_i · (y_i − q_i) )
+
+over the observed points q_i of every view (with the fit's per-view depth corrections),
+each against its nearest front-facing model point y_i = T(x_i + (S u)_i) with outward
+normal n_i, ρ a Geman-McClure kernel (iteratively reweighted least squares), k0 the mean
+diagonal of K and β the data stiffness relative to it. The displacement's rigid part over
+the preop vertices is held at zero (the convention of the ground truth and of
+:func:`v2r.elastic.elastic_solve`), so the pose alone carries rigid motion.
+
+Why a separate stage, and why the pose stays fixed by default: a rigid motion costs the
+elastic energy nothing, so when the pose is free it takes up the seen patch's local rotation
+and the unseen liver is left undeformed (measured in ``docs/tto.md``: from the true pose a
+free pose drifts 1-9°). Each step is one sparse symmetric positive-definite solve; the
+correspondences are re-found after every step, like ICP. Lengths in mm. numpy and scipy
+only (no torch).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .transform import Similarity
+
+DEPTH_FROM = ("fit", "none")
+
+
+@dataclass(frozen=True)
+class ElasticICPSettings:
+    """The elastic ICP stage (pipeline section ``[elastic_icp]``).
+
+    iters: Gauss-Newton steps (0 = the stage is off); it stops earlier when no node moves
+    more than ``tolerance_mm``. data_stiffness: β, the spring of one observed point in units
+    of a typical node's own stiffness k0 (larger: the seen surface is followed more closely,
+    noise too). robust_mm: Geman-McClure scale of the point-to-plane residuals, mm.
+    max_distance_mm: observed points farther than this from the model are left out.
+    elastic_vertices: the preop surface is decimated to about this many vertices before it
+    is tetrahedralised. samples: model points (even surface samples) the clouds are matched
+    to. obs_points: observed points kept per view.
+    depth_from: the observed depth as the fit before corrected it ("fit": its per-view scale
+    and tilt, consistent with the pose it found with them) or as given ("none"). The clouds
+    alone cannot tell a depth scale from a push of the seen surface along the line of sight
+    (docs/tto.md), so this stage does not estimate it again.
+    """
+
+    iters: int = 0
+    tolerance_mm: float = 0.05
+    data_stiffness: float = 1.0
+    robust_mm: float = 3.0
+    max_distance_mm: float = 20.0
+    elastic_vertices: int = 1500
+    samples: int = 6000
+    obs_points: int = 3000
+    depth_from: str = "fit"
+
+    RANGES = {
+        "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
+        "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)", "samples": "[16, inf)",
+        "obs_points": "[1, inf)",
+    }
+
+    def __post_init__(self):
+        if self.depth_from not in DEPTH_FROM:
+            raise ValueError(f"depth_from {self.depth_from!r} is not one of {', '.join(DEPTH_FROM)}")
+
+
+@dataclass(frozen=True, eq=False)
+class ElasticICPResult:
+    """transform: the pose (unchanged: the stage does not move it). u: (n, 3) node
+    displacements, preop frame, mm. displacement: (V, 3) Δ at the preop vertices, mm.
+    warped: (V, 3) ``transform(x + Δ)``, world mm. depth_corrections: per view the
+    {scale, tilt_x, tilt_y} applied to its depth (the TTO's ``depth_corrections`` format). rms_mm: the point-to-plane RMS of the
+    matched points before each step. iterations, seconds. displacement_at: a function
+    (N, 3) preop points mm -> (N, 3) Δ mm, inside the volume too (P1 in the tet mesh)."""
+
+    transform: Similarity
+    u: np.ndarray
+    displacement: np.ndarray
+    warped: np.ndarray
+    depth_corrections: list = field(default_factory=list)
+    rms_mm: list = field(default_factory=list)
+    iterations: int = 0
+    seconds: float = 0.0
+    displacement_at: object = None
+
+    def to_json(self) -> dict:
+        return {"iterations": self.iterations, "seconds": self.seconds, "depth_corrections": self.depth_corrections,
+                "rms_mm": [float(r) for r in self.rms_mm],
+                "max_displacement_mm": float(np.linalg.norm(self.displacement, axis=1).max()),
+                "mean_displacement_mm": float(np.linalg.norm(self.displacement, axis=1).mean())}
+
+
+def preop_items(vertices: np.ndarray, faces: np.ndarray, s: ElasticICPSettings, seed: int = 0):
+    """What the stage derives from the preop alone, through the patient cache
+    (:mod:`v2r.cache`): (the elastic model, the even surface samples (N, 3) mm, their
+    (N, V) barycentric matrix)."""
+    from . import elastic
+    from .tto.problem import surface_samples
+
+    v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces)
+    model = elastic.elastic_model(v, f, elastic.ElasticSettings(max_surface_vertices=s.elastic_vertices,
+                                                                coarse_vertices=s.elastic_vertices))
+    return (model, *surface_samples(v, f, s.samples, seed))
+
+
+def observed_rays(case, count: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per view (rays (M, 3), camera centre (3,), image slopes (M, 2)), world frame, mm: an
+    observed point at depth factor f is ``centre + f · ray`` (the camera-frame point rotated
+    to the world); the slopes are its x/z and y/z. At most ``count`` points per view (a
+    seeded subsample)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for v in case.views:
+        q = np.asarray(v.points, dtype=np.float64)
+        if len(q) > count:
+            q = q[np.sort(rng.choice(len(q), count, replace=False))]
+        r, t = v.camera.camera_from_world[:3, :3], v.camera.camera_from_world[:3, 3]
+        out.append((q @ r, -r.T @ t, q[:, :2] / q[:, 2:3]))
+    return out
+
+
+def correspondences(y: np.ndarray, normals: np.ndarray, rays, factors, max_distance_mm: float):
+    """Nearest front-facing model point of every observed point.
+
+    y: (N, 3) model points, world mm; normals: (N, 3) their outward normals, world.
+    rays: :func:`observed_rays`; factors: (F, 3) the views' depth scale and tilts (the point
+    lies at ``centre + (scale + tilt · slopes) ray``). Returns (sample index (m,), observed
+    point (m, 3) world mm) over all views, for the points within ``max_distance_mm``.
+    """
+    from scipy.spatial import cKDTree
+
+    idx, pts = [], []
+    for i, (ray, centre, slope) in enumerate(rays):
+        front = np.nonzero(((centre - y) * normals).sum(1) > 0)[0]
+        if len(front) == 0 or len(ray) == 0:
+            continue
+        q = centre + (factors[i, 0] + slope @ factors[i, 1:])[:, None] * ray
+        d, j = cKDTree(y[front]).query(q)
+        keep = d <= max_distance_mm
+        idx.append(front[j[keep]])
+        pts.append(q[keep])
+    if not idx:
+        return np.zeros(0, np.int64), np.zeros((0, 3))
+    return np.concatenate(idx), np.concatenate(pts)
+
+
+def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth_corrections=None,
+                seed: int = 0) -> ElasticICPResult:
+    """Fit the elastic model's node displacements to ``case``'s clouds at the pose ``transform``.
+
+    transform: preop -> world similarity (the fit's pose). depth_corrections: per view
+    {scale, tilt_x, tilt_y} of the observed depth (the TTO's ``depth_corrections``), applied
+    with ``depth_from = "fit"``; None = (1, 0, 0).
+    Deterministic: no randomness beyond ``seed``'s subsampling.
+    """
+    import scipy.sparse as sp
+
+    from . import elastic
+    from .mesh import outward_vertex_normals
+
+    t0 = time.perf_counter()
+    s = settings
+    x = np.asarray(case.preop.vertices, dtype=np.float64)
+    faces = np.asarray(case.preop.faces)
+    model, xs, bary = preop_items(x, faces, s, seed)
+    link = (bary @ model.interp).tocsr()  # samples <- nodes
+    ns = np.asarray(bary @ outward_vertex_normals(x, faces))
+    ns /= np.linalg.norm(ns, axis=1, keepdims=True).clip(1e-12)
+    rays = observed_rays(case, s.obs_points, seed)
+    n_views = len(rays)
+    # per view: depth scale, tilt along x/z, tilt along y/z
+    factors = np.zeros((n_views, 3))
+    factors[:, 0] = 1.0
+    if s.depth_from == "fit":
+        for i, d in enumerate(depth_corrections or ()):
+            factors[i] = (d.get("scale", 1.0), d.get("tilt_x", 0.0), d.get("tilt_y", 0.0))
+
+    n = model.n_nodes
+    k = model.stiffness
+    k0 = float(k.diagonal().mean())
+    # the small ridge gives modes nothing observes their least-norm value (elastic.RIDGE)
+    a_const = (k + elastic.RIDGE * k0 * sp.identity(3 * n, format="csr")).tocsr()
+    g = elastic.rigid_rows(model)
+    sr = transform.scale * transform.rotation
+    normals_w = ns @ transform.rotation.T
+    u = np.zeros((n, 3))
+    rms = []
+    it = 0
+    for it in range(1, s.iters + 1):
+        y = transform.apply(xs + np.asarray(link @ u))
+        j, q = correspondences(y, normals_w, rays, factors, s.max_distance_mm)
+        if len(j) == 0:
+            it -= 1
+            break
+        nj = normals_w[j]
+        e = ((y[j] - q) * nj).sum(1)  # signed point-to-plane residual, mm
+        rms.append(float(np.sqrt(np.mean(e ** 2))))
+        w = s.data_stiffness * k0 / (1.0 + (e / s.robust_mm) ** 2) ** 2
+        # d e / d u: the normal carried back to the preop frame, times the sample's link row
+        m = nj @ sr
+        lj = link[j]
+        jac = elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ lj for c in range(3)], format="csr"), n)
+        h = (a_const + jac.T @ sp.diags(w) @ jac).tocsr()
+        grad = a_const @ u.reshape(-1) + jac.T @ (w * e)
+        du = elastic.solve_spd(h, -grad, g, np.zeros(6)).reshape(-1, 3)
+        u = u + du
+        if np.abs(du).max() < s.tolerance_mm:
+            break
+    disp = model.surface_displacement(u)
+
+    def displacement_at(points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        return np.asarray(elastic.surface_link(p, model.nodes, model.tets)[0] @ u)
+
+    corrections = [{"scale": float(f[0]), "tilt_x": float(f[1]), "tilt_y": float(f[2])} for f in factors]
+    return ElasticICPResult(transform, u, disp, transform.apply(x + disp), corrections, rms, it,
+                            time.perf_counter() - t0, displacement_at)

@@ -99,7 +99,9 @@ def test_prepare_then_register_reuses_it_and_rebuilds_a_corrupt_entry(small_case
     res = runner.invoke(app, ["prepare", str(case / "preop.ply"), "--out", str(store), "--pipeline", str(tiny)])
     assert res.exit_code == 0, res.output
     names = {"rigid-surface", "rigid-features", "surface-samples", "elastic"}
-    assert {n for n in names if list(store.glob(f"{n}-*.npz"))} == names, list(store.iterdir())
+    # the volume mesh of the outputs (deformation.npz) is prepared too
+    assert {n for n in names | {"volume-mesh"} if list(store.glob(f"{n}-*.npz"))} == names | {"volume-mesh"}, \
+        list(store.iterdir())
 
     def register(out, *extra):
         cache.clear_memory()  # a new process would start with an empty memory

@@ -137,11 +137,14 @@ def test_delaunay_fallback_keeps_the_surface_exact(liver_mesh, monkeypatch, affi
     """A surface TetGen refuses gets the carved Delaunay mesh: the vertices still map exactly
     (through the triangles) and interior nodes carry their own values."""
     import v2r.deformation as d
+    from v2r import cache
 
     _, field = affine
     monkeypatch.setattr(d, "_tetgen_exact", lambda *a: None)
-    monkeypatch.setattr(d, "_MESHES", type(d._MESHES)())
-    vd = VolumeDeformation.build(liver_mesh.vertices, liver_mesh.faces, TF, field)
+    cache.clear_memory()
+    with cache.use(None):  # neither memory nor disk may hand back TetGen's mesh
+        vd = VolumeDeformation.build(liver_mesh.vertices, liver_mesh.faces, TF, field)
+    cache.clear_memory()
     v = np.asarray(liver_mesh.vertices)
     np.testing.assert_allclose(vd.apply(v), TF.apply(v + field(v)), atol=1e-5)
     inner = vd.nodes[len(v):][::50]

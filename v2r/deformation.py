@@ -28,8 +28,6 @@ named world): ``nodes`` (n, 3) float64, the first V being the preop vertices in 
 
 from __future__ import annotations
 
-import hashlib
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -278,8 +276,6 @@ class _TetLocator:
 
 # ---------------------------------------------------------------- the volume mesh
 
-_MESHES: OrderedDict[str, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-
 
 def volume_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = 1.5,
                 max_volume: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -294,24 +290,34 @@ def volume_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = 1.5,
     of :func:`v2r.synth_fem.volume_mesh` (surface vertices and an interior lattice, carved
     by inside tests), whose boundary only approximates the surface; the surface vertices
     stay exact either way (:class:`VolumeDeformation` maps surface points through the
-    triangles). Cached in memory by content.
+    triangles). Through the patient cache (:mod:`v2r.cache`, kind ``volume-mesh``).
     """
+    from .cache import fetch
+
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    h = hashlib.sha1(v.tobytes() + f.tobytes() + repr((min_ratio, max_volume)).encode()).hexdigest()
-    if h in _MESHES:
-        _MESHES.move_to_end(h)
-        return _MESHES[h]
+    return fetch(VOLUME_MESH, (v, f, float(min_ratio), float(max_volume)),
+                 lambda: _build_volume_mesh(v, f, min_ratio, max_volume))
+
+
+def _build_volume_mesh(v: np.ndarray, f: np.ndarray, min_ratio: float, max_volume: float):
     mesh = _tetgen_exact(v, f, min_ratio, max_volume)
     if mesh is None:
         from .synth_fem import volume_mesh as delaunay_mesh
 
         nodes, tets, _ = delaunay_mesh(v, f)
         mesh = (nodes, tets)
-    _MESHES[h] = mesh
-    while len(_MESHES) > 8:
-        _MESHES.popitem(last=False)
     return mesh
+
+
+def _volume_mesh_kind():
+    from .cache import Kind
+
+    return Kind("volume-mesh", 1, lambda m: {"nodes": m[0], "tets": m[1]},
+                lambda d: (np.asarray(d["nodes"], np.float64), np.asarray(d["tets"], np.int64)))
+
+
+VOLUME_MESH = _volume_mesh_kind()
 
 
 def _tetgen_exact(v: np.ndarray, f: np.ndarray, min_ratio: float, max_volume: float):

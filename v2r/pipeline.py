@@ -296,9 +296,12 @@ def prepare(vertices: np.ndarray, faces: np.ndarray, settings: PipelineSettings,
     Returns {item: status} (see :func:`v2r.cache.recording`)."""
     from . import cache
 
+    from .deformation import volume_mesh
+
     with cache.recording() as record:
         for step in PREPARES.get(settings.mode, (_prepare_rigid,)):
             step(vertices, faces, settings, seed)
+        volume_mesh(vertices, faces)  # every mode's outputs map Δ through it
     return dict(record)
 
 

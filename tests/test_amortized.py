@@ -297,6 +297,9 @@ def test_register_amortized_writes_all_outputs_and_is_deterministic(small_case_d
     assert am["network_matches"] > 0
     # On this small case the network's seed is doubtful and the FPFH seed is taken instead.
     assert am["fallback"] is True and r["extra"]["rigid_seed"]["method"] == "prosac"
+    assert am["seed"]["source"] == "fallback" and am["seed"]["checked"] is True, am["seed"]
+    assert {"agree", "disagreement", "rotation_between_deg"} <= set(am["seed"])
+    assert {"fpfh_seed", "check"} <= set(am["timings_s"])
     assert r["settings"]["amortized"]["checkpoint"] == ""
     res = CliRunner().invoke(app, ["register", str(small_case_dir), "--pipeline", "amortized", "--out",
                                    str(tmp_path / "b"), "--quiet", "--threads", "1",
@@ -361,5 +364,75 @@ def test_a_doubtful_network_seed_falls_back_to_the_fpfh_seed(small_case, monkeyp
     s = reg.network_seed(small_case, net, AmortizedSettings(), seed=0)
     assert calls == ["network", "fpfh"] and s.fallback and not s.low_confidence
     calls.clear()
-    s = reg.network_seed(small_case, net, AmortizedSettings(fallback=False), seed=0)
+    s = reg.network_seed(small_case, net, AmortizedSettings(fallback=False, check_seed=False), seed=0)
     assert calls == ["network"] and not s.fallback and s.low_confidence
+
+
+def _flipped_seed(case, rigid):
+    """A confident-looking seed 180 deg off the true pose (a silent flip)."""
+    from dataclasses import replace as dc_replace
+
+    from v2r.rigid.seed import seed_from
+    from v2r.transform import Similarity
+
+    tf = case.gt.transform
+    r = rotation_from_axis_angle(np.pi * np.array([0.0, 1.0, 0.0]))
+    c = tf.apply(case.preop.vertices.mean(0)[None])[0]
+    flipped = Similarity(tf.scale, r @ tf.rotation, r @ (tf.translation - c) + c)
+    return dc_replace(seed_from(case, flipped, rigid, refine=False), low_confidence=False, reasons=())
+
+
+@pytest.mark.slow
+def test_a_flipped_network_seed_is_replaced_by_the_fpfh_seed(small_case, monkeypatch):
+    """The network's matches give a confident 180 deg flip: the FPFH seed disagrees, the
+    rigid warm-up prefers it, and the result says so (source fpfh, disagreement fpfh)."""
+    import v2r.amortized.register as reg
+    from v2r.amortized.checkpoint import load_network
+    from v2r.amortized.settings import AmortizedSettings
+    from v2r.pipeline import load_pipeline
+    from v2r.rigid import RigidSettings, rigid_seed
+    from v2r.rigid.prosac import rotation_angle_deg
+
+    from conftest import small_tto
+
+    def fake(case, settings, seed=0, matches=None):
+        return _flipped_seed(case, settings) if matches is not None else rigid_seed(case, settings, seed)
+
+    monkeypatch.setattr(reg, "rigid_seed", fake)
+    tto = small_tto(load_pipeline("amortized").tto)
+    s = reg.network_seed(small_case, load_network(None), AmortizedSettings(), RigidSettings(), 0, tto)
+    assert s.check["source"] == "fpfh" and s.check["disagreement"] == "fpfh", s.check
+    assert s.check["agree"] is False and s.check["rotation_between_deg"] > 90
+    assert s.check["warmup_losses"]["fpfh"] < s.check["warmup_losses"]["network"]
+    assert rotation_angle_deg(s.transform.rotation, small_case.gt.transform.rotation) < 10.0
+    assert not s.low_confidence and "fpfh_seed" in s.network_timings
+    # Without the check the flip would pass silently: what the check exists to prevent.
+    off = reg.network_seed(small_case, load_network(None), AmortizedSettings(check_seed=False), RigidSettings(), 0, tto)
+    assert off.check["source"] == "network" and rotation_angle_deg(off.transform.rotation,
+                                                                   small_case.gt.transform.rotation) > 90
+    assert not off.low_confidence
+
+
+@pytest.mark.slow
+def test_an_unresolved_disagreement_is_flagged_low_confidence(small_case):
+    """Two seeds far apart that the warm-up cannot tell apart (a margin that makes any
+    ranking ambiguous): the better is kept, the result is low-confidence and says why."""
+    from dataclasses import replace as dc_replace
+
+    from v2r.amortized.register import check_against_fpfh
+    from v2r.amortized.settings import AmortizedSettings
+    from v2r.pipeline import load_pipeline
+    from v2r.rigid import RigidSettings, rigid_seed
+
+    from conftest import small_tto
+
+    fpfh = rigid_seed(small_case, RigidSettings(), 0)
+    flipped = _flipped_seed(small_case, RigidSettings())
+    tto = small_tto(load_pipeline("amortized").tto, candidate_margin=1e6)
+    chosen, rec = check_against_fpfh(small_case, flipped, fpfh, AmortizedSettings(), tto, 0)
+    assert rec["disagreement"] == "unresolved" and rec["source"] == "fpfh", rec
+    assert chosen.low_confidence and "fit the views about equally" in chosen.reasons[-1]
+    # agreement: no warm-up at all, the network's seed stands
+    near = dc_replace(fpfh, transform=fpfh.transform)
+    chosen, rec = check_against_fpfh(small_case, near, fpfh, AmortizedSettings(), tto, 0)
+    assert rec["agree"] and rec["source"] == "network" and "warmup_losses" not in rec and chosen is near

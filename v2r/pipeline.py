@@ -32,6 +32,7 @@ from .peers import CPDSettings
 from .resources import shipped_dir
 from .settings_check import read_toml, section_from_dict
 from .tto import TTOSettings
+from .tto.start import choose_start  # noqa: F401  (the TTO start; also v2r.pipeline.choose_start)
 
 PIPELINES_DIR = shipped_dir("pipelines")
 
@@ -128,44 +129,6 @@ def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
     return dataclasses.replace(fit, doubts=doubts, warnings=fit.warnings + doubts)
 
 
-def choose_start(case, seed_result: RigidSeed, s, seed: int = 0):
-    """The start pose of the fit: the rigid seed's winner, or another of its candidates that
-    the data prefer.
-
-    Up to ``s.candidates`` candidates at least ``s.candidate_deg`` apart in rotation each get
-    the fit's rigid warm-up (silhouettes with the ignore logic, robust surface distance and
-    per-view depth consistency: the fit's own objective, without the deformation); the lowest
-    final loss wins. When the runner-up comes within ``s.candidate_margin`` (relative) of it,
-    the choice is doubtful and said so. Returns (pose, JSON-ready record, doubts).
-    """
-    from .rigid.prosac import rotation_angle_deg
-    from .tto import fit_tto
-
-    kept = []
-    for c in seed_result.candidates or ():
-        if len(kept) >= s.candidates:
-            break
-        if all(rotation_angle_deg(c.transform.rotation, k.transform.rotation) >= s.candidate_deg for k in kept):
-            kept.append(c)
-    if len(kept) <= 1:
-        return seed_result.transform, {"candidates_tried": 1, "chosen": 0}, ()
-    probe = dataclasses.replace(s, iters=0)
-    losses = []
-    for c in kept:
-        r = fit_tto(case, c.transform, probe, seed)
-        losses.append(min(p["total"] for p in r.curve) if r.curve else float("inf"))
-    order = np.argsort(losses, kind="stable")
-    best, second = int(order[0]), int(order[1])
-    record = {"candidates_tried": len(kept), "chosen": best, "warmup_losses": [float(x) for x in losses],
-              "rotation_from_seed_deg": [float(rotation_angle_deg(c.transform.rotation, kept[0].transform.rotation))
-                                         for c in kept]}
-    doubts = ()
-    if losses[second] <= losses[best] * (1.0 + s.candidate_margin):
-        doubts = (f"ambiguous start: candidate poses {record['rotation_from_seed_deg'][second]:.0f} deg apart fit the "
-                  f"views about equally (loss {losses[best]:.4g} vs {losses[second]:.4g})",)
-    return kept[best].transform, record, doubts
-
-
 def _tto_progress(progress):
     """fit_tto's progress(iteration, total, loss) as a pipeline Progress bar."""
 
@@ -202,10 +165,11 @@ def _amortized_network(settings: PipelineSettings):
 
 
 def _seed_amortized(case, settings: PipelineSettings, seed: int) -> RigidSeed:
-    """The network's matches through the rigid seed's PROSAC + ICP (a NetworkSeed)."""
+    """The network's matches through the rigid seed's PROSAC + ICP, checked against the FPFH
+    seed (a NetworkSeed)."""
     from .amortized.register import network_seed
 
-    return network_seed(case, _amortized_network(settings), settings.amortized, settings.rigid, seed)
+    return network_seed(case, _amortized_network(settings), settings.amortized, settings.rigid, seed, settings.tto)
 
 
 def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float) -> dict:
@@ -216,6 +180,7 @@ def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float
             "network_matches": int(len(conf)),
             "match_confidence_median": float(np.median(conf)) if len(conf) else None,
             "fallback": bool(getattr(seed_result, "fallback", False)),
+            "seed": getattr(seed_result, "check", {}),
             "timings_s": {**seed_result.network_timings, "field": fit_seconds}}
 
 

@@ -20,7 +20,13 @@ class AmortizedSettings:
     by its low confidence). fallback: when the seed from the network's matches has low
     confidence (:attr:`v2r.rigid.RigidSeed.low_confidence`), the FPFH seed is computed too
     and taken if it is confident (``extra.amortized.fallback`` says so); the network's
-    field then works from that pose. The short TTO of ``amortized+tto`` is the pipeline's
+    field then works from that pose. check_seed: the FPFH seed is computed for every case
+    and compared with the network's (:func:`v2r.amortized.register.network_seed`): within
+    ``agree_deg`` of rotation they agree; beyond it the TTO's rigid warm-up
+    (:func:`v2r.tto.start.rank_poses`, the pipeline's ``[tto]`` settings) keeps the one the
+    data prefer, and when neither is clearly better (within ``[tto] candidate_margin``) the
+    result is low-confidence (``extra.amortized.seed`` says which). The short TTO of
+    ``amortized+tto`` is the pipeline's
     ``[tto]`` section (``pipelines/amortized-tto.toml``: the default ``tto`` pipeline's,
     with fewer iterations).
     """
@@ -30,10 +36,12 @@ class AmortizedSettings:
     max_matches: int = 1000
     dustbin: bool = True
     fallback: bool = True
+    check_seed: bool = True
+    agree_deg: float = 5.0
 
     # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
     RANGES = {
-        "min_confidence": "[0, 1]", "max_matches": "[3, inf)"
+        "min_confidence": "[0, 1]", "max_matches": "[3, inf)", "agree_deg": "[0, 180]"
     }
 
     def __post_init__(self):

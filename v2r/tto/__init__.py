@@ -43,11 +43,12 @@ __getattr__, __dir__ = lazy_attributes(__name__, {
     "surface_samples": "problem", "even_surface_samples": "problem", "elastic_settings": "problem",
     "SURFACE_SAMPLES": "problem", "sample_normals": "problem", "robust_valid": "problem",
     "dilate_mask": "problem",
+    "rank_poses": "start", "PoseRanking": "start", "choose_start": "start",
     "RigidRefinement": "parts", "DepthCalibration": "parts", "Deformation": "parts",
     "axis_angle_to_matrix": "parts", "to_camera": "parts", "sparse_torch": "parts",
 })
 
 __all__ = ["TTOSettings", "DEFORMATIONS", "DATA_TERMS", "DEPTH_SCALES", "SILHOUETTES", "POSE_FROM",
            "POSE_PRIOR_FROM", "fit_tto", "TTOResult", "Problem", "ViewTarget", "prepare_views", "view_terms",
-           "surface_samples", "even_surface_samples", "elastic_settings", "SURFACE_SAMPLES", "sample_normals", "robust_valid", "dilate_mask", "RigidRefinement",
+           "surface_samples", "even_surface_samples", "elastic_settings", "SURFACE_SAMPLES", "sample_normals", "robust_valid", "dilate_mask", "rank_poses", "PoseRanking", "choose_start", "RigidRefinement",
            "DepthCalibration", "Deformation", "axis_angle_to_matrix", "to_camera", "sparse_torch"]

@@ -1,0 +1,78 @@
+"""Which pose the data prefer: candidate poses scored by the TTO's own rigid warm-up.
+
+:func:`rank_poses` gives each pose the fit's rigid warm-up (``fit_tto`` with no joint
+iterations: silhouettes with the ignore logic, robust surface distance of the observed
+clouds to the posed model, per-view depth consistency — the fit's own objective without
+the deformation) and ranks them by the lowest loss reached; a runner-up within
+``candidate_margin`` (relative) of the best makes the ranking ambiguous. It is the one
+scorer of poses: :func:`choose_start` (the TTO's start among the rigid seed's candidates)
+and the amortized modes' check of the network's seed against the FPFH seed
+(:func:`v2r.amortized.register.network_seed`) both use it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+
+from ..transform import Similarity
+from .settings import TTOSettings
+
+
+class PoseRanking(NamedTuple):
+    """losses: the warm-up's lowest loss per pose (given order); best, second: indices of the
+    lowest and the runner-up; ambiguous: the runner-up within the margin of the best."""
+
+    losses: list[float]
+    best: int
+    second: int
+    ambiguous: bool
+
+
+def rank_poses(case, poses: list[Similarity], s: TTOSettings, seed: int = 0) -> PoseRanking:
+    """Rank two or more poses preop → world by the rigid warm-up of ``s`` (see the module doc)."""
+    from .fit import fit_tto
+
+    if len(poses) < 2:
+        raise ValueError("rank_poses needs at least two poses")
+    probe = dataclasses.replace(s, iters=0)
+    losses = []
+    for pose in poses:
+        r = fit_tto(case, pose, probe, seed)
+        losses.append(min(p["total"] for p in r.curve) if r.curve else float("inf"))
+    order = np.argsort(losses, kind="stable")
+    best, second = int(order[0]), int(order[1])
+    return PoseRanking([float(x) for x in losses], best, second,
+                       bool(losses[second] <= losses[best] * (1.0 + s.candidate_margin)))
+
+
+def choose_start(case, seed_result, s: TTOSettings, seed: int = 0):
+    """The start pose of the fit: the rigid seed's winner, or another of its candidates that
+    the data prefer.
+
+    Up to ``s.candidates`` candidates at least ``s.candidate_deg`` apart in rotation are
+    ranked by :func:`rank_poses`; the lowest final loss wins. When the ranking is ambiguous
+    the choice is doubtful and said so. Returns (pose, JSON-ready record, doubts).
+    """
+    from ..rigid.prosac import rotation_angle_deg
+
+    kept = []
+    for c in seed_result.candidates or ():
+        if len(kept) >= s.candidates:
+            break
+        if all(rotation_angle_deg(c.transform.rotation, k.transform.rotation) >= s.candidate_deg for k in kept):
+            kept.append(c)
+    if len(kept) <= 1:
+        return seed_result.transform, {"candidates_tried": 1, "chosen": 0}, ()
+    rank = rank_poses(case, [c.transform for c in kept], s, seed)
+    losses, best, second = rank.losses, rank.best, rank.second
+    record = {"candidates_tried": len(kept), "chosen": best, "warmup_losses": losses,
+              "rotation_from_seed_deg": [float(rotation_angle_deg(c.transform.rotation, kept[0].transform.rotation))
+                                         for c in kept]}
+    doubts = ()
+    if rank.ambiguous:
+        doubts = (f"ambiguous start: candidate poses {record['rotation_from_seed_deg'][second]:.0f} deg apart fit the "
+                  f"views about equally (loss {losses[best]:.4g} vs {losses[second]:.4g})",)
+    return kept[best].transform, record, doubts

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from v2r.bench import find_cases
 from v2r.cli import app
-from v2r.compare import CompareSettings, compare
+from v2r.compare import CompareSettings, compare, seed_source, summarise
 
 from conftest import ROOT
 
@@ -35,6 +35,11 @@ def test_compare_all_methods_in_process(small_case_dir, tmp_path):
         assert row["seconds"] > 0 and row["peak_rss_mb"] > 0
     table = (out / "table.md").read_text()
     assert "| amortized+tto |" in table and "TRE unseen mean" in table and "gross" in table
+    # where each seed came from: the FPFH seed for tto; on this small case the network's
+    # seed is doubtful, so the amortized modes fall back to FPFH and say so
+    assert [row["seed_source"] for row in rows] == ["fpfh", "fallback", "fallback"]
+    assert "| seed |" in table and "| amortized | fallback |" in table and "fallback 1" in table
+    assert all(row["seed_tre_mean_mm"] >= 0 for row in rows)
     assert json.loads((out / "results.json").read_text())["summary"]["tto"]["n"] == 1
 
 
@@ -49,6 +54,23 @@ def test_compare_isolated_run_and_cli(small_case_dir, tmp_path):
     res = CliRunner().invoke(app, ["compare", str(small_case_dir), "--methods", "tto,magic", "--out",
                                    str(tmp_path / "x")])
     assert res.exit_code == 2 and "magic" in res.output and not (tmp_path / "x").exists()
+
+
+def test_seed_source_names_what_the_network_contributed():
+    check = {"source": "network", "checked": True, "agree": True, "disagreement": None}
+    assert seed_source({}) == "fpfh"
+    assert seed_source({"amortized": {"seed": check}}) == "agree"
+    assert seed_source({"amortized": {"seed": {**check, "checked": False, "agree": None}}}) == "network"
+    assert seed_source({"amortized": {"seed": {**check, "source": "fallback"}}}) == "fallback"
+    for who in ("network", "fpfh", "unresolved"):
+        assert seed_source({"amortized": {"seed": {**check, "agree": False, "disagreement": who}}}) == f"disagree→{who}"
+    assert seed_source({"amortized": {"fallback": True}}) == "fallback"  # a result from before the check
+    rows = [{"method": "amortized", "seed_source": "agree", "rre_deg": 150.0, "low_confidence": False},
+            {"method": "amortized", "seed_source": "disagree→fpfh", "rre_deg": 2.0, "low_confidence": False},
+            {"method": "amortized", "seed_source": "agree", "rre_deg": 40.0, "low_confidence": True}]
+    d = summarise(rows, ["amortized"])["amortized"]
+    assert d["seed_sources"] == {"agree": 2, "disagree→fpfh": 1}
+    assert d["gross_failures"] == 2 and d["unflagged_gross_failures"] == 1
 
 
 def test_find_cases(small_case_dir, tmp_path):

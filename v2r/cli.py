@@ -457,7 +457,7 @@ def compare(
     cases_dir: Path = typer.Argument(..., help="a folder of cases (sub-folders with case.json), or one case"),
     out: Optional[Path] = typer.Option(None, help="output folder (default CASES_DIR/v2r-compare)"),
     methods: str = typer.Option("tto,amortized,amortized+tto", help="comma-separated: tto, amortized, "
-                                                                     "amortized+tto"),
+                                                                     "amortized+tto, rigid (the FPFH seed alone)"),
     checkpoint: Optional[Path] = typer.Option(None, help="the amortized network (default: the shipped one)"),
     seed: int = typer.Option(0, callback=setting_range("compare:CompareSettings", "seed"), help="the registrations' seed"),
     threads: int = typer.Option(1, callback=setting_range("compare:CompareSettings", "threads"), help="torch threads per run"),

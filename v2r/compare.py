@@ -29,7 +29,8 @@ from .case import write_json
 from .errors import InputError
 from .jsonio import json_safe, write_json
 
-METHODS = ("tto", "amortized", "amortized+tto")
+METHODS = ("tto", "amortized", "amortized+tto", "rigid")
+DEFAULT_METHODS = ("tto", "amortized", "amortized+tto")
 # A registration whose rotation is this far off is a gross failure, whatever its Dice.
 GROSS_RRE_DEG = 10.0
 
@@ -47,11 +48,11 @@ FIGURES = (
 
 @dataclass(frozen=True)
 class CompareSettings:
-    """methods: which to run (of METHODS). seed: the registrations' seed. checkpoint: the
+    """methods: which to run (of METHODS; ``rigid`` is the FPFH rigid seed alone). seed: the registrations' seed. checkpoint: the
     amortized network ("" = the shipped one). threads: torch threads in each run. isolate:
     one fresh process per (case, method) (honest seconds and memory) or all in this one."""
 
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[str, ...] = DEFAULT_METHODS
     seed: int = 0
     checkpoint: str = ""
     threads: int = 1
@@ -88,10 +89,12 @@ def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", thr
 
     torch.set_num_threads(threads)
     case = load_case(case_dir)
-    if method != "tto":  # the network is loaded once per deployment, not per case
+    if method.startswith("amortized"):  # the network is loaded once per deployment, not per case
         from .amortized.checkpoint import load_network
 
         load_network(checkpoint or None)
+    from .metrics import tre
+
     rss0 = _rss_mb()
     t = time.perf_counter()
     reg, settings = _registration(case, method, seed, checkpoint)
@@ -104,9 +107,31 @@ def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", thr
         if key in m:
             row[key] = m[key]
     row["gt_dice"] = m.get("gt_dice")
+    row["seed_source"] = seed_source(reg.extra)
+    if case.gt is not None:
+        # The TRE of the mode's own rigid pose: what its deformation adds is measured against it.
+        row["seed_tre_mean_mm"] = tre(reg.rigid_vertices, case.gt.deformed)["tre_mean_mm"]
     if reports_dir:
         row["report"] = write_run_outputs(reports_dir, case, reg, settings, seed)
     return row
+
+
+def seed_source(extra: dict) -> str:
+    """Where a registration's rigid seed came from, for a table: "fpfh" (the non-amortized
+    modes), "network" (the network's seed, unchecked), "agree" (the network's, the FPFH seed
+    within a few degrees), "fallback" (the FPFH seed: the network's was doubtful), or
+    "disagree→network" / "disagree→fpfh" / "disagree→unresolved" (the data settled a
+    disagreement, or could not; :func:`v2r.amortized.register.check_against_fpfh`)."""
+    rec = (extra.get("amortized") or {}).get("seed")
+    if "amortized" not in extra:
+        return "fpfh"
+    if not rec:  # a result written before the seed was checked
+        return "fallback" if extra["amortized"].get("fallback") else "network"
+    if rec.get("source") == "fallback":
+        return "fallback"
+    if rec.get("disagreement"):
+        return f"disagree→{rec['disagreement']}"
+    return "agree" if rec.get("checked") and rec.get("agree") else "network"
 
 
 @dataclass(frozen=True)
@@ -197,8 +222,10 @@ def write_compare_index(path: Path, rows: list[dict], settings: CompareSettings)
 
     from .html_report import report_link, write_index
 
-    head = ["case", "method", "Dice", "CD vis (mm)", "TRE mean (mm)", "TRE unseen (mm)", "RRE (°)", "s", "report"]
-    out = [[html.escape(r["case"]), html.escape(r["method"]), _fmt(r.get("dice"), 3),
+    head = ["case", "method", "seed", "Dice", "CD vis (mm)", "TRE mean (mm)", "TRE unseen (mm)", "RRE (°)", "s",
+            "report"]
+    out = [[html.escape(r["case"]), html.escape(r["method"]), html.escape(r.get("seed_source", "n/a")),
+            _fmt(r.get("dice"), 3),
             _fmt(r.get("chamfer_sym_visible_mm")), _fmt(r.get("tre_mean_mm")), _fmt(r.get("tre_unseen_mean_mm")),
             _fmt(r.get("rre_deg")), _fmt(r.get("seconds")), report_link(r["report"], "report") if r.get("report") else ""]
            for r in rows]
@@ -222,6 +249,13 @@ def summarise(rows: list[dict], methods) -> dict:
         rre = np.array([r.get("rre_deg", np.nan) for r in rs], dtype=float)
         d["gross_failures"] = int((rre > GROSS_RRE_DEG).sum())
         d["low_confidence"] = int(sum(bool(r.get("low_confidence")) for r in rs))
+        d["unflagged_gross_failures"] = int(sum(bool(r.get("rre_deg", 0) > GROSS_RRE_DEG and not r.get("low_confidence"))
+                                                for r in rs))
+        d["seed_sources"] = {k: sum(r.get("seed_source") == k for r in rs)
+                             for k in sorted({r.get("seed_source") for r in rs if r.get("seed_source")})}
+        v = np.array([r.get("seed_tre_mean_mm", np.nan) for r in rs], dtype=float)
+        d["seed_tre_mean_mm"] = {"mean": float(np.nanmean(v)) if np.isfinite(v).any() else float("nan"),
+                                 "median": float(np.nanmedian(v)) if np.isfinite(v).any() else float("nan")}
         out[m] = d
     return out
 
@@ -240,23 +274,32 @@ def _fmt(x, digits: int = 2) -> str:
 
 def markdown_table(summary: dict, rows: list[dict], settings: CompareSettings) -> str:
     """The summary (mean over cases, median in brackets) and every row, as Markdown."""
-    head = ["method", "n", "gross (RRE > 10°)"] + [f"{lab}{' (' + u + ')' if u else ''}" for _, lab, u in FIGURES]
+    head = (["method", "n", "gross (RRE > 10°)", "unflagged gross"]
+            + [f"{lab}{' (' + u + ')' if u else ''}" for _, lab, u in FIGURES] + ["seed's TRE mean (mm)", "seeds"])
     lines = [f"Mean over cases [median]; {'one process per run' if settings.isolate else 'one process for all runs'}"
              f", torch threads {settings.threads}, seed {settings.seed}. Dice is ray-cast; CD = Chamfer; "
              "TRE per vertex against gt/ (seen: vertices some view sees inside its mask).", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, d in summary.items():
-        cells = [m, str(d["n"]), str(d["gross_failures"])]
+        cells = [m, str(d["n"]), str(d["gross_failures"]), str(d["unflagged_gross_failures"])]
         for key, _, _ in FIGURES:
             digits = 3 if key == "dice" else 0 if key == "peak_rss_mb" else 2
             cells.append(f"{_fmt(d[key]['mean'], digits)} [{_fmt(d[key]['median'], digits)}]")
+        st = d["seed_tre_mean_mm"]
+        cells += [f"{_fmt(st['mean'])} [{_fmt(st['median'])}]",
+                  ", ".join(f"{k} {n}" for k, n in d["seed_sources"].items()) or "n/a"]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Per case:", "", "| case | method | Dice | CD vis (mm) | TRE mean (mm) | TRE p95 (mm) | "
-              "TRE unseen (mm) | RRE (°) | s | peak MB |", "|---|---|---|---|---|---|---|---|---|---|"]
+    lines += ["", "Per case (seed: where the rigid seed came from, `v2r.compare.seed_source`; low conf.: "
+              "the result is flagged low-confidence):", "",
+              "| case | method | seed | low conf. | Dice | CD vis (mm) | TRE mean (mm) | TRE p95 (mm) | "
+              "TRE unseen (mm) | seed's TRE (mm) | RRE (°) | s | peak MB |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['case']} | {r['method']} | {_fmt(r.get('dice'), 3)} | "
+        lines.append(f"| {r['case']} | {r['method']} | {r.get('seed_source', 'n/a')} | "
+                     f"{'yes' if r.get('low_confidence') else 'no'} | {_fmt(r.get('dice'), 3)} | "
                      f"{_fmt(r.get('chamfer_sym_visible_mm'))} | {_fmt(r.get('tre_mean_mm'))} | "
-                     f"{_fmt(r.get('tre_p95_mm'))} | {_fmt(r.get('tre_unseen_mean_mm'))} | {_fmt(r.get('rre_deg'))} | "
+                     f"{_fmt(r.get('tre_p95_mm'))} | {_fmt(r.get('tre_unseen_mean_mm'))} | "
+                     f"{_fmt(r.get('seed_tre_mean_mm'))} | {_fmt(r.get('rre_deg'))} | "
                      f"{_fmt(r.get('seconds'))} | {_fmt(r.get('peak_rss_mb'), 0)} |")
     return "\n".join(lines) + "\n"
 

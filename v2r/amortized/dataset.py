@@ -1,10 +1,20 @@
 """Training data: livers, the "patients" made from them, and the cached synthetic cases.
 
-With only a few real livers, each training liver is turned into several patients by a
-random anisotropic scaling and a smooth shape change (:func:`augment_liver`); every
-patient is one preop mesh. Patients are split, never cases: a validation patient's cases
-are all validation cases, and the test livers are not read at all (only hashed, to prove
-that no training mesh is one of them).
+With only a few real livers, each training liver is turned into several patients; every
+patient is one preop mesh. ``[data] augment`` picks how (:data:`AUGMENTERS`):
+
+- ``"smooth"``: a random anisotropic scaling and a smooth shape change of each training
+  liver (:func:`augment_liver`); the last ``val_patients_per_liver`` patients of each are
+  validation patients (a patient-level split: validation livers share a source);
+- ``"shapes"``: the shape-augmentation generator (:mod:`.shapes`: large smooth and
+  biomechanical morphs, interpolations between training livers, anisotropic scaling);
+  validation patients are made only from the ``role = "val"`` livers, never interpolated
+  with a training liver, so validation is on a liver never seen in any form (a split by
+  source liver, checked by :func:`.shapes.check_source_split`).
+
+Patients are split, never cases: a validation patient's cases are all validation cases,
+and the test livers are not read at all (only hashed, to prove that no training mesh is
+one of them).
 
 The cache (``cache_dir``) holds, per stage, one file or folder per case, written
 atomically and skipped when present, so an interrupted build resumes:
@@ -24,7 +34,7 @@ import hashlib
 import json
 import os
 import tempfile
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,12 +45,14 @@ from ..errors import InputError
 from ..synth import SynthSettings, smooth_deformation, synthesize
 from ..transform import rotation_from_axis_angle
 from .inputs import InputSettings, prepare_inputs
+from .shapes import ShapeSettings, check_source_split, generate_patients
 from .supervision import gt_correspondences
 
 
 @dataclass(frozen=True)
 class LiverSource:
-    """A real liver mesh: name, path, scale (file units -> mm), role ("train" or "test")."""
+    """A real liver mesh: name, path, scale (file units -> mm), role ("train", "val": the
+    validation liver of ``augment = "shapes"``, or "test": only hashed)."""
 
     name: str
     path: str
@@ -53,8 +65,8 @@ class LiverSource:
     }
 
     def __post_init__(self):
-        if self.role not in ("train", "test"):
-            raise ValueError(f"liver {self.name!r}: role must be 'train' or 'test', got {self.role!r}")
+        if self.role not in ("train", "val", "test"):
+            raise ValueError(f"liver {self.name!r}: role must be 'train', 'val' or 'test', got {self.role!r}")
 
     def load(self, root: Path | None = None) -> trimesh.Trimesh:
         p = Path(self.path)
@@ -65,16 +77,20 @@ class LiverSource:
 class DataSettings:
     """What the training cases are drawn from (section ``[data]`` of a training config).
 
+    augment: how patients are made, "smooth" or "shapes" (see the module doc).
     patients_per_liver: augmented patients per training liver, the liver itself included.
-    val_patients_per_liver: of those, how many are held out for validation (the last ones).
-    anisotropy: scale factors along three random orthogonal axes drawn in [1 − a, 1 + a].
-    shape_mm: (low, high) maximum displacement of a patient's smooth shape change.
+    val_patients_per_liver: "smooth": of those, how many are held out for validation (the
+    last ones); "shapes": patients per validation liver, the liver itself included.
+    anisotropy ("smooth"): scale factors along three random orthogonal axes drawn in
+    [1 − a, 1 + a]. shape_mm ("smooth"): (low, high) maximum displacement of a patient's
+    smooth shape change. shapes: the generator's settings (``[data.shapes]``).
     stage1_cases / stage2_cases: cases per training patient; val_cases: per validation
     patient and stage. stage1_deformed: fraction of stage-1 cases with a smooth
     deformation (the matcher must cope with one). width, height: image size of the cases.
     seed: the data's own seed.
     """
 
+    augment: str = "smooth"
     patients_per_liver: int = 12
     val_patients_per_liver: int = 2
     anisotropy: float = 0.12
@@ -86,6 +102,7 @@ class DataSettings:
     width: int = 480
     height: int = 270
     seed: int = 0
+    shapes: ShapeSettings = field(default_factory=ShapeSettings)
     # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
     RANGES = {
         "patients_per_liver": "[1, inf)", "val_patients_per_liver": "[0, inf)", "anisotropy": "[0, 1)",
@@ -94,15 +111,21 @@ class DataSettings:
         "seed": "[0, 4294967295]"
     }
 
+    def __post_init__(self):
+        if self.augment not in AUGMENTERS:
+            raise ValueError(f"augment must be one of {', '.join(AUGMENTERS)}, got {self.augment!r}")
+
 
 @dataclass(frozen=True, eq=False)
 class Patient:
-    """One training or validation preop mesh. base: the real liver it was made from."""
+    """One training or validation preop mesh. base: the real liver it was made from;
+    sources: every real liver it was made from (two for an interpolation)."""
 
     name: str
     base: str
     mesh: trimesh.Trimesh
     validation: bool
+    sources: tuple[str, ...] = ()
 
 
 def mesh_hash(mesh: trimesh.Trimesh) -> str:
@@ -128,17 +151,43 @@ def augment_liver(mesh: trimesh.Trimesh, rng: np.random.Generator, anisotropy: f
     return trimesh.Trimesh(v, np.asarray(mesh.faces), process=False)
 
 
-def make_patients(livers: list[tuple[str, trimesh.Trimesh]], s: DataSettings) -> list[Patient]:
+def _smooth_patients(livers, val_livers, s: DataSettings) -> list[Patient]:
     """``patients_per_liver`` patients per training liver (the first is the liver itself);
     the last ``val_patients_per_liver`` of each are validation patients."""
+    if val_livers:
+        raise InputError(None, 'a liver with role = "val" needs [data] augment = "shapes"')
     out = []
     for li, (name, mesh) in enumerate(livers):
         rng = np.random.default_rng([s.seed, li])
         for k in range(s.patients_per_liver):
             m = mesh if k == 0 else augment_liver(mesh, rng, s.anisotropy, s.shape_mm)
             val = k >= s.patients_per_liver - s.val_patients_per_liver
-            out.append(Patient(f"{name}-{k:02d}", name, m, val))
+            out.append(Patient(f"{name}-{k:02d}", name, m, val, (name,)))
     return out
+
+
+def _shape_patients(livers, val_livers, s: DataSettings) -> list[Patient]:
+    """Training patients from the training livers (morphs and interpolations), validation
+    patients from the validation livers alone (morphs, no interpolation) (:mod:`.shapes`)."""
+    if not val_livers:
+        raise InputError(None, '[data] augment = "shapes" validates on a liver with role = "val"; none is listed')
+    train = generate_patients(livers, s.patients_per_liver, s.shapes, np.random.default_rng([s.seed, 1]))
+    val = generate_patients(val_livers, s.val_patients_per_liver, s.shapes, np.random.default_rng([s.seed, 2]),
+                            interpolate=False)
+    check_source_split(train, {n for n, _ in val_livers})
+    return ([Patient(p.name, p.sources[0], p.mesh, False, p.sources) for p in train]
+            + [Patient(p.name, p.sources[0], p.mesh, True, p.sources) for p in val])
+
+
+# [data] augment -> patients(training livers, validation livers, settings)
+AUGMENTERS = {"smooth": _smooth_patients, "shapes": _shape_patients}
+
+
+def make_patients(livers: list[tuple[str, trimesh.Trimesh]], s: DataSettings,
+                  val_livers: list[tuple[str, trimesh.Trimesh]] = ()) -> list[Patient]:
+    """The patients of a run (``s.augment``; see the module doc). livers / val_livers:
+    (name, mesh in mm) of the training / validation livers."""
+    return AUGMENTERS[s.augment](list(livers), list(val_livers), s)
 
 
 def synth_settings(s: DataSettings, deform: str) -> SynthSettings:
@@ -229,7 +278,7 @@ def build_cache(folder: Path, patients: list[Patient], s: DataSettings, inputs: 
 
 def cache_key(livers: list[tuple[str, str]], s: DataSettings, inputs: InputSettings, radii: tuple[float, float]) -> str:
     """Identity of a cache: the training livers' hashes and every setting the cases depend on."""
-    d = {"livers": livers, "data": s.__dict__, "inputs": inputs.__dict__, "radii": radii, "format": 1}
+    d = {"livers": livers, "data": asdict(s), "inputs": asdict(inputs), "radii": radii, "format": 1}
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
 
 

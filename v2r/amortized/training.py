@@ -171,21 +171,24 @@ class TrainingData:
 
 def prepare_data(s: TrainSettings, cache_root: Path, progress: Progress | None = None) -> TrainingData:
     """Load the training livers, check the split, build (or reuse) the case cache."""
-    train = [(lv.name, lv.load()) for lv in s.livers if lv.role == "train"]
-    test = [(lv.name, lv.load()) for lv in s.livers if lv.role == "test"]
+    train, val, test = ([(lv.name, lv.load()) for lv in s.livers if lv.role == role]
+                        for role in ("train", "val", "test"))
     if not train:
         raise InputError(None, "the training config lists no training liver (role = \"train\")")
-    check_split(train, test)
-    patients = make_patients(train, s.data)
-    key = cache_key([(n, mesh_hash(m)) for n, m in train], s.data, s.network.inputs,
+    check_split(train, test + val)
+    check_split(val, test)
+    patients = make_patients(train, s.data, val)
+    key = cache_key([(n, mesh_hash(m)) for n, m in train + val], s.data, s.network.inputs,
                     (s.pos_radius_voxels, s.neg_radius_voxels))
     cache = Path(cache_root) / key
     cb = None if progress is None else (lambda done, total, name: progress("cache", done, total, {"case": name}))
     paths = build_cache(cache, patients, s.data, s.network.inputs, s.pos_radius_voxels, s.neg_radius_voxels, cb)
     split = {"train_livers": [{"name": n, "hash": mesh_hash(m)} for n, m in train],
+             "validation_livers": [{"name": n, "hash": mesh_hash(m)} for n, m in val],
              "test_livers": [{"name": n, "hash": mesh_hash(m)} for n, m in test],
              "train_patients": [p.name for p in patients if not p.validation],
-             "validation_patients": [p.name for p in patients if p.validation]}
+             "validation_patients": [p.name for p in patients if p.validation],
+             "patient_sources": {p.name: list(p.sources) for p in patients}}
     return TrainingData([_stage1_sample(p) for p in paths["stage1"]], paths["stage1-val"], paths["stage2"],
                         paths["stage2-val"], split, cache)
 
@@ -291,7 +294,7 @@ def stage2_objectives(net: Vis2RegNet, paths: list, s: TrainSettings, progress: 
     objs, skipped = [], []
     for i, p in enumerate(paths):
         case = load_case_without_gt(p)
-        rs = network_seed(case, net, AmortizedSettings(), RigidSettings(), s.seed)
+        rs = network_seed(case, net, AmortizedSettings(), RigidSettings(), s.seed, s.objective)
         if rs.low_confidence and s.stage2_skip_doubtful:
             skipped.append(Path(p).name)
         else:

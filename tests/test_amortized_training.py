@@ -90,6 +90,10 @@ def test_tiny_run_and_exact_resume(tmp_path, one_thread):
     assert {r["phase"] for r in h if r["stage"] == 2 and "phase" in r} == {"rigid", "joint"}
     summary = json.loads((tmp_path / "a" / "train.json").read_text())
     assert summary["torch_threads"] == 1 and summary["seconds"]["stage1"] > 0
+    val = summary["validation"]  # the validation curve, both stages
+    assert [r["step"] for r in val if r["stage"] == 1] == [3, 6] and all("val_precision" in r for r in val[:2])
+    assert any("seed_val_loss" in r for r in val) and all(set(r) <= {"stage", "step"} | {
+        k for k in r if k.startswith(("val_", "seed_val_"))} for r in val)
     # the cached cases of stage 2 hold no ground truth
     stage2 = next(cache.iterdir()) / "stage2"
     assert all(not (c / "gt").exists() for c in stage2.iterdir())

@@ -14,7 +14,8 @@ Everything is seeded; with one torch thread a run is bit-reproducible, and a run
 from a checkpoint continues exactly where it stopped (data order, optimizer and schedule
 state). The output folder holds ``checkpoint.pt`` (the full training state),
 ``model.pt`` (the final network, what ``v2r register --checkpoint`` takes),
-``curves.png``, ``curves.csv`` and ``train.json`` (settings, split, wall times, load).
+``curves.png``, ``curves.csv`` and ``train.json`` (settings, split, wall times, load, the
+validation curve).
 """
 
 from __future__ import annotations
@@ -373,7 +374,8 @@ def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = 
     summary = {"settings": s.to_dict(), "split": data.split, "seconds": state.seconds,
                "load_average_start": load_start, "load_average_end": os.getloadavg(),
                "torch_threads": torch.get_num_threads(), "cache": str(data.cache),
-               "final": {k: v for k, v in (state.history[-1] if state.history else {}).items()}}
+               "final": {k: v for k, v in (state.history[-1] if state.history else {}).items()},
+               "validation": validation_curve(state.history)}
     with open(out / "train.json", "w") as f:
         json.dump(summary, f, indent=2, default=float)
         f.write("\n")
@@ -472,6 +474,14 @@ class _ZeroField:
 
 
 # ---------------------------------------------------------------- curves
+
+def validation_curve(history: list) -> list[dict]:
+    """The validation rows of a run's history (stage, step and the ``val_*`` / ``seed_val_*``
+    figures): on the validation patients, with ``augment = "shapes"`` a liver never seen in
+    training in any form."""
+    return [{k: v for k, v in r.items() if k in ("stage", "step") or k.startswith(("val_", "seed_val_"))}
+            for r in history if any(k.startswith(("val_", "seed_val_")) for k in r)]
+
 
 def write_curves_csv(history: list, path: Path) -> None:
     keys = sorted({k for row in history for k in row}, key=lambda k: (k not in ("stage", "step"), k))

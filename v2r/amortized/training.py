@@ -14,7 +14,8 @@ Everything is seeded; with one torch thread a run is bit-reproducible, and a run
 from a checkpoint continues exactly where it stopped (data order, optimizer and schedule
 state). The output folder holds ``checkpoint.pt`` (the full training state),
 ``model.pt`` (the final network, what ``v2r register --checkpoint`` takes),
-``curves.png``, ``curves.csv`` and ``train.json`` (settings, split, wall times, load).
+``curves.png``, ``curves.csv`` and ``train.json`` (settings, split, wall times, load, the
+validation curve).
 """
 
 from __future__ import annotations
@@ -171,21 +172,24 @@ class TrainingData:
 
 def prepare_data(s: TrainSettings, cache_root: Path, progress: Progress | None = None) -> TrainingData:
     """Load the training livers, check the split, build (or reuse) the case cache."""
-    train = [(lv.name, lv.load()) for lv in s.livers if lv.role == "train"]
-    test = [(lv.name, lv.load()) for lv in s.livers if lv.role == "test"]
+    train, val, test = ([(lv.name, lv.load()) for lv in s.livers if lv.role == role]
+                        for role in ("train", "val", "test"))
     if not train:
         raise InputError(None, "the training config lists no training liver (role = \"train\")")
-    check_split(train, test)
-    patients = make_patients(train, s.data)
-    key = cache_key([(n, mesh_hash(m)) for n, m in train], s.data, s.network.inputs,
+    check_split(train, test + val)
+    check_split(val, test)
+    patients = make_patients(train, s.data, val)
+    key = cache_key([(n, mesh_hash(m)) for n, m in train + val], s.data, s.network.inputs,
                     (s.pos_radius_voxels, s.neg_radius_voxels))
     cache = Path(cache_root) / key
     cb = None if progress is None else (lambda done, total, name: progress("cache", done, total, {"case": name}))
     paths = build_cache(cache, patients, s.data, s.network.inputs, s.pos_radius_voxels, s.neg_radius_voxels, cb)
     split = {"train_livers": [{"name": n, "hash": mesh_hash(m)} for n, m in train],
+             "validation_livers": [{"name": n, "hash": mesh_hash(m)} for n, m in val],
              "test_livers": [{"name": n, "hash": mesh_hash(m)} for n, m in test],
              "train_patients": [p.name for p in patients if not p.validation],
-             "validation_patients": [p.name for p in patients if p.validation]}
+             "validation_patients": [p.name for p in patients if p.validation],
+             "patient_sources": {p.name: list(p.sources) for p in patients}}
     return TrainingData([_stage1_sample(p) for p in paths["stage1"]], paths["stage1-val"], paths["stage2"],
                         paths["stage2-val"], split, cache)
 
@@ -291,7 +295,7 @@ def stage2_objectives(net: Vis2RegNet, paths: list, s: TrainSettings, progress: 
     objs, skipped = [], []
     for i, p in enumerate(paths):
         case = load_case_without_gt(p)
-        rs = network_seed(case, net, AmortizedSettings(), RigidSettings(), s.seed)
+        rs = network_seed(case, net, AmortizedSettings(), RigidSettings(), s.seed, s.objective)
         if rs.low_confidence and s.stage2_skip_doubtful:
             skipped.append(Path(p).name)
         else:
@@ -370,7 +374,8 @@ def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = 
     summary = {"settings": s.to_dict(), "split": data.split, "seconds": state.seconds,
                "load_average_start": load_start, "load_average_end": os.getloadavg(),
                "torch_threads": torch.get_num_threads(), "cache": str(data.cache),
-               "final": {k: v for k, v in (state.history[-1] if state.history else {}).items()}}
+               "final": {k: v for k, v in (state.history[-1] if state.history else {}).items()},
+               "validation": validation_curve(state.history)}
     with open(out / "train.json", "w") as f:
         json.dump(summary, f, indent=2, default=float)
         f.write("\n")
@@ -469,6 +474,14 @@ class _ZeroField:
 
 
 # ---------------------------------------------------------------- curves
+
+def validation_curve(history: list) -> list[dict]:
+    """The validation rows of a run's history (stage, step and the ``val_*`` / ``seed_val_*``
+    figures): on the validation patients, with ``augment = "shapes"`` a liver never seen in
+    training in any form."""
+    return [{k: v for k, v in r.items() if k in ("stage", "step") or k.startswith(("val_", "seed_val_"))}
+            for r in history if any(k.startswith(("val_", "seed_val_")) for k in r)]
+
 
 def write_curves_csv(history: list, path: Path) -> None:
     keys = sorted({k for row in history for k in row}, key=lambda k: (k not in ("stage", "step"), k))

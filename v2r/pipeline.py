@@ -216,7 +216,8 @@ def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result,
 
     r = refine_with_tto(case, _amortized_network(settings), seed_result, settings.tto, seed,
                         _tto_progress(progress))
-    return _tto_fit(r, {"amortized": _amortized_extra(settings, seed_result, 0.0)})
+    fit = _tto_fit(r, {"amortized": _amortized_extra(settings, seed_result, 0.0)})
+    return _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, seed)
 
 
 # mode -> fit(case, settings, seed, rigid seed, progress) -> Fit

@@ -111,7 +111,8 @@ def test_prepare_then_register_reuses_it_and_rebuilds_a_corrupt_entry(small_case
         return json.loads((out / "result.json").read_text())
 
     first = register(tmp_path / "a")
-    assert first["extra"]["cache"] == {"dir": str(store), "items": {n: "hit" for n in names}}
+    # the outputs' volume mesh is reused too, and said so
+    assert first["extra"]["cache"] == {"dir": str(store), "items": {n: "hit" for n in names | {"volume-mesh"}}}
     (elastic,) = store.glob("elastic-*.npz")
     elastic.write_bytes(elastic.read_bytes()[: len(elastic.read_bytes()) // 2])
     second = register(tmp_path / "b")

@@ -294,7 +294,8 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
         reg = run(case, settings, seed, progress, init=init)
     reg.extra["device"] = str(device)
     reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores"}
-    result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
+    with patient_cache.use(store):
+        result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
     progress.close()
     for w in reg.warnings:
         typer.echo(f"warning: {w}", err=True)

@@ -154,7 +154,12 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     result = result_dict(case, registration, settings, seed)
     faces = np.asarray(case.preop.faces)
     vertices = np.asarray(case.preop.vertices, dtype=np.float64)
-    volume = VolumeDeformation.build(vertices, faces, registration.transform, registration.displacement_at)
+    from . import cache
+
+    with cache.recording() as record:  # its tet mesh comes from the patient cache too
+        volume = VolumeDeformation.build(vertices, faces, registration.transform, registration.displacement_at)
+    if isinstance(result.get("extra", {}).get("cache"), dict):
+        result["extra"]["cache"]["items"] = {**result["extra"]["cache"].get("items", {}), **record}
     surface = volume.warp(vertices)
     gap = float(np.linalg.norm(surface.points - registration.warped_vertices, axis=1).max())
     if gap > OUTSIDE_WARN_MM:

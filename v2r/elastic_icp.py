@@ -17,8 +17,8 @@ Why a separate stage, and why the pose stays fixed by default: a rigid motion co
 elastic energy nothing, so when the pose is free it takes up the seen patch's local rotation
 and the unseen liver is left undeformed (measured in ``docs/tto.md``: from the true pose a
 free pose drifts 1-9°). Each step is one sparse symmetric positive-definite solve; the
-correspondences are re-found after every step, like ICP. Lengths in mm. numpy and scipy
-only (no torch).
+correspondences are re-found after every step, like ICP. Lengths in mm. The solve is
+numpy and scipy; the module imports without torch, so ``pipeline.py`` can hold its settings.
 """
 
 from __future__ import annotations
@@ -77,8 +77,8 @@ class ElasticICPResult:
     """transform: the pose (unchanged: the stage does not move it). u: (n, 3) node
     displacements, preop frame, mm. displacement: (V, 3) Δ at the preop vertices, mm.
     warped: (V, 3) ``transform(x + Δ)``, world mm. depth_corrections: per view the
-    {scale, tilt_x, tilt_y} applied to its depth (the TTO's ``depth_corrections`` format). rms_mm: the point-to-plane RMS of the
-    matched points before each step. iterations, seconds. displacement_at: a function
+    {scale, tilt_x, tilt_y} applied to its depth (the TTO's ``depth_corrections`` format).
+    rms_mm: the point-to-plane RMS of the matched points before each step. iterations, seconds. displacement_at: a function
     (N, 3) preop points mm -> (N, 3) Δ mm, inside the volume too (P1 in the tet mesh)."""
 
     transform: Similarity

@@ -1,6 +1,6 @@
 """v2r.amortized.shapes: the shape-augmentation generator and its split by source liver.
 
-On the shipped test meshes only (cases/ and tests/data), never on ../shared.
+On the meshes shipped in the repository only (cases/ and tests/data).
 """
 
 from __future__ import annotations

@@ -145,7 +145,6 @@ def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, se
                                extra={**fit.extra, "elastic_icp": e.to_json()})
 
 
-
 def _tto_progress(progress):
     """fit_tto's progress(iteration, total, loss) as a pipeline Progress bar."""
 

@@ -100,3 +100,45 @@ def test_the_same_case_gives_the_same_fit(fem_case):
     a = elastic_icp(fem_case, gt.transform, ElasticICPSettings(iters=2))
     b = elastic_icp(fem_case, gt.transform, ElasticICPSettings(iters=2))
     assert np.array_equal(a.u, b.u) and a.depth_corrections == b.depth_corrections
+
+
+def _turned(tf, centre, degrees: float):
+    """``tf`` turned by ``degrees`` about the x axis through the posed liver's centre."""
+    from v2r.transform import Similarity, rotation_from_axis_angle
+
+    r = rotation_from_axis_angle(np.radians(degrees) * np.array([1.0, 0.0, 0.0]))
+    c = tf.apply(centre[None])[0]
+    return Similarity(tf.scale, r @ tf.rotation, r @ (tf.translation - c) + c)
+
+
+def test_a_moving_pose_takes_out_a_rotated_start_that_a_held_pose_keeps(fem_case):
+    """From the true pose turned 4° (exact clouds), ``pose = "prior"`` with the default prior
+    (translation across the views held weakly, rotation free) turns the pose back and ends
+    closer to the truth than the held pose, whose Δ cannot rotate the liver; Δ itself keeps no
+    rigid part."""
+    from v2r.field import rigid_part
+    from v2r.rigid.prosac import rotation_angle_deg
+
+    case, gt = clean_views(fem_case), fem_case.gt
+    start = _turned(gt.transform, case.preop.vertices.mean(0), 4.0)
+    held = elastic_icp(case, start, ElasticICPSettings(iters=8))
+    moved = elastic_icp(case, start, ElasticICPSettings(iters=8, pose="prior"), anchor=start)
+    assert held.transform is start and held.moved_deg == 0.0
+    assert rotation_angle_deg(moved.transform.rotation, gt.transform.rotation) < 2.0, moved.moved_deg
+    assert mean_tre(case, moved.warped) < mean_tre(case, held.warped) - 0.5
+    t, omega, _ = rigid_part(torch.as_tensor(moved.displacement),
+                             torch.as_tensor(case.preop.vertices, dtype=torch.float64))
+    scale = float(np.abs(moved.displacement).max())
+    assert float(t.norm()) < 1e-3 * scale and float(omega.norm()) * 100.0 < 1e-2 * scale, (t, omega)
+
+
+def test_a_strong_pose_prior_keeps_the_pose_at_its_anchor(fem_case):
+    """The same turned start with a prior of σ 1° and 1 mm at full data weight, centred on the
+    start: the pose stays within a fraction of it, so the prior, not the data, decides."""
+    case, gt = clean_views(fem_case), fem_case.gt
+    start = _turned(gt.transform, case.preop.vertices.mean(0), 4.0)
+    s = ElasticICPSettings(iters=8, pose="prior", pose_prior_weight=1.0, pose_prior_deg=1.0, pose_prior_mm=1.0,
+                           pose_prior_axial_mm=1.0)
+    r = elastic_icp(case, start, s, anchor=start)
+    free = elastic_icp(case, start, ElasticICPSettings(iters=8, pose="prior"), anchor=start)
+    assert r.moved_deg < 0.25 * free.moved_deg and r.moved_mm < 0.5, (r.moved_deg, r.moved_mm, free.moved_deg)

@@ -72,14 +72,12 @@ def fem_case(liver_mesh, small_settings):
 
 @pytest.mark.slow
 def test_from_the_true_pose_a_small_fem_case_gets_no_more_than_a_little_worse(fem_case):
-    """The shipped default, started exactly at the true rigid pose (``v2r bench --init truth``).
-    The issue asks for no case worse than the true pose by more than 0.5 mm of mean surface
-    TRE; this case misses it: the TTO's pose drifts from the truth and elastic ICP at the
-    drifted pose ends 0.57 mm worse (2.13 -> 2.70 mm; the SIREN default before it ended at
-    2.61, elastic ICP at the true pose itself at 2.64: the case's depth bias of 1.6-2.8 %
-    is taken up as deformation). The test holds it to 0.6 mm, so a larger drift fails, and
-    docs/tto.md carries the miss. The subsurface targets are mapped through the volume
-    deformation (1.38 -> 2.11 mm) and bounded loosely."""
+    """The shipped default, started exactly at the true rigid pose (``v2r bench --init truth``),
+    ends no more than the issue's 0.5 mm of mean surface TRE worse than the true pose (measured:
+    2.13 -> 2.42 mm; the whole-TTO default before it, `tto-joint`, ended at 2.63: the case's
+    depth bias of 1.6-2.8 % is taken up as deformation and, with the pose moving, a little of
+    the seen patch's motion as pose). The subsurface targets are mapped through the volume
+    deformation and bounded loosely."""
     from v2r.deformation import VolumeDeformation
     from v2r.metrics import target_tre
 
@@ -88,7 +86,7 @@ def test_from_the_true_pose_a_small_fem_case_gets_no_more_than_a_little_worse(fe
     start = evaluate(fem_case, fem_case.gt.transform.apply(fem_case.preop.vertices), fem_case.gt.transform)
     reg = register(fem_case, s, 0, rigid=(truth, 0.0))
     end = evaluate(fem_case, reg.warped_vertices, reg.transform)
-    assert end["tre_mean_mm"] <= start["tre_mean_mm"] + 0.6, (start["tre_mean_mm"], end["tre_mean_mm"])
+    assert end["tre_mean_mm"] <= start["tre_mean_mm"] + 0.5, (start["tre_mean_mm"], end["tre_mean_mm"])
     gt, faces = fem_case.gt, fem_case.preop.faces
     t0 = target_tre(gt.transform.apply(gt.targets), gt.targets_deformed)
     vd = VolumeDeformation.build(fem_case.preop.vertices, faces, reg.transform, reg.displacement_at)

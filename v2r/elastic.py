@@ -429,6 +429,21 @@ def rigid_rows(model: ElasticModel) -> sp.csr_matrix:
     return sp.csr_matrix(g / np.linalg.norm(g, axis=1, keepdims=True))
 
 
+def rigid_basis(model: ElasticModel) -> np.ndarray:
+    """B (3n, 6), node-major: the node displacement ``τ + ω × (x − c)`` of a small rigid
+    motion p = (τ mm, ω rad), c the centroid :func:`rigid_rows` measures about (so
+    G B is invertible and a displacement splits into B p plus a part with G u = 0)."""
+    c = (model.interp @ model.nodes).mean(0)
+    r = model.nodes - c
+    b = np.zeros((model.n_nodes, 3, 6))
+    b[:, :, :3] = np.eye(3)
+    # ω × r = −[r]× ω
+    b[:, 0, 4], b[:, 0, 5] = r[:, 2], -r[:, 1]
+    b[:, 1, 3], b[:, 1, 5] = -r[:, 2], r[:, 0]
+    b[:, 2, 3], b[:, 2, 4] = r[:, 1], -r[:, 0]
+    return b.reshape(-1, 6)
+
+
 def _spd_factor(a: sp.spmatrix):
     """SuperLU of a symmetric positive definite matrix: symmetric mode on a minimum-degree
     order of A + Aᵀ, no pivoting (2-3x less fill than the default COLAMD here)."""
@@ -436,16 +451,27 @@ def _spd_factor(a: sp.spmatrix):
                           options={"SymmetricMode": True})
 
 
-def solve_spd(a: sp.spmatrix, b: np.ndarray, g: sp.spmatrix | None = None, d: np.ndarray | None = None) -> np.ndarray:
-    """u of min ½ uᵀ a u − bᵀ u, a SPD, optionally subject to a few rows g u = d (Schur
-    complement on the one factorisation: r + 1 solves for r rows)."""
+def spd_solver(a: sp.spmatrix, g: sp.spmatrix | None = None):
+    """The solver of min ½ xᵀ a x − bᵀ x, a SPD, optionally subject to a few rows g x = d:
+    one factorisation, then ``solve(b (N,) or (N, k), d=None)`` for any right-hand sides
+    (Schur complement on the factor: r + 1 solves for r rows)."""
     lu = _spd_factor(a)
-    u = lu.solve(b)
     if g is None:
-        return u
+        return lambda b, d=None: lu.solve(b)
     ag = lu.solve(np.asarray(g.T.todense()))  # (N, r)
-    lam = np.linalg.solve(np.asarray(g @ ag), g @ u - d)
-    return u - ag @ lam
+    schur = np.asarray(g @ ag)
+
+    def solve(b: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        x = lu.solve(b)
+        r = g @ x if d is None else g @ x - (d if x.ndim == 1 else d[:, None])
+        return x - ag @ np.linalg.solve(schur, r)
+    return solve
+
+
+def solve_spd(a: sp.spmatrix, b: np.ndarray, g: sp.spmatrix | None = None, d: np.ndarray | None = None) -> np.ndarray:
+    """u of min ½ uᵀ a u − bᵀ u, a SPD, optionally subject to a few rows g u = d
+    (:func:`spd_solver` for one right-hand side)."""
+    return spd_solver(a, g)(b, d)
 
 
 def _kkt(a: sp.spmatrix, b: np.ndarray, c: sp.spmatrix, d: np.ndarray) -> np.ndarray:

@@ -1,10 +1,11 @@
 """Elastic ICP: the deformation of the seen liver carried into the unseen one by the
 linear-elastic model, solved by Gauss-Newton on the observed clouds (issue 12).
 
-The pose comes from the fit before it (the TTO's silhouettes and clouds); this stage then
-finds the node displacements ``u`` of :class:`v2r.elastic.ElasticModel` that minimise
+The pose and the per-view depth corrections come from the fit before it (the TTO's rigid
+warm-up in the default pipeline: silhouettes and clouds); this stage then finds the node
+displacements ``u`` of :class:`v2r.elastic.ElasticModel` that minimise
 
-    ½ uᵀ K u  +  ½ β k0 Σ_i ρ( n_i · (y_i − q_i) )
+    ½ uᵀ K u  +  ½ β k0 Σ_i ρ( n_i · (y_i − q_i) )  [ + ½ λ β k0 m |p − p₀|²_P ]
 
 over the observed points q_i of every view (with the fit's per-view depth corrections),
 each against its nearest front-facing model point y_i = T(x_i + (S u)_i) with outward
@@ -13,12 +14,16 @@ diagonal of K and β the data stiffness relative to it. The displacement's rigid
 the preop vertices is held at zero (the convention of the ground truth and of
 :func:`v2r.elastic.elastic_solve`), so the pose alone carries rigid motion.
 
-Why a separate stage, and why the pose stays fixed by default: a rigid motion costs the
-elastic energy nothing, so when the pose is free it takes up the seen patch's local rotation
-and the unseen liver is left undeformed (measured in ``docs/tto.md``: from the true pose a
-free pose drifts 1-9°). Each step is one sparse symmetric positive-definite solve; the
-correspondences are re-found after every step, like ICP. Lengths in mm. The solve is
-numpy and scipy; the module imports without torch, so ``pipeline.py`` can hold its settings.
+The pose. ``pose = "held"`` keeps it where the fit before left it. ``pose = "prior"`` moves
+it too (the bracket above): a small rigid motion p of the liver is solved with ``u`` in each
+step, under a prior centred on the start pose p₀ (the seed, or ``--init``) with precision P
+(:func:`pose_prior_matrix`; m matched points). A rigid motion costs the elastic energy
+nothing, so with no prior at all the pose takes up the seen patch's own motion; the default
+prior holds only the translation across the lines of sight, weakly, and leaves the rotation
+and the depth direction (where a depth bias moves the liver) to the data (measured in
+``docs/tto.md``). Each step is one sparse symmetric positive-definite factorisation; the
+correspondences are re-found after every step, like ICP. Lengths in mm. The solve is numpy
+and scipy; the module imports without torch, so ``pipeline.py`` can hold its settings.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import numpy as np
 from .transform import Similarity
 
 DEPTH_FROM = ("fit", "none")
+POSES = ("held", "prior")
 
 
 @dataclass(frozen=True)
@@ -49,6 +55,11 @@ class ElasticICPSettings:
     and tilt, consistent with the pose it found with them) or as given ("none"). The clouds
     alone cannot tell a depth scale from a push of the seen surface along the line of sight
     (docs/tto.md), so this stage does not estimate it again.
+    pose: "held" (the pose of the fit before stays) or "prior" (it moves with the
+    deformation, under a prior centred on the start pose). pose_prior_weight: λ, the prior's
+    weight relative to the matched points' total data weight. pose_prior_deg: σ of the
+    rotation; pose_prior_mm, pose_prior_axial_mm: σ of the translation across and along the
+    views' mean line of sight, mm (any σ = 0: that part is free).
     """
 
     iters: int = 0
@@ -60,21 +71,30 @@ class ElasticICPSettings:
     samples: int = 6000
     obs_points: int = 3000
     depth_from: str = "fit"
+    pose: str = "held"
+    pose_prior_weight: float = 1e-3
+    pose_prior_deg: float = 0.0
+    pose_prior_mm: float = 3.0
+    pose_prior_axial_mm: float = 0.0
 
     RANGES = {
         "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
         "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)", "samples": "[16, inf)",
-        "obs_points": "[1, inf)",
+        "obs_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
+        "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)",
     }
 
     def __post_init__(self):
         if self.depth_from not in DEPTH_FROM:
             raise ValueError(f"depth_from {self.depth_from!r} is not one of {', '.join(DEPTH_FROM)}")
+        if self.pose not in POSES:
+            raise ValueError(f"pose {self.pose!r} is not one of {', '.join(POSES)}")
 
 
 @dataclass(frozen=True, eq=False)
 class ElasticICPResult:
-    """transform: the pose (unchanged: the stage does not move it). u: (n, 3) node
+    """transform: the pose at the end (the given one with ``pose = "held"``); moved_deg,
+    moved_mm: how far it moved, rotation and translation of the posed preop centroid. u: (n, 3) node
     displacements, preop frame, mm. displacement: (V, 3) Δ at the preop vertices, mm.
     warped: (V, 3) ``transform(x + Δ)``, world mm. depth_corrections: per view the
     {scale, tilt_x, tilt_y} applied to its depth (the TTO's ``depth_corrections`` format).
@@ -90,9 +110,12 @@ class ElasticICPResult:
     iterations: int = 0
     seconds: float = 0.0
     displacement_at: object = None
+    moved_deg: float = 0.0
+    moved_mm: float = 0.0
 
     def to_json(self) -> dict:
         return {"iterations": self.iterations, "seconds": self.seconds, "depth_corrections": self.depth_corrections,
+                "pose_moved_deg": self.moved_deg, "pose_moved_mm": self.moved_mm,
                 "rms_mm": [float(r) for r in self.rms_mm],
                 "max_displacement_mm": float(np.linalg.norm(self.displacement, axis=1).max()),
                 "mean_displacement_mm": float(np.linalg.norm(self.displacement, axis=1).mean())}
@@ -152,13 +175,63 @@ def correspondences(y: np.ndarray, normals: np.ndarray, rays, factors, max_dista
     return np.concatenate(idx), np.concatenate(pts)
 
 
+def pose_prior_matrix(case, transform: Similarity, centre: np.ndarray, s: ElasticICPSettings) -> np.ndarray:
+    """(6, 6) precision of the pose prior on a small rigid motion p = (τ mm, ω rad) applied in
+    the preop frame about ``centre`` before ``transform``: the rotation σ = ``pose_prior_deg``;
+    the translation seen in the world split across and along the mean line of sight of the
+    views (σ = ``pose_prior_mm`` and ``pose_prior_axial_mm``); σ = 0: that part is free.
+    Unscaled: the caller multiplies it by the data's weight."""
+    c_world = transform.apply(centre[None])[0]
+    los = np.zeros(3)
+    for v in case.views:
+        r, t = v.camera.camera_from_world[:3, :3], v.camera.camera_from_world[:3, 3]
+        d = c_world - (-r.T @ t)
+        los += d / np.linalg.norm(d)
+    los /= np.linalg.norm(los)
+    along = np.outer(los, los)
+    w = np.zeros((3, 3))
+    if s.pose_prior_mm > 0:
+        w += (np.eye(3) - along) / s.pose_prior_mm ** 2
+    if s.pose_prior_axial_mm > 0:
+        w += along / s.pose_prior_axial_mm ** 2
+    sr = transform.scale * transform.rotation
+    p = np.zeros((6, 6))
+    p[:3, :3] = sr.T @ w @ sr
+    if s.pose_prior_deg > 0:
+        p[3:, 3:] = np.eye(3) / np.radians(s.pose_prior_deg) ** 2
+    return p
+
+
+def rigid_offset(anchor: Similarity, transform: Similarity, centre: np.ndarray) -> np.ndarray:
+    """p = (τ mm, ω rad) of ``transform`` relative to ``anchor``, as a motion in the preop
+    frame about ``centre`` (the anchor taken at ``transform``'s scale, about the posed centre)."""
+    from scipy.spatial.transform import Rotation
+
+    a = Similarity(transform.scale, anchor.rotation,
+                   anchor.apply(centre[None])[0] - transform.scale * anchor.rotation @ centre)
+    m = a.inverse().compose(transform)
+    return np.concatenate([m.apply(centre[None])[0] - centre, Rotation.from_matrix(m.rotation).as_rotvec()])
+
+
+def small_motion(p: np.ndarray, centre: np.ndarray) -> Similarity:
+    """The rigid motion ``x ↦ R(ω)(x − c) + c + τ`` of p = (τ mm, ω rad) about ``centre``."""
+    from .transform import rotation_from_axis_angle
+
+    r = rotation_from_axis_angle(p[3:])
+    return Similarity(1.0, r, centre + p[:3] - r @ centre)
+
+
 def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth_corrections=None,
-                seed: int = 0) -> ElasticICPResult:
+                seed: int = 0, anchor: Similarity | None = None) -> ElasticICPResult:
     """Fit the elastic model's node displacements to ``case``'s clouds at the pose ``transform``.
 
     transform: preop -> world similarity (the fit's pose). depth_corrections: per view
     {scale, tilt_x, tilt_y} of the observed depth (the TTO's ``depth_corrections``), applied
     with ``depth_from = "fit"``; None = (1, 0, 0).
+    With ``pose = "prior"`` the pose moves too, under a prior centred on ``anchor`` (None:
+    ``transform``): each step solves for the rigid-free node displacements and a small rigid
+    motion together (:func:`pose_prior_matrix`, weighted by ``pose_prior_weight`` times the
+    matched points' total data weight).
     Deterministic: no randomness beyond ``seed``'s subsampling.
     """
     import scipy.sparse as sp
@@ -189,13 +262,20 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     # the small ridge gives modes nothing observes their least-norm value (elastic.RIDGE)
     a_const = (k + elastic.RIDGE * k0 * sp.identity(3 * n, format="csr")).tocsr()
     g = elastic.rigid_rows(model)
-    sr = transform.scale * transform.rotation
-    normals_w = ns @ transform.rotation.T
+    free_pose = s.pose == "prior"
+    if free_pose:
+        basis = elastic.rigid_basis(model)
+        centre = (model.interp @ model.nodes).mean(0)
+        anchor = transform if anchor is None else anchor
+        prior = pose_prior_matrix(case, anchor, centre, s)
+    pose = transform
     u = np.zeros((n, 3))
     rms = []
     it = 0
     for it in range(1, s.iters + 1):
-        y = transform.apply(xs + np.asarray(link @ u))
+        sr = pose.scale * pose.rotation
+        normals_w = ns @ pose.rotation.T
+        y = pose.apply(xs + np.asarray(link @ u))
         j, q = correspondences(y, normals_w, rays, factors, s.max_distance_mm)
         if len(j) == 0:
             it -= 1
@@ -210,9 +290,23 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         jac = elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ lj for c in range(3)], format="csr"), n)
         h = (a_const + jac.T @ sp.diags(w) @ jac).tocsr()
         grad = a_const @ u.reshape(-1) + jac.T @ (w * e)
-        du = elastic.solve_spd(h, -grad, g, np.zeros(6)).reshape(-1, 3)
+        solve = elastic.spd_solver(h, g)
+        if not free_pose:
+            du = solve(-grad, np.zeros(6)).reshape(-1, 3)
+            dp = np.zeros(6)
+        else:
+            # the step is d = du + B dp with G du = 0: du eliminated for each dp, then the
+            # 6 x 6 system of dp with the prior on the pose's offset from the anchor
+            pw = s.pose_prior_weight * s.data_stiffness * k0 * len(j) * prior
+            hb = h @ basis
+            z, zb = solve(-grad), solve(hb)
+            m6 = basis.T @ hb - hb.T @ zb + pw
+            rhs = -basis.T @ grad - hb.T @ z - pw @ rigid_offset(anchor, pose, centre)
+            dp = np.linalg.solve(m6 + 1e-12 * np.trace(m6) * np.eye(6), rhs)
+            du = (z - zb @ dp).reshape(-1, 3)
+            pose = pose.compose(small_motion(dp, centre))
         u = u + du
-        if np.abs(du).max() < s.tolerance_mm:
+        if max(np.abs(du).max(), np.abs(basis @ dp).max() if free_pose else 0.0) < s.tolerance_mm:
             break
     disp = model.surface_displacement(u)
 
@@ -221,5 +315,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         return np.asarray(elastic.surface_link(p, model.nodes, model.tets)[0] @ u)
 
     corrections = [{"scale": float(f[0]), "tilt_x": float(f[1]), "tilt_y": float(f[2])} for f in factors]
-    return ElasticICPResult(transform, u, disp, transform.apply(x + disp), corrections, rms, it,
-                            time.perf_counter() - t0, displacement_at)
+    moved = rigid_offset(transform, pose, x.mean(0))
+    return ElasticICPResult(pose, u, disp, pose.apply(x + disp), corrections, rms, it,
+                            time.perf_counter() - t0, displacement_at, float(np.degrees(np.linalg.norm(moved[3:]))),
+                            float(np.linalg.norm(pose.apply(x.mean(0)[None]) - transform.apply(x.mean(0)[None]))))

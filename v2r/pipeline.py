@@ -129,19 +129,20 @@ def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
     r = fit_tto(case, start, settings.tto, seed, _tto_progress(progress))
     fit = _tto_fit(r)
     fit.extra["tto"]["start"] = choice
-    fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, seed)
+    fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, start, seed)
     return dataclasses.replace(fit, doubts=doubts, warnings=fit.warnings + doubts)
 
 
-def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, seed: int) -> Fit:
-    """With ``[elastic_icp] iters > 0``: the fit's deformation replaced by elastic ICP's at
-    the fit's pose and depth scales (:mod:`v2r.elastic_icp`); otherwise ``fit`` unchanged."""
+def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, start: Similarity, seed: int) -> Fit:
+    """With ``[elastic_icp] iters > 0``: the fit's deformation replaced by elastic ICP's from
+    the fit's pose and depth scales (:mod:`v2r.elastic_icp`; with ``pose = "prior"`` the pose
+    moves too, under a prior centred on ``start``); otherwise ``fit`` unchanged."""
     if s.iters == 0:
         return fit
     from .elastic_icp import elastic_icp
 
-    e = elastic_icp(case, fit.transform, s, depth_corrections, seed)
-    return dataclasses.replace(fit, warped=e.warped, displacement_at=e.displacement_at,
+    e = elastic_icp(case, fit.transform, s, depth_corrections, seed, anchor=start)
+    return dataclasses.replace(fit, warped=e.warped, transform=e.transform, displacement_at=e.displacement_at,
                                extra={**fit.extra, "elastic_icp": e.to_json()})
 
 
@@ -216,7 +217,7 @@ def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result,
     r = refine_with_tto(case, _amortized_network(settings), seed_result, settings.tto, seed,
                         _tto_progress(progress))
     fit = _tto_fit(r, {"amortized": _amortized_extra(settings, seed_result, 0.0)})
-    return _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, seed)
+    return _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, seed_result.transform, seed)
 
 
 # mode -> fit(case, settings, seed, rigid seed, progress) -> Fit

@@ -113,7 +113,7 @@ def _turned(tf, centre, degrees: float):
 
 def test_a_moving_pose_takes_out_a_rotated_start_that_a_held_pose_keeps(fem_case):
     """From the true pose turned 4° (exact clouds), ``pose = "prior"`` with the default prior
-    (translation across the views held weakly, rotation free) turns the pose back and ends
+    (centred on that start, but weak: 1e-3 of the data's weight) turns the pose back and ends
     closer to the truth than the held pose, whose Δ cannot rotate the liver; Δ itself keeps no
     rigid part."""
     from v2r.field import rigid_part

@@ -15,6 +15,7 @@ from v2r.pipeline import choose_start, load_pipeline, register
 from v2r.rigid.prosac import rotation_angle_deg
 from v2r.rigid.seed import seed_from
 from v2r.transform import Similarity, read_transform, rotation_from_axis_angle
+from v2r.tto import fit_tto
 
 from conftest import CASES, cli_one_line_error, small_tto
 
@@ -74,10 +75,10 @@ def fem_case(liver_mesh, small_settings):
 def test_from_the_true_pose_a_small_fem_case_gets_no_more_than_a_little_worse(fem_case):
     """The shipped default, started exactly at the true rigid pose (``v2r bench --init truth``),
     ends no more than the issue's 0.5 mm of mean surface TRE worse than the true pose (measured:
-    2.13 -> 2.42 mm; the whole-TTO default before it, `tto-joint`, ended at 2.63: the case's
-    depth bias of 1.6-2.8 % is taken up as deformation and, with the pose moving, a little of
-    the seen patch's motion as pose). The subsurface targets are mapped through the volume
-    deformation and bounded loosely."""
+    2.13 -> 2.09 mm, better; the whole-TTO default before it, `tto-joint`, ended 0.50 mm
+    worse, at 2.63: its pose drifted and the case's depth bias of 1.6-2.8 % went into the
+    deformation). The subsurface targets are mapped through the volume deformation and bounded
+    loosely."""
     from v2r.deformation import VolumeDeformation
     from v2r.metrics import target_tre
 
@@ -108,10 +109,14 @@ def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(sm
     flipped = seed_from(small_case, _flipped(small_case.gt.transform, centre), s.rigid, refine=False)
     near = seed_from(small_case, perturbed(small_case.gt.transform, 3.0, 3.0), s.rigid, refine=False)
     seed = replace(flipped, candidates=(flipped.candidates[0], near.candidates[0]))
-    start, record, doubts = choose_start(small_case, seed, tto, 0)
+    start, record, doubts, warmup = choose_start(small_case, seed, tto, 0)
     assert record["candidates_tried"] == 2 and record["chosen"] == 1, record
     assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0
     assert not doubts
+    # the chosen pose's warm-up is handed on: the very fit a default (warm-up only) TTO would run
+    again = fit_tto(small_case, start, replace(tto, iters=0), 0)
+    assert np.allclose(warmup.transform.matrix(), again.transform.matrix(), atol=1e-6)
+    assert warmup.depth_corrections == again.depth_corrections
 
 
 def test_a_flipped_seed_with_no_alternative_is_flagged(small_case):

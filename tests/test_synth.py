@@ -4,7 +4,7 @@ from typer.testing import CliRunner
 
 from v2r.cli import app
 from v2r.metrics import dice, silhouette, surface_distances
-from v2r.synth import SynthSettings, smooth_deformation, synthesize
+from v2r.synth import smooth_deformation, synthesize
 from v2r.transform import umeyama
 
 from conftest import LIVER

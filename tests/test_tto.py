@@ -207,3 +207,25 @@ def test_register_cli_writes_the_tto_outputs_and_reports_divergence(small_case_d
     assert t["diverged"] and "diverged" in t["stopped"] and len(t["loss_curve"]) == t["iterations"] < 25
     assert any("diverged" in w for w in r["warnings"]) and "warning: TTO diverged" in res.output
     assert len(t["depth_corrections"]) == 3 and r["rigid_metrics"]["tre_mean_mm"] > 0
+
+
+def test_the_warmups_adam_takes_torch_adams_steps():
+    """RigidAdam (which spares the warm-up torch.optim's 2 s import of torch._dynamo) takes
+    the same steps as torch.optim.Adam with the same groups: a few tensors, two rates, one
+    of them never given a gradient."""
+    from v2r.tto.fit import RigidAdam
+
+    torch.manual_seed(0)
+    target = torch.randn(3)
+    made = []
+    for cls in (torch.optim.Adam, RigidAdam):
+        a, b, idle = torch.zeros(3, requires_grad=True), torch.zeros((), requires_grad=True), torch.zeros(2, requires_grad=True)
+        opt = cls([{"params": [a], "lr": 2e-2}, {"params": [b, idle], "lr": 0.3}])
+        for _ in range(25):
+            loss = ((a - target) ** 2).sum() + (b - 1.5) ** 4 + torch.sin(a).sum() * b
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        made.append(torch.cat([a.detach(), b.detach()[None], idle.detach()]))
+    assert torch.allclose(made[0], made[1], atol=1e-6), made
+    assert not torch.allclose(made[1][:4], torch.zeros(4))

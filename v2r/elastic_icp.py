@@ -19,8 +19,8 @@ it too (the bracket above): a small rigid motion p of the liver is solved with `
 step, under a prior centred on the start pose p₀ (the seed, or ``--init``) with precision P
 (:func:`pose_prior_matrix`; m matched points). A rigid motion costs the elastic energy
 nothing, so with no prior at all the pose takes up the seen patch's own motion; the default
-prior holds only the translation across the lines of sight, weakly, and leaves the rotation
-and the depth direction (where a depth bias moves the liver) to the data (measured in
+prior holds the rotation and the translation across the lines of sight, weakly, and leaves
+the depth direction (where a depth bias moves the liver) to the data (measured in
 ``docs/tto.md``). Each step is one sparse symmetric positive-definite factorisation; the
 correspondences are re-found after every step, like ICP. Lengths in mm. The solve is numpy
 and scipy; the module imports without torch, so ``pipeline.py`` can hold its settings.
@@ -73,7 +73,7 @@ class ElasticICPSettings:
     depth_from: str = "fit"
     pose: str = "held"
     pose_prior_weight: float = 1e-3
-    pose_prior_deg: float = 0.0
+    pose_prior_deg: float = 2.0
     pose_prior_mm: float = 3.0
     pose_prior_axial_mm: float = 0.0
 

@@ -125,12 +125,15 @@ def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
     candidate poses by the data (:func:`choose_start`)."""
     from .tto import fit_tto
 
-    start, choice, doubts = choose_start(case, seed_result, settings.tto, seed)
-    r = fit_tto(case, start, settings.tto, seed, _tto_progress(progress))
+    start = choose_start(case, seed_result, settings.tto, seed)
+    if start.warmup is not None and settings.tto.iters == 0:
+        r = start.warmup  # the ranking already ran this very fit
+    else:
+        r = fit_tto(case, start.pose, settings.tto, seed, _tto_progress(progress))
     fit = _tto_fit(r)
-    fit.extra["tto"]["start"] = choice
-    fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, start, seed)
-    return dataclasses.replace(fit, doubts=doubts, warnings=fit.warnings + doubts)
+    fit.extra["tto"]["start"] = start.record
+    fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, start.pose, seed)
+    return dataclasses.replace(fit, doubts=start.doubts, warnings=fit.warnings + start.doubts)
 
 
 def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, start: Similarity, seed: int) -> Fit:

@@ -6,8 +6,7 @@ and the settings give the same case every time. Lengths in mm.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 
 import numpy as np
 import trimesh

@@ -67,7 +67,7 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
     n_total = s.warmup_iters + s.iters
 
     # 1. rigid warm-up (and depth corrections)
-    opt = torch.optim.Adam(problem.rigid_groups())
+    opt = RigidAdam(problem.rigid_groups())
     for it in range(s.warmup_iters):
         total, terms, _, _ = problem.loss(False)
         if not torch.isfinite(total):
@@ -83,15 +83,18 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
     # 2. joint optimisation, keeping the best iterate
     if s.pose_prior_from == "warmup":
         problem.anchor_pose()
-    lr = s.lr_nodes if s.deformation == "nodes" else s.lr_field
-    field_params = list(problem.deform.parameters())
-    groups = [{"params": field_params, "lr": lr, "weight_decay": s.weight_decay}] + \
-        [dict(g, weight_decay=0.0) for g in problem.rigid_groups()]
-    opt = torch.optim.AdamW(groups)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(s.iters, 1))
-    best = (math.inf, _snapshot(*problem.modules), -1)
+    best = (math.inf, None, -1)
+    joint = s.iters if not diverged else 0
+    if joint:
+        lr = s.lr_nodes if s.deformation == "nodes" else s.lr_field
+        field_params = list(problem.deform.parameters())
+        groups = [{"params": field_params, "lr": lr, "weight_decay": s.weight_decay}] + \
+            [dict(g, weight_decay=0.0) for g in problem.rigid_groups()]
+        opt = torch.optim.AdamW(groups)
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(s.iters, 1))
+        best = (math.inf, _snapshot(*problem.modules), -1)
     smooth, best_smooth, since = None, math.inf, 0
-    for it in range(s.iters if not diverged else 0):
+    for it in range(joint):
         total, terms, delta, _ = problem.loss(True)
         dmax = float(delta.detach().norm(dim=1).max())
         if not torch.isfinite(total) or dmax > s.max_displacement_mm:
@@ -134,6 +137,38 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
     return TTOResult(problem.transform(), warped, displacement, curve, len(curve), stopped, diverged,
                      splat_dice, problem.depth.to_json(), time.perf_counter() - t_start,
                      problem.displacement_at)
+
+
+class RigidAdam:
+    """Adam with torch.optim.Adam's update and defaults (β = 0.9, 0.999; ε = 1e-8; no weight
+    decay) over the rigid warm-up's few small tensors. Why not torch.optim.Adam: an
+    optimizer's first construction imports torch._dynamo, about 2 s on a laptop CPU, longer
+    than the whole warm-up it drives (the default pipeline runs nothing else of torch.optim).
+    groups: [{"params": [tensor, ...], "lr": float}, ...] as torch.optim takes them."""
+
+    def __init__(self, groups: list[dict], betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        self.groups = [(list(g["params"]), float(g["lr"])) for g in groups]
+        self.betas, self.eps, self.steps = betas, eps, 0
+        self.moments = {id(p): (torch.zeros_like(p), torch.zeros_like(p)) for ps, _ in self.groups for p in ps}
+
+    def zero_grad(self) -> None:
+        for ps, _ in self.groups:
+            for p in ps:
+                p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.steps += 1
+        b1, b2 = self.betas
+        c1, c2 = 1.0 - b1 ** self.steps, math.sqrt(1.0 - b2 ** self.steps)
+        for ps, lr in self.groups:
+            for p in ps:
+                if p.grad is None:
+                    continue
+                m, v = self.moments[id(p)]
+                m.lerp_(p.grad, 1.0 - b1)
+                v.mul_(b2).addcmul_(p.grad, p.grad, value=1.0 - b2)
+                p.addcdiv_(m, (v.sqrt() / c2).add_(self.eps), value=-lr / c1)
 
 
 def _snapshot(*modules):

@@ -23,12 +23,25 @@ from .settings import TTOSettings
 
 class PoseRanking(NamedTuple):
     """losses: the warm-up's lowest loss per pose (given order); best, second: indices of the
-    lowest and the runner-up; ambiguous: the runner-up within the margin of the best."""
+    lowest and the runner-up; ambiguous: the runner-up within the margin of the best; fits:
+    the warm-ups themselves (:class:`v2r.tto.fit.TTOResult`, given order)."""
 
     losses: list[float]
     best: int
     second: int
     ambiguous: bool
+    fits: list
+
+
+class Start(NamedTuple):
+    """The fit's start (:func:`choose_start`): pose preop → world; record: JSON-ready;
+    doubts: reasons for low confidence; warmup: the chosen pose's rigid warm-up when the
+    candidates were ranked (a fit of ``iters = 0`` from ``pose``: the same result), else None."""
+
+    pose: Similarity
+    record: dict
+    doubts: tuple
+    warmup: object = None
 
 
 def rank_poses(case, poses: list[Similarity], s: TTOSettings, seed: int = 0) -> PoseRanking:
@@ -38,23 +51,21 @@ def rank_poses(case, poses: list[Similarity], s: TTOSettings, seed: int = 0) -> 
     if len(poses) < 2:
         raise ValueError("rank_poses needs at least two poses")
     probe = dataclasses.replace(s, iters=0)
-    losses = []
-    for pose in poses:
-        r = fit_tto(case, pose, probe, seed)
-        losses.append(min(p["total"] for p in r.curve) if r.curve else float("inf"))
+    fits = [fit_tto(case, pose, probe, seed) for pose in poses]
+    losses = [min(p["total"] for p in r.curve) if r.curve else float("inf") for r in fits]
     order = np.argsort(losses, kind="stable")
     best, second = int(order[0]), int(order[1])
     return PoseRanking([float(x) for x in losses], best, second,
-                       bool(losses[second] <= losses[best] * (1.0 + s.candidate_margin)))
+                       bool(losses[second] <= losses[best] * (1.0 + s.candidate_margin)), fits)
 
 
-def choose_start(case, seed_result, s: TTOSettings, seed: int = 0):
+def choose_start(case, seed_result, s: TTOSettings, seed: int = 0) -> Start:
     """The start pose of the fit: the rigid seed's winner, or another of its candidates that
     the data prefer.
 
     Up to ``s.candidates`` candidates at least ``s.candidate_deg`` apart in rotation are
     ranked by :func:`rank_poses`; the lowest final loss wins. When the ranking is ambiguous
-    the choice is doubtful and said so. Returns (pose, JSON-ready record, doubts).
+    the choice is doubtful and said so.
     """
     from ..rigid.prosac import rotation_angle_deg
 
@@ -65,7 +76,7 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0):
         if all(rotation_angle_deg(c.transform.rotation, k.transform.rotation) >= s.candidate_deg for k in kept):
             kept.append(c)
     if len(kept) <= 1:
-        return seed_result.transform, {"candidates_tried": 1, "chosen": 0}, ()
+        return Start(seed_result.transform, {"candidates_tried": 1, "chosen": 0}, ())
     rank = rank_poses(case, [c.transform for c in kept], s, seed)
     losses, best, second = rank.losses, rank.best, rank.second
     record = {"candidates_tried": len(kept), "chosen": best, "warmup_losses": losses,
@@ -75,4 +86,4 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0):
     if rank.ambiguous:
         doubts = (f"ambiguous start: candidate poses {record['rotation_from_seed_deg'][second]:.0f} deg apart fit the "
                   f"views about equally (loss {losses[best]:.4g} vs {losses[second]:.4g})",)
-    return kept[best].transform, record, doubts
+    return Start(kept[best].transform, record, doubts, rank.fits[best])

@@ -1,0 +1,161 @@
+"""The issue-12 sweep of elastic ICP's pose prior: each case's seed and TTO run once per
+start, then elastic ICP variants on that cache (about 1 s each instead of a whole bench run).
+
+    python -m benchmarks.elastic_pose stage CASES --out CACHE [--tto iters=0] [--limit 20]
+    python -m benchmarks.elastic_pose eval CACHE CASES --out sweep.csv 'free:pose=prior,pose_prior_deg=0,pose_prior_mm=0' ...
+    python -m benchmarks.elastic_pose summary sweep.csv
+
+stage: per case and start ("truth": exactly gt/transform.json; "seed": the default pipeline's
+rigid seed), the start the default's candidate ranking chooses and the TTO from it (the
+default's [tto] with ``--tto key=value,...`` changed), pickled. eval: a variant is
+``NAME:key=value,...`` of ``[elastic_icp]`` settings over the default's, plus ``from=tto|start|seed``
+(the pose elastic ICP starts from; default tto) and ``anchor=start|tto`` (the prior's centre;
+default start); ``iters=0`` scores the pose it would start from, undeformed. The variant
+``rigid0:iters=0,from=seed`` is the reference the summary needs (the seed, or the true pose).
+summary: the issue's ratios per variant, as ``benchmarks/accuracy.py`` prints them for bench
+runs (sound seed: RRE < 10°). One thread; lengths in mm, angles in degrees.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import pickle
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .accuracy import GROSS_DEG, TOLERANCE_MM
+
+REFERENCE = "rigid0"
+
+
+def _typed(settings, text: str) -> dict:
+    """``key=value,...`` -> fields of the dataclass ``settings``, typed as its own."""
+    kw = dict(kv.split("=", 1) for kv in text.split(",") if kv)
+    return {k: type(getattr(settings, k))(v) for k, v in kw.items()}
+
+
+def stage(cases: list[Path], out: Path, tto_changes: str) -> None:
+    import torch
+
+    from v2r.case import load_case
+    from v2r.pipeline import load_pipeline
+    from v2r.rigid import rigid_seed
+    from v2r.rigid.seed import seed_from
+    from v2r.tto import fit_tto
+    from v2r.tto.start import choose_start
+
+    torch.set_num_threads(1)
+    s = load_pipeline("tto")
+    s = dataclasses.replace(s, tto=dataclasses.replace(s.tto, **_typed(s.tto, tto_changes)))
+    out.mkdir(parents=True, exist_ok=True)
+    for cdir in cases:
+        case = load_case(cdir)
+        for kind in ("truth", "seed"):
+            f = out / f"{cdir.name}-{kind}.pkl"
+            if f.exists():
+                continue
+            s0 = (seed_from(case, case.gt.transform, s.rigid, refine=False, method="truth") if kind == "truth"
+                  else rigid_seed(case, s.rigid, 0))
+            start = choose_start(case, s0, s.tto, 0)
+            r = start.warmup if start.warmup is not None and s.tto.iters == 0 else fit_tto(case, start.pose, s.tto, 0)
+            rec = dict(case=cdir.name, start_kind=kind, seed=s0.transform, start=start.pose, tto=r.transform,
+                       depth=r.depth_corrections)
+            f.write_bytes(pickle.dumps(rec))
+            print(cdir.name, kind, flush=True)
+
+
+def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> None:
+    from v2r.case import load_case
+    from v2r.elastic_icp import elastic_icp
+    from v2r.pipeline import load_pipeline
+    from v2r.rigid.prosac import rotation_angle_deg
+
+    base = load_pipeline("tto").elastic_icp
+    rows = []
+    for f in sorted(cache.glob("*.pkl")):
+        rec = pickle.loads(f.read_bytes())
+        case = load_case(cases_dir / rec["case"])
+        x, gt = np.asarray(case.preop.vertices, dtype=np.float64), case.gt
+        for v in variants:
+            name, _, rest = v.partition(":")
+            kw = dict(kv.split("=", 1) for kv in rest.split(",") if kv)
+            pose0, anchor = rec[kw.pop("from", "tto")], rec[kw.pop("anchor", "start")]
+            s = dataclasses.replace(base, **_typed(base, ",".join(f"{k}={x_}" for k, x_ in kw.items())))
+            if s.iters == 0:
+                pose, warped, targets = pose0, pose0.apply(x), pose0.apply(gt.targets)
+            else:
+                e = elastic_icp(case, pose0, s, rec["depth"], 0, anchor=anchor)
+                pose, warped = e.transform, e.warped
+                targets = pose.apply(gt.targets + e.displacement_at(gt.targets))
+            c = x.mean(0)
+            rows.append(dict(case=rec["case"], start=rec["start_kind"], variant=name,
+                             tre=float(np.linalg.norm(warped - gt.deformed, axis=1).mean()),
+                             ttre=float(np.linalg.norm(targets - gt.targets_deformed, axis=1).mean()),
+                             rre=float(rotation_angle_deg(pose.rotation, gt.transform.rotation)),
+                             rte=float(np.linalg.norm(pose.apply(c[None]) - gt.transform.apply(c[None])))))
+            print(*list(rows[-1].values()), flush=True)
+    with open(out, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def summary(paths: list[Path]) -> str:
+    rows = [r for p in paths for r in csv.DictReader(open(p))]
+    get = {(r["case"], r["start"], r["variant"]): {k: float(r[k]) for k in ("tre", "ttre", "rre")} for r in rows}
+    cases = sorted({r["case"] for r in rows})
+
+    def ratio(v, start, cs, key):
+        return np.mean([get[(c, start, v)][key] for c in cs]) / np.mean([get[(c, start, REFERENCE)][key] for c in cs])
+
+    def worse(v, start, cs):
+        return sum(get[(c, start, v)]["tre"] > get[(c, start, REFERENCE)]["tre"] + TOLERANCE_MM for c in cs)
+
+    out = ["| variant | from truth: TRE / true pose | targets | worse > 0.5 mm | from seed (sound): TRE / seed "
+           "| targets | worse > 0.5 mm | gross repaired | all from seed: TRE |", "|---" * 9 + "|"]
+    for v in dict.fromkeys(r["variant"] for r in rows):
+        if v == REFERENCE:
+            continue
+        tc = [c for c in cases if (c, "truth", v) in get]
+        sc = [c for c in cases if (c, "seed", v) in get]
+        sound = [c for c in sc if get[(c, "seed", REFERENCE)]["rre"] < GROSS_DEG]
+        gross = [c for c in sc if c not in sound]
+        rep = sum(get[(c, "seed", v)]["rre"] < GROSS_DEG for c in gross)
+        out.append(f"| {v} | {ratio(v, 'truth', tc, 'tre'):.3f} | {ratio(v, 'truth', tc, 'ttre'):.3f} | "
+                   f"{worse(v, 'truth', tc)}/{len(tc)} | {ratio(v, 'seed', sound, 'tre'):.3f} | "
+                   f"{ratio(v, 'seed', sound, 'ttre'):.3f} | {worse(v, 'seed', sound)}/{len(sound)} | "
+                   f"{rep}/{len(gross)} | {np.mean([get[(c, 'seed', v)]['tre'] for c in sc]):.2f} |")
+    return "\n".join(out)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    a = sub.add_parser("stage")
+    a.add_argument("cases")
+    a.add_argument("--out", required=True)
+    a.add_argument("--tto", default="", help="changes to the default's [tto], key=value,...")
+    a.add_argument("--limit", type=int, default=20)
+    b = sub.add_parser("eval")
+    b.add_argument("cache")
+    b.add_argument("cases")
+    b.add_argument("--out", required=True)
+    b.add_argument("variants", nargs="+")
+    c = sub.add_parser("summary")
+    c.add_argument("csv", nargs="+")
+    args = ap.parse_args(argv)
+    if args.cmd == "stage":
+        cases = sorted(p for p in Path(args.cases).iterdir() if (p / "case.json").exists())[: args.limit]
+        stage(cases, Path(args.out), args.tto)
+    elif args.cmd == "eval":
+        evaluate(Path(args.cache), Path(args.cases), Path(args.out), args.variants)
+    else:
+        print(summary([Path(p) for p in args.csv]))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

@@ -142,3 +142,35 @@ def test_a_strong_pose_prior_keeps_the_pose_at_its_anchor(fem_case):
     r = elastic_icp(case, start, s, anchor=start)
     free = elastic_icp(case, start, ElasticICPSettings(iters=8, pose="prior"), anchor=start)
     assert r.moved_deg < 0.25 * free.moved_deg and r.moved_mm < 0.5, (r.moved_deg, r.moved_mm, free.moved_deg)
+
+
+def test_the_pose_prior_splits_about_the_views_line_of_sight():
+    """pose_prior_matrix: a turn about the views' mean line of sight costs (angle / σ_roll)², a
+    tilt across it (angle / σ)², a shift across it (mm / σ_mm)², and a shift along it nothing
+    (σ = 0: free) — each measured in the world, the matrix being in the preop frame."""
+    from v2r.case import load_case
+    from v2r.elastic_icp import pose_prior_matrix
+
+    case = load_case(CASES / "p2ilf-rigid")
+    pose = case.gt.transform
+    centre = case.preop.vertices.mean(0)
+    s = ElasticICPSettings(pose="prior", pose_prior_deg=2.0, pose_prior_roll_deg=5.0, pose_prior_mm=3.0,
+                           pose_prior_axial_mm=0.0)
+    p = pose_prior_matrix(case, pose, centre, s)
+    c = pose.apply(centre[None])[0]
+    eyes = [-v.camera.camera_from_world[:3, :3].T @ v.camera.camera_from_world[:3, 3] for v in case.views]
+    los = sum((c - e) / np.linalg.norm(c - e) for e in eyes)
+    los /= np.linalg.norm(los)
+    across = np.cross(los, [1.0, 0.0, 0.0])
+    across /= np.linalg.norm(across)
+    r, sr = pose.rotation, pose.scale * pose.rotation
+
+    def cost(tau_world, omega_world):  # a world motion expressed in the preop frame
+        q = np.concatenate([np.linalg.solve(sr, tau_world), r.T @ omega_world])
+        return float(q @ p @ q)
+
+    a = np.radians(1.0)
+    assert cost(np.zeros(3), a * los) == pytest.approx((1.0 / 5.0) ** 2, rel=1e-6)
+    assert cost(np.zeros(3), a * across) == pytest.approx((1.0 / 2.0) ** 2, rel=1e-6)
+    assert cost(1.5 * across, np.zeros(3)) == pytest.approx((1.5 / 3.0) ** 2, rel=1e-6)
+    assert cost(10.0 * los, np.zeros(3)) == pytest.approx(0.0, abs=1e-9)

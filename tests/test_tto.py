@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 import torch
 
-from v2r.case import View
 from v2r.metrics import evaluate
 from v2r.pipeline import load_pipeline, settings_to_dict
 from v2r.synth import synthesize

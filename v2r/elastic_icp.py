@@ -18,10 +18,11 @@ The pose. ``pose = "held"`` keeps it where the fit before left it. ``pose = "pri
 it too (the bracket above): a small rigid motion p of the liver is solved with ``u`` in each
 step, under a prior centred on the start pose p₀ (the seed, or ``--init``) with precision P
 (:func:`pose_prior_matrix`; m matched points). A rigid motion costs the elastic energy
-nothing, so with no prior at all the pose takes up the seen patch's own motion; the default
-prior holds the rotation and the translation across the lines of sight, weakly, and leaves
-the depth direction (where a depth bias moves the liver) to the data (measured in
-``docs/tto.md``). Each step is one sparse symmetric positive-definite factorisation; the
+nothing, so with no prior at all the pose takes up the seen patch's own motion. The default
+prior is weak and split about the views' mean line of sight: it holds a tilt out of the image
+(which the partial surface cannot tell from deformation) more than a turn in it (which the
+silhouettes show), holds a shift across it, and leaves the depth direction (where a depth
+bias moves the liver) to the data (measured in ``docs/tto.md``). Each step is one sparse symmetric positive-definite factorisation; the
 correspondences are re-found after every step, like ICP. Lengths in mm. The solve is numpy
 and scipy; the module imports without torch, so ``pipeline.py`` can hold its settings.
 """
@@ -57,9 +58,12 @@ class ElasticICPSettings:
     (docs/tto.md), so this stage does not estimate it again.
     pose: "held" (the pose of the fit before stays) or "prior" (it moves with the
     deformation, under a prior centred on the start pose). pose_prior_weight: λ, the prior's
-    weight relative to the matched points' total data weight. pose_prior_deg: σ of the
-    rotation; pose_prior_mm, pose_prior_axial_mm: σ of the translation across and along the
-    views' mean line of sight, mm (any σ = 0: that part is free).
+    weight relative to the matched points' total data weight. pose_prior_deg,
+    pose_prior_roll_deg: σ of the rotation about the axes across the views' mean line of
+    sight (a tilt out of the image, which the partial surface cannot tell from deformation)
+    and about it (a turn in the image, which the silhouettes and the seen outline show);
+    pose_prior_mm, pose_prior_axial_mm: σ of the translation across and along it, mm (any
+    σ = 0: that part is free).
     """
 
     iters: int = 0
@@ -74,6 +78,7 @@ class ElasticICPSettings:
     pose: str = "held"
     pose_prior_weight: float = 1e-3
     pose_prior_deg: float = 2.0
+    pose_prior_roll_deg: float = 4.0
     pose_prior_mm: float = 3.0
     pose_prior_axial_mm: float = 0.0
 
@@ -81,6 +86,7 @@ class ElasticICPSettings:
         "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
         "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)", "samples": "[16, inf)",
         "obs_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
+        "pose_prior_roll_deg": "[0, 180]",
         "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)",
     }
 
@@ -177,9 +183,10 @@ def correspondences(y: np.ndarray, normals: np.ndarray, rays, factors, max_dista
 
 def pose_prior_matrix(case, transform: Similarity, centre: np.ndarray, s: ElasticICPSettings) -> np.ndarray:
     """(6, 6) precision of the pose prior on a small rigid motion p = (τ mm, ω rad) applied in
-    the preop frame about ``centre`` before ``transform``: the rotation σ = ``pose_prior_deg``;
-    the translation seen in the world split across and along the mean line of sight of the
-    views (σ = ``pose_prior_mm`` and ``pose_prior_axial_mm``); σ = 0: that part is free.
+    the preop frame about ``centre`` before ``transform``, each part split across and along the
+    views' mean line of sight as seen in the world: the rotation about axes across it (σ =
+    ``pose_prior_deg``) and about it (``pose_prior_roll_deg``), the translation across it
+    (``pose_prior_mm``) and along it (``pose_prior_axial_mm``); σ = 0: that part is free.
     Unscaled: the caller multiplies it by the data's weight."""
     c_world = transform.apply(centre[None])[0]
     los = np.zeros(3)
@@ -188,18 +195,25 @@ def pose_prior_matrix(case, transform: Similarity, centre: np.ndarray, s: Elasti
         d = c_world - (-r.T @ t)
         los += d / np.linalg.norm(d)
     los /= np.linalg.norm(los)
-    along = np.outer(los, los)
-    w = np.zeros((3, 3))
-    if s.pose_prior_mm > 0:
-        w += (np.eye(3) - along) / s.pose_prior_mm ** 2
-    if s.pose_prior_axial_mm > 0:
-        w += along / s.pose_prior_axial_mm ** 2
     sr = transform.scale * transform.rotation
     p = np.zeros((6, 6))
-    p[:3, :3] = sr.T @ w @ sr
-    if s.pose_prior_deg > 0:
-        p[3:, 3:] = np.eye(3) / np.radians(s.pose_prior_deg) ** 2
+    # world-frame precisions split across / along the line of sight, carried to the preop frame
+    p[:3, :3] = sr.T @ _split(los, s.pose_prior_mm, s.pose_prior_axial_mm) @ sr
+    r = transform.rotation
+    p[3:, 3:] = r.T @ _split(los, np.radians(s.pose_prior_deg), np.radians(s.pose_prior_roll_deg)) @ r
     return p
+
+
+def _split(axis: np.ndarray, across: float, along: float) -> np.ndarray:
+    """(3, 3) precision with σ ``across`` perpendicular to the unit ``axis`` and ``along`` it
+    (σ = 0: no term)."""
+    on = np.outer(axis, axis)
+    w = np.zeros((3, 3))
+    if across > 0:
+        w += (np.eye(3) - on) / across ** 2
+    if along > 0:
+        w += on / along ** 2
+    return w
 
 
 def rigid_offset(anchor: Similarity, transform: Similarity, centre: np.ndarray) -> np.ndarray:

@@ -92,10 +92,10 @@ def test_loss_plot_leaves_out_zero_terms_and_the_floor(tmp_path):
     from v2r.report import plot_loss
 
     curve = [{"iteration": i, "phase": "rigid" if i < 5 else "joint", "total": 2.0 - 0.01 * i, "l3d": 1.0,
-              "sil": 0.5, "def": 0.0 if i < 5 else 1e-14 if i == 5 else 1e-3 * i, "vis": 0.0}
+              "sil": 0.5, "def": 0.0 if i < 5 else 1e-14 if i == 5 else 1e-3 * i, "vis": 0.0, "topo": 4e-14}
              for i in range(30)]
     drawn, low = plot_loss(tmp_path / "loss.png", curve, "t")
-    assert "vis" not in drawn and {"total", "l3d", "sil", "def"} <= set(drawn)
+    assert "vis" not in drawn and "topo" not in drawn and {"total", "l3d", "sil", "def"} <= set(drawn)
     assert low > 1e-5 and (tmp_path / "loss.png").stat().st_size > 1000
 
 

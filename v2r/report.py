@@ -216,7 +216,8 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
 
 def plot_loss(path: Path, curve: list[dict], title: str) -> tuple[list[str], float]:
     """loss.png: the total loss and each term per iteration (log scale), the rigid warm-up
-    shaded. A term that is zero throughout is left out, and so are a term's values below
+    shaded. A term that is zero throughout, or never above 1e-9 of the total (a round-off
+    floor, such as the topology term of an undeformed warm-up), is left out, and so are a term's values below
     1e-6 of its own peak (the exact zeros of the deformation terms during the warm-up, and
     round-off floors), which would otherwise stretch the axis down to ~1e-14. Returns the
     curves drawn and the bottom of the y axis."""
@@ -232,10 +233,11 @@ def plot_loss(path: Path, curve: list[dict], title: str) -> tuple[list[str], flo
         ax.axvspan(min(warm) - 0.5, max(warm) + 0.5, color="0.92", label="rigid warm-up")
     ax.plot(it, [c["total"] for c in curve], color="k", lw=2, label="total")
     skip = {"iteration", "phase", "total", "max_displacement_mm"}
+    total_peak = max(abs(c["total"]) for c in curve)
     for key in [k for k in curve[-1] if k not in skip]:
         vals = np.array([c.get(key, np.nan) for c in curve], dtype=float)
         peak = np.nanmax(np.abs(vals)) if np.isfinite(vals).any() else 0.0
-        if peak > 0:
+        if peak > 1e-9 * total_peak:  # a term that never rises above round-off is not drawn
             ax.plot(it, np.where(np.abs(vals) > 1e-6 * peak, vals, np.nan), lw=1, label=key)
     ax.set_yscale("log")
     drawn = [ln.get_label() for ln in ax.get_lines()]
@@ -243,7 +245,8 @@ def plot_loss(path: Path, curve: list[dict], title: str) -> tuple[list[str], flo
     ax.set_ylabel("loss (unweighted terms; mm² for distances)")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
+    # fixed margins: tight_layout measures every tick label's text (0.35 s of the outputs)
+    fig.subplots_adjust(left=0.11, right=0.98, bottom=0.12, top=0.92)
     fig.savefig(path)
     low = ax.get_ylim()[0]
     plt.close(fig)

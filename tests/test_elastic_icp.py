@@ -158,7 +158,7 @@ def test_the_pose_prior_splits_about_the_views_line_of_sight():
                            pose_prior_axial_mm=0.0)
     p = pose_prior_matrix(case, pose, centre, s)
     c = pose.apply(centre[None])[0]
-    eyes = [-v.camera.camera_from_world[:3, :3].T @ v.camera.camera_from_world[:3, 3] for v in case.views]
+    eyes = [v.camera.world_from_camera[:3, 3] for v in case.views]
     los = sum((c - e) / np.linalg.norm(c - e) for e in eyes)
     los /= np.linalg.norm(los)
     across = np.cross(los, [1.0, 0.0, 0.0])

@@ -151,8 +151,7 @@ def observed_rays(case, count: int, seed: int = 0) -> list[tuple[np.ndarray, np.
         q = np.asarray(v.points, dtype=np.float64)
         if len(q) > count:
             q = q[np.sort(rng.choice(len(q), count, replace=False))]
-        r, t = v.camera.camera_from_world[:3, :3], v.camera.camera_from_world[:3, 3]
-        out.append((q @ r, -r.T @ t, q[:, :2] / q[:, 2:3]))
+        out.append((q @ v.camera.camera_from_world[:3, :3], v.camera.world_from_camera[:3, 3], q[:, :2] / q[:, 2:3]))
     return out
 
 
@@ -191,8 +190,7 @@ def pose_prior_matrix(case, transform: Similarity, centre: np.ndarray, s: Elasti
     c_world = transform.apply(centre[None])[0]
     los = np.zeros(3)
     for v in case.views:
-        r, t = v.camera.camera_from_world[:3, :3], v.camera.camera_from_world[:3, 3]
-        d = c_world - (-r.T @ t)
+        d = c_world - v.camera.world_from_camera[:3, 3]
         los += d / np.linalg.norm(d)
     los /= np.linalg.norm(los)
     sr = transform.scale * transform.rotation

@@ -174,3 +174,24 @@ def test_the_pose_prior_splits_about_the_views_line_of_sight():
     assert cost(np.zeros(3), a * across) == pytest.approx((1.0 / 2.0) ** 2, rel=1e-6)
     assert cost(1.5 * across, np.zeros(3)) == pytest.approx((1.5 / 3.0) ** 2, rel=1e-6)
     assert cost(10.0 * los, np.zeros(3)) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_pose_prior_of_views_from_opposite_sides_is_finite():
+    """Two views looking at the liver from opposite sides have no mean line of sight; the
+    prior then splits about the first view's and stays finite (no 0 / 0)."""
+    from types import SimpleNamespace
+
+    from v2r.elastic_icp import pose_prior_matrix
+    from v2r.transform import Similarity
+
+    def view(eye):
+        pose = np.eye(4)
+        pose[:3, 3] = eye
+        return SimpleNamespace(camera=SimpleNamespace(world_from_camera=pose))
+
+    case = SimpleNamespace(views=[view([0.0, 0.0, -100.0]), view([0.0, 0.0, 100.0])])
+    s = ElasticICPSettings(pose="prior", pose_prior_deg=2.0, pose_prior_roll_deg=4.0, pose_prior_mm=3.0)
+    p = pose_prior_matrix(case, Similarity(1.0, np.eye(3), np.zeros(3)), np.zeros(3), s)
+    assert np.isfinite(p).all()
+    # about z (the first view's line of sight) the turn's σ, across it the tilt's
+    assert p[5, 5] == pytest.approx(1.0 / np.radians(4.0) ** 2) and p[3, 3] == pytest.approx(1.0 / np.radians(2.0) ** 2)

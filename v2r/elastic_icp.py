@@ -188,11 +188,11 @@ def pose_prior_matrix(case, transform: Similarity, centre: np.ndarray, s: Elasti
     (``pose_prior_mm``) and along it (``pose_prior_axial_mm``); σ = 0: that part is free.
     Unscaled: the caller multiplies it by the data's weight."""
     c_world = transform.apply(centre[None])[0]
-    los = np.zeros(3)
-    for v in case.views:
-        d = c_world - v.camera.world_from_camera[:3, 3]
-        los += d / np.linalg.norm(d)
-    los /= np.linalg.norm(los)
+    rays = [c_world - v.camera.world_from_camera[:3, 3] for v in case.views]
+    rays = [d / np.linalg.norm(d) for d in rays]
+    los = np.sum(rays, axis=0)
+    # views from opposite sides have no mean line of sight: the first view's stands in
+    los = los / np.linalg.norm(los) if np.linalg.norm(los) > 1e-3 * len(rays) else rays[0]
     sr = transform.scale * transform.rotation
     p = np.zeros((6, 6))
     # world-frame precisions split across / along the line of sight, carried to the preop frame

@@ -45,8 +45,7 @@ def stage(cases: list[Path], out: Path, tto_changes: str) -> None:
     from v2r.pipeline import load_pipeline
     from v2r.rigid import rigid_seed
     from v2r.rigid.seed import seed_from
-    from v2r.tto import fit_tto
-    from v2r.tto.start import choose_start
+    from v2r.tto.start import choose_start, fit_from
 
     torch.set_num_threads(1)
     s = load_pipeline("tto")
@@ -61,7 +60,7 @@ def stage(cases: list[Path], out: Path, tto_changes: str) -> None:
             s0 = (seed_from(case, case.gt.transform, s.rigid, refine=False, method="truth") if kind == "truth"
                   else rigid_seed(case, s.rigid, 0))
             start = choose_start(case, s0, s.tto, 0)
-            r = start.warmup if start.warmup is not None and s.tto.iters == 0 else fit_tto(case, start.pose, s.tto, 0)
+            r = fit_from(case, start, s.tto, 0)
             rec = dict(case=cdir.name, start_kind=kind, seed=s0.transform, start=start.pose, tto=r.transform,
                        depth=r.depth_corrections)
             f.write_bytes(pickle.dumps(rec))

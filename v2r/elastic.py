@@ -415,8 +415,7 @@ def rigid_rows(model: ElasticModel) -> sp.csr_matrix:
     conditioned)."""
     p = model.interp
     ones = np.asarray(p.sum(0)).ravel()  # (n,) = 1ᵀ P
-    x = p @ model.nodes  # the vertices as the model sees them
-    r = x - x.mean(0)
+    r = p @ model.nodes - rigid_centre(model)  # the vertices as the model sees them, centred
     pr = np.asarray(p.T @ r)  # (n, 3): column b = Pᵀ r_b
     g = np.zeros((6, model.n_nodes, 3))
     for comp in range(3):
@@ -429,12 +428,17 @@ def rigid_rows(model: ElasticModel) -> sp.csr_matrix:
     return sp.csr_matrix(g / np.linalg.norm(g, axis=1, keepdims=True))
 
 
+def rigid_centre(model: ElasticModel) -> np.ndarray:
+    """(3,) mm: the centroid of the preop vertices as the model sees them (P x_nodes), about
+    which :func:`rigid_rows` and :func:`rigid_basis` measure rotations."""
+    return np.asarray(model.interp @ model.nodes).mean(0)
+
+
 def rigid_basis(model: ElasticModel) -> np.ndarray:
     """B (3n, 6), node-major: the node displacement ``τ + ω × (x − c)`` of a small rigid
-    motion p = (τ mm, ω rad), c the centroid :func:`rigid_rows` measures about (so
-    G B is invertible and a displacement splits into B p plus a part with G u = 0)."""
-    c = (model.interp @ model.nodes).mean(0)
-    r = model.nodes - c
+    motion p = (τ mm, ω rad), c = :func:`rigid_centre` (so G B is invertible and a
+    displacement splits into B p plus a part with G u = 0)."""
+    r = model.nodes - rigid_centre(model)
     b = np.zeros((model.n_nodes, 3, 6))
     b[:, :, :3] = np.eye(3)
     # ω × r = −[r]× ω

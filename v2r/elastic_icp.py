@@ -22,9 +22,10 @@ nothing, so with no prior at all the pose takes up the seen patch's own motion. 
 prior is weak and split about the views' mean line of sight: it holds a tilt out of the image
 (which the partial surface cannot tell from deformation) more than a turn in it (which the
 silhouettes show), holds a shift across it, and leaves the depth direction (where a depth
-bias moves the liver) to the data (measured in ``docs/tto.md``). Each step is one sparse symmetric positive-definite factorisation; the
-correspondences are re-found after every step, like ICP. Lengths in mm. The solve is numpy
-and scipy; the module imports without torch, so ``pipeline.py`` can hold its settings.
+bias moves the liver) to the data (measured in ``docs/tto.md``). Each step is one sparse
+symmetric positive-definite factorisation; the correspondences are re-found after every
+step, like ICP. Lengths in mm. The solve is numpy and scipy; the module imports without
+torch, so ``pipeline.py`` can hold its settings.
 """
 
 from __future__ import annotations
@@ -277,7 +278,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     free_pose = s.pose == "prior"
     if free_pose:
         basis = elastic.rigid_basis(model)
-        centre = (model.interp @ model.nodes).mean(0)
+        centre = elastic.rigid_centre(model)
         anchor = transform if anchor is None else anchor
         prior = pose_prior_matrix(case, anchor, centre, s)
     pose = transform
@@ -327,7 +328,8 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         return np.asarray(elastic.surface_link(p, model.nodes, model.tets)[0] @ u)
 
     corrections = [{"scale": float(f[0]), "tilt_x": float(f[1]), "tilt_y": float(f[2])} for f in factors]
-    moved = rigid_offset(transform, pose, x.mean(0))
+    c = x.mean(0)[None]
+    turned = float(np.degrees(np.linalg.norm(rigid_offset(transform, pose, c[0])[3:])))
+    shifted = float(np.linalg.norm(pose.apply(c) - transform.apply(c)))
     return ElasticICPResult(pose, u, disp, pose.apply(x + disp), corrections, rms, it,
-                            time.perf_counter() - t0, displacement_at, float(np.degrees(np.linalg.norm(moved[3:]))),
-                            float(np.linalg.norm(pose.apply(x.mean(0)[None]) - transform.apply(x.mean(0)[None]))))
+                            time.perf_counter() - t0, displacement_at, turned, shifted)

@@ -123,13 +123,10 @@ def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSe
 def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
     """Test-time optimisation from the rigid seed (v2r.tto), from the best of its distinct
     candidate poses by the data (:func:`choose_start`)."""
-    from .tto import fit_tto
+    from .tto.start import fit_from
 
     start = choose_start(case, seed_result, settings.tto, seed)
-    if start.warmup is not None and settings.tto.iters == 0:
-        r = start.warmup  # the ranking already ran this very fit
-    else:
-        r = fit_tto(case, start.pose, settings.tto, seed, _tto_progress(progress))
+    r = fit_from(case, start, settings.tto, seed, _tto_progress(progress))
     fit = _tto_fit(r)
     fit.extra["tto"]["start"] = start.record
     fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, start.pose, seed)

@@ -217,10 +217,10 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
 def plot_loss(path: Path, curve: list[dict], title: str) -> tuple[list[str], float]:
     """loss.png: the total loss and each term per iteration (log scale), the rigid warm-up
     shaded. A term that is zero throughout, or never above 1e-9 of the total (a round-off
-    floor, such as the topology term of an undeformed warm-up), is left out, and so are a term's values below
-    1e-6 of its own peak (the exact zeros of the deformation terms during the warm-up, and
-    round-off floors), which would otherwise stretch the axis down to ~1e-14. Returns the
-    curves drawn and the bottom of the y axis."""
+    floor, such as the topology term of an undeformed warm-up), is left out, and so are a
+    term's values below 1e-6 of its own peak (the exact zeros of the deformation terms during
+    the warm-up, and round-off floors), which would otherwise stretch the axis down to
+    ~1e-14. Returns the curves drawn and the bottom of the y axis."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -87,3 +87,13 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0) -> Start:
         doubts = (f"ambiguous start: candidate poses {record['rotation_from_seed_deg'][second]:.0f} deg apart fit the "
                   f"views about equally (loss {losses[best]:.4g} vs {losses[second]:.4g})",)
     return Start(kept[best].transform, record, doubts, rank.fits[best])
+
+
+def fit_from(case, start: Start, s: TTOSettings, seed: int = 0, progress=None):
+    """The TTO from ``start`` (:func:`v2r.tto.fit.fit_tto`); with ``s.iters = 0`` and the
+    candidates ranked, the chosen pose's warm-up is that very fit and is not run again."""
+    from .fit import fit_tto
+
+    if start.warmup is not None and s.iters == 0:
+        return start.warmup
+    return fit_tto(case, start.pose, s, seed, progress)

@@ -159,9 +159,7 @@ def test_transform_txt_and_itk_files_read_back(tto_result_dir):
     np.testing.assert_allclose(itk.TransformPoint(tf.apply(p[None])[0].tolist()), p, atol=1e-9)
 
 
-def test_itk_text_without_simpleitk_matches_its_writer(tmp_path, monkeypatch):
-    import builtins
-
+def test_itk_text_matches_simpleitk_writer(tmp_path):
     import SimpleITK as sitk
 
     from v2r.exports import write_itk_transform
@@ -169,17 +167,15 @@ def test_itk_text_without_simpleitk_matches_its_writer(tmp_path, monkeypatch):
     tf = Similarity(0.97, np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0] * [1, 1, 1], [5, 6, 7])
     if np.linalg.det(tf.rotation) < 0:
         tf = Similarity(0.97, -tf.rotation, tf.translation)
-    write_itk_transform(tmp_path / "lib.tfm", tf)
-    real = builtins.__import__
-
-    def no_sitk(name, *a, **k):
-        if name == "SimpleITK":
-            raise ImportError(name)
-        return real(name, *a, **k)
-    monkeypatch.setattr(builtins, "__import__", no_sitk)
     write_itk_transform(tmp_path / "hand.tfm", tf)
-    monkeypatch.undo()
+    inv = np.linalg.inv(tf.matrix())
+    tx = sitk.AffineTransform(3)
+    tx.SetMatrix(inv[:3, :3].ravel().tolist())
+    tx.SetTranslation(inv[:3, 3].tolist())
+    tx.SetCenter((0.0, 0.0, 0.0))
+    sitk.WriteTransform(tx, str(tmp_path / "lib.tfm"))
     a, b = sitk.ReadTransform(str(tmp_path / "lib.tfm")), sitk.ReadTransform(str(tmp_path / "hand.tfm"))
+    assert b.GetName() == a.GetName()
     for p in ([0, 0, 0], [10, -20, 30]):
         np.testing.assert_allclose(a.TransformPoint(p), b.TransformPoint(p), atol=1e-9)
 

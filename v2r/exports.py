@@ -50,24 +50,14 @@ def read_transform_txt(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def write_itk_transform(path: str | Path, transform: Similarity) -> None:
     """``transform.tfm``: ITK's text transform file of world -> preop (fixed -> moving).
 
-    With SimpleITK installed (``pip install 'v2r[slicer]'``) ITK's own writer; without it
-    the same text, in ITK's documented ``#Insight Transform File V1.0`` layout: the class
+    ITK's documented ``#Insight Transform File V1.0`` layout: the class
     ``AffineTransform_double_3_3``, Parameters = the 9 matrix entries row by row and the 3
-    translations, FixedParameters = the centre (0, 0, 0).
+    translations, FixedParameters = the centre (0, 0, 0). Written as text rather than through
+    SimpleITK, whose import was 0.23 s of every registration; the tests read it back with
+    SimpleITK and compare it with SimpleITK's own writer.
     """
     inv = np.linalg.inv(transform.matrix())
     a, t = inv[:3, :3], inv[:3, 3]
-    try:
-        import SimpleITK as sitk
-    except ImportError:
-        sitk = None
-    if sitk is not None:
-        tx = sitk.AffineTransform(3)
-        tx.SetMatrix(a.ravel().tolist())
-        tx.SetTranslation(t.tolist())
-        tx.SetCenter((0.0, 0.0, 0.0))
-        sitk.WriteTransform(tx, str(path))
-        return
     params = " ".join(f"{x:.17g}" for x in list(a.ravel()) + list(t))
     Path(path).write_text("#Insight Transform File V1.0\n#Transform 0\n"
                           f"Transform: {ITK_CLASS}\nParameters: {params}\nFixedParameters: 0 0 0\n")

@@ -47,27 +47,31 @@ def write_plotlyjs(path: str | Path) -> None:
     Path(path).write_text(get_plotlyjs())
 
 
-def _png_b64(rgb: np.ndarray) -> str:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 6])
-    return base64.b64encode(buf.tobytes()).decode() if ok else ""
+def _typed(a) -> dict:
+    """An array as plotly.js's typed-array spec (base64 ``bdata``): float32 for coordinates and
+    colours (display only), the smallest integer type for indices."""
+    a = np.asarray(a)
+    if np.issubdtype(a.dtype, np.integer):
+        a = a.astype(np.int16 if a.size == 0 or a.max() < 2 ** 15 else np.int32)
+    else:
+        a = a.astype(np.float32)
+    return {"dtype": {np.dtype(np.int16): "i2", np.dtype(np.int32): "i4"}.get(a.dtype, "f4"),
+            "bdata": base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()}
 
 
 def _mesh_trace(vertices, faces, name, colour=None, intensity=None, cmax=None, bar_title=None, opacity=1.0,
-                bar_x=1.0):
-    import plotly.graph_objects as go
-
+                bar_x=1.0) -> dict:
     v, f = np.asarray(vertices), np.asarray(faces)
-    kw = dict(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2], name=name, showlegend=True,
+    kw = dict(type="mesh3d", x=_typed(v[:, 0]), y=_typed(v[:, 1]), z=_typed(v[:, 2]), i=_typed(f[:, 0]),
+              j=_typed(f[:, 1]), k=_typed(f[:, 2]), name=name, showlegend=True,
               opacity=opacity, flatshading=False, lighting=dict(ambient=0.45, diffuse=0.7, specular=0.15))
     if intensity is None:
         kw["color"] = colour
     else:
-        kw.update(intensity=np.asarray(intensity), colorscale="Viridis", cmin=0.0, cmax=max(float(cmax), 1e-6),
+        kw.update(intensity=_typed(intensity), colorscale="Viridis", cmin=0.0, cmax=max(float(cmax), 1e-6),
                   colorbar=dict(title=dict(text=bar_title), x=bar_x, len=0.75),
                   hovertemplate=f"{bar_title}: %{{intensity:.2f}}<extra>{name}</extra>")
-    return go.Mesh3d(**kw)
+    return kw
 
 
 def _frustum(camera, depth: float):
@@ -86,58 +90,57 @@ def _frustum(camera, depth: float):
     return [np.nan * np.ones(3) if p is None else p for p in seq]
 
 
-def scene_figure(case, registration, displacement_norm: np.ndarray, rng: np.random.Generator):
-    """The 3-D view: preop at the rigid seed, the registered liver by |Δ|, clouds, frusta (world mm)."""
-    import plotly.graph_objects as go
-
+def scene_figure(case, registration, displacement_norm: np.ndarray, rng: np.random.Generator) -> dict:
+    """The 3-D view: preop at the rigid seed, the registered liver by |Δ|, clouds, frusta (world mm).
+    A plotly figure as a plain dict (see :func:`_fig_div`)."""
     faces = np.asarray(case.preop.faces)
-    fig = go.Figure()
-    fig.add_trace(_mesh_trace(registration.rigid_vertices, faces, "preop at the rigid seed (rigid.ply)",
-                              colour="#bbbbbb", opacity=0.25))
-    # A rigid registration has Δ = 0: a 0-1 mm scale rather than one to round-off.
-    fig.add_trace(_mesh_trace(registration.warped_vertices, faces, "registered liver (warped.ply)",
-                              intensity=displacement_norm, cmax=max(float(displacement_norm.max()), 1.0),
-                              bar_title="|Δ| (mm)"))
+    data = [_mesh_trace(registration.rigid_vertices, faces, "preop at the rigid seed (rigid.ply)",
+                        colour="#bbbbbb", opacity=0.25),
+            # A rigid registration has Δ = 0: a 0-1 mm scale rather than one to round-off.
+            _mesh_trace(registration.warped_vertices, faces, "registered liver (warped.ply)",
+                        intensity=displacement_norm, cmax=max(float(displacement_norm.max()), 1.0),
+                        bar_title="|Δ| (mm)")]
     for k, v in enumerate(case.views):
         colour = VIEW_COLOURS[k % len(VIEW_COLOURS)]
         pts = v.points_world
         if len(pts) > MAX_POINTS_PER_VIEW:
             pts = pts[np.sort(rng.choice(len(pts), MAX_POINTS_PER_VIEW, replace=False))]
-        fig.add_trace(go.Scatter3d(x=pts[:, 0], y=pts[:, 1], z=pts[:, 2], mode="markers", name=f"{v.name} points",
-                                   marker=dict(size=1.6, color=colour)))
+        data.append(dict(type="scatter3d", x=_typed(pts[:, 0]), y=_typed(pts[:, 1]), z=_typed(pts[:, 2]), mode="markers",
+                         name=f"{v.name} points", marker=dict(size=1.6, color=colour)))
         depth = float(np.median(v.points[:, 2])) if len(v.points) else 100.0
         seg = np.array(_frustum(v.camera, depth))
-        fig.add_trace(go.Scatter3d(x=seg[:, 0], y=seg[:, 1], z=seg[:, 2], mode="lines", name=f"{v.name} camera",
-                                   line=dict(color=colour, width=3)))
-    _layout(fig, "world frame = view0's camera (x right, y down, z forward), mm")
-    return fig
+        data.append(dict(type="scatter3d", x=seg[:, 0], y=seg[:, 1], z=seg[:, 2], mode="lines",
+                         name=f"{v.name} camera", line=dict(color=colour, width=3)))
+    return {"data": data, "layout": _layout("world frame = view0's camera (x right, y down, z forward), mm")}
 
 
-def tre_figure(case, registration):
+def tre_figure(case, registration) -> dict:
     """The registered surface coloured by per-vertex TRE against gt/ (mm), the true surface faint."""
-    import plotly.graph_objects as go
-
     faces = np.asarray(case.preop.faces)
     tre = np.linalg.norm(registration.warped_vertices - case.gt.deformed, axis=1)
-    fig = go.Figure()
-    fig.add_trace(_mesh_trace(case.gt.deformed, faces, "true deformed liver (gt/deformed.ply)", colour="#fdae6b",
-                              opacity=0.2))
-    fig.add_trace(_mesh_trace(registration.warped_vertices, faces, "registered liver, TRE per vertex",
-                              intensity=tre, cmax=np.percentile(tre, 99), bar_title="TRE (mm)"))
-    _layout(fig, "TRE per vertex against gt/ (colour scale to its 99th percentile), mm")
-    return fig
+    data = [_mesh_trace(case.gt.deformed, faces, "true deformed liver (gt/deformed.ply)", colour="#fdae6b",
+                        opacity=0.2),
+            _mesh_trace(registration.warped_vertices, faces, "registered liver, TRE per vertex",
+                        intensity=tre, cmax=np.percentile(tre, 99), bar_title="TRE (mm)")]
+    return {"data": data, "layout": _layout("TRE per vertex against gt/ (colour scale to its 99th percentile), mm")}
 
 
-def _layout(fig, title: str):
-    fig.update_layout(title=dict(text=title, font=dict(size=13)), height=620, margin=dict(l=0, r=0, t=40, b=0),
-                      legend=dict(x=0.0, y=1.0, bgcolor="rgba(255,255,255,0.7)"),
-                      scene=dict(aspectmode="data", xaxis_title="x (mm)", yaxis_title="y (mm)", zaxis_title="z (mm)",
-                                 # Look along +z with y down, as view0's camera does.
-                                 camera=dict(up=dict(x=0, y=-1, z=0), eye=dict(x=0.0, y=-0.35, z=-1.9))))
+def _layout(title: str) -> dict:
+    axis = {a: dict(title=dict(text=f"{a[0]} (mm)"), backgroundcolor="#e5ecf6", gridcolor="white",
+                    showbackground=True) for a in ("xaxis", "yaxis", "zaxis")}
+    return dict(title=dict(text=title, font=dict(size=13)), height=620, margin=dict(l=0, r=0, t=40, b=0),
+                legend=dict(x=0.0, y=1.0, bgcolor="rgba(255,255,255,0.7)"),
+                scene=dict(aspectmode="data", **axis,
+                           # Look along +z with y down, as view0's camera does.
+                           camera=dict(up=dict(x=0, y=-1, z=0), eye=dict(x=0.0, y=-0.35, z=-1.9))))
 
 
-def _fig_div(fig, div_id: str) -> str:
-    return fig.to_html(full_html=False, include_plotlyjs=False, div_id=div_id,
+def _fig_div(fig: dict, div_id: str) -> str:
+    """The figure's <div>. Plain dicts, not validated: plotly.graph_objects' validators cost
+    0.3 s of the outputs on first use, and these figures are fixed by this module."""
+    import plotly.io as pio
+
+    return pio.to_html(fig, validate=False, full_html=False, include_plotlyjs=False, div_id=div_id,
                        config={"displaylogo": False, "responsive": True, "plotGlPixelRatio": 1})
 
 
@@ -182,10 +185,10 @@ def metrics_rows(result: dict) -> list[list[str]]:
     return rows
 
 
-def write_report(path: str | Path, case, registration, result: dict, overlays: list[np.ndarray],
+def write_report(path: str | Path, case, registration, result: dict, overlays: list[bytes],
                  displacement_norm: np.ndarray, files: dict, plotlyjs: str = "inline") -> None:
     """``report.html`` of one registration (module doc). result: its result.json content;
-    overlays: (H, W, 3) RGB per view; displacement_norm: (V,) |Δ| at the vertices, mm;
+    overlays: PNG bytes per view; displacement_norm: (V,) |Δ| at the vertices, mm;
     files: name -> description of the files beside it; plotlyjs: see :func:`plotly_script`."""
     rng = np.random.default_rng(0)
     title = f"v2r registration — {Path(str(result['case'])).name} — pipeline {result['pipeline']}"
@@ -209,7 +212,7 @@ def write_report(path: str | Path, case, registration, result: dict, overlays: l
                                              ["stage", "seconds", ""], "timings"))
     parts.append('<h2>Overlays</h2><div class="overlays">' + "".join(
         f'<p>{html.escape(v.name)}: Dice {_fmt(d, 3)}<br><img alt="overlay {html.escape(v.name)}" '
-        f'src="data:image/png;base64,{_png_b64(o)}"></p>'
+        f'src="data:image/png;base64,{base64.b64encode(o).decode()}"></p>'
         for v, o, d in zip(case.views, overlays, result["dice_per_view"])) + "</div>")
     parts.append("<h2>Files</h2>" + _table([[f'<a href="{html.escape(n)}">{html.escape(n)}</a>', html.escape(d)]
                                             for n, d in files.items()], ["file", "frame, units, content"], "files"))

@@ -15,7 +15,6 @@ import numpy as np
 
 from .atomic import atomic_dir
 from .case import write_mesh
-from .errors import InputError
 from .jsonio import json_safe, write_json
 from .metrics import evaluate, reference_metrics
 from .outdir import check_location, check_not_an_input, check_replaceable, claim
@@ -196,10 +195,11 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
         volume.write_vtu(tmp / "deformation.vtu")
         write_transform_txt(tmp / "transform.txt", registration.transform)
         write_itk_transform(tmp / "transform.tfm", registration.transform)
-        overlays = [overlay(view, registration.warped_vertices, faces, d)
+        # encoded once: the same bytes are the file and report.html's embedded image
+        overlays = [png_bytes(overlay(view, registration.warped_vertices, faces, d))
                     for view, d in zip(case.views, result["dice_per_view"])]
-        for k, img in enumerate(overlays):
-            write_png(tmp / f"overlay_view{k}.png", img)
+        for k, png in enumerate(overlays):
+            (tmp / f"overlay_view{k}.png").write_bytes(png)
         curve = registration.extra.get("tto", {}).get("loss_curve")
         if curve:
             plot_loss(tmp / "loss.png", curve, f"{result['case']} — pipeline {result['pipeline']}")
@@ -221,13 +221,15 @@ def plot_loss(path: Path, curve: list[dict], title: str) -> tuple[list[str], flo
     term's values below 1e-6 of its own peak (the exact zeros of the deformation terms during
     the warm-up, and round-off floors), which would otherwise stretch the axis down to
     ~1e-14. Returns the curves drawn and the bottom of the y axis."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # the Agg canvas without pyplot: pyplot's import (backend machinery, every artist's
+    # docstring) was 0.25 s of the outputs
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     it = np.array([c["iteration"] for c in curve])
-    fig, ax = plt.subplots(figsize=(7, 4), dpi=110)
+    fig = Figure(figsize=(7, 4), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
     warm = [c["iteration"] for c in curve if c.get("phase") == "rigid"]
     if warm:
         ax.axvspan(min(warm) - 0.5, max(warm) + 0.5, color="0.92", label="rigid warm-up")
@@ -248,20 +250,20 @@ def plot_loss(path: Path, curve: list[dict], title: str) -> tuple[list[str], flo
     # fixed margins: tight_layout measures every tick label's text (0.35 s of the outputs)
     fig.subplots_adjust(left=0.11, right=0.98, bottom=0.12, top=0.92)
     fig.savefig(path)
-    low = ax.get_ylim()[0]
-    plt.close(fig)
-    return drawn, low
+    return drawn, ax.get_ylim()[0]
 
 
 # ---------------------------------------------------------------- overlays
 
-def write_png(path: Path, rgb: np.ndarray) -> None:
-    """An RGB (H, W, 3) uint8 image as PNG, light compression (overlays are photos, level 9
-    costs seconds and saves little)."""
+def png_bytes(rgb: np.ndarray) -> bytes:
+    """An RGB (H, W, 3) uint8 image as PNG bytes, light compression (overlays are photos,
+    level 9 costs seconds and saves little)."""
     import cv2
 
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3]):
-        raise InputError(path, "could not write image")
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise ValueError("could not encode the image as PNG")
+    return buf.tobytes()
 
 
 def overlay(view, vertices: np.ndarray, faces: np.ndarray, dice: float | None = None) -> np.ndarray:
@@ -361,6 +363,10 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
     if t:
         lines.append(f"  TTO: {t['iterations']} iterations, {t['stopped']}; max |Δ| {t['max_displacement_mm']:.1f} mm; "
                      "depth scale per view " + " ".join(f"{d['scale']:.3f}" for d in t["depth_corrections"]))
+    e = result.get("extra", {}).get("elastic_icp")
+    if e:
+        lines.append(f"  elastic ICP: {e['iterations']} steps, max |Δ| {e['max_displacement_mm']:.1f} mm; pose moved "
+                     f"{e['pose_moved_deg']:.2f} deg, {e['pose_moved_mm']:.2f} mm")
     g = result.get("gt")
     if g:
         lines.append(f"  vs gt: TRE mean {mm(g.get('tre_mean_mm'))} (seen {mm(g.get('tre_seen_mean_mm'))}, "

@@ -94,9 +94,9 @@ def test_loss_plot_leaves_out_zero_terms_and_the_floor(tmp_path):
     curve = [{"iteration": i, "phase": "rigid" if i < 5 else "joint", "total": 2.0 - 0.01 * i, "l3d": 1.0,
               "sil": 0.5, "def": 0.0 if i < 5 else 1e-14 if i == 5 else 1e-3 * i, "vis": 0.0, "topo": 4e-14}
              for i in range(30)]
-    drawn, low = plot_loss(tmp_path / "loss.png", curve, "t")
+    drawn, low, png = plot_loss(tmp_path / "loss.png", curve, "t")
     assert "vis" not in drawn and "topo" not in drawn and {"total", "l3d", "sil", "def"} <= set(drawn)
-    assert low > 1e-5 and (tmp_path / "loss.png").stat().st_size > 1000
+    assert low > 1e-5 and (tmp_path / "loss.png").read_bytes() == png and len(png) > 1000
 
 
 def test_compare_boxes_only_the_metrics_some_case_has(tmp_path):

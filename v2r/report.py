@@ -7,6 +7,7 @@ See docs/outputs.md and docs/case-format.md ("Outputs"). Lengths in mm, angles i
 
 from __future__ import annotations
 
+import io
 import math
 import platform
 from pathlib import Path
@@ -142,14 +143,29 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     plotly.min.js (the many reports of a benchmark).
     """
     import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    out_dir = Path(out_dir)
+    check_out_dir(out_dir, case.path, overwrite)
+    t = time.perf_counter()
+    curve = registration.extra.get("tto", {}).get("loss_curve")
+    # loss.png is drawn beside the rest: matplotlib's import and drawing are Python (0.7 s),
+    # the ray casts, meshes and PNG encoding mostly are not
+    with ThreadPoolExecutor(1) as pool:
+        plot = pool.submit(plot_loss, None, curve, f"{case.path or case.name} — pipeline "
+                           f"{registration.pipeline}") if curve else None
+        result = _outputs(out_dir, case, registration, settings, seed, plot, t, progress, plotlyjs)
+    return result
+
+
+def _outputs(out_dir, case, registration, settings, seed, plot, t, progress, plotlyjs) -> dict:
+    """:func:`write_outputs`' work; plot: the future of loss.png's :func:`plot_loss` (or None)."""
+    import time
 
     from .deformation import OUTSIDE_WARN_MM, VolumeDeformation
     from .exports import write_itk_transform, write_transform_txt, write_vtp
     from .html_report import write_report
 
-    out_dir = Path(out_dir)
-    check_out_dir(out_dir, case.path, overwrite)
-    t = time.perf_counter()
     result = result_dict(case, registration, settings, seed)
     faces = np.asarray(case.preop.faces)
     vertices = np.asarray(case.preop.vertices, dtype=np.float64)
@@ -200,9 +216,8 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
                     for view, d in zip(case.views, result["dice_per_view"])]
         for k, png in enumerate(overlays):
             (tmp / f"overlay_view{k}.png").write_bytes(png)
-        curve = registration.extra.get("tto", {}).get("loss_curve")
-        if curve:
-            plot_loss(tmp / "loss.png", curve, f"{result['case']} — pipeline {result['pipeline']}")
+        if plot is not None:
+            (tmp / "loss.png").write_bytes(plot.result()[2])
         result["timings_s"]["outputs"] = time.perf_counter() - t
         result = json_safe(result)
         write_report(tmp / "report.html", case, registration, result, overlays, norm, files, plotlyjs)
@@ -214,13 +229,14 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
 
 # ---------------------------------------------------------------- plots
 
-def plot_loss(path: Path, curve: list[dict], title: str) -> tuple[list[str], float]:
+def plot_loss(path: Path | None, curve: list[dict], title: str) -> tuple[list[str], float, bytes]:
     """loss.png: the total loss and each term per iteration (log scale), the rigid warm-up
     shaded. A term that is zero throughout, or never above 1e-9 of the total (a round-off
     floor, such as the topology term of an undeformed warm-up), is left out, and so are a
     term's values below 1e-6 of its own peak (the exact zeros of the deformation terms during
     the warm-up, and round-off floors), which would otherwise stretch the axis down to
-    ~1e-14. Returns the curves drawn and the bottom of the y axis."""
+    ~1e-14. path: where to write it (None: not written). Returns the curves drawn, the bottom
+    of the y axis and the PNG's bytes."""
     # the Agg canvas without pyplot: pyplot's import (backend machinery, every artist's
     # docstring) was 0.25 s of the outputs
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -249,8 +265,12 @@ def plot_loss(path: Path, curve: list[dict], title: str) -> tuple[list[str], flo
     ax.legend(fontsize=7, ncol=2)
     # fixed margins: tight_layout measures every tick label's text (0.35 s of the outputs)
     fig.subplots_adjust(left=0.11, right=0.98, bottom=0.12, top=0.92)
-    fig.savefig(path)
-    return drawn, ax.get_ylim()[0]
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    png = buf.getvalue()
+    if path is not None:
+        Path(path).write_bytes(png)
+    return drawn, ax.get_ylim()[0], png
 
 
 # ---------------------------------------------------------------- overlays

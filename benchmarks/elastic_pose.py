@@ -9,8 +9,9 @@ stage: per case and start ("truth": exactly gt/transform.json; "seed": the defau
 rigid seed), the start the default's candidate ranking chooses and the TTO from it (the
 default's [tto] with ``--tto key=value,...`` changed), pickled. eval: a variant is
 ``NAME:key=value,...`` of ``[elastic_icp]`` settings over the default's, plus ``from=tto|start|seed``
-(the pose elastic ICP starts from; default tto) and ``anchor=start|tto`` (the prior's centre;
-default start); ``iters=0`` scores the pose it would start from, undeformed. The variant
+(the pose elastic ICP starts from; default tto), ``anchor=start|tto`` (the prior's centre;
+default start) and ``depth=fit|ones|relative|half|oracle`` (:func:`depth_variant`; default
+fit); ``iters=0`` scores the pose it would start from, undeformed. The variant
 ``rigid0:iters=0,from=seed`` is the reference the summary needs (the seed, or the true pose).
 summary: the issue's ratios per variant, as ``benchmarks/accuracy.py`` prints them for bench
 runs (sound seed: RRE < 10°). One thread; lengths in mm, angles in degrees.
@@ -83,11 +84,12 @@ def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> No
             name, _, rest = v.partition(":")
             kw = dict(kv.split("=", 1) for kv in rest.split(",") if kv)
             pose0, anchor = rec[kw.pop("from", "tto")], rec[kw.pop("anchor", "start")]
+            depth = depth_variant(kw.pop("depth", "fit"), rec["depth"], case, cases_dir / rec["case"])
             s = dataclasses.replace(base, **_typed(base, ",".join(f"{k}={x_}" for k, x_ in kw.items())))
             if s.iters == 0:
                 pose, warped, targets = pose0, pose0.apply(x), pose0.apply(gt.targets)
             else:
-                e = elastic_icp(case, pose0, s, rec["depth"], 0, anchor=anchor)
+                e = elastic_icp(case, pose0, s, depth, 0, anchor=anchor)
                 pose, warped = e.transform, e.warped
                 targets = pose.apply(gt.targets + e.displacement_at(gt.targets))
             c = x.mean(0)
@@ -101,6 +103,36 @@ def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> No
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
+
+
+def depth_variant(kind: str, fit: list[dict], case, case_dir: Path) -> list[dict]:
+    """The per-view depth corrections elastic ICP gets: "fit" (the warm-up's), "ones" (the
+    depth as measured), "relative" (the warm-up's scales over their geometric mean), "half"
+    (the warm-up's scales halfway to 1) or "oracle" (the synthetic depth error of
+    case.json's ``synth.depth_noise`` divided out, to first order in the tilts)."""
+    import json
+
+    if kind == "fit":
+        return fit
+    if kind == "ones":
+        return [{"scale": 1.0, "tilt_x": 0.0, "tilt_y": 0.0} for _ in fit]
+    if kind == "relative":
+        g = float(np.exp(np.mean([np.log(d["scale"]) for d in fit])))
+        return [{**d, "scale": d["scale"] / g} for d in fit]
+    if kind == "half":
+        return [{**d, "scale": 0.5 * (d["scale"] + 1.0)} for d in fit]
+    if kind != "oracle":
+        raise ValueError(f"depth={kind!r}: one of fit, ones, relative, half, oracle")
+    out = []
+    noise = json.loads((case_dir / "case.json").read_text())["synth"]["depth_noise"]
+    for v, n in zip(case.views, noise):
+        c = v.camera
+        # the synthetic factor, scale + tilt_u u' + tilt_v v' with u', v' in [-1, 1], written
+        # in the slopes x/z, y/z that elastic ICP's corrections use, and inverted
+        f0 = n["scale"] + n["tilt_u"] * (2 * c.cx / (c.width - 1) - 1) + n["tilt_v"] * (2 * c.cy / (c.height - 1) - 1)
+        bx, by = n["tilt_u"] * 2 * c.fx / (c.width - 1), n["tilt_v"] * 2 * c.fy / (c.height - 1)
+        out.append({"scale": 1.0 / f0, "tilt_x": -bx / f0 ** 2, "tilt_y": -by / f0 ** 2})
+    return out
 
 
 def summary(paths: list[Path]) -> str:

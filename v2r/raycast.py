@@ -6,9 +6,10 @@ never the differentiable point splats.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,15 +23,33 @@ class RaycastImage:
 
     depth: (H, W) float64 mm along the optical axis, 0 where no hit.
     hit: (H, W) bool. triangle: (H, W) int64 face index, -1 where no hit.
-    normal: (H, W, 3) unit face normals in the camera frame (winding-dependent sign).
-    barycentric: (H, W, 2) the hit's (u, v) weights of the triangle's 2nd and 3rd vertex.
+    normal: (H, W, 3) float64 unit face normals in the camera frame (winding-dependent sign),
+    0 where no hit. barycentric: (H, W, 2) float64, the hit's (u, v) weights of the
+    triangle's 2nd and 3rd vertex, 0 where no hit. These two are made from the cast's float32
+    arrays when first read: most readers (Dice, the visible domain, the overlays) never
+    read them, and converting them took a third of each cast.
     """
 
     depth: np.ndarray
     hit: np.ndarray
     triangle: np.ndarray
-    normal: np.ndarray
-    barycentric: np.ndarray
+    normals_f32: np.ndarray = field(repr=False)
+    uvs_f32: np.ndarray = field(repr=False)
+
+    @functools.cached_property
+    def normal(self) -> np.ndarray:
+        return _masked(self.normals_f32, self.hit)
+
+    @functools.cached_property
+    def barycentric(self) -> np.ndarray:
+        return _masked(self.uvs_f32, self.hit)
+
+
+def _masked(values: np.ndarray, hit: np.ndarray) -> np.ndarray:
+    out = values.astype(np.float64)
+    out[~hit] = 0.0
+    out.flags.writeable = False
+    return out
 
 
 def _scene(vertices_cam: np.ndarray, faces: np.ndarray):
@@ -67,7 +86,7 @@ def raycast_mesh(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> Ray
         _RECENT.move_to_end(key)
         return _RECENT[key]
     out = _cast(v, f, camera)
-    for a in (out.depth, out.hit, out.triangle, out.normal, out.barycentric):
+    for a in (out.depth, out.hit, out.triangle, out.normals_f32, out.uvs_f32):
         a.flags.writeable = False
     _RECENT[key] = out
     while len(_RECENT) > _RECENT_SIZE:
@@ -92,11 +111,7 @@ def _cast(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> RaycastIma
     depth = np.where(hit, t, 0.0)
     tri = ans["primitive_ids"].numpy().astype(np.int64)
     tri[~hit] = -1
-    normal = ans["primitive_normals"].numpy().astype(np.float64)
-    normal[~hit] = 0.0
-    bary = ans["primitive_uvs"].numpy().astype(np.float64)
-    bary[~hit] = 0.0
-    return RaycastImage(depth, hit, tri, normal, bary)
+    return RaycastImage(depth, hit, tri, ans["primitive_normals"].numpy(), ans["primitive_uvs"].numpy())
 
 
 def visible_vertices(vertices: np.ndarray, faces: np.ndarray, camera: Camera,

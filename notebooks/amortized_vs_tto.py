@@ -79,7 +79,7 @@ from v2r.case import load_case
 from v2r.bench import find_cases
 from v2r.metrics import evaluate
 from v2r.pipeline import load_pipeline, pipeline_for_mode, register
-from v2r.report import overlay, write_png
+from v2r.report import overlay, png_bytes
 
 case_dir = find_cases(CASES)[0]
 case = load_case(case_dir)
@@ -90,7 +90,7 @@ for method in METHODS:  # each method is its shipped pipeline: tto, amortized, a
     warped, transform = reg.warped_vertices, reg.transform
     m = evaluate(case, warped, transform)
     img = overlay(case.views[0], warped, faces, m["dice_per_view"][0])
-    write_png(OUT / f"overlay_{method}.png", img)
+    (OUT / f"overlay_{method}.png").write_bytes(png_bytes(img))
     tre = m.get("tre_mean_mm")
     panels.append((method, img, m["dice"], tre, m.get("rre_deg")))
 

@@ -60,7 +60,7 @@ def stage(cases: list[Path], out: Path, tto_changes: str) -> None:
                 continue
             s0 = (seed_from(case, case.gt.transform, s.rigid, refine=False, method="truth") if kind == "truth"
                   else rigid_seed(case, s.rigid, 0))
-            start = choose_start(case, s0, s.tto, 0)
+            start = choose_start(case, s0, s.tto, 0, rigid=s.rigid)
             r = fit_from(case, start, s.tto, 0)
             rec = dict(case=cdir.name, start_kind=kind, seed=s0.transform, start=start.pose, tto=r.transform,
                        depth=r.depth_corrections)

@@ -1,14 +1,14 @@
 """Would a wider search repair the gross rigid seeds? Multi-start around the seed's candidates,
 scored by the default's own start ranking (issue 12, docs/tto.md "Tried after the new default").
 
-    python -m benchmarks.multistart CASES_DIR CASE [CASE ...] [--deg 10,20,30]
+    python -m benchmarks.multistart CASES_DIR CASE [CASE ...] [--deg 10,20,30] [--tto warmup_iters=20]
 
 For each case: the default pipeline's rigid seed and its distinct candidates (as the TTO's
 start chooses them); each candidate turned by ±deg about the camera's x, y and z axes
 through the posed liver's centroid; every start through the seed's own short trimmed ICP
 (``icp_points`` observations); the distinct results (≥ 5° from each other and from the
 candidates) and the candidates ranked by the TTO's rigid warm-up (:func:`v2r.tto.start.rank_poses`,
-the default's settings), with the true pose's warm-up beside them. Prints per pose its
+the default's settings, ``--tto key=value,...`` changed), with the true pose's warm-up beside them. Prints per pose its
 rotation error from the truth before and after the warm-up and its lowest warm-up loss;
 the lowest loss is what the default would start from. One thread; angles in degrees.
 """
@@ -16,10 +16,13 @@ the lowest loss is what the default would start from. One thread; angles in degr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
 import numpy as np
+
+from .elastic_pose import _typed
 
 
 def main(argv=None) -> None:
@@ -37,9 +40,11 @@ def main(argv=None) -> None:
     ap.add_argument("cases")
     ap.add_argument("names", nargs="+")
     ap.add_argument("--deg", default="10,20,30", help="turns of each candidate, degrees")
+    ap.add_argument("--tto", default="", help="changes to the default's [tto], key=value,...")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     s = load_pipeline("tto")
+    s = dataclasses.replace(s, tto=dataclasses.replace(s.tto, **_typed(s.tto, args.tto)))
     turns = [float(x) for x in args.deg.split(",")]
     for name in args.names:
         case = load_case(Path(args.cases) / name)

@@ -140,3 +140,29 @@ def test_a_distinct_pose_that_ties_on_residual_and_inliers_is_ambiguous_whatever
     worse = Candidate(Similarity(1.0, r, np.zeros(3)), 2.40, 0.70, 0.935, 1.0)
     assert _rival(win, [tied], s) == pytest.approx(45.0, abs=1e-6)
     assert _rival(win, [worse], s) is None
+
+
+def _turned(tf: Similarity, centre: np.ndarray, deg: float, axis) -> Similarity:
+    """``tf`` turned ``deg`` about the world ``axis`` through the posed liver's centre."""
+    r = rotation_from_axis_angle(np.radians(deg) * np.asarray(axis, float))
+    c = tf.apply(centre[None])[0]
+    return Similarity(tf.scale, r @ tf.rotation, r @ (tf.translation - c) + c)
+
+
+def test_an_ambiguous_fpfh_seed_20_degrees_off_is_searched_around_and_recovered(small_case):
+    """An ambiguous FPFH seed whose only candidate is 20° off: the rescue's turned candidates
+    include one turned back, the seed's ICP takes it near the truth and the warm-up ranking
+    chooses it. The same seed doubted for another reason (no rival pose) is left alone."""
+    s = load_pipeline("tto")
+    tto = small_tto(s.tto, candidates=3, rescue_turns_deg=(20.0,))
+    centre = small_case.preop.vertices.mean(0)
+    off = seed_from(small_case, _turned(small_case.gt.transform, centre, 20.0, (0.0, 1.0, 0.0)), s.rigid,
+                    refine=False)
+    doubtful = replace(off, low_confidence=True, method="prosac", rival_deg=30.0)
+    start, record, doubts, _ = choose_start(small_case, doubtful, tto, 0, rigid=s.rigid)
+    assert record["turned_candidates"] >= 1, record
+    assert rotation_angle_deg(off.transform.rotation, small_case.gt.transform.rotation) > 19.0
+    assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0, record
+    sure = replace(off, low_confidence=True, method="prosac", rival_deg=None)
+    start, record, _, _ = choose_start(small_case, sure, tto, 0, rigid=s.rigid)
+    assert record["candidates_tried"] == 1 and start is sure.transform

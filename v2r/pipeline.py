@@ -125,7 +125,7 @@ def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
     candidate poses by the data (:func:`choose_start`)."""
     from .tto.start import fit_from
 
-    start = choose_start(case, seed_result, settings.tto, seed)
+    start = choose_start(case, seed_result, settings.tto, seed, rigid=settings.rigid)
     r = fit_from(case, start, settings.tto, seed, _tto_progress(progress))
     fit = _tto_fit(r)
     fit.extra["tto"]["start"] = start.record

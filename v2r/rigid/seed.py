@@ -175,6 +175,8 @@ class RigidSeed:
     RMS distance (best ``icp_trim`` fraction, mm); dice: mean silhouette Dice at the
     working resolution; low_confidence and reasons: which thresholds it missed.
     timings: seconds per stage. candidates: the refined hypotheses, the winner first.
+    rival_deg: the rotation to a different candidate pose that fits about as well (the
+    "ambiguous" doubt), None when there is none.
     """
 
     transform: Similarity
@@ -190,6 +192,7 @@ class RigidSeed:
     samples_drawn: int
     timings: dict = field(default_factory=dict)
     candidates: tuple[Candidate, ...] = ()
+    rival_deg: float | None = None
 
     def confidence(self) -> dict:
         """The confidence figure as plain JSON-ready values."""
@@ -513,7 +516,41 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
     timings["total"] = time.perf_counter() - t0
     method = s.method if matches is None else matches.method
     return RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
-                     method, voxel, len(q), n_matches or 0, samples, timings, (best, *others))
+                     method, voxel, len(q), n_matches or 0, samples, timings, (best, *others),
+                     _rival(best, others, s))
+
+
+def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(), turns_deg=(10.0, 20.0, 30.0),
+                      seed: int = 0, distinct_deg: float = 5.0) -> list[Candidate]:
+    """More starts around grossly doubtful candidates: each of ``candidates`` turned by ±each
+    of ``turns_deg`` about the world axes (view0's camera axes) through the posed preop
+    centroid, refined like a PROSAC hypothesis (the short trimmed ICP on ``icp_points``
+    observations) and judged. Returns the results at least ``distinct_deg`` from the given
+    candidates and from each other, in the order made (a pose a narrow search never drew
+    may still be found from a few tens of degrees away; docs/tto.md, multi-start).
+    """
+    from .prosac import rotation_angle_deg
+    from ..transform import rotation_from_axis_angle
+
+    model, _, _, judge = _setup(case, settings, np.random.default_rng(seed))
+    centre = np.asarray(case.preop.vertices, dtype=np.float64).mean(0)
+    to_model = Similarity(1.0, np.eye(3), model.centre)  # the judge's poses are of the centred model
+    starts = []
+    for c in candidates:
+        p = c.transform
+        cw = p.apply(centre[None])[0]
+        for deg in turns_deg:
+            for axis in np.eye(3):
+                for sign in (-1.0, 1.0):
+                    r = rotation_from_axis_angle(axis * np.radians(deg) * sign)
+                    turned = Similarity(p.scale, r @ p.rotation, r @ (p.translation - cw) + cw)
+                    starts.append((turned.compose(to_model), 0.0))
+    out: list[Candidate] = []
+    for _, c in judge.coarse(starts):
+        if all(rotation_angle_deg(c.transform.rotation, k.transform.rotation) >= distinct_deg
+               for k in (*candidates, *out)):
+            out.append(c)
+    return out
 
 
 def seed_from(case, transform: Similarity, settings: RigidSettings = RigidSettings(), refine: bool = True,

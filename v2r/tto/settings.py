@@ -40,7 +40,10 @@ class TTOSettings:
     Start: candidates: how many of the rigid seed's distinct candidate poses (at least
     ``candidate_deg`` apart) get the rigid warm-up, the lowest final loss starting the fit
     (1 = the seed's winner only); when the runner-up comes within ``candidate_margin``
-    (relative) the result is low-confidence.
+    (relative) the result is low-confidence. rescue_turns_deg: when the FPFH seed is ambiguous
+    (another pose tens of degrees away fits about as well), its kept candidates turned by ± each of these angles (degrees, about three
+    axes) and refined by the seed's short ICP join the ranking (:func:`v2r.rigid.seed.turned_candidates`;
+    empty = off).
 
     Data. data_term: "point" (the paper's squared point-to-point CD→) or "plane" (squared
     point-to-plane distance to the nearest model point's normal). robust_mm: Geman-McClure
@@ -90,6 +93,7 @@ class TTOSettings:
     candidates: int = 1
     candidate_deg: float = 10.0
     candidate_margin: float = 0.05
+    rescue_turns_deg: tuple[float, ...] = ()
     data_term: str = "point"
     robust_mm: float = 0.0
     depth_scale: str = "none"
@@ -132,7 +136,7 @@ class TTOSettings:
         "elastic_weight": "[0, inf)", "elastic_vertices": "[10, inf)", "young_kpa": "(0, inf)",
         "poisson": "[0, 0.5)", "pose_prior_weight": "[0, inf)", "pose_prior_deg": "(0, 180]",
         "pose_prior_mm": "[0, inf)", "candidates": "[1, 16]", "candidate_deg": "[0, 180]",
-        "candidate_margin": "[0, 1]", "robust_mm": "[0, inf)", "depth_scale_bound": "[0, 1)",
+        "candidate_margin": "[0, 1]", "rescue_turns_deg": "(0, 180]", "robust_mm": "[0, inf)", "depth_scale_bound": "[0, 1)",
         "depth_tilt_bound": "[0, 1)", "depth_prior_weight": "[0, inf)", "depth_prior_sigma": "(0, 1)",
         "closing_fraction": "[0, 1]", "silhouette_dilation": "[0, 10]",
         "max_points": "[16, inf)", "resolution": "[16, 4096]", "points_per_pixel": "[1, 128]",
@@ -145,6 +149,7 @@ class TTOSettings:
     }
 
     def __post_init__(self):
+        object.__setattr__(self, "rescue_turns_deg", tuple(float(x) for x in self.rescue_turns_deg))
         for name, value, valid in (("deformation", self.deformation, DEFORMATIONS),
                                    ("data_term", self.data_term, DATA_TERMS),
                                    ("depth_scale", self.depth_scale, DEPTH_SCALES),

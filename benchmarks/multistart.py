@@ -3,11 +3,11 @@ scored by the default's own start ranking (issue 12, docs/tto.md "Tried after th
 
     python -m benchmarks.multistart CASES_DIR CASE [CASE ...] [--deg 10,20,30] [--tto warmup_iters=20]
 
-For each case: the default pipeline's rigid seed and its distinct candidates (as the TTO's
-start chooses them); each candidate turned by ±deg about the camera's x, y and z axes
-through the posed liver's centroid; every start through the seed's own short trimmed ICP
-(``icp_points`` observations); the distinct results (≥ 5° from each other and from the
-candidates) and the candidates ranked by the TTO's rigid warm-up (:func:`v2r.tto.start.rank_poses`,
+For each case, whether or not its seed is ambiguous: the default pipeline's rigid seed and
+its distinct candidates (as the TTO's start chooses them), their turned candidates
+(:func:`v2r.rigid.seed.turned_candidates`: each turned by ±deg about the world axes through
+the posed liver's centroid, through the seed's own short trimmed ICP, the distinct results),
+and all of them ranked by the TTO's rigid warm-up (:func:`v2r.tto.start.rank_poses`,
 the default's settings, ``--tto key=value,...`` changed), with the true pose's warm-up beside them. Prints per pose its
 rotation error from the truth before and after the warm-up and its lowest warm-up loss;
 the lowest loss is what the default would start from. One thread; angles in degrees.
@@ -20,8 +20,6 @@ import dataclasses
 import time
 from pathlib import Path
 
-import numpy as np
-
 from .elastic_pose import _typed
 
 
@@ -32,9 +30,8 @@ def main(argv=None) -> None:
     from v2r.pipeline import load_pipeline
     from v2r.rigid import rigid_seed
     from v2r.rigid.prosac import rotation_angle_deg
-    from v2r.rigid.seed import _setup
-    from v2r.transform import Similarity, rotation_from_axis_angle
-    from v2r.tto.start import rank_poses
+    from v2r.rigid.seed import turned_candidates
+    from v2r.tto.start import distinct_candidates, rank_poses
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("cases")
@@ -50,35 +47,15 @@ def main(argv=None) -> None:
         case = load_case(Path(args.cases) / name)
         gt = case.gt.transform
         seed = rigid_seed(case, s.rigid, 0)
-        model, _, _, judge = _setup(case, s.rigid, np.random.default_rng(0))
-        kept = []
-        for c in seed.candidates:
-            if len(kept) < s.tto.candidates and all(
-                    rotation_angle_deg(c.transform.rotation, k.transform.rotation) >= s.tto.candidate_deg for k in kept):
-                kept.append(c)
-        centre = np.asarray(case.preop.vertices).mean(0)
-        to_model = Similarity(1.0, np.eye(3), model.centre)  # the judge's poses are of the centred model
-        starts = []
-        for c in kept:
-            p = c.transform
-            cw = p.apply(centre[None])[0]
-            for deg in turns:
-                for axis in np.eye(3):
-                    for sign in (-1.0, 1.0):
-                        r = rotation_from_axis_angle(axis * np.radians(deg) * sign)
-                        turned = Similarity(p.scale, r @ p.rotation, r @ (p.translation - cw) + cw)
-                        starts.append((turned.compose(to_model), 0.0))
+        kept = distinct_candidates(seed, s.tto)
         t = time.perf_counter()
-        refined = [c for _, c in judge.coarse(starts)]
+        distinct = turned_candidates(case, kept, s.rigid, turns, 0)
         icp_s = time.perf_counter() - t
-        distinct = []
-        for c in refined:
-            if all(rotation_angle_deg(c.transform.rotation, u.transform.rotation) >= 5.0 for u in distinct + kept):
-                distinct.append(c)
+        n_starts = 6 * len(turns) * len(kept)
         poses = [c.transform for c in kept + distinct] + [gt]
         rank = rank_poses(case, poses, s.tto, 0)
         print(f"{name}: seed {rotation_angle_deg(seed.transform.rotation, gt.rotation):.1f} deg off, "
-              f"low confidence {seed.low_confidence}; {len(starts)} starts, ICP {icp_s:.2f} s, "
+              f"low confidence {seed.low_confidence}; {n_starts} starts, ICP {icp_s:.2f} s, "
               f"{len(distinct)} new distinct poses")
         for i, p in enumerate(poses):
             tag = "candidate" if i < len(kept) else "true pose" if i == len(poses) - 1 else "new"

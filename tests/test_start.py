@@ -154,7 +154,7 @@ def test_an_ambiguous_fpfh_seed_20_degrees_off_is_searched_around_and_recovered(
     include one turned back, the seed's ICP takes it near the truth and the warm-up ranking
     chooses it. The same seed doubted for another reason (no rival pose) is left alone."""
     s = load_pipeline("tto")
-    tto = small_tto(s.tto, candidates=3, rescue_turns_deg=(20.0,))
+    tto = small_tto(s.tto, candidates=3, rescue=True, rescue_turns_deg=(20.0,))
     centre = small_case.preop.vertices.mean(0)
     off = seed_from(small_case, _turned(small_case.gt.transform, centre, 20.0, (0.0, 1.0, 0.0)), s.rigid,
                     refine=False)

@@ -40,10 +40,10 @@ class TTOSettings:
     Start: candidates: how many of the rigid seed's distinct candidate poses (at least
     ``candidate_deg`` apart) get the rigid warm-up, the lowest final loss starting the fit
     (1 = the seed's winner only); when the runner-up comes within ``candidate_margin``
-    (relative) the result is low-confidence. rescue_turns_deg: when the FPFH seed is ambiguous
-    (another pose tens of degrees away fits about as well), its kept candidates turned by ± each of these angles (degrees, about three
-    axes) and refined by the seed's short ICP join the ranking (:func:`v2r.rigid.seed.turned_candidates`;
-    empty = off).
+    (relative) the result is low-confidence. rescue: when the FPFH seed is ambiguous
+    (another pose tens of degrees away fits about as well), its kept candidates turned by ±
+    each of ``rescue_turns_deg`` (degrees, about three axes) and refined by the seed's short
+    ICP join the ranking (:func:`v2r.rigid.seed.turned_candidates`).
 
     Data. data_term: "point" (the paper's squared point-to-point CD→) or "plane" (squared
     point-to-plane distance to the nearest model point's normal). robust_mm: Geman-McClure
@@ -93,7 +93,8 @@ class TTOSettings:
     candidates: int = 1
     candidate_deg: float = 10.0
     candidate_margin: float = 0.05
-    rescue_turns_deg: tuple[float, ...] = ()
+    rescue: bool = False
+    rescue_turns_deg: tuple[float, ...] = (10.0, 20.0, 30.0)
     data_term: str = "point"
     robust_mm: float = 0.0
     depth_scale: str = "none"

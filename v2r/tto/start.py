@@ -59,17 +59,9 @@ def rank_poses(case, poses: list[Similarity], s: TTOSettings, seed: int = 0) -> 
                        bool(losses[second] <= losses[best] * (1.0 + s.candidate_margin)), fits)
 
 
-def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -> Start:
-    """The start pose of the fit: the rigid seed's winner, or another of its candidates that
-    the data prefer.
-
-    Up to ``s.candidates`` candidates at least ``s.candidate_deg`` apart in rotation are
-    ranked by :func:`rank_poses`; the lowest final loss wins. When the FPFH seed is
-    ambiguous (``seed_result.rival_deg``) and ``s.rescue_turns_deg`` is set, the kept candidates turned by those
-    angles and refined with ``rigid`` (the seed's :class:`v2r.rigid.RigidSettings`) join
-    the ranking (:func:`v2r.rigid.seed.turned_candidates`). When the ranking is ambiguous the
-    choice is doubtful and said so.
-    """
+def distinct_candidates(seed_result, s: TTOSettings) -> list:
+    """The rigid seed's candidates the start ranks: up to ``s.candidates``, in the seed's order,
+    each at least ``s.candidate_deg`` in rotation from those kept before it."""
     from ..rigid.prosac import rotation_angle_deg
 
     kept = []
@@ -78,12 +70,29 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
             break
         if all(rotation_angle_deg(c.transform.rotation, k.transform.rotation) >= s.candidate_deg for k in kept):
             kept.append(c)
+    return kept
+
+
+def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -> Start:
+    """The start pose of the fit: the rigid seed's winner, or another of its candidates that
+    the data prefer.
+
+    Up to ``s.candidates`` candidates at least ``s.candidate_deg`` apart in rotation are
+    ranked by :func:`rank_poses`; the lowest final loss wins. When the FPFH seed is
+    ambiguous (``seed_result.rival_deg``) and ``s.rescue`` is on, the kept candidates turned by those
+    angles and refined with ``rigid`` (the seed's :class:`v2r.rigid.RigidSettings`) join
+    the ranking (:func:`v2r.rigid.seed.turned_candidates`). When the ranking is ambiguous the
+    choice is doubtful and said so.
+    """
+    from ..rigid.prosac import rotation_angle_deg
+
+    kept = distinct_candidates(seed_result, s)
     turned = []
     # Only an ambiguous FPFH seed (another pose tens of degrees away fits about as well) is
     # searched around: there the search itself is in doubt. A seed doubted for its fit (a low
     # silhouette Dice, a high residual) has one pose the data single out, and more starts
     # only give the warm-up's objective more wrong poses to prefer (docs/tto.md).
-    if s.rescue_turns_deg and rigid is not None and getattr(seed_result, "rival_deg", None) is not None \
+    if s.rescue and rigid is not None and getattr(seed_result, "rival_deg", None) is not None \
             and seed_result.method == "prosac" and kept:
         from ..rigid.seed import turned_candidates
 

@@ -373,12 +373,9 @@ def _flipped_seed(case, rigid):
     from dataclasses import replace as dc_replace
 
     from v2r.rigid.seed import seed_from
-    from v2r.transform import Similarity
+    from v2r.transform import turned_about
 
-    tf = case.gt.transform
-    r = rotation_from_axis_angle(np.pi * np.array([0.0, 1.0, 0.0]))
-    c = tf.apply(case.preop.vertices.mean(0)[None])[0]
-    flipped = Similarity(tf.scale, r @ tf.rotation, r @ (tf.translation - c) + c)
+    flipped = turned_about(case.gt.transform, np.pi * np.array([0.0, 1.0, 0.0]), case.preop.vertices.mean(0))
     return dc_replace(seed_from(case, flipped, rigid, refine=False), low_confidence=False, reasons=())
 
 

@@ -104,11 +104,9 @@ def test_the_same_case_gives_the_same_fit(fem_case):
 
 def _turned(tf, centre, degrees: float):
     """``tf`` turned by ``degrees`` about the x axis through the posed liver's centre."""
-    from v2r.transform import Similarity, rotation_from_axis_angle
+    from v2r.transform import turned_about
 
-    r = rotation_from_axis_angle(np.radians(degrees) * np.array([1.0, 0.0, 0.0]))
-    c = tf.apply(centre[None])[0]
-    return Similarity(tf.scale, r @ tf.rotation, r @ (tf.translation - c) + c)
+    return turned_about(tf, np.radians(degrees) * np.array([1.0, 0.0, 0.0]), centre)
 
 
 def test_a_moving_pose_takes_out_a_rotated_start_that_a_held_pose_keeps(fem_case):

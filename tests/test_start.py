@@ -14,7 +14,7 @@ from v2r.metrics import evaluate, rigid_errors
 from v2r.pipeline import choose_start, load_pipeline, register
 from v2r.rigid.prosac import rotation_angle_deg
 from v2r.rigid.seed import seed_from
-from v2r.transform import Similarity, read_transform, rotation_from_axis_angle
+from v2r.transform import Similarity, read_transform, rotation_from_axis_angle, turned_about
 from v2r.tto import fit_tto
 
 from conftest import CASES, cli_one_line_error, small_tto
@@ -97,9 +97,7 @@ def test_from_the_true_pose_a_small_fem_case_gets_no_more_than_a_little_worse(fe
 
 def _flipped(tf: Similarity, centre: np.ndarray) -> Similarity:
     """``tf`` turned 180° about the posed liver's centre (a grossly wrong seed)."""
-    r = rotation_from_axis_angle(np.pi * np.array([0.0, 1.0, 0.0]))
-    c = tf.apply(centre[None])[0]
-    return Similarity(tf.scale, r @ tf.rotation, r @ (tf.translation - c) + c)
+    return turned_about(tf, np.pi * np.array([0.0, 1.0, 0.0]), centre)
 
 
 def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(small_case):
@@ -142,13 +140,6 @@ def test_a_distinct_pose_that_ties_on_residual_and_inliers_is_ambiguous_whatever
     assert _rival(win, [worse], s) is None
 
 
-def _turned(tf: Similarity, centre: np.ndarray, deg: float, axis) -> Similarity:
-    """``tf`` turned ``deg`` about the world ``axis`` through the posed liver's centre."""
-    r = rotation_from_axis_angle(np.radians(deg) * np.asarray(axis, float))
-    c = tf.apply(centre[None])[0]
-    return Similarity(tf.scale, r @ tf.rotation, r @ (tf.translation - c) + c)
-
-
 def test_an_ambiguous_fpfh_seed_20_degrees_off_is_searched_around_and_recovered(small_case):
     """An ambiguous FPFH seed whose only candidate is 20° off: the rescue's turned candidates
     include one turned back, the seed's ICP takes it near the truth and the warm-up ranking
@@ -156,8 +147,8 @@ def test_an_ambiguous_fpfh_seed_20_degrees_off_is_searched_around_and_recovered(
     s = load_pipeline("tto")
     tto = small_tto(s.tto, candidates=3, rescue=True, rescue_turns_deg=(20.0,))
     centre = small_case.preop.vertices.mean(0)
-    off = seed_from(small_case, _turned(small_case.gt.transform, centre, 20.0, (0.0, 1.0, 0.0)), s.rigid,
-                    refine=False)
+    off = seed_from(small_case, turned_about(small_case.gt.transform, np.radians(20.0) * np.array([0.0, 1.0, 0.0]),
+                                             centre), s.rigid, refine=False)
     doubtful = replace(off, low_confidence=True, method="prosac", rival_deg=30.0)
     start, record, doubts, _ = choose_start(small_case, doubtful, tto, 0, rigid=s.rigid)
     assert record["turned_candidates"] >= 1, record

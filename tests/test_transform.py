@@ -22,3 +22,15 @@ def test_umeyama_rigid_has_unit_scale():
     rng = np.random.default_rng(2)
     x = rng.normal(size=(20, 3))
     assert umeyama(x, 2 * x, with_scale=False).scale == 1.0
+
+
+def test_turned_about_keeps_the_posed_centre_and_turns_by_the_angle():
+    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.transform import turned_about
+
+    tf = Similarity(1.1, rotation_from_axis_angle(np.array([0.2, -0.5, 0.3])), np.array([5.0, -3.0, 120.0]))
+    centre = np.array([10.0, 20.0, -5.0])
+    out = turned_about(tf, np.radians(25.0) * np.array([0.0, 0.0, 1.0]), centre)
+    np.testing.assert_allclose(out.apply(centre[None]), tf.apply(centre[None]), atol=1e-9)
+    assert out.scale == tf.scale
+    assert abs(rotation_angle_deg(out.rotation, tf.rotation) - 25.0) < 1e-9

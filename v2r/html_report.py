@@ -51,12 +51,13 @@ def _typed(a) -> dict:
     """An array as plotly.js's typed-array spec (base64 ``bdata``): float32 for coordinates and
     colours (display only), the smallest integer type for indices."""
     a = np.asarray(a)
-    if np.issubdtype(a.dtype, np.integer):
-        a = a.astype(np.int16 if a.size == 0 or a.max() < 2 ** 15 else np.int32)
+    if not np.issubdtype(a.dtype, np.integer):
+        a, code = a.astype(np.float32), "f4"
+    elif a.size == 0 or a.max() < 2 ** 15:
+        a, code = a.astype(np.int16), "i2"
     else:
-        a = a.astype(np.float32)
-    return {"dtype": {np.dtype(np.int16): "i2", np.dtype(np.int32): "i4"}.get(a.dtype, "f4"),
-            "bdata": base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()}
+        a, code = a.astype(np.int32), "i4"
+    return {"dtype": code, "bdata": base64.b64encode(np.ascontiguousarray(a).tobytes()).decode()}
 
 
 def _mesh_trace(vertices, faces, name, colour=None, intensity=None, cmax=None, bar_title=None, opacity=1.0,

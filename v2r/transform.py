@@ -93,6 +93,15 @@ def rotation_from_axis_angle(axis_angle: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(np.asarray(axis_angle, dtype=np.float64)).as_matrix()
 
 
+def turned_about(tf: Similarity, axis_angle: np.ndarray, centre: np.ndarray) -> Similarity:
+    """``tf`` followed by the rotation ``axis_angle`` (3,) (axis * radians, world frame) about
+    the world point ``tf(centre)``: the posed shape turned in place. centre: (3,) in the
+    frame ``tf`` maps from (the preop frame), mm."""
+    r = rotation_from_axis_angle(axis_angle)
+    c = tf.apply(np.asarray(centre, dtype=np.float64)[None])[0]
+    return Similarity(tf.scale, r @ tf.rotation, r @ (tf.translation - c) + c)
+
+
 def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None,
             with_scale: bool = True) -> Similarity:
     """Least-squares similarity with ``dst ≈ s R src + t`` (Umeyama 1991).

@@ -422,8 +422,9 @@ class _Judge:
         return self.candidate(fine, self.polish_obs, score)
 
 
-def _doubts(best: Candidate, others: list[Candidate], n_obs: int, n_matches: int | None, s: RigidSettings):
-    """Why a seed may be wrong: the confidence thresholds it misses (empty if none)."""
+def _doubts(best: Candidate, rival: float | None, n_obs: int, n_matches: int | None, s: RigidSettings):
+    """Why a seed may be wrong: the confidence thresholds it misses (empty if none); rival:
+    :func:`_rival` of the winner against the other candidates."""
     reasons = []
     if n_obs < s.min_points:
         reasons.append(f"only {n_obs} observed points after outlier removal (clouds too sparse)")
@@ -438,7 +439,6 @@ def _doubts(best: Candidate, others: list[Candidate], n_obs: int, n_matches: int
         reasons.append(f"silhouette Dice {best.dice:.2f} < {s.min_dice:.2f}")
     if best.rms_mm > s.max_rms_mm:
         reasons.append(f"trimmed RMS {best.rms_mm:.2f} mm > {s.max_rms_mm:.2f} mm")
-    rival = _rival(best, others, s)
     if rival is not None:
         reasons.append(f"ambiguous: another pose {rival:.0f} deg away fits about as well (residual, and masks or "
                        "inliers)")
@@ -502,22 +502,22 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         k = next(i for i, c in enumerate(cands) if c is winner)
         best = judge.polish(refined[k][0], winner.prosac_score)
         others = [c for i, c in enumerate(cands) if i != k]
-        return best, others, _doubts(best, others, len(q), n_matches, s)
+        rival = _rival(best, others, s)
+        return best, others, rival, _doubts(best, rival, len(q), n_matches, s)
 
     t = time.perf_counter()
-    best, others, reasons = settle(refined)
+    best, others, rival, reasons = settle(refined)
     timings["polish"] = time.perf_counter() - t
     if reasons and putative is not None and s.retry_budget > 0 and n_matches >= s.min_matches:
         t = time.perf_counter()
         more, extra = _hypotheses(putative, model, voxel, s, rng, s.retry_budget)
         samples += extra
-        best, others, reasons = settle(refined + judge.coarse(more))
+        best, others, rival, reasons = settle(refined + judge.coarse(more))
         timings["retry"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     method = s.method if matches is None else matches.method
     return RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
-                     method, voxel, len(q), n_matches or 0, samples, timings, (best, *others),
-                     _rival(best, others, s))
+                     method, voxel, len(q), n_matches or 0, samples, timings, (best, *others), rival)
 
 
 def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(), turns_deg=(10.0, 20.0, 30.0),
@@ -530,21 +530,13 @@ def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(
     may still be found from a few tens of degrees away; docs/tto.md, multi-start).
     """
     from .prosac import rotation_angle_deg
-    from ..transform import rotation_from_axis_angle
+    from ..transform import turned_about
 
     model, _, _, judge = _setup(case, settings, np.random.default_rng(seed))
     centre = np.asarray(case.preop.vertices, dtype=np.float64).mean(0)
     to_model = Similarity(1.0, np.eye(3), model.centre)  # the judge's poses are of the centred model
-    starts = []
-    for c in candidates:
-        p = c.transform
-        cw = p.apply(centre[None])[0]
-        for deg in turns_deg:
-            for axis in np.eye(3):
-                for sign in (-1.0, 1.0):
-                    r = rotation_from_axis_angle(axis * np.radians(deg) * sign)
-                    turned = Similarity(p.scale, r @ p.rotation, r @ (p.translation - cw) + cw)
-                    starts.append((turned.compose(to_model), 0.0))
+    starts = [(turned_about(c.transform, axis * np.radians(deg) * sign, centre).compose(to_model), 0.0)
+              for c in candidates for deg in turns_deg for axis in np.eye(3) for sign in (-1.0, 1.0)]
     out: list[Candidate] = []
     for _, c in judge.coarse(starts):
         if all(rotation_angle_deg(c.transform.rotation, k.transform.rotation) >= distinct_deg
@@ -569,7 +561,7 @@ def seed_from(case, transform: Similarity, settings: RigidSettings = RigidSettin
     model, voxel, (q, _, _), judge = _setup(case, s, rng)
     pose = transform.compose(Similarity(1.0, np.eye(3), model.centre))  # the centred model's pose
     best = judge.polish(pose, 0.0) if refine else judge.candidate(pose, judge.polish_obs, 0.0)
-    reasons = _doubts(best, [], len(q), None, s)
+    reasons = _doubts(best, None, len(q), None, s)
     timings = {"total": time.perf_counter() - t0}
     return RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
                      method, voxel, len(q), 0, 0, timings, (best,))

@@ -79,8 +79,8 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
 
     Up to ``s.candidates`` candidates at least ``s.candidate_deg`` apart in rotation are
     ranked by :func:`rank_poses`; the lowest final loss wins. When the FPFH seed is
-    ambiguous (``seed_result.rival_deg``) and ``s.rescue`` is on, the kept candidates turned by those
-    angles and refined with ``rigid`` (the seed's :class:`v2r.rigid.RigidSettings`) join
+    ambiguous (``seed_result.rival_deg``) and ``s.rescue`` is on, the kept candidates turned by
+    ``s.rescue_turns_deg`` and refined with ``rigid`` (the seed's :class:`v2r.rigid.RigidSettings`) join
     the ranking (:func:`v2r.rigid.seed.turned_candidates`). When the ranking is ambiguous the
     choice is doubtful and said so.
     """
@@ -92,8 +92,8 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
     # searched around: there the search itself is in doubt. A seed doubted for its fit (a low
     # silhouette Dice, a high residual) has one pose the data single out, and more starts
     # only give the warm-up's objective more wrong poses to prefer (docs/tto.md).
-    if s.rescue and rigid is not None and getattr(seed_result, "rival_deg", None) is not None \
-            and seed_result.method == "prosac" and kept:
+    if s.rescue and rigid is not None and seed_result.rival_deg is not None and seed_result.method == "prosac" \
+            and kept:
         from ..rigid.seed import turned_candidates
 
         turned = turned_candidates(case, kept, rigid, s.rescue_turns_deg, seed)

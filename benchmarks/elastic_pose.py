@@ -4,6 +4,7 @@ start, then elastic ICP variants on that cache (about 1 s each instead of a whol
     python -m benchmarks.elastic_pose stage CASES --out CACHE [--tto iters=0] [--limit 20]
     python -m benchmarks.elastic_pose eval CACHE CASES --out sweep.csv 'free:pose=prior,pose_prior_deg=0,pose_prior_mm=0' ...
     python -m benchmarks.elastic_pose summary sweep.csv
+    python -m benchmarks.elastic_pose information CACHE CASES [--start seed]
 
 stage: per case and start ("truth": exactly gt/transform.json; "seed": the default pipeline's
 rigid seed), the start the default's candidate ranking chooses and the TTO from it (the
@@ -13,6 +14,9 @@ default's [tto] with ``--tto key=value,...`` changed), pickled. eval: a variant 
 default start) and ``depth=fit|ones|relative|half|oracle`` (:func:`depth_variant`; default
 fit); ``iters=0`` scores the pose it would start from, undeformed. The variant
 ``rigid0:iters=0,from=seed`` is the reference the summary needs (the seed, or the true pose).
+information: how well the clouds pin the pose where the default's elastic ICP ends
+(:func:`v2r.elastic_icp.pose_information`), per case: the rotations that raise the mean
+squared residual by 1 mm², the liver held and re-deformed, beside the pose's true error.
 summary: the issue's ratios per variant, as ``benchmarks/accuracy.py`` prints them for bench
 runs (sound seed: RRE < 10°). One thread; lengths in mm, angles in degrees.
 """
@@ -105,6 +109,27 @@ def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> No
         w.writerows(rows)
 
 
+def information(cache: Path, cases_dir: Path, start: str) -> None:
+    from v2r.case import load_case
+    from v2r.elastic_icp import elastic_icp, pose_information
+    from v2r.pipeline import load_pipeline
+    from v2r.rigid.prosac import rotation_angle_deg
+
+    s = load_pipeline("tto").elastic_icp
+    print("| case | RRE ° | TRE mm | residual RMS mm | held: rotation for +1 mm² (°, loosest first) "
+          "| re-deformed: the same |\n|---|---|---|---|---|---|")
+    for f in sorted(cache.glob(f"*-{start}.pkl")):
+        rec = pickle.loads(f.read_bytes())
+        case = load_case(cases_dir / rec["case"])
+        e = elastic_icp(case, rec["tto"], s, rec["depth"], 0, anchor=rec["start"])
+        info = pose_information(case, e, s, rec["depth"], 0)
+        tre = float(np.linalg.norm(e.warped - case.gt.deformed, axis=1).mean())
+        rre = float(rotation_angle_deg(e.transform.rotation, case.gt.transform.rotation))
+        held, free = info.rotation_tolerance_deg(False), info.rotation_tolerance_deg(True)
+        print(f"| {rec['case']} | {rre:.1f} | {tre:.2f} | {e.rms_mm[-1]:.2f} | {' / '.join(f'{x:.1f}' for x in held)} "
+              f"| {' / '.join(f'{x:.0f}' for x in free)} |", flush=True)
+
+
 def depth_variant(kind: str, fit: list[dict], case, case_dir: Path) -> list[dict]:
     """The per-view depth corrections elastic ICP gets: "fit" (the warm-up's), "ones" (the
     depth as measured), "relative" (the warm-up's scales over their geometric mean), "half"
@@ -176,6 +201,10 @@ def main(argv=None) -> None:
     b.add_argument("cases")
     b.add_argument("--out", required=True)
     b.add_argument("variants", nargs="+")
+    d = sub.add_parser("information")
+    d.add_argument("cache")
+    d.add_argument("cases")
+    d.add_argument("--start", choices=("seed", "truth"), default="seed")
     c = sub.add_parser("summary")
     c.add_argument("csv", nargs="+")
     args = ap.parse_args(argv)
@@ -184,6 +213,8 @@ def main(argv=None) -> None:
         stage(cases, Path(args.out), args.tto)
     elif args.cmd == "eval":
         evaluate(Path(args.cache), Path(args.cases), Path(args.out), args.variants)
+    elif args.cmd == "information":
+        information(Path(args.cache), Path(args.cases), args.start)
     else:
         print(summary([Path(p) for p in args.csv]))
 

@@ -193,3 +193,23 @@ def test_the_pose_prior_of_views_from_opposite_sides_is_finite():
     assert np.isfinite(p).all()
     # about z (the first view's line of sight) the turn's σ, across it the tilt's
     assert p[5, 5] == pytest.approx(1.0 / np.radians(4.0) ** 2) and p[3, 3] == pytest.approx(1.0 / np.radians(2.0) ** 2)
+
+
+def test_pose_information_says_a_deformation_can_imitate_a_turn_of_the_seen_patch(fem_case):
+    """At the end of the fit, the clouds pin the rotation to a few degrees per mm² of mean
+    squared residual with the liver held; once it may deform, far less (marginalising the
+    deformation can only remove information), and the tolerances grow with less information."""
+    from v2r.elastic_icp import PoseInformation, pose_information
+
+    s = ElasticICPSettings(iters=6)
+    case = clean_views(fem_case)
+    r = elastic_icp(case, fem_case.gt.transform, s)
+    info = pose_information(case, r, s)
+    assert info.matched > 1000
+    held, free = info.rotation_tolerance_deg(False), info.rotation_tolerance_deg(True)
+    assert np.all(np.isfinite(held)) and np.all(held < 30.0), held
+    assert np.all(free > 3.0 * held), (held, free)
+    # the held information dominates the re-deformed one (up to the elastic ridge)
+    assert np.linalg.eigvalsh(info.rigid - info.deformable).min() > -1e-6 * np.abs(info.rigid).max()
+    weaker = PoseInformation(0.25 * info.rigid, 0.25 * info.deformable, info.matched)
+    assert np.allclose(weaker.rotation_tolerance_deg(False), 2.0 * held)

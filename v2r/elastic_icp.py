@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -234,6 +235,75 @@ def small_motion(p: np.ndarray, centre: np.ndarray) -> Similarity:
     return Similarity(1.0, r, centre + p[:3] - r @ centre)
 
 
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """What every step of the stage reuses: the elastic model, its even surface samples xs
+    (N, 3) preop mm with their node link (N, 3n) and preop normals ns (N, 3), the observed
+    rays (:func:`observed_rays`), the views' depth factors (F, 3), k0 (a typical node's
+    stiffness), the regularised stiffness (3n, 3n) and the rigid rows G (6, 3n)."""
+
+    model: object
+    xs: np.ndarray
+    link: object
+    ns: np.ndarray
+    rays: list
+    factors: np.ndarray
+    k0: float
+    stiffness: object
+    rigid_rows: object
+
+    def linearise(self, pose: Similarity, u: np.ndarray, s: ElasticICPSettings):
+        """The data term at (pose, u), every observed point matched to its nearest
+        front-facing model point: (sample index (m,), signed point-to-plane residual (m,)
+        mm, IRLS weight (m,), d residual / d u (m, 3n) sparse), or None when none matches."""
+        import scipy.sparse as sp
+
+        from . import elastic
+
+        sr = pose.scale * pose.rotation
+        normals_w = self.ns @ pose.rotation.T
+        y = pose.apply(self.xs + np.asarray(self.link @ u))
+        j, q = correspondences(y, normals_w, self.rays, self.factors, s.max_distance_mm)
+        if len(j) == 0:
+            return None
+        nj = normals_w[j]
+        e = ((y[j] - q) * nj).sum(1)
+        w = s.data_stiffness * self.k0 / (1.0 + (e / s.robust_mm) ** 2) ** 2
+        # d e / d u: the normal carried back to the preop frame, times the sample's link row
+        m = nj @ sr
+        lj = self.link[j]
+        n = self.model.n_nodes
+        jac = elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ lj for c in range(3)], format="csr"), n)
+        return j, e, w, jac
+
+
+def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Problem:
+    import scipy.sparse as sp
+
+    from . import elastic
+    from .mesh import outward_vertex_normals
+
+    x = np.asarray(case.preop.vertices, dtype=np.float64)
+    faces = np.asarray(case.preop.faces)
+    model, xs, bary = preop_items(x, faces, s, seed)
+    link = (bary @ model.interp).tocsr()  # samples <- nodes
+    ns = np.asarray(bary @ outward_vertex_normals(x, faces))
+    ns /= np.linalg.norm(ns, axis=1, keepdims=True).clip(1e-12)
+    rays = observed_rays(case, s.obs_points, seed)
+    # per view: depth scale, tilt along x/z, tilt along y/z
+    factors = np.zeros((len(rays), 3))
+    factors[:, 0] = 1.0
+    if s.depth_from == "fit":
+        for i, d in enumerate(depth_corrections or ()):
+            factors[i] = (d.get("scale", 1.0), d.get("tilt_x", 0.0), d.get("tilt_y", 0.0))
+    n = model.n_nodes
+    k = model.stiffness
+    k0 = float(k.diagonal().mean())
+    # the small ridge gives modes nothing observes their least-norm value (elastic.RIDGE)
+    a_const = (k + elastic.RIDGE * k0 * sp.identity(3 * n, format="csr")).tocsr()
+    return _Problem(model, xs, link, ns, rays, factors, k0, a_const, elastic.rigid_rows(model))
+
+
 def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth_corrections=None,
                 seed: int = 0, anchor: Similarity | None = None) -> ElasticICPResult:
     """Fit the elastic model's node displacements to ``case``'s clouds at the pose ``transform``.
@@ -250,31 +320,13 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     import scipy.sparse as sp
 
     from . import elastic
-    from .mesh import outward_vertex_normals
 
     t0 = time.perf_counter()
     s = settings
     x = np.asarray(case.preop.vertices, dtype=np.float64)
-    faces = np.asarray(case.preop.faces)
-    model, xs, bary = preop_items(x, faces, s, seed)
-    link = (bary @ model.interp).tocsr()  # samples <- nodes
-    ns = np.asarray(bary @ outward_vertex_normals(x, faces))
-    ns /= np.linalg.norm(ns, axis=1, keepdims=True).clip(1e-12)
-    rays = observed_rays(case, s.obs_points, seed)
-    n_views = len(rays)
-    # per view: depth scale, tilt along x/z, tilt along y/z
-    factors = np.zeros((n_views, 3))
-    factors[:, 0] = 1.0
-    if s.depth_from == "fit":
-        for i, d in enumerate(depth_corrections or ()):
-            factors[i] = (d.get("scale", 1.0), d.get("tilt_x", 0.0), d.get("tilt_y", 0.0))
-
+    pb = _problem(case, s, depth_corrections, seed)
+    model, k0, a_const = pb.model, pb.k0, pb.stiffness
     n = model.n_nodes
-    k = model.stiffness
-    k0 = float(k.diagonal().mean())
-    # the small ridge gives modes nothing observes their least-norm value (elastic.RIDGE)
-    a_const = (k + elastic.RIDGE * k0 * sp.identity(3 * n, format="csr")).tocsr()
-    g = elastic.rigid_rows(model)
     free_pose = s.pose == "prior"
     if free_pose:
         basis = elastic.rigid_basis(model)
@@ -286,24 +338,15 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     rms = []
     it = 0
     for it in range(1, s.iters + 1):
-        sr = pose.scale * pose.rotation
-        normals_w = ns @ pose.rotation.T
-        y = pose.apply(xs + np.asarray(link @ u))
-        j, q = correspondences(y, normals_w, rays, factors, s.max_distance_mm)
-        if len(j) == 0:
+        lin = pb.linearise(pose, u, s)
+        if lin is None:
             it -= 1
             break
-        nj = normals_w[j]
-        e = ((y[j] - q) * nj).sum(1)  # signed point-to-plane residual, mm
+        j, e, w, jac = lin
         rms.append(float(np.sqrt(np.mean(e ** 2))))
-        w = s.data_stiffness * k0 / (1.0 + (e / s.robust_mm) ** 2) ** 2
-        # d e / d u: the normal carried back to the preop frame, times the sample's link row
-        m = nj @ sr
-        lj = link[j]
-        jac = elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ lj for c in range(3)], format="csr"), n)
         h = (a_const + jac.T @ sp.diags(w) @ jac).tocsr()
         grad = a_const @ u.reshape(-1) + jac.T @ (w * e)
-        solve = elastic.spd_solver(h, g)
+        solve = elastic.spd_solver(h, pb.rigid_rows)
         if not free_pose:
             du = solve(-grad, np.zeros(6)).reshape(-1, 3)
             dp = np.zeros(6)
@@ -327,9 +370,61 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         return np.asarray(elastic.surface_link(p, model.nodes, model.tets)[0] @ u)
 
+    factors = pb.factors
     corrections = [{"scale": float(f[0]), "tilt_x": float(f[1]), "tilt_y": float(f[2])} for f in factors]
     c = x.mean(0)[None]
     turned = float(np.degrees(np.linalg.norm(rigid_offset(transform, pose, c[0])[3:])))
     shifted = float(np.linalg.norm(pose.apply(c) - transform.apply(c)))
     return ElasticICPResult(pose, u, disp, pose.apply(x + disp), corrections, rms, it,
                             time.perf_counter() - t0, displacement_at, turned, shifted)
+
+
+class PoseInformation(NamedTuple):
+    """How well the clouds pin the pose at the end of the stage (:func:`pose_information`).
+
+    rigid, deformable: (6, 6) information of a small rigid motion p = (τ mm, ω rad) of the
+    liver about the elastic model's centre (preop frame), per matched point: the mean
+    weighted squared point-to-plane residual (mm²) rises by ½ pᵀ I p when the liver moves by
+    p held undeformed (rigid), or with the node displacements re-fitted to the moved pose, the
+    elastic energy counted in the same units (deformable). matched: the observed points
+    matched. No prior: this is what the data alone say.
+    """
+
+    rigid: np.ndarray
+    deformable: np.ndarray
+    matched: int
+
+    def rotation_tolerance_deg(self, deformable: bool = True) -> np.ndarray:
+        """(3,) the rotations, about the principal axes of the rotation block with the
+        translation re-fitted, that raise the mean squared residual by 1 mm², degrees,
+        loosest first (inf: a direction the data do not see)."""
+        m = self.deformable if deformable else self.rigid
+        r = m[3:, 3:] - m[3:, :3] @ np.linalg.solve(m[:3, :3], m[:3, 3:])
+        lam = np.linalg.eigvalsh(0.5 * (r + r.T))
+        with np.errstate(divide="ignore"):
+            return np.degrees(np.sqrt(2.0 / np.where(lam > 0, lam, 0.0)))
+
+
+def pose_information(case, result: ElasticICPResult, settings: ElasticICPSettings, depth_corrections=None,
+                     seed: int = 0) -> PoseInformation:
+    """The clouds' information on the pose at the end of :func:`elastic_icp` (``result``, run
+    with the same case, settings, depth corrections and seed), with the liver held and with
+    its deformation re-fitted (the node displacements eliminated through the same constrained
+    solve as a step; a rigid motion costs the elastic energy nothing, so what a deformation
+    can imitate is what the second loses). Lengths in mm, angles in radians."""
+    import scipy.sparse as sp
+
+    from . import elastic
+
+    pb = _problem(case, settings, depth_corrections, seed)
+    lin = pb.linearise(result.transform, result.u, settings)
+    if lin is None:
+        return PoseInformation(np.zeros((6, 6)), np.zeros((6, 6)), 0)
+    j, _, w, jac = lin
+    basis = elastic.rigid_basis(pb.model)
+    data = (jac.T @ sp.diags(w) @ jac).tocsr()
+    h = (pb.stiffness + data).tocsr()
+    hb = h @ basis
+    zb = elastic.spd_solver(h, pb.rigid_rows)(hb)
+    norm = settings.data_stiffness * pb.k0 * len(j)
+    return PoseInformation(basis.T @ (data @ basis) / norm, (basis.T @ hb - hb.T @ zb) / norm, int(len(j)))

@@ -211,13 +211,18 @@ def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, pro
 
 
 def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
-    """The network's output (pose and field) as the start of a short TTO (``settings.tto``)."""
+    """The network's output (pose and field) as the start of the TTO (``settings.tto``): the
+    start chosen among the seed's candidates as in ``tto`` (:func:`choose_start`), the
+    network's Δ at that pose, then the TTO and elastic ICP from there."""
     from .amortized.register import refine_with_tto
 
+    start = choose_start(case, seed_result, settings.tto, seed, rigid=settings.rigid)
     r = refine_with_tto(case, _amortized_network(settings), seed_result, settings.tto, seed,
-                        _tto_progress(progress))
+                        _tto_progress(progress), pose=start.pose)
     fit = _tto_fit(r, {"amortized": _amortized_extra(settings, seed_result, 0.0)})
-    return _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, seed_result.transform, seed)
+    fit.extra["tto"]["start"] = start.record
+    fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, start.pose, seed)
+    return dataclasses.replace(fit, doubts=start.doubts, warnings=fit.warnings + start.doubts)
 
 
 # mode -> fit(case, settings, seed, rigid seed, progress) -> Fit

@@ -163,12 +163,14 @@ def amortized_fit(case, net: Vis2RegNet, seed_result: NetworkSeed) -> AmortizedF
                         lambda p: network_displacement(net, seed_result.inputs, tf, p))
 
 
-def refine_with_tto(case, net: Vis2RegNet, seed_result: NetworkSeed, tto_settings, seed: int = 0, progress=None):
-    """A TTO that starts where the network ends: the seed pose and the network's Δ, with
-    TTO's field fitting what is left (:func:`v2r.tto.fit_tto` with ``initial_displacement``).
-    Returns the :class:`v2r.tto.TTOResult`."""
+def refine_with_tto(case, net: Vis2RegNet, seed_result: NetworkSeed, tto_settings, seed: int = 0, progress=None,
+                    pose: Similarity | None = None):
+    """A TTO that starts where the network ends: the seed pose (or ``pose``, e.g. another of
+    its candidates the data prefer) and the network's Δ at that pose, with TTO's fit taking
+    what is left (:func:`v2r.tto.fit_tto` with ``initial_displacement``: its rigid warm-up
+    poses the network-deformed liver). Returns the :class:`v2r.tto.TTOResult`."""
     from ..tto import fit_tto
 
-    x, pose = seed_result.inputs, seed_result.transform
+    x, pose = seed_result.inputs, seed_result.transform if pose is None else pose
     return fit_tto(case, pose, tto_settings, seed, progress,
                    initial_displacement=lambda pts: network_displacement(net, x, pose, pts))

@@ -21,6 +21,11 @@ from ..transform import Similarity
 from .settings import TTOSettings
 
 
+# the rigid seeds a global search found (PROSAC on FPFH or on the network's matches); the
+# others (--init, the true pose) are starts a user gave, never searched around
+SEARCHED = ("prosac", "network")
+
+
 class PoseRanking(NamedTuple):
     """losses: the warm-up's lowest loss per pose (given order); best, second: indices of the
     lowest and the runner-up; ambiguous: the runner-up within the margin of the best; fits:
@@ -79,7 +84,7 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
 
     Up to ``s.candidates`` candidates at least ``s.candidate_deg`` apart in rotation are
     ranked by :func:`rank_poses`; the lowest final loss wins. When the FPFH seed is
-    ambiguous (``seed_result.rival_deg``) and ``s.rescue`` is on, the kept candidates turned by
+    ambiguous (``seed_result.rival_deg``, a seed of a global search: ``SEARCHED``) and ``s.rescue`` is on, the kept candidates turned by
     ``s.rescue_turns_deg`` and refined with ``rigid`` (the seed's :class:`v2r.rigid.RigidSettings`) join
     the ranking (:func:`v2r.rigid.seed.turned_candidates`). When the ranking is ambiguous the
     choice is doubtful and said so.
@@ -92,7 +97,7 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
     # searched around: there the search itself is in doubt. A seed doubted for its fit (a low
     # silhouette Dice, a high residual) has one pose the data single out, and more starts
     # only give the warm-up's objective more wrong poses to prefer (docs/tto.md).
-    if s.rescue and rigid is not None and seed_result.rival_deg is not None and seed_result.method == "prosac" \
+    if s.rescue and rigid is not None and seed_result.rival_deg is not None and seed_result.method in SEARCHED \
             and kept:
         from ..rigid.seed import turned_candidates
 

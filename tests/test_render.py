@@ -113,6 +113,50 @@ def test_gradcheck(what):
                                     eps=1e-6, atol=1e-5)
 
 
+@pytest.mark.parametrize("depth", ["front", "alpha"])
+def test_render_points_gradcheck(depth):
+    """The compact path's hand-written silhouette backward (render_points) against finite
+    differences."""
+    cam, pts = _gradcheck_points(5)
+    radius = torch.linspace(1.6, 2.4, len(pts), dtype=torch.float64)
+
+    def fn(p):
+        s, d, _ = render_points(p, cam, radius, 3, depth=depth)
+        return s, d
+
+    assert fn(pts)[0].abs().sum() > 0
+    assert torch.autograd.gradcheck(fn, (pts,), eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("per_point", [False, True])
+@pytest.mark.parametrize("k", [4, 8])
+def test_compact_path_equals_the_dense_path(dtype, per_point, k):
+    """render_points (compact fragments, numpy slots, hand-written backward) gives the dense
+    path's silhouette, depth and gradients bit for bit, K cap included."""
+    cam = Camera(37, 23, 30.0, 31.0, 17.3, 11.1)
+    pts = random_points(300, 7, dtype, cam)
+    pts[:7, 2] *= -1
+    pts[10:14, 2] = pts[9, 2]
+    g = torch.Generator().manual_seed(8)
+    radius = (0.4 + 4.0 * torch.rand(len(pts), generator=g, dtype=dtype)) if per_point else 2.3
+    ws = torch.rand(cam.height, cam.width, generator=g, dtype=dtype)
+    wd = torch.rand(cam.height, cam.width, generator=g, dtype=dtype)
+    p1, p2 = pts.clone().requires_grad_(), pts.clone().requires_grad_()
+    s1, d1, frags = render_points(p1, cam, radius, k)
+    dense = rasterize_points(p2, cam, radius, k)
+    s2, d2 = soft_silhouette(dense), front_depth(dense)
+    assert (dense.idx[..., -1] >= 0).any(), "the test must exercise the K cap"
+    assert torch.equal(s1, s2) and torch.equal(d1, d2)
+    ((s1 * ws).sum() + (d1 * wd).sum()).backward()
+    ((s2 * ws).sum() + (d2 * wd).sum()).backward()
+    assert torch.equal(p1.grad, p2.grad)
+    # the compact fragments read back as the dense ones
+    back = frags.dense(k)
+    assert torch.equal(back.idx, dense.idx) and torch.equal(back.dists, dense.dists)
+    assert torch.equal(back.zbuf, dense.zbuf)
+
+
 def test_compositing_values():
     idx = torch.tensor([[[0, 1, -1]]])
     dists = torch.tensor([[[1.0, 0.0, -1.0]]])

@@ -22,10 +22,13 @@ a working resolution by passing ``camera.resized(w, h)`` and compare against mas
 brought to the same size with :func:`downsample_mask`.
 
 Speed (CPU): the discrete part of the rasterizer (which point lands in which slot) has
-no gradient and runs in numpy, where nonzero, the radix sort of 16-bit keys and small
-integer ops are several times faster than torch's; only the gathers that carry gradients
-are torch. The soft silhouette has a hand-written backward. ``benchmarks/render.py``
-times it; the figures are in the README (``## Rendering``).
+no gradient and runs in numpy, where nonzero, sorting and small integer ops are several
+times faster than torch's: each fragment is one integer key (pixel, z rank), so one sort
+orders them all. The soft silhouette of :func:`render_points` is one autograd Function
+from the projections to the pixels with a hand-written backward (numpy, plus torch's
+products and index_add_, so that it rounds as the dense path does); ``dists`` and the other
+(P, K') buffers are built only when read. ``benchmarks/render.py`` times it (``--base REV``
+against an older revision); the figures are in the README (``## Rendering``).
 
 Determinism: the rasterizer writes each fragment slot once (no accumulation) and its
 numpy part is single-threaded, so the forward pass is bit-identical run to run. The
@@ -180,7 +183,8 @@ class CompactFragments:
     most fragments any pixel holds (the slots beyond are empty in the dense layout).
     radius: as PointFragments'. size: (H, W). r2: (P, K') squared radius per slot, -1
     where empty, with per-point radii (else None). front: (P,) z of each pixel's front-most
-    fragment, mm. ``idx`` and ``zbuf`` are built when first read.
+    fragment, mm. ``idx``, ``zbuf``, ``dists`` and ``r2`` are built when first read:
+    :func:`soft_silhouette` and :func:`front_depth` need none of them.
 
     The compositing functions (:func:`soft_silhouette`, :func:`front_depth`,
     :func:`alpha_depth`, :func:`splat_alpha`) work on the last axis, so they take these
@@ -190,13 +194,23 @@ class CompactFragments:
     the same order, and the slots left out are transparent.
     """
 
-    def __init__(self, pixels, dists, r2, radius, size, slot, points_index, z, front):
-        self.pixels, self.dists, self.r2, self.radius, self.size = pixels, dists, r2, radius, size
-        self._slot, self._pt, self._z, self.front = slot, points_index, z, front
-        self._idx = self._zbuf = None
+    def __init__(self, slots: "_Slots", uv: torch.Tensor, z: torch.Tensor, radius, size, front):
+        self.radius, self.size, self.front = radius, size, front
+        self._s, self._uv, self._z = slots, uv, z
+        device = uv.device
+        self.pixels = torch.from_numpy(slots.pixels).to(device)
+        self._pt = torch.from_numpy(slots.pt).to(device)
+        self._idx = self._zbuf = self._dists = self._r2 = self._slot_t = None
+
+    @property
+    def _slot(self) -> torch.Tensor:
+        """(M,) int64 flat (P, K') slot of each kept fragment."""
+        if self._slot_t is None:
+            self._slot_t = torch.from_numpy(self._s.slot).to(self._uv.device)
+        return self._slot_t
 
     def _spread(self, values, fill):
-        shape = self.dists.shape
+        shape = (len(self._s.pixels), self._s.k)
         return torch.full((shape[0] * shape[1],), fill, dtype=values.dtype, device=values.device).index_copy_(
             0, self._slot, values).view(shape)
 
@@ -212,6 +226,25 @@ class CompactFragments:
             self._zbuf = self._spread(torch.index_select(self._z, 0, self._pt), -1.0)
         return self._zbuf
 
+    @property
+    def dists(self) -> torch.Tensor:
+        if self._dists is None:
+            # Recomputed exactly as the rasterizer's test did (same operations, same dtype),
+            # differentiable; index_select / index_copy_ rather than advanced indexing: same
+            # values, several times faster on CPU, both ways.
+            uv, device = self._uv, self._uv.device
+            centre = np.take(_pixel_centres(*self.size, uv.dtype), self._s.pix, axis=0)
+            du = torch.index_select(uv[:, 0], 0, self._pt) - torch.from_numpy(centre[:, 0]).to(device)
+            dv = torch.index_select(uv[:, 1], 0, self._pt) - torch.from_numpy(centre[:, 1]).to(device)
+            self._dists = self._spread(du * du + dv * dv, -1.0)
+        return self._dists
+
+    @property
+    def r2(self) -> torch.Tensor | None:
+        if self._r2 is None and isinstance(self.radius, torch.Tensor):
+            self._r2 = self._spread(torch.from_numpy(self._s.r2).to(self._uv.device), -1.0)
+        return self._r2
+
     def image(self, rows: torch.Tensor) -> torch.Tensor:
         """(H, W) image with per-pixel values ``rows`` (P,) at the covered pixels, 0 elsewhere."""
         h, w = self.size
@@ -219,7 +252,7 @@ class CompactFragments:
 
     def dense(self, k: int | None = None) -> PointFragments:
         """The (H, W, K) :class:`PointFragments` (K = ``k``, at least the columns held)."""
-        (h, w), kk = self.size, self.dists.shape[1]
+        (h, w), kk = self.size, self._s.k
         k = max(kk, k or kk)
 
         def spread(x, fill):
@@ -231,53 +264,58 @@ class CompactFragments:
                               spread(self.dists, -1.0).view(h, w, k), self.radius)
 
 
+class _Slots(NamedTuple):
+    """The discrete part of the rasterizer's output (numpy, no gradient): the kept fragments
+    in (pixel, z, point index) order, and what the soft silhouette needs of them.
+
+    pixels: (P,) int64 covered pixels, increasing. k: K', the slots per pixel (the fullest
+    pixel's count, at most K). pix, pt, slot: (M,) int64 flat pixel index, point index and
+    flat (P, K') slot ``row K' + rank`` of each kept fragment (rank: in the pixel's z order).
+    duv: (2, M) the points' dtype: the fragment's projection minus its pixel centre, u and v
+    (rows, so that numpy's loops run along the fragments). r2: (M,) the squared splat
+    radius the silhouette divides by.
+    """
+
+    pixels: np.ndarray
+    k: int
+    pix: np.ndarray
+    pt: np.ndarray
+    slot: np.ndarray
+    duv: np.ndarray
+    r2: np.ndarray
+
+
 def _compact(points: torch.Tensor, camera: Camera, radius, k: int) -> CompactFragments:
     """The fragments of :func:`rasterize_points` (its checks done) at the covered pixels."""
     h, w = camera.height, camera.width
     dtype, device = points.dtype, points.device
     if isinstance(radius, torch.Tensor):
-        rad = radius
+        rad = radius.cpu().numpy()
     else:
-        rad = torch.full((len(points),), radius, dtype=dtype, device=device)
+        rad = np.full(len(points), radius, dtype=torch.empty(0, dtype=dtype).numpy().dtype)
     uv, z = project(points, camera)
-    pix, pt, rank, counts = _fragment_slots(uv.detach().cpu().numpy(), z.detach().cpu().numpy(),
-                                            rad.cpu().numpy(), h, w, k)
-    # Rows: the covered pixels in increasing order. Columns: as many as the fullest pixel
-    # needs (K at most); the missing ones are empty slots, which the compositing treats as
-    # transparent, so no value changes.
-    pixels = np.flatnonzero(counts)
-    k = int(min(k, counts.max())) if len(pixels) else 1
-    row_of = np.zeros(h * w, np.int64)
-    row_of[pixels] = np.arange(len(pixels)) * k
-    slot_np = row_of[pix] + rank
-    # The differentiable part: gather the kept points once and recompute exactly the d²
-    # that selected them (same operations, same dtype). index_select / index_copy_ rather
-    # than advanced indexing: same values, several times faster on CPU, both ways.
-    pt_t = torch.from_numpy(pt).to(device)
-    slot = torch.from_numpy(slot_np).to(device)
-    cols, rows = _pixel_centres(h, w, uv.dtype)
-    du = torch.index_select(uv[:, 0], 0, pt_t) - torch.from_numpy(cols[pix]).to(device)
-    dv = torch.index_select(uv[:, 1], 0, pt_t) - torch.from_numpy(rows[pix]).to(device)
-    size = len(pixels) * k
-    shape = (len(pixels), k)
-    # Written in place into fresh buffers (no clone); autograd records index_copy_.
-    dists = torch.full((size,), -1.0, dtype=dtype, device=device).index_copy_(0, slot, du * du + dv * dv)
-    r2 = None
-    if isinstance(radius, torch.Tensor):
-        r2 = torch.full((size,), -1.0, dtype=dtype, device=device).index_copy_(
-            0, slot, torch.index_select(radius * radius, 0, pt_t)).view(shape)
-    front = torch.index_select(z, 0, torch.from_numpy(pt[rank == 0]).to(device))
-    return CompactFragments(torch.from_numpy(pixels).to(device), dists.view(shape), r2, radius, (h, w), slot,
-                            pt_t, z, front)
+    uv_np = uv.detach().cpu().numpy()
+    pixels, kk, pix, pt, slot, front_pt = _fragment_slots(uv_np, z.detach().cpu().numpy(), rad, h, w, k)
+    # The silhouette's inputs, as the dense path computes them (same operations, same dtype):
+    # d² = du² + dv² is the number the membership test compared, r² that of the radius.
+    # (np.take of rows: one gather for u and v, several times faster than fancy indexing.)
+    duv = np.take(uv_np, pt, axis=0)
+    duv -= np.take(_pixel_centres(h, w, uv.dtype), pix, axis=0)
+    duv = np.ascontiguousarray(duv.T)
+    # Per-point radii: r * r in the points' dtype (as the test); one radius: the Python
+    # float r * r, rounded once to the points' dtype (as torch divides by a float).
+    r2 = np.take(rad * rad, pt) if isinstance(radius, torch.Tensor) else np.full(len(pt), radius * radius, uv_np.dtype)
+    front = torch.index_select(z, 0, torch.from_numpy(front_pt).to(device))
+    return CompactFragments(_Slots(pixels, kk, pix, pt, slot, duv, r2), uv, z, radius, (h, w), front)
 
 
 @functools.lru_cache(maxsize=16)
-def _pixel_centres(h: int, w: int, dtype: torch.dtype) -> tuple[np.ndarray, np.ndarray]:
-    """(h w,) column u and row v of each flat pixel index, in the points' dtype (exact:
+def _pixel_centres(h: int, w: int, dtype: torch.dtype) -> np.ndarray:
+    """(h w, 2) column u and row v of each flat pixel index, in the points' dtype (exact:
     small integers)."""
     np_dtype = torch.empty(0, dtype=dtype).numpy().dtype
     flat = np.arange(h * w)
-    return (flat % w).astype(np_dtype), (flat // w).astype(np_dtype)
+    return np.stack([flat % w, flat // w], 1).astype(np_dtype)
 
 
 # Above this many window sizes the z-ordered points are cut into this many equal chunks
@@ -285,90 +323,114 @@ def _pixel_centres(h: int, w: int, dtype: torch.dtype) -> tuple[np.ndarray, np.n
 _MAX_CHUNKS = 16
 
 
+def _z_order(z: np.ndarray, cand: np.ndarray) -> np.ndarray:
+    """``cand`` (C,) int64 sorted by (z, index); z > 0 and finite there.
+
+    float32: one unstable sort of (z bits, index) packed in 64 bits — positive floats
+    order as their bit patterns, and the packed keys are unique — 5x faster than numpy's
+    stable argsort of the floats."""
+    if z.dtype == np.float32:
+        key = (z[cand].view(np.uint32).astype(np.uint64) << np.uint64(32)) | cand.astype(np.uint64)
+        key.sort()
+        return (key & np.uint64(0xFFFFFFFF)).astype(np.int64)
+    return cand[np.argsort(z[cand], kind="stable")]
+
+
 def _fragment_slots(uv: np.ndarray, z: np.ndarray, rad: np.ndarray, h: int, w: int, k: int):
-    """The kept (pixel, point, rank) triples, ordered by (pixel, z, point index).
+    """The kept fragments, ordered by (pixel, z, point index).
 
     uv: (N, 2) projections, z: (N,), rad: (N,) radii in pixels, all of the points' dtype.
-    Returns three (M,) int64: flat pixel index v w + u, point index, rank (< k) in the
-    pixel's z order; and (h w,) int64 candidates per pixel (before the cap at k).
+    Returns (P,) int64 the covered pixels, increasing; K' the slots per pixel (the fullest
+    pixel's count, at most k); three (M,) int64: each kept fragment's flat pixel index
+    v w + u, point index and flat slot ``row K' + rank`` (row: of its pixel in the covered
+    pixels; rank < K': in the pixel's z order); and (P,) int64 each pixel's front-most point.
 
-    numpy, not torch: this part has no gradient, and numpy's nonzero, its radix sort of
-    small integers and its small-array ops are several times faster here; it runs on
-    one thread, so it is deterministic.
+    numpy, not torch: this part has no gradient, and numpy's nonzero, its sorts and its
+    small-array ops are several times faster here; it runs on one thread, so it is
+    deterministic.
     """
     dtype = uv.dtype
     u, v = uv[:, 0], uv[:, 1]
     empty = np.zeros(0, np.int64)
     if h * w >= 2**31:
         raise ValueError("image too large for the rasterizer's int32 pixel indices")
-    # Square windows of side S = ceil(2 r') + 1 from floor(u - r'), r' = r (1 + slack): they
-    # hold every pixel centre within r' of the projection, so float rounding never drops a
-    # pixel the exact d² < r² test accepts.
+    # Square windows of side S = ceil(2 r') from floor(u - r') + 1, r' = r (1 + slack): the
+    # integers in the open interval (u - r', u + r'), so they hold every pixel centre within
+    # r' of the projection and float rounding never drops a pixel the exact d² < r² test
+    # accepts. (floor(u - r') itself lies r' or more away: it never passes the test.)
     with np.errstate(invalid="ignore", over="ignore"):
         rs = rad.astype(np.float64) * (1.0 + _WINDOW_SLACK)
-        u0 = np.floor(u.astype(np.float64) - rs)
-        v0 = np.floor(v.astype(np.float64) - rs)
-        side = np.ceil(2.0 * rs) + 1.0
+        u0 = np.floor(u.astype(np.float64) - rs) + 1.0
+        v0 = np.floor(v.astype(np.float64) - rs) + 1.0
+        side = np.ceil(2.0 * rs)
         ok = (z > 0) & np.isfinite(u) & np.isfinite(v) & np.isfinite(z)
         ok &= (u0 + side > 0) & (u0 < w) & (v0 + side > 0) & (v0 < h)
     cand = np.flatnonzero(ok)
     if len(cand) == 0:
-        return empty, empty, empty, np.zeros(h * w, np.int64)
+        return empty, 1, empty, empty, empty, empty
     # z order, ties by index. Radii from splat_radius fall with z, so runs of equal window
-    # size are long and few: each run is one dense (P, S, S) block, and the concatenated
-    # candidates stay in z order.
-    order = cand[np.argsort(z[cand], kind="stable")]
+    # size are long and few: each run is one dense (S, S, P) block.
+    order = _z_order(z, cand)
+    n = len(order)
     side_o = side[order].astype(np.int64)
     cuts = np.flatnonzero(np.diff(side_o)) + 1
     if len(cuts) >= _MAX_CHUNKS:
-        cuts = np.linspace(0, len(order), _MAX_CHUNKS + 1).astype(np.int64)[1:-1]
-    bounds = np.concatenate([[0], cuts, [len(order)]])
-    r2 = rad * rad
+        cuts = np.linspace(0, n, _MAX_CHUNKS + 1).astype(np.int64)[1:-1]
+    bounds = np.concatenate([[0], cuts, [n]]).tolist()
+    # Each fragment is one integer key (pixel << b) | z-rank: sorting the keys orders the
+    # fragments by (pixel, z, index) at once, and a key is one add per window cell (the
+    # point's base key plus the cell's offset; a window that starts off the image wraps
+    # modulo 2^bits, harmless: the cells kept are in the image). 32 bits when they fit.
+    b = max(int(n - 1).bit_length(), 1)
+    kt = np.uint32 if b + int(h * w - 1).bit_length() <= 32 else np.uint64
+    s_max = int(side_o.max())
+    ar = np.arange(s_max, dtype=np.int32)[:, None]
+    # The (S, P) factors of every block at once, the points in z order and innermost: numpy
+    # then runs every op as long vector loops over the points (the window cells innermost
+    # would make loops of 4-10 elements, about 10x slower). int32: half the traffic of int64
+    # (h w < 2^31 is checked above). Out-of-image cells get an infinite distance on these
+    # thin factors rather than a mask over the whole block.
+    u0o, v0o = u0[order].astype(np.int32), v0[order].astype(np.int32)
+    cu, cv = u0o + ar, v0o + ar
+    du, dv = u[order] - cu.astype(dtype), v[order] - cv.astype(dtype)
     inf = np.array(np.inf, dtype)
-    pix_parts, pt_parts = [], []
+    du2 = np.where((cu >= 0) & (cu < w), du * du, inf)
+    dv2 = np.where((cv >= 0) & (cv < h), dv * dv, inf)
+    r2o = (rad * rad)[order]
+    base = (((v0o.astype(np.int64) * w + u0o) << b) + np.arange(n)).astype(kt)
+    off = ((ar.astype(np.int64) * w + ar.T) << b).astype(kt)[:, :, None]
+    parts = []
     for lo, hi in zip(bounds[:-1], bounds[1:]):
         if hi <= lo:
             continue
-        g = order[lo:hi]
         s = int(side_o[lo:hi].max())
-        ar = np.arange(s, dtype=np.int32)
-        # int32 blocks: half the memory traffic of int64 (h w < 2^31 is checked above).
-        cu = u0[g].astype(np.int32)[:, None, None] + ar[None, None, :]
-        cv = v0[g].astype(np.int32)[:, None, None] + ar[None, :, None]
-        du = u[g][:, None, None] - cu.astype(dtype)
-        dv = v[g][:, None, None] - cv.astype(dtype)
-        # Out-of-image cells get an infinite distance on the thin (P, 1, S) / (P, S, 1)
-        # factors rather than a mask over the whole block.
-        du2 = np.where((cu >= 0) & (cu < w), du * du, inf)
-        dv2 = np.where((cv >= 0) & (cv < h), dv * dv, inf)
-        inside = (du2 + dv2 < r2[g][:, None, None]).reshape(len(g), -1)
-        pix_parts.append((cv * w + cu).reshape(-1)[np.flatnonzero(inside)])
-        pt_parts.append(np.repeat(g, np.count_nonzero(inside, axis=1)))
-    pix = np.concatenate(pix_parts).astype(np.int64)
-    pt = np.concatenate(pt_parts)
-    if len(pix) == 0:
-        return empty, empty, empty, np.zeros(h * w, np.int64)
+        inside = np.flatnonzero(dv2[:s, None, lo:hi] + du2[None, :s, lo:hi] < r2o[lo:hi])
+        parts.append((off[:s, :s] + base[lo:hi]).reshape(-1)[inside])
+    keys = np.concatenate(parts)
+    if len(keys) == 0:
+        return empty, 1, empty, empty, empty, empty
+    # Unique keys: numpy's (vectorised, unstable) sort suffices and beats every stable sort.
+    keys.sort()
     n_pix = h * w
-    # A stable sort by pixel keeps the z order within each pixel. numpy radix-sorts
-    # 16-bit keys; beyond, torch's stable integer sort beats numpy's.
-    if n_pix <= 2**16:
-        perm = np.argsort(pix.astype(np.uint16), kind="stable")
-    else:
-        perm = torch.sort(torch.from_numpy(pix.astype(np.int32)), stable=True).indices.numpy()
-    # One gather of (pixel, point) packed in one integer instead of two (32 bits when both
-    # fit in 16: half the memory traffic).
-    if n_pix <= 2**16 and len(uv) <= 2**16:
-        packed = ((pix.astype(np.uint32) << 16) | pt.astype(np.uint32))[perm]
-        pix, pt = (packed >> 16).astype(np.int64), (packed & 0xFFFF).astype(np.int64)
-    else:
-        packed = ((pix << 32) | pt)[perm]
-        pix, pt = packed >> 32, packed & 0xFFFFFFFF
+    pix = (keys >> kt(b)).astype(np.int64)
     counts = np.bincount(pix, minlength=n_pix)
-    rank = np.arange(len(pix)) - (np.cumsum(counts) - counts)[pix]
+    start = np.cumsum(counts) - counts
+    pixels = np.flatnonzero(counts)
+    front = order[(keys[start[pixels]] & kt((1 << b) - 1)).astype(np.int64)]
     if counts.max() > k:
-        keep = rank < k
-        pix, pt, rank = pix[keep], pt[keep], rank[keep]
-    return pix, pt, rank, counts
+        keep = np.arange(len(keys)) < (start + k)[pix]
+        keys, pix = keys[keep], pix[keep]
+        counts = np.minimum(counts, k)
+        start = np.cumsum(counts) - counts
+    kk = int(counts.max())
+    # slot = row K' + rank, rank = position - start of the pixel's run: one gather.
+    row_base = np.zeros(n_pix, np.int64)
+    row_base[pixels] = np.arange(len(pixels)) * kk
+    slot = (row_base - start)[pix]
+    slot += np.arange(len(keys))
+    keys &= kt((1 << b) - 1)
+    pt = order[keys.astype(np.int64)]
+    return pixels, kk, pix, pt, slot, front
 
 
 # ---------------------------------------------------------------- compositing
@@ -428,24 +490,65 @@ class _SoftSilhouette(torch.autograd.Function):
 
 
 class _CompactSilhouette(torch.autograd.Function):
-    """:class:`_SoftSilhouette` on the rasterizer's own compact buffers, whose empty slots
-    hold d = -1 and r² = -1: their alpha is 1 - (-1)/(-1) = 0 exactly, so no mask is
-    needed, and the gradient they get is never read (the buffers' empty slots are
-    constants; only the filled ones reach the points). Same values, bit for bit."""
+    """:class:`_SoftSilhouette` on the rasterizer's own fragments (:class:`_Slots`), straight
+    from the projections: uv (N, 2) -> S (P,), with the same values and gradients bit for bit.
+
+    Through the (P, K') ``dists`` buffer, autograd would run back through the buffer, the d²
+    arithmetic and two gathers per view; here the discrete part stays in numpy and the
+    backward is written out: dS/du_n = sum over n's fragments of dS/dd_k * 2 du_k, summed in
+    the same order (index_add_ over the fragments in (pixel, z) order, as index_select's
+    backward does). The products are torch's own ops on the same (P, K') numbers as the
+    dense path's, so they round alike; only the fragments' values are gathered back.
+    """
 
     @staticmethod
-    def forward(ctx, dists, r2):
-        om = 1.0 - (1.0 - dists / r2).clamp_(0.0, 1.0)
-        ctx.save_for_backward(om, r2)
-        return 1.0 - torch.prod(om, dim=-1)
+    def forward(ctx, uv, slots):
+        grid = torch.from_numpy(_scatter(_one_minus_alpha(slots), slots.slot, len(slots.pixels), slots.k))
+        ctx.slots, ctx.grid, ctx.n = slots, grid, len(uv)
+        return (1.0 - torch.prod(grid, dim=-1)).to(uv.device)
 
     @staticmethod
     def backward(ctx, grad):
-        om, r2 = ctx.saved_tensors
-        ones = torch.ones_like(om[..., :1])
-        before = torch.cat([ones, torch.cumprod(om[..., :-1], dim=-1)], dim=-1)
-        after = torch.cat([torch.cumprod(om[..., 1:].flip(-1), dim=-1).flip(-1), ones], dim=-1)
-        return (before * after).mul_(grad[..., None]).div_(r2).neg_(), None
+        s = ctx.slots
+        # prod_{j != k} (1 - alpha_j) = exclusive prefix x exclusive suffix product (exact
+        # even when some 1 - alpha_j is 0, a point exactly on the pixel centre), from
+        # cumprods of each pixel's row between two 1s, [1, om_0, ..., om_K'-1, 1]: the same
+        # products in the same order as the dense path's, so they round alike.
+        padded = torch.nn.functional.pad(ctx.grid, (1, 1), value=1.0)
+        before = torch.cumprod(padded, 1)[:, :-2]
+        after = torch.cumprod(padded.flip(1), 1).flip(1)[:, 2:]
+        g = np.take((before * after).mul_(grad.detach().cpu()[:, None]).numpy(), s.slot)
+        g /= s.r2
+        np.negative(g, out=g)
+        # d(du * du)/d(du) as autograd has it: g du + g du (= 2 g du exactly).
+        gduv = s.duv * g
+        gduv *= 2
+        device, dtype = grad.device, grad.dtype
+        pt = torch.from_numpy(s.pt).to(device)
+        out = torch.zeros((ctx.n, 2), dtype=dtype, device=device)
+        for c in range(2):
+            out[:, c].index_add_(0, pt, torch.from_numpy(gduv[c]).to(device))
+        return out, None
+
+
+def _scatter(values: np.ndarray, at: np.ndarray, p: int, k: int) -> np.ndarray:
+    """(p, k) array of ones with ``values`` (M,) at the flat positions ``at`` (M,)."""
+    out = np.ones(p * k, values.dtype)
+    out[at] = values
+    return out.reshape(p, k)
+
+
+def _one_minus_alpha(s: "_Slots") -> np.ndarray:
+    """(M,) 1 - alpha of each kept fragment, ``1 - (1 - d²/r²)`` as the dense path computes it
+    (its clamp to [0, 1] never binds: kept fragments have 0 <= d² < r²)."""
+    du, dv = s.duv
+    # In place: the same operations in the same order, fewer (M,) temporaries.
+    om = du * du
+    om += dv * dv
+    om /= s.r2
+    one = om.dtype.type(1.0)
+    np.subtract(one, om, out=om)
+    return np.subtract(one, om, out=om)
 
 
 def soft_silhouette(fragments: PointFragments) -> torch.Tensor:
@@ -454,8 +557,11 @@ def soft_silhouette(fragments: PointFragments) -> torch.Tensor:
 
     Gradient to ``fragments.dists`` (hence to the points' projections), none to the radius.
     """
-    if getattr(fragments, "r2", None) is not None:
-        return _CompactSilhouette.apply(fragments.dists, fragments.r2)
+    if isinstance(fragments, CompactFragments) and fragments._dists is None:
+        return _CompactSilhouette.apply(fragments._uv, fragments._s)
+    # (Compact fragments whose dists buffer already carries gradients, as alpha_depth built
+    # it, go through it too: the two terms' gradients then add up per slot in one sum, as
+    # on the dense path.)
     return _SoftSilhouette.apply(fragments.dists, fragments.idx, _fragment_r2(fragments))
 
 

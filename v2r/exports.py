@@ -64,20 +64,26 @@ def write_itk_transform(path: str | Path, transform: Similarity) -> None:
 
 
 def write_vtp(path: str | Path, vertices: np.ndarray, faces: np.ndarray, point_data: dict | None = None) -> None:
-    """A triangle surface as VTK XML PolyData (``.vtp``, ASCII), for ParaView and 3D Slicer.
+    """A triangle surface as VTK XML PolyData (``.vtp``, inline base64 binary, little-endian,
+    uncompressed), for ParaView and 3D Slicer.
 
     vertices: (V, 3) mm; faces: (F, 3); point_data: name -> (V,) or (V, k) float arrays.
     meshio, which writes ``deformation.vtu``, has no PolyData writer, and VTK's own Python
     wheel is ~140 MB, so this short writer follows VTK's XML file format; the tests read
-    its files with VTK's ``vtkXMLPolyDataReader``.
+    its files with VTK's ``vtkXMLPolyDataReader``. Binary keeps every bit of the float64
+    coordinates and is written ~10x faster than formatting each number as text.
     """
+    import base64
+
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
 
     def array(name, data, kind="Float64", comps=None):
         comp = f' NumberOfComponents="{comps}"' if comps else ""
-        flat = " ".join(f"{x:.10g}" if kind.startswith("Float") else str(int(x)) for x in np.ravel(data))
-        return f'<DataArray type="{kind}" Name="{name}"{comp} format="ascii">{flat}</DataArray>'
+        raw = np.ascontiguousarray(data, dtype="<f8" if kind == "Float64" else "<i8").tobytes()
+        # VTK's binary layout: the byte count (UInt64, header_type) and the data, each base64
+        payload = (base64.b64encode(np.uint64(len(raw)).astype("<u8").tobytes()) + base64.b64encode(raw)).decode()
+        return f'<DataArray type="{kind}" Name="{name}"{comp} format="binary">{payload}</DataArray>'
 
     pd = ""
     for name, data in (point_data or {}).items():

@@ -94,17 +94,25 @@ def raycast_mesh(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> Ray
     return out
 
 
-def _cast(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> RaycastImage:
+@functools.lru_cache(maxsize=6)
+def _pinhole_rays(k_bytes: bytes, width: int, height: int):
+    """One ray per pixel centre of a camera (K as float64 bytes) in its own frame: the same
+    for every cast into it (a 960 x 540 set costs ~20 ms, and a registration casts ~9 times
+    into the same few cameras; 12 MB each at 960 x 540). Open3D reads the tensor, never
+    writes it."""
     import open3d as o3d
 
-    vc = transform_points(camera.camera_from_world, vertices)
-    scene = _scene(vc, faces)
-    k = camera.K.copy()
+    k = np.frombuffer(k_bytes, dtype=np.float64).reshape(3, 3).copy()
     k[0, 2] += 0.5
     k[1, 2] += 0.5
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor(k), o3d.core.Tensor(np.eye(4)), camera.width, camera.height)
-    ans = scene.cast_rays(rays)
+    return o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor(k), o3d.core.Tensor(np.eye(4)), width, height)
+
+
+def _cast(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> RaycastImage:
+    vc = transform_points(camera.camera_from_world, vertices)
+    scene = _scene(vc, faces)
+    ans = scene.cast_rays(_pinhole_rays(camera.K.tobytes(), camera.width, camera.height))
     t = ans["t_hit"].numpy().astype(np.float64)
     hit = np.isfinite(t)
     # Rays have unit z, so t is depth along z.

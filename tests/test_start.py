@@ -157,3 +157,23 @@ def test_an_ambiguous_fpfh_seed_20_degrees_off_is_searched_around_and_recovered(
     sure = replace(off, low_confidence=True, method="prosac", rival_deg=None)
     start, record, _, _ = choose_start(small_case, sure, tto, 0, rigid=s.rigid)
     assert record["candidates_tried"] == 1 and start is sure.transform
+
+
+def test_the_search_around_an_ambiguous_seed_covers_the_networks_seed_not_a_given_pose(small_case):
+    """The multi-start serves any seed a global search found (FPFH's or the network's matches:
+    amortized+tto starts through the same choose_start), never a pose the user gave."""
+    from v2r.tto.start import SEARCHED
+
+    assert set(SEARCHED) == {"prosac", "network"}
+    s = load_pipeline("tto")
+    tto = small_tto(s.tto, candidates=3, rescue=True, rescue_turns_deg=(20.0,))
+    centre = small_case.preop.vertices.mean(0)
+    off = seed_from(small_case, turned_about(small_case.gt.transform, np.radians(20.0) * np.array([0.0, 1.0, 0.0]),
+                                             centre), s.rigid, refine=False)
+    network = replace(off, low_confidence=True, method="network", rival_deg=30.0)
+    start, record, _, _ = choose_start(small_case, network, tto, 0, rigid=s.rigid)
+    assert record["turned_candidates"] >= 1, record
+    assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0, record
+    given = replace(off, low_confidence=True, method="init", rival_deg=30.0)
+    start, record, _, _ = choose_start(small_case, given, tto, 0, rigid=s.rigid)
+    assert record["candidates_tried"] == 1 and start is given.transform

@@ -140,40 +140,39 @@ def test_a_distinct_pose_that_ties_on_residual_and_inliers_is_ambiguous_whatever
     assert _rival(win, [worse], s) is None
 
 
-def test_an_ambiguous_fpfh_seed_20_degrees_off_is_searched_around_and_recovered(small_case):
-    """An ambiguous FPFH seed whose only candidate is 20° off: the rescue's turned candidates
-    include one turned back, the seed's ICP takes it near the truth and the warm-up ranking
-    chooses it. The same seed doubted for another reason (no rival pose) is left alone."""
+def _twenty_degrees_off(case):
+    """The tto pipeline's rigid settings, a small TTO with the rescue on (turns of 20°), and a
+    seed of ``case`` whose only candidate is 20° off the truth."""
     s = load_pipeline("tto")
     tto = small_tto(s.tto, candidates=3, rescue=True, rescue_turns_deg=(20.0,))
-    centre = small_case.preop.vertices.mean(0)
-    off = seed_from(small_case, turned_about(small_case.gt.transform, np.radians(20.0) * np.array([0.0, 1.0, 0.0]),
-                                             centre), s.rigid, refine=False)
-    doubtful = replace(off, low_confidence=True, method="prosac", rival_deg=30.0)
-    start, record, doubts, _ = choose_start(small_case, doubtful, tto, 0, rigid=s.rigid)
-    assert record["turned_candidates"] >= 1, record
-    assert rotation_angle_deg(off.transform.rotation, small_case.gt.transform.rotation) > 19.0
-    assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0, record
-    sure = replace(off, low_confidence=True, method="prosac", rival_deg=None)
-    start, record, _, _ = choose_start(small_case, sure, tto, 0, rigid=s.rigid)
-    assert record["candidates_tried"] == 1 and start is sure.transform
+    centre = case.preop.vertices.mean(0)
+    off = seed_from(case, turned_about(case.gt.transform, np.radians(20.0) * np.array([0.0, 1.0, 0.0]), centre),
+                    s.rigid, refine=False)
+    assert rotation_angle_deg(off.transform.rotation, case.gt.transform.rotation) > 19.0
+    return s.rigid, tto, off
 
 
-def test_the_search_around_an_ambiguous_seed_covers_the_networks_seed_not_a_given_pose(small_case):
-    """The multi-start serves any seed a global search found (FPFH's or the network's matches:
-    amortized+tto starts through the same choose_start), never a pose the user gave."""
+@pytest.mark.parametrize("method", ["prosac", "network"])
+def test_an_ambiguous_seed_20_degrees_off_is_searched_around_and_recovered(small_case, method):
+    """An ambiguous seed of a global search (FPFH's, or the network's matches: amortized+tto
+    starts through the same choose_start) whose only candidate is 20° off: the rescue's turned
+    candidates include one turned back, the seed's ICP takes it near the truth and the warm-up
+    ranking chooses it."""
     from v2r.tto.start import SEARCHED
 
-    assert set(SEARCHED) == {"prosac", "network"}
-    s = load_pipeline("tto")
-    tto = small_tto(s.tto, candidates=3, rescue=True, rescue_turns_deg=(20.0,))
-    centre = small_case.preop.vertices.mean(0)
-    off = seed_from(small_case, turned_about(small_case.gt.transform, np.radians(20.0) * np.array([0.0, 1.0, 0.0]),
-                                             centre), s.rigid, refine=False)
-    network = replace(off, low_confidence=True, method="network", rival_deg=30.0)
-    start, record, _, _ = choose_start(small_case, network, tto, 0, rigid=s.rigid)
+    assert method in SEARCHED
+    rigid, tto, off = _twenty_degrees_off(small_case)
+    doubtful = replace(off, low_confidence=True, method=method, rival_deg=30.0)
+    start, record, doubts, _ = choose_start(small_case, doubtful, tto, 0, rigid=rigid)
     assert record["turned_candidates"] >= 1, record
     assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0, record
-    given = replace(off, low_confidence=True, method="init", rival_deg=30.0)
-    start, record, _, _ = choose_start(small_case, given, tto, 0, rigid=s.rigid)
-    assert record["candidates_tried"] == 1 and start is given.transform
+
+
+@pytest.mark.parametrize("method,rival", [("prosac", None), ("init", 30.0)])
+def test_a_seed_doubted_for_another_reason_or_a_given_pose_is_not_searched_around(small_case, method, rival):
+    """The same 20°-off seed doubted for another reason (no rival pose), or a pose the user gave
+    (--init), is left alone."""
+    rigid, tto, off = _twenty_degrees_off(small_case)
+    seed = replace(off, low_confidence=True, method=method, rival_deg=rival)
+    start, record, _, _ = choose_start(small_case, seed, tto, 0, rigid=rigid)
+    assert record["candidates_tried"] == 1 and start is seed.transform

@@ -17,8 +17,8 @@
 # - **tto**: the default pipeline: the FPFH rigid seed, then the per-case optimisation;
 # - **amortized**: the trained network, one forward pass (its matches seed PROSAC + ICP,
 #   its field warps the liver);
-# - **amortized+tto**: the network's output as the start of a short TTO (the tto
-#   pipeline's, with fewer iterations).
+# - **amortized+tto**: the network's output as the start of the TTO (the tto pipeline's
+#   rigid warm-up and elastic ICP, from the network's pose and field).
 #
 # It shows the comparison table, the box plots, time against accuracy, and the overlays
 # of each method on one case. Dice is reported beside TRE/RRE: Dice alone hides gross

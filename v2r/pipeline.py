@@ -126,8 +126,15 @@ def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
     from .tto.start import fit_from
 
     start = choose_start(case, seed_result, settings.tto, seed, rigid=settings.rigid)
-    r = fit_from(case, start, settings.tto, seed, _tto_progress(progress))
-    fit = _tto_fit(r)
+    return _tto_from_start(case, settings, seed, start, fit_from(case, start, settings.tto, seed,
+                                                                  _tto_progress(progress)))
+
+
+def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra: dict | None = None) -> Fit:
+    """The Fit of a TTO run ``r`` from ``start`` (:func:`choose_start`): its record under
+    ``extra["tto"]["start"]``, elastic ICP after it with the prior centred on the start, the
+    start's doubts (the tto and amortized+tto modes alike)."""
+    fit = _tto_fit(r, extra)
     fit.extra["tto"]["start"] = start.record
     fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, start.pose, seed)
     return dataclasses.replace(fit, doubts=start.doubts, warnings=fit.warnings + start.doubts)
@@ -219,10 +226,8 @@ def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result,
     start = choose_start(case, seed_result, settings.tto, seed, rigid=settings.rigid)
     r = refine_with_tto(case, _amortized_network(settings), seed_result, settings.tto, seed,
                         _tto_progress(progress), pose=start.pose)
-    fit = _tto_fit(r, {"amortized": _amortized_extra(settings, seed_result, 0.0)})
-    fit.extra["tto"]["start"] = start.record
-    fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, start.pose, seed)
-    return dataclasses.replace(fit, doubts=start.doubts, warnings=fit.warnings + start.doubts)
+    return _tto_from_start(case, settings, seed, start, r,
+                           {"amortized": _amortized_extra(settings, seed_result, 0.0)})
 
 
 # mode -> fit(case, settings, seed, rigid seed, progress) -> Fit

@@ -40,10 +40,10 @@ class TTOSettings:
     Start: candidates: how many of the rigid seed's distinct candidate poses (at least
     ``candidate_deg`` apart) get the rigid warm-up, the lowest final loss starting the fit
     (1 = the seed's winner only); when the runner-up comes within ``candidate_margin``
-    (relative) the result is low-confidence. rescue: when the FPFH seed is ambiguous
-    (another pose tens of degrees away fits about as well), its kept candidates turned by ±
-    each of ``rescue_turns_deg`` (degrees, about three axes) and refined by the seed's short
-    ICP join the ranking (:func:`v2r.rigid.seed.turned_candidates`).
+    (relative) the result is low-confidence. rescue: when a searched seed (FPFH's or the
+    network's) is ambiguous (another pose tens of degrees away fits about as well), its kept
+    candidates turned by ± each of ``rescue_turns_deg`` (degrees, about three axes) and
+    refined by the seed's short ICP join the ranking (:func:`v2r.rigid.seed.turned_candidates`).
 
     Data. data_term: "point" (the paper's squared point-to-point CD→) or "plane" (squared
     point-to-plane distance to the nearest model point's normal). robust_mm: Geman-McClure

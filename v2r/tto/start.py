@@ -83,17 +83,18 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
     the data prefer.
 
     Up to ``s.candidates`` candidates at least ``s.candidate_deg`` apart in rotation are
-    ranked by :func:`rank_poses`; the lowest final loss wins. When the FPFH seed is
-    ambiguous (``seed_result.rival_deg``, a seed of a global search: ``SEARCHED``) and ``s.rescue`` is on, the kept candidates turned by
-    ``s.rescue_turns_deg`` and refined with ``rigid`` (the seed's :class:`v2r.rigid.RigidSettings`) join
-    the ranking (:func:`v2r.rigid.seed.turned_candidates`). When the ranking is ambiguous the
-    choice is doubtful and said so.
+    ranked by :func:`rank_poses`; the lowest final loss wins. When a seed of a global search
+    (``SEARCHED``: FPFH's or the network's matches) is ambiguous (``seed_result.rival_deg``)
+    and ``s.rescue`` is on, the kept candidates turned by ``s.rescue_turns_deg`` and refined
+    with ``rigid`` (the seed's :class:`v2r.rigid.RigidSettings`) join the ranking
+    (:func:`v2r.rigid.seed.turned_candidates`). When the ranking is ambiguous the choice is
+    doubtful and said so.
     """
     from ..rigid.prosac import rotation_angle_deg
 
     kept = distinct_candidates(seed_result, s)
     turned = []
-    # Only an ambiguous FPFH seed (another pose tens of degrees away fits about as well) is
+    # Only an ambiguous searched seed (another pose tens of degrees away fits about as well) is
     # searched around: there the search itself is in doubt. A seed doubted for its fit (a low
     # silhouette Dice, a high residual) has one pose the data single out, and more starts
     # only give the warm-up's objective more wrong poses to prefer (docs/tto.md).

@@ -66,7 +66,7 @@ def test_threads_come_from_the_free_cores(monkeypatch):
     assert threads.free_cores() == 3
     before = torch.get_num_threads()
     with threads.torch_threads(0) as n:
-        assert n == 3 and torch.get_num_threads() == 3
+        assert n == 3 and torch.get_num_threads() == 3 and threads.workers() == 3
     with threads.torch_threads(2) as n:
-        assert n == 2 and torch.get_num_threads() == 2
-    assert torch.get_num_threads() == before  # the caller's setting is back
+        assert n == 2 and torch.get_num_threads() == 2 and threads.workers() == 2
+    assert torch.get_num_threads() == before and threads.workers() == 1  # the caller's setting is back

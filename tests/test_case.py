@@ -96,6 +96,17 @@ def test_cli_error_has_no_traceback_in_a_real_process(tmp_path):
     assert "Traceback" not in p.stderr
 
 
+def test_console_script_flushes_everything_before_its_fast_exit():
+    # v2r.cli.main ends with os._exit: what sits in a pipe's buffer must still come out
+    from conftest import CASES
+
+    p = subprocess.run([sys.executable, "-m", "v2r", "check", str(CASES / "p2ilf-deformed")], capture_output=True,
+                       text=True)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert lines[-1] == "ok" and any(ln.strip().startswith("view2:") for ln in lines), p.stdout
+
+
 def test_save_load_round_trip(small_case, tmp_path):
     out = save_case(small_case, tmp_path / "copy")
     c = load_case(out)

@@ -99,6 +99,22 @@ def test_loss_plot_leaves_out_zero_terms_and_the_floor(tmp_path):
     assert low > 1e-5 and (tmp_path / "loss.png").read_bytes() == png and len(png) > 1000
 
 
+def test_log_chart_draws_the_positive_values_and_omits_empty_series():
+    import cv2
+
+    from v2r.plot import Series, log_chart
+
+    x = np.arange(10)
+    y = np.where(x == 4, np.nan, 10.0 ** -x)  # a gap, and eleven decades down to 1e-9
+    chart = log_chart(x, [Series(y, "falls", 2), Series(np.zeros(10), "zero"), Series(-np.ones(10), "negative")],
+                      "t \u2014 \u00e9", "x", "y", shade=(-0.5, 2.5), shade_label="warm-up", size=(400, 300))
+    img = cv2.imdecode(np.frombuffer(chart.png, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (300, 400, 3)
+    assert chart.labels == ["falls"] and chart.y_min == 1e-9
+    # the curve's colour (tab10 blue, BGR) is on the canvas
+    assert (np.abs(img.astype(int) - (180, 119, 31)).sum(-1) < 30).sum() > 50
+
+
 def test_compare_boxes_only_the_metrics_some_case_has(tmp_path):
     from v2r.compare import plot_boxes
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from pathlib import Path
 from typing import Optional
@@ -17,6 +18,31 @@ from .outdir import claim
 # (``RANGES``); a usage error is one line, exit 2 (OneLineErrors).
 app = typer.Typer(cls=OneLineErrors, add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="v2r: visibility-aware 3D-2D registration of a preoperative liver to laparoscopic views (mm).")
+
+
+def main() -> None:
+    """The console script ``v2r``: the app, then a fast exit.
+
+    Everything the command writes is complete when the app returns (outputs are moved into
+    place atomically, the summary is printed), so the interpreter's teardown is skipped:
+    unloading torch, open3d and trimesh took ~1.3 s of every ``v2r register``. The atexit
+    handlers still run (Ray's shutdown, multiprocessing's joins, logging's flush).
+    """
+    import atexit
+
+    try:
+        app(prog_name="v2r")
+        code = 0
+    except SystemExit as e:
+        if isinstance(e.code, int) or e.code is None:
+            code = e.code or 0
+        else:  # what the interpreter would do with a message
+            print(e.code, file=sys.stderr)
+            code = 1
+    atexit._run_exitfuncs()  # noqa: SLF001 - the handlers os._exit would skip
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def _fail(msg: str, code: int = 2):
@@ -627,6 +653,3 @@ def import_rgbd(
     claim(out_dir, inputs=(src, mesh, intrinsics), overwrite=overwrite)
     typer.echo(run(src, out_dir, mesh, s, intrinsics, overwrite).summary())
 
-
-def main():  # pragma: no cover
-    sys.exit(app())

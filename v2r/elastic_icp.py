@@ -36,6 +36,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .threads import workers
 from .transform import Similarity
 
 DEPTH_FROM = ("fit", "none")
@@ -173,7 +174,7 @@ def correspondences(y: np.ndarray, normals: np.ndarray, rays, factors, max_dista
         if len(front) == 0 or len(ray) == 0:
             continue
         q = centre + (factors[i, 0] + slope @ factors[i, 1:])[:, None] * ray
-        d, j = cKDTree(y[front]).query(q)
+        d, j = cKDTree(y[front]).query(q, workers=workers())
         keep = d <= max_distance_mm
         idx.append(front[j[keep]])
         pts.append(q[keep])

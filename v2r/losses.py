@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from .loss_weights import LossWeights
+from .threads import workers
 
 
 TERMS = tuple(f.name for f in fields(LossWeights))
@@ -44,7 +45,7 @@ def nearest_neighbors(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
 
     if len(dst) == 0:
         raise ValueError("nearest_neighbors: dst is empty")
-    _, j = cKDTree(_numpy(dst)).query(_numpy(src), k=1)
+    _, j = cKDTree(_numpy(dst)).query(_numpy(src), k=1, workers=workers())
     return torch.from_numpy(np.asarray(j, dtype=np.int64)).to(src.device)
 
 

@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from .camera import Camera
 from .raycast import raycast_mesh, visible_vertices
+from .threads import workers
 from .transform import Similarity
 
 
@@ -64,7 +65,7 @@ def mesh_dice(vertices: np.ndarray, faces: np.ndarray, view) -> float:
 
 def nearest_distances(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """(N,) distance from each of src (N, 3) to its nearest point of dst (M, 3), mm."""
-    return cKDTree(np.asarray(dst, dtype=np.float64)).query(np.asarray(src, dtype=np.float64), workers=-1)[0]
+    return cKDTree(np.asarray(dst, dtype=np.float64)).query(np.asarray(src, dtype=np.float64), workers=workers())[0]
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> dict[str, float]:

@@ -143,29 +143,14 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     plotly.min.js (the many reports of a benchmark).
     """
     import time
-    from concurrent.futures import ThreadPoolExecutor
-
-    out_dir = Path(out_dir)
-    check_out_dir(out_dir, case.path, overwrite)
-    t = time.perf_counter()
-    curve = registration.extra.get("tto", {}).get("loss_curve")
-    # loss.png is drawn beside the rest: matplotlib's import and drawing are Python (0.7 s),
-    # the ray casts, meshes and PNG encoding mostly are not
-    with ThreadPoolExecutor(1) as pool:
-        plot = pool.submit(plot_loss, None, curve, f"{case.path or case.name} — pipeline "
-                           f"{registration.pipeline}") if curve else None
-        result = _outputs(out_dir, case, registration, settings, seed, plot, t, progress, plotlyjs)
-    return result
-
-
-def _outputs(out_dir, case, registration, settings, seed, plot, t, progress, plotlyjs) -> dict:
-    """:func:`write_outputs`' work; plot: the future of loss.png's :func:`plot_loss` (or None)."""
-    import time
 
     from .deformation import OUTSIDE_WARN_MM, VolumeDeformation
     from .exports import write_itk_transform, write_transform_txt, write_vtp
     from .html_report import write_report
 
+    out_dir = Path(out_dir)
+    check_out_dir(out_dir, case.path, overwrite)
+    t = time.perf_counter()
     result = result_dict(case, registration, settings, seed)
     faces = np.asarray(case.preop.faces)
     vertices = np.asarray(case.preop.vertices, dtype=np.float64)
@@ -216,8 +201,9 @@ def _outputs(out_dir, case, registration, settings, seed, plot, t, progress, plo
                     for view, d in zip(case.views, result["dice_per_view"])]
         for k, png in enumerate(overlays):
             (tmp / f"overlay_view{k}.png").write_bytes(png)
-        if plot is not None:
-            (tmp / "loss.png").write_bytes(plot.result()[2])
+        curve = registration.extra.get("tto", {}).get("loss_curve")
+        if curve:
+            plot_loss(tmp / "loss.png", curve, f"{case.path or case.name} - pipeline {registration.pipeline}")
         result["timings_s"]["outputs"] = time.perf_counter() - t
         result = json_safe(result)
         write_report(tmp / "report.html", case, registration, result, overlays, norm, files, plotlyjs)
@@ -237,40 +223,23 @@ def plot_loss(path: Path | None, curve: list[dict], title: str) -> tuple[list[st
     the warm-up, and round-off floors), which would otherwise stretch the axis down to
     ~1e-14. path: where to write it (None: not written). Returns the curves drawn, the bottom
     of the y axis and the PNG's bytes."""
-    # the Agg canvas without pyplot: pyplot's import (backend machinery, every artist's
-    # docstring) was 0.25 s of the outputs
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from .plot import Series, log_chart
 
     it = np.array([c["iteration"] for c in curve])
-    fig = Figure(figsize=(7, 4), dpi=110)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    warm = [c["iteration"] for c in curve if c.get("phase") == "rigid"]
-    if warm:
-        ax.axvspan(min(warm) - 0.5, max(warm) + 0.5, color="0.92", label="rigid warm-up")
-    ax.plot(it, [c["total"] for c in curve], color="k", lw=2, label="total")
+    series = [Series(np.array([c["total"] for c in curve], dtype=float), "total", 2, (0, 0, 0))]
     skip = {"iteration", "phase", "total", "max_displacement_mm"}
     total_peak = max(abs(c["total"]) for c in curve)
     for key in [k for k in curve[-1] if k not in skip]:
         vals = np.array([c.get(key, np.nan) for c in curve], dtype=float)
         peak = np.nanmax(np.abs(vals)) if np.isfinite(vals).any() else 0.0
         if peak > 1e-9 * total_peak:  # a term that never rises above round-off is not drawn
-            ax.plot(it, np.where(np.abs(vals) > 1e-6 * peak, vals, np.nan), lw=1, label=key)
-    ax.set_yscale("log")
-    drawn = [ln.get_label() for ln in ax.get_lines()]
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("loss (unweighted terms; mm² for distances)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, ncol=2)
-    # fixed margins: tight_layout measures every tick label's text (0.35 s of the outputs)
-    fig.subplots_adjust(left=0.11, right=0.98, bottom=0.12, top=0.92)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    png = buf.getvalue()
+            series.append(Series(np.where(np.abs(vals) > 1e-6 * peak, vals, np.nan), key))
+    warm = [c["iteration"] for c in curve if c.get("phase") == "rigid"]
+    chart = log_chart(it, series, title, "iteration", "loss (unweighted terms; mm^2 for distances)",
+                      shade=(min(warm) - 0.5, max(warm) + 0.5) if warm else None, shade_label="rigid warm-up")
     if path is not None:
-        Path(path).write_bytes(png)
-    return drawn, ax.get_ylim()[0], png
+        Path(path).write_bytes(chart.png)
+    return chart.labels, chart.y_min, chart.png
 
 
 # ---------------------------------------------------------------- overlays

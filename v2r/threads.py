@@ -15,6 +15,8 @@ from __future__ import annotations
 import os
 import time
 
+_workers = 1  # the current torch_threads block's count (see workers())
+
 
 def usable_cores() -> int:
     """Cores this process may run on (its CPU affinity, else the machine's count)."""
@@ -40,6 +42,13 @@ def busy_cores(samples: int = 5, interval_s: float = 0.005) -> int:
     return max(sorted(counts)[len(counts) // 2], 0)
 
 
+def workers() -> int:
+    """Threads for the CPU work beside torch's (scipy's k-d tree queries, ``workers=``) inside
+    a :class:`torch_threads` block: its count; 1 outside one. A query's answers do not depend
+    on it (each point is looked up alone), so results stay bit-identical."""
+    return _workers
+
+
 def free_cores() -> int:
     """Cores not busy with other work, at least 1."""
     n = usable_cores()
@@ -47,9 +56,9 @@ def free_cores() -> int:
 
 
 class torch_threads:
-    """``with torch_threads(requested) as n:`` torch's intra-op threads are ``requested``
-    if > 0, else :func:`free_cores`, inside the block, and as before after it (a caller
-    in the same process, e.g. a test, keeps its own setting)."""
+    """``with torch_threads(requested) as n:`` torch's intra-op threads (and :func:`workers`)
+    are ``requested`` if > 0, else :func:`free_cores`, inside the block, and as before after
+    it (a caller in the same process, e.g. a test, keeps its own setting)."""
 
     def __init__(self, requested: int = 0):
         self.requested = requested
@@ -57,12 +66,16 @@ class torch_threads:
     def __enter__(self) -> int:
         import torch
 
-        self.before = torch.get_num_threads()
+        global _workers
+        self.before = torch.get_num_threads(), _workers
         n = self.requested if self.requested > 0 else free_cores()
         torch.set_num_threads(n)
+        _workers = n
         return n
 
     def __exit__(self, *exc):
         import torch
 
-        torch.set_num_threads(self.before)
+        global _workers
+        torch.set_num_threads(self.before[0])
+        _workers = self.before[1]

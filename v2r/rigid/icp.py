@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..threads import workers
 from ..transform import Similarity, rotation_from_axis_angle, umeyama
 
 
@@ -52,7 +53,7 @@ class ModelSurface:
         sample's triangle plane, those planes' unit normals (N, 3), distance (N,) to the
         nearest sample, mm). Queries farther than ``max_dist`` from every sample get
         distance inf and their own position as foot (the k-d tree stops early for them)."""
-        d, i = self.tree.query(points, distance_upper_bound=max_dist)
+        d, i = self.tree.query(points, distance_upper_bound=max_dist, workers=workers())
         miss = ~np.isfinite(d)
         i = np.where(miss, 0, i)
         p, n = self.samples[i], self.sample_normals[i]

@@ -88,6 +88,18 @@ def test_fetch_random_leaves_the_generator_where_building_would():
     cache.clear_memory()
 
 
+def test_remember_builds_once_per_content_and_never_touches_the_disk(tmp_path):
+    built = []
+    a = np.arange(6.0)
+    with cache.use(cache.Cache(tmp_path)):
+        first = cache.remember("test-memo", (a,), lambda: built.append(1) or a.sum())
+        again = cache.remember("test-memo", (a.copy(),), lambda: pytest.fail("built twice"))  # same content
+        other = cache.remember("test-memo", (a + 1,), lambda: built.append(2) or (a + 1).sum())
+    assert first == again == 15.0 and other == 21.0 and built == [1, 2]
+    assert list(tmp_path.iterdir()) == []
+    cache.clear_memory()
+
+
 def test_prepare_then_register_reuses_it_and_rebuilds_a_corrupt_entry(small_case_dir, tmp_path):
     case = tmp_path / "case"
     shutil.copytree(small_case_dir, case)

@@ -197,6 +197,20 @@ def fetch(kind: Kind, key_parts: tuple, build: Callable[[], Any]) -> Any:
     return item
 
 
+def remember(name: str, key_parts: tuple, build: Callable[[], Any]) -> Any:
+    """The memory tier of :func:`fetch` alone, for what is worth reusing within a process (the
+    cases of one patient in a batch) but not worth a file: built once per content of
+    ``key_parts``, kept among this process's items."""
+    mem_key = (name, content_key(FORMAT, name, *key_parts))
+    if mem_key in _MEMORY:
+        _MEMORY.move_to_end(mem_key)
+        return _MEMORY[mem_key]
+    item = _MEMORY[mem_key] = build()
+    while len(_MEMORY) > MEMORY_ITEMS:
+        _MEMORY.popitem(last=False)
+    return item
+
+
 def _note(kind: Kind, status: str) -> None:
     """Record where the item came from; a later fetch of it from memory (another stage using
     the same item) does not hide that."""

@@ -368,8 +368,13 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     disp = model.surface_displacement(u)
 
     def displacement_at(points: np.ndarray) -> np.ndarray:
+        from . import cache
+
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        return np.asarray(elastic.surface_link(p, model.nodes, model.tets)[0] @ u)
+        # the outputs ask at the patient's volume-mesh nodes, case after case
+        link = cache.remember("surface-link", (p, model.nodes, model.tets),
+                              lambda: elastic.surface_link(p, model.nodes, model.tets)[0])
+        return np.asarray(link @ u)
 
     factors = pb.factors
     corrections = [{"scale": float(f[0]), "tilt_x": float(f[1]), "tilt_y": float(f[2])} for f in factors]

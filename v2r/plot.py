@@ -82,7 +82,7 @@ def log_chart(x: np.ndarray, series: Sequence[Series], title: str = "", x_label:
         v = top + (hi - np.log10(yv)) / (hi - lo) * (h - top - bottom)
         return u, v
 
-    grey, axis = (235, 235, 235), (60, 60, 60)
+    axis = (60, 60, 60)
     if shade is not None:
         (a, _), (b, _) = px(shade[0], 10.0 ** hi), px(shade[1], 10.0 ** hi)
         cv2.rectangle(img, (int(round(max(a, left))), top), (int(round(min(b, w - right))), h - bottom),

@@ -7,7 +7,6 @@ See docs/outputs.md and docs/case-format.md ("Outputs"). Lengths in mm, angles i
 
 from __future__ import annotations
 
-import io
 import math
 import platform
 from pathlib import Path

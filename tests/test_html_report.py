@@ -54,7 +54,8 @@ def _open(page_url: str, screenshot: Path):
                         metrics: document.querySelectorAll('#metrics tr').length,
                         metricsText: document.querySelector('#metrics').innerText,
                         overlays: document.querySelectorAll('.overlays img').length,
-                        tre: !!document.querySelector('#v2r-tre canvas')};
+                        tre: !!document.querySelector('#v2r-tre canvas'),
+                        loss: document.querySelectorAll('#v2r-loss .scatterlayer .trace').length};
             }""")
             page.screenshot(path=str(screenshot))
             page.locator("div#v2r-scene.plotly-graph-div").screenshot(path=str(screenshot.with_name(
@@ -73,6 +74,10 @@ def test_report_html_loads_offline_and_draws_webgl(tto_result_dir):
     assert facts["webgl"] and facts["width"] > 300 and facts["height"] > 300 and facts["tre"]
     assert facts["metrics"] > 10 and "TRE mean" in facts["metricsText"] and "Dice" in facts["metricsText"]
     assert facts["overlays"] == 3
+    from v2r.plot import loss_series
+
+    curve = json.loads((tto_result_dir / "result.json").read_text())["extra"]["tto"]["loss_curve"]
+    assert facts["loss"] == len(loss_series(curve).series) >= 2  # the loss terms, one line each
     # The scene is drawn: the liver's many shades, not a blank canvas.
     scene = cv2.imread(str(shot.with_name("report-scene.png")))
     assert scene is not None and len(np.unique(scene.reshape(-1, 3) // 8, axis=0)) > 200

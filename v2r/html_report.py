@@ -6,8 +6,9 @@ a benchmark, one shared ``plotly.min.js`` beside them, still local), the overlay
 base64 PNG, no request to any server. It shows an interactive 3-D view in the world frame
 (view0's camera, mm): the preop at the rigid seed's pose, the registered liver coloured by
 |Δ| (mm), the observed points and the camera frustum of each view; with ground truth, the
-registered surface coloured by TRE (mm); then the overlays, the metrics, the confidence and
-its reasons, the warnings, the timings per stage and the files written.
+registered surface coloured by TRE (mm); for the TTO modes the loss terms per iteration; then
+the overlays, the metrics, the confidence and its reasons, the warnings, the timings per
+stage and the files written.
 """
 
 from __future__ import annotations
@@ -126,6 +127,29 @@ def tre_figure(case, registration) -> dict:
     return {"data": data, "layout": _layout("TRE per vertex against gt/ (colour scale to its 99th percentile), mm")}
 
 
+def loss_figure(curve: list[dict]) -> dict:
+    """The TTO's loss terms per iteration on a log axis, the rigid warm-up shaded: the curves
+    of loss.png (:func:`v2r.plot.loss_series`), to hover over and zoom."""
+    from .plot import PALETTE, loss_series
+
+    ls = loss_series(curve)
+    x = ls.iterations.tolist()
+    colours = iter(PALETTE)
+    data = []
+    for s in ls.series:
+        rgb = s.colour or next(colours)
+        data.append(dict(type="scatter", mode="lines+markers", name=s.label, x=x,
+                         y=[v if np.isfinite(v) else None for v in s.y.tolist()],
+                         line=dict(color="rgb({},{},{})".format(*rgb), width=s.width + 0.5), marker=dict(size=4)))
+    shapes = [] if ls.warmup is None else [dict(type="rect", xref="x", yref="paper", x0=ls.warmup[0], x1=ls.warmup[1],
+                                                y0=0, y1=1, fillcolor="#e8e8e8", line=dict(width=0), layer="below")]
+    return {"data": data, "layout": dict(
+        height=380, margin=dict(l=60, r=10, t=30, b=40), shapes=shapes,
+        title=dict(text="loss terms per iteration (unweighted; mm² for distances); grey: rigid warm-up",
+                   font=dict(size=13)),
+        xaxis=dict(title=dict(text="iteration")), yaxis=dict(type="log", title=dict(text="loss")))}
+
+
 def _layout(title: str) -> dict:
     axis = {a: dict(title=dict(text=f"{a[0]} (mm)"), backgroundcolor="#e5ecf6", gridcolor="white",
                     showbackground=True) for a in ("xaxis", "yaxis", "zaxis")}
@@ -208,6 +232,9 @@ def write_report(path: str | Path, case, registration, result: dict, overlays: l
     parts.append("<h2>3-D view</h2>" + _fig_div(scene_figure(case, registration, displacement_norm, rng), "v2r-scene"))
     if case.gt is not None:
         parts.append("<h2>Error against the ground truth</h2>" + _fig_div(tre_figure(case, registration), "v2r-tre"))
+    curve = (result.get("extra") or {}).get("tto", {}).get("loss_curve")
+    if curve:
+        parts.append("<h2>Loss</h2>" + _fig_div(loss_figure(curve), "v2r-loss"))
     parts.append("<h2>Metrics</h2>" + _table(metrics_rows(result), ["metric", "value", "unit"], "metrics"))
     parts.append("<h2>Timings</h2>" + _table([[html.escape(k), _fmt(v), "s"] for k, v in result["timings_s"].items()],
                                              ["stage", "seconds", ""], "timings"))

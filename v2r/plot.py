@@ -28,6 +28,33 @@ class Series(NamedTuple):
     colour: tuple[int, int, int] | None = None
 
 
+class LossSeries(NamedTuple):
+    """A TTO loss curve as drawable series: iterations (N,), the total then each term
+    (values not drawn are NaN), and the rigid warm-up's iteration span (None: none)."""
+    iterations: np.ndarray
+    series: list
+    warmup: tuple[float, float] | None
+
+
+def loss_series(curve: list[dict]) -> LossSeries:
+    """The terms of ``extra.tto.loss_curve`` worth drawing on a log axis: the total and every
+    term, except a term that is zero throughout or never above 1e-9 of the total (a round-off
+    floor, such as the topology term of an undeformed warm-up), and, of each term, the values
+    below 1e-6 of its own peak (the exact zeros of the deformation terms during the warm-up,
+    round-off floors), which would otherwise stretch the axis down to ~1e-14."""
+    it = np.array([c["iteration"] for c in curve])
+    series = [Series(np.array([c["total"] for c in curve], dtype=float), "total", 2, (0, 0, 0))]
+    skip = {"iteration", "phase", "total", "max_displacement_mm"}
+    total_peak = max(abs(c["total"]) for c in curve)
+    for key in [k for k in curve[-1] if k not in skip]:
+        vals = np.array([c.get(key, np.nan) for c in curve], dtype=float)
+        peak = np.nanmax(np.abs(vals)) if np.isfinite(vals).any() else 0.0
+        if peak > 1e-9 * total_peak:
+            series.append(Series(np.where(np.abs(vals) > 1e-6 * peak, vals, np.nan), key))
+    warm = [c["iteration"] for c in curve if c.get("phase") == "rigid"]
+    return LossSeries(it, series, (min(warm) - 0.5, max(warm) + 0.5) if warm else None)
+
+
 class Chart(NamedTuple):
     """png: the encoded image; labels: the series drawn, in order; y_min: the bottom of the log axis."""
     png: bytes

@@ -216,26 +216,14 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
 
 def plot_loss(path: Path | None, curve: list[dict], title: str) -> tuple[list[str], float, bytes]:
     """loss.png: the total loss and each term per iteration (log scale), the rigid warm-up
-    shaded. A term that is zero throughout, or never above 1e-9 of the total (a round-off
-    floor, such as the topology term of an undeformed warm-up), is left out, and so are a
-    term's values below 1e-6 of its own peak (the exact zeros of the deformation terms during
-    the warm-up, and round-off floors), which would otherwise stretch the axis down to
-    ~1e-14. path: where to write it (None: not written). Returns the curves drawn, the bottom
-    of the y axis and the PNG's bytes."""
-    from .plot import Series, log_chart
+    shaded; the terms and values drawn are :func:`v2r.plot.loss_series`'. path: where to write
+    it (None: not written). Returns the curves drawn, the bottom of the y axis and the PNG's
+    bytes."""
+    from .plot import log_chart, loss_series
 
-    it = np.array([c["iteration"] for c in curve])
-    series = [Series(np.array([c["total"] for c in curve], dtype=float), "total", 2, (0, 0, 0))]
-    skip = {"iteration", "phase", "total", "max_displacement_mm"}
-    total_peak = max(abs(c["total"]) for c in curve)
-    for key in [k for k in curve[-1] if k not in skip]:
-        vals = np.array([c.get(key, np.nan) for c in curve], dtype=float)
-        peak = np.nanmax(np.abs(vals)) if np.isfinite(vals).any() else 0.0
-        if peak > 1e-9 * total_peak:  # a term that never rises above round-off is not drawn
-            series.append(Series(np.where(np.abs(vals) > 1e-6 * peak, vals, np.nan), key))
-    warm = [c["iteration"] for c in curve if c.get("phase") == "rigid"]
-    chart = log_chart(it, series, title, "iteration", "loss (unweighted terms; mm^2 for distances)",
-                      shade=(min(warm) - 0.5, max(warm) + 0.5) if warm else None, shade_label="rigid warm-up")
+    ls = loss_series(curve)
+    chart = log_chart(ls.iterations, ls.series, title, "iteration", "loss (unweighted terms; mm^2 for distances)",
+                      shade=ls.warmup, shade_label="rigid warm-up")
     if path is not None:
         Path(path).write_bytes(chart.png)
     return chart.labels, chart.y_min, chart.png

@@ -306,3 +306,32 @@ def test_a_self_intersecting_surface_falls_back_to_decimation(tmp_path, monkeypa
     assert m.node_volumes.sum() == pytest.approx(abs(mesh.volume), rel=0.05)
     u = np.cross([0.0, 0.0, 0.01], m.nodes)
     assert abs(float(m.energy(torch.from_numpy(u)))) < 1e-9
+
+
+def test_tetgen_refusing_the_target_tries_finer_then_coarser_sizes(liver_mesh, monkeypatch):
+    import tetgen
+
+    tried = []
+    decimate = el._decimate
+    monkeypatch.setattr(el, "_decimate", lambda m, n: tried.append(n) or decimate(m, n))
+
+    class Refusing:  # TetGen refusing every surface, as it does a self-intersecting one
+        def __init__(self, v, f):
+            pass
+
+        def tetrahedralize(self, **kw):
+            raise RuntimeError("self-intersection")
+
+    monkeypatch.setattr(tetgen, "TetGen", Refusing)
+    assert len(liver_mesh.vertices) > 2000
+    with pytest.raises(ValueError, match="could not tetrahedralise") as err:
+        el.tetrahedralize(liver_mesh.vertices, liver_mesh.faces,
+                          el.ElasticSettings(max_surface_vertices=500, coarse_vertices=500))
+    assert tried == [500, 1000, 250, 2000, 125]
+    assert str(err.value).count("self-intersection") == 5
+    monkeypatch.undo()
+    tried.clear()
+    monkeypatch.setattr(el, "_decimate", lambda m, n: tried.append(n) or decimate(m, n))
+    nodes, tets = el.tetrahedralize(liver_mesh.vertices, liver_mesh.faces,
+                                    el.ElasticSettings(max_surface_vertices=500, coarse_vertices=500))
+    assert tried == [500] and len(tets) > 0  # the target itself when TetGen takes it

@@ -221,7 +221,7 @@ def _decode(d: dict[str, np.ndarray]) -> ElasticModel:
                         d["node_volumes"], d["surface_nodes"], s, str(d["key"]))
 
 
-ELASTIC = Kind("elastic", 1, _encode, _decode)
+ELASTIC = Kind("elastic", 2, _encode, _decode)  # 2: the TetGen fallback sizes
 
 
 def tetrahedralize(vertices: np.ndarray, faces: np.ndarray,
@@ -231,21 +231,26 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray,
     vertices: (V, 3) mm; faces: (F, 3). Returns nodes (n, 3) mm and tets (T, 4) int64.
     A surface of up to ``max_surface_vertices`` is kept exactly (``-Y``: no Steiner points
     on it, so its vertices are the first nodes); a larger one, or one TetGen refuses
-    (self-intersections), is decimated to ``coarse_vertices`` first.
+    (self-intersections), is decimated to ``coarse_vertices`` first, then, if TetGen refuses
+    that too, to 2, 1/2, 4 and 1/4 times as many (at least 100; at most the surface itself).
     """
     import tetgen
 
     m = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=False)
     # TetGen needs a clean PLC; winding is repaired on a copy (P2ILF meshGT is inconsistent).
     trimesh.repair.fix_winding(m)
-    attempts = [m] if len(m.vertices) <= settings.max_surface_vertices else []
+    full = len(m.vertices)
+    sizes = [full] if full <= settings.max_surface_vertices else []
+    # the target first; then, where TetGen refuses a decimation (it can fold a thin part into
+    # itself), finer and coarser ones in turn, the surface itself the finest
     target = settings.coarse_vertices
-    while target >= 250:
-        attempts.append(target)
-        target //= 2
+    for n in (target, 2 * target, target // 2, 4 * target, target // 4):
+        n = min(n, full)
+        if n >= 100 and n not in sizes:
+            sizes.append(n)
     errors = []
-    for a in attempts:
-        surf = a if isinstance(a, trimesh.Trimesh) else _decimate(m, a)
+    for n in sizes:
+        surf = m if n == full else _decimate(m, n)
         try:
             with _scratch_cwd():
                 nodes, tets, *_ = tetgen.TetGen(surf.vertices, surf.faces).tetrahedralize(

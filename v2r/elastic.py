@@ -232,7 +232,7 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray,
     A surface of up to ``max_surface_vertices`` is kept exactly (``-Y``: no Steiner points
     on it, so its vertices are the first nodes); a larger one, or one TetGen refuses
     (self-intersections), is decimated to ``coarse_vertices`` first, then, if TetGen refuses
-    that too, to 2, 1/2, 4 and 1/4 times as many (at least 100; at most the surface itself).
+    that too, to 2, 1/2, 4 and 1/4 times as many (those at least 100; at most the surface itself).
     """
     import tetgen
 
@@ -244,9 +244,9 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray,
     # the target first; then, where TetGen refuses a decimation (it can fold a thin part into
     # itself), finer and coarser ones in turn, the surface itself the finest
     target = settings.coarse_vertices
-    for n in (target, 2 * target, target // 2, 4 * target, target // 4):
+    for i, n in enumerate((target, 2 * target, target // 2, 4 * target, target // 4)):
         n = min(n, full)
-        if n >= 100 and n not in sizes:
+        if (i == 0 or n >= 100) and n not in sizes:  # the fallbacks no coarser than 100
             sizes.append(n)
     errors = []
     for n in sizes:

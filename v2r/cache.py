@@ -174,9 +174,8 @@ def fetch(kind: Kind, key_parts: tuple, build: Callable[[], Any]) -> Any:
     cache = _ACTIVE.get()
     mem_key = (kind.name, key)
     if mem_key in _MEMORY:
-        _MEMORY.move_to_end(mem_key)
         _note(kind, "memory")
-        return _MEMORY[mem_key]
+        return _recall(mem_key)
     status = "off"
     item = None
     if cache is not None:
@@ -191,10 +190,7 @@ def fetch(kind: Kind, key_parts: tuple, build: Callable[[], Any]) -> Any:
         if cache is not None:
             cache.write(kind, key, kind.encode(item))
     _note(kind, status)
-    _MEMORY[mem_key] = item
-    while len(_MEMORY) > MEMORY_ITEMS:
-        _MEMORY.popitem(last=False)
-    return item
+    return _keep(mem_key, item)
 
 
 def remember(name: str, key_parts: tuple, build: Callable[[], Any]) -> Any:
@@ -202,10 +198,18 @@ def remember(name: str, key_parts: tuple, build: Callable[[], Any]) -> Any:
     cases of one patient in a batch) but not worth a file: built once per content of
     ``key_parts``, kept among this process's items."""
     mem_key = (name, content_key(FORMAT, name, *key_parts))
-    if mem_key in _MEMORY:
-        _MEMORY.move_to_end(mem_key)
-        return _MEMORY[mem_key]
-    item = _MEMORY[mem_key] = build()
+    return _recall(mem_key) if mem_key in _MEMORY else _keep(mem_key, build())
+
+
+def _recall(mem_key: tuple) -> Any:
+    """An item held in memory, marked as the most recently used."""
+    _MEMORY.move_to_end(mem_key)
+    return _MEMORY[mem_key]
+
+
+def _keep(mem_key: tuple, item: Any) -> Any:
+    """Hold ``item`` in memory, dropping the least recently used beyond ``MEMORY_ITEMS``."""
+    _MEMORY[mem_key] = item
     while len(_MEMORY) > MEMORY_ITEMS:
         _MEMORY.popitem(last=False)
     return item

@@ -130,14 +130,12 @@ def tre_figure(case, registration) -> dict:
 def loss_figure(curve: list[dict]) -> dict:
     """The TTO's loss terms per iteration on a log axis, the rigid warm-up shaded: the curves
     of loss.png (:func:`v2r.plot.loss_series`), to hover over and zoom."""
-    from .plot import PALETTE, loss_series
+    from .plot import loss_series, series_colours
 
     ls = loss_series(curve)
     x = ls.iterations.tolist()
-    colours = iter(PALETTE)
     data = []
-    for s in ls.series:
-        rgb = s.colour or next(colours)
+    for s, rgb in zip(ls.series, series_colours(ls.series)):
         data.append(dict(type="scatter", mode="lines+markers", name=s.label, x=x,
                          y=[v if np.isfinite(v) else None for v in s.y.tolist()],
                          line=dict(color="rgb({},{},{})".format(*rgb), width=s.width + 0.5), marker=dict(size=4)))

@@ -8,6 +8,7 @@ run once per table, keep matplotlib.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import NamedTuple, Sequence
 
@@ -26,6 +27,12 @@ class Series(NamedTuple):
     label: str
     width: int = 1
     colour: tuple[int, int, int] | None = None
+
+
+def series_colours(series: Sequence[Series]) -> list[tuple[int, int, int]]:
+    """Each series' RGB colour: its own, else the next of PALETTE (cycling)."""
+    palette = itertools.cycle(PALETTE)
+    return [s.colour or next(palette) for s in series]
 
 
 class LossSeries(NamedTuple):
@@ -93,10 +100,13 @@ def log_chart(x: np.ndarray, series: Sequence[Series], title: str = "", x_label:
         y = np.asarray(s.y, dtype=float)
         if np.any(np.isfinite(y) & (y > 0)):
             kept.append(s._replace(y=np.where(np.isfinite(y) & (y > 0), y, np.nan)))
-    legend = ([shade_label] if shade is not None and shade_label else []) + [s.label for s in kept]
+    # legend entries (label, BGR or None for the shade, line width), in drawing order
+    bgrs = [tuple(int(c) for c in rgb[::-1]) for rgb in series_colours(kept)]
+    entries = [(shade_label, None, 0)] if shade is not None and shade_label else []
+    entries += [(s.label, bgr, s.width) for s, bgr in zip(kept, bgrs)]
     # the legend sits right of the axes, where it hides no curve
-    legend_w = max((cv2.getTextSize(_ascii(t), _FONT, 0.38, 1)[0][0] for t in legend), default=0) + 44
-    left, right, top, bottom = 78, legend_w if legend else 14, 30, 46
+    legend_w = max((cv2.getTextSize(_ascii(e[0]), _FONT, 0.38, 1)[0][0] for e in entries), default=0) + 44
+    left, right, top, bottom = 78, legend_w if entries else 14, 30, 46
     img = np.full((h, w, 3), 255, np.uint8)
     values = np.concatenate([s.y for s in kept]) if kept else np.array([1.0])
     lo = math.floor(math.log10(np.nanmin(values)))
@@ -131,11 +141,7 @@ def log_chart(x: np.ndarray, series: Sequence[Series], title: str = "", x_label:
         cv2.putText(img, label, (u - tw // 2, h - bottom + 8 + th), _FONT, 0.4, axis, 1, cv2.LINE_AA)
     cv2.rectangle(img, (left, top), (w - right, h - bottom), axis, 1)
 
-    colours = iter(PALETTE)
-    entries = [(shade_label, None, 0)] if shade is not None and shade_label else []
-    for s in kept:
-        colour = s.colour or next(colours)
-        bgr = tuple(int(c) for c in colour[::-1])
+    for s, bgr in zip(kept, bgrs):
         u, v = px(x, s.y)
         ok = np.isfinite(v)
         # one polyline per run of drawable values; a lone point gets a dot
@@ -148,7 +154,6 @@ def log_chart(x: np.ndarray, series: Sequence[Series], title: str = "", x_label:
                 cv2.circle(img, tuple(pts[0]), 2 * 16, bgr, -1, cv2.LINE_AA, 4)
             else:
                 cv2.polylines(img, [pts], False, bgr, s.width, cv2.LINE_AA, 4)
-        entries.append((s.label, bgr, s.width))
     for i, (label, bgr, lw) in enumerate(entries):
         ex, ey = w - right + 10, top + 10 + 16 * i
         if bgr is None:

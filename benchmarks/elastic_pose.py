@@ -5,6 +5,8 @@ start, then elastic ICP variants on that cache (about 1 s each instead of a whol
     python -m benchmarks.elastic_pose eval CACHE CASES --out sweep.csv 'free:pose=prior,pose_prior_deg=0,pose_prior_mm=0' ...
     python -m benchmarks.elastic_pose summary sweep.csv
     python -m benchmarks.elastic_pose information CACHE CASES [--start seed]
+    python -m benchmarks.elastic_pose search CACHE CASES --out search.csv [--deg 3,6] [--rounds 2]
+    python -m benchmarks.elastic_pose search-summary search.csv ...
 
 stage: per case and start ("truth": exactly gt/transform.json; "seed": the default pipeline's
 rigid seed), the start the default's candidate ranking chooses and the TTO from it (the
@@ -17,6 +19,15 @@ fit); ``iters=0`` scores the pose it would start from, undeformed. The variant
 information: how well the clouds pin the pose where the default's elastic ICP ends
 (:func:`v2r.elastic_icp.pose_information`), per case: the rotations that raise the mean
 squared residual by 1 mm², the liver held and re-deformed, beside the pose's true error.
+search: whether more of the data than the default uses would move the pose nearer the truth,
+from the seed's start: (a) turned starts (±deg about view0's axes through the posed centroid,
+no ICP), each given the warm-up and elastic ICP (prior centred on it), and one of them chosen
+by a rule (the lowest warm-up loss; the silhouette mismatch of the *deformed* result, mask
+pixels it misses plus pixels it covers outside the mask, over the mask's; the clouds' final
+RMS; the oracle's lowest TRE); (b) ``--rounds`` alternations from both starts: the warm-up
+again on the deformed shape (``fit_tto``'s ``initial_displacement``), then elastic ICP from
+its pose and depth. Prints the rules' ratios; the per-start rows go to ``--out``
+(search-summary: the same table from such files, e.g. of caches split across processes).
 summary: the issue's ratios per variant, as ``benchmarks/accuracy.py`` prints them for bench
 runs (sound seed: RRE < 10°). One thread; lengths in mm, angles in degrees.
 """
@@ -130,6 +141,104 @@ def information(cache: Path, cases_dir: Path, start: str) -> None:
               f"| {' / '.join(f'{x:.0f}' for x in free)} |", flush=True)
 
 
+def _mismatch(case, warped: np.ndarray) -> float:
+    """Silhouette mismatch of a world-frame mesh: mask pixels it misses plus pixels it covers
+    outside the mask, over the mask's pixels, ignored pixels skipped, all views."""
+    from v2r.metrics import silhouette
+
+    f = np.asarray(case.preop.faces)
+    bad = total = 0
+    for v in case.views:
+        valid = np.ones_like(v.mask, bool) if v.valid is None else v.valid
+        sil, m = silhouette(warped, f, v.camera) & valid, v.mask & valid
+        bad += int((sil ^ m).sum())
+        total += int(m.sum())
+    return bad / max(total, 1)
+
+
+def search(cache: Path, cases_dir: Path, out: Path, degs: list[float], rounds: int) -> str:
+    import torch
+
+    from v2r.case import load_case
+    from v2r.elastic_icp import elastic_icp
+    from v2r.pipeline import load_pipeline
+    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.transform import turned_about
+    from v2r.tto.fit import fit_tto
+
+    torch.set_num_threads(1)
+    s = load_pipeline("tto")
+    probe = dataclasses.replace(s.tto, iters=0)
+    rows = []
+    for f in sorted(cache.glob("*.pkl")):
+        rec = pickle.loads(f.read_bytes())
+        case = load_case(cases_dir / rec["case"])
+        gt, x = case.gt, np.asarray(case.preop.vertices, dtype=np.float64)
+
+        def row(kind, deg, loss, e):
+            rows.append(dict(case=rec["case"], start=rec["start_kind"], kind=kind, deg=deg, loss=loss,
+                             mismatch=_mismatch(case, e.warped), rms=e.rms_mm[-1],
+                             rre=float(rotation_angle_deg(e.transform.rotation, gt.transform.rotation)),
+                             tre=float(np.linalg.norm(e.warped - gt.deformed, axis=1).mean())))
+            print(*rows[-1].values(), flush=True)
+
+        w = fit_tto(case, rec["start"], probe, 0)  # the cached warm-up again, for its loss
+        e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0, anchor=rec["start"])
+        row("start", 0.0, min(c["total"] for c in w.curve), e)
+        for k in range(rounds):
+            w = fit_tto(case, e.transform, probe, 0, initial_displacement=e.displacement_at)
+            e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0, anchor=rec["start"])
+            row(f"round{k + 1}", 0.0, float("nan"), e)
+        if rec["start_kind"] != "seed":
+            continue
+        centre = x.mean(0)
+        for deg in degs:
+            for axis in np.eye(3):
+                for sign in (-1.0, 1.0):
+                    pose = turned_about(rec["start"], axis * np.radians(deg) * sign, centre)
+                    w = fit_tto(case, pose, probe, 0)
+                    e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0, anchor=pose)
+                    row("turn", deg, min(c["total"] for c in w.curve), e)
+    with open(out, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return search_summary(rows)
+
+
+def search_summary(rows: list[dict]) -> str:
+    """The search's rules, × the start's TRE (the default), from the seed on the sound seeds."""
+    by = {}
+    for r in rows:
+        by.setdefault((r["case"], r["start"]), []).append({k: (float(v) if k not in ("case", "start", "kind") else v)
+                                                           for k, v in r.items()})
+    seeds = {c: rs for (c, st), rs in by.items() if st == "seed"}
+    sound = [c for c, rs in seeds.items() if rs[0]["rre"] < GROSS_DEG]
+    start = {c: rs[0] for c, rs in seeds.items()}
+    turns = {c: [start[c]] + [r for r in rs if r["kind"] == "turn"] for c, rs in seeds.items()}
+    rules = {"the start alone (the default)": lambda rs: rs[0],
+             "the lowest warm-up loss": lambda rs: min(rs, key=lambda r: r["loss"]),
+             "the least silhouette mismatch": lambda rs: min(rs, key=lambda r: r["mismatch"]),
+             "the lowest cloud RMS": lambda rs: min(rs, key=lambda r: r["rms"]),
+             "oracle (the lowest TRE)": lambda rs: min(rs, key=lambda r: r["tre"])}
+    ref = np.mean([start[c]["tre"] for c in sound])
+    out = ["| rule | from seed (sound): TRE / the start's | worse than the start > 0.5 mm | all from seed: TRE |",
+           "|---|---|---|---|"]
+    for name, rule in rules.items():
+        pick = {c: rule(turns[c]) for c in seeds}
+        out.append(f"| {name} | {np.mean([pick[c]['tre'] for c in sound]) / ref:.3f} | "
+                   f"{sum(pick[c]['tre'] > start[c]['tre'] + TOLERANCE_MM for c in seeds)}/{len(seeds)} | "
+                   f"{np.mean([pick[c]['tre'] for c in seeds]):.2f} |")
+    for k in sorted({r["kind"] for r in rows if r["kind"].startswith("round")}):
+        for st in ("truth", "seed"):
+            cs = [c for (c, s_), rs in by.items() if s_ == st]
+            cs = [c for c in cs if st == "truth" or c in sound]
+            ratio = np.mean([next(r["tre"] for r in by[(c, st)] if r["kind"] == k) for c in cs]) / \
+                np.mean([by[(c, st)][0]["tre"] for c in cs])
+            out.append(f"| {k} from the {st}{' (sound)' if st == 'seed' else ''} | {ratio:.3f} | | |")
+    return "\n".join(out)
+
+
 def depth_variant(kind: str, fit: list[dict], case, case_dir: Path) -> list[dict]:
     """The per-view depth corrections elastic ICP gets: "fit" (the warm-up's), "ones" (the
     depth as measured), "relative" (the warm-up's scales over their geometric mean), "half"
@@ -205,6 +314,14 @@ def main(argv=None) -> None:
     d.add_argument("cache")
     d.add_argument("cases")
     d.add_argument("--start", choices=("seed", "truth"), default="seed")
+    e = sub.add_parser("search")
+    e.add_argument("cache")
+    e.add_argument("cases")
+    e.add_argument("--out", required=True)
+    e.add_argument("--deg", default="3,6", help="turns of the start, degrees")
+    e.add_argument("--rounds", type=int, default=2)
+    g = sub.add_parser("search-summary")
+    g.add_argument("csv", nargs="+")
     c = sub.add_parser("summary")
     c.add_argument("csv", nargs="+")
     args = ap.parse_args(argv)
@@ -213,6 +330,11 @@ def main(argv=None) -> None:
         stage(cases, Path(args.out), args.tto)
     elif args.cmd == "eval":
         evaluate(Path(args.cache), Path(args.cases), Path(args.out), args.variants)
+    elif args.cmd == "search":
+        print(search(Path(args.cache), Path(args.cases), Path(args.out), [float(x) for x in args.deg.split(",")],
+                     args.rounds))
+    elif args.cmd == "search-summary":
+        print(search_summary([r for p in args.csv for r in csv.DictReader(open(p))]))
     elif args.cmd == "information":
         information(Path(args.cache), Path(args.cases), args.start)
     else:

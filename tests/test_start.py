@@ -75,7 +75,7 @@ def fem_case(liver_mesh, small_settings):
 def test_from_the_true_pose_a_small_fem_case_gets_no_more_than_a_little_worse(fem_case):
     """The shipped default, started exactly at the true rigid pose (``v2r bench --init truth``),
     ends no more than the issue's 0.5 mm of mean surface TRE worse than the true pose (measured:
-    2.13 -> 2.39 mm with the default's 12 warm-up iterations, 2.08 with 20; the whole-TTO
+    2.13 -> 2.23 mm with the default's 300-vertex elastic model, 2.32 with 500, 2.39 with 1500; the whole-TTO
     default before, `tto-joint`, ended 0.50 mm worse, at 2.63: its pose drifted and the case's
     depth bias of 1.6-2.8 % went into the deformation). The subsurface targets are mapped through the volume deformation and bounded
     loosely."""

@@ -182,12 +182,17 @@ def search(cache: Path, cases_dir: Path, out: Path, degs: list[float], rounds: i
                              tre=float(np.linalg.norm(e.warped - gt.deformed, axis=1).mean())))
             print(*rows[-1].values(), flush=True)
 
-        w = fit_tto(case, rec["start"], probe, 0)  # the cached warm-up again, for its loss
-        e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0, anchor=rec["start"])
-        row("start", 0.0, min(c["total"] for c in w.curve), e)
+        def fit(pose, anchor, initial_displacement=None):
+            """The warm-up from ``pose``, then elastic ICP from its pose and depth (the prior
+            centred on ``anchor``): (the warm-up's lowest loss, the elastic ICP result)."""
+            w = fit_tto(case, pose, probe, 0, initial_displacement=initial_displacement)
+            e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0, anchor=anchor)
+            return min(c["total"] for c in w.curve), e
+
+        loss, e = fit(rec["start"], rec["start"])  # the cached warm-up again, for its loss
+        row("start", 0.0, loss, e)
         for k in range(rounds):
-            w = fit_tto(case, e.transform, probe, 0, initial_displacement=e.displacement_at)
-            e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0, anchor=rec["start"])
+            _, e = fit(e.transform, rec["start"], e.displacement_at)
             row(f"round{k + 1}", 0.0, float("nan"), e)
         if rec["start_kind"] != "seed":
             continue
@@ -196,9 +201,7 @@ def search(cache: Path, cases_dir: Path, out: Path, degs: list[float], rounds: i
             for axis in np.eye(3):
                 for sign in (-1.0, 1.0):
                     pose = turned_about(rec["start"], axis * np.radians(deg) * sign, centre)
-                    w = fit_tto(case, pose, probe, 0)
-                    e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0, anchor=pose)
-                    row("turn", deg, min(c["total"] for c in w.curve), e)
+                    row("turn", deg, *fit(pose, pose))
     with open(out, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
@@ -231,8 +234,7 @@ def search_summary(rows: list[dict]) -> str:
                    f"{np.mean([pick[c]['tre'] for c in seeds]):.2f} |")
     for k in sorted({r["kind"] for r in rows if r["kind"].startswith("round")}):
         for st in ("truth", "seed"):
-            cs = [c for (c, s_), rs in by.items() if s_ == st]
-            cs = [c for c in cs if st == "truth" or c in sound]
+            cs = [c for (c, s_) in by if s_ == st and (st == "truth" or c in sound)]
             ratio = np.mean([next(r["tre"] for r in by[(c, st)] if r["kind"] == k) for c in cs]) / \
                 np.mean([by[(c, st)][0]["tre"] for c in cs])
             out.append(f"| {k} from the {st}{' (sound)' if st == 'seed' else ''} | {ratio:.3f} | | |")

@@ -213,3 +213,21 @@ def test_pose_information_says_a_deformation_can_imitate_a_turn_of_the_seen_patc
     assert np.linalg.eigvalsh(info.rigid - info.deformable).min() > -1e-6 * np.abs(info.rigid).max()
     weaker = PoseInformation(0.25 * info.rigid, 0.25 * info.deformable, info.matched)
     assert np.allclose(weaker.rotation_tolerance_deg(False), 2.0 * held)
+
+
+def test_a_denser_cloud_of_the_same_surface_weighs_the_same(fem_case):
+    """Every observed point given twice (a cloud twice as dense, no new information): with
+    ``data_points`` at the original size each spring halves, so the fit is the original's;
+    without the cap (``data_points`` as large as the cloud) the data term doubles and the fit
+    follows the clouds more closely, a different result. The pose moves too (``pose = "prior"``),
+    whose prior is scaled by the same total weight."""
+    case = clean_views(fem_case)
+    n = max(len(v.points) for v in case.views)
+    doubled = dataclasses.replace(case, views=tuple(dataclasses.replace(v, points=np.concatenate([v.points, v.points]))
+                                                    for v in case.views))
+    s = ElasticICPSettings(iters=4, pose="prior", obs_points=4 * n, data_points=n)
+    once = elastic_icp(case, fem_case.gt.transform, s)
+    twice = elastic_icp(doubled, fem_case.gt.transform, s)
+    assert np.allclose(twice.warped, once.warped, atol=1e-6)
+    uncapped = elastic_icp(doubled, fem_case.gt.transform, replace(s, data_points=4 * n))
+    assert np.abs(uncapped.warped - once.warped).max() > 1e-3

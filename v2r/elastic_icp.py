@@ -5,9 +5,10 @@ The pose and the per-view depth corrections come from the fit before it (the TTO
 warm-up in the default pipeline: silhouettes and clouds); this stage then finds the node
 displacements ``u`` of :class:`v2r.elastic.ElasticModel` that minimise
 
-    ½ uᵀ K u  +  ½ β k0 Σ_i ρ( n_i · (y_i − q_i) )  [ + ½ λ β k0 m |p − p₀|²_P ]
+    ½ uᵀ K u  +  ½ β k0 Σ_i c_i ρ( n_i · (y_i − q_i) )  [ + ½ λ β k0 m |p − p₀|²_P ]
 
-over the observed points q_i of every view (with the fit's per-view depth corrections),
+over the observed points q_i of every view (with the fit's per-view depth corrections;
+c_i ≤ 1 scales a dense view's springs down so that it weighs as ``data_points`` points),
 each against its nearest front-facing model point y_i = T(x_i + (S u)_i) with outward
 normal n_i, ρ a Geman-McClure kernel (iteratively reweighted least squares), k0 the mean
 diagonal of K and β the data stiffness relative to it. The displacement's rigid part over
@@ -17,7 +18,7 @@ the preop vertices is held at zero (the convention of the ground truth and of
 The pose. ``pose = "held"`` keeps it where the fit before left it. ``pose = "prior"`` moves
 it too (the bracket above): a small rigid motion p of the liver is solved with ``u`` in each
 step, under a prior centred on the start pose p₀ (the seed, or ``--init``) with precision P
-(:func:`pose_prior_matrix`; m matched points). A rigid motion costs the elastic energy
+(:func:`pose_prior_matrix`; m the matched points' total weight Σ c_i). A rigid motion costs the elastic energy
 nothing, so with no prior at all the pose takes up the seen patch's own motion. The default
 prior is weak and split about the views' mean line of sight: it holds a tilt out of the image
 (which the partial surface cannot tell from deformation) more than a turn in it (which the
@@ -53,8 +54,12 @@ class ElasticICPSettings:
     noise too). robust_mm: Geman-McClure scale of the point-to-plane residuals, mm.
     max_distance_mm: observed points farther than this from the model are left out.
     elastic_vertices: the preop surface is decimated to about this many vertices before it
-    is tetrahedralised. samples: model points (even surface samples) the clouds are matched
-    to. obs_points: observed points kept per view.
+    is tetrahedralised. poisson: the model's Poisson ratio ν (Young's modulus only scales
+    K, which β is relative to). samples: model points (even surface samples) the clouds are matched
+    to. obs_points: observed points kept per view (a seeded subsample; fewer: sooner).
+    data_points: a view's cloud weighs as this many points at most: with more kept, each
+    spring is scaled down (a denser cloud of the same surface carries the same depth bias,
+    not more information; more points only sample the surface better).
     depth_from: the observed depth as the fit before corrected it ("fit": its per-view scale
     and tilt, consistent with the pose it found with them) or as given ("none"). The clouds
     alone cannot tell a depth scale from a push of the seen surface along the line of sight
@@ -75,8 +80,10 @@ class ElasticICPSettings:
     robust_mm: float = 3.0
     max_distance_mm: float = 20.0
     elastic_vertices: int = 1500
+    poisson: float = 0.45
     samples: int = 6000
     obs_points: int = 3000
+    data_points: int = 3000
     depth_from: str = "fit"
     pose: str = "held"
     pose_prior_weight: float = 1e-3
@@ -87,8 +94,8 @@ class ElasticICPSettings:
 
     RANGES = {
         "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
-        "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)", "samples": "[16, inf)",
-        "obs_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
+        "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)", "poisson": "[0, 0.5)", "samples": "[16, inf)",
+        "obs_points": "[1, inf)", "data_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
         "pose_prior_roll_deg": "[0, 180]",
         "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)",
     }
@@ -139,22 +146,28 @@ def preop_items(vertices: np.ndarray, faces: np.ndarray, s: ElasticICPSettings, 
 
     v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces)
     model = elastic.elastic_model(v, f, elastic.ElasticSettings(max_surface_vertices=s.elastic_vertices,
-                                                                coarse_vertices=s.elastic_vertices))
+                                                                coarse_vertices=s.elastic_vertices,
+                                                                poisson=s.poisson))
     return (model, *surface_samples(v, f, s.samples, seed))
 
 
-def observed_rays(case, count: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Per view (rays (M, 3), camera centre (3,), image slopes (M, 2)), world frame, mm: an
-    observed point at depth factor f is ``centre + f · ray`` (the camera-frame point rotated
-    to the world); the slopes are its x/z and y/z. At most ``count`` points per view (a
-    seeded subsample)."""
+def observed_rays(case, count: int, seed: int = 0,
+                  weigh_as: int | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, float]]:
+    """Per view (rays (M, 3), camera centre (3,), image slopes (M, 2), weight), world frame,
+    mm: an observed point at depth factor f is ``centre + f · ray`` (the camera-frame point
+    rotated to the world); the slopes are its x/z and y/z. At most ``count`` points per view
+    (a seeded subsample). weight: each point's share, such that the view's cloud weighs as
+    ``min(its size, weigh_as)`` points (1 when ``weigh_as`` is None)."""
     rng = np.random.default_rng(seed)
     out = []
     for v in case.views:
         q = np.asarray(v.points, dtype=np.float64)
+        total = len(q)
         if len(q) > count:
             q = q[np.sort(rng.choice(len(q), count, replace=False))]
-        out.append((q @ v.camera.camera_from_world[:3, :3], v.camera.world_from_camera[:3, 3], q[:, :2] / q[:, 2:3]))
+        weight = 1.0 if weigh_as is None or len(q) == 0 else min(total, weigh_as) / len(q)
+        out.append((q @ v.camera.camera_from_world[:3, :3], v.camera.world_from_camera[:3, 3], q[:, :2] / q[:, 2:3],
+                    weight))
     return out
 
 
@@ -164,12 +177,13 @@ def correspondences(y: np.ndarray, normals: np.ndarray, rays, factors, max_dista
     y: (N, 3) model points, world mm; normals: (N, 3) their outward normals, world.
     rays: :func:`observed_rays`; factors: (F, 3) the views' depth scale and tilts (the point
     lies at ``centre + (scale + tilt · slopes) ray``). Returns (sample index (m,), observed
-    point (m, 3) world mm) over all views, for the points within ``max_distance_mm``.
+    point (m, 3) world mm, its view's weight (m,)) over all views, for the points within
+    ``max_distance_mm``.
     """
     from scipy.spatial import cKDTree
 
-    idx, pts = [], []
-    for i, (ray, centre, slope) in enumerate(rays):
+    idx, pts, wts = [], [], []
+    for i, (ray, centre, slope, weight) in enumerate(rays):
         front = np.nonzero(((centre - y) * normals).sum(1) > 0)[0]
         if len(front) == 0 or len(ray) == 0:
             continue
@@ -178,9 +192,10 @@ def correspondences(y: np.ndarray, normals: np.ndarray, rays, factors, max_dista
         keep = d <= max_distance_mm
         idx.append(front[j[keep]])
         pts.append(q[keep])
+        wts.append(np.full(int(keep.sum()), weight))
     if not idx:
-        return np.zeros(0, np.int64), np.zeros((0, 3))
-    return np.concatenate(idx), np.concatenate(pts)
+        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
+    return np.concatenate(idx), np.concatenate(pts), np.concatenate(wts)
 
 
 def pose_prior_matrix(case, transform: Similarity, centre: np.ndarray, s: ElasticICPSettings) -> np.ndarray:
@@ -236,6 +251,19 @@ def small_motion(p: np.ndarray, centre: np.ndarray) -> Similarity:
     return Similarity(1.0, r, centre + p[:3] - r @ centre)
 
 
+class DataTerm(NamedTuple):
+    """The data term's Gauss-Newton pieces at one (pose, u). residuals: (m,) signed
+    point-to-plane residual of each matched observed point, mm. hessian: (3n, 3n) sparse
+    JᵀWJ and gradient: (3n,) JᵀWe, with W the points' IRLS weights times their views' shares
+    and J = d residual / d u. matched: the matched points' total weight in points (their
+    views' shares summed)."""
+
+    residuals: np.ndarray
+    hessian: object
+    gradient: np.ndarray
+    matched: float
+
+
 @dataclass(frozen=True, eq=False)
 class _Problem:
     """What every step of the stage reuses: the elastic model, its even surface samples xs
@@ -253,10 +281,9 @@ class _Problem:
     stiffness: object
     rigid_rows: object
 
-    def linearise(self, pose: Similarity, u: np.ndarray, s: ElasticICPSettings):
+    def linearise(self, pose: Similarity, u: np.ndarray, s: ElasticICPSettings) -> "DataTerm | None":
         """The data term at (pose, u), every observed point matched to its nearest
-        front-facing model point: (sample index (m,), signed point-to-plane residual (m,)
-        mm, IRLS weight (m,), d residual / d u (m, 3n) sparse), or None when none matches."""
+        front-facing model point (:class:`DataTerm`), or None when none matches."""
         import scipy.sparse as sp
 
         from . import elastic
@@ -264,18 +291,23 @@ class _Problem:
         sr = pose.scale * pose.rotation
         normals_w = self.ns @ pose.rotation.T
         y = pose.apply(self.xs + np.asarray(self.link @ u))
-        j, q = correspondences(y, normals_w, self.rays, self.factors, s.max_distance_mm)
+        j, q, share = correspondences(y, normals_w, self.rays, self.factors, s.max_distance_mm)
         if len(j) == 0:
             return None
         nj = normals_w[j]
         e = ((y[j] - q) * nj).sum(1)
-        w = s.data_stiffness * self.k0 / (1.0 + (e / s.robust_mm) ** 2) ** 2
-        # d e / d u: the normal carried back to the preop frame, times the sample's link row
-        m = nj @ sr
-        lj = self.link[j]
+        w = share * s.data_stiffness * self.k0 / (1.0 + (e / s.robust_mm) ** 2) ** 2
+        # d e / d u is the sample's row (its normal carried back to the preop frame, times its
+        # link row), the same for every point matched to it: the points' weights are summed per
+        # sample first, so the products below grow with the samples matched, not the points.
+        rows, at = np.unique(j, return_inverse=True)
+        wsum = np.bincount(at, weights=w, minlength=len(rows))
+        wesum = np.bincount(at, weights=w * e, minlength=len(rows))
+        m = normals_w[rows] @ sr
+        lj = self.link[rows]
         n = self.model.n_nodes
         jac = elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ lj for c in range(3)], format="csr"), n)
-        return j, e, w, jac
+        return DataTerm(e, (jac.T @ sp.diags(wsum) @ jac).tocsr(), jac.T @ wesum, float(share.sum()))
 
 
 def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Problem:
@@ -290,7 +322,7 @@ def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Prob
     link = (bary @ model.interp).tocsr()  # samples <- nodes
     ns = np.asarray(bary @ outward_vertex_normals(x, faces))
     ns /= np.linalg.norm(ns, axis=1, keepdims=True).clip(1e-12)
-    rays = observed_rays(case, s.obs_points, seed)
+    rays = observed_rays(case, s.obs_points, seed, weigh_as=s.data_points)
     # per view: depth scale, tilt along x/z, tilt along y/z
     factors = np.zeros((len(rays), 3))
     factors[:, 0] = 1.0
@@ -318,7 +350,6 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     matched points' total data weight).
     Deterministic: no randomness beyond ``seed``'s subsampling.
     """
-    import scipy.sparse as sp
 
     from . import elastic
 
@@ -343,10 +374,10 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         if lin is None:
             it -= 1
             break
-        j, e, w, jac = lin
-        rms.append(float(np.sqrt(np.mean(e ** 2))))
-        h = (a_const + jac.T @ sp.diags(w) @ jac).tocsr()
-        grad = a_const @ u.reshape(-1) + jac.T @ (w * e)
+        rms.append(float(np.sqrt(np.mean(lin.residuals ** 2))))
+        h = (a_const + lin.hessian).tocsr()
+        grad = a_const @ u.reshape(-1) + lin.gradient
+        matched = lin.matched
         solve = elastic.spd_solver(h, pb.rigid_rows)
         if not free_pose:
             du = solve(-grad, np.zeros(6)).reshape(-1, 3)
@@ -354,7 +385,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         else:
             # the step is d = du + B dp with G du = 0: du eliminated for each dp, then the
             # 6 x 6 system of dp with the prior on the pose's offset from the anchor
-            pw = s.pose_prior_weight * s.data_stiffness * k0 * len(j) * prior
+            pw = s.pose_prior_weight * s.data_stiffness * k0 * matched * prior
             hb = h @ basis
             z, zb = solve(-grad), solve(hb)
             m6 = basis.T @ hb - hb.T @ zb + pw
@@ -418,7 +449,6 @@ def pose_information(case, result: ElasticICPResult, settings: ElasticICPSetting
     its deformation re-fitted (the node displacements eliminated through the same constrained
     solve as a step; a rigid motion costs the elastic energy nothing, so what a deformation
     can imitate is what the second loses). Lengths in mm, angles in radians."""
-    import scipy.sparse as sp
 
     from . import elastic
 
@@ -426,11 +456,11 @@ def pose_information(case, result: ElasticICPResult, settings: ElasticICPSetting
     lin = pb.linearise(result.transform, result.u, settings)
     if lin is None:
         return PoseInformation(np.zeros((6, 6)), np.zeros((6, 6)), 0)
-    j, _, w, jac = lin
     basis = elastic.rigid_basis(pb.model)
-    data = (jac.T @ sp.diags(w) @ jac).tocsr()
+    data = lin.hessian
     h = (pb.stiffness + data).tocsr()
     hb = h @ basis
     zb = elastic.spd_solver(h, pb.rigid_rows)(hb)
-    norm = settings.data_stiffness * pb.k0 * len(j)
-    return PoseInformation(basis.T @ (data @ basis) / norm, (basis.T @ hb - hb.T @ zb) / norm, int(len(j)))
+    norm = settings.data_stiffness * pb.k0 * lin.matched
+    return PoseInformation(basis.T @ (data @ basis) / norm, (basis.T @ hb - hb.T @ zb) / norm,
+                           int(len(lin.residuals)))

@@ -208,7 +208,8 @@ class _Surface:
     """Closest points and inside tests on the preop surface (open3d ray casting, float32)."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
-        import open3d as o3d
+        from .open3d_light import open3d_module
+        o3d = open3d_module()
 
         self.diagonal = float(np.linalg.norm(np.ptp(vertices, 0)))
         self.scene = o3d.t.geometry.RaycastingScene()
@@ -217,7 +218,8 @@ class _Surface:
 
     def query(self, points: np.ndarray):
         """(distance (N,), closest (N, 3), triangle (N,), inside (N,) bool) for points (N, 3) mm."""
-        import open3d as o3d
+        from .open3d_light import open3d_module
+        o3d = open3d_module()
 
         q = o3d.core.Tensor(points.astype(np.float32))
         r = self.scene.compute_closest_points(q)

@@ -278,7 +278,8 @@ def _scratch_cwd():
 
 def _decimate(m: trimesh.Trimesh, n_vertices: int) -> trimesh.Trimesh:
     """Quadric decimation to about ``n_vertices`` (open3d), merged and cleaned."""
-    import open3d as o3d
+    from .open3d_light import open3d_module
+    o3d = open3d_module()
 
     om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertices), o3d.utility.Vector3iVector(m.faces))
     om = om.simplify_quadric_decimation(int(2 * n_vertices))  # closed genus-0: F ≈ 2 V

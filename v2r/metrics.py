@@ -86,7 +86,8 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
 
 def surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(N,) unsigned distance from points (N, 3) to a triangle mesh's surface, mm."""
-    import open3d as o3d
+    from .open3d_light import open3d_module
+    o3d = open3d_module()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)),

@@ -53,7 +53,8 @@ def _masked(values: np.ndarray, hit: np.ndarray) -> np.ndarray:
 
 
 def _scene(vertices_cam: np.ndarray, faces: np.ndarray):
-    import open3d as o3d
+    from .open3d_light import open3d_module
+    o3d = open3d_module()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices_cam, dtype=np.float32)),
@@ -100,7 +101,8 @@ def _pinhole_rays(k_bytes: bytes, width: int, height: int):
     for every cast into it (a 960 x 540 set costs ~20 ms, and a registration casts ~9 times
     into the same few cameras; 12 MB each at 960 x 540). Open3D reads the tensor, never
     writes it."""
-    import open3d as o3d
+    from .open3d_light import open3d_module
+    o3d = open3d_module()
 
     k = np.frombuffer(k_bytes, dtype=np.float64).reshape(3, 3).copy()
     k[0, 2] += 0.5
@@ -141,7 +143,8 @@ def visible_vertices(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
     idx = np.nonzero(ok)[0]
     if len(idx) == 0:
         return ok
-    import open3d as o3d
+    from .open3d_light import open3d_module
+    o3d = open3d_module()
 
     scene = _scene(vc, faces)
     rng = np.linalg.norm(vc[idx], axis=1)

@@ -264,7 +264,8 @@ def shade(ray, tool_mask: np.ndarray, vertex_normals: np.ndarray, faces: np.ndar
 # ---------------------------------------------------------------- pose
 
 def _first_hit(mesh: trimesh.Trimesh, origin: np.ndarray, direction: np.ndarray) -> np.ndarray:
-    import open3d as o3d
+    from .open3d_light import open3d_module
+    o3d = open3d_module()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),

@@ -105,7 +105,8 @@ _CACHE: OrderedDict[str, _Volume] = OrderedDict()
 
 def _inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(N,) bool: points inside the closed surface (majority of 3 rays, open3d)."""
-    import open3d as o3d
+    from .open3d_light import open3d_module
+    o3d = open3d_module()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
@@ -114,7 +115,8 @@ def _inside(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> np.n
 
 
 def _surface_distance(vertices, faces, points) -> np.ndarray:
-    import open3d as o3d
+    from .open3d_light import open3d_module
+    o3d = open3d_module()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))

@@ -95,7 +95,8 @@ def morph_liver(mesh: trimesh.Trimesh, rng: np.random.Generator, s: ShapeSetting
 
 
 def _closest_on_surface(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
-    import open3d as o3d
+    from ..open3d_light import open3d_module
+    o3d = open3d_module()
 
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
@@ -115,7 +116,8 @@ def align_similarity(moving: trimesh.Trimesh, fixed: trimesh.Trimesh, samples: i
     """4 × 4 similarity taking ``moving`` onto ``fixed``: principal axes (the four proper
     sign choices, the one with the lowest Chamfer distance kept), then scaled
     point-to-point ICP (Open3D) on surface samples. Both meshes in mm."""
-    import open3d as o3d
+    from ..open3d_light import open3d_module
+    o3d = open3d_module()
 
     pm = np.asarray(trimesh.sample.sample_surface_even(moving, samples, seed=seed)[0], np.float64)
     pf = np.asarray(trimesh.sample.sample_surface_even(fixed, samples, seed=seed)[0], np.float64)

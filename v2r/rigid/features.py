@@ -30,7 +30,8 @@ class FeatureCloud:
 
 
 def _o3d_cloud(points: np.ndarray, normals: np.ndarray | None = None):
-    import open3d as o3d
+    from ..open3d_light import open3d_module
+    o3d = open3d_module()
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
     if normals is not None:
@@ -84,7 +85,8 @@ def voxel_downsample(points: np.ndarray, voxel: float, origins: np.ndarray | Non
 
 def estimate_normals(points: np.ndarray, radius: float, max_nn: int = 30) -> np.ndarray:
     """(N, 3) unit PCA normals over a ``radius`` mm ball (sign arbitrary)."""
-    import open3d as o3d
+    from ..open3d_light import open3d_module
+    o3d = open3d_module()
 
     pcd = _o3d_cloud(points)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))
@@ -105,7 +107,8 @@ def orient_along(normals: np.ndarray, reference: np.ndarray) -> np.ndarray:
 
 def fpfh(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int = 100) -> np.ndarray:
     """(N, 33) Open3D FPFH descriptors over a ``radius`` mm ball."""
-    import open3d as o3d
+    from ..open3d_light import open3d_module
+    o3d = open3d_module()
 
     f = o3d.pipelines.registration.compute_fpfh_feature(
         _o3d_cloud(points, normals), o3d.geometry.KDTreeSearchParamHybrid(radius=radius, max_nn=max_nn))

@@ -71,7 +71,8 @@ class ModelSurface:
 
     def exact_distance(self, points: np.ndarray) -> np.ndarray:
         """(N,) exact unsigned distance (mm) to the triangles (Open3D ``RaycastingScene``)."""
-        import open3d as o3d
+        from ..open3d_light import open3d_module
+        o3d = open3d_module()
 
         if self._scene is None:
             self._scene = o3d.t.geometry.RaycastingScene()

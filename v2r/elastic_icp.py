@@ -377,7 +377,6 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         rms.append(float(np.sqrt(np.mean(lin.residuals ** 2))))
         h = (a_const + lin.hessian).tocsr()
         grad = a_const @ u.reshape(-1) + lin.gradient
-        matched = lin.matched
         solve = elastic.spd_solver(h, pb.rigid_rows)
         if not free_pose:
             du = solve(-grad, np.zeros(6)).reshape(-1, 3)
@@ -385,7 +384,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         else:
             # the step is d = du + B dp with G du = 0: du eliminated for each dp, then the
             # 6 x 6 system of dp with the prior on the pose's offset from the anchor
-            pw = s.pose_prior_weight * s.data_stiffness * k0 * matched * prior
+            pw = s.pose_prior_weight * s.data_stiffness * k0 * lin.matched * prior
             hb = h @ basis
             z, zb = solve(-grad), solve(hb)
             m6 = basis.T @ hb - hb.T @ zb + pw

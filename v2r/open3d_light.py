@@ -38,7 +38,11 @@ def _placeholder() -> dict[str, types.ModuleType]:
 def open3d_module():
     """The ``open3d`` module (imported on the first call, without dash's server)."""
     if "open3d" in sys.modules:
-        return sys.modules["open3d"]
+        # the import statement, not the sys.modules entry: it waits for an import another
+        # thread has under way instead of handing out a half-initialised module
+        import open3d
+
+        return open3d
     with _lock:
         if "open3d" in sys.modules or "dash" in sys.modules:
             import open3d

@@ -12,7 +12,8 @@ figure is the median of ``--runs`` (wall-clock seconds unless said otherwise):
   patient cache) and prepared (new: after ``v2r prepare``; base has no such thing, so its
   cold figure is the reference);
 - the stages from ``result.json`` (rigid seed, TTO, outputs) and the rest of the process
-  (start, imports, load);
+  (start, imports, load): where the seed runs ahead in a forked child beside the imports
+  (``extra.rigid_seed.ran_ahead``, :mod:`v2r.ahead`) the rest is what the seed did not hide;
 - a batch of ``--batch`` cases of one patient (``v2r synth`` of the shipped liver, one per
   seed): base runs one process per case, new one process for all; seconds per case;
 - the rasterizer (``benchmarks/render.py``'s scene: 3 views x 6000 points, 160 x 128,
@@ -44,6 +45,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 CASE = ROOT / "cases" / "p2ilf-deformed"
 BASE_REV = "054730f"
+IMPORTS_ROW = "process start, imports, load (not hidden by the seed run ahead)"
 
 # Runs inside the tree under test (PYTHONPATH=tree): prints JSON {threads: [ms per step]}.
 RASTER_SNIPPET = r"""
@@ -176,7 +178,7 @@ def main(argv=None) -> None:
                 add("rigid seed", version, t["rigid_seed"])
                 add("TTO", version, t["tto"])
                 add("outputs (ray-cast Dice, overlays, plots)", version, t["outputs"])
-                add("process start, imports, load", version, wall - t["rigid_seed"] - t["tto"] - t["outputs"])
+                add(IMPORTS_ROW, version, wall - t["rigid_seed"] - t["tto"] - t["outputs"])
                 if args.threads != 1:
                     wall1, t1 = register(tree, tmp / f"out-{version}", tmp / f"cache1-{version}-{run}",
                                          "--threads", "1")

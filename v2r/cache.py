@@ -201,6 +201,40 @@ def remember(name: str, key_parts: tuple, build: Callable[[], Any]) -> Any:
     return _recall(mem_key) if mem_key in _MEMORY else _keep(mem_key, build())
 
 
+def memory_keys() -> list[tuple[str, str]]:
+    """The keys of the items this process holds in memory now."""
+    return list(_MEMORY)
+
+
+def memory_items(exclude=()) -> dict[tuple[str, str], Any]:
+    """The items held in memory (but those of ``exclude``) that pickle: what a forked child
+    hands back to its parent (:mod:`v2r.ahead`)."""
+    import pickle
+
+    out = {}
+    for k, item in _MEMORY.items():
+        if k in exclude:
+            continue
+        try:
+            pickle.dumps(item)
+        except Exception:  # noqa: BLE001 - an item that cannot travel is rebuilt where needed
+            continue
+        out[k] = item
+    return out
+
+
+def adopt(items: dict[tuple[str, str], Any], record: dict[str, str]) -> None:
+    """Take in what a forked child did (:mod:`v2r.ahead`): its memory items, and the statuses
+    it recorded into the current :func:`recording` block."""
+    for k, item in items.items():
+        _keep(k, item)
+    current = _RECORD.get()
+    if current is not None:
+        for name, status in record.items():
+            if not (status == "memory" and name in current):
+                current[name] = status
+
+
 def _recall(mem_key: tuple) -> Any:
     """An item held in memory, marked as the most recently used."""
     _MEMORY.move_to_end(mem_key)

@@ -235,14 +235,15 @@ def register(
     if mode is not None and settings.mode != mode:
         raise InputError(None, f"pipeline {settings.name!r} has mode {settings.mode!r}, not --mode {mode!r}")
     settings = with_overrides(settings, scale=scale, checkpoint=checkpoint)
-    dev = resolve_device(device)
+    # CPU needs no torch to name it: left as None, torch is imported while the seed runs
+    dev = None if device == "cpu" else resolve_device(device)
     preflight(settings)
     start = None
     if init is not None:
         from .transform import read_transform
 
         start = read_transform(init)
-    if dev.type != "cpu" and "tto" in settings.mode:
+    if dev is not None and dev.type != "cpu" and "tto" in settings.mode:
         typer.echo(f"warning: --device {device}: the TTO still runs on the CPU (only the network moves)", err=True)
     outs = _out_dirs(case_dirs, out)
     from .report import check_out_dir
@@ -306,9 +307,9 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     from . import cache as patient_cache
     from .case import load_case
     from .device import use as on_device
-    from .pipeline import register as run
+    from .pipeline import import_fit, register as run, seed_ahead
     from .report import claim_out_dir, summary_lines, write_outputs
-    from .threads import torch_threads
+    from .threads import free_cores, torch_threads
 
     claim_out_dir(out_dir, case_dir, overwrite)  # held for the whole run
 
@@ -316,9 +317,16 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     t = time.perf_counter()
     case = load_case(case_dir)
     progress("load", time.perf_counter() - t)
-    with torch_threads(threads) as n_threads, patient_cache.use(store), on_device(device):
-        reg = run(case, settings, seed, progress, init=init)
-    reg.extra["device"] = str(device)
+    with patient_cache.use(store):
+        # the seed runs in a forked child while torch is imported here (v2r.ahead)
+        with seed_ahead(case, settings, seed, init, cores=free_cores()) as early:
+            import_fit(settings)
+            early.wait()  # before the free cores are counted: the child would be one
+            with torch_threads(threads) as n_threads, on_device(device):
+                reg = run(case, settings, seed, progress, rigid=early.result, init=init)
+    reg.extra["device"] = str(device or "cpu")
+    if "rigid_seed" in reg.extra:
+        reg.extra["rigid_seed"]["ran_ahead"] = early.forked
     reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores"}
     with patient_cache.use(store):
         result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)

@@ -15,3 +15,6 @@ class InputError(Exception):
         self.path = None if path is None else Path(path)
         self.problem = problem
         super().__init__(problem if path is None else f"{path}: {problem}")
+
+    def __reduce__(self):  # pickled with its own arguments (a forked child's error, v2r.ahead)
+        return type(self), (self.path, self.problem)

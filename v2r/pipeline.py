@@ -296,8 +296,9 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     case: a loaded :class:`v2r.case.Case`; seed: the only source of randomness.
     progress(stage, seconds) is called as each stage ends. rigid: a rigid seed already
     computed for this case, seed and ``settings.rigid``, with the seconds it took (the
-    benchmark shares one between pipelines; its time is still counted); the amortized
-    modes ignore it and seed from the network's matches. init: a starting pose preop → world
+    benchmark shares one between pipelines; its time is still counted), or a function
+    returning that pair (:func:`seed_ahead`'s ``result``, called inside the cache's record);
+    the amortized modes ignore it and seed from the network's matches. init: a starting pose preop → world
     (``v2r register --init``) that replaces the global search; the seed's local refinement
     (trimmed ICP) still polishes it.
     """
@@ -312,23 +313,63 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     return reg
 
 
-def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init) -> Registration:
-    timings: dict[str, float] = {}
+def check_init(settings: PipelineSettings, init: Similarity | None) -> None:
+    """InputError when ``init`` (``--init``) cannot replace this mode's rigid search."""
+    if init is not None and settings.mode in SEEDS:
+        raise InputError(None, f"--init replaces the rigid search, which mode {settings.mode!r} does with its "
+                               "network; use it with the rigid, tto or cpd modes")
+
+
+def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity | None = None
+               ) -> tuple[RigidSeed, float]:
+    """The first stage of :func:`register`: the rigid seed (from ``init`` when given, else the
+    mode's own search) and the seconds it took."""
+    check_init(settings, init)
     t = time.perf_counter()
     if init is not None:
-        if settings.mode in SEEDS:
-            raise InputError(None, f"--init replaces the rigid search, which mode {settings.mode!r} does with its "
-                                   "network; use it with the rigid, tto or cpd modes")
         rs = seed_from(case, init, settings.rigid, refine=True, seed=seed, method="init")
-        timings["rigid_seed"] = time.perf_counter() - t
     elif settings.mode in SEEDS:
         rs = SEEDS[settings.mode](case, settings, seed)
-        timings["rigid_seed"] = time.perf_counter() - t
-    elif rigid is None:
-        rs = rigid_seed(case, settings.rigid, seed)
-        timings["rigid_seed"] = time.perf_counter() - t
     else:
-        rs, timings["rigid_seed"] = rigid
+        rs = rigid_seed(case, settings.rigid, seed)
+    return rs, time.perf_counter() - t
+
+
+def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity | None = None,
+               cores: int = 1):
+    """:func:`seed_stage` started in a forked child (:mod:`v2r.ahead`) when it can overlap
+    with what this process still has to do before the fit (importing torch, not imported
+    yet) on a second free core (``cores``: how many are free), for a mode that seeds
+    without the network; otherwise it runs here when asked for. Pass its ``result`` as
+    :func:`register`'s ``rigid``: the registration is the same either way."""
+    import sys
+
+    from . import ahead
+
+    fork = cores >= 2 and "torch" not in sys.modules and settings.mode not in SEEDS
+    return ahead.start(seed_stage, case, settings, seed, init, fork=fork)
+
+
+# mode -> the modules its fit imports (torch among them), for :func:`import_fit`
+FIT_MODULES: dict[str, tuple[str, ...]] = {
+    "tto": ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp"), "cpd": ("v2r.peers",),
+    "amortized+tto": ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp")}
+
+
+def import_fit(settings: PipelineSettings) -> None:
+    """Import what the mode's fit needs now (while :func:`seed_ahead`'s child runs the seed)."""
+    import importlib
+
+    for name in FIT_MODULES.get(settings.mode, ()):
+        importlib.import_module(name)
+
+
+def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init) -> Registration:
+    timings: dict[str, float] = {}
+    if rigid is None or settings.mode in SEEDS:
+        rs, timings["rigid_seed"] = seed_stage(case, settings, seed, init)
+    else:
+        rs, timings["rigid_seed"] = rigid() if callable(rigid) else rigid
     if progress:
         progress("rigid seed", timings["rigid_seed"])
     rigid_vertices = rs.transform.apply(case.preop.vertices)

@@ -1,0 +1,116 @@
+"""v2r.ahead: a function run in a forked child gives the parent what running it here would
+(its value, its patient-cache statuses and memory items, its errors); the rigid seed run
+ahead is the seed run inline; ``v2r register`` in a fresh process (where the seed is run
+ahead beside torch's import) writes what the in-process run writes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from v2r import ahead, cache
+from v2r.cli import app
+from v2r.errors import InputError
+
+KIND = cache.Kind("test-ahead", 1, lambda x: {"x": x}, lambda d: d["x"])
+fork_only = pytest.mark.skipif(not ahead.can_fork(), reason="os.fork is not available on this platform")
+
+
+def _build_item(n: int):
+    """A cache fetch (a miss) and the child's pid, as a stage run ahead would do."""
+    return cache.fetch(KIND, ("ahead", n), lambda: np.arange(float(n))), os.getpid()
+
+
+@fork_only
+def test_the_child_hands_back_its_value_cache_statuses_and_memory_items(tmp_path):
+    cache.clear_memory()
+    with cache.use(cache.Cache(tmp_path)):
+        with ahead.start(_build_item, 4) as early:
+            assert early.forked
+            early.wait()
+            with cache.recording() as record:
+                (item, pid) = early.result()
+        assert pid != os.getpid()  # it did run elsewhere
+        assert np.array_equal(item, np.arange(4.0)) and record == {"test-ahead": "miss"}
+        with cache.recording() as again:  # the child's item is now this process's
+            cache.fetch(KIND, ("ahead", 4), lambda: pytest.fail("built again"))
+        assert again == {"test-ahead": "memory"}
+        assert early.result()[1] == pid  # asked twice, computed once
+    cache.clear_memory()
+
+
+def _fails(path):
+    raise InputError(path, "not a liver")
+
+
+@fork_only
+def test_an_error_in_the_child_is_raised_in_the_parent_as_it_was(tmp_path):
+    with ahead.start(_fails, tmp_path / "preop.ply") as early:
+        with pytest.raises(InputError) as e:
+            early.result()
+    assert e.value.path == tmp_path / "preop.ply" and e.value.problem == "not a liver"
+    assert str(e.value) == f"{tmp_path / 'preop.ply'}: not a liver"
+
+
+def test_without_a_child_the_function_runs_here_once_and_only_when_asked(tmp_path):
+    calls = []
+    with ahead.start(lambda: calls.append(1) or len(calls), fork=False) as early:
+        early.wait()
+        assert not early.forked and calls == []
+        assert early.result() == 1 and early.result() == 1 and calls == [1]
+    with ahead.start(lambda: calls.append(2), fork=False):
+        pass  # never asked for: never run
+    assert calls == [1]
+
+
+@fork_only
+def test_leaving_early_kills_the_child():
+    with pytest.raises(RuntimeError, match="stop"):
+        with ahead.start(__import__("time").sleep, 60) as early:
+            pid = early.pid
+            raise RuntimeError("stop")
+    with pytest.raises(ChildProcessError):
+        os.waitpid(pid, 0)  # reaped: no zombie left behind
+
+
+@fork_only
+def test_the_seed_run_ahead_is_the_seed_run_here(small_case):
+    from v2r.pipeline import load_pipeline, seed_stage
+
+    settings = load_pipeline("tto")
+    here, _ = seed_stage(small_case, settings, 0)
+    cache.clear_memory()
+    with ahead.start(seed_stage, small_case, settings, 0) as early:
+        there, seconds = early.result()
+    assert early.forked and seconds > 0
+    assert np.array_equal(here.transform.matrix(), there.transform.matrix())
+    assert [c.rms_mm for c in here.candidates] == [c.rms_mm for c in there.candidates]
+
+
+def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case_dir, tmp_path):
+    pipeline = tmp_path / "tiny.toml"
+    pipeline.write_text('base = "tto"\n[tto]\nmax_points = 800\nobs_points = 300\nresolution = 64\n'
+                        "warmup_iters = 2\niters = 4\n")
+    args = ["register", str(small_case_dir), "--pipeline", str(pipeline), "--threads", "1", "--quiet", "--no-cache"]
+    res = CliRunner().invoke(app, args + ["--out", str(tmp_path / "here")])
+    assert res.exit_code == 0, res.output
+    p = subprocess.run([sys.executable, "-m", "v2r", *args, "--out", str(tmp_path / "fresh")], capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    here = json.loads((tmp_path / "here" / "result.json").read_text())
+    fresh = json.loads((tmp_path / "fresh" / "result.json").read_text())
+    assert here["extra"]["rigid_seed"]["ran_ahead"] is False  # torch is imported in the test process
+    # in a fresh process it is run ahead wherever fork exists and a second core is free
+    assert isinstance(fresh["extra"]["rigid_seed"]["ran_ahead"], bool)
+    assert fresh["transform"] == here["transform"]
+    # what the seed's child fetched is recorded as if fetched here (--no-cache: all "off")
+    items = fresh["extra"]["cache"]["items"]
+    assert set(items) == set(here["extra"]["cache"]["items"]) and set(items.values()) == {"off"}, items
+    for name in ("warped.ply", "rigid.ply", "deformation.npz"):
+        assert (tmp_path / "here" / name).read_bytes() == (tmp_path / "fresh" / name).read_bytes(), name

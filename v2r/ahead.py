@@ -1,0 +1,131 @@
+"""Work started ahead in a forked child while this process goes on.
+
+A cold ``v2r register`` of one case spends ~2 s importing torch and the fit's modules on
+one core, then runs the rigid seed (~1-2 s), which needs none of them, on the same core
+while the other waits. :func:`start` forks (before torch is imported: nothing of torch's is
+copied), runs a function in the child and :meth:`Ahead.result` takes back what it
+returned, with what the child did to the patient cache (:mod:`v2r.cache`): the statuses it
+recorded and the items it kept in memory. The parent ends in the state it would have
+reached by calling the function itself, so the result is the same bit for bit.
+:meth:`Ahead.wait` collects the answer without touching the cache, so that a caller can
+wait before it counts the free cores (the child would be counted as busy) and take the
+answer in later, inside the block that records what the cache did.
+
+Without a child (``os.fork`` missing, or the caller saw nothing to overlap), the function
+runs here when its result is first asked for, and not at all if it never is. An
+exception in the child is raised again in the parent (an :class:`v2r.errors.InputError`
+keeps its file and message). Leaving the ``with`` block early kills the child.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import signal
+import sys
+import warnings
+from typing import Any, Callable
+
+from . import cache
+
+
+def can_fork() -> bool:
+    return hasattr(os, "fork")
+
+
+class Ahead:
+    """A function running in a forked child (``forked``), or waiting to run here."""
+
+    def __init__(self, fn: Callable[..., Any], args: tuple, fork: bool):
+        self.fn, self.args = fn, args
+        self.pid = None
+        self.done = False
+        self.answer = None
+        self.forked = bool(fork and can_fork())
+        if self.forked:
+            self._fork()
+
+    def _fork(self) -> None:
+        r, w = os.pipe()
+        sys.stdout.flush()  # nothing buffered is written twice
+        sys.stderr.flush()
+        before = set(cache.memory_keys())
+        with warnings.catch_warnings():
+            # Python >= 3.12 warns on any fork beside other threads; here they are numpy's and
+            # scipy's OpenBLAS pools, which OpenBLAS itself makes safe across fork
+            warnings.filterwarnings("ignore", message=".*multi-threaded.*fork", category=DeprecationWarning)
+            pid = os.fork()
+        if pid == 0:  # the child: compute, send, leave without the parent's exit handlers
+            os.close(r)
+            code = 0
+            try:
+                with cache.recording() as record:
+                    payload = ("ok", self.fn(*self.args))
+                payload += (record, cache.memory_items(exclude=before))
+            except BaseException as e:  # noqa: BLE001 - everything goes back to the parent
+                payload, code = ("error", _portable(e), {}, {}), 1
+            try:
+                with os.fdopen(w, "wb") as f:
+                    pickle.dump(payload, f, protocol=pickle.HIGHEST_PROTOCOL)
+            finally:
+                os._exit(code)
+        os.close(w)
+        self.pid, self.pipe = pid, r
+
+    def wait(self) -> None:
+        """Wait for the child's answer, if there is a child; the cache's part of it is taken
+        in by :meth:`result`."""
+        if self.done or self.pid is None:
+            return
+        with os.fdopen(self.pipe, "rb") as f:
+            data = f.read()
+        os.waitpid(self.pid, 0)
+        self.pid = None
+        if not data:
+            raise RuntimeError("the forked child of v2r.ahead ended without a result")
+        self.answer, self.done = pickle.loads(data), True
+
+    def result(self) -> Any:
+        """The function's return value (waits for it); the first call takes in the child's
+        cache statuses and items (into the :func:`v2r.cache.recording` block open now)."""
+        self.wait()
+        if not self.done:  # no child: the function runs here, once
+            self.answer, self.done = ("ok", self.fn(*self.args), {}, {}), True
+        status, value, record, items = self.answer
+        if status == "error":
+            raise value
+        if record or items:
+            cache.adopt(items, record)
+            self.answer = (status, value, {}, {})
+        return value
+
+    def cancel(self) -> None:
+        if self.pid is not None:
+            try:
+                os.kill(self.pid, signal.SIGKILL)
+                os.waitpid(self.pid, 0)
+            except OSError:
+                pass
+            os.close(self.pipe)
+            self.pid = None
+
+    def __enter__(self) -> "Ahead":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.cancel()
+
+
+def start(fn: Callable[..., Any], *args, fork: bool = True) -> Ahead:
+    """``fn(*args)`` started in a forked child (``fork`` and ``os.fork`` permitting); its
+    return value and arguments must pickle."""
+    return Ahead(fn, args, fork)
+
+
+def _portable(e: BaseException) -> BaseException:
+    """``e`` if it survives pickling, else a RuntimeError with its type and message."""
+    try:
+        pickle.loads(pickle.dumps(e))
+        return e
+    except Exception:  # noqa: BLE001
+        return RuntimeError(f"{type(e).__name__}: {e}")

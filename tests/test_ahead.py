@@ -114,3 +114,28 @@ def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case
     assert set(items) == set(here["extra"]["cache"]["items"]) and set(items.values()) == {"off"}, items
     for name in ("warped.ply", "rigid.ply", "deformation.npz"):
         assert (tmp_path / "here" / name).read_bytes() == (tmp_path / "fresh" / name).read_bytes(), name
+
+
+def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own_result(small_case_dir, tmp_path):
+    import shutil
+
+    for name in ("a", "b"):
+        shutil.copytree(small_case_dir, tmp_path / name)
+    (tmp_path / "c").mkdir()  # not a case: its load fails while b is still being registered
+    pipeline = tmp_path / "tiny.toml"
+    pipeline.write_text('base = "tto"\n[tto]\nmax_points = 800\nobs_points = 300\nresolution = 64\n'
+                        "warmup_iters = 2\niters = 4\n")
+    common = ["--pipeline", str(pipeline), "--threads", "1", "--quiet", "--no-cache"]
+    res = CliRunner().invoke(app, ["register", *(str(tmp_path / n) for n in "abc"), "--out", str(tmp_path / "batch"),
+                                   *common])
+    assert res.exit_code == 2, res.output
+    rows = [ln.split(" | ")[1] for ln in res.output.splitlines() if ln.startswith("| ")][1:]
+    assert rows == ["ok", "ok", "bad input"], res.output  # c's error is c's, not b's
+    single = CliRunner().invoke(app, ["register", str(tmp_path / "a"), "--out", str(tmp_path / "single"), *common])
+    assert single.exit_code == 0, single.output
+    ran = [json.loads((tmp_path / "batch" / n / "result.json").read_text())["extra"]["rigid_seed"]["ran_ahead"]
+           for n in "ab"]
+    assert ran[0] is False and isinstance(ran[1], bool)  # b's seed beside a's outputs, where a core is free
+    for n in "ab":
+        for name in ("warped.ply", "deformation.npz"):
+            assert (tmp_path / "batch" / n / name).read_bytes() == (tmp_path / "single" / name).read_bytes(), (n, name)

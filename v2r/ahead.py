@@ -43,7 +43,10 @@ class Ahead:
         self.answer = None
         self.forked = bool(fork and can_fork())
         if self.forked:
-            self._fork()
+            try:
+                self._fork()
+            except OSError:  # no process to spare (limits, memory): it runs here instead
+                self.forked = False
 
     def _fork(self) -> None:
         r, w = os.pipe()
@@ -51,10 +54,16 @@ class Ahead:
         sys.stderr.flush()
         before = set(cache.memory_keys())
         with warnings.catch_warnings():
-            # Python >= 3.12 warns on any fork beside other threads; here they are numpy's and
-            # scipy's OpenBLAS pools, which OpenBLAS itself makes safe across fork
+            # Python >= 3.12 warns on any fork beside other threads. Here they are numpy's and
+            # scipy's OpenBLAS pools, which OpenBLAS makes safe across fork, and in a batch
+            # torch's intra-op pool, which the child never uses (the seed runs no torch)
             warnings.filterwarnings("ignore", message=".*multi-threaded.*fork", category=DeprecationWarning)
-            pid = os.fork()
+            try:
+                pid = os.fork()
+            except OSError:
+                os.close(r)
+                os.close(w)
+                raise
         if pid == 0:  # the child: compute, send, leave without the parent's exit handlers
             os.close(r)
             code = 0

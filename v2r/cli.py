@@ -259,20 +259,31 @@ def register(
             raise typer.Exit(3)
         return
     rows = []
-    for i, (case_dir, out_dir) in enumerate(zip(case_dirs, outs)):
-        if not quiet:
-            typer.echo(f"v2r register: [{i + 1}/{len(case_dirs)}] {case_dir}", err=True)
-        t = time.perf_counter()
-        try:
-            result, low = _register_case(case_dir, out_dir, t0=t, **job)
-            rows.append(_batch_row(case_dir, out_dir, "low confidence" if low else "ok", time.perf_counter() - t,
-                                   result))
-        except InputError as e:
-            typer.echo(f"error: {e}", err=True)
-            rows.append(_batch_row(case_dir, out_dir, "bad input", time.perf_counter() - t))
-        except Exception as e:  # noqa: BLE001 - one failing case must not stop the others
-            typer.echo(f"error: {case_dir}: {type(e).__name__}: {e}", err=True)
-            rows.append(_batch_row(case_dir, out_dir, "failed", time.perf_counter() - t))
+    following = {}  # the next case, loaded and its seed started while this one writes its outputs
+    try:
+        for i, (case_dir, out_dir) in enumerate(zip(case_dirs, outs)):
+            if not quiet:
+                typer.echo(f"v2r register: [{i + 1}/{len(case_dirs)}] {case_dir}", err=True)
+            t = time.perf_counter()
+            mine = following.pop(i, None)
+
+            def start_next(i=i):
+                if i + 1 < len(case_dirs):
+                    following[i + 1] = _load_ahead(case_dirs[i + 1], settings, seed, start)
+            try:
+                result, low = _register_case(case_dir, out_dir, t0=t, loaded=mine, before_outputs=start_next, **job)
+                rows.append(_batch_row(case_dir, out_dir, "low confidence" if low else "ok", time.perf_counter() - t,
+                                       result))
+            except InputError as e:
+                typer.echo(f"error: {e}", err=True)
+                rows.append(_batch_row(case_dir, out_dir, "bad input", time.perf_counter() - t))
+            except Exception as e:  # noqa: BLE001 - one failing case must not stop the others
+                typer.echo(f"error: {case_dir}: {type(e).__name__}: {e}", err=True)
+                rows.append(_batch_row(case_dir, out_dir, "failed", time.perf_counter() - t))
+    finally:  # a batch left early leaves no child behind
+        for pending in following.values():
+            if not isinstance(pending, Exception):
+                pending[2].cancel()
     for line in _batch_summary(rows, time.perf_counter() - t0):
         typer.echo(line)
     status = [r["status"] for r in rows]
@@ -298,10 +309,29 @@ def _out_dirs(case_dirs: list[Path], out: Path | None) -> list[Path]:
     return [out / n for n in names]
 
 
+def _load_ahead(case_dir: Path, settings, seed: int, init):
+    """A batch's next case loaded, and its rigid seed started in a forked child (beside the
+    outputs of the case before): (seconds, case, the seed's Ahead), or the load's error, kept
+    for the case's own turn."""
+    import time
+
+    from .case import load_case
+    from .pipeline import seed_ahead
+    from .threads import free_cores
+
+    t = time.perf_counter()
+    try:
+        case = load_case(case_dir)
+    except Exception as e:  # noqa: BLE001 - the error belongs to that case, not to this one
+        return e
+    return time.perf_counter() - t, case, seed_ahead(case, settings, seed, init, cores=free_cores(), beside=True)
+
+
 def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite: bool, quiet: bool, store,
-                   threads: int, device, t0: float, init=None):
+                   threads: int, device, t0: float, init=None, loaded=None, before_outputs=None):
     """Load, register and write one case; prints its progress, warnings and summary.
-    Returns (result dict, low confidence)."""
+    loaded: :func:`_load_ahead`'s answer for this case (in a batch); before_outputs: called
+    when the fit is done, before the outputs are written. Returns (result dict, low confidence)."""
     import time
 
     from . import cache as patient_cache
@@ -314,16 +344,25 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     claim_out_dir(out_dir, case_dir, overwrite)  # held for the whole run
 
     progress = StageProgress(quiet)
-    t = time.perf_counter()
-    case = load_case(case_dir)
-    progress("load", time.perf_counter() - t)
+    if isinstance(loaded, Exception):
+        raise loaded
     with patient_cache.use(store):
-        # the seed runs in a forked child while torch is imported here (v2r.ahead)
-        with seed_ahead(case, settings, seed, init, cores=free_cores()) as early:
+        if loaded is None:
+            t = time.perf_counter()
+            case = load_case(case_dir)
+            seconds = time.perf_counter() - t
+            # the seed runs in a forked child while torch is imported here (v2r.ahead)
+            early = seed_ahead(case, settings, seed, init, cores=free_cores())
+        else:
+            seconds, case, early = loaded
+        progress("load", seconds)
+        with early:
             import_fit(settings)
             early.wait()  # before the free cores are counted: the child would be one
             with torch_threads(threads) as n_threads, on_device(device):
                 reg = run(case, settings, seed, progress, rigid=early.result, init=init)
+        if before_outputs is not None:
+            before_outputs()
     reg.extra["device"] = str(device or "cpu")
     if "rigid_seed" in reg.extra:
         reg.extra["rigid_seed"]["ran_ahead"] = early.forked

@@ -327,13 +327,13 @@ def _tetgen_exact(v: np.ndarray, f: np.ndarray, min_ratio: float, max_volume: fl
     import tetgen
     import trimesh
 
-    from .elastic import _scratch_cwd
+    from .scratch import scratch_cwd
 
     m = trimesh.Trimesh(v, f, process=False)
     trimesh.repair.fix_winding(m)  # TetGen needs consistent winding; a copy is repaired
     edge = float(m.edges_unique_length.mean())
     try:
-        with _scratch_cwd():
+        with scratch_cwd():
             nodes, tets, *_ = tetgen.TetGen(m.vertices, m.faces).tetrahedralize(
                 quality=True, nobisect=True, minratio=min_ratio, fixedvolume=True,
                 maxvolume=max_volume * edge**3)

@@ -21,9 +21,6 @@ displacements through :func:`remove_rigid_modes` before (or while) penalising th
 
 from __future__ import annotations
 
-import contextlib
-import os
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +30,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from .cache import Kind, clear_memory, content_key, fetch, sparse_from_arrays, sparse_to_arrays
+from .scratch import scratch_cwd
 
 YOUNG_KPA = 4.0
 POISSON = 0.45
@@ -252,7 +250,7 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray,
     for n in sizes:
         surf = m if n == full else _decimate(m, n)
         try:
-            with _scratch_cwd():
+            with scratch_cwd():
                 nodes, tets, *_ = tetgen.TetGen(surf.vertices, surf.faces).tetrahedralize(
                     quality=True, nobisect=True, minratio=settings.radius_edge_ratio)
         except RuntimeError as e:
@@ -261,19 +259,6 @@ def tetrahedralize(vertices: np.ndarray, faces: np.ndarray,
         if len(tets):
             return np.asarray(nodes, dtype=np.float64), np.asarray(tets, dtype=np.int64)
     raise ValueError("TetGen could not tetrahedralise the surface: " + "; ".join(errors))
-
-
-@contextlib.contextmanager
-def _scratch_cwd():
-    """Run inside a temporary folder: TetGen writes ``_skipped.node/.face`` into the working
-    directory when it refuses a self-intersecting surface."""
-    old = os.getcwd()
-    with tempfile.TemporaryDirectory(prefix="v2r-tetgen-") as tmp:
-        os.chdir(tmp)
-        try:
-            yield
-        finally:
-            os.chdir(old)
 
 
 def _decimate(m: trimesh.Trimesh, n_vertices: int) -> trimesh.Trimesh:

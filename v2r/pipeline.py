@@ -336,23 +336,26 @@ def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity
 
 
 def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity | None = None,
-               cores: int = 1):
+               cores: int = 1, beside: bool = False):
     """:func:`seed_stage` started in a forked child (:mod:`v2r.ahead`) when it can overlap
-    with what this process still has to do before the fit (importing torch, not imported
-    yet) on a second free core (``cores``: how many are free), for a mode that seeds
-    without the network; otherwise it runs here when asked for. Pass its ``result`` as
+    with what this process still has to do on a second free core (``cores``: how many are
+    free), for a mode that seeds without the network: importing torch (when not imported
+    yet), or, with ``beside``, other work the caller does meanwhile (the previous case's
+    outputs in a batch). Otherwise it runs here when asked for. Pass its ``result`` as
     :func:`register`'s ``rigid``: the registration is the same either way."""
     import sys
 
     from . import ahead
 
-    fork = cores >= 2 and "torch" not in sys.modules and settings.mode not in SEEDS
+    imports_ahead = settings.mode in FIT_MODULES and "torch" not in sys.modules
+    fork = cores >= 2 and settings.mode not in SEEDS and (beside or imports_ahead)
     return ahead.start(seed_stage, case, settings, seed, init, fork=fork)
 
 
-# mode -> the modules its fit imports (torch among them), for :func:`import_fit`
+# mode -> the modules its fit imports, torch among them, for :func:`import_fit` (the rigid
+# and cpd fits need no torch; the amortized modes import it to load their network first)
 FIT_MODULES: dict[str, tuple[str, ...]] = {
-    "tto": ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp"), "cpd": ("v2r.peers",),
+    "tto": ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp"),
     "amortized+tto": ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp")}
 
 

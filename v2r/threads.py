@@ -13,6 +13,7 @@ just ended (the previous case of a benchmark run).
 from __future__ import annotations
 
 import os
+import sys
 import time
 
 _workers = 1  # the current torch_threads block's count (see workers())
@@ -26,15 +27,31 @@ def usable_cores() -> int:
         return max(os.cpu_count() or 1, 1)
 
 
+def _running_here() -> int:
+    """This process's threads running now (at least the caller): torch's pool spins for a
+    while after its last parallel op, and those threads are not another process's work."""
+    n = 0
+    try:
+        for task in os.listdir("/proc/self/task"):
+            try:
+                with open(f"/proc/self/task/{task}/stat") as f:
+                    n += f.read().rpartition(")")[2].split()[0] == "R"
+            except (OSError, IndexError):
+                continue
+    except OSError:
+        pass
+    return max(n, 1)
+
+
 def busy_cores(samples: int = 5, interval_s: float = 0.005) -> int:
     """Cores other processes keep busy: the median, over a few samples ``interval_s``
-    apart, of the tasks running (``/proc/loadavg``'s fourth field), this process excluded.
-    0 where the kernel does not tell (not Linux)."""
+    apart, of the tasks running (``/proc/loadavg``'s fourth field) less this process's own
+    running threads. 0 where the kernel does not tell (not Linux)."""
     counts = []
     for i in range(samples):
         try:
             with open("/proc/loadavg") as f:
-                counts.append(int(f.read().split()[3].split("/")[0]) - 1)  # minus ourselves
+                counts.append(int(f.read().split()[3].split("/")[0]) - _running_here())
         except (OSError, IndexError, ValueError):
             return 0
         if i + 1 < samples:
@@ -56,26 +73,29 @@ def free_cores() -> int:
 
 
 class torch_threads:
-    """``with torch_threads(requested) as n:`` torch's intra-op threads (and :func:`workers`)
-    are ``requested`` if > 0, else :func:`free_cores`, inside the block, and as before after
-    it (a caller in the same process, e.g. a test, keeps its own setting)."""
+    """``with torch_threads(requested) as n:`` torch's intra-op threads (torch imported
+    before the block) and :func:`workers` are ``requested`` if > 0, else :func:`free_cores`,
+    inside the block, and as before after it (a caller in the same process, e.g. a test,
+    keeps its own setting)."""
 
     def __init__(self, requested: int = 0):
         self.requested = requested
 
     def __enter__(self) -> int:
-        import torch
-
         global _workers
-        self.before = torch.get_num_threads(), _workers
+        # torch only if it is imported: a process that has none (``v2r register`` of the
+        # rigid pipeline) is spared its ~2 s import. Whatever uses torch in the block is
+        # imported before it (:func:`v2r.pipeline.import_fit`, the amortized network's load).
+        self.torch = sys.modules.get("torch")
+        self.before = (self.torch.get_num_threads() if self.torch else None), _workers
         n = self.requested if self.requested > 0 else free_cores()
-        torch.set_num_threads(n)
+        if self.torch:
+            self.torch.set_num_threads(n)
         _workers = n
         return n
 
     def __exit__(self, *exc):
-        import torch
-
         global _workers
-        torch.set_num_threads(self.before[0])
+        if self.torch:
+            self.torch.set_num_threads(self.before[0])
         _workers = self.before[1]

@@ -37,7 +37,9 @@ def sparse_torch(m, dtype=torch.float32) -> torch.Tensor:
     """A scipy sparse matrix as a torch sparse COO tensor."""
     c = m.tocoo()
     idx = torch.from_numpy(np.vstack([c.row, c.col]).astype(np.int64))
-    return torch.sparse_coo_tensor(idx, torch.as_tensor(c.data, dtype=dtype), c.shape).coalesce()
+    # indices from scipy are in range; checking them once is cheap and silences torch's warning
+    return torch.sparse_coo_tensor(idx, torch.as_tensor(c.data, dtype=dtype), c.shape,
+                                   check_invariants=True).coalesce()
 
 
 class RigidRefinement(torch.nn.Module):

@@ -139,3 +139,25 @@ def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own
     for n in "ab":
         for name in ("warped.ply", "deformation.npz"):
             assert (tmp_path / "batch" / n / name).read_bytes() == (tmp_path / "single" / name).read_bytes(), (n, name)
+
+
+@fork_only
+def test_the_volume_mesh_built_in_a_child_is_the_one_built_here_and_then_held(small_case, tmp_path):
+    from v2r.deformation import VOLUME_MESH, _volume_key, volume_mesh
+
+    v, f, key = _volume_key(small_case.preop.vertices, small_case.preop.faces)
+    cache.clear_memory()
+    with cache.use(cache.Cache(tmp_path)):
+        assert not cache.held(VOLUME_MESH, key)
+        with ahead.start(volume_mesh, v, f) as early, cache.recording() as record:
+            nodes, tets = early.result()
+        assert early.forked and record == {"volume-mesh": "miss"}
+        assert cache.held(VOLUME_MESH, key)  # in memory, and on disk
+        cache.clear_memory()
+        assert cache.held(VOLUME_MESH, key)  # on disk
+    cache.clear_memory()
+    with cache.recording() as record:
+        here_nodes, here_tets = volume_mesh(v, f)  # no cache at all: TetGen runs here
+    assert record == {"volume-mesh": "off"}
+    assert np.array_equal(nodes, here_nodes) and np.array_equal(tets, here_tets)
+    cache.clear_memory()

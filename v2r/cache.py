@@ -193,6 +193,14 @@ def fetch(kind: Kind, key_parts: tuple, build: Callable[[], Any]) -> Any:
     return _keep(mem_key, item)
 
 
+def held(kind: Kind, key_parts: tuple) -> bool:
+    """Whether :func:`fetch` would find the item without building it: in memory, or as an
+    entry of the active cache (not yet checked: a bad entry is still rebuilt by fetch)."""
+    key = content_key(FORMAT, kind.name, kind.version, *key_parts)
+    cache = _ACTIVE.get()
+    return (kind.name, key) in _MEMORY or (cache is not None and cache.path(kind, key).is_file())
+
+
 def remember(name: str, key_parts: tuple, build: Callable[[], Any]) -> Any:
     """The memory tier of :func:`fetch` alone, for what is worth reusing within a process (the
     cases of one patient in a batch) but not worth a file: built once per content of

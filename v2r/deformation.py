@@ -296,10 +296,31 @@ def volume_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = 1.5,
     """
     from .cache import fetch
 
+    v, f, key = _volume_key(vertices, faces, min_ratio, max_volume)
+    return fetch(VOLUME_MESH, key, lambda: _build_volume_mesh(v, f, min_ratio, max_volume))
+
+
+def _volume_key(vertices, faces, min_ratio: float = 1.5, max_volume: float = 1.0):
+    """(vertices float64, faces int64, the patient-cache key parts of their volume mesh)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    return fetch(VOLUME_MESH, (v, f, float(min_ratio), float(max_volume)),
-                 lambda: _build_volume_mesh(v, f, min_ratio, max_volume))
+    return v, f, (v, f, float(min_ratio), float(max_volume))
+
+
+def volume_mesh_ahead(vertices: np.ndarray, faces: np.ndarray):
+    """:func:`volume_mesh` (default bounds) started in a forked child (:mod:`v2r.ahead`) when
+    neither memory nor the patient cache holds it and a second core is free, so that TetGen
+    (~0.6 s on the shipped liver) runs beside the work before :meth:`VolumeDeformation.build`
+    (the outputs' metrics); None otherwise. Call its ``result()`` inside the
+    :func:`v2r.cache.recording` block of the build: the mesh then comes from memory, and the
+    record says what the child did."""
+    from . import ahead, cache
+    from .threads import free_cores
+
+    v, f, key = _volume_key(vertices, faces)
+    if cache.held(VOLUME_MESH, key) or free_cores() < 2:
+        return None
+    return ahead.start(volume_mesh, v, f)
 
 
 def _build_volume_mesh(v: np.ndarray, f: np.ndarray, min_ratio: float, max_volume: float):

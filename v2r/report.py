@@ -143,20 +143,27 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     """
     import time
 
-    from .deformation import OUTSIDE_WARN_MM, VolumeDeformation
+    from .deformation import OUTSIDE_WARN_MM, VolumeDeformation, volume_mesh_ahead
     from .exports import write_itk_transform, write_transform_txt, write_vtp
     from .html_report import write_report
 
     out_dir = Path(out_dir)
     check_out_dir(out_dir, case.path, overwrite)
     t = time.perf_counter()
-    result = result_dict(case, registration, settings, seed)
     faces = np.asarray(case.preop.faces)
     vertices = np.asarray(case.preop.vertices, dtype=np.float64)
+    tetgen = volume_mesh_ahead(vertices, faces)  # a cold patient's TetGen beside the metrics
     from . import cache
 
-    with cache.recording() as record:  # its tet mesh comes from the patient cache too
-        volume = VolumeDeformation.build(vertices, faces, registration.transform, registration.displacement_at)
+    try:
+        result = result_dict(case, registration, settings, seed)
+        with cache.recording() as record:  # its tet mesh comes from the patient cache too
+            if tetgen is not None:
+                tetgen.result()
+            volume = VolumeDeformation.build(vertices, faces, registration.transform, registration.displacement_at)
+    finally:
+        if tetgen is not None:
+            tetgen.cancel()
     if isinstance(result.get("extra", {}).get("cache"), dict):
         result["extra"]["cache"]["items"] = {**result["extra"]["cache"].get("items", {}), **record}
     surface = volume.warp(vertices)

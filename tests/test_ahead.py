@@ -161,3 +161,15 @@ def test_the_volume_mesh_built_in_a_child_is_the_one_built_here_and_then_held(sm
     assert record == {"volume-mesh": "off"}
     assert np.array_equal(nodes, here_nodes) and np.array_equal(tets, here_tets)
     cache.clear_memory()
+
+
+def _dies_in_the_child(parent: int):
+    if os.getpid() != parent:
+        os._exit(9)  # as a crash or a kill would: no answer at all
+    return "here"
+
+
+@fork_only
+def test_a_child_that_dies_without_an_answer_leaves_the_work_to_the_parent():
+    with ahead.start(_dies_in_the_child, os.getpid()) as early:
+        assert early.result() == "here" and not early.forked

@@ -1,20 +1,21 @@
 """Work started ahead in a forked child while this process goes on.
 
 A cold ``v2r register`` of one case spends ~2 s importing torch and the fit's modules on
-one core, then runs the rigid seed (~1-2 s), which needs none of them, on the same core
-while the other waits. :func:`start` forks (before torch is imported: nothing of torch's is
-copied), runs a function in the child and :meth:`Ahead.result` takes back what it
-returned, with what the child did to the patient cache (:mod:`v2r.cache`): the statuses it
-recorded and the items it kept in memory. The parent ends in the state it would have
-reached by calling the function itself, so the result is the same bit for bit.
-:meth:`Ahead.wait` collects the answer without touching the cache, so that a caller can
-wait before it counts the free cores (the child would be counted as busy) and take the
-answer in later, inside the block that records what the cache did.
+one core, and the rigid seed (~1-2 s) needs none of them; in a batch, the next case's
+seed needs nothing of this case's outputs. :func:`start` forks, runs a function in the
+child, and :meth:`Ahead.result` takes back what it returned, with what the child did to
+the patient cache (:mod:`v2r.cache`): the statuses it recorded and the items it kept in
+memory. The parent ends in the state it would have reached by calling the function
+itself, so the result is the same bit for bit. :meth:`Ahead.wait` collects the answer
+without touching the cache, so that a caller can wait before it counts the free cores
+(the child would count as busy) and take the answer in later, inside the block that
+records what the cache did.
 
-Without a child (``os.fork`` missing, or the caller saw nothing to overlap), the function
-runs here when its result is first asked for, and not at all if it never is. An
-exception in the child is raised again in the parent (an :class:`v2r.errors.InputError`
-keeps its file and message). Leaving the ``with`` block early kills the child.
+Without a child (no safe ``os.fork``, or nothing to overlap) the function runs here when
+its result is first asked for, and not at all if it never is; so it does when the child
+dies without an answer (killed, crashed). An exception in the child is raised again in
+the parent (an :class:`v2r.errors.InputError` keeps its file and message). Leaving the
+``with`` block early kills the child.
 """
 
 from __future__ import annotations
@@ -30,7 +31,9 @@ from . import cache
 
 
 def can_fork() -> bool:
-    return hasattr(os, "fork")
+    """Fork where it is safe to: not on macOS, whose system frameworks may abort a child
+    forked beside their threads (Python's own multiprocessing spawns there)."""
+    return hasattr(os, "fork") and sys.platform != "darwin"
 
 
 class Ahead:
@@ -90,9 +93,10 @@ class Ahead:
             data = f.read()
         os.waitpid(self.pid, 0)
         self.pid = None
-        if not data:
-            raise RuntimeError("the forked child of v2r.ahead ended without a result")
-        self.answer, self.done = pickle.loads(data), True
+        if data:
+            self.answer, self.done = pickle.loads(data), True
+        else:  # the child died without a word (killed, crashed): the work is done here instead
+            self.forked = False
 
     def result(self) -> Any:
         """The function's return value (waits for it); the first call takes in the child's

@@ -368,7 +368,7 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
         reg.extra["rigid_seed"]["ran_ahead"] = early.forked
     reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores"}
     with patient_cache.use(store):
-        result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress)
+        result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress, fork=True)
     progress.close()
     for w in reg.warnings:
         typer.echo(f"warning: {w}", err=True)

@@ -134,12 +134,14 @@ OUTPUT_FILES = {
 
 
 def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, overwrite: bool = False,
-                  progress=None, plotlyjs: str = "inline") -> dict:
+                  progress=None, plotlyjs: str = "inline", fork: bool = False) -> dict:
     """Write every output (``OUTPUT_FILES``) to ``out_dir`` atomically.
 
     Returns the result dictionary. See :func:`check_out_dir` for when a folder is replaced.
     plotlyjs: "inline" (a self-contained report.html) or the relative path of a shared
-    plotly.min.js (the many reports of a benchmark).
+    plotly.min.js (the many reports of a benchmark). fork: a cold patient's volume mesh may
+    be built in a forked child beside the metrics (``v2r register``; not inside the workers
+    of a benchmark's pool or Ray, whose processes are not ours to fork).
     """
     import time
 
@@ -152,7 +154,7 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     t = time.perf_counter()
     faces = np.asarray(case.preop.faces)
     vertices = np.asarray(case.preop.vertices, dtype=np.float64)
-    tetgen = volume_mesh_ahead(vertices, faces)  # a cold patient's TetGen beside the metrics
+    tetgen = volume_mesh_ahead(vertices, faces) if fork else None  # a cold patient's TetGen beside the metrics
     from . import cache
 
     try:

@@ -173,3 +173,17 @@ def _dies_in_the_child(parent: int):
 def test_a_child_that_dies_without_an_answer_leaves_the_work_to_the_parent():
     with ahead.start(_dies_in_the_child, os.getpid()) as early:
         assert early.result() == "here" and not early.forked
+
+
+def _breaks():
+    return {}["no such key"]
+
+
+@fork_only
+def test_an_unexpected_error_in_the_child_carries_the_childs_traceback():
+    with ahead.start(_breaks) as early:
+        with pytest.raises(KeyError) as e:
+            early.result()
+    notes = "\n".join(getattr(e.value, "__notes__", []))
+    if sys.version_info >= (3, 11):  # exception notes are 3.11's
+        assert "forked child" in notes and "_breaks" in notes

@@ -24,10 +24,12 @@ import os
 import pickle
 import signal
 import sys
+import traceback
 import warnings
 from typing import Any, Callable
 
 from . import cache
+from .errors import InputError
 
 
 def can_fork() -> bool:
@@ -75,7 +77,7 @@ class Ahead:
                     payload = ("ok", self.fn(*self.args))
                 payload += (record, cache.memory_items(exclude=before))
             except BaseException as e:  # noqa: BLE001 - everything goes back to the parent
-                payload, code = ("error", _portable(e), {}, {}), 1
+                payload, code = ("error", _portable(e, traceback.format_exc()), {}, {}), 1
             try:
                 with os.fdopen(w, "wb") as f:
                     pickle.dump(payload, f, protocol=pickle.HIGHEST_PROTOCOL)
@@ -135,10 +137,13 @@ def start(fn: Callable[..., Any], *args, fork: bool = True) -> Ahead:
     return Ahead(fn, args, fork)
 
 
-def _portable(e: BaseException) -> BaseException:
-    """``e`` if it survives pickling, else a RuntimeError with its type and message."""
+def _portable(e: BaseException, trace: str) -> BaseException:
+    """``e`` if it survives pickling, else a RuntimeError with its type and message; an
+    unexpected error carries the child's traceback as a note (its own is the parent's)."""
     try:
-        pickle.loads(pickle.dumps(e))
-        return e
+        e = pickle.loads(pickle.dumps(e))
     except Exception:  # noqa: BLE001
-        return RuntimeError(f"{type(e).__name__}: {e}")
+        e = RuntimeError(f"{type(e).__name__}: {e}")
+    if not isinstance(e, InputError) and hasattr(e, "add_note"):  # an InputError is one line
+        e.add_note("raised in the forked child of v2r.ahead:\n" + trace.rstrip())
+    return e

@@ -143,9 +143,9 @@ def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own
 
 @fork_only
 def test_the_volume_mesh_built_in_a_child_is_the_one_built_here_and_then_held(small_case, tmp_path):
-    from v2r.deformation import VOLUME_MESH, _volume_key, volume_mesh
+    from v2r.deformation import MAX_VOLUME, MIN_RATIO, VOLUME_MESH, _volume_key, volume_mesh
 
-    v, f, key = _volume_key(small_case.preop.vertices, small_case.preop.faces)
+    v, f, key = _volume_key(small_case.preop.vertices, small_case.preop.faces, MIN_RATIO, MAX_VOLUME)
     cache.clear_memory()
     with cache.use(cache.Cache(tmp_path)):
         assert not cache.held(VOLUME_MESH, key)

@@ -236,11 +236,8 @@ def adopt(items: dict[tuple[str, str], Any], record: dict[str, str]) -> None:
     it recorded into the current :func:`recording` block."""
     for k, item in items.items():
         _keep(k, item)
-    current = _RECORD.get()
-    if current is not None:
-        for name, status in record.items():
-            if not (status == "memory" and name in current):
-                current[name] = status
+    for name, status in record.items():
+        _note_name(name, status)
 
 
 def _recall(mem_key: tuple) -> Any:
@@ -258,11 +255,15 @@ def _keep(mem_key: tuple, item: Any) -> Any:
 
 
 def _note(kind: Kind, status: str) -> None:
+    _note_name(kind.name, status)
+
+
+def _note_name(name: str, status: str) -> None:
     """Record where the item came from; a later fetch of it from memory (another stage using
     the same item) does not hide that."""
     record = _RECORD.get()
-    if record is not None and not (status == "memory" and kind.name in record):
-        record[kind.name] = status
+    if record is not None and not (status == "memory" and name in record):
+        record[name] = status
 
 
 # ---------------------------------------------------------------- codecs shared by the kinds

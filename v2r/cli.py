@@ -269,7 +269,7 @@ def register(
 
             def start_next(i=i):
                 if i + 1 < len(case_dirs):
-                    following[i + 1] = _load_ahead(case_dirs[i + 1], settings, seed, start)
+                    following[i + 1] = _load_ahead(case_dirs[i + 1], settings, seed, start, beside=True)
             try:
                 result, low = _register_case(case_dir, out_dir, t0=t, loaded=mine, before_outputs=start_next, **job)
                 rows.append(_batch_row(case_dir, out_dir, "low confidence" if low else "ok", time.perf_counter() - t,
@@ -309,10 +309,10 @@ def _out_dirs(case_dirs: list[Path], out: Path | None) -> list[Path]:
     return [out / n for n in names]
 
 
-def _load_ahead(case_dir: Path, settings, seed: int, init):
-    """A batch's next case loaded, and its rigid seed started in a forked child (beside the
-    outputs of the case before): (seconds, case, the seed's Ahead), or the load's error, kept
-    for the case's own turn."""
+def _load_ahead(case_dir: Path, settings, seed: int, init, beside: bool = False):
+    """A case loaded and its rigid seed started (:func:`v2r.pipeline.seed_ahead`; ``beside``:
+    a batch's next case, beside the outputs of the case before): (seconds, case, the seed's
+    Ahead), or the load's error, kept for the case's own turn."""
     import time
 
     from .case import load_case
@@ -324,7 +324,7 @@ def _load_ahead(case_dir: Path, settings, seed: int, init):
         case = load_case(case_dir)
     except Exception as e:  # noqa: BLE001 - the error belongs to that case, not to this one
         return e
-    return time.perf_counter() - t, case, seed_ahead(case, settings, seed, init, cores=free_cores(), beside=True)
+    return time.perf_counter() - t, case, seed_ahead(case, settings, seed, init, cores=free_cores(), beside=beside)
 
 
 def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite: bool, quiet: bool, store,
@@ -335,26 +335,20 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     import time
 
     from . import cache as patient_cache
-    from .case import load_case
     from .device import use as on_device
-    from .pipeline import import_fit, register as run, seed_ahead
+    from .pipeline import import_fit, register as run
     from .report import claim_out_dir, summary_lines, write_outputs
-    from .threads import free_cores, torch_threads
+    from .threads import torch_threads
 
     claim_out_dir(out_dir, case_dir, overwrite)  # held for the whole run
 
     progress = StageProgress(quiet)
-    if isinstance(loaded, Exception):
-        raise loaded
     with patient_cache.use(store):
-        if loaded is None:
-            t = time.perf_counter()
-            case = load_case(case_dir)
-            seconds = time.perf_counter() - t
-            # the seed runs in a forked child while torch is imported here (v2r.ahead)
-            early = seed_ahead(case, settings, seed, init, cores=free_cores())
-        else:
-            seconds, case, early = loaded
+        if loaded is None:  # the seed runs in a forked child while torch is imported here
+            loaded = _load_ahead(case_dir, settings, seed, init)
+        if isinstance(loaded, Exception):
+            raise loaded
+        seconds, case, early = loaded
         progress("load", seconds)
         with early:
             import_fit(settings)

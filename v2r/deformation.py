@@ -279,8 +279,13 @@ class _TetLocator:
 # ---------------------------------------------------------------- the volume mesh
 
 
-def volume_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = 1.5,
-                max_volume: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+# TetGen's bounds of the volume mesh: radius-edge ratio, and volume in h³ (h the mean edge)
+MIN_RATIO = 1.5
+MAX_VOLUME = 1.0
+
+
+def volume_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = MIN_RATIO,
+                max_volume: float = MAX_VOLUME) -> tuple[np.ndarray, np.ndarray]:
     """A tetrahedral mesh of the volume inside a closed surface whose nodes start with its vertices.
 
     vertices: (V, 3) mm; faces: (F, 3). Returns nodes (n, 3) mm (``nodes[:V] == vertices``)
@@ -300,7 +305,7 @@ def volume_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = 1.5,
     return fetch(VOLUME_MESH, key, lambda: _build_volume_mesh(v, f, min_ratio, max_volume))
 
 
-def _volume_key(vertices, faces, min_ratio: float = 1.5, max_volume: float = 1.0):
+def _volume_key(vertices, faces, min_ratio: float, max_volume: float):
     """(vertices float64, faces int64, the patient-cache key parts of their volume mesh)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
@@ -317,7 +322,7 @@ def volume_mesh_ahead(vertices: np.ndarray, faces: np.ndarray):
     from . import ahead, cache
     from .threads import free_cores
 
-    v, f, key = _volume_key(vertices, faces)
+    v, f, key = _volume_key(vertices, faces, MIN_RATIO, MAX_VOLUME)
     if cache.held(VOLUME_MESH, key) or free_cores() < 2:
         return None
     return ahead.start(volume_mesh, v, f)

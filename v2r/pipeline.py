@@ -354,9 +354,8 @@ def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity
 
 # mode -> the modules its fit imports, torch among them, for :func:`import_fit` (the rigid
 # and cpd fits need no torch; the amortized modes import it to load their network first)
-FIT_MODULES: dict[str, tuple[str, ...]] = {
-    "tto": ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp"),
-    "amortized+tto": ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp")}
+_TTO_MODULES = ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp")
+FIT_MODULES: dict[str, tuple[str, ...]] = {"tto": _TTO_MODULES, "amortized+tto": _TTO_MODULES}
 
 
 def import_fit(settings: PipelineSettings) -> None:

@@ -7,6 +7,7 @@ See docs/outputs.md and docs/case-format.md ("Outputs"). Lengths in mm, angles i
 
 from __future__ import annotations
 
+import contextlib
 import math
 import platform
 from pathlib import Path
@@ -157,15 +158,12 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     tetgen = volume_mesh_ahead(vertices, faces) if fork else None  # a cold patient's TetGen beside the metrics
     from . import cache
 
-    try:
+    with tetgen or contextlib.nullcontext():
         result = result_dict(case, registration, settings, seed)
         with cache.recording() as record:  # its tet mesh comes from the patient cache too
             if tetgen is not None:
                 tetgen.result()
             volume = VolumeDeformation.build(vertices, faces, registration.transform, registration.displacement_at)
-    finally:
-        if tetgen is not None:
-            tetgen.cancel()
     if isinstance(result.get("extra", {}).get("cache"), dict):
         result["extra"]["cache"]["items"] = {**result["extra"]["cache"].get("items", {}), **record}
     surface = volume.warp(vertices)

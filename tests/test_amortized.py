@@ -221,13 +221,13 @@ def test_tiny_training_run_lowers_the_assignment_loss(small_case):
 
 
 def test_self_supervised_objective_trains_only_the_field_side(small_case, small_inputs):
-    from v2r.amortized.objective import prepare_objective, self_supervised_loss
+    from v2r.amortized.objective import field_loss, prepare_objective
     from v2r.tto import TTOSettings
 
     net = Vis2RegNet(tiny_settings(), seed=0)
     tto = TTOSettings(resolution=96, max_points=1500, obs_points=800)
     obj = prepare_objective(small_case, small_inputs, small_case.gt.transform, net.settings.k, tto, 0)
-    total, terms, delta = self_supervised_loss(net, obj, tto)
+    total, terms, delta = field_loss(net, obj, tto)
     assert set(terms) == {"l3d", "vis", "sil", "deform", "smooth", "topo"} and torch.isfinite(total)
     assert float(delta.detach().abs().max()) == 0.0  # Δ ≡ 0 at initialisation (identity)
     total.backward()
@@ -243,13 +243,69 @@ def test_self_supervised_objective_trains_only_the_field_side(small_case, small_
         for p in net.field.parameters():
             p.add_(torch.randn(p.shape, generator=g) * 0.05)
     with torch.no_grad():
-        full, _, d_full = self_supervised_loss(net, obj, tto)
-        r, _, d_rigid = self_supervised_loss(net, obj, tto, rigid_only=True)
+        full, _, d_full = field_loss(net, obj, tto)
+        r, _, d_rigid = field_loss(net, obj, tto, rigid_only=True)
     size = float(d_full.abs().max())
     assert size > 0.1 and torch.isfinite(r) and float(r) != float(full)
     torch.testing.assert_close(d_rigid, rigid_displacement(d_full, obj.points))
     assert float(remove_rigid_part(d_rigid, obj.points, *rigid_part(d_rigid, obj.points)).abs().max()) < 1e-3 * size
     assert float((d_full - d_rigid).abs().max()) > 0.05 * size  # the full Δ was not rigid: something was removed
+
+
+def test_supervised_field_term_is_the_surface_error_and_trains_the_field(small_case, small_inputs):
+    """truth_mm is the mean distance of the warped samples to their true positions, it is
+    the only term when the six are off, and a few steps on it lower it."""
+    from v2r.amortized.objective import field_loss, prepare_objective
+    from v2r.tto import TTOSettings, surface_samples
+
+    net = Vis2RegNet(tiny_settings(), seed=0)
+    tto = TTOSettings(resolution=96, max_points=1500, obs_points=800)
+    gt = small_case.gt
+    pose = small_case.gt.transform
+    obj = prepare_objective(small_case, small_inputs, pose, net.settings.k, tto, 0, gt=gt)
+    x, bary = surface_samples(small_case.preop.vertices, small_case.preop.faces, tto.max_points, 0)
+    expected = np.linalg.norm(pose.apply(x) - bary @ gt.deformed, axis=1).mean()
+    assert expected > 0.5  # the case is deformed: the true pose alone leaves an error
+    total, terms, _ = field_loss(net, obj, tto, self_weight=0.0, truth_weight=1.0)
+    assert set(terms) == {"truth_mm"}
+    assert float(total.detach()) == pytest.approx(expected, rel=1e-4)  # Δ ≡ 0 at initialisation
+    _, with_six, _ = field_loss(net, obj, tto, truth_weight=0.0)
+    assert set(with_six) == {"l3d", "vis", "sil", "deform", "smooth", "topo", "truth_mm"}
+
+    opt = torch.optim.Adam(list(net.registration_encoder.parameters()) + list(net.field.parameters()), lr=1e-3)
+    for _ in range(25):
+        opt.zero_grad()
+        loss, _, _ = field_loss(net, obj, tto, self_weight=0.0, truth_weight=1.0)
+        loss.backward()
+        opt.step()
+    assert float(field_loss(net, obj, tto, self_weight=0.0, truth_weight=1.0)[0]) < 0.8 * expected
+
+    blind = prepare_objective(small_case, small_inputs, pose, net.settings.k, tto, 0)
+    with pytest.raises(ValueError, match="ground truth"):
+        field_loss(net, blind, tto, truth_weight=1.0)
+
+
+def test_jittered_seed_pose_stays_within_its_bounds(small_case, small_inputs):
+    """Stage 2's pose jitter: a turn about the posed centre of at most max_deg and a shift of
+    at most max_mm; the normals turn with the pose, the views and the truth stay."""
+    from v2r.amortized.objective import jittered, prepare_objective
+    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.tto import TTOSettings
+
+    tto = TTOSettings(resolution=96, max_points=1500, obs_points=800)
+    obj = prepare_objective(small_case, small_inputs, small_case.gt.transform, 8, tto, 0, gt=small_case.gt)
+    centre = obj.tensors.centre.double().numpy()[None]
+    rng = np.random.default_rng(3)
+    angles, shifts = [], []
+    for _ in range(20):
+        j = jittered(obj, rng, 4.0, 3.0)
+        angles.append(float(rotation_angle_deg(j.pose.rotation, obj.pose.rotation)))
+        shifts.append(float(np.linalg.norm(j.pose.apply(centre) - obj.pose.apply(centre))))
+        turn = j.rotation @ obj.rotation.T
+        torch.testing.assert_close(j.normals, obj.normals @ turn.T)
+        assert j.targets is obj.targets and j.truth is obj.truth
+    assert max(angles) <= 4.0 + 1e-6 and max(shifts) <= 3.0 + 1e-6
+    assert min(angles) < max(angles) and max(angles) > 1.0 and max(shifts) > 1.0
 
 
 # ---------------------------------------------------------------- register and compare

@@ -118,6 +118,53 @@ def test_tiny_run_and_exact_resume(tmp_path, one_thread):
     with pytest.raises(InputError, match="other training settings"):
         train(load_train_config(other), tmp_path / "b", cache, resume=True)
 
+    # A supervised stage 2 started from run a's network: stage 1 skipped, the matcher kept.
+    sup = tmp_path / "sup.toml"
+    sup.write_text(supervised_config(tmp_path / "a" / "model.pt"))
+    train(load_train_config(sup), tmp_path / "c", tmp_path / "cache-sup")
+    c = read_checkpoint(tmp_path / "c" / "model.pt")
+    assert not [r for r in c["history"] if r["stage"] == 1]
+    for k in a:
+        if k.startswith(("matching_encoder.", "matcher.")):
+            assert torch.equal(a[k], c["model"][k]), k
+    assert any(not torch.equal(a[k], c["model"][k]) for k in a if k.startswith("field."))
+    rows = [r for r in c["history"] if r["stage"] == 2 and "phase" in r]
+    assert len(rows) == 5 and all(r["loss"] == pytest.approx(r["truth_mm"]) for r in rows)
+    assert "seed_val_truth_mm" in c["history"][0] and all("val_truth_mm" in r for r in rows if "val_loss" in r)
+    stage2 = next((tmp_path / "cache-sup").iterdir()) / "stage2"
+    assert all((case / "gt").is_dir() for case in stage2.iterdir())
+
+
+def supervised_config(init) -> str:
+    return (TINY.replace("stage1_steps = 6", f'stage1_steps = 0\ninit = "{init}"\nstage2_supervised = 1.0\n'
+                                             "stage2_self_supervised = 0.0\nstage2_jitter_deg = 2.0\nstage2_jitter_mm = 2.0")
+            .replace("[data]\n", "[data]\nstage2_gt = true\n"))
+
+
+def test_supervised_stage2_settings_are_checked(tmp_path):
+    from v2r.amortized.dataset import DataSettings, Patient, case_specs
+    from v2r.amortized.training import load_train_config, train
+
+    cfg = tmp_path / "no-gt.toml"
+    cfg.write_text(supervised_config("x.pt").replace("stage2_gt = true", "stage2_gt = false"))
+    with pytest.raises(InputError, match="stage2_gt"):
+        load_train_config(cfg)
+    cfg.write_text(supervised_config("missing.pt"))
+    with pytest.raises(InputError, match="missing"):
+        train(load_train_config(cfg), tmp_path / "run", tmp_path / "cache")
+    cfg.write_text(supervised_config("shipped"))
+    with pytest.raises(InputError, match="network settings differ"):  # the tiny network is not the shipped one
+        train(load_train_config(cfg), tmp_path / "run", tmp_path / "cache")
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+    # stage2_fem: that fraction of the stage-2 cases biomechanical; 0 keeps the smooth-only cases as they were
+    patients = [Patient(f"p{i}", "p", None, False) for i in range(20)]
+    smooth = case_specs(patients, DataSettings(stage2_cases=5))["stage2"]
+    assert {c.deform for c in smooth} == {"smooth"}
+    mixed = case_specs(patients, DataSettings(stage2_cases=5, stage2_fem=0.5))["stage2"]
+    fem = sum(c.deform == "fem" for c in mixed)
+    assert 30 <= fem <= 70 and [c.seed for c in mixed] == [c.seed for c in smooth]
+
 
 def test_split_refuses_a_test_liver_in_training(tmp_path):
     from v2r.amortized.training import load_train_config, prepare_data
@@ -126,3 +173,15 @@ def test_split_refuses_a_test_liver_in_training(tmp_path):
     cfg.write_text(TINY + f'\n[[livers]]\nname = "copy"\npath = "{LIVER}"\nrole = "test"\n')
     with pytest.raises(InputError, match="same mesh"):
         prepare_data(load_train_config(cfg), tmp_path / "cache")
+
+
+def test_the_supervised_training_config_loads(tmp_path):
+    from pathlib import Path
+
+    from v2r.amortized.training import load_train_config
+
+    s = load_train_config(Path(__file__).resolve().parents[1] / "training" / "vis2reg-supervised.toml", tmp_path)
+    assert s.init == "shipped" and s.stage1_steps == 0 and s.stage2_supervised > 0 and s.data.stage2_gt
+    assert s.data.augment == "shapes" and 0 < s.data.stage2_fem < 1
+    assert {lv.name: lv.role for lv in s.livers}["p2ilf-patient2"] == "test"
+

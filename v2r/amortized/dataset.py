@@ -23,7 +23,9 @@ atomically and skipped when present, so an interrupted build resumes:
   ground-truth correspondences (:mod:`.supervision`);
 - ``stage1-val/NNNN/``: validation cases of stage 1 (case folders, with gt/);
 - ``stage2/NNNN/`` and ``stage2-val/NNNN/``: deformed cases written *without* gt/: stage 2
-  is self-supervised and cannot read what is not there.
+  is self-supervised and cannot read what is not there. With ``stage2_gt`` (a field
+  supervised by the true deformation, ``TrainSettings.stage2_supervised``) they keep gt/,
+  and :func:`load_stage2_case` hands it over apart from the case the seed and the losses see.
 
 Lengths in mm.
 """
@@ -40,7 +42,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ..case import Case, load_mesh, save_case
+from ..case import Case, GroundTruth, load_mesh, save_case
 from ..errors import InputError
 from ..synth import SynthSettings, smooth_deformation, synthesize
 from ..transform import rotation_from_axis_angle
@@ -86,7 +88,10 @@ class DataSettings:
     smooth shape change. shapes: the generator's settings (``[data.shapes]``).
     stage1_cases / stage2_cases: cases per training patient; val_cases: per validation
     patient and stage. stage1_deformed: fraction of stage-1 cases with a smooth
-    deformation (the matcher must cope with one). width, height: image size of the cases.
+    deformation (the matcher must cope with one). stage2_fem: fraction of stage-2 cases
+    with a biomechanical deformation (``v2r synth --deform fem``), the rest smooth.
+    stage2_gt: stage-2 cases keep their ground truth (for a supervised field; see the
+    module doc). width, height: image size of the cases.
     seed: the data's own seed.
     """
 
@@ -99,6 +104,8 @@ class DataSettings:
     stage2_cases: int = 5
     val_cases: int = 3
     stage1_deformed: float = 0.5
+    stage2_fem: float = 0.0
+    stage2_gt: bool = False
     width: int = 480
     height: int = 270
     seed: int = 0
@@ -107,8 +114,8 @@ class DataSettings:
     RANGES = {
         "patients_per_liver": "[1, inf)", "val_patients_per_liver": "[0, inf)", "anisotropy": "[0, 1)",
         "shape_mm": "[0, inf)", "stage1_cases": "[0, inf)", "stage2_cases": "[0, inf)",
-        "val_cases": "[0, inf)", "stage1_deformed": "[0, 1]", "width": "[16, 8192]", "height": "[16, 8192]",
-        "seed": "[0, 4294967295]"
+        "val_cases": "[0, inf)", "stage1_deformed": "[0, 1]", "stage2_fem": "[0, 1]", "width": "[16, 8192]",
+        "height": "[16, 8192]", "seed": "[0, 4294967295]"
     }
 
     def __post_init__(self):
@@ -215,7 +222,11 @@ def case_specs(patients: list[Patient], s: DataSettings) -> dict[str, list[CaseS
             for k in range(n):
                 rng = np.random.default_rng([s.seed, pi, 1 if stage == "stage1" else 2, k])
                 seed = int(rng.integers(2**31))
-                deform = "smooth" if stage == "stage2" or rng.random() < s.stage1_deformed else "none"
+                if stage == "stage2":
+                    # no draw without fem cases: the smooth-only configs keep their cases
+                    deform = "fem" if s.stage2_fem > 0 and rng.random() < s.stage2_fem else "smooth"
+                else:
+                    deform = "smooth" if rng.random() < s.stage1_deformed else "none"
                 specs[key].append(CaseSpec(len(specs[key]), pi, key, deform, seed))
     return specs
 
@@ -252,7 +263,8 @@ def build_case(spec: CaseSpec, patient: Patient, s: DataSettings, inputs: InputS
         return out
     case = synthesize(patient.mesh, spec.seed, synth_settings(s, spec.deform), source=patient.name)
     if spec.stage.startswith("stage2"):
-        case = replace(case, gt=None, extra={"training": {"patient": patient.name, "seed": spec.seed}})
+        case = replace(case, gt=case.gt if s.stage2_gt else None,
+                       extra={"training": {"patient": patient.name, "seed": spec.seed}})
     save_case(case, out, overwrite=True)
     return out
 
@@ -293,11 +305,15 @@ def check_split(train: list[tuple[str, trimesh.Trimesh]], test: list[tuple[str, 
             raise InputError(None, f"training liver {n!r} is the same mesh as test liver {hashes[mesh_hash(m)]!r}")
 
 
-def load_case_without_gt(path: Path) -> Case:
-    """A cached stage-2 case; raises if it holds ground truth (stage 2 must not see any)."""
+def load_stage2_case(path: Path, supervised: bool = False) -> tuple[Case, GroundTruth | None]:
+    """A cached stage-2 case without its ground truth, and the ground truth apart (None
+    unless ``supervised``). Raises if the cache disagrees: gt/ in a self-supervised run's
+    case (it must not see any), or none in a supervised one's."""
     from ..case import load_case
 
     case = load_case(path)
-    if case.gt is not None:
+    if case.gt is not None and not supervised:
         raise InputError(path, "a stage-2 training case holds gt/; stage 2 is self-supervised")
-    return case
+    if case.gt is None and supervised:
+        raise InputError(path, "a stage-2 training case has no gt/ for the supervised field term")
+    return replace(case, gt=None), case.gt

@@ -8,7 +8,14 @@ is seeded by the network's own matches + PROSAC + ICP (low-confidence seeds are 
 out), then the registration encoder and the field learn from the six visibility-aware
 losses exactly as TTO computes them (:mod:`.objective`): first a rigid warm-up (Δ
 restricted to its best-fitting rigid motion, as TTO moves the pose before the field),
-then the full field.
+then the full field. ``stage2_supervised`` > 0 (with ``[data] stage2_gt``) adds a term
+beyond the paper: the mean distance of the warped surface to its true position, so the
+field learns what the synthetic cases' ground truth says the deformation and the seed's
+error are; ``stage2_self_supervised`` weighs the six losses (0: not rendered). The seeds
+and the six losses still see no ground truth.
+
+``init`` starts a run from another checkpoint's weights (the same architecture), e.g. the
+shipped network's matcher for a new stage 2; with ``stage1_steps = 0`` stage 1 is skipped.
 
 Everything is seeded; with one torch thread a run is bit-reproducible, and a run resumed
 from a checkpoint continues exactly where it stopped (data order, optimizer and schedule
@@ -38,11 +45,11 @@ from ..settings_check import read_toml, section_from_dict
 from ..tto import TTOSettings
 from .checkpoint import read_checkpoint, save_checkpoint
 from .correspondences import mutual_matches
-from .dataset import (DataSettings, LiverSource, build_cache, cache_key, check_split, load_case_without_gt,
+from .dataset import (DataSettings, LiverSource, build_cache, cache_key, check_split, load_stage2_case,
                       make_patients, mesh_hash)
 from .inputs import NetworkInputs
 from .network import NetworkSettings, Vis2RegNet, as_tensors
-from .objective import prepare_objective, self_supervised_loss
+from .objective import field_loss, jittered, prepare_objective
 from .register import network_seed
 from .settings import AmortizedSettings
 from .supervision import assignment_loss, match_precision
@@ -70,7 +77,12 @@ class TrainSettings:
     ground-truth correspondence radii. stage2_rigid_steps / stage2_steps: stage 2's rigid
     warm-up and joint steps; stage2_lr its peak rate; stage2_skip_doubtful: leave out the
     cases whose seed has low confidence (a wrong pose would teach the field to explain a
-    rotation). grad_clip: max gradient norm.
+    rotation). stage2_supervised / stage2_self_supervised: stage 2's weights of the
+    supervised term (mm; needs ``[data] stage2_gt``) and of the six losses (see the module
+    doc). stage2_jitter_deg / stage2_jitter_mm: each step's seed pose turned and shifted at
+    random by up to that much (:func:`.objective.jittered`; 0: the seed as found). init: a
+    checkpoint whose weights start the run ("" none, "shipped" the shipped network, else a
+    path, relative to the config's folder). grad_clip: max gradient norm.
     val_every / checkpoint_every: steps between validations / checkpoints.
     """
 
@@ -88,6 +100,11 @@ class TrainSettings:
     stage2_steps: int = 600
     stage2_lr: float = 3e-4
     stage2_skip_doubtful: bool = True
+    stage2_supervised: float = 0.0
+    stage2_self_supervised: float = 1.0
+    stage2_jitter_deg: float = 0.0
+    stage2_jitter_mm: float = 0.0
+    init: str = ""
     grad_clip: float = 1.0
     val_every: int = 250
     checkpoint_every: int = 250
@@ -96,7 +113,9 @@ class TrainSettings:
         "seed": "[0, 4294967295]", "stage1_steps": "[0, inf)", "stage1_lr": "[0, inf)",
         "lr_warmup": "[0, inf)", "pos_radius_voxels": "(0, inf)", "neg_radius_voxels": "(0, inf)",
         "stage2_rigid_steps": "[0, inf)", "stage2_steps": "[0, inf)", "stage2_lr": "[0, inf)",
-        "grad_clip": "(0, inf)", "val_every": "[1, inf)", "checkpoint_every": "[1, inf)"
+        "stage2_supervised": "[0, inf)", "stage2_self_supervised": "[0, inf)",
+        "stage2_jitter_deg": "[0, 30]", "stage2_jitter_mm": "[0, inf)", "grad_clip": "(0, inf)",
+        "val_every": "[1, inf)", "checkpoint_every": "[1, inf)"
     }
 
     def to_dict(self) -> dict:
@@ -134,10 +153,17 @@ def load_train_config(path: str | Path, data_dir: str | Path | None = None) -> T
         if k in train_table:
             raise InputError(path, f"'{k}' belongs in its own section, not in [train]")
     top = section_from_dict(TrainSettings, train_table, path, "train")
-    return dataclasses.replace(
+    if top.init not in ("", "shipped"):
+        top = dataclasses.replace(top, init=str((path.parent / top.init).resolve()))
+    s = dataclasses.replace(
         top, livers=tuple(livers), data=section_from_dict(DataSettings, data.get("data", {}), path, "data"),
         network=section_from_dict(NetworkSettings, data.get("network", {}), path, "network"),
         objective=section_from_dict(TTOSettings, data.get("objective", {}), path, "objective"))
+    if s.stage2_supervised > 0 and not s.data.stage2_gt:
+        raise InputError(path, "[train] stage2_supervised > 0 needs [data] stage2_gt = true (the cases' ground truth)")
+    if s.stage2_supervised == 0 and s.stage2_self_supervised == 0 and s.stage2_steps + s.stage2_rigid_steps > 0:
+        raise InputError(path, "[train] stage2_supervised and stage2_self_supervised are both 0: stage 2 has no loss")
+    return s
 
 
 # ---------------------------------------------------------------- data
@@ -294,24 +320,36 @@ def stage2_objectives(net: Vis2RegNet, paths: list, s: TrainSettings, progress: 
 
     objs, skipped = [], []
     for i, p in enumerate(paths):
-        case = load_case_without_gt(p)
+        case, gt = load_stage2_case(p, s.data.stage2_gt)
         rs = network_seed(case, net, AmortizedSettings(), RigidSettings(), s.seed, s.objective)
         if rs.low_confidence and s.stage2_skip_doubtful:
             skipped.append(Path(p).name)
         else:
-            objs.append(prepare_objective(case, rs.inputs, rs.transform, s.network.k, s.objective, s.seed))
+            objs.append(prepare_objective(case, rs.inputs, rs.transform, s.network.k, s.objective, s.seed, gt))
         if progress:
             progress(label, i + 1, len(paths), {"kept": len(objs)})
     return objs, skipped
 
 
+def stage2_loss(net: Vis2RegNet, obj, s: TrainSettings, rigid_only: bool):
+    """(total, terms, Δ) of stage 2 on one case objective, with the run's weights."""
+    return field_loss(net, obj, s.objective, rigid_only, s.stage2_self_supervised, s.stage2_supervised)
+
+
 def validate_stage2(net: Vis2RegNet, objs: list, s: TrainSettings, rigid_only: bool) -> dict:
-    vals = []
+    """val_loss: the mean stage-2 loss; val_truth_mm (cases with ground truth): the mean
+    surface TRE, mm, of the warped validation livers."""
+    vals, truth = [], []
     with torch.no_grad():
         for o in objs:
-            total, _, _ = self_supervised_loss(net, o, s.objective, rigid_only)
+            total, terms, _ = stage2_loss(net, o, s, rigid_only)
             vals.append(float(total))
-    return {"val_loss": float(np.mean(vals)) if vals else float("nan")}
+            if "truth_mm" in terms:
+                truth.append(float(terms["truth_mm"]))
+    out = {"val_loss": float(np.mean(vals)) if vals else float("nan")}
+    if truth:
+        out["val_truth_mm"] = float(np.mean(truth))
+    return out
 
 
 # ---------------------------------------------------------------- the run
@@ -356,12 +394,16 @@ def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = 
             raise InputError(ckpt_path, "was written with other training settings; resume with the same config")
         net.load_state_dict(saved["model"])
         state = RunState(saved["stage"], saved["step"], list(saved["history"]), dict(saved["seconds"]))
+    elif s.init:
+        net.load_state_dict(_initial_weights(s))
     out.mkdir(parents=True, exist_ok=True)
     t_data = time.perf_counter()
     data = prepare_data(s, Path(cache_dir) if cache_dir else out / "cache", progress)
     state.seconds["cache"] = state.seconds.get("cache", 0.0) + time.perf_counter() - t_data
     load_start = os.getloadavg()
 
+    if state.stage == 1 and s.stage1_steps == 0:
+        state.stage = 2
     if state.stage == 1:
         _run_stage1(net, s, data, state, ckpt_path, saved, progress)
         saved = None
@@ -380,6 +422,20 @@ def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = 
         json.dump(summary, f, indent=2, default=float)
         f.write("\n")
     return model
+
+
+def _initial_weights(s: TrainSettings) -> dict:
+    """The weights of ``s.init``'s checkpoint; InputError unless its architecture is the run's."""
+    from .checkpoint import default_checkpoint
+
+    path = default_checkpoint() if s.init == "shipped" else Path(s.init)
+    if not path.is_file():
+        raise InputError(path, "missing ([train] init: the checkpoint whose weights start the run)")
+    d = read_checkpoint(path)
+    if d["network"] != s.network.to_dict():
+        raise InputError(path, "[train] init: its network settings differ from the run's [network]; "
+                               "copy them from the checkpoint")
+    return d["model"]
 
 
 def _run_stage1(net, s: TrainSettings, data: TrainingData, state: RunState, ckpt_path: Path, saved, progress):
@@ -430,14 +486,16 @@ def _run_stage2(net, s: TrainSettings, data: TrainingData, state: RunState, ckpt
         sched.load_state_dict(saved["scheduler"])
     if state.step == 0:
         base = validate_stage2(_ZeroField(net), vobjs, s, False)
-        state.history.append({"stage": 2, "step": 0, "seed_val_loss": base["val_loss"],
+        state.history.append({"stage": 2, "step": 0, **{"seed_" + k: v for k, v in base.items()},
                               "skipped": len(skipped), "skipped_val": len(vskipped), "cases": len(objs)})
     t0 = time.perf_counter() - state.seconds.get("stage2", 0.0)
     ema = None
     for step in range(state.step, total):
         rigid_only = step < s.stage2_rigid_steps
-        loss, terms, _ = self_supervised_loss(net, objs[data_order(s.seed, 2, step, len(objs))], s.objective,
-                                              rigid_only)
+        obj = objs[data_order(s.seed, 2, step, len(objs))]
+        if s.stage2_jitter_deg > 0 or s.stage2_jitter_mm > 0:
+            obj = jittered(obj, np.random.default_rng([s.seed, 2, step]), s.stage2_jitter_deg, s.stage2_jitter_mm)
+        loss, terms, _ = stage2_loss(net, obj, s, rigid_only)
         _descend(loss, opt, params, s.grad_clip)
         sched.step()
         value = float(loss.detach())

@@ -185,3 +185,30 @@ def test_the_supervised_training_config_loads(tmp_path):
     assert s.data.augment == "shapes" and 0 < s.data.stage2_fem < 1
     assert {lv.name: lv.role for lv in s.livers}["p2ilf-patient2"] == "test"
 
+
+def test_settings_added_later_keep_old_caches_and_checkpoints_valid():
+    """A cache or a checkpoint written before stage2_fem / stage2_supervised & co. existed:
+    its key is unchanged, and its settings, filled with the defaults, equal the config's."""
+    import hashlib
+    from dataclasses import asdict
+
+    from v2r.amortized.dataset import DataSettings, cache_key
+    from v2r.amortized.inputs import InputSettings
+    from v2r.amortized.training import TrainSettings, _with_defaults
+
+    livers, radii = [("a", "0" * 40)], (1.0, 2.0)
+    old = {k: v for k, v in asdict(DataSettings()).items() if k not in ("stage2_fem", "stage2_gt")}
+    before = hashlib.sha1(json.dumps({"livers": livers, "data": old, "inputs": asdict(InputSettings()),
+                                      "radii": radii, "format": 1}, sort_keys=True, default=list).encode())
+    assert cache_key(livers, DataSettings(), InputSettings(), radii) == before.hexdigest()[:12]
+    assert cache_key(livers, DataSettings(stage2_gt=True), InputSettings(), radii) != before.hexdigest()[:12]
+
+    now = TrainSettings(stage1_steps=7).to_dict()
+    saved = json.loads(json.dumps(now))
+    for k in ("stage2_supervised", "stage2_self_supervised", "stage2_jitter_deg", "stage2_jitter_mm", "init"):
+        del saved[k]
+    del saved["data"]["stage2_fem"]
+    assert _with_defaults(saved, TrainSettings().to_dict()) == now
+    saved["stage1_steps"] = 8
+    assert _with_defaults(saved, TrainSettings().to_dict()) != now
+

@@ -288,9 +288,16 @@ def build_cache(folder: Path, patients: list[Patient], s: DataSettings, inputs: 
     return out
 
 
+# DataSettings fields newer than the cache format, at the values that make the older cases
+LATER_DEFAULTS = {"stage2_fem": 0.0, "stage2_gt": False}
+
+
 def cache_key(livers: list[tuple[str, str]], s: DataSettings, inputs: InputSettings, radii: tuple[float, float]) -> str:
-    """Identity of a cache: the training livers' hashes and every setting the cases depend on."""
-    d = {"livers": livers, "data": asdict(s), "inputs": asdict(inputs), "radii": radii, "format": 1}
+    """Identity of a cache: the training livers' hashes and every setting the cases depend on.
+    Settings added after a cache format was fixed count only away from their defaults, so
+    the caches written before them keep their key."""
+    data = {k: v for k, v in asdict(s).items() if k not in LATER_DEFAULTS or v != LATER_DEFAULTS[k]}
+    d = {"livers": livers, "data": data, "inputs": asdict(inputs), "radii": radii, "format": 1}
     return hashlib.sha1(json.dumps(d, sort_keys=True, default=list).encode()).hexdigest()[:12]
 
 

@@ -390,7 +390,7 @@ def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = 
         if not resume:
             raise InputError(out, "holds a training checkpoint; pass --resume to continue it or choose another --out")
         saved = read_checkpoint(ckpt_path)
-        if saved.get("config") != s.to_dict():
+        if _with_defaults(saved.get("config"), TrainSettings().to_dict()) != s.to_dict():
             raise InputError(ckpt_path, "was written with other training settings; resume with the same config")
         net.load_state_dict(saved["model"])
         state = RunState(saved["stage"], saved["step"], list(saved["history"]), dict(saved["seconds"]))
@@ -422,6 +422,14 @@ def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = 
         json.dump(summary, f, indent=2, default=float)
         f.write("\n")
     return model
+
+
+def _with_defaults(saved, defaults):
+    """A checkpoint's settings with the keys added since it was written at their defaults
+    (which is how it was trained), so that it still resumes under the same config."""
+    if not isinstance(saved, dict) or not isinstance(defaults, dict):
+        return saved
+    return {**defaults, **{k: _with_defaults(v, defaults.get(k)) for k, v in saved.items()}}
 
 
 def _initial_weights(s: TrainSettings) -> dict:

@@ -212,3 +212,21 @@ def test_settings_added_later_keep_old_caches_and_checkpoints_valid():
     saved["stage1_steps"] = 8
     assert _with_defaults(saved, TrainSettings().to_dict()) != now
 
+
+
+def test_training_progress_prints_lines_where_stderr_is_not_a_terminal(capsys):
+    """Under nohup or into a log file a progress bar shows nothing until its stage ends:
+    plain lines at each stage's first and last step and at each validation instead."""
+    from v2r.cli import _StageBars
+
+    bars = _StageBars(quiet=False, lines=True)
+    for k in range(1, 4):
+        bars("cache", k, 3, {})
+    for k in range(1, 11):
+        bars("stage 2", k, 10, {"loss": 9.0 + k / 10} | ({"val_truth_mm": 14.2} if k == 5 else {}))
+    lines = capsys.readouterr().err.splitlines()
+    assert [ln.split()[-1] if ln.startswith("cache") else ln.split()[2] for ln in lines] == [
+        "1/3", "3/3", "1/10", "5/10", "10/10"]
+    assert "val_truth_mm 14.2" in lines[3] and "loss 10" in lines[4]
+    _StageBars(quiet=True, lines=True)("cache", 1, 1, {})
+    assert capsys.readouterr().err == ""

@@ -457,13 +457,32 @@ def warp(
 
 
 class _StageBars:
-    """One progress bar per training stage, its label showing the running loss."""
+    """One progress bar per training stage, its label showing the running loss. Where
+    stderr is not a terminal (a run under nohup, a log file) a bar prints nothing until its
+    stage ends, so a plain line is printed instead: at the first and last step of a stage, at
+    each validation, and at most every ``LINE_EVERY_S`` seconds otherwise."""
 
-    def __init__(self, quiet: bool):
+    SHOWN = ("loss", "phase", "val_loss", "val_precision", "val_truth_mm", "kept", "case")
+    LINE_EVERY_S = 30.0
+
+    def __init__(self, quiet: bool, lines: bool | None = None):
         self.quiet, self.stage, self.bar, self.done = quiet, None, None, 0
+        self.lines = (not sys.stderr.isatty()) if lines is None else lines
+        self.last_line = float("-inf")
 
     def __call__(self, stage: str, step: int, total: int, info: dict):
+        import time
+
         if self.quiet:
+            return
+        parts = "  ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in info.items()
+                          if k in self.SHOWN)
+        if self.lines:
+            now = time.monotonic()
+            if (stage != self.stage or step == total or any(k.startswith("val_") for k in info)
+                    or now - self.last_line >= self.LINE_EVERY_S):
+                self.stage, self.last_line = stage, now
+                typer.echo(f"{stage:<11s} {step}/{total}  {parts}".rstrip(), err=True)
             return
         if stage != self.stage:
             self.close()
@@ -471,9 +490,7 @@ class _StageBars:
             self.bar = typer.progressbar(length=total, label=f"{stage:<11s}", file=sys.stderr,
                                          show_pos=True, item_show_func=lambda s: s)
             self.bar.__enter__()
-        parts = [f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in info.items()
-                 if k in ("loss", "phase", "val_loss", "val_precision", "kept", "case")]
-        self.bar.current_item = "  ".join(parts)  # what item_show_func prints beside the bar
+        self.bar.current_item = parts  # what item_show_func prints beside the bar
         self.bar.update(step - self.done)
         self.done = step
 

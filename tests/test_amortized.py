@@ -278,7 +278,7 @@ def test_supervised_field_term_is_the_surface_error_and_trains_the_field(small_c
         loss, _, _ = field_loss(net, obj, tto, self_weight=0.0, truth_weight=1.0)
         loss.backward()
         opt.step()
-    assert float(field_loss(net, obj, tto, self_weight=0.0, truth_weight=1.0)[0]) < 0.8 * expected
+    assert float(field_loss(net, obj, tto, self_weight=0.0, truth_weight=1.0)[0].detach()) < 0.8 * expected
 
     blind = prepare_objective(small_case, small_inputs, pose, net.settings.k, tto, 0)
     with pytest.raises(ValueError, match="ground truth"):

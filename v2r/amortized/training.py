@@ -433,17 +433,16 @@ def _with_defaults(saved, defaults):
 
 
 def _initial_weights(s: TrainSettings) -> dict:
-    """The weights of ``s.init``'s checkpoint; InputError unless its architecture is the run's."""
-    from .checkpoint import default_checkpoint
+    """The weights of ``s.init``'s checkpoint (read as ``v2r register --checkpoint`` reads
+    one); InputError unless its architecture is the run's."""
+    from .checkpoint import default_checkpoint, load_network
 
     path = default_checkpoint() if s.init == "shipped" else Path(s.init)
-    if not path.is_file():
-        raise InputError(path, "missing ([train] init: the checkpoint whose weights start the run)")
-    d = read_checkpoint(path)
-    if d["network"] != s.network.to_dict():
+    net = load_network(path)
+    if net.settings != s.network:
         raise InputError(path, "[train] init: its network settings differ from the run's [network]; "
                                "copy them from the checkpoint")
-    return d["model"]
+    return net.state_dict()
 
 
 def _run_stage1(net, s: TrainSettings, data: TrainingData, state: RunState, ckpt_path: Path, saved, progress):

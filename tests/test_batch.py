@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import pytest
 from typer.testing import CliRunner
 
 from v2r.cli import app
@@ -70,3 +71,32 @@ def test_threads_come_from_the_free_cores(monkeypatch):
     with threads.torch_threads(2) as n:
         assert n == 2 and torch.get_num_threads() == 2 and threads.workers() == 2
     assert torch.get_num_threads() == before and threads.workers() == 1  # the caller's setting is back
+
+
+def test_spread_runs_each_call_on_one_thread_in_the_callers_context(tmp_path):
+    import threading
+
+    import torch
+
+    from v2r import cache, threads
+
+    def probe(x):
+        if x == "boom":
+            raise ValueError("boom")
+        return x, torch.get_num_threads(), threads.workers(), cache.active(), threading.current_thread().name
+
+    store = cache.Cache(tmp_path)
+    with cache.use(store):
+        inline = threads.spread(probe, [1, 2])  # outside a torch_threads block: here, one after the other
+        with threads.torch_threads(2):
+            spread = threads.spread(probe, [1, 2, 3])
+            assert torch.get_num_threads() == 2 and threads.workers() == 2  # the block's count is back
+            with pytest.raises(ValueError, match="boom"):
+                threads.spread(probe, [1, "boom"])
+            single = threads.spread(probe, [4])
+    main = threading.current_thread().name
+    assert [r[0] for r in inline] == [1, 2] and all(r[4] == main for r in inline)
+    assert [r[0] for r in spread] == [1, 2, 3]  # in the given order
+    assert all(r[1:4] == (1, 1, store) for r in spread), spread  # one torch thread, one worker, the cache
+    assert all(r[4].startswith("v2r-spread") for r in spread)
+    assert single[0][1:3] == (2, 2) and single[0][4] == main  # one call: here, with the block's threads

@@ -117,6 +117,23 @@ def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(sm
     assert warmup.depth_corrections == again.depth_corrections
 
 
+def test_the_ranking_is_the_same_whether_its_warm_ups_run_side_by_side_or_in_turn(small_case):
+    from v2r.threads import torch_threads
+
+    s = load_pipeline("tto")
+    tto = small_tto(s.tto, candidates=3)
+    centre = small_case.preop.vertices.mean(0)
+    flipped = seed_from(small_case, _flipped(small_case.gt.transform, centre), s.rigid, refine=False)
+    near = seed_from(small_case, perturbed(small_case.gt.transform, 3.0, 3.0), s.rigid, refine=False)
+    seed = replace(flipped, candidates=(flipped.candidates[0], near.candidates[0]))
+    runs = []
+    for n in (1, 2):  # two workers: each warm-up in its own thread, on one torch thread
+        with torch_threads(n):
+            start = choose_start(small_case, seed, tto, 0)
+        runs.append((start.pose.matrix(), start.record["warmup_losses"], start.warmup.depth_corrections))
+    assert np.array_equal(runs[0][0], runs[1][0]) and runs[0][1:] == runs[1][1:]
+
+
 def test_a_flipped_seed_with_no_alternative_is_flagged(small_case):
     s = load_pipeline("rigid")
     centre = small_case.preop.vertices.mean(0)

@@ -12,9 +12,11 @@ just ended (the previous case of a benchmark run).
 
 from __future__ import annotations
 
+import contextvars
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 _workers = 1  # the current torch_threads block's count (see workers())
 
@@ -99,3 +101,34 @@ class torch_threads:
         if self.torch:
             self.torch.set_num_threads(self.before[0])
         _workers = self.before[1]
+
+
+def spread(fn, items) -> list:
+    """``[fn(x) for x in items]``, the calls spread over :func:`workers` Python threads.
+
+    Each call runs on one torch thread and one k-d tree worker, in a copy of the caller's
+    context (the patient cache of :mod:`v2r.cache` is a context variable). For independent
+    fits of several poses: torch's and scipy's kernels release the GIL, and the rasterizer
+    gains nothing from a second intra-op thread (27 against 27 ms a step, benchmarks/speed.py),
+    so two fits side by side take ~0.6 x the time of one after the other on two cores. A
+    one-thread fit is bit-identical run to run, so the results are too, whatever the count;
+    with one worker the calls run here, one after the other, unchanged.
+    """
+    global _workers
+    items = list(items)
+    n = min(_workers, len(items))
+    if n <= 1:
+        return [fn(x) for x in items]
+    torch = sys.modules.get("torch")
+    before = (torch.get_num_threads() if torch else None), _workers
+    if torch:
+        torch.set_num_threads(1)
+    _workers = 1
+    try:
+        with ThreadPoolExecutor(n, thread_name_prefix="v2r-spread") as pool:
+            futures = [pool.submit(contextvars.copy_context().run, fn, x) for x in items]
+            return [f.result() for f in futures]
+    finally:
+        if torch:
+            torch.set_num_threads(before[0])
+        _workers = before[1]

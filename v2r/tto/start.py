@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..threads import spread
 from ..transform import Similarity
 from .settings import TTOSettings
 
@@ -56,7 +57,7 @@ def rank_poses(case, poses: list[Similarity], s: TTOSettings, seed: int = 0) -> 
     if len(poses) < 2:
         raise ValueError("rank_poses needs at least two poses")
     probe = dataclasses.replace(s, iters=0)
-    fits = [fit_tto(case, pose, probe, seed) for pose in poses]
+    fits = spread(lambda pose: fit_tto(case, pose, probe, seed), poses)
     losses = [min(p["total"] for p in r.curve) if r.curve else float("inf") for r in fits]
     order = np.argsort(losses, kind="stable")
     best, second = int(order[0]), int(order[1])

@@ -100,3 +100,28 @@ def test_spread_runs_each_call_on_one_thread_in_the_callers_context(tmp_path):
     assert all(r[1:4] == (1, 1, store) for r in spread), spread  # one torch thread, one worker, the cache
     assert all(r[4].startswith("v2r-spread") for r in spread)
     assert single[0][1:3] == (2, 2) and single[0][4] == main  # one call: here, with the block's threads
+
+
+def test_each_case_of_a_batch_prints_as_one_block_in_order(small_case_dir, tmp_path):
+    # outputs are written in a forked child while the next case is fitted; the lines still
+    # come case by case, and the failing case's error inside its own block
+    cases = _cases(small_case_dir, tmp_path / "cases")
+    res = CliRunner().invoke(app, ["register", *map(str, cases), "--pipeline", "rigid", "--out",
+                                   str(tmp_path / "out"), "--threads", "2"])
+    assert res.exit_code == 2, res.output
+    out = res.output.splitlines()
+    heads = [k for k, ln in enumerate(out) if ln.startswith("v2r register: [")]
+    assert [out[k].split("] ", 1)[1] for k in heads] == [str(c) for c in cases]
+    end = [k for k, ln in enumerate(out) if ln.startswith("registered 2 of 3 cases")]
+    blocks = [out[a:b] for a, b in zip(heads, heads[1:] + end)]
+    for block, name in zip(blocks, "abc"):
+        done = [ln for ln in block if ln.startswith("registered ")]
+        errors = [ln for ln in block if ln.startswith("error: ")]
+        if name == "b":
+            assert not done and len(errors) == 1 and "points.ply" in errors[0], block
+        else:
+            assert not errors and len(done) == 1 and done[0].endswith(str(tmp_path / "out" / name)), block
+            assert any(ln.startswith("v2r register: outputs") for ln in block), block
+    for name in "ac":
+        r = json.loads((tmp_path / "out" / name / "result.json").read_text())
+        assert 1 <= r["extra"]["torch_threads"]["threads"] <= 2 and r["extra"]["torch_threads"]["children_beside"] >= 0

@@ -72,6 +72,8 @@ class Ahead:
         if pid == 0:  # the child: compute, send, leave without the parent's exit handlers
             os.close(r)
             code = 0
+            if "torch" in sys.modules:  # one core beside the parent; no parallel region after fork
+                sys.modules["torch"].set_num_threads(1)
             try:
                 with cache.recording() as record:
                     payload = ("ok", self.fn(*self.args))

@@ -6,7 +6,7 @@ import functools
 import os
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import typer
 
@@ -156,17 +156,28 @@ def convert_units(
 
 class StageProgress:
     """Progress on stderr: one line per finished stage ``(stage, seconds)``, and a bar that
-    redraws in place for a long stage reporting ``(stage, loss, fraction=...)``."""
+    redraws in place for a long stage reporting ``(stage, loss, fraction=...)``.
+    buffer: a list that keeps the lines instead, as (line, to stderr), for a batch's case to
+    print as one block when it is done (no bars then)."""
 
-    def __init__(self, quiet: bool):
-        self.quiet, self.live, self.last = quiet, False, -1
+    def __init__(self, quiet: bool, buffer: list | None = None):
+        self.quiet, self.buffer, self.live, self.last = quiet, buffer, False, -1
+
+    def echo(self, line: str, summary: bool = False):
+        """A line of the case's report: a summary line to stdout, anything else to stderr."""
+        if self.buffer is not None:
+            self.buffer.append((line, not summary))
+        else:
+            typer.echo(line, err=not summary)
 
     def __call__(self, stage: str, value: float, fraction: float | None = None):
         if self.quiet:
             return
         if fraction is None:
             self.close()
-            typer.echo(f"v2r register: {stage:<12s} {value:6.2f} s", err=True)
+            self.echo(f"v2r register: {stage:<12s} {value:6.2f} s")
+            return
+        if self.buffer is not None:
             return
         n = int(round(24 * min(max(fraction, 0.0), 1.0)))
         line = f"v2r register: [{'#' * n}{'.' * (24 - n)}] {stage:<14s} loss {value:9.4f}"
@@ -208,7 +219,8 @@ def register(
                                                 "previous result"),
     threads: int = typer.Option(0, callback=in_range("[0, 256]"),
                                 help="torch threads (0 = the cores no other process keeps busy, chosen as each "
-                                     "case starts); with 1 the result is bit-identical run to run"),
+                                     "case starts; in a batch, less the children of ours beside each fit); with 1 the "
+                                     "result is bit-identical run to run"),
     init: Optional[Path] = typer.Option(None, help="start from this pose instead of the global rigid search: a "
                                                    "JSON similarity preop -> world in gt/transform.json's schema, "
                                                    "or a result.json (e.g. the previous frame's); ICP still "
@@ -258,32 +270,51 @@ def register(
         if strict and low:
             raise typer.Exit(3)
         return
+    from . import cache as patient_cache
+
     rows = []
-    following = {}  # the next case, loaded and its seed started while this one writes its outputs
+    following = {}  # the next case, loaded and its seed started while this one is fitted
+    behind = None  # the case before, its outputs written in a forked child beside this fit
+
+    def settle():
+        """Take in the case whose outputs are being written behind: its lines and its row."""
+        nonlocal behind
+        if behind is not None:
+            (k, case_dir, out_dir, t, lines), done = behind
+            behind = None
+            with patient_cache.use(store):  # what the child did to the cache is taken in
+                rows.append(_batch_case(case_dir, out_dir, t, lines, k, len(case_dirs), quiet, done))
+
     try:
         for i, (case_dir, out_dir) in enumerate(zip(case_dirs, outs)):
-            if not quiet:
-                typer.echo(f"v2r register: [{i + 1}/{len(case_dirs)}] {case_dir}", err=True)
             t = time.perf_counter()
             mine = following.pop(i, None)
+            lines: list[tuple[str, bool]] = []
 
-            def start_next(i=i):
-                if i + 1 < len(case_dirs):
-                    following[i + 1] = _load_ahead(case_dirs[i + 1], settings, seed, start, beside=True)
+            def start_next(i=i) -> int:
+                """The next case loaded and its seed started: 1 if that runs in a child beside."""
+                if i + 1 == len(case_dirs):
+                    return 0
+                following[i + 1] = nxt = _load_ahead(case_dirs[i + 1], settings, seed, start, beside=True,
+                                                     ours=int(behind is not None))
+                return int(not isinstance(nxt, Exception) and nxt[2].forked)
             try:
-                result, low = _register_case(case_dir, out_dir, t0=t, loaded=mine, before_outputs=start_next, **job)
-                rows.append(_batch_row(case_dir, out_dir, "low confidence" if low else "ok", time.perf_counter() - t,
-                                       result))
-            except InputError as e:
-                typer.echo(f"error: {e}", err=True)
-                rows.append(_batch_row(case_dir, out_dir, "bad input", time.perf_counter() - t))
-            except Exception as e:  # noqa: BLE001 - one failing case must not stop the others
-                typer.echo(f"error: {case_dir}: {type(e).__name__}: {e}", err=True)
-                rows.append(_batch_row(case_dir, out_dir, "failed", time.perf_counter() - t))
-    finally:  # a batch left early leaves no child behind
+                done = _register_case(case_dir, out_dir, t0=t, loaded=mine, after_seed=start_next, lines=lines,
+                                      behind=behind is not None, **job)
+            except Exception as e:  # noqa: BLE001 - the case's own row comes after the case before's
+                done = e
+            settle()
+            if isinstance(done, Exception):
+                rows.append(_batch_case(case_dir, out_dir, t, lines, i, len(case_dirs), quiet, done))
+            else:
+                behind = ((i, case_dir, out_dir, t, lines), done)
+        settle()
+    finally:  # a batch left early leaves no seed behind, and lets the outputs under way finish
         for pending in following.values():
             if not isinstance(pending, Exception):
                 pending[2].cancel()
+        if behind is not None:
+            behind[1].wait()
     for line in _batch_summary(rows, time.perf_counter() - t0):
         typer.echo(line)
     status = [r["status"] for r in rows]
@@ -291,6 +322,33 @@ def register(
         3 if strict and "low confidence" in status else 0
     if code:
         raise typer.Exit(code)
+
+
+def _batch_case(case_dir: Path, out_dir: Path, t: float, lines: list[tuple[str, bool]], i: int, n: int, quiet: bool,
+                done) -> dict:
+    """A batch's case, finished: its outputs taken in (``done``: the :class:`v2r.ahead.Ahead`
+    writing them, or the exception that stopped the case), its lines printed as one block, its
+    summary row returned."""
+    import time
+
+    end = time.perf_counter()
+    try:
+        if isinstance(done, Exception):
+            raise done
+        written = done.result()
+        lines += written.lines
+        result, status, end = written.result, "low confidence" if written.low else "ok", written.finished
+    except InputError as e:
+        result, status = None, "bad input"
+        lines.append((f"error: {e}", True))
+    except Exception as e:  # noqa: BLE001 - one failing case must not stop the others
+        result, status = None, "failed"
+        lines.append((f"error: {case_dir}: {type(e).__name__}: {e}", True))
+    if not quiet:
+        typer.echo(f"v2r register: [{i + 1}/{n}] {case_dir}", err=True)
+    for line, err in lines:  # progress and warnings to stderr, the summary to stdout, as for one case
+        typer.echo(line, err=err)
+    return _batch_row(case_dir, out_dir, status, end - t, result)
 
 
 def _out_dirs(case_dirs: list[Path], out: Path | None) -> list[Path]:
@@ -309,40 +367,49 @@ def _out_dirs(case_dirs: list[Path], out: Path | None) -> list[Path]:
     return [out / n for n in names]
 
 
-def _load_ahead(case_dir: Path, settings, seed: int, init, beside: bool = False):
+def _load_ahead(case_dir: Path, settings, seed: int, init, beside: bool = False, ours: int = 0):
     """A case loaded and its rigid seed started (:func:`v2r.pipeline.seed_ahead`; ``beside``:
-    a batch's next case, beside the outputs of the case before): (seconds, case, the seed's
-    Ahead), or the load's error, kept for the case's own turn."""
+    a batch's next case, beside the fit of the case before; ``ours``: children of this process
+    running now, e.g. the outputs of the case before that, which the free cores count as busy):
+    (seconds, case, the seed's Ahead), or the load's error, kept for the case's own turn."""
     import time
 
     from .case import load_case
     from .pipeline import seed_ahead
-    from .threads import free_cores
+    from .threads import free_cores, usable_cores
 
     t = time.perf_counter()
     try:
         case = load_case(case_dir)
     except Exception as e:  # noqa: BLE001 - the error belongs to that case, not to this one
         return e
-    return time.perf_counter() - t, case, seed_ahead(case, settings, seed, init, cores=free_cores(), beside=beside)
+    cores = min(free_cores() + ours, usable_cores())
+    return time.perf_counter() - t, case, seed_ahead(case, settings, seed, init, cores=cores, beside=beside)
 
 
 def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite: bool, quiet: bool, store,
-                   threads: int, device, t0: float, init=None, loaded=None, before_outputs=None):
-    """Load, register and write one case; prints its progress, warnings and summary.
-    loaded: :func:`_load_ahead`'s answer for this case (in a batch); before_outputs: called
-    when the fit is done, before the outputs are written. Returns (result dict, low confidence)."""
-    import time
+                   threads: int, device, t0: float, init=None, loaded=None, after_seed=None, lines=None,
+                   behind: bool = False):
+    """Load, register and write one case; prints its progress, warnings and summary, and
+    returns (result dict, low confidence).
 
+    In a batch (``lines`` given) the case's lines go there instead of the terminal, and its
+    outputs are written in a forked child (:mod:`v2r.ahead`) while the next case is fitted:
+    it returns the child's :class:`v2r.ahead.Ahead`, whose result is (result dict, low
+    confidence, the lines left). loaded: :func:`_load_ahead`'s answer for this case;
+    after_seed: called once this case's seed is in, before its fit (the batch starts the
+    next case's seed there); behind: the case before still writes its outputs beside this one.
+    """
+    from . import ahead
     from . import cache as patient_cache
     from .device import use as on_device
     from .pipeline import import_fit, register as run
-    from .report import claim_out_dir, summary_lines, write_outputs
+    from .report import claim_out_dir
     from .threads import torch_threads
 
     claim_out_dir(out_dir, case_dir, overwrite)  # held for the whole run
 
-    progress = StageProgress(quiet)
+    progress = StageProgress(quiet, lines)
     with patient_cache.use(store):
         if loaded is None:  # the seed runs in a forked child while torch is imported here
             loaded = _load_ahead(case_dir, settings, seed, init)
@@ -353,23 +420,52 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
         with early:
             import_fit(settings)
             early.wait()  # before the free cores are counted: the child would be one
-            with torch_threads(threads) as n_threads, on_device(device):
+            beside = int(behind) + (after_seed() if after_seed is not None else 0)
+            # what runs beside in our own children holds a core each: a pool wider than what is
+            # left waits at every parallel op (README, Threads)
+            fit_threads = max(threads - beside, 1) if threads else 0
+            with torch_threads(fit_threads) as n_threads, on_device(device):
                 reg = run(case, settings, seed, progress, rigid=early.result, init=init)
-        if before_outputs is not None:
-            before_outputs()
     reg.extra["device"] = str(device or "cpu")
     if "rigid_seed" in reg.extra:
         reg.extra["rigid_seed"]["ran_ahead"] = early.forked
-    reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores"}
+    reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores",
+                                  "children_beside": beside}
+    if lines is None:
+        written = _write_case(case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0, progress, fork=True)
+        return written.result, written.low
+    # the child writes what a single case would; its statuses of the patient cache come back
+    return ahead.start(_write_case, case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0,
+                       StageProgress(quiet, []), False, fork=True)
+
+
+class _Written(NamedTuple):
+    """A case's outputs written: result.json's dict, its low confidence, the lines its progress
+    buffered (a batch's), and when it finished (``time.perf_counter``, the same clock in a
+    forked child)."""
+
+    result: dict
+    low: bool
+    lines: list
+    finished: float
+
+
+def _write_case(case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0, progress, fork) -> _Written:
+    """The outputs of a registered case and the lines that end its report."""
+    import time
+
+    from . import cache as patient_cache
+    from .report import summary_lines, write_outputs
+
     with patient_cache.use(store):
-        result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress, fork=True)
+        result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress, fork=fork)
     progress.close()
     for w in reg.warnings:
-        typer.echo(f"warning: {w}", err=True)
-    if not quiet:
+        progress.echo(f"warning: {w}")
+    if not progress.quiet:
         for line in summary_lines(result, out_dir, time.perf_counter() - t0):
-            typer.echo(line)
-    return result, reg.low_confidence
+            progress.echo(line, summary=True)
+    return _Written(result, reg.low_confidence, progress.buffer or [], time.perf_counter())
 
 
 def _batch_row(case_dir: Path, out_dir: Path, status: str, seconds: float, result: dict | None = None) -> dict:

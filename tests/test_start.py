@@ -100,13 +100,17 @@ def _flipped(tf: Similarity, centre: np.ndarray) -> Similarity:
     return turned_about(tf, np.pi * np.array([0.0, 1.0, 0.0]), centre)
 
 
-def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(small_case):
+def _flipped_seed_with_the_right_pose_second(case):
+    """A small TTO and a seed flipped by 180°, whose second candidate is 3° and 3 mm off the truth."""
     s = load_pipeline("tto")
-    tto = small_tto(s.tto, candidates=3)
-    centre = small_case.preop.vertices.mean(0)
-    flipped = seed_from(small_case, _flipped(small_case.gt.transform, centre), s.rigid, refine=False)
-    near = seed_from(small_case, perturbed(small_case.gt.transform, 3.0, 3.0), s.rigid, refine=False)
-    seed = replace(flipped, candidates=(flipped.candidates[0], near.candidates[0]))
+    centre = case.preop.vertices.mean(0)
+    flipped = seed_from(case, _flipped(case.gt.transform, centre), s.rigid, refine=False)
+    near = seed_from(case, perturbed(case.gt.transform, 3.0, 3.0), s.rigid, refine=False)
+    return small_tto(s.tto, candidates=3), replace(flipped, candidates=(flipped.candidates[0], near.candidates[0]))
+
+
+def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(small_case):
+    tto, seed = _flipped_seed_with_the_right_pose_second(small_case)
     start, record, doubts, warmup = choose_start(small_case, seed, tto, 0)
     assert record["candidates_tried"] == 2 and record["chosen"] == 1, record
     assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0
@@ -120,12 +124,7 @@ def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(sm
 def test_the_ranking_is_the_same_whether_its_warm_ups_run_side_by_side_or_in_turn(small_case):
     from v2r.threads import torch_threads
 
-    s = load_pipeline("tto")
-    tto = small_tto(s.tto, candidates=3)
-    centre = small_case.preop.vertices.mean(0)
-    flipped = seed_from(small_case, _flipped(small_case.gt.transform, centre), s.rigid, refine=False)
-    near = seed_from(small_case, perturbed(small_case.gt.transform, 3.0, 3.0), s.rigid, refine=False)
-    seed = replace(flipped, candidates=(flipped.candidates[0], near.candidates[0]))
+    tto, seed = _flipped_seed_with_the_right_pose_second(small_case)
     runs = []
     for n in (1, 2):  # two workers: each warm-up in its own thread, on one torch thread
         with torch_threads(n):

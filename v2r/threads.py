@@ -110,9 +110,9 @@ def spread(fn, items) -> list:
     context (the patient cache of :mod:`v2r.cache` is a context variable). For independent
     fits of several poses: torch's and scipy's kernels release the GIL, and the rasterizer
     gains nothing from a second intra-op thread (25-27 ms a step on one thread or two,
-    benchmarks/speed.py), so six warm-ups side by side took 0.6 x the time of one after the
-    other on two cores (the whole start choice of benchmarks/ranking.py, whose turned
-    candidates' ICP does not gain, 0.76 x). A one-thread fit is bit-identical run to run, so
+    benchmarks/speed.py): benchmarks/ranking.py's start choice among six poses took 0.76 x the
+    time of one warm-up after the other on two cores, its turned candidates' ICP (which does
+    not gain) included. A one-thread fit is bit-identical run to run, so
     the results are too, whatever the count; with one worker the calls run here, one after
     the other, unchanged.
     """

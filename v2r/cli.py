@@ -270,8 +270,6 @@ def register(
         if strict and low:
             raise typer.Exit(3)
         return
-    from . import cache as patient_cache
-
     rows = []
     following = {}  # the next case, loaded and its seed started while this one is fitted
     behind = None  # the case before, its outputs written in a forked child beside this fit
@@ -282,8 +280,7 @@ def register(
         if behind is not None:
             (k, case_dir, out_dir, t, lines), done = behind
             behind = None
-            with patient_cache.use(store):  # what the child did to the cache is taken in
-                rows.append(_batch_case(case_dir, out_dir, t, lines, k, len(case_dirs), quiet, done))
+            rows.append(_batch_case(case_dir, out_dir, t, lines, k, len(case_dirs), quiet, done))
 
     try:
         for i, (case_dir, out_dir) in enumerate(zip(case_dirs, outs)):
@@ -395,8 +392,8 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
 
     In a batch (``lines`` given) the case's lines go there instead of the terminal, and its
     outputs are written in a forked child (:mod:`v2r.ahead`) while the next case is fitted:
-    it returns the child's :class:`v2r.ahead.Ahead`, whose result is (result dict, low
-    confidence, the lines left). loaded: :func:`_load_ahead`'s answer for this case;
+    it returns the child's :class:`v2r.ahead.Ahead`, whose result is a :class:`_Written`
+    (its memory items of the patient cache taken in by ``result()``). loaded: :func:`_load_ahead`'s answer for this case;
     after_seed: called once this case's seed is in, before its fit (the batch starts the
     next case's seed there); behind: the case before still writes its outputs beside this one.
     """

@@ -116,21 +116,10 @@ def spread(fn, items) -> list:
     the results are too, whatever the count; with one worker the calls run here, one after
     the other, unchanged.
     """
-    global _workers
     items = list(items)
     n = min(_workers, len(items))
     if n <= 1:
         return [fn(x) for x in items]
-    torch = sys.modules.get("torch")
-    before = (torch.get_num_threads() if torch else None), _workers
-    if torch:
-        torch.set_num_threads(1)
-    _workers = 1
-    try:
-        with ThreadPoolExecutor(n, thread_name_prefix="v2r-spread") as pool:
-            futures = [pool.submit(contextvars.copy_context().run, fn, x) for x in items]
-            return [f.result() for f in futures]
-    finally:
-        if torch:
-            torch.set_num_threads(before[0])
-        _workers = before[1]
+    with torch_threads(1), ThreadPoolExecutor(n, thread_name_prefix="v2r-spread") as pool:
+        futures = [pool.submit(contextvars.copy_context().run, fn, x) for x in items]
+        return [f.result() for f in futures]

@@ -1,7 +1,9 @@
 """v2r.ahead: a function run in a forked child gives the parent what running it here would
 (its value, its patient-cache statuses and memory items, its errors); the rigid seed run
-ahead is the seed run inline; ``v2r register`` in a fresh process (where the seed is run
-ahead beside torch's import) writes what the in-process run writes."""
+ahead is the seed run inline; a serving child answers requests as the parent would, and the
+parent answers them when the child is gone; ``v2r register`` in a fresh process (where the
+seed is run ahead beside torch's import and its child serves the outputs' ray casts) writes
+what the in-process run writes."""
 
 from __future__ import annotations
 
@@ -81,16 +83,24 @@ def test_leaving_early_kills_the_child():
 
 @fork_only
 def test_the_seed_run_ahead_is_the_seed_run_here(small_case):
+    from v2r.metrics import seed_metrics, vertices_digest
     from v2r.pipeline import load_pipeline, seed_stage
 
     settings = load_pipeline("tto")
-    here, _ = seed_stage(small_case, settings, 0)
+    here = seed_stage(small_case, settings, 0).seed
     cache.clear_memory()
-    with ahead.start(seed_stage, small_case, settings, 0) as early:
-        there, seconds = early.result()
+    with ahead.start(seed_stage, small_case, settings, 0, None, True) as early:
+        there, seconds, scored = early.result()
     assert early.forked and seconds > 0
     assert np.array_equal(here.transform.matrix(), there.transform.matrix())
     assert [c.rms_mm for c in here.candidates] == [c.rms_mm for c in there.candidates]
+    # the child's scores of the seed's pose are the ones the outputs would compute here
+    mine = seed_metrics(small_case, here.transform)
+    assert scored.digest == mine.digest == vertices_digest(here.transform.apply(small_case.preop.vertices))
+    assert scored.rigid == mine.rigid and scored.rigid["dice"] > 0.5
+    assert (scored.reference is None) == (small_case.gt is None)
+    if scored.reference is not None:
+        assert np.array_equal(scored.reference["seen"], mine.reference["seen"])
 
 
 def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case_dir, tmp_path):
@@ -112,8 +122,14 @@ def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case
     # what the seed's child fetched is recorded as if fetched here (--no-cache: all "off")
     items = fresh["extra"]["cache"]["items"]
     assert set(items) == set(here["extra"]["cache"]["items"]) and set(items.values()) == {"off"}, items
-    for name in ("warped.ply", "rigid.ply", "deformation.npz"):
+    for name in ("warped.ply", "rigid.ply", "deformation.npz", "overlay_view0.png", "loss.png"):
         assert (tmp_path / "here" / name).read_bytes() == (tmp_path / "fresh" / name).read_bytes(), name
+    # the metrics the seed's child computed (the seed's pose, and the final pose's ray casts
+    # where it served them) are the ones computed here
+    for key in ("dice_per_view", "chamfer_obs_to_surface_mm", "chamfer_sym_visible_mm", "rigid_metrics", "gt"):
+        assert fresh[key] == here[key], key
+    assert fresh["extra"].get("outputs_ray_casts") in (None, "the seed's child")
+    assert "outputs_ray_casts" not in here["extra"]
 
 
 def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own_result(small_case_dir, tmp_path):
@@ -187,3 +203,44 @@ def test_an_unexpected_error_in_the_child_carries_the_childs_traceback():
     notes = "\n".join(getattr(e.value, "__notes__", []))
     if sys.version_info >= (3, 11):  # exception notes are 3.11's
         assert "forked child" in notes and "_breaks" in notes
+
+
+def _offset(value, x):
+    """A serving child's work: its pid, and what it holds plus what it was sent."""
+    if x == "raise":
+        raise InputError(None, "no such pose")
+    return os.getpid(), value + x
+
+
+@fork_only
+def test_a_serving_child_answers_each_request_with_what_it_holds():
+    with ahead.start(int, 40, serve=_offset) as early:
+        assert early.result() == 40
+        first, second = early.ask(1), None
+        assert first.result()[1] == 41 and first.served == "child" and first.result()[0] != os.getpid()
+        second = early.ask(2)
+        assert second.result() == (first.result()[0], 42)  # the same child, still alive
+        with pytest.raises(InputError, match="no such pose"):
+            early.ask("raise").result()  # raised there, raised here
+        assert early.ask(3).result()[1] == 43  # and it goes on serving
+
+
+@fork_only
+def test_requests_to_a_gone_or_absent_child_are_answered_here():
+    with ahead.start(int, 40, serve=_offset) as early:
+        early.wait()
+        os.kill(early.pid, 9)
+        asked = early.ask(5)
+        assert asked.result() == (os.getpid(), 45) and asked.served == "here"
+        assert early.ask(6).result() == (os.getpid(), 46)
+    with ahead.start(int, 40, fork=False, serve=_offset) as early:
+        assert early.ask(7).result() == (os.getpid(), 47)
+
+
+@fork_only
+def test_a_child_that_is_not_serving_is_reaped_once_it_answered():
+    with ahead.start(os.getpid) as early:
+        pid = early.result()
+        assert early.pid is None
+    with pytest.raises(ChildProcessError):
+        os.waitpid(pid, 0)

@@ -23,6 +23,7 @@ from __future__ import annotations
 import os
 import pickle
 import signal
+import struct
 import sys
 import traceback
 import warnings
@@ -41,11 +42,13 @@ def can_fork() -> bool:
 class Ahead:
     """A function running in a forked child (``forked``), or waiting to run here."""
 
-    def __init__(self, fn: Callable[..., Any], args: tuple, fork: bool):
-        self.fn, self.args = fn, args
+    def __init__(self, fn: Callable[..., Any], args: tuple, fork: bool, serve: Callable[..., Any] | None = None):
+        self.fn, self.args, self.serve = fn, args, serve
         self.pid = None
         self.done = False
         self.answer = None
+        self.replies = self.requests = None  # a serving child's pipes (read, write)
+        self.asked = None  # the request whose reply is not read yet
         self.forked = bool(fork and can_fork())
         if self.forked:
             try:
@@ -55,6 +58,7 @@ class Ahead:
 
     def _fork(self) -> None:
         r, w = os.pipe()
+        qr, qw = os.pipe() if self.serve is not None else (None, None)
         sys.stdout.flush()  # nothing buffered is written twice
         sys.stderr.flush()
         before = set(cache.memory_keys())
@@ -66,41 +70,49 @@ class Ahead:
             try:
                 pid = os.fork()
             except OSError:
-                os.close(r)
-                os.close(w)
+                for fd in (r, w, qr, qw):
+                    if fd is not None:
+                        os.close(fd)
                 raise
         if pid == 0:  # the child: compute, send, leave without the parent's exit handlers
             os.close(r)
+            if qw is not None:
+                os.close(qw)
             code = 0
             if "torch" in sys.modules:  # one core beside the parent; no parallel region after fork
                 sys.modules["torch"].set_num_threads(1)
             try:
                 with cache.recording() as record:
-                    payload = ("ok", self.fn(*self.args))
-                payload += (record, cache.memory_items(exclude=before))
+                    value = self.fn(*self.args)
+                payload = ("ok", value, record, cache.memory_items(exclude=before))
             except BaseException as e:  # noqa: BLE001 - everything goes back to the parent
                 payload, code = ("error", _portable(e, traceback.format_exc()), {}, {}), 1
             try:
                 with os.fdopen(w, "wb") as f:
-                    pickle.dump(payload, f, protocol=pickle.HIGHEST_PROTOCOL)
+                    _send(f, payload)
+                    if qr is not None and code == 0:
+                        _serve(self.serve, value, qr, f)
             finally:
                 os._exit(code)
         os.close(w)
-        self.pid, self.pipe = pid, r
+        if qr is not None:
+            os.close(qr)
+            self.requests = os.fdopen(qw, "wb")
+        self.pid, self.replies = pid, os.fdopen(r, "rb")
 
     def wait(self) -> None:
         """Wait for the child's answer, if there is a child; the cache's part of it is taken
         in by :meth:`result`."""
         if self.done or self.pid is None:
             return
-        with os.fdopen(self.pipe, "rb") as f:
-            data = f.read()
-        os.waitpid(self.pid, 0)
-        self.pid = None
-        if data:
-            self.answer, self.done = pickle.loads(data), True
-        else:  # the child died without a word (killed, crashed): the work is done here instead
+        try:
+            self.answer, self.done = _receive(self.replies), True
+        except Exception:  # noqa: BLE001 - the child died without a word (killed, crashed): the work is done here
             self.forked = False
+            self.cancel()
+            return
+        if self.requests is None or self.answer[0] != "ok":  # nothing more will come
+            self.close()
 
     def result(self) -> Any:
         """The function's return value (waits for it); the first call takes in the child's
@@ -116,6 +128,42 @@ class Ahead:
             self.answer = (status, value, {}, {})
         return value
 
+    def ask(self, *args) -> "Asked":
+        """``serve(result(), *args)``, computed by the serving child while this process goes
+        on (its :meth:`Asked.result` waits for it), else here when that is read. One request
+        at a time: asking again first reads the reply to the last."""
+        value = self.result()
+        if self.asked is not None:
+            self.asked.result()
+        asked = Asked(self, args, value)
+        if self.pid is not None and self.requests is not None:
+            try:
+                _send(self.requests, args)
+                asked.sent = True
+            except OSError:  # the child is gone: the request is served here
+                self.cancel()
+        self.asked = asked if asked.sent else None
+        return asked
+
+    def _reply(self):
+        """The serving child's reply to the request sent, or None when it died first."""
+        self.asked = None
+        try:
+            return _receive(self.replies)
+        except Exception:  # noqa: BLE001 - killed or crashed: the request is served here
+            self.cancel()
+            return None
+
+    def close(self) -> None:
+        """Let the child go (a serving child ends when its requests end) and reap it."""
+        if self.pid is not None:
+            for f in (self.requests, self.replies):
+                if f is not None:
+                    f.close()
+            self.requests = self.replies = None
+            os.waitpid(self.pid, 0)
+            self.pid = None
+
     def cancel(self) -> None:
         if self.pid is not None:
             try:
@@ -123,7 +171,13 @@ class Ahead:
                 os.waitpid(self.pid, 0)
             except OSError:
                 pass
-            os.close(self.pipe)
+            for f in (self.requests, self.replies):
+                if f is not None:
+                    try:
+                        f.close()
+                    except OSError:  # a request left half-written in the pipe
+                        pass
+            self.requests = self.replies = None
             self.pid = None
 
     def __enter__(self) -> "Ahead":
@@ -133,10 +187,68 @@ class Ahead:
         self.cancel()
 
 
-def start(fn: Callable[..., Any], *args, fork: bool = True) -> Ahead:
+class Asked:
+    """A request to a serving child (:meth:`Ahead.ask`)."""
+
+    def __init__(self, ahead: Ahead, args: tuple, value: Any):
+        self.ahead, self.args, self.value = ahead, args, value
+        self.sent = False
+        self.served = None  # where it was computed: "child" or "here"
+        self.reply = None
+
+    def result(self) -> Any:
+        if self.reply is None:
+            got = self.ahead._reply() if self.sent else None
+            if got is None:
+                got, self.served = ("ok", self.ahead.serve(self.value, *self.args)), "here"
+            else:
+                self.served = "child"
+            self.reply, self.sent = got, False
+        status, value = self.reply
+        if status == "error":
+            raise value
+        return value
+
+
+def _serve(serve: Callable[..., Any], value: Any, requests_fd: int, replies) -> None:
+    """The serving child's loop: one reply per request, until the parent closes its end."""
+    with os.fdopen(requests_fd, "rb") as requests:
+        while True:
+            try:
+                args = _receive(requests)
+            except EOFError:
+                return
+            try:
+                reply = ("ok", serve(value, *args))
+            except BaseException as e:  # noqa: BLE001 - raised again in the parent
+                reply = ("error", _portable(e, traceback.format_exc()))
+            _send(replies, reply)
+
+
+def _send(f, obj: Any) -> None:
+    """One message on a pipe: its length (8 bytes), then its pickle."""
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    f.write(struct.pack("<Q", len(data)) + data)
+    f.flush()
+
+
+def _receive(f) -> Any:
+    """The next message of :func:`_send`; EOFError when the pipe ends before it does."""
+    head = f.read(8)
+    if len(head) < 8:
+        raise EOFError("the pipe ended")
+    n = struct.unpack("<Q", head)[0]
+    data = f.read(n)
+    if len(data) < n:
+        raise EOFError("the pipe ended inside a message")
+    return pickle.loads(data)
+
+
+def start(fn: Callable[..., Any], *args, fork: bool = True, serve: Callable[..., Any] | None = None) -> Ahead:
     """``fn(*args)`` started in a forked child (``fork`` and ``os.fork`` permitting); its
-    return value and arguments must pickle."""
-    return Ahead(fn, args, fork)
+    return value and arguments must pickle. serve: what the child goes on computing for
+    :meth:`Ahead.ask` (``serve(fn's value, *args)``; its arguments and values must pickle)."""
+    return Ahead(fn, args, fork, serve)
 
 
 def _portable(e: BaseException, trace: str) -> BaseException:

@@ -364,10 +364,12 @@ def _out_dirs(case_dirs: list[Path], out: Path | None) -> list[Path]:
     return [out / n for n in names]
 
 
-def _load_ahead(case_dir: Path, settings, seed: int, init, beside: bool = False, ours: int = 0):
+def _load_ahead(case_dir: Path, settings, seed: int, init, beside: bool = False, ours: int = 0,
+                serve: bool = False):
     """A case loaded and its rigid seed started (:func:`v2r.pipeline.seed_ahead`; ``beside``:
     a batch's next case, beside the fit of the case before; ``ours``: children of this process
-    running now, e.g. the outputs of the case before that, which the free cores count as busy):
+    running now, e.g. the outputs of the case before that, which the free cores count as busy;
+    ``serve``: the seed's child then serves the outputs' ray casts, :func:`v2r.report.figures`):
     (seconds, case, the seed's Ahead), or the load's error, kept for the case's own turn."""
     import time
 
@@ -381,7 +383,18 @@ def _load_ahead(case_dir: Path, settings, seed: int, init, beside: bool = False,
     except Exception as e:  # noqa: BLE001 - the error belongs to that case, not to this one
         return e
     cores = min(free_cores() + ours, usable_cores())
-    return time.perf_counter() - t, case, seed_ahead(case, settings, seed, init, cores=cores, beside=beside)
+    return time.perf_counter() - t, case, seed_ahead(case, settings, seed, init, cores=cores, beside=beside,
+                                                     serve=_figures_of(case) if serve else None)
+
+
+def _figures_of(case):
+    """What a seed's child serves: :func:`v2r.report.figures` of ``case`` at a pose, reusing
+    the reference figures the child scored with the seed."""
+    def serve(seeded, warped, transform):
+        from .report import figures
+
+        return figures(case, warped, transform, seeded.metrics)
+    return serve
 
 
 def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite: bool, quiet: bool, store,
@@ -409,12 +422,12 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     progress = StageProgress(quiet, lines)
     with patient_cache.use(store):
         if loaded is None:  # the seed runs in a forked child while torch is imported here
-            loaded = _load_ahead(case_dir, settings, seed, init)
+            loaded = _load_ahead(case_dir, settings, seed, init, serve=lines is None)
         if isinstance(loaded, Exception):
             raise loaded
         seconds, case, early = loaded
         progress("load", seconds)
-        with early:
+        with early:  # a single case's seed child lives on to serve the outputs' ray casts
             import_fit(settings)
             early.wait()  # before the free cores are counted: the child would be one
             beside = int(behind) + (after_seed() if after_seed is not None else 0)
@@ -423,17 +436,21 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
             fit_threads = max(threads - beside, 1) if threads else 0
             with torch_threads(fit_threads) as n_threads, on_device(device):
                 reg = run(case, settings, seed, progress, rigid=early.result, init=init)
-    reg.extra["device"] = str(device or "cpu")
-    if "rigid_seed" in reg.extra:
-        reg.extra["rigid_seed"]["ran_ahead"] = early.forked
-    reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores",
-                                  "children_beside": beside}
-    if lines is None:
-        written = _write_case(case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0, progress, fork=True)
-        return written.result, written.low
+            reg.extra["device"] = str(device or "cpu")
+            if "rigid_seed" in reg.extra:
+                reg.extra["rigid_seed"]["ran_ahead"] = early.forked
+            reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores",
+                                          "children_beside": beside}
+            # the seed's child scored its pose for the outputs (an amortized mode never asked for it)
+            scored = early.result().metrics if early.done else None
+            if lines is None:
+                serving = early if early.done and early.serve is not None else None
+                written = _write_case(case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0, progress,
+                                      True, scored, serving)
+                return written.result, written.low
     # the child writes what a single case would; its statuses of the patient cache come back
     return ahead.start(_write_case, case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0,
-                       StageProgress(quiet, []), False, fork=True)
+                       StageProgress(quiet, []), False, scored, fork=True)
 
 
 class _Written(NamedTuple):
@@ -447,15 +464,19 @@ class _Written(NamedTuple):
     finished: float
 
 
-def _write_case(case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0, progress, fork) -> _Written:
-    """The outputs of a registered case and the lines that end its report."""
+def _write_case(case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0, progress, fork,
+                seed_metrics=None, figures_from=None) -> _Written:
+    """The outputs of a registered case and the lines that end its report (seed_metrics: the
+    seed's pose scored in its child; figures_from: that child, serving the ray casts;
+    :func:`v2r.report.write_outputs`)."""
     import time
 
     from . import cache as patient_cache
     from .report import summary_lines, write_outputs
 
     with patient_cache.use(store):
-        result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress, fork=fork)
+        result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress, fork=fork,
+                               seed_metrics=seed_metrics, figures_from=figures_from)
     progress.close()
     for w in reg.warnings:
         progress.echo(f"warning: {w}")

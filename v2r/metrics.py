@@ -22,6 +22,9 @@ Every figure carries its exact definition in its name (``result.json`` keys):
 
 from __future__ import annotations
 
+import hashlib
+from typing import NamedTuple, Optional
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -234,3 +237,33 @@ def reference_metrics(case) -> dict:
     gt_world = case.gt.deformed
     return {"seen": seen_vertices(gt_world, faces, case.views),
             "gt_dice_per_view": [mesh_dice(gt_world, faces, v) for v in case.views]}
+
+
+def vertices_digest(vertices: np.ndarray) -> str:
+    """A content key of a posed mesh's vertices ((V, 3) world, mm), as float64."""
+    return hashlib.sha1(np.ascontiguousarray(vertices, dtype=np.float64).tobytes()).hexdigest()
+
+
+class SeedMetrics(NamedTuple):
+    """What result.json needs of a rigid seed's pose, scored ahead of the outputs.
+
+    digest: :func:`vertices_digest` of the posed vertices scored (a reader checks it against
+    its own rigid vertices before using the figures); rigid: :func:`evaluate` of them;
+    reference: :func:`reference_metrics` of the case (None without ground truth).
+    """
+
+    digest: str
+    rigid: dict
+    reference: Optional[dict]
+
+
+def seed_metrics(case, transform: Similarity) -> SeedMetrics:
+    """:class:`SeedMetrics` of the rigid pose ``transform`` (preop → world) on ``case``.
+
+    ``v2r register`` computes them in the seed's forked child once the seed is in, on the
+    core that the parent's torch import leaves idle, so that the outputs need not (~0.5 s
+    of ray casts and k-d tree queries). The figures are those :func:`evaluate` gives here.
+    """
+    vertices = transform.apply(case.preop.vertices)
+    reference = reference_metrics(case) if case.gt is not None else None
+    return SeedMetrics(vertices_digest(vertices), evaluate(case, vertices, transform, reference), reference)

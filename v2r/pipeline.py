@@ -19,7 +19,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 
@@ -296,8 +296,9 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     case: a loaded :class:`v2r.case.Case`; seed: the only source of randomness.
     progress(stage, seconds) is called as each stage ends. rigid: a rigid seed already
     computed for this case, seed and ``settings.rigid``, with the seconds it took (the
-    benchmark shares one between pipelines; its time is still counted), or a function
-    returning that pair (:func:`seed_ahead`'s ``result``, called inside the cache's record);
+    benchmark shares one between pipelines; its time is still counted), a :class:`Seeded`, or
+    a function returning one of them (:func:`seed_ahead`'s ``result``, called inside the
+    cache's record);
     the amortized modes ignore it and seed from the network's matches. init: a starting pose preop → world
     (``v2r register --init``) that replaces the global search; the seed's local refinement
     (trimmed ICP) still polishes it.
@@ -305,8 +306,9 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     if settings.mode not in FITS:
         raise InputError(None, f"unknown mode {settings.mode!r} (valid modes: {', '.join(FITS)})")
     from . import cache
+    from .threads import one_blas_thread
 
-    with cache.recording() as record:
+    with cache.recording() as record, one_blas_thread():
         reg = _register(case, settings, seed, progress, rigid, init)
     root = cache.active()
     reg.extra["cache"] = {"dir": None if root is None else str(root.root), "items": dict(record)}
@@ -320,36 +322,59 @@ def check_init(settings: PipelineSettings, init: Similarity | None) -> None:
                                "network; use it with the rigid, tto or cpd modes")
 
 
-def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity | None = None
-               ) -> tuple[RigidSeed, float]:
+class Seeded(NamedTuple):
+    """:func:`seed_stage`'s answer: the rigid seed, the seconds it took, and, when it was
+    scored in a child beside this process (:func:`seed_ahead`), the metrics of its pose
+    (:class:`v2r.metrics.SeedMetrics`, for the outputs; None otherwise)."""
+
+    seed: RigidSeed
+    seconds: float
+    metrics: Optional[object] = None
+
+
+def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity | None = None,
+               score: bool = False) -> Seeded:
     """The first stage of :func:`register`: the rigid seed (from ``init`` when given, else the
-    mode's own search) and the seconds it took."""
+    mode's own search) and the seconds it took; with ``score``, then the metrics of its pose
+    (not counted in the seconds)."""
+    from .threads import one_blas_thread
+
     check_init(settings, init)
     t = time.perf_counter()
-    if init is not None:
-        rs = seed_from(case, init, settings.rigid, refine=True, seed=seed, method="init")
-    elif settings.mode in SEEDS:
-        rs = SEEDS[settings.mode](case, settings, seed)
-    else:
-        rs = rigid_seed(case, settings.rigid, seed)
-    return rs, time.perf_counter() - t
+    with one_blas_thread():  # the same bits whatever the machine (and with register's)
+        if init is not None:
+            rs = seed_from(case, init, settings.rigid, refine=True, seed=seed, method="init")
+        elif settings.mode in SEEDS:
+            rs = SEEDS[settings.mode](case, settings, seed)
+        else:
+            rs = rigid_seed(case, settings.rigid, seed)
+    seconds = time.perf_counter() - t
+    if not score:
+        return Seeded(rs, seconds)
+    from .metrics import seed_metrics
+
+    return Seeded(rs, seconds, seed_metrics(case, rs.transform))
 
 
 def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity | None = None,
-               cores: int = 1, beside: bool = False):
+               cores: int = 1, beside: bool = False, serve=None):
     """:func:`seed_stage` started in a forked child (:mod:`v2r.ahead`) when it can overlap
     with what this process still has to do on a second free core (``cores``: how many are
     free), for a mode that seeds without the network: importing torch (when not imported
     yet), or, with ``beside``, other work the caller does meanwhile (the previous case's
     outputs in a batch). Otherwise it runs here when asked for. Pass its ``result`` as
-    :func:`register`'s ``rigid``: the registration is the same either way."""
+    :func:`register`'s ``rigid``: the registration is the same either way. A child also
+    scores the seed's pose for the outputs (``Seeded.metrics``) once the seed is in: the
+    parent's imports or the other case's work take longer than the seed. serve: what the
+    child then goes on serving (:meth:`v2r.ahead.Ahead.ask`; ``serve(the Seeded, *args)``)."""
     import sys
 
     from . import ahead
 
     imports_ahead = settings.mode in FIT_MODULES and "torch" not in sys.modules
     fork = cores >= 2 and settings.mode not in SEEDS and (beside or imports_ahead)
-    return ahead.start(seed_stage, case, settings, seed, init, fork=fork)
+    score = fork and settings.mode != "rigid"
+    return ahead.start(seed_stage, case, settings, seed, init, score, fork=fork, serve=serve if score else None)
 
 
 # mode -> the modules its fit imports, torch among them, for :func:`import_fit` (the rigid
@@ -369,9 +394,9 @@ def import_fit(settings: PipelineSettings) -> None:
 def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init) -> Registration:
     timings: dict[str, float] = {}
     if rigid is None or settings.mode in SEEDS:
-        rs, timings["rigid_seed"] = seed_stage(case, settings, seed, init)
+        rs, timings["rigid_seed"] = seed_stage(case, settings, seed, init)[:2]
     else:
-        rs, timings["rigid_seed"] = rigid() if callable(rigid) else rigid
+        rs, timings["rigid_seed"] = (rigid() if callable(rigid) else rigid)[:2]
     if progress:
         progress("rigid seed", timings["rigid_seed"])
     rigid_vertices = rs.transform.apply(case.preop.vertices)

@@ -17,7 +17,8 @@ import numpy as np
 from .atomic import atomic_dir
 from .case import write_mesh
 from .jsonio import json_safe, write_json
-from .metrics import evaluate, reference_metrics
+from .metrics import SeedMetrics, evaluate, reference_metrics, vertices_digest
+from .metrics import seed_metrics as score_seed
 from .outdir import check_location, check_not_an_input, check_replaceable, claim
 from .raycast import raycast_mesh
 
@@ -75,13 +76,22 @@ def versions() -> dict:
     return out
 
 
-def result_dict(case, registration, settings, seed: int) -> dict:
-    """The content of result.json (JSON-ready)."""
+def result_dict(case, registration, settings, seed: int, seed_metrics: SeedMetrics | None = None,
+                metrics: dict | None = None) -> dict:
+    """The content of result.json (JSON-ready). seed_metrics: the rigid seed's pose scored
+    ahead (:func:`v2r.metrics.seed_metrics`), used when it scored this registration's
+    rigid vertices. metrics: :func:`v2r.metrics.evaluate` of the registration, when already
+    computed (:func:`figures`)."""
     from .pipeline import settings_to_dict
 
     r = registration
-    reference = reference_metrics(case) if case.gt is not None else None
-    metrics = evaluate(case, r.warped_vertices, r.transform, reference)
+    if seed_metrics is not None and seed_metrics.digest != vertices_digest(r.rigid_vertices):
+        seed_metrics = None
+    reference = None if seed_metrics is None else seed_metrics.reference
+    if seed_metrics is None and case.gt is not None and (metrics is None or r.mode != "rigid"):
+        reference = reference_metrics(case)
+    if metrics is None:
+        metrics = evaluate(case, r.warped_vertices, r.transform, reference)
     out = {
         "format": RESULT_FORMAT,
         "case": str(case.path) if case.path is not None else case.name,
@@ -107,9 +117,24 @@ def result_dict(case, registration, settings, seed: int) -> dict:
         out["gt"] = {k: v for k, v in metrics.items()
                      if k not in ("dice_per_view", "dice") and not k.startswith(("chamfer", "l3d"))}
     if r.mode != "rigid":
-        rm = evaluate(case, r.rigid_vertices, r.seed_transform or r.transform, reference)
+        rm = seed_metrics.rigid if seed_metrics is not None else \
+            evaluate(case, r.rigid_vertices, r.seed_transform or r.transform, reference)
         out["rigid_metrics"] = {k: v for k, v in rm.items() if not k.startswith("gt_dice")}
     return json_safe(out)
+
+
+def figures(case, warped: np.ndarray, transform, seed_metrics: SeedMetrics | None = None
+            ) -> tuple[dict, list[bytes]]:
+    """The outputs' ray-cast half: :func:`v2r.metrics.evaluate` of the registered liver
+    (warped: (V, 3) world, mm; transform: its similarity) and the PNG of each view's overlay.
+    seed_metrics: the seed's scores, whose reference figures it reuses. ``v2r register`` has
+    the seed's forked child serve it (:meth:`v2r.ahead.Ahead.ask`): that child holds Open3D
+    and the reference already, and this process writes the volume files meanwhile."""
+    reference = seed_metrics.reference if seed_metrics is not None else \
+        reference_metrics(case) if case.gt is not None else None
+    metrics = evaluate(case, warped, transform, reference)
+    faces = np.asarray(case.preop.faces)
+    return metrics, [png_bytes(overlay(view, warped, faces, d)) for view, d in zip(case.views, metrics["dice_per_view"])]
 
 
 # Every file of a result folder: frame, units, content (result.json's "files", the README).
@@ -135,43 +160,89 @@ OUTPUT_FILES = {
 
 
 def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, overwrite: bool = False,
-                  progress=None, plotlyjs: str = "inline", fork: bool = False) -> dict:
+                  progress=None, plotlyjs: str = "inline", fork: bool = False,
+                  seed_metrics: SeedMetrics | None = None, figures_from=None) -> dict:
     """Write every output (``OUTPUT_FILES``) to ``out_dir`` atomically.
 
     Returns the result dictionary. See :func:`check_out_dir` for when a folder is replaced.
     plotlyjs: "inline" (a self-contained report.html) or the relative path of a shared
     plotly.min.js (the many reports of a benchmark). fork: a cold patient's volume mesh may
     be built in a forked child beside the metrics (``v2r register``; not inside the workers
-    of a benchmark's pool or Ray, whose processes are not ours to fork).
+    of a benchmark's pool or Ray, whose processes are not ours to fork). seed_metrics: the
+    rigid seed's pose scored ahead (:func:`result_dict`). figures_from: the seed's
+    :class:`v2r.ahead.Ahead`, serving :func:`figures` (its ray casts and overlays) while the
+    volume files are written here; None: they are computed here.
     """
     import time
 
-    from .deformation import OUTSIDE_WARN_MM, VolumeDeformation, volume_mesh_ahead
+    from .deformation import VolumeDeformation, volume_mesh_ahead
     from .exports import write_itk_transform, write_transform_txt, write_vtp
     from .html_report import write_report
 
     out_dir = Path(out_dir)
     check_out_dir(out_dir, case.path, overwrite)
     t = time.perf_counter()
+    r = registration
+    asked = figures_from.ask(r.warped_vertices, r.transform) if figures_from is not None else None
     faces = np.asarray(case.preop.faces)
     vertices = np.asarray(case.preop.vertices, dtype=np.float64)
     tetgen = volume_mesh_ahead(vertices, faces) if fork else None  # a cold patient's TetGen beside the metrics
     from . import cache
 
     with tetgen or contextlib.nullcontext():
-        result = result_dict(case, registration, settings, seed)
+        if asked is None:
+            if seed_metrics is None and r.mode != "rigid" and r.seed_transform is not None:
+                seed_metrics = score_seed(case, r.seed_transform)  # its reference serves both poses
+            metrics, overlays = figures(case, r.warped_vertices, r.transform, seed_metrics)
         with cache.recording() as record:  # its tet mesh comes from the patient cache too
             if tetgen is not None:
                 tetgen.result()
-            volume = VolumeDeformation.build(vertices, faces, registration.transform, registration.displacement_at)
+            volume = VolumeDeformation.build(vertices, faces, r.transform, r.displacement_at)
+    surface = volume.warp(vertices)
+    norm = np.linalg.norm(surface.displacement, axis=1)
+    with atomic_dir(out_dir, overwrite=True) as tmp:
+        write_mesh(tmp / "warped.ply", r.warped_vertices, faces)
+        write_mesh(tmp / "rigid.ply", r.rigid_vertices, faces)
+        write_vtp(tmp / "warped.vtp", r.warped_vertices, faces,
+                  {"displacement_mm": surface.displacement, "displacement_magnitude_mm": norm})
+        volume.save(tmp / "deformation.npz")
+        volume.write_vtu(tmp / "deformation.vtu")
+        write_transform_txt(tmp / "transform.txt", r.transform)
+        write_itk_transform(tmp / "transform.tfm", r.transform)
+        if asked is not None:
+            metrics, overlays = asked.result()
+        result = result_dict(case, r, settings, seed, seed_metrics, metrics)
+        if asked is not None:
+            result["extra"]["outputs_ray_casts"] = "the seed's child" if asked.served == "child" else \
+                "here (the seed's child was gone)"
+        _volume_entries(result, case, r, volume, surface, record)
+        # encoded once: the same bytes are the file and report.html's embedded image
+        for k, png in enumerate(overlays):
+            (tmp / f"overlay_view{k}.png").write_bytes(png)
+        curve = r.extra.get("tto", {}).get("loss_curve")
+        if curve:
+            plot_loss(tmp / "loss.png", curve, f"{case.path or case.name} - pipeline {r.pipeline}")
+        result["timings_s"]["outputs"] = time.perf_counter() - t
+        result = json_safe(result)
+        write_report(tmp / "report.html", case, r, result, overlays, norm, result["files"], plotlyjs)
+        write_json(tmp / "result.json", result)
+    if progress:
+        progress("outputs", result["timings_s"]["outputs"])
+    return result
+
+
+def _volume_entries(result: dict, case, registration, volume, surface, record: dict) -> None:
+    """result.json's entries of the files written from the volume deformation (in place):
+    the cache's statuses of its tet mesh, a warning where it disagrees with warped.ply,
+    ``deformation``, ``files`` and ``transform_files``."""
+    from .deformation import OUTSIDE_WARN_MM
+
     if isinstance(result.get("extra", {}).get("cache"), dict):
         result["extra"]["cache"]["items"] = {**result["extra"]["cache"].get("items", {}), **record}
-    surface = volume.warp(vertices)
     gap = float(np.linalg.norm(surface.points - registration.warped_vertices, axis=1).max())
     if gap > OUTSIDE_WARN_MM:
         result["warnings"].append(f"deformation.npz maps the preop vertices up to {gap:.3f} mm away from "
                                   "warped.ply (the mode's displacement_at disagrees with its warped vertices)")
-    norm = np.linalg.norm(surface.displacement, axis=1)
     result["deformation"] = {
         "file": "deformation.npz", "format": "v2r-deformation/1", "volume_mesh": "deformation.vtu",
         "convention": "x_world = s R (x + Δ(x)) + t with (s, R, t) = transform; Δ in the preop frame, mm, "
@@ -193,30 +264,6 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
         "transform.tfm": "ITK AffineTransform_double_3_3 of world -> preop (fixed = world, moving = preop: "
                          "ITK's resampling direction); coordinates as in the files, which ITK and 3D Slicer "
                          "read as LPS"}
-    with atomic_dir(out_dir, overwrite=True) as tmp:
-        write_mesh(tmp / "warped.ply", registration.warped_vertices, faces)
-        write_mesh(tmp / "rigid.ply", registration.rigid_vertices, faces)
-        write_vtp(tmp / "warped.vtp", registration.warped_vertices, faces,
-                  {"displacement_mm": surface.displacement, "displacement_magnitude_mm": norm})
-        volume.save(tmp / "deformation.npz")
-        volume.write_vtu(tmp / "deformation.vtu")
-        write_transform_txt(tmp / "transform.txt", registration.transform)
-        write_itk_transform(tmp / "transform.tfm", registration.transform)
-        # encoded once: the same bytes are the file and report.html's embedded image
-        overlays = [png_bytes(overlay(view, registration.warped_vertices, faces, d))
-                    for view, d in zip(case.views, result["dice_per_view"])]
-        for k, png in enumerate(overlays):
-            (tmp / f"overlay_view{k}.png").write_bytes(png)
-        curve = registration.extra.get("tto", {}).get("loss_curve")
-        if curve:
-            plot_loss(tmp / "loss.png", curve, f"{case.path or case.name} - pipeline {registration.pipeline}")
-        result["timings_s"]["outputs"] = time.perf_counter() - t
-        result = json_safe(result)
-        write_report(tmp / "report.html", case, registration, result, overlays, norm, files, plotlyjs)
-        write_json(tmp / "result.json", result)
-    if progress:
-        progress("outputs", result["timings_s"]["outputs"])
-    return result
 
 
 # ---------------------------------------------------------------- plots

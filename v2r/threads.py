@@ -103,6 +103,19 @@ class torch_threads:
         _workers = self.before[1]
 
 
+def one_blas_thread():
+    """``with one_blas_thread():`` numpy's and scipy's BLAS (OpenBLAS) pools on one thread.
+
+    Those pools are sized to the machine's cores, so their last bits depended on it, and
+    they ran beside torch's pool and the seed's child. The registration's numpy work is small
+    (k-d trees, sparse solves and 3 x 3 algebra): ``v2r register`` of the shipped case on the
+    2-core machine, six alternating runs each, took 4.57 s median with one BLAS thread
+    against 4.83 s with two (the TTO stage 0.78 against 0.86 s)."""
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(1, user_api="blas")
+
+
 def spread(fn, items) -> list:
     """``[fn(x) for x in items]``, the calls spread over :func:`workers` Python threads.
 

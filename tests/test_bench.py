@@ -69,3 +69,23 @@ def test_bench_cli(small_case_dir, tmp_path):
     assert "| rigid | 1 |" in res.output and (tmp_path / "b" / "bench.md").exists()
     res = CliRunner().invoke(app, ["bench", str(small_case_dir), "--pipeline", "nope", "--out", str(tmp_path / "c")])
     assert res.exit_code == 2 and "nope" in res.output and not (tmp_path / "c").exists()
+
+
+def test_a_bench_row_scores_the_registration_register_gives(small_case_dir, small_case, tmp_path):
+    """A bench row scores exactly the registration ``register`` returns for the case with one
+    torch thread: the bench's shared seed is computed as ``register``'s first stage computes
+    it (under the same one-BLAS-thread rule)."""
+    from v2r.pipeline import register
+    from v2r.threads import torch_threads
+
+    cases = tmp_path / "cases"
+    shutil.copytree(small_case_dir, cases / "a")
+    tiny = tmp_path / "tiny.toml"
+    tiny.write_text('base = "tto"\n[tto]\nmax_points = 800\nobs_points = 300\nresolution = 64\n'
+                    "warmup_iters = 2\niters = 4\n")
+    settings = load_pipeline(str(tiny))
+    row = run_bench(find_cases(cases), [settings], threads=1)[0]
+    with torch_threads(1):
+        reg = register(small_case, settings, 0)
+    m = evaluate(small_case, reg.warped_vertices, reg.transform)
+    assert row["tre_mean_mm"] == m["tre_mean_mm"] and row["rre_deg"] == m["rre_deg"]

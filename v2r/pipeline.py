@@ -19,7 +19,7 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, NamedTuple, Optional
+from typing import TYPE_CHECKING, Callable, NamedTuple, Optional
 
 import numpy as np
 
@@ -34,6 +34,9 @@ from .resources import shipped_dir
 from .settings_check import read_toml, section_from_dict
 from .tto import TTOSettings
 from .tto.start import choose_start  # noqa: F401  (the TTO start; also v2r.pipeline.choose_start)
+
+if TYPE_CHECKING:
+    from .metrics import SeedMetrics
 
 PIPELINES_DIR = shipped_dir("pipelines")
 
@@ -329,7 +332,7 @@ class Seeded(NamedTuple):
 
     seed: RigidSeed
     seconds: float
-    metrics: Optional[object] = None
+    metrics: Optional[SeedMetrics] = None
 
 
 def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity | None = None,

@@ -156,29 +156,32 @@ class Ahead:
 
     def close(self) -> None:
         """Let the child go (a serving child ends when its requests end) and reap it."""
-        if self.pid is not None:
-            for f in (self.requests, self.replies):
-                if f is not None:
-                    f.close()
-            self.requests = self.replies = None
-            os.waitpid(self.pid, 0)
-            self.pid = None
+        self._end(kill=False)
 
     def cancel(self) -> None:
-        if self.pid is not None:
+        """Kill the child, if any, and reap it."""
+        self._end(kill=True)
+
+    def _end(self, kill: bool) -> None:
+        if self.pid is None:
+            return
+        if kill:
             try:
                 os.kill(self.pid, signal.SIGKILL)
-                os.waitpid(self.pid, 0)
             except OSError:
                 pass
-            for f in (self.requests, self.replies):
-                if f is not None:
-                    try:
-                        f.close()
-                    except OSError:  # a request left half-written in the pipe
-                        pass
-            self.requests = self.replies = None
-            self.pid = None
+        for f in (self.requests, self.replies):
+            if f is not None:
+                try:
+                    f.close()
+                except OSError:  # a request left half-written in the pipe
+                    pass
+        self.requests = self.replies = None
+        try:
+            os.waitpid(self.pid, 0)
+        except ChildProcessError:  # reaped already
+            pass
+        self.pid = None
 
     def __enter__(self) -> "Ahead":
         return self

@@ -130,7 +130,6 @@ def bench_case(job: BenchJob) -> list[dict]:
     from .pipeline import SEEDS, register
     from .rigid import rigid_seed
     from .rigid.seed import seed_from
-    from .threads import one_blas_thread
 
     torch.set_num_threads(job.threads)
     case = load_case(job.case_dir)
@@ -146,14 +145,13 @@ def bench_case(job: BenchJob) -> list[dict]:
             own_seed = settings.mode in SEEDS
             if not own_seed and settings.rigid not in seeds:
                 t = time.perf_counter()
-                if job.init == "truth" and case.gt is None:
-                    raise InputError(case.path, "--init truth needs gt/transform.json")
-                with one_blas_thread():  # as pipeline.seed_stage: the bits of `v2r register`'s seed
-                    if job.init == "truth":
-                        s0 = seed_from(case, case.gt.transform, settings.rigid, refine=False, seed=job.seed,
-                                       method="truth")
-                    else:
-                        s0 = rigid_seed(case, settings.rigid, job.seed)
+                if job.init == "truth":
+                    if case.gt is None:
+                        raise InputError(case.path, "--init truth needs gt/transform.json")
+                    s0 = seed_from(case, case.gt.transform, settings.rigid, refine=False, seed=job.seed,
+                                   method="truth")
+                else:
+                    s0 = rigid_seed(case, settings.rigid, job.seed)
                 seeds[settings.rigid] = (s0, time.perf_counter() - t)
             shared = None if own_seed else seeds[settings.rigid]
             t = time.perf_counter()

@@ -340,17 +340,14 @@ def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     """The first stage of :func:`register`: the rigid seed (from ``init`` when given, else the
     mode's own search) and the seconds it took; with ``score``, then the metrics of its pose
     (not counted in the seconds)."""
-    from .threads import one_blas_thread
-
     check_init(settings, init)
     t = time.perf_counter()
-    with one_blas_thread():  # the same bits whatever the machine (and with register's)
-        if init is not None:
-            rs = seed_from(case, init, settings.rigid, refine=True, seed=seed, method="init")
-        elif settings.mode in SEEDS:
-            rs = SEEDS[settings.mode](case, settings, seed)
-        else:
-            rs = rigid_seed(case, settings.rigid, seed)
+    if init is not None:
+        rs = seed_from(case, init, settings.rigid, refine=True, seed=seed, method="init")
+    elif settings.mode in SEEDS:
+        rs = SEEDS[settings.mode](case, settings, seed)
+    else:
+        rs = rigid_seed(case, settings.rigid, seed)
     seconds = time.perf_counter() - t
     if not score:
         return Seeded(rs, seconds)

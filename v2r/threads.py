@@ -13,6 +13,7 @@ just ended (the previous case of a benchmark run).
 from __future__ import annotations
 
 import contextvars
+import functools
 import os
 import sys
 import time
@@ -114,6 +115,17 @@ def one_blas_thread():
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(1, user_api="blas")
+
+
+def on_one_blas_thread(fn):
+    """``fn``, each call run inside :func:`one_blas_thread` (the rigid seed's entry points,
+    so their bits are the same wherever they are called from: a fit, its forked child, the
+    benchmark)."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with one_blas_thread():
+            return fn(*args, **kwargs)
+    return wrapper
 
 
 def spread(fn, items) -> list:

@@ -16,6 +16,7 @@ import numpy as np
 from ..cache import Kind, fetch_random
 from ..mesh import outward_vertex_normals
 from ..metrics import mean_known
+from ..threads import on_one_blas_thread
 from ..transform import Similarity
 from .features import (FeatureCloud, merge_views, model_features, observation_features, statistical_inliers,
                        voxel_downsample)
@@ -453,6 +454,7 @@ def _setup(case, s: RigidSettings, rng: np.random.Generator):
     return model, voxel, obs, _Judge(case, model, obs[0], voxel, s)
 
 
+@on_one_blas_thread
 def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
                matches: ExternalMatches | None = None) -> RigidSeed:
     """Register the preop liver rigidly (similarity, bounded scale) to the case's observations.
@@ -545,6 +547,7 @@ def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(
     return out
 
 
+@on_one_blas_thread
 def seed_from(case, transform: Similarity, settings: RigidSettings = RigidSettings(), refine: bool = True,
               seed: int = 0, method: str = "given") -> RigidSeed:
     """A rigid seed at a given pose (``v2r register --init``, ``v2r bench --init truth``),

@@ -11,7 +11,8 @@ pose's and the cases worse than it by more than 0.5 mm; from the seed, the same 
 seed on the cases whose seed is sound (RRE < 10°), the gross seed failures repaired (final
 RRE < 10°) and, of those not repaired, how many are flagged low-confidence; and the mean TRE
 over all cases against the aim (halfway from the true pose's TRE to the normal-only
-information bound). Lengths in mm.
+information bound), and both from-seed means against the same bound with the pose fitted too
+(``bound_posefree_normal``, the floor for a fit that starts from no pose). Lengths in mm.
 """
 
 from __future__ import annotations
@@ -55,15 +56,19 @@ def report(truth_dir: Path, seed_dir: Path) -> str:
     t_true = mean(truth_pose[c]["tre_mean_mm"] for c in cases)
     b_norm = mean(bounds[c]["bound_normal_tre_mean_mm"] for c in cases if c in bounds)
     aim = 0.5 * (t_true + b_norm)
+    # the same bound with the pose fitted too: the floor from no pose (v2r.bounds)
+    free = {c: bounds[c].get("bound_posefree_normal_tre_mean_mm") for c in cases if c in bounds}
+    b_free, b_free_sound = mean(free.get(c) for c in cases), mean(free.get(c) for c in sound)
     out = [f"{len(cases)} cases ({len(sound)} with a sound seed, {len(gross)} gross seed failures: "
            f"{', '.join(gross) or 'none'}). True rigid pose: surface TRE {t_true:.2f} mm, targets "
            f"{mean(target(truth_pose[c]) for c in cases):.2f} mm; seed (sound cases) "
-           f"{mean(seed[c]['tre_mean_mm'] for c in sound):.2f} mm; normal-only bound {b_norm:.2f} mm; "
+           f"{mean(seed[c]['tre_mean_mm'] for c in sound):.2f} mm; normal-only bound {b_norm:.2f} mm at the true pose, "
+           f"{b_free:.2f} mm with the pose free ({b_free_sound:.2f} mm on the sound cases); "
            f"aim (halfway) {aim:.2f} mm.", "",
            "| pipeline | from truth: TRE | / true pose | targets / true pose | worse > 0.5 mm | from seed (sound): TRE "
            "| / seed | targets / seed | worse > 0.5 mm | gross repaired | unrepaired flagged | all cases: TRE | "
-           "targets | vs aim |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "targets | vs aim | sound vs pose-free bound | all vs pose-free bound |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in pipelines:
         ft, fs = by(tr, p), by(sd, p)
         ct = [c for c in cases if c in ft]
@@ -83,7 +88,7 @@ def report(truth_dir: Path, seed_dir: Path) -> str:
         tga = mean(target(fs[c]) for c in cases if c in fs)
         out.append(f"| {p} | {tt:.2f} | {ratio_t:.3f} | {tgt_t:.3f} | {worse_t}/{len(ct)} | {ts:.2f} | {ratio_s:.3f} | "
                    f"{tgt_s:.3f} | {worse_s}/{len(cs)} | {len(repaired)}/{len(gross)} | {flagged}/{len(unrepaired)} | "
-                   f"{ta:.2f} | {tga:.2f} | {ta - aim:+.2f} |")
+                   f"{ta:.2f} | {tga:.2f} | {ta - aim:+.2f} | {ts - b_free_sound:+.2f} | {ta - b_free:+.2f} |")
     return "\n".join(out) + "\n"
 
 

@@ -55,7 +55,8 @@ def test_run_bench_rows_summary_and_tables(small_case_dir, tmp_path):
     assert by["cpd"]["tre_ratio_to_rigid"] == pytest.approx(rows[1]["tre_mean_mm"] / rows[0]["tre_mean_mm"])
     assert "bound_normal_tre_mean_mm_mean" in by["bound"]
     md = markdown(summary, rows)
-    assert "| cpd |" in md and "Information bounds" in md and "TRE / rigid" in md
+    assert "| cpd |" in md and "Information bounds" in md and "TRE / rigid" in md and "pose free |" in md
+    assert "bound_posefree_normal_tre_mean_mm_mean" in by["bound"]
     out = write_tables(tmp_path / "out", rows, summary, "# header")
     assert (out / "bench.md").read_text().startswith("# header")
     with open(out / "bench.csv") as f:

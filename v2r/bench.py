@@ -247,7 +247,7 @@ def summarize(rows: list[dict], reference: str | None = "rigid") -> list[dict]:
         s = {"pipeline": "bound", "cases": len(b)}
         for k in b[0]:
             if k.startswith("bound_"):
-                s[f"{k}_mean"] = float(np.mean([r[k] for r in b]))
+                s[f"{k}_mean"] = float(np.mean([r.get(k, np.nan) for r in b]))
         out.append(s)
     return out
 
@@ -281,7 +281,12 @@ def markdown(summary: list[dict], rows: list[dict]) -> str:
                       "elastically at the true pose): full 3-D TRE "
                       f"{f(b.get('bound_full_tre_mean_mm_mean'))} mm (unseen {f(b.get('bound_full_tre_unseen_mean_mm_mean'))}), "
                       f"normal-only {f(b.get('bound_normal_tre_mean_mm_mean'))} mm "
-                      f"(unseen {f(b.get('bound_normal_tre_unseen_mean_mm_mean'))})."]
+                      f"(unseen {f(b.get('bound_normal_tre_unseen_mean_mm_mean'))}). With the pose fitted too, "
+                      "from the seen part's own rigid fit (what a method that starts from no pose can reach): "
+                      f"full 3-D {f(b.get('bound_posefree_full_tre_mean_mm_mean'))} mm "
+                      f"(RRE {f(b.get('bound_posefree_full_rre_deg_mean'))}°), "
+                      f"normal-only {f(b.get('bound_posefree_normal_tre_mean_mm_mean'))} mm "
+                      f"(RRE {f(b.get('bound_posefree_normal_rre_deg_mean'))}°)."]
     lines += ["", "| case | deform | pipeline | Dice | gt Dice | TRE mm | seen | unseen | targets | RRE ° | RTE centre mm "
                   "| s | low conf. |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -290,6 +295,11 @@ def markdown(summary: list[dict], rows: list[dict]) -> str:
             lines.append(f"| {r['case']} | {r['deform']} | bound full / normal | | | "
                          f"{f(r['bound_full_tre_mean_mm'])} / {f(r['bound_normal_tre_mean_mm'])} | | "
                          f"{f(r['bound_full_tre_unseen_mean_mm'])} / {f(r['bound_normal_tre_unseen_mean_mm'])} | | | | | |")
+            lines.append(f"| {r['case']} | {r['deform']} | bound full / normal, pose free | | | "
+                         f"{f(r.get('bound_posefree_full_tre_mean_mm'))} / {f(r.get('bound_posefree_normal_tre_mean_mm'))} | | "
+                         f"{f(r.get('bound_posefree_full_tre_unseen_mean_mm'))} / "
+                         f"{f(r.get('bound_posefree_normal_tre_unseen_mean_mm'))} | | "
+                         f"{f(r.get('bound_posefree_full_rre_deg'))} / {f(r.get('bound_posefree_normal_rre_deg'))} | | | |")
             continue
         lines.append(f"| {r['case']} | {r['deform']} | {r['pipeline']} | {f(r.get('dice'), 3)} | {f(r.get('gt_dice'), 3)} | "
                      f"{f(r.get('tre_mean_mm'))} | {f(r.get('tre_seen_mean_mm'))} | {f(r.get('tre_unseen_mean_mm'))} | "

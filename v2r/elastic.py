@@ -22,6 +22,7 @@ displacements through :func:`remove_rigid_modes` before (or while) penalising th
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -502,17 +503,19 @@ def elastic_solve(model: ElasticModel, vertex_ids, values, directions=None, weig
         raise ValueError(f"normal constraints need values (m,) and directions (m, 3), m = {len(ids)}")
     if len(ids) == 0:
         return np.zeros((model.n_nodes, 3))
+    rhs = vals.reshape(-1)
+    if not hard:
+        return soft_solver(model, ids, directions, weight, rigid_free).solve(rhs)
     k = model.stiffness
     n3 = k.shape[0]
     k0 = float(k.diagonal().mean())
     kr = (k + RIDGE * k0 * sp.identity(n3, format="csr")).tocsr()
     c = _constraint_rows(model, ids, directions)
-    rhs = vals.reshape(-1)
     g = rigid_rows(model) if rigid_free else None
-    if hard and (len(np.unique(ids)) != len(ids) or (model.surface_nodes[ids] < 0).any()):
+    if len(np.unique(ids)) != len(ids) or (model.surface_nodes[ids] < 0).any():
         raise ValueError("hard constraints need distinct vertices that are nodes of the model; "
                          "use soft constraints (hard=False) on a decimated model")
-    if hard and directions is None:
+    if directions is None:
         # Dirichlet: eliminate the known DOFs, a smaller SPD system.
         fixed = (3 * model.surface_nodes[ids][:, None] + np.arange(3)).reshape(-1)
         free = np.setdiff1d(np.arange(n3), fixed)
@@ -521,16 +524,45 @@ def elastic_solve(model: ElasticModel, vertex_ids, values, directions=None, weig
         a = kr[free][:, free].tocsc()
         b = -(kr[free][:, fixed] @ rhs)
         u[free] = solve_spd(a, b) if g is None else solve_spd(a, b, g[:, free], -(g[:, fixed] @ rhs))
-    elif hard:
+    else:
         rows, d = (c, rhs) if g is None else (sp.vstack([c, g]), np.concatenate([rhs, np.zeros(6)]))
         u = _kkt(kr, np.zeros(n3), rows, d)
-    else:
-        w = np.broadcast_to(np.asarray(weight, dtype=np.float64), (len(ids),))
-        w_rows = np.repeat(w, 3) if directions is None else w
-        a = (kr + c.T @ sp.diags(w_rows * k0) @ c).tocsc()
-        b = c.T @ (w_rows * k0 * rhs)
-        u = solve_spd(a, b) if g is None else solve_spd(a, b, g, np.zeros(6))
     return np.asarray(u).reshape(-1, 3)
+
+
+class SoftSolver(NamedTuple):
+    """:func:`elastic_solve`'s soft problem factorised once, for many right-hand sides.
+
+    solve: values (3m,) vertex-major or (m,) along the directions, mm (or (·, k) for k at
+    once) -> node displacements (n, 3) mm (or (k, n, 3)). rows: C (3m or m, 3n), the
+    constrained quantities of u_flat. stiffness: (3m or m,) the constraints' springs,
+    weight × k0; the force left at the constraints is ``stiffness * (values − rows @ u)``.
+    """
+
+    solve: Callable
+    rows: sp.csr_matrix
+    stiffness: np.ndarray
+
+
+def soft_solver(model: ElasticModel, vertex_ids, directions=None, weight=100.0, rigid_free: bool = False) -> SoftSolver:
+    """The factorised soft problem of :func:`elastic_solve` for vertex_ids (m,) and, for
+    normal-only constraints, their directions (m, 3) unit (see there for the rest)."""
+    ids = np.asarray(vertex_ids, dtype=np.int64).reshape(-1)
+    k = model.stiffness
+    n3 = k.shape[0]
+    k0 = float(k.diagonal().mean())
+    kr = (k + RIDGE * k0 * sp.identity(n3, format="csr")).tocsr()
+    c = _constraint_rows(model, ids, directions)
+    w = np.broadcast_to(np.asarray(weight, dtype=np.float64), (len(ids),))
+    w_rows = (np.repeat(w, 3) if directions is None else w) * k0
+    factor = spd_solver((kr + c.T @ sp.diags(w_rows) @ c).tocsc(), rigid_rows(model) if rigid_free else None)
+    d = np.zeros(6) if rigid_free else None
+
+    def solve(values: np.ndarray) -> np.ndarray:
+        v = np.asarray(values, dtype=np.float64)
+        u = factor(c.T @ (w_rows[:, None] * v if v.ndim == 2 else w_rows * v), d)
+        return u.reshape(-1, 3) if v.ndim == 1 else u.T.reshape(v.shape[1], -1, 3)
+    return SoftSolver(solve, c, w_rows)
 
 
 def extrapolate_nodes(model: ElasticModel, vertex_ids, displacements, weight=100.0, hard: bool = False,

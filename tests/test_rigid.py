@@ -299,3 +299,24 @@ def test_a_doubtful_seed_is_searched_again(clean_case):
     assert rigid_errors(retried.transform, clean_case.gt.transform)["rre_deg"] < 0.2
     good = rigid_seed(clean_case, RigidSettings(), seed=0)
     assert not good.low_confidence and "retry" not in good.timings
+
+
+def test_metric_pose_drops_the_scale_keeping_the_seen_part_on_the_data(small_case):
+    from v2r.metrics import seen_vertices
+    from v2r.rigid.seed import metric_pose
+
+    x = np.asarray(small_case.preop.vertices, dtype=np.float64)
+    truth = small_case.gt.transform
+    seen = seen_vertices(truth.apply(x), np.asarray(small_case.preop.faces), small_case.views)
+    c_seen = x[seen].mean(0)
+    # a seed that fitted the seen patch with a 10 % smaller liver: the patch is on the data
+    shrunk = Similarity(0.9 * truth.scale, truth.rotation, truth.apply(c_seen[None])[0] - 0.9 * truth.scale * truth.rotation @ c_seen)
+    metric = metric_pose(small_case, shrunk)
+    assert metric.scale == 1.0
+    np.testing.assert_allclose(metric.rotation, truth.rotation)
+    moved = np.linalg.norm(metric.apply(x[seen]) - truth.apply(x[seen]), axis=1).mean()
+    c = x.mean(0)  # the whole liver's centroid kept instead: the seen patch leaves the data
+    about_centre = Similarity(1.0, shrunk.rotation, shrunk.apply(c[None])[0] - shrunk.rotation @ c)
+    off = np.linalg.norm(about_centre.apply(x[seen]) - truth.apply(x[seen]), axis=1).mean()
+    assert off > 3.0 and moved < 0.3 * off
+    assert metric_pose(small_case, metric) is metric

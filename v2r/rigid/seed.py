@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..cache import Kind, fetch_random
-from ..mesh import outward_vertex_normals
+from ..mesh import outward_vertex_normals, vertex_areas
 from ..metrics import mean_known
 from ..threads import on_one_blas_thread
 from ..transform import Similarity
@@ -545,6 +545,38 @@ def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(
                for k in (*candidates, *out)):
             out.append(c)
     return out
+
+
+# Observed points farther than this from a posed seed are not on the part of the liver it
+# fitted (a sound seed's residuals are a few mm): instruments in the masks, another organ.
+SEEN_WITHIN_MM = 10.0
+
+
+def metric_pose(case, pose: Similarity) -> Similarity:
+    """``pose`` at scale 1, the part of the liver the views see kept in place (mm).
+
+    The preop liver is metric, and a seed's scale soaks up depth bias and deformation alike.
+    Dropped about the whole liver's centroid, a scale error of 10 % moves the seen patch by a
+    tenth of its distance from that centroid, off the data the seed was fitted to. Dropped about
+    the seen part instead (the posed preop vertices nearest the observed points, within
+    ``SEEN_WITHIN_MM``, their area-weighted centroid; the whole liver's when none is), the
+    patch stays on them.
+    """
+    from scipy.spatial import cKDTree
+
+    if pose.scale == 1.0:
+        return pose
+    x = np.asarray(case.preop.vertices, dtype=np.float64)
+    clouds = [v.points_world for v in case.views if len(v.points)]
+    near = np.zeros(0, np.int64)
+    if clouds:
+        d, j = cKDTree(pose.apply(x)).query(np.concatenate(clouds))
+        near = np.unique(j[d < SEEN_WITHIN_MM])
+    # area-weighted: the patch's centre on the surface, whatever the mesh's vertex density
+    w = vertex_areas(case.preop)
+    keep = near if len(near) else np.arange(len(x))
+    c = np.average(x[keep], axis=0, weights=w[keep])
+    return Similarity(1.0, pose.rotation, pose.apply(c[None])[0] - pose.rotation @ c)
 
 
 @on_one_blas_thread

@@ -197,7 +197,7 @@ class Problem:
     (``refine``), :class:`DepthCalibration` (``depth``) and :class:`Deformation` (``deform``).
     :meth:`loss` is the objective; :meth:`warped` and :meth:`displacement_at` read the
     result out. ``seed_transform`` is the pose the refinement is relative to (with
-    ``depth_scale = "absolute"`` the seed's scale is dropped about the posed centroid).
+    ``depth_scale = "absolute"`` the seed's scale is dropped about the part the views see).
     initial_displacement: None, or a function (N, 3) preop mm -> (N, 3) Δ₀ mm that the
     deformation adds to (the amortized network's field).
     """
@@ -238,12 +238,12 @@ class Problem:
         self.normals0 = sample_normals(verts_np, faces_np, bary)
 
         if s.depth_scale == "absolute":
-            # The preop liver is metric: its scale is 1, and the seed's scale (which soaks up
-            # depth bias and deformation alike) is dropped, keeping the posed centroid in place;
-            # the views' depth scales start at 1 (the depth is metric in expectation).
-            c = x_np.mean(0)
-            seed_transform = Similarity(1.0, seed_transform.rotation,
-                                        seed_transform.apply(c[None])[0] - seed_transform.rotation @ c)
+            # The preop liver is metric: the seed's scale is dropped, the seen part kept in place
+            # (rigid.seed.metric_pose); the views' depth scales start at 1 (the depth is metric
+            # in expectation).
+            from ..rigid.seed import metric_pose
+
+            seed_transform = metric_pose(case, seed_transform)
         self.seed_transform = seed_transform
         self.s0 = torch.tensor(seed_transform.scale, dtype=torch.float32)
         self.r0 = torch.as_tensor(seed_transform.rotation, dtype=torch.float32)

@@ -50,8 +50,8 @@ class TTOSettings:
     scale of the data residuals, mm (0 = plain squares). depth_scale: "none"; "relative"
     (a per-view depth scale, mean-free across the views, the liver's similarity scale
     carrying the common part); "absolute" (the preop liver is metric, so its scale is
-    pinned at 1, the seed's scale dropped about the posed centroid, and each view's depth
-    gets its own scale, starting at 1). depth_tilt: a per-view tilt of the depth across the
+    pinned at 1, the seed's scale dropped about the part the views see
+    (``rigid.seed.metric_pose``), and each view's depth gets its own scale, starting at 1). depth_tilt: a per-view tilt of the depth across the
     image too. depth_scale_bound / depth_tilt_bound bound them (fractions of the depth).
     depth_prior_weight: λ of a prior ``mean_v a_v² / depth_prior_sigma²`` on the depth
     scales (a deformation along the line of sight looks like a depth scale; the prior says

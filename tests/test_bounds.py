@@ -29,10 +29,10 @@ def test_the_soft_solver_solves_many_right_hand_sides_as_one_at_a_time(model, li
     rng = np.random.default_rng(0)
     v = rng.normal(size=(3 * len(ids), 4))
     batch = soft.solve(v)
-    assert batch.shape == (4, model.n_nodes, 3)
+    assert batch.shape == (3 * model.n_nodes, 4)
     for k in range(4):
-        np.testing.assert_allclose(batch[k], soft.solve(v[:, k]), atol=1e-9)
-    np.testing.assert_array_equal(soft.solve(v[:, 0]),
+        np.testing.assert_allclose(batch[:, k], soft.solve(v[:, k]), atol=1e-9)
+    np.testing.assert_array_equal(soft.solve(v[:, 0]).reshape(-1, 3),
                                   el.elastic_solve(model, ids, v[:, 0].reshape(-1, 3), weight=1e3, rigid_free=True))
 
 

@@ -73,10 +73,10 @@ def pose_free_fit(model, vertices: np.ndarray, vertex_ids, world: np.ndarray, st
         d = z - x
         return d.reshape(-1) if nrm is None else (d * nrm).sum(1)
 
-    def force(v):  # the solved u and the springs' force left at the constraints: ∂J/∂v
+    def force(v):  # the solved u_flat and the springs' force left at the constraints: ∂J/∂v
         u = soft.solve(v)
-        cu = soft.rows @ (u.reshape(-1) if v.ndim == 1 else u.reshape(u.shape[0], -1).T)
-        return u, soft.stiffness.reshape(-1, *([1] * (v.ndim - 1))) * (v - cu)
+        w = soft.stiffness if v.ndim == 1 else soft.stiffness[:, None]
+        return u, w * (v - soft.rows @ u)
 
     rotation, translation = np.asarray(start.rotation, float), np.asarray(start.translation, float)
     steps = 0
@@ -98,7 +98,7 @@ def pose_free_fit(model, vertices: np.ndarray, vertex_ids, world: np.ndarray, st
     v = values(z)
     u, r = force(v)
     objective = 0.5 * float(v @ r)  # J is quadratic in v: ½ vᵀ H v, H v = ∂J/∂v
-    return PoseFreeFit(Similarity(1.0, rotation, translation), u, objective, steps)
+    return PoseFreeFit(Similarity(1.0, rotation, translation), u.reshape(-1, 3), objective, steps)
 
 
 def information_bounds(case, weight: float = 1e3) -> dict[str, float]:

@@ -505,7 +505,7 @@ def elastic_solve(model: ElasticModel, vertex_ids, values, directions=None, weig
         return np.zeros((model.n_nodes, 3))
     rhs = vals.reshape(-1)
     if not hard:
-        return soft_solver(model, ids, directions, weight, rigid_free).solve(rhs)
+        return soft_solver(model, ids, directions, weight, rigid_free).solve(rhs).reshape(-1, 3)
     k = model.stiffness
     n3 = k.shape[0]
     k0 = float(k.diagonal().mean())
@@ -533,10 +533,10 @@ def elastic_solve(model: ElasticModel, vertex_ids, values, directions=None, weig
 class SoftSolver(NamedTuple):
     """:func:`elastic_solve`'s soft problem factorised once, for many right-hand sides.
 
-    solve: values (3m,) vertex-major or (m,) along the directions, mm (or (·, k) for k at
-    once) -> node displacements (n, 3) mm (or (k, n, 3)). rows: C (3m or m, 3n), the
-    constrained quantities of u_flat. stiffness: (3m or m,) the constraints' springs,
-    weight × k0; the force left at the constraints is ``stiffness * (values − rows @ u)``.
+    solve: values (3m,) vertex-major or (m,) along the directions, mm (or (·, k), k at once)
+    -> node displacements u_flat (3n,) node-major, mm (or (3n, k)). rows: C (3m or m, 3n),
+    the constrained quantities of u_flat. stiffness: (3m or m,) the constraints' springs,
+    weight × k0; the force left at the constraints is ``stiffness * (values − rows @ u_flat)``.
     """
 
     solve: Callable
@@ -560,8 +560,7 @@ def soft_solver(model: ElasticModel, vertex_ids, directions=None, weight=100.0, 
 
     def solve(values: np.ndarray) -> np.ndarray:
         v = np.asarray(values, dtype=np.float64)
-        u = factor(c.T @ (w_rows[:, None] * v if v.ndim == 2 else w_rows * v), d)
-        return u.reshape(-1, 3) if v.ndim == 1 else u.T.reshape(v.shape[1], -1, 3)
+        return factor(c.T @ (w_rows[:, None] * v if v.ndim == 2 else w_rows * v), d)
     return SoftSolver(solve, c, w_rows)
 
 

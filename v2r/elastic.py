@@ -383,6 +383,14 @@ def remove_rigid_modes(u_nodes, nodes, weights=None):
 RIDGE = 1e-9
 
 
+def regularised_stiffness(model: ElasticModel) -> tuple[sp.csr_matrix, float]:
+    """(K + RIDGE k0 I, k0): the stiffness every solve factorises, and k0, a typical node's
+    own stiffness (the mean of K's diagonal, mN/mm), the unit of the constraints' springs."""
+    k = model.stiffness
+    k0 = float(k.diagonal().mean())
+    return (k + RIDGE * k0 * sp.identity(k.shape[0], format="csr")).tocsr(), k0
+
+
 def _constraint_rows(model: ElasticModel, vertex_ids: np.ndarray, directions: np.ndarray | None) -> sp.csr_matrix:
     """C with C @ u_flat = the constrained quantities: (3m, 3n) full, (m, 3n) along directions."""
     p = model.interp[vertex_ids]  # (m, n)
@@ -506,10 +514,8 @@ def elastic_solve(model: ElasticModel, vertex_ids, values, directions=None, weig
     rhs = vals.reshape(-1)
     if not hard:
         return soft_solver(model, ids, directions, weight, rigid_free).solve(rhs).reshape(-1, 3)
-    k = model.stiffness
-    n3 = k.shape[0]
-    k0 = float(k.diagonal().mean())
-    kr = (k + RIDGE * k0 * sp.identity(n3, format="csr")).tocsr()
+    kr, k0 = regularised_stiffness(model)
+    n3 = kr.shape[0]
     c = _constraint_rows(model, ids, directions)
     g = rigid_rows(model) if rigid_free else None
     if len(np.unique(ids)) != len(ids) or (model.surface_nodes[ids] < 0).any():
@@ -548,10 +554,7 @@ def soft_solver(model: ElasticModel, vertex_ids, directions=None, weight=100.0, 
     """The factorised soft problem of :func:`elastic_solve` for vertex_ids (m,) and, for
     normal-only constraints, their directions (m, 3) unit (see there for the rest)."""
     ids = np.asarray(vertex_ids, dtype=np.int64).reshape(-1)
-    k = model.stiffness
-    n3 = k.shape[0]
-    k0 = float(k.diagonal().mean())
-    kr = (k + RIDGE * k0 * sp.identity(n3, format="csr")).tocsr()
+    kr, k0 = regularised_stiffness(model)
     c = _constraint_rows(model, ids, directions)
     w = np.broadcast_to(np.asarray(weight, dtype=np.float64), (len(ids),))
     w_rows = (np.repeat(w, 3) if directions is None else w) * k0

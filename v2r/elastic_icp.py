@@ -311,8 +311,6 @@ class _Problem:
 
 
 def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Problem:
-    import scipy.sparse as sp
-
     from . import elastic
     from .mesh import outward_vertex_normals
 
@@ -329,11 +327,8 @@ def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Prob
     if s.depth_from == "fit":
         for i, d in enumerate(depth_corrections or ()):
             factors[i] = (d.get("scale", 1.0), d.get("tilt_x", 0.0), d.get("tilt_y", 0.0))
-    n = model.n_nodes
-    k = model.stiffness
-    k0 = float(k.diagonal().mean())
     # the small ridge gives modes nothing observes their least-norm value (elastic.RIDGE)
-    a_const = (k + elastic.RIDGE * k0 * sp.identity(3 * n, format="csr")).tocsr()
+    a_const, k0 = elastic.regularised_stiffness(model)
     return _Problem(model, xs, link, ns, rays, factors, k0, a_const, elastic.rigid_rows(model))
 
 

@@ -27,7 +27,7 @@ from .errors import InputError
 from .amortized.settings import AmortizedSettings
 from .elastic_icp import ElasticICPSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
-from .rigid.seed import metric_pose, seed_from
+from .rigid.seed import seed_from
 from .transform import Similarity
 from .peers import CPDSettings
 from .resources import shipped_dir
@@ -151,9 +151,7 @@ def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, st
         return fit
     from .elastic_icp import elastic_icp
 
-    # a metric fit's prior is centred on the start made metric as the TTO made it (metric_pose)
-    anchor = metric_pose(case, start) if fit.transform.scale == 1.0 else start
-    e = elastic_icp(case, fit.transform, s, depth_corrections, seed, anchor=anchor)
+    e = elastic_icp(case, fit.transform, s, depth_corrections, seed, anchor=start)
     return dataclasses.replace(fit, warped=e.warped, transform=e.transform, displacement_at=e.displacement_at,
                                extra={**fit.extra, "elastic_icp": e.to_json()})
 

@@ -16,6 +16,8 @@ from v2r.metrics import evaluate
 from v2r.peers import CPDSettings, fit_cpd
 from v2r.pipeline import load_pipeline
 
+from conftest import cli_one_line_error
+
 
 @pytest.mark.slow
 def test_cpd_moves_the_posed_liver_onto_the_clouds(small_case):
@@ -90,3 +92,73 @@ def test_a_bench_row_scores_the_registration_register_gives(small_case_dir, smal
         reg = register(small_case, settings, 0)
     m = evaluate(small_case, reg.warped_vertices, reg.transform)
     assert row["tre_mean_mm"] == m["tre_mean_mm"] and row["rre_deg"] == m["rre_deg"]
+
+
+def _mixed_cases(small_case_dir, root, broken=True):
+    """a: with gt/, b: without, c: a broken case.json (between them by name)."""
+    shutil.copytree(small_case_dir, root / "a")
+    shutil.copytree(small_case_dir, root / "d")
+    shutil.rmtree(root / "d" / "gt")
+    if broken:
+        (root / "c").mkdir(parents=True)
+        (root / "c" / "case.json").write_text("{")
+    return root
+
+
+def test_bench_without_gt_and_past_a_broken_case(small_case_dir, tmp_path):
+    """Cases without gt/ get Dice, Chamfer, time and confidence (gt columns n/a, no KeyError
+    in summarize); a broken case is a row with its one-line error, the cases after it run,
+    the tables are written, and the exit status (2: bad input) says that one failed."""
+    cases = _mixed_cases(small_case_dir, tmp_path / "cases")
+    out = tmp_path / "b"
+    res = CliRunner().invoke(app, ["bench", str(cases), "--pipeline", "rigid", "--out", str(out), "--no-reports"])
+    assert res.exit_code == 2, res.output
+    assert "Traceback" not in res.output and "KeyError" not in res.output
+    rows = json.loads((out / "bench.json").read_text())["rows"]
+    assert [r["case"] for r in rows] == ["a", "c", "d"] and [r["status"] for r in rows][1] == "bad input"
+    assert rows[1]["error"].startswith(str(cases / "c" / "case.json")) and "\n" not in rows[1]["error"]
+    assert np.isfinite(rows[0]["tre_mean_mm"]) and "tre_mean_mm" not in rows[2] and 0 < rows[2]["dice"] <= 1
+    md = (out / "bench.md").read_text()
+    line_c = next(ln for ln in md.splitlines() if ln.startswith("| c |"))
+    line_d = next(ln for ln in md.splitlines() if ln.startswith("| d |"))
+    assert "bad input: " in line_c and "case.json" in line_c
+    assert line_d.count("n/a") >= 5 and "| rigid (1 failed) | 3 |" in md
+    assert "error: " in res.output and "v2r bench: 2/3 c: rigid error: " in res.output
+
+
+def test_bench_with_no_gt_anywhere_leaves_the_gt_columns_out(small_case_dir, tmp_path):
+    cases = tmp_path / "cases"
+    _mixed_cases(small_case_dir, cases, broken=False)
+    shutil.rmtree(cases / "a")
+    out = tmp_path / "b"
+    res = CliRunner().invoke(app, ["bench", str(cases), "--pipeline", "rigid", "--out", str(out), "--bounds",
+                                   "--no-reports"])
+    assert res.exit_code == 0, res.output
+    md = (out / "bench.md").read_text()
+    assert "TRE" not in md and "RRE" not in md and "| Dice | CD obs→surf mm |" in md and "low conf." in md
+    assert "| rigid | 1 |" in res.output
+
+
+def test_bench_holds_the_output_contract(small_case_dir, tmp_path):
+    """bench refuses, before any work and in one line, to write into or over an input or a
+    folder of someone else's files; its own earlier folder is replaced."""
+    cases = tmp_path / "cs"
+    shutil.copytree(small_case_dir, cases / "a")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    before = sorted(str(p) for p in tmp_path.rglob("*"))
+    for args, problem in ((["bench", str(cases), "--out", str(cases)], "would replace the input"),
+                          (["bench", str(cases / "a"), "--out", str(cases / "a")], "would replace the input"),
+                          (["bench", str(cases), "--out", str(cases / "a" / "x")], "inside the input"),
+                          (["bench", str(cases), "--out", str(mine)], "already exists and is not empty")):
+        line = cli_one_line_error(args + ["--pipeline", "rigid"])
+        assert problem in line, line
+    assert sorted(str(p) for p in tmp_path.rglob("*")) == before and (mine / "notes.txt").read_text() == "mine"
+    out = tmp_path / "b"
+    for _ in range(2):  # the second replaces the first's folder: its own
+        res = CliRunner().invoke(app, ["bench", str(cases), "--pipeline", "rigid", "--out", str(out), "--no-reports"])
+        assert res.exit_code == 0, res.output
+    (out / "notes.txt").write_text("x")
+    line = cli_one_line_error(["bench", str(cases), "--pipeline", "rigid", "--out", str(out)])
+    assert "holds notes.txt, which v2r bench did not write" in line and (out / "notes.txt").exists()

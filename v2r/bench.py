@@ -16,7 +16,6 @@ import contextlib
 import csv
 import json
 import shutil
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -30,6 +29,29 @@ from .errors import InputError
 COLUMNS = ("dice", "gt_dice", "chamfer_obs_to_surface_mm", "chamfer_sym_visible_mm", "tre_mean_mm", "tre_p95_mm",
            "tre_seen_mean_mm", "tre_seen_p95_mm", "tre_unseen_mean_mm", "tre_unseen_p95_mm", "rre_deg", "rte_mm",
            "rte_centre_mm", "target_tre_mean_mm", "target_tre_p95_mm", "seconds", "peak_mem_mb")
+
+
+# What a bench folder holds: replaced by the next bench only when it holds nothing else.
+OUTPUT_NAMES = ("bench.md", "bench.csv", "tre_vs_seen.png", "index.html", "plotly.min.js", "cases")
+
+
+def out_rules(cases_dir: str | Path, cases: list[Path], overwrite: bool = False) -> dict:
+    """The output rules of ``v2r bench`` (:func:`v2r.outdir.claim`'s keywords): not the cases
+    folder or a case, nor inside one; an earlier bench folder is replaced, anything else
+    only with ``overwrite``."""
+    from .outdir import own_output
+
+    return {"inputs": (cases_dir, *cases), "overwrite": overwrite,
+            "replaceable": own_output("bench", "bench.json", OUTPUT_NAMES)}
+
+
+def failed_row(base: dict, e: BaseException, seconds: float = 0.0) -> dict:
+    """A run that failed, as a table row (``base``: its case and pipeline or method): its
+    one-line error and its status, "bad input" (an InputError) or "failed"."""
+    bad = isinstance(e, InputError)
+    text = str(e) if bad else f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+    return dict(base, seconds=seconds, status="bad input" if bad else "failed",
+                error=" ".join(text.split())[:300])
 
 
 def find_cases(root: str | Path) -> list[Path]:
@@ -101,7 +123,7 @@ def write_run_outputs(reports_dir: str, case, reg, settings, seed: int) -> str:
 
     rel = report_path(case.name, settings.name)
     write_outputs(Path(reports_dir) / rel, case, reg, settings, seed, overwrite=True,
-                  plotlyjs="../" * (rel.count("/") + 1) + "plotly.min.js")
+                  plotlyjs="../" * (rel.count("/") + 1) + "plotly.min.js", staged=True)
     return f"{rel}/report.html"
 
 
@@ -112,9 +134,11 @@ def report_staging(out_dir: str | Path | None):
     if out_dir is None:
         yield None
         return
+    from .outdir import new_sibling
+
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.runs-", dir=out_dir.parent))
+    tmp = new_sibling(out_dir, "tmp")  # pid-named: a killed run's is swept by the next
     try:
         yield tmp
     finally:
@@ -122,7 +146,22 @@ def report_staging(out_dir: str | Path | None):
 
 
 def bench_case(job: BenchJob) -> list[dict]:
-    """Rows (one per pipeline, plus the bounds) for one case."""
+    """Rows (one per pipeline, plus the bounds) for one case; a case that cannot be run (bad
+    input, a crash of its own) gives one :func:`failed_row` per pipeline instead, so that the
+    other cases go on and their tables are still written."""
+    try:
+        return _bench_case(job)
+    except Exception as e:  # noqa: BLE001 - one case's failure is its rows, not the benchmark's end
+        return failed_rows(job, e)
+
+
+def failed_rows(job: BenchJob, e: BaseException) -> list[dict]:
+    """A case that could not run: one :func:`failed_row` per pipeline."""
+    return [failed_row({"case": Path(job.case_dir).name, "deform": "", "pipeline": st.name}, e)
+            for st in job.pipelines]
+
+
+def _bench_case(job: BenchJob) -> list[dict]:
     import torch
 
     from .case import load_case
@@ -158,8 +197,7 @@ def bench_case(job: BenchJob) -> list[dict]:
             try:
                 reg = register(case, settings, job.seed, rigid=shared)
             except Exception as e:  # noqa: BLE001 - one failing pipeline must not void the others' rows
-                rows.append(dict(base, pipeline=settings.name, seconds=time.perf_counter() - t,
-                                 error=f"{type(e).__name__}: {e}"[:300]))
+                rows.append(failed_row(dict(base, pipeline=settings.name), e, time.perf_counter() - t))
                 continue
             seconds = time.perf_counter() - t + (shared[1] if shared else 0.0)
         m = evaluate(case, reg.warped_vertices, reg.transform, reference)
@@ -169,9 +207,11 @@ def bench_case(job: BenchJob) -> list[dict]:
 
             vd = VolumeDeformation.build(case.preop.vertices, case.preop.faces, reg.transform, reg.displacement_at)
             m |= target_tre(vd.apply(case.gt.targets), case.gt.targets_deformed)
-        row = dict(base, pipeline=settings.name, seconds=seconds, peak_mem_mb=mem.peak,
+        row = dict(base, pipeline=settings.name, status="ok", seconds=seconds, peak_mem_mb=mem.peak,
                    low_confidence=reg.low_confidence, diverged=bool(reg.extra.get("tto", {}).get("diverged", False)))
         row |= {k: v for k, v in m.items() if not isinstance(v, list)}
+        if reg.low_confidence:
+            row["status"] = "low confidence"
         if job.reports_dir:
             row["report"] = write_run_outputs(job.reports_dir, case, reg, settings, job.seed)
         rows.append(row)
@@ -201,7 +241,7 @@ def run_bench(case_dirs: list[Path], pipelines: list, seed: int = 0, workers: in
             if progress:
                 progress(done, total, rows)
 
-        run_jobs(bench_case, jobs, executor, cpus=threads, progress=arrived)
+        run_jobs(bench_case, jobs, executor, cpus=threads, progress=arrived, failed=failed_rows)
         return rows
     if workers <= 1:
         for i, j in enumerate(jobs):
@@ -228,19 +268,26 @@ def summarize(rows: list[dict], reference: str | None = "rigid") -> list[dict]:
     out = []
     for name in names:
         sel = [r for r in rows if r["pipeline"] == name]
-        s = {"pipeline": name, "cases": len(sel), "errors": sum("error" in r for r in sel)}
+        s = {"pipeline": name, "cases": len(sel), "errors": sum("error" in r for r in sel),
+             "low_confidence": sum(bool(r.get("low_confidence")) for r in sel)}
         for col in COLUMNS:
             vals = np.array([r.get(col, np.nan) for r in sel], dtype=float)
             s[f"{col}_mean"] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
             s[f"{col}_median"] = float(np.nanmedian(vals)) if np.isfinite(vals).any() else float("nan")
         if ref and all(r["case"] in ref for r in sel):
-            ok = [r for r in sel if "error" not in r and "error" not in ref[r["case"]]]
-            a = np.mean([r["tre_mean_mm"] for r in ok]) if ok else np.nan
-            b = np.mean([ref[r["case"]]["tre_mean_mm"] for r in ok]) if ok else np.nan
-            s["tre_ratio_to_" + reference] = float(a / b)
-            s["cases_better_than_" + reference] = int(sum(r["tre_mean_mm"] < ref[r["case"]]["tre_mean_mm"] for r in ok))
-        s["peak_mem_mb_max"] = float(np.nanmax([r.get("peak_mem_mb", np.nan) for r in sel]))
-        s["dice_above_gt"] = int(sum(r.get("dice", 0) > r.get("gt_dice", 1) + 1e-9 for r in sel))
+            # only cases where both TREs are known: a case without gt/ has none
+            ok = [r for r in sel if known(r.get("tre_mean_mm")) and known(ref[r["case"]].get("tre_mean_mm"))]
+            if ok:
+                a = np.mean([r["tre_mean_mm"] for r in ok])
+                b = np.mean([ref[r["case"]]["tre_mean_mm"] for r in ok])
+                s["tre_ratio_to_" + reference] = float(a / b) if b > 0 else float("nan")
+                s["cases_better_than_" + reference] = int(sum(r["tre_mean_mm"] < ref[r["case"]]["tre_mean_mm"]
+                                                              for r in ok))
+                s["cases_compared_to_" + reference] = len(ok)
+        mem = [r["peak_mem_mb"] for r in sel if known(r.get("peak_mem_mb"))]
+        s["peak_mem_mb_max"] = float(max(mem)) if mem else float("nan")
+        s["dice_above_gt"] = int(sum(known(r.get("dice")) and known(r.get("gt_dice"))
+                                     and r["dice"] > r["gt_dice"] + 1e-9 for r in sel))
         out.append(s)
     b = [r for r in rows if r["pipeline"] == "bound"]
     if b:
@@ -252,28 +299,50 @@ def summarize(rows: list[dict], reference: str | None = "rigid") -> list[dict]:
     return out
 
 
+def known(x) -> bool:
+    """Whether ``x`` is a finite number (not None, NaN, a missing gt figure)."""
+    return isinstance(x, (int, float, np.floating)) and not isinstance(x, bool) and bool(np.isfinite(x))
+
+
+# (column of a summary / row, header, digits); the ground-truth ones are left out of a bench
+# whose cases have no gt/ at all, and n/a where a case has none.
+_SUMMARY_COLUMNS = (("dice", "Dice", 3), ("chamfer_obs_to_surface_mm", "CD obs→surf mm", 2),
+                    ("chamfer_sym_visible_mm", "CD sym vis mm", 2))
+_SUMMARY_GT_COLUMNS = (("gt_dice", "gt Dice", 3), ("tre_mean_mm", "TRE mm", 2), ("tre_p95_mm", "TRE p95", 2),
+                       ("tre_seen_mean_mm", "TRE seen", 2), ("tre_unseen_mean_mm", "TRE unseen", 2),
+                       ("tre_unseen_p95_mm", "unseen p95", 2), ("target_tre_mean_mm", "TRE targets", 2),
+                       ("rre_deg", "RRE °", 2), ("rte_centre_mm", "RTE centre mm", 2))
+_ROW_GT_COLUMNS = (("gt_dice", "gt Dice", 3), ("tre_mean_mm", "TRE mm", 2), ("tre_seen_mean_mm", "seen", 2),
+                   ("tre_unseen_mean_mm", "unseen", 2), ("target_tre_mean_mm", "targets", 2),
+                   ("rre_deg", "RRE °", 2), ("rte_centre_mm", "RTE centre mm", 2))
+
+
+def cell(x, nd=2) -> str:
+    """A table's cell: the number, or n/a where it is unknown."""
+    return f"{x:.{nd}f}" if known(x) else "n/a"
+
+
 def markdown(summary: list[dict], rows: list[dict]) -> str:
-    """The summary table, then the per-case table."""
-
-    def f(x, nd=2):
-        return "" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{nd}f}"
-
+    """The summary table, then the per-case table (a failed run: its one-line error)."""
+    f = cell
+    has_gt = any(known(s.get("tre_mean_mm_mean")) or known(s.get("gt_dice_mean")) for s in summary) \
+        or any(known(r.get("tre_mean_mm")) for r in rows)
     ref = next((k for s in summary for k in s if k.startswith("tre_ratio_to_")), None)
-    head = ["pipeline", "cases", "Dice", "gt Dice", "CD obs→surf mm", "CD sym vis mm", "TRE mm", "TRE p95",
-            "TRE seen", "TRE unseen", "unseen p95", "TRE targets", "RRE °", "RTE centre mm", "s/case (median)", "peak MB"]
+    cols = _SUMMARY_COLUMNS + (_SUMMARY_GT_COLUMNS if has_gt else ())
+    head = ["pipeline", "cases"] + [h for _, h, _ in cols] + ["s/case (median)", "peak MB", "low conf."]
     if ref:
         head += ["TRE / " + ref.removeprefix("tre_ratio_to_"), "better cases"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for s in summary:
         if s["pipeline"] == "bound":
             continue
-        cells = [s["pipeline"] + (f" ({s['errors']} failed)" if s.get("errors") else ""), str(s["cases"])] + [f(s[f"{c}_mean"], 3 if c.endswith("dice") else 2) for c in
-                 ("dice", "gt_dice", "chamfer_obs_to_surface_mm", "chamfer_sym_visible_mm", "tre_mean_mm",
-                  "tre_p95_mm", "tre_seen_mean_mm", "tre_unseen_mean_mm", "tre_unseen_p95_mm", "target_tre_mean_mm",
-                  "rre_deg",
-                  "rte_centre_mm")] + [f(s["seconds_median"], 1), f(s["peak_mem_mb_max"], 0)]
+        cells = [s["pipeline"] + (f" ({s['errors']} failed)" if s.get("errors") else ""), str(s["cases"])]
+        cells += [f(s[f"{c}_mean"], nd) for c, _, nd in cols]
+        cells += [f(s["seconds_median"], 1), f(s["peak_mem_mb_max"], 0), str(s.get("low_confidence", 0))]
         if ref:
-            cells += [f(s.get(ref), 3), f"{s.get(ref.replace('tre_ratio_to_', 'cases_better_than_'), '')}/{s['cases']}"]
+            n = s.get(ref.replace("tre_ratio_to_", "cases_compared_to_"))
+            cells += [f(s.get(ref), 3),
+                      f"{s[ref.replace('tre_ratio_to_', 'cases_better_than_')]}/{n}" if n else "n/a"]
         lines.append("| " + " | ".join(cells) + " |")
     b = next((s for s in summary if s["pipeline"] == "bound"), None)
     if b:
@@ -287,24 +356,33 @@ def markdown(summary: list[dict], rows: list[dict]) -> str:
                       f"(RRE {f(b.get('bound_posefree_full_rre_deg_mean'))}°), "
                       f"normal-only {f(b.get('bound_posefree_normal_tre_mean_mm_mean'))} mm "
                       f"(RRE {f(b.get('bound_posefree_normal_rre_deg_mean'))}°)."]
-    lines += ["", "| case | deform | pipeline | Dice | gt Dice | TRE mm | seen | unseen | targets | RRE ° | RTE centre mm "
-                  "| s | low conf. |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    gt_cols = _ROW_GT_COLUMNS if has_gt else ()
+    head = ["case", "deform", "pipeline", "Dice", "CD sym vis mm"] + [h for _, h, _ in gt_cols] + ["s", "low conf."]
+    lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         if r["pipeline"] == "bound":
-            lines.append(f"| {r['case']} | {r['deform']} | bound full / normal | | | "
-                         f"{f(r['bound_full_tre_mean_mm'])} / {f(r['bound_normal_tre_mean_mm'])} | | "
-                         f"{f(r['bound_full_tre_unseen_mean_mm'])} / {f(r['bound_normal_tre_unseen_mean_mm'])} | | | | | |")
-            lines.append(f"| {r['case']} | {r['deform']} | bound full / normal, pose free | | | "
-                         f"{f(r.get('bound_posefree_full_tre_mean_mm'))} / {f(r.get('bound_posefree_normal_tre_mean_mm'))} | | "
-                         f"{f(r.get('bound_posefree_full_tre_unseen_mean_mm'))} / "
-                         f"{f(r.get('bound_posefree_normal_tre_unseen_mean_mm'))} | | "
-                         f"{f(r.get('bound_posefree_full_rre_deg'))} / {f(r.get('bound_posefree_normal_rre_deg'))} | | | |")
+            if not has_gt:
+                continue
+            blank = [""] * len(gt_cols)
+            for label, full, normal, rre in (
+                    ("bound full / normal", "bound_full_tre", "bound_normal_tre", None),
+                    ("bound full / normal, pose free", "bound_posefree_full_tre", "bound_posefree_normal_tre",
+                     "bound_posefree")):
+                cells = [r["case"], r.get("deform", ""), label, "", ""] + blank + ["", ""]
+                cells[6] = f"{f(r.get(full + '_mean_mm'))} / {f(r.get(normal + '_mean_mm'))}"
+                cells[8] = f"{f(r.get(full + '_unseen_mean_mm'))} / {f(r.get(normal + '_unseen_mean_mm'))}"
+                if rre:
+                    cells[10] = f"{f(r.get(rre + '_full_rre_deg'))} / {f(r.get(rre + '_normal_rre_deg'))}"
+                lines.append("| " + " | ".join(cells) + " |")
             continue
-        lines.append(f"| {r['case']} | {r['deform']} | {r['pipeline']} | {f(r.get('dice'), 3)} | {f(r.get('gt_dice'), 3)} | "
-                     f"{f(r.get('tre_mean_mm'))} | {f(r.get('tre_seen_mean_mm'))} | {f(r.get('tre_unseen_mean_mm'))} | "
-                     f"{f(r.get('target_tre_mean_mm'))} | {f(r.get('rre_deg'))} | {f(r.get('rte_centre_mm'))} | "
-                     f"{f(r['seconds'], 1)} | {'yes' if r.get('low_confidence') else ''} |")
+        if "error" in r:
+            cells = [r["case"], r.get("deform", ""), r["pipeline"], f"{r.get('status', 'failed')}: "
+                     + r["error"].replace("|", "\\|")] + [""] * (len(head) - 4)
+        else:
+            cells = [r["case"], r.get("deform", ""), r["pipeline"], f(r.get("dice"), 3),
+                     f(r.get("chamfer_sym_visible_mm"))] + [f(r.get(c), nd) for c, _, nd in gt_cols] \
+                + [f(r["seconds"], 1), "yes" if r.get("low_confidence") else ""]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -328,7 +406,7 @@ def write_tables(out_dir: str | Path, rows: list[dict], summary: list[dict], hea
             for r in rows:
                 w.writerow({k: r.get(k, "") for k in keys})
         with open(tmp / "bench.json", "w") as f:
-            json.dump(json_safe({"summary": summary, "rows": rows}), f, indent=1)
+            json.dump(json_safe({"format": "v2r-bench/1", "summary": summary, "rows": rows}), f, indent=1)
     return Path(out_dir)
 
 

@@ -314,11 +314,18 @@ def register(
             behind[1].wait()
     for line in _batch_summary(rows, time.perf_counter() - t0):
         typer.echo(line)
-    status = [r["status"] for r in rows]
-    code = 2 if "bad input" in status else 1 if "failed" in status else \
-        3 if strict and "low confidence" in status else 0
+    code = _batch_code([r["status"] for r in rows], strict)
     if code:
         raise typer.Exit(code)
+
+
+def _batch_code(statuses, strict: bool = False) -> int:
+    """The exit status of a command over many cases (register, bench, compare): 2 some case
+    had bad input, 1 some case failed otherwise, 3 with --strict some result has low
+    confidence, 0 every case ran. The tables and the other cases' outputs are written."""
+    statuses = list(statuses)
+    return 2 if "bad input" in statuses else 1 if "failed" in statuses else \
+        3 if strict and "low confidence" in statuses else 0
 
 
 def _batch_case(case_dir: Path, out_dir: Path, t: float, lines: list[tuple[str, bool]], i: int, n: int, quiet: bool,
@@ -671,8 +678,15 @@ def compare(
     ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
                                                 "(no shared folder needed)"),
 ):
-    """Run TTO, amortized and amortized+tto on the same cases: table (Markdown, CSV, JSON) and plots."""
-    from .compare import CompareSettings, compare as run
+    """Run TTO, amortized and amortized+tto on the same cases: table (Markdown, CSV, JSON) and plots.
+
+    Cases without gt/ get Dice, Chamfer, time and confidence (TRE, RRE and gross errors n/a).
+    A run that fails is a row with its error, and the others go on. Exit status as `v2r
+    bench`'s: 0 all ran; 1 some run failed; 2 some case had bad input (or an option did:
+    then nothing ran).
+    """
+    from .bench import find_cases
+    from .compare import CompareSettings, compare as run, default_out, out_rules
 
     try:
         s = CompareSettings(tuple(m.strip() for m in methods.split(",") if m.strip()), seed,
@@ -680,13 +694,17 @@ def compare(
     except ValueError as e:
         raise InputError(None, str(e)) from None
     ex = _executor(executor, address, workers, ship_cases)
-    out_dir = out if out is not None else Path(cases_dir) / "v2r-compare"
-    claim(out_dir, overwrite=True)  # the location, and one run at a time (compare() has its own replace rules)
-    run(cases_dir, out_dir, s, lambda done, total, case, method: typer.echo(
-        f"v2r compare: [{done}/{total}] {case} {method}", err=True), overwrite, ex)
+    out_dir = out if out is not None else default_out(cases_dir)
+    claim(out_dir, **out_rules(cases_dir, find_cases(cases_dir), overwrite))  # before any work; held meanwhile
+    result = run(cases_dir, out_dir, s, lambda done, total, row: typer.echo(
+        f"v2r compare: [{done}/{total}] {row['case']} {row['method']}"
+        + (f" error: {row['error']}" if "error" in row else ""), err=True), overwrite, ex)
     typer.echo((out_dir / "table.md").read_text())
     typer.echo(f"wrote {out_dir}: table.md, results.csv, results.json, boxplots.png, time_vs_accuracy.png, "
                "index.html, cases/")
+    code = _batch_code(r.get("status", "ok") for r in result["rows"])
+    if code:
+        raise typer.Exit(code)
 
 
 @app.command()
@@ -712,9 +730,18 @@ def bench(
                                                      "ray://HOST:10001); default a local instance of --workers CPUs"),
     ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
                                                 "(no shared folder needed)"),
+    overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
+                                               "bench"),
+    strict: bool = typer.Option(False, help="exit with code 3 when a registration has low confidence"),
 ):
-    """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory."""
-    from .bench import find_cases, markdown, report_staging, run_bench, summarize, write_tables
+    """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory.
+
+    Cases without gt/ get Dice, Chamfer, time and confidence (the gt columns n/a). A case
+    that fails is a row with its error, and the others go on. Exit status as `v2r register`'s
+    for several cases: 0 all ran; 1 some case failed; 2 some case had bad input (or an
+    option did: then nothing ran); 3 with --strict, some result has low confidence.
+    """
+    from .bench import find_cases, markdown, out_rules, report_staging, run_bench, summarize, write_tables
     from .pipeline import load_pipeline
 
     if init not in ("seed", "truth"):
@@ -728,14 +755,13 @@ def bench(
         if own:
             raise InputError(None, f"--init truth: pipeline {own[0]!r} seeds itself from its network; "
                                    "bench it from its own seed")
-    claim(out, overwrite=True)  # the location, and one run at a time
     cases = find_cases(cases_dir)[: limit or None]
+    claim(out, **out_rules(cases_dir, cases, overwrite))  # before any work; held while it runs
 
     def progress(done, total, rows):
         last = [r for r in rows if r["pipeline"] != "bound"][-len(settings):]
-        typer.echo(f"v2r bench: {done}/{total} {last[0]['case']}: "
-                   + ", ".join(f"{r['pipeline']} TRE {r.get('tre_mean_mm', float('nan')):.2f} mm "
-                               f"{r['seconds']:.1f} s" for r in last), err=True)
+        typer.echo(f"v2r bench: {done}/{total} {last[0]['case']}: " + ", ".join(_bench_progress(r) for r in last),
+                   err=True)
 
     with report_staging(out if reports else None) as staging:
         rows = run_bench(cases, settings, seed, workers, threads, bounds, progress, init=init, reports_dir=staging,
@@ -749,6 +775,17 @@ def bench(
         write_tables(out, rows, summary, header, reports=staging)
     typer.echo(markdown(summary, [])[: markdown(summary, []).find("\n\n| case")])
     typer.echo(f"wrote {out}/bench.md, bench.csv, bench.json" + (", index.html, cases/" if reports else ""))
+    code = _batch_code((r.get("status", "ok") for r in rows if r["pipeline"] != "bound"), strict)
+    if code:
+        raise typer.Exit(code)
+
+
+def _bench_progress(r: dict) -> str:
+    if "error" in r:
+        return f"{r['pipeline']} error: {r['error']}"
+    tre = r.get("tre_mean_mm")
+    return (f"{r['pipeline']} " + (f"TRE {tre:.2f} mm " if tre is not None else f"Dice {r.get('dice', float('nan')):.3f} ")
+            + f"{r['seconds']:.1f} s")
 
 
 def _executor(kind: str, address: str | None, workers: int, ship_cases: bool):

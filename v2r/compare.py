@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench import _rss_mb, find_cases, move_runs, report_staging, write_run_outputs
+from .bench import _rss_mb, cell, failed_row, find_cases, known, move_runs, report_staging, write_run_outputs
 from .errors import InputError
 from .jsonio import json_safe, write_json
 
@@ -146,23 +146,50 @@ class CompareJob:
 
 
 def _run_job(job: CompareJob) -> dict:
-    return run_one(job.case_dir, job.method, job.seed, job.checkpoint, job.threads, job.reports_dir)
+    """:func:`run_one`, or its failure as a row: one case does not stop the comparison."""
+    t = time.perf_counter()
+    try:
+        return run_one(job.case_dir, job.method, job.seed, job.checkpoint, job.threads, job.reports_dir)
+    except Exception as e:  # noqa: BLE001 - the row says what went wrong; the other runs go on
+        return _failed(job, e, time.perf_counter() - t)
+
+
+def _failed(job: CompareJob, e: BaseException, seconds: float = 0.0) -> dict:
+    return failed_row({"case": Path(job.case_dir).name, "method": job.method}, e, seconds)
+
+
+# What a compare folder holds: replaced by the next compare only when it holds nothing else.
+OUTPUT_NAMES = ("results.csv", "table.md", "boxplots.png", "time_vs_accuracy.png", "index.html", "plotly.min.js",
+                "cases")
+
+
+def default_out(cases_dir: str | Path) -> Path:
+    return Path(cases_dir) / "v2r-compare"
+
+
+def out_rules(cases_dir: str | Path, cases: list[Path], overwrite: bool = False) -> dict:
+    """The output rules of ``v2r compare`` (:func:`v2r.outdir.claim`'s keywords): not the
+    cases folder or a case nor inside one, except the documented ``CASES_DIR/v2r-compare``;
+    an earlier comparison is replaced, anything else only with ``overwrite``."""
+    from .outdir import own_output
+
+    return {"inputs": (cases_dir, *cases), "overwrite": overwrite, "allowed_inside": default_out(cases_dir),
+            "replaceable": own_output("compare", "results.json", OUTPUT_NAMES)}
 
 
 def compare(cases_dir: str | Path, out_dir: str | Path, settings: CompareSettings = CompareSettings(),
             progress=None, overwrite: bool = False, executor=None) -> dict:
     """Run every method on every case of ``cases_dir`` and write the outputs to ``out_dir``.
 
-    progress(done, total, case, method) after each run. executor: None or a
+    progress(done, total, row) after each run (a failed run's row has its ``error``). executor: None or a
     :class:`v2r.executors.ExecutorSettings`; of kind "ray", each run is a Ray task asking
     for ``settings.threads`` CPUs (in a fresh worker process when ``settings.isolate``).
     Returns {"rows": [...], "summary": {...}}.
     """
+    from .outdir import check
+
     cases = find_cases(cases_dir)
-    out_dir = Path(out_dir)
-    if out_dir.exists() and any(out_dir.iterdir()) and not overwrite and not (out_dir / "results.json").is_file():
-        raise InputError(out_dir, "already exists, is not empty and holds no previous results.json "
-                                  "(pass --overwrite to replace it)")
+    out_dir = check(out_dir, **out_rules(cases_dir, cases, overwrite))
     if "amortized" in " ".join(settings.methods):
         from .amortized.checkpoint import load_network
 
@@ -182,7 +209,7 @@ def _compare(cases_dir, cases, out_dir: Path, settings: CompareSettings, progres
         from .executors import run_jobs
 
         rows = run_jobs(_run_job, jobs, executor, cpus=settings.threads, fresh_process=settings.isolate,
-                        progress=progress and (lambda k, n, row: progress(k, n, row["case"], row["method"])))
+                        progress=progress and (lambda k, n, row: progress(k, n, row)), failed=_failed)
     elif settings.isolate:
         import multiprocessing as mp
 
@@ -192,12 +219,12 @@ def _compare(cases_dir, cases, out_dir: Path, settings: CompareSettings, progres
             with ctx.Pool(1) as pool:
                 rows.append(pool.apply(_run_job, (job,)))
             if progress:
-                progress(k + 1, len(jobs), Path(job.case_dir).name, job.method)
+                progress(k + 1, len(jobs), rows[-1])
     else:
         for k, job in enumerate(jobs):
             rows.append(_run_job(job))
             if progress:
-                progress(k + 1, len(jobs), Path(job.case_dir).name, job.method)
+                progress(k + 1, len(jobs), rows[-1])
     summary = summarise(rows, settings.methods)
     import dataclasses
 
@@ -224,9 +251,10 @@ def write_compare_index(path: Path, rows: list[dict], settings: CompareSettings)
     head = ["case", "method", "seed", "Dice", "CD vis (mm)", "TRE mean (mm)", "TRE unseen (mm)", "RRE (°)", "s",
             "report"]
     out = [[html.escape(r["case"]), html.escape(r["method"]), html.escape(r.get("seed_source", "n/a")),
-            _fmt(r.get("dice"), 3),
-            _fmt(r.get("chamfer_sym_visible_mm")), _fmt(r.get("tre_mean_mm")), _fmt(r.get("tre_unseen_mean_mm")),
-            _fmt(r.get("rre_deg")), _fmt(r.get("seconds")), report_link(r["report"], "report") if r.get("report") else ""]
+            cell(r.get("dice"), 3),
+            cell(r.get("chamfer_sym_visible_mm")), cell(r.get("tre_mean_mm")), cell(r.get("tre_unseen_mean_mm")),
+            cell(r.get("rre_deg")), cell(r.get("seconds")), report_link(r["report"], "report") if r.get("report")
+            else html.escape(r.get("error", ""))]
            for r in rows]
     write_index(path, "v2r compare", f"methods {html.escape(', '.join(settings.methods))}, seed {settings.seed}, "
                 f"torch threads {settings.threads}. Lengths in mm.", head, out,
@@ -245,11 +273,14 @@ def summarise(rows: list[dict], methods) -> dict:
             v = v[np.isfinite(v)]
             d[key] = {"mean": float(v.mean()) if len(v) else float("nan"),
                       "median": float(np.median(v)) if len(v) else float("nan")}
-        rre = np.array([r.get("rre_deg", np.nan) for r in rs], dtype=float)
-        d["gross_failures"] = int((rre > GROSS_RRE_DEG).sum())
+        d["failed"] = sum("error" in r for r in rs)
+        # a gross failure is known only where the RRE is (cases with gt/): None when none is
+        known = [r for r in rs if known(r.get("rre_deg"))]
+        d["rre_known"] = len(known)
+        d["gross_failures"] = sum(r["rre_deg"] > GROSS_RRE_DEG for r in known) if known else None
         d["low_confidence"] = int(sum(bool(r.get("low_confidence")) for r in rs))
-        d["unflagged_gross_failures"] = int(sum(bool(r.get("rre_deg", 0) > GROSS_RRE_DEG and not r.get("low_confidence"))
-                                                for r in rs))
+        d["unflagged_gross_failures"] = sum(r["rre_deg"] > GROSS_RRE_DEG and not r.get("low_confidence")
+                                            for r in known) if known else None
         d["seed_sources"] = {k: sum(r.get("seed_source") == k for r in rs)
                              for k in sorted({r.get("seed_source") for r in rs if r.get("seed_source")})}
         v = np.array([r.get("seed_tre_mean_mm", np.nan) for r in rs], dtype=float)
@@ -267,39 +298,59 @@ def write_csv(rows: list[dict], path: Path) -> None:
             f.write(",".join("" if r.get(k) is None else str(r.get(k)) for k in keys) + "\n")
 
 
-def _fmt(x, digits: int = 2) -> str:
-    return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+# Figures that need ground truth: left out of a table with no gt/ in any case.
+GT_FIGURES = ("tre_mean_mm", "tre_p95_mm", "tre_seen_mean_mm", "tre_seen_p95_mm", "tre_unseen_mean_mm",
+              "tre_unseen_p95_mm", "rre_deg", "rte_centre_mm")
+
+
+def _count(n, known: int, of: int) -> str:
+    """A count known over ``known`` of ``of`` runs: n/a (none known), or "n of known" when partial."""
+    return "n/a" if n is None else str(n) if known == of else f"{n} of {known}"
 
 
 def markdown_table(summary: dict, rows: list[dict], settings: CompareSettings) -> str:
     """The summary (mean over cases, median in brackets) and every row, as Markdown."""
-    head = (["method", "n", "gross (RRE > 10°)", "unflagged gross"]
-            + [f"{lab}{' (' + u + ')' if u else ''}" for _, lab, u in FIGURES] + ["seed's TRE mean (mm)", "seeds"])
+    has_gt = any(known(r.get(k)) for r in rows for k in GT_FIGURES)
+    figures = [f for f in FIGURES if has_gt or f[0] not in GT_FIGURES]
+    head = (["method", "n", "failed", "low conf."] + (["gross (RRE > 10°)", "unflagged gross"] if has_gt else [])
+            + [f"{lab}{' (' + u + ')' if u else ''}" for _, lab, u in figures]
+            + (["seed's TRE mean (mm)"] if has_gt else []) + ["seeds"])
     lines = [f"Mean over cases [median]; {'one process per run' if settings.isolate else 'one process for all runs'}"
              f", torch threads {settings.threads}, seed {settings.seed}. Dice is ray-cast; CD = Chamfer; "
-             "TRE per vertex against gt/ (seen: vertices some view sees inside its mask).", "",
+             + ("TRE per vertex against gt/ (seen: vertices some view sees inside its mask); n/a: no gt/."
+                if has_gt else "no case has gt/: no TRE, RRE or gross-error count."), "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for m, d in summary.items():
-        cells = [m, str(d["n"]), str(d["gross_failures"]), str(d["unflagged_gross_failures"])]
-        for key, _, _ in FIGURES:
+        cells = [m, str(d["n"]), str(d.get("failed", 0)), str(d["low_confidence"])]
+        if has_gt:
+            ok = d["n"] - d.get("failed", 0)
+            cells += [_count(d["gross_failures"], d.get("rre_known", ok), ok),
+                      _count(d["unflagged_gross_failures"], d.get("rre_known", ok), ok)]
+        for key, _, _ in figures:
             digits = 3 if key == "dice" else 0 if key == "peak_rss_mb" else 2
-            cells.append(f"{_fmt(d[key]['mean'], digits)} [{_fmt(d[key]['median'], digits)}]")
+            cells.append(f"{cell(d[key]['mean'], digits)} [{cell(d[key]['median'], digits)}]")
         st = d["seed_tre_mean_mm"]
-        cells += [f"{_fmt(st['mean'])} [{_fmt(st['median'])}]",
-                  ", ".join(f"{k} {n}" for k, n in d["seed_sources"].items()) or "n/a"]
+        cells += ([f"{cell(st['mean'])} [{cell(st['median'])}]"] if has_gt else []) + \
+            [", ".join(f"{k} {n}" for k, n in d["seed_sources"].items()) or "n/a"]
         lines.append("| " + " | ".join(cells) + " |")
+    row_head = ["case", "method", "seed", "low conf.", "Dice", "CD vis (mm)"] + \
+        (["TRE mean (mm)", "TRE p95 (mm)", "TRE unseen (mm)", "seed's TRE (mm)", "RRE (°)"] if has_gt else []) + \
+        ["s", "peak MB"]
     lines += ["", "Per case (seed: where the rigid seed came from, `v2r.compare.seed_source`; low conf.: "
               "the result is flagged low-confidence):", "",
-              "| case | method | seed | low conf. | Dice | CD vis (mm) | TRE mean (mm) | TRE p95 (mm) | "
-              "TRE unseen (mm) | seed's TRE (mm) | RRE (°) | s | peak MB |",
-              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+              "| " + " | ".join(row_head) + " |", "|" + "---|" * len(row_head)]
     for r in rows:
-        lines.append(f"| {r['case']} | {r['method']} | {r.get('seed_source', 'n/a')} | "
-                     f"{'yes' if r.get('low_confidence') else 'no'} | {_fmt(r.get('dice'), 3)} | "
-                     f"{_fmt(r.get('chamfer_sym_visible_mm'))} | {_fmt(r.get('tre_mean_mm'))} | "
-                     f"{_fmt(r.get('tre_p95_mm'))} | {_fmt(r.get('tre_unseen_mean_mm'))} | "
-                     f"{_fmt(r.get('seed_tre_mean_mm'))} | {_fmt(r.get('rre_deg'))} | "
-                     f"{_fmt(r.get('seconds'))} | {_fmt(r.get('peak_rss_mb'), 0)} |")
+        if "error" in r:
+            cells = [r["case"], r["method"], f"{r.get('status', 'failed')}: " + r["error"].replace("|", "\\|")]
+            cells += [""] * (len(row_head) - len(cells))
+        else:
+            cells = [r["case"], r["method"], r.get("seed_source", "n/a"), "yes" if r.get("low_confidence") else "no",
+                     cell(r.get("dice"), 3), cell(r.get("chamfer_sym_visible_mm"))]
+            if has_gt:
+                cells += [cell(r.get(k)) for k in ("tre_mean_mm", "tre_p95_mm", "tre_unseen_mean_mm",
+                                                   "seed_tre_mean_mm", "rre_deg")]
+            cells += [cell(r.get("seconds")), cell(r.get("peak_rss_mb"), 0)]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

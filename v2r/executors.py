@@ -61,23 +61,59 @@ def check_available(settings: ExecutorSettings) -> None:
             import ray  # noqa: F401
         except ImportError:
             raise InputError(None, "--executor ray needs Ray: pip install -e \".[ray]\"") from None
+        check_reachable(settings.address)
+
+
+# Seconds to wait for a cluster's address to answer: Ray itself retries a dead one for minutes.
+CONNECT_TIMEOUT_S = 5.0
+
+
+def check_reachable(address: str | None, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """InputError within ``timeout`` seconds when ``--address`` (HOST:PORT or
+    ray://HOST:PORT) accepts no connection; ``auto`` and None are Ray's own to find."""
+    import socket
+
+    if not address or address == "auto":
+        return
+    hostport = address.removeprefix("ray://").rstrip("/")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(None, f"--address {address!r}: expected auto, HOST:PORT or ray://HOST:PORT")
+    try:
+        socket.create_connection((host.strip("[]") or "127.0.0.1", int(port)), timeout=timeout).close()
+    except OSError as e:
+        why = "no answer" if isinstance(e, TimeoutError) else e.strerror or type(e).__name__
+        raise InputError(None, f"--address {address}: cannot reach a Ray cluster there ({why})") from None
+
+
+def remote_error(e: BaseException) -> BaseException:
+    """The exception a Ray task raised, without Ray's wrapper (whose text is the remote
+    traceback): the table and the terminal get its one line."""
+    cause = getattr(e, "cause", None)
+    return cause if isinstance(cause, BaseException) else e
 
 
 def run_jobs(fn: Callable, jobs: Sequence, settings: ExecutorSettings, cpus: int = 1, fresh_process: bool = False,
-             progress: Callable | None = None) -> list:
+             progress: Callable | None = None, failed: Callable | None = None) -> list:
     """``[fn(job) for job in jobs]`` on Ray (``settings.kind == "ray"``), in job order.
 
     cpus: CPUs each task asks for (its torch threads). fresh_process: a new worker process
     per task (its peak memory is its own, as ``v2r compare``'s local runs). progress(done,
-    total, result) as results arrive, in job order."""
+    total, result) as results arrive, in job order. failed(job, exception): the result of a
+    task that raised or whose worker died (None: the exception, unwrapped, is raised)."""
     import ray
 
     check_available(settings)
     started = not ray.is_initialized()
     if started:
         kw = {} if settings.address else {"num_cpus": settings.workers, "object_store_memory": _LOCAL_OBJECT_STORE_BYTES}
-        ray.init(address=settings.address, include_dashboard=False, ignore_reinit_error=True,
-                 logging_level="warning", **kw)
+        try:
+            # the workers' own output (a remote traceback) stays in Ray's logs: v2r prints one line per case
+            ray.init(address=settings.address, include_dashboard=False, ignore_reinit_error=True,
+                     logging_level="error", log_to_driver=False, **kw)
+        except Exception as e:  # noqa: BLE001 - Ray's connection errors are many kinds
+            msg = " ".join(str(e).split())[:200] or type(e).__name__
+            raise InputError(None, f"--executor ray: could not start or join Ray ({msg})") from None
     try:
         task = ray.remote(num_cpus=cpus, max_calls=1 if fresh_process else 0)(_run_task)
         refs = []
@@ -85,8 +121,13 @@ def run_jobs(fn: Callable, jobs: Sequence, settings: ExecutorSettings, cpus: int
             shipped = ray.put(_read_case(job.case_dir)) if settings.ship_cases else None
             refs.append(task.remote(fn, job, shipped))
         out = []
-        for k, ref in enumerate(refs):
-            out.append(ray.get(ref))
+        for k, (job, ref) in enumerate(zip(jobs, refs)):
+            try:
+                out.append(ray.get(ref))
+            except Exception as e:  # noqa: BLE001 - RayTaskError, a dead worker, ...
+                if failed is None:
+                    raise remote_error(e) from None
+                out.append(failed(job, remote_error(e)))
             if progress:
                 progress(k + 1, len(refs), out[-1])
         return out
@@ -113,11 +154,11 @@ def _run_task(fn: Callable, job, shipped: dict | None):
 
 def _read_case(case_dir: str | Path) -> dict:
     """{"name": the folder's name, "files": {relative path: bytes}} of a case, without
-    earlier outputs (``v2r-*`` folders)."""
+    earlier outputs (``v2r-*`` folders) and hidden temporaries."""
     root = Path(case_dir)
     files = {}
     for p in sorted(root.rglob("*")):
         rel = p.relative_to(root)
-        if p.is_file() and not rel.parts[0].startswith("v2r-"):
+        if p.is_file() and not rel.parts[0].startswith(("v2r-", ".")):  # nor a run's hidden temporaries
             files[str(rel)] = p.read_bytes()
     return {"name": root.name, "files": files}

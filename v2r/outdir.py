@@ -20,6 +20,7 @@ import hashlib
 import os
 import secrets
 import shutil
+import stat
 from pathlib import Path
 
 from .errors import InputError
@@ -103,7 +104,25 @@ def check_location(path: str | Path) -> Path:
     path = Path(os.path.abspath(path))
     if os.path.lexists(path) and not path.is_dir():
         raise InputError(path, "exists and is not a folder")
+    return _check_creatable(path, _nearest_existing(path.parent))
+
+
+def check_file_location(path: str | Path) -> Path:
+    """InputError unless a file can be written (or replaced) at ``path``, whose folder must
+    exist: not a folder, not on a pseudo file system, a name the file system allows, a
+    folder that takes new entries (the file is written beside itself and renamed)."""
+    path = Path(os.path.abspath(path))
+    if path.is_dir():
+        raise InputError(path, "is a folder; a file name is expected")
+    if os.path.lexists(path) and not (path.exists() and stat.S_ISREG(os.stat(path).st_mode)):
+        raise InputError(path, "exists and is not a regular file")
     base = _nearest_existing(path.parent)
+    if base != path.parent and base.is_dir():
+        raise InputError(path.parent, "output folder missing")
+    return _check_creatable(path, base, "file")
+
+
+def _check_creatable(path: Path, base: Path, what: str = "folder") -> Path:
     if not base.is_dir():
         raise InputError(path, f"is under {base}, which is a file, not a folder")
     try:
@@ -122,7 +141,7 @@ def check_location(path: str | Path) -> Path:
         os.mkdir(probe)
         os.rmdir(probe)
     except OSError as e:
-        raise InputError(path, f"cannot create a folder in {base} ({e.strerror})") from None
+        raise InputError(path, f"cannot create a {what} in {base} ({e.strerror})") from None
     return path
 
 
@@ -145,10 +164,37 @@ def check_not_an_input(path: str | Path, inputs=(), allowed: str | Path | None =
 
 def check_replaceable(path: str | Path, overwrite: bool, replaceable=None, hint: str = "--overwrite") -> None:
     """InputError when ``path`` is a non-empty folder that may not be replaced: without
-    ``overwrite``, only a folder for which ``replaceable(path)`` is true (e.g. a previous result)."""
+    ``overwrite``, only a folder for which ``replaceable(path)`` is true (e.g. a previous
+    result; :func:`own_output`). ``replaceable`` may instead return a text: why not."""
     path = Path(path)
-    if path.is_dir() and any(path.iterdir()) and not overwrite and not (replaceable and replaceable(path)):
-        raise InputError(path, f"already exists and is not empty (pass {hint} to replace it)")
+    if not (path.is_dir() and any(path.iterdir())) or overwrite:
+        return
+    verdict = replaceable(path) if replaceable else False
+    if verdict is True:
+        return
+    problem = verdict if isinstance(verdict, str) and verdict else "already exists and is not empty"
+    raise InputError(path, f"{problem} (pass {hint} to replace it)")
+
+
+def own_output(command: str, manifest: str, names=(), patterns=()):
+    """A ``replaceable`` test for :func:`check_replaceable`: a folder is ``command``'s own
+    earlier output when it holds its ``manifest`` (result.json, bench.json, ...) and nothing
+    but the ``names`` and ``patterns`` (globs) that command writes. Anything else there is
+    someone's file (``v2r warp``'s tumour_warped.ply in a result folder, the user's notes)
+    that replacing the folder would delete, so the answer is then why not."""
+    import fnmatch
+
+    def test(path: Path) -> bool | str:
+        path = Path(path)
+        if not (path / manifest).is_file():
+            return False
+        foreign = sorted(p.name for p in path.iterdir() if p.name != manifest and p.name not in names
+                         and not any(fnmatch.fnmatchcase(p.name, g) for g in patterns))
+        if not foreign:
+            return True
+        shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        return f"holds {shown}, which v2r {command} did not write; move it away first"
+    return test
 
 
 # ---------------------------------------------------------------- the lock
@@ -223,6 +269,16 @@ def hold(path: str | Path):
 _CLAIMS: dict[str, list[Path]] = {}
 
 
+def check(path: str | Path, inputs=(), overwrite: bool = False, replaceable=None,
+          allowed_inside: str | Path | None = None) -> Path:
+    """Every rule of an output folder, nothing created or held (:func:`claim` takes it):
+    :func:`check_location`, :func:`check_not_an_input`, :func:`check_replaceable`."""
+    path = check_location(path)
+    check_not_an_input(path, inputs, allowed_inside)
+    check_replaceable(path, overwrite, replaceable)
+    return path
+
+
 def claim(path: str | Path, inputs=(), overwrite: bool = False, replaceable=None,
           allowed_inside: str | Path | None = None) -> Path:
     """Check the output folder ``path`` and hold its run lock until :func:`release`.
@@ -233,9 +289,7 @@ def claim(path: str | Path, inputs=(), overwrite: bool = False, replaceable=None
     (and removed again by a failed run's release); stale temporaries of killed runs are
     swept. Returns the absolute path.
     """
-    path = check_location(path)
-    check_not_an_input(path, inputs, allowed_inside)
-    check_replaceable(path, overwrite, replaceable)
+    path = check(path, inputs, overwrite, replaceable, allowed_inside)
     created = []
     p = path.parent
     while not os.path.lexists(p):

@@ -19,7 +19,7 @@ from .case import write_mesh
 from .jsonio import json_safe, write_json
 from .metrics import SeedMetrics, evaluate, reference_metrics, vertices_digest
 from .metrics import seed_metrics as score_seed
-from .outdir import check_location, check_not_an_input, check_replaceable, claim
+from .outdir import check, claim, own_output
 from .raycast import raycast_mesh
 
 RESULT_FORMAT = "v2r-result/1"
@@ -34,24 +34,22 @@ def default_out_dir(case_dir: Path) -> Path:
     return Path(case_dir) / "v2r-out"
 
 
-def _holds_result(out_dir: Path) -> bool:
-    return (Path(out_dir) / "result.json").is_file()
+def _holds_result(out_dir: Path) -> bool | str:
+    # files added since (v2r warp's tumour_warped.ply) would go with the folder
+    return own_output("register", "result.json", tuple(OUTPUT_FILES), ("overlay_view*.png",))(out_dir)
 
 
 def _out_rules(out_dir: Path, case_dir: Path | None, overwrite: bool) -> dict:
     """What an output folder of ``register`` may be: not the case, nor anything in it except
-    the default ``CASE_DIR/v2r-out``; a folder holding a previous result.json is replaced,
-    any other non-empty folder only with ``overwrite``."""
+    the default ``CASE_DIR/v2r-out``; a previous result (result.json and only the files
+    register writes) is replaced, any other non-empty folder only with ``overwrite``."""
     return {"inputs": (case_dir,), "overwrite": overwrite, "replaceable": _holds_result,
             "allowed_inside": default_out_dir(case_dir) if case_dir is not None else None}
 
 
 def check_out_dir(out_dir: Path, case_dir: Path | None, overwrite: bool) -> bool:
     """Whether ``out_dir`` may receive the outputs (InputError if not; see ``_out_rules``)."""
-    r = _out_rules(out_dir, case_dir, overwrite)
-    check_location(out_dir)
-    check_not_an_input(out_dir, r["inputs"], r["allowed_inside"])
-    check_replaceable(out_dir, overwrite, r["replaceable"])
+    check(out_dir, **_out_rules(out_dir, case_dir, overwrite))
     return True
 
 
@@ -161,7 +159,7 @@ OUTPUT_FILES = {
 
 def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, overwrite: bool = False,
                   progress=None, plotlyjs: str = "inline", fork: bool = False,
-                  seed_metrics: SeedMetrics | None = None, figures_from=None) -> dict:
+                  seed_metrics: SeedMetrics | None = None, figures_from=None, staged: bool = False) -> dict:
     """Write every output (``OUTPUT_FILES``) to ``out_dir`` atomically.
 
     Returns the result dictionary. See :func:`check_out_dir` for when a folder is replaced.
@@ -171,7 +169,9 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     of a benchmark's pool or Ray, whose processes are not ours to fork). seed_metrics: the
     rigid seed's pose scored ahead (:func:`result_dict`). figures_from: the seed's
     :class:`v2r.ahead.Ahead`, serving :func:`figures` (its ray casts and overlays) while the
-    volume files are written here; None: they are computed here.
+    volume files are written here; None: they are computed here. staged: ``out_dir`` lies in
+    the temporary folder of an output already claimed and checked (a benchmark's runs),
+    which may sit inside the case (``v2r compare CASE``'s default ``CASE/v2r-compare``).
     """
     import time
 
@@ -180,7 +180,8 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     from .html_report import write_report
 
     out_dir = Path(out_dir)
-    check_out_dir(out_dir, case.path, overwrite)
+    if not staged:
+        check_out_dir(out_dir, case.path, overwrite)
     t = time.perf_counter()
     r = registration
     asked = figures_from.ask(r.warped_vertices, r.transform) if figures_from is not None else None

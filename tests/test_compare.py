@@ -90,3 +90,65 @@ def test_notebook_executes(small_case_dir, tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     assert (tmp_path / "compare" / "table.md").is_file() and (tmp_path / "overlays.png").is_file()
     assert (tmp_path / "overlay_amortized.png").is_file() and "| amortized |" in res.stdout
+
+
+def test_compare_one_case_into_its_default_folder(small_case_dir, tmp_path):
+    """``v2r compare CASE`` writes the documented CASE/v2r-compare (its runs staged inside
+    the case are not refused as "inside the input"), and replaces it the next time."""
+    import shutil
+
+    case = tmp_path / "case"
+    shutil.copytree(small_case_dir, case)
+    for _ in range(2):
+        res = CliRunner().invoke(app, ["compare", str(case), "--methods", "rigid", "--no-isolate"])
+        assert res.exit_code == 0, res.output
+    out = case / "v2r-compare"
+    assert (out / "table.md").is_file() and (out / "cases" / "case" / "rigid" / "report.html").is_file()
+    assert sorted(p.name for p in case.iterdir() if p.name.startswith(".")) == []  # no temporaries left
+
+
+def test_compare_without_gt_and_past_a_broken_case(small_case_dir, tmp_path):
+    """No gt/: Dice, Chamfer, time and confidence, and no "0 gross errors" it cannot know; a
+    broken case is a row with its one-line error, the rest run, exit status 2."""
+    import shutil
+
+    cases = tmp_path / "cases"
+    shutil.copytree(small_case_dir, cases / "b")
+    shutil.rmtree(cases / "b" / "gt")
+    (cases / "a").mkdir()
+    (cases / "a" / "case.json").write_text("[]")
+    out = tmp_path / "cmp"
+    res = CliRunner().invoke(app, ["compare", str(cases), "--methods", "rigid", "--no-isolate", "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "Traceback" not in res.output
+    r = json.loads((out / "results.json").read_text())
+    a, b = r["rows"]
+    assert a["case"] == "a" and a["status"] == "bad input" and a["error"].startswith(str(cases / "a" / "case.json"))
+    assert b["case"] == "b" and 0 < b["dice"] <= 1 and "rre_deg" not in b
+    s = r["summary"]["rigid"]
+    assert s["gross_failures"] is None and s["failed"] == 1 and s["rre_known"] == 0
+    table = (out / "table.md").read_text()
+    head = next(ln for ln in table.splitlines() if ln.startswith("| method |"))
+    assert "gross" not in head and "RRE" not in head and "TRE" not in head and "| Dice |" in head
+    assert "no TRE, RRE or gross-error count" in table
+    assert "| a | rigid | bad input: " in table
+    # a mix: the gross count is over the cases whose RRE is known
+    d = summarise([{"method": "m", "rre_deg": 20.0}, {"method": "m"}], ["m"])["m"]
+    assert d["gross_failures"] == 1 and d["rre_known"] == 1
+
+
+def test_compare_holds_the_output_contract(small_case_dir, tmp_path):
+    import shutil
+
+    from conftest import cli_one_line_error
+
+    cases = tmp_path / "cs"
+    shutil.copytree(small_case_dir, cases / "a")
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    for out, problem in ((cases, "would replace the input"), (cases / "a", "the input"),
+                         (cases / "a" / "v2r-compare", "inside the input"),
+                         (tmp_path / "mine", "already exists and is not empty")):
+        line = cli_one_line_error(["compare", str(cases), "--methods", "rigid", "--out", str(out)])
+        assert problem in line, line
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "mine" and sorted(p.name for p in cases.iterdir()) == ["a"]

@@ -275,12 +275,12 @@ def summarise(rows: list[dict], methods) -> dict:
                       "median": float(np.median(v)) if len(v) else float("nan")}
         d["failed"] = sum("error" in r for r in rs)
         # a gross failure is known only where the RRE is (cases with gt/): None when none is
-        known = [r for r in rs if known(r.get("rre_deg"))]
-        d["rre_known"] = len(known)
-        d["gross_failures"] = sum(r["rre_deg"] > GROSS_RRE_DEG for r in known) if known else None
+        scored = [r for r in rs if known(r.get("rre_deg"))]
+        d["rre_known"] = len(scored)
+        d["gross_failures"] = sum(r["rre_deg"] > GROSS_RRE_DEG for r in scored) if scored else None
         d["low_confidence"] = int(sum(bool(r.get("low_confidence")) for r in rs))
         d["unflagged_gross_failures"] = sum(r["rre_deg"] > GROSS_RRE_DEG and not r.get("low_confidence")
-                                            for r in known) if known else None
+                                            for r in scored) if scored else None
         d["seed_sources"] = {k: sum(r.get("seed_source") == k for r in rs)
                              for k in sorted({r.get("seed_source") for r in rs if r.get("seed_source")})}
         v = np.array([r.get("seed_tre_mean_mm", np.nan) for r in rs], dtype=float)

@@ -158,3 +158,23 @@ def test_a_claimed_folder_created_for_a_failed_run_is_removed(tmp_path):
         with atomic_dir(o) as tmp:
             (tmp / "r.json").write_text(r)
     assert (out / "r.json").read_text() == r and sorted(p.name for p in out.parent.iterdir()) == ["out"]
+
+
+def test_register_keeps_what_warp_added_to_its_result_folder(tmp_path):
+    """`v2r warp RESULT tumour.ply` writes RESULT/tumour_warped.ply; the next register into
+    RESULT refuses in one line instead of deleting it, and replaces it with --overwrite."""
+    out = tmp_path / "out"
+    args = ["register", str(CASE), "--pipeline", "rigid", "--out", str(out), "--quiet", "--no-cache"]
+    from typer.testing import CliRunner
+
+    from v2r.cli import app
+
+    assert CliRunner().invoke(app, args).exit_code == 0
+    assert CliRunner().invoke(app, args).exit_code == 0  # its own result: replaced
+    (out / "tumour_warped.ply").write_text("the user's")
+    line = cli_one_line_error(args)
+    assert line == (f"error: {out}: holds tumour_warped.ply, which v2r register did not write; move it away first "
+                    "(pass --overwrite to replace it)"), line
+    assert (out / "tumour_warped.ply").read_text() == "the user's"
+    assert CliRunner().invoke(app, args + ["--overwrite"]).exit_code == 0
+    assert not (out / "tumour_warped.ply").exists() and (out / "result.json").is_file()

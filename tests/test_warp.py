@@ -206,3 +206,74 @@ def test_vtu_and_vtp_read_back_with_meshio_and_vtk(tto_result_dir):
     np.testing.assert_array_equal(cells, ref.faces)
     d = vtk_to_numpy(poly.GetPointData().GetArray("displacement_mm"))
     np.testing.assert_allclose(d, vd.displacement[: vd.n_surface], atol=1e-6)
+
+
+def _forged_result(tto_result_dir, tmp_path, **changes):
+    """A copy of the result folder whose deformation.npz has ``changes`` applied."""
+    import shutil
+
+    out = tmp_path / "forged"
+    shutil.copytree(tto_result_dir, out)
+    with np.load(out / "deformation.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    for k, f in changes.items():
+        arrays[k] = f(arrays[k].astype(np.float64) if k != "format" else arrays[k])
+    np.savez(out / "deformation.npz", **arrays)
+    return out
+
+
+def _nan_first(a):
+    a = a.copy()
+    a.reshape(-1)[0] = np.nan
+    return a
+
+
+@pytest.mark.parametrize("key, change, problem", [
+    ("displacement", _nan_first, "displacement holds NaN or inf"),
+    ("nodes", _nan_first, "nodes holds NaN or inf"),
+    ("scale", lambda a: np.float64(np.nan), "scale nan is outside"),
+    ("scale", lambda a: np.float64(-1.0), "scale -1 is outside"),
+    ("rotation", lambda a: 2 * np.eye(3), "not a proper rotation"),
+    ("translation", lambda a: np.array([1e300, 0, 0]), "translation 1e+300 mm is beyond"),
+])
+def test_a_forged_deformation_is_refused_in_one_line(tto_result_dir, small_case_dir, tmp_path, key, change, problem):
+    forged = _forged_result(tto_result_dir, tmp_path, **{key: change})
+    line = cli_one_line_error(["warp", str(forged), str(small_case_dir / "preop.ply"), "--out", str(tmp_path / "w.ply")])
+    assert line.startswith(f"error: {forged / 'deformation.npz'}: ") and problem in line, line
+    assert not (tmp_path / "w.ply").exists()
+
+
+def test_a_tumour_in_metres_is_refused(tto_result_dir, small_case_dir, tmp_path):
+    preop = trimesh.load(small_case_dir / "preop.ply", process=False)
+    tumour = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
+    tumour.apply_translation(preop.vertices.mean(0))
+    tumour.apply_scale(0.001)  # the same tumour in metres
+    tumour.export(tmp_path / "tumour.ply")
+    line = cli_one_line_error(["warp", str(tto_result_dir), str(tmp_path / "tumour.ply"), "--out",
+                               str(tmp_path / "w.ply")])
+    assert "looks like metres, but millimetres are expected" in line and "convert" in line, line
+    # one landmark has no size: it is warped
+    (tmp_path / "one.csv").write_text("x,y,z\n" + ",".join(map(str, preop.vertices[0])) + "\n")
+    _warp(tto_result_dir, tmp_path / "one.csv", "--out", tmp_path / "one_w.csv")
+
+
+@pytest.mark.parametrize("where", ["/proc/v2r-x.ply", "/sys/v2r-x.ply"])
+def test_warp_output_on_a_pseudo_file_system_is_one_line(tto_result_dir, small_case_dir, where):
+    line = cli_one_line_error(["warp", str(tto_result_dir), str(small_case_dir / "preop.ply"), "--out", where])
+    assert line.startswith(f"error: {where}: cannot create a file in "), line
+
+
+def test_a_garbage_vtp_is_one_line_without_vtk_log(tto_result_dir, tmp_path):
+    """VTK's own log goes to the C stderr, which only a real process shows."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    (tmp_path / "bad.vtp").write_bytes(b"<VTKFile type='PolyData'>garbage" + bytes(range(256)))
+    r = subprocess.run([sys.executable, "-m", "v2r", "warp", str(tto_result_dir), str(tmp_path / "bad.vtp"),
+                        "--out", str(tmp_path / "w.vtp")], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120)
+    lines = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith(f"error: {tmp_path / 'bad.vtp'}: "), lines

@@ -36,7 +36,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError
-from .transform import Similarity
+from .transform import Similarity, checked_similarity
 
 FORMAT = "v2r-deformation/1"
 # Points farther than this outside the preop surface are counted in the warning (mm); closer
@@ -175,8 +175,12 @@ class VolumeDeformation:
                 or a["tets"].shape[1] != 4 or a["tets"].min() < 0 or a["tets"].max() >= n
                 or a["faces"].max() >= n):
             raise InputError(path, "inconsistent arrays (nodes, displacement, tets, faces)")
+        for k in ("nodes", "displacement"):
+            if not np.isfinite(a[k]).all():
+                raise InputError(path, f"{k} holds NaN or inf ({int((~np.isfinite(a[k]).all(1)).sum())} rows)")
+        transform = checked_similarity(a["scale"], a["rotation"], a["translation"], path)
         return cls(a["nodes"].astype(np.float64), a["tets"].astype(np.int64), a["displacement"].astype(np.float64),
-                   a["faces"].astype(np.int64), Similarity(float(a["scale"]), a["rotation"], a["translation"]))
+                   a["faces"].astype(np.int64), transform)
 
     def write_vtu(self, path: str | Path) -> None:
         """The volume mesh as VTK XML unstructured grid (meshio): tetrahedra, points in the preop

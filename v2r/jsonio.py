@@ -71,20 +71,48 @@ def loads(text: str, path: str | Path | None = None):
     return x
 
 
-def read_json(path: str | Path) -> dict:
-    """A JSON object from ``path`` (see :func:`loads`); InputError when missing, too large,
-    not UTF-8, invalid, or not an object."""
+def read_regular(path: str | Path, max_bytes: int, what: str = "a v2r file") -> bytes:
+    """The bytes of the regular file ``path``, at most ``max_bytes``: a device (a symlink to
+    /dev/zero would be read until memory runs out), a FIFO (would block forever), a socket
+    or a folder is refused before any read, by the opened descriptor's own type (opened
+    non-blocking, so a FIFO without a writer does not stall the open)."""
+    import os
+    import stat
+
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "missing")
     try:
-        size = path.stat().st_size
-        if size > MAX_BYTES:
-            raise InputError(path, f"is {size / 2**20:.0f} MB, more than a v2r JSON file may be "
-                                   f"({MAX_BYTES // 2**20} MB)")
-        text = path.read_bytes().decode("utf-8")
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise InputError(path, "missing") from None
     except OSError as e:
         raise InputError(path, f"unreadable ({e.strerror})") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = "a folder" if stat.S_ISDIR(st.st_mode) else "a device, FIFO or socket"
+            raise InputError(path, f"is {kind}, not a regular file")
+        if st.st_size > max_bytes:
+            raise InputError(path, f"is {st.st_size / 2**20:.1f} MB, more than {what} may be "
+                                   f"({max_bytes / 2**20:g} MB)")
+        os.set_blocking(fd, True)
+        with os.fdopen(os.dup(fd), "rb") as f:
+            data = f.read(max_bytes + 1)
+    except OSError as e:
+        raise InputError(path, f"unreadable ({e.strerror})") from None
+    finally:
+        os.close(fd)
+    if len(data) > max_bytes:  # grew while read
+        raise InputError(path, f"is more than {what} may be ({max_bytes / 2**20:g} MB)")
+    return data
+
+
+def read_json(path: str | Path, max_bytes: int = MAX_BYTES) -> dict:
+    """A JSON object from ``path`` (see :func:`loads`); InputError when missing, not a
+    regular file, larger than ``max_bytes``, not UTF-8, invalid, or not an object."""
+    path = Path(path)
+    data = read_regular(path, max_bytes, "a v2r JSON file")
+    try:
+        text = data.decode("utf-8")
     except UnicodeDecodeError as e:
         raise InputError(path, f"not valid JSON (not UTF-8: {e.reason} at byte {e.start})") from None
     d = loads(text, path)

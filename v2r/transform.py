@@ -131,46 +131,62 @@ def umeyama(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None,
     return Similarity(s, r, t)
 
 
-def read_transform(path) -> Similarity:
-    """A similarity preop → world (mm) from a JSON file: ``gt/transform.json``'s schema
-    (``scale``, ``rotation``, ``translation``) or a ``result.json`` (its ``transform``).
+# A pose preop -> world: its scale is near 1 (a unit mix-up is 10x or 1000x off), and its
+# translation a camera's distance from a liver in the preop file's coordinates (CT frames put
+# the liver within a metre of their origin); 10 m is no pose of a laparoscope.
+POSE_SCALE = (0.1, 10.0)
+POSE_TRANSLATION_MM = 1e4
+# A transform file is a few hundred bytes (a result.json a few hundred kB).
+MAX_TRANSFORM_BYTES = 16 * 2**20
 
-    Raises InputError (one line naming the file) for a missing, unreadable or malformed file,
-    a rotation that is not a proper rotation, or a scale that is not positive and finite.
-    """
-    import json
-    from pathlib import Path
 
+def checked_similarity(scale, rotation, translation, path=None) -> Similarity:
+    """A :class:`Similarity` from raw values, or an InputError naming ``path``: finite,
+    a proper rotation (orthonormal, det +1), a scale in ``POSE_SCALE`` and a translation
+    within ``POSE_TRANSLATION_MM`` (``--init``, ``deformation.npz``)."""
     from .errors import InputError
 
-    path = Path(path)
     try:
-        with open(path) as f:
-            d = json.load(f)
-    except FileNotFoundError:
-        raise InputError(path, "transform file missing") from None
-    except (OSError, ValueError, RecursionError) as e:
-        raise InputError(path, f"not valid JSON ({type(e).__name__})") from None
-    if isinstance(d, dict) and isinstance(d.get("transform"), dict):
-        d = d["transform"]
-    if not isinstance(d, dict) or "rotation" not in d or "translation" not in d:
-        raise InputError(path, "needs 'rotation' (3 x 3) and 'translation' (3, mm), and optionally 'scale'")
-    try:
-        r = np.asarray(d["rotation"], dtype=np.float64)
-        t = np.asarray(d["translation"], dtype=np.float64)
-        scale = d.get("scale", 1.0)
-        if isinstance(scale, bool) or not isinstance(scale, (int, float)):
+        if isinstance(scale, bool) or not isinstance(scale, (int, float, np.number, np.ndarray)):
             raise ValueError("scale must be a number")
-        scale = float(scale)
+        s = float(np.asarray(scale, dtype=np.float64).reshape(()))
+        r = np.asarray(rotation, dtype=np.float64)
+        t = np.asarray(translation, dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise InputError(path, f"malformed transform ({e})") from None
     if r.shape != (3, 3) or t.shape != (3,) or not (np.isfinite(r).all() and np.isfinite(t).all()):
         raise InputError(path, "rotation must be 3 x 3 and translation 3 finite numbers (mm)")
     if not is_rotation(r, atol=1e-3):
         raise InputError(path, "rotation is not a proper rotation matrix (orthonormal, det +1)")
-    if not (np.isfinite(scale) and 0 < scale):
-        raise InputError(path, f"scale must be positive and finite, got {scale}")
-    return Similarity(scale, r, t)
+    if not (np.isfinite(s) and POSE_SCALE[0] <= s <= POSE_SCALE[1]):
+        raise InputError(path, f"scale {s:g} is outside {POSE_SCALE[0]:g}-{POSE_SCALE[1]:g} (a pose's scale is "
+                               "near 1; lengths are in mm)")
+    if np.abs(t).max() > POSE_TRANSLATION_MM:
+        raise InputError(path, f"translation {np.abs(t).max():.4g} mm is beyond {POSE_TRANSLATION_MM:g} mm "
+                               "(no pose of a laparoscope; lengths are in mm)")
+    return Similarity(s, r, t)
+
+
+def read_transform(path) -> Similarity:
+    """A similarity preop → world (mm) from a JSON file: ``gt/transform.json``'s schema
+    (``scale``, ``rotation``, ``translation``) or a ``result.json`` (its ``transform``).
+
+    Raises InputError (one line naming the file) for a missing, unreadable, oversized or
+    malformed file, one that is not a regular file (a FIFO, /dev/zero), or an implausible
+    pose (:func:`checked_similarity`).
+    """
+    from pathlib import Path
+
+    from .errors import InputError
+    from .jsonio import read_json
+
+    path = Path(path)
+    d = read_json(path, MAX_TRANSFORM_BYTES)
+    if isinstance(d.get("transform"), dict):
+        d = d["transform"]
+    if "rotation" not in d or "translation" not in d:
+        raise InputError(path, "needs 'rotation' (3 x 3) and 'translation' (3, mm), and optionally 'scale'")
+    return checked_similarity(d.get("scale", 1.0), d["rotation"], d["translation"], path)
 
 
 def without_rigid_motion(x: np.ndarray, disp: np.ndarray, inside: np.ndarray | None = None,

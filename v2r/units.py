@@ -20,6 +20,9 @@ UNIT_NAME = {"mm": "millimetres", "cm": "centimetres", "m": "metres"}
 LIVER_EXTENT_MM = (30.0, 1000.0)
 # A partial surface seen by a laparoscope is a few mm to a few hundred mm across.
 CLOUD_EXTENT_MM = (1.0, 2000.0)
+# Geometry warped into a registration (a tumour, vessels, landmarks) lies in and around the
+# liver: from half a millimetre (a small lesion's mesh) to twice the liver across.
+STRUCTURE_MIN_MM = 0.5
 # Laparoscopic working distances are ~20-300 mm; median depths outside 5 mm - 5 m are another unit.
 DEPTH_MM = (5.0, 5000.0)
 

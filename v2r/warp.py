@@ -28,6 +28,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from .errors import InputError
+from .outdir import check_file_location, hold, sibling_prefix
 
 TRIMESH = (".ply", ".obj", ".stl", ".off")
 MESHIO = (".vtk", ".vtu")
@@ -79,18 +80,35 @@ def warp_file(result_dir: str | Path, input_path: str | Path, out: str | Path | 
         raise InputError(out, "is a folder; --out takes a file name")
     if out.exists() and not overwrite:
         raise InputError(out, "already exists (pass --overwrite to replace it)")
-    if not out.parent.is_dir():
-        raise InputError(out.parent, "output folder missing")
+    check_file_location(out)  # /proc, /sys, a read-only folder: before any work
     deformation = VolumeDeformation.load(result_dir / "deformation.npz")
     geom = read_geometry(input_path)
+    check_units(input_path, geom.points, deformation.nodes)
     warped = deformation.warp(geom.points)
-    tmp = out.parent / f".{out.stem}.tmp-{os.getpid()}{suffix}"
-    try:
-        geom.save(warped.points, tmp)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with hold(out):  # one writer at a time; the file appears complete or not at all
+        tmp = out.parent / f"{sibling_prefix(out, 'tmp')}{os.getpid()}{suffix}"
+        try:
+            geom.save(warped.points, tmp)
+            os.replace(tmp, out)
+        except OSError as e:
+            raise InputError(out, f"could not write ({e.strerror or e}); nothing was written") from None
+        finally:
+            tmp.unlink(missing_ok=True)
     return WarpResult(out, len(geom.points), warped.warning())
+
+
+def check_units(path: Path, points: np.ndarray, liver: np.ndarray) -> None:
+    """InputError when ``points`` (the input, read as mm) are not the size of something in
+    or around the ``liver`` (the preop volume's nodes, mm): a tumour in metres would be
+    warped as a blob of hundredths of a millimetre. A single point has no size to judge."""
+    from .units import STRUCTURE_MIN_MM, check_size
+
+    size = float(np.linalg.norm(np.ptp(points, axis=0)))
+    if size == 0.0:
+        return
+    liver_mm = float(np.linalg.norm(np.ptp(liver, axis=0)))
+    check_size(path, size, "mm", (STRUCTURE_MIN_MM, 2.0 * liver_mm), "extent",
+               "v2r warp reads the preop frame in mm: convert the file first (x1000 for metres, x10 for cm)")
 
 
 def read_geometry(path: Path) -> Geometry:
@@ -142,6 +160,7 @@ def _vtp(path: Path) -> Geometry:
         from vtkmodules.vtkIOXML import vtkXMLPolyDataReader, vtkXMLPolyDataWriter
     except ImportError:
         raise InputError(path, "reading .vtp needs VTK: pip install 'v2r[vtk]'") from None
+    quiet_vtk()
     r = vtkXMLPolyDataReader()
     r.SetFileName(str(path))
     r.Update()
@@ -159,6 +178,15 @@ def _vtp(path: Path) -> Geometry:
         if not w.Write():
             raise InputError(out, "VTK could not write the file")
     return Geometry(vtk_to_numpy(poly.GetPoints().GetData()), save)
+
+
+def quiet_vtk() -> None:
+    """VTK prints its own coloured log lines for a file it cannot parse; v2r's one error
+    line says it instead."""
+    from vtkmodules.vtkCommonCore import vtkLogger, vtkObject
+
+    vtkObject.GlobalWarningDisplayOff()
+    vtkLogger.SetStderrVerbosity(vtkLogger.VERBOSITY_OFF)
 
 
 def _xyz(path: Path) -> Geometry:

@@ -245,3 +245,34 @@ def test_case_json_names_stay_inside_the_case(case, tmp_path):
     (case / "linked.ply").symlink_to(outside / "preop.ply")
     r = CliRunner().invoke(app, ["check", str(case)])
     assert r.exit_code == 0 and r.output.strip().endswith("ok"), r.output
+
+
+# ---------------------------------------------------------------- --init
+
+def test_init_is_a_bounded_regular_file_with_a_plausible_pose(tmp_path):
+    """--init: a symlink to /dev/zero (read until the OOM killer) or a FIFO (blocks forever)
+    is refused before any read; so are a huge file and an implausible pose."""
+    import os
+    import signal
+
+    out = tmp_path / "out"
+    base = ["register", str(CASE), "--pipeline", "rigid", "--out", str(out), "--quiet", "--init"]
+    (tmp_path / "zero.json").symlink_to("/dev/zero")
+    os.mkfifo(tmp_path / "fifo.json")
+    (tmp_path / "big.json").write_bytes(b" " * (17 * 2**20))
+    pose = json.loads((CASE / "gt" / "transform.json").read_text())
+    for name, change in (("far", {"translation": [1e300, 0, 0]}), ("huge", {"scale": 1e300}),
+                         ("tiny", {"scale": 1e-6}), ("twice", {"rotation": (2 * np.eye(3)).tolist()})):
+        (tmp_path / f"{name}.json").write_text(json.dumps({**pose, **change}))
+    signal.alarm(60)  # a blocking read would hang the suite instead of failing it
+    try:
+        for name, problem in (("zero", "is a device, FIFO or socket, not a regular file"),
+                              ("fifo", "is a device, FIFO or socket, not a regular file"),
+                              ("big", "more than a v2r JSON file may be"),
+                              ("far", "translation 1e+300 mm is beyond"), ("huge", "scale 1e+300 is outside"),
+                              ("tiny", "scale 1e-06 is outside"), ("twice", "not a proper rotation")):
+            line = cli_one_line_error(base + [str(tmp_path / f"{name}.json")])
+            assert line.startswith(f"error: {tmp_path / name}.json: ") and problem in line, line
+    finally:
+        signal.alarm(0)
+    assert not out.exists()

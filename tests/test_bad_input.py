@@ -276,3 +276,40 @@ def test_init_is_a_bounded_regular_file_with_a_plausible_pose(tmp_path):
     finally:
         signal.alarm(0)
     assert not out.exists()
+
+
+# ---------------------------------------------------------------- small cameras
+
+@pytest.fixture(scope="module")
+def small_camera_cases(tmp_path_factory, liver_mesh):
+    """128 x 72 and 64 x 36 synthetic cases, and a 1 x 1 one made from the second."""
+    from v2r.case import save_case
+    from v2r.synth import SynthSettings, synthesize
+
+    root = tmp_path_factory.mktemp("small-cameras")
+    for w, h in ((128, 72), (64, 36)):
+        save_case(synthesize(liver_mesh, 3, SynthSettings(width=w, height=h, views=2, occluders=(0, 0),
+                                                          max_points=2000)), root / f"{w}x{h}")
+    shutil.copytree(root / "64x36", root / "1x1")
+    for v in ("view0", "view1"):
+        cam = json.loads((root / "1x1" / v / "camera.json").read_text())
+        cam.update(width=1, height=1, fx=cam["fx"] / 64, fy=cam["fy"] / 64, cx=0.5, cy=0.5)
+        (root / "1x1" / v / "camera.json").write_text(json.dumps(cam))
+        cv2.imwrite(str(root / "1x1" / v / "mask.png"), np.full((1, 1), 255, np.uint8))
+        (root / "1x1" / v / "image.png").unlink(missing_ok=True)
+    _meta(root / "1x1")
+    return root
+
+
+@pytest.mark.parametrize("size", ["128x72", "64x36", "1x1"])
+def test_cameras_smaller_than_the_render_size_register(small_camera_cases, tmp_path, size):
+    """The TTO's working resolution follows an image smaller than it (no "downsample_mask
+    only shrinks"); a 1 x 1 image registers on its cloud, with a warning saying so."""
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["register", str(small_camera_cases / size), "--out", str(out), "--quiet",
+                                   "--no-cache", "--threads", "1"])
+    assert res.exit_code == 0 and "Traceback" not in res.output, res.output
+    result = json.loads((out / "result.json").read_text())
+    assert result["gt"]["tre_mean_mm"] < 30
+    tiny = [w for w in result["warnings"] if "px image: its mask tells little" in w]
+    assert bool(tiny) == (size == "1x1") and (not tiny or "warning: " + tiny[0] in res.output)

@@ -78,8 +78,9 @@ class Camera:
                        cx=(self.cx + 0.5) * sx - 0.5, cy=(self.cy + 0.5) * sy - 0.5)
 
     def scaled_to(self, max_side: int) -> "Camera":
-        """Resized so that the longer image side is ``max_side`` pixels (aspect kept)."""
-        s = max_side / max(self.width, self.height)
+        """Resized so that the longer image side is at most ``max_side`` pixels (aspect kept):
+        a smaller image keeps its size, since its mask cannot be area-averaged up."""
+        s = min(max_side / max(self.width, self.height), 1.0)
         return self.resized(max(1, round(self.width * s)), max(1, round(self.height * s)))
 
     def to_json(self) -> dict:

@@ -21,6 +21,9 @@ FLAT_RATIO = 0.02
 FAR_UNREFERENCED = 0.1
 # A cloud that spans more than this many times the preop's extent is in another unit.
 CLOUD_OVER_PREOP = 3.0
+# An image smaller than this on a side still registers (the fit renders at its size), but its
+# mask tells little of the silhouette: the result leans on the cloud.
+MIN_IMAGE_SIDE = 16
 
 
 def check_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> list[str]:
@@ -102,6 +105,9 @@ def check_case(case, length_scale: float = 1.0) -> list[str]:
                                     f"{extent:.4g} mm: cloud and preop are in different units")
         _require(where, float(np.median(v.points[:, 2])), DEPTH_MM,
                  "the cloud's median depth is {} mm, not a laparoscopic distance", length_scale)
+        if min(v.camera.size) < MIN_IMAGE_SIDE:
+            warnings.append(f"{where / 'camera.json'}: a {v.camera.width} x {v.camera.height} px image: its mask "
+                            "tells little of the liver's silhouette, so the result leans on the cloud alone")
         if v.ignore is not None and v.ignore.all():
             warnings.append(f"{where / 'ignore.png'}: covers every pixel, so the view's silhouette is unknown "
                             "(its Dice is not reported and it gives no silhouette term)")

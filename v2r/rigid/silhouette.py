@@ -35,7 +35,7 @@ def low_res_views(views, max_side: int) -> tuple[LowResView, ...]:
     ``ignore`` stays unknown, so instrument borders never count against a hypothesis."""
     out = []
     for v in views:
-        cam = v.camera.scaled_to(max_side) if max(v.camera.width, v.camera.height) > max_side else v.camera
+        cam = v.camera.scaled_to(max_side)
         size = cam.size
         mask = _resample(v.mask, size) >= 0.5
         valid = np.ones(size, bool) if v.ignore is None else _resample(v.ignore, size) <= 0.0

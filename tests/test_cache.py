@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from conftest import CASES
 from v2r import cache
 from v2r.cli import app
 
@@ -136,3 +139,60 @@ def test_prepare_then_register_reuses_it_and_rebuilds_a_corrupt_entry(small_case
     assert third["extra"]["cache"] == {"dir": None, "items": {n: "off" for n in items}}
     assert (tmp_path / "a" / "warped.ply").read_bytes() == (tmp_path / "c" / "warped.ply").read_bytes()
     cache.clear_memory()
+
+
+# ---------------------------------------------------------------- an unusable cache is a warning
+
+def _register_rigid(out, *args, env=None):
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    return subprocess.run([sys.executable, "-m", "v2r", "register", str(CASES / "p2ilf-rigid"), "--pipeline", "rigid",
+                           "--out", str(out), "--quiet", *map(str, args)], capture_output=True, text=True,
+                          env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}, timeout=300)
+
+
+def test_an_unusable_cache_location_is_a_warning_and_the_run_goes_on(tmp_path):
+    """The cache only saves time: a read-only HOME (no --cache), --cache under a file or on
+    /proc or /sys give one warning (stderr and result.json) and a complete result."""
+    (tmp_path / "file").write_text("x")
+    env_home = {"HOME": "/proc/self", "V2R_CACHE": ""}  # a HOME nothing can be created in
+    for k, (args, env) in enumerate(((["--cache", tmp_path / "file" / "c"], None), (["--cache", "/proc/v2r"], None),
+                                     (["--cache", "/sys/v2r"], None), ([], env_home))):
+        out = tmp_path / f"out{k}"
+        r = _register_rigid(out, *args, env=env)
+        assert r.returncode == 0, r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("warning: patient cache ") \
+            and lines[0].endswith("this run goes on without the disk cache"), r.stderr
+        result = json.loads((out / "result.json").read_text())
+        assert lines[0].removeprefix("warning: ") in result["warnings"]
+
+
+def test_a_cache_entry_path_taken_by_a_folder_is_a_warning(tmp_path):
+    store = tmp_path / "store"
+    assert _register_rigid(tmp_path / "a", "--cache", store).returncode == 0
+    entries = sorted(store.glob("*.npz"))
+    assert entries
+    for p in entries:
+        p.unlink()
+        p.mkdir()
+    r = _register_rigid(tmp_path / "b", "--cache", store)
+    assert r.returncode == 0, r.stderr
+    assert "was built but not stored" in r.stderr and "Traceback" not in r.stderr
+    assert any("not stored" in w for w in json.loads((tmp_path / "b" / "result.json").read_text())["warnings"])
+
+
+def test_prepare_refuses_an_unusable_cache_before_any_work(tmp_path):
+    from conftest import cli_one_line_error
+
+    (tmp_path / "file").write_text("x")
+    preop = CASES / "p2ilf-rigid" / "preop.ply"
+    for where, problem in ((tmp_path / "file" / "c", "which is a file"), (Path("/proc/v2r"), "cannot create"),
+                           (Path("/sys/v2r"), "cannot create"), (tmp_path / "file", "exists and is not a folder")):
+        line = cli_one_line_error(["prepare", str(preop), "--out", str(where)])
+        assert line.startswith(f"error: {where}: ") and problem in line, line
+    line = cli_one_line_error(["prepare", str(preop), "--seed", "-1", "--out", str(tmp_path / "c")])
+    assert line.startswith("error: --seed: ") and not (tmp_path / "c").exists()

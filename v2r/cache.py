@@ -111,24 +111,70 @@ class Cache:
             return None, "rebuilt: corrupt (digest mismatch)"
         return arrays, "hit"
 
-    def write(self, kind: Kind, key: str, arrays: dict[str, np.ndarray]) -> Path:
-        """Store an item atomically (temporary file in the same folder, then a rename)."""
+    def write(self, kind: Kind, key: str, arrays: dict[str, np.ndarray]) -> str | None:
+        """Store an item atomically (temporary file in the same folder, then a rename).
+        Returns None, or why it could not be stored: the cache only saves time, so a store
+        that fails (read-only, full, an entry path taken by a folder) leaves the item in
+        memory and the run goes on."""
         meta = {"format": FORMAT, "kind": kind.name, "version": kind.version, "key": key,
                 "digest": _digest(arrays)}
-        self.root.mkdir(parents=True, exist_ok=True)
         buf = io.BytesIO()
         np.savez(buf, __meta__=np.array(json.dumps(meta)), **arrays)
         path = self.path(kind, key)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=self.root)
+        tmp = None
         try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=self.root)
             with os.fdopen(fd, "wb") as f:
                 f.write(buf.getbuffer())
             os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
-        return path
+        except OSError as e:
+            return f"{e.filename or path}: {e.strerror or type(e).__name__}"
+        finally:
+            if tmp is not None and os.path.lexists(tmp):
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp)
+        return None
+
+
+def unusable(root: str | Path) -> str | None:
+    """Why the folder ``root`` cannot hold the patient cache (a file on the way, ``/proc``,
+    ``/sys``, read-only, no permission), or None; nothing is left behind."""
+    from .errors import InputError
+    from .outdir import check_location
+
+    root = Path(root)
+    try:
+        check_location(root)
+    except InputError as e:
+        return e.problem
+    if root.is_dir():
+        try:
+            fd, probe = tempfile.mkstemp(prefix=".v2r-probe-", dir=root)
+            os.close(fd)
+            os.unlink(probe)
+        except OSError as e:
+            return f"cannot write in it ({e.strerror})"
+    return None
+
+
+def open_store(root: str | Path | None = None, off: bool = False) -> tuple[Cache | None, str | None]:
+    """The on-disk cache at ``root`` (None: :func:`default_root`), or None when ``off``; where
+    the location is unusable (a read-only HOME, ``/proc``, under a file), None and the
+    warning that says so: the run goes on with the memory tier alone."""
+    if off:
+        return None, None
+    root = Path(root) if root is not None else default_root()
+    why = unusable(root)
+    if why:
+        return None, f"patient cache {root}: {why}; this run goes on without the disk cache"
+    return Cache(root), None
+
+
+def not_stored(record: dict[str, str]) -> list[str]:
+    """The warnings of a :func:`recording`: the items the disk cache could not store."""
+    return [f"patient cache: {name} was built but not stored ({status.split('not stored: ', 1)[1]}); the next "
+            "run builds it again" for name, status in record.items() if "not stored: " in status]
 
 
 _ACTIVE: contextvars.ContextVar[Cache | None] = contextvars.ContextVar("v2r_cache", default=None)
@@ -188,7 +234,9 @@ def fetch(kind: Kind, key_parts: tuple, build: Callable[[], Any]) -> Any:
     if item is None:
         item = build()
         if cache is not None:
-            cache.write(kind, key, kind.encode(item))
+            problem = cache.write(kind, key, kind.encode(item))
+            if problem:
+                status = f"{status}; not stored: {problem}"
     _note(kind, status)
     return _keep(mem_key, item)
 

@@ -262,9 +262,11 @@ def register(
 
     for case_dir, out_dir in zip(case_dirs, outs):  # every output location, before any work
         check_out_dir(out_dir, case_dir, overwrite)
-    store = _patient_cache(cache, no_cache)
+    from .cache import open_store
+
+    store, cache_warning = open_store(cache, no_cache)  # unusable: a warning, and memory only
     job = dict(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store, threads=threads,
-               device=dev, init=start)
+               device=dev, init=start, notes=(cache_warning,) if cache_warning else ())
     if len(case_dirs) == 1:
         result, low = _register_case(case_dirs[0], outs[0], t0=t0, **job)
         if strict and low:
@@ -406,7 +408,7 @@ def _figures_of(case):
 
 def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite: bool, quiet: bool, store,
                    threads: int, device, t0: float, init=None, loaded=None, after_seed=None, lines=None,
-                   behind: bool = False):
+                   behind: bool = False, notes: tuple = ()):
     """Load, register and write one case; prints its progress, warnings and summary, and
     returns (result dict, low confidence).
 
@@ -416,7 +418,10 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     (its memory items of the patient cache taken in by ``result()``). loaded: :func:`_load_ahead`'s answer for this case;
     after_seed: called once this case's seed is in, before its fit (the batch starts the
     next case's seed there); behind: the case before still writes its outputs beside this one.
+    notes: warnings of the run's own (an unusable patient cache), the case's too.
     """
+    import dataclasses
+
     from . import ahead
     from . import cache as patient_cache
     from .device import use as on_device
@@ -443,6 +448,9 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
             fit_threads = max(threads - beside, 1) if threads else 0
             with torch_threads(fit_threads) as n_threads, on_device(device):
                 reg = run(case, settings, seed, progress, rigid=early.result, init=init)
+            stored = patient_cache.not_stored(reg.extra.get("cache", {}).get("items", {}))
+            if notes or stored:
+                reg = dataclasses.replace(reg, warnings=(*reg.warnings, *notes, *stored))
             reg.extra["device"] = str(device or "cpu")
             if "rigid_seed" in reg.extra:
                 reg.extra["rigid_seed"]["ran_ahead"] = early.forked
@@ -516,16 +524,6 @@ def _batch_summary(rows: list[dict], seconds: float) -> list[str]:
     return lines
 
 
-def _patient_cache(folder: Path | None, off: bool):
-    """The on-disk patient cache of ``--cache`` / ``--no-cache`` (None when off)."""
-    from .cache import Cache, default_root
-
-    if off:
-        return None
-    root = Path(folder) if folder is not None else default_root()
-    if root.exists() and not root.is_dir():
-        raise InputError(root, "the patient cache must be a folder")
-    return Cache(root)
 
 
 @app.command()
@@ -534,7 +532,8 @@ def prepare(
     preop: Path = typer.Argument(..., help="preop liver mesh (PLY/OBJ/STL/OFF, mm), e.g. CASE_DIR/preop.ply"),
     out: Optional[Path] = typer.Option(None, help="cache folder (default $V2R_CACHE, else ~/.cache/v2r)"),
     pipeline: Optional[str] = typer.Option(None, help="the pipeline that will register against it (default tto)"),
-    seed: int = typer.Option(0, help="the seed the registrations will use (the samples depend on it)"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE),
+                             help="the seed the registrations will use (the samples depend on it)"),
 ):
     """Prepare a patient once: everything that depends only on the preop mesh, into the cache."""
     import time
@@ -545,12 +544,18 @@ def prepare(
     from .case import load_mesh
     from .pipeline import load_pipeline, prepare as run
 
+    root = out if out is not None else patient_cache.default_root()
+    why = patient_cache.unusable(root)  # filling the cache is this command's whole work
+    if why:
+        raise InputError(root, why)
     settings = load_pipeline(pipeline or "tto")
     mesh = load_mesh(preop)
-    store = _patient_cache(out, False)
+    store = patient_cache.Cache(root)
     t = time.perf_counter()
     with patient_cache.use(store):
         items = run(np.asarray(mesh.vertices), np.asarray(mesh.faces), settings, seed)
+    for w in patient_cache.not_stored(items):
+        typer.echo(f"warning: {w}", err=True)
     typer.echo(f"prepared {preop} for pipeline {settings.name}, seed {seed}, in {time.perf_counter() - t:.1f} s "
                f"-> {store.root}")
     for name, status in items.items():

@@ -178,3 +178,33 @@ def test_register_keeps_what_warp_added_to_its_result_folder(tmp_path):
     assert (out / "tumour_warped.ply").read_text() == "the user's"
     assert CliRunner().invoke(app, args + ["--overwrite"]).exit_code == 0
     assert not (out / "tumour_warped.ply").exists() and (out / "result.json").is_file()
+
+
+_SIGNAL_DURING_IMPORT = (
+    "import importlib.abc, os, signal, sys\n"
+    "name, sig = sys.argv[1], getattr(signal, sys.argv[2])\n"
+    "class Hook(importlib.abc.MetaPathFinder):\n"
+    "    def find_spec(self, n, path, target=None):\n"
+    "        if n == name:\n"
+    "            sys.meta_path.remove(self)\n"
+    "            os.kill(os.getpid(), sig)\n"
+    "sys.meta_path.insert(0, Hook())\n"
+    "from v2r.cli import main\n"
+    "sys.argv = ['v2r'] + sys.argv[3:]\n"
+    "main()\n")
+
+
+@pytest.mark.parametrize("module, sig, code, line", [
+    # trimesh imports scipy.spatial under `except BaseException`: the handler's exception is
+    # swallowed there (a SIGTERM 0.6-1 s after the start was ignored and the run completed)
+    ("scipy.spatial", "SIGTERM", 143, "error: terminated (SIGTERM); no output was left half-written"),
+    # Ctrl-C inside Open3D's own import: its re-import later fails ("IntVector is already registered")
+    ("open3d.visualization.draw_plotly", "SIGINT", 130, "error: interrupted; no output was left half-written"),
+])
+def test_a_signal_swallowed_by_a_library_still_stops_the_run(tmp_path, module, sig, code, line):
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-c", _SIGNAL_DURING_IMPORT, module, sig, "register", str(CASE), "--out",
+                        str(out), "--quiet", "--no-cache"], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300)
+    assert r.returncode == code and (r.stdout + r.stderr).strip().splitlines() == [line], r.stdout + r.stderr
+    assert list(tmp_path.iterdir()) == []

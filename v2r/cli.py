@@ -171,6 +171,9 @@ class StageProgress:
             typer.echo(line, err=not summary)
 
     def __call__(self, stage: str, value: float, fraction: float | None = None):
+        from .atomic import check_interrupted
+
+        check_interrupted()  # between stages: an interruption a library swallowed stops the run here
         if self.quiet:
             return
         if fraction is None:

@@ -16,6 +16,7 @@ import warnings
 import typer
 from typer.core import TyperGroup
 
+from .atomic import check_interrupted, clear_interrupt, interrupted, note_interrupt
 from .errors import InputError
 from .outdir import release
 from .settings_check import range_problem, ranges_of
@@ -33,7 +34,13 @@ class Terminated(BaseException):
 
 
 def _on_sigterm(signum, frame):
+    note_interrupt(Terminated)
     raise Terminated()
+
+
+def _on_sigint(signum, frame):
+    note_interrupt(KeyboardInterrupt)
+    raise KeyboardInterrupt()
 
 
 def usage_line(e) -> str:
@@ -72,27 +79,44 @@ class OneLineErrors(TyperGroup):
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        clear_interrupt()
         previous = _install(signal.SIGTERM, _on_sigterm)
+        previous_int = _install(signal.SIGINT, _on_sigint)
         code = 1
         try:
             with quiet_libraries():
                 code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+            check_interrupted()  # one a library swallowed: the run did not end as asked
         except _NO_ARGS as e:
             e.show()  # the help text, as asked for by calling with no arguments
             code = e.exit_code
         except _click.ClickException as e:
             typer.echo(f"error: {usage_line(e)}", err=True)
             code = 2
-        except typer.Abort:
-            typer.echo("error: interrupted", err=True)
-            code = 130
+        except (typer.Abort, KeyboardInterrupt):
+            code = _interrupted_line(KeyboardInterrupt)
         except Terminated:
-            typer.echo("error: terminated (SIGTERM); no output was left half-written", err=True)
-            code = 128 + signal.SIGTERM
+            code = _interrupted_line(Terminated)
+        except BaseException:
+            # what an interruption left half-imported fails later (Open3D's "IntVector is already
+            # registered"): the interruption is the cause, and the user's one line
+            if interrupted() is None:
+                raise
+            code = _interrupted_line(interrupted())
         finally:
             release(ok=code in (0, None))  # the output folders the command claimed (v2r.outdir)
             _install(signal.SIGTERM, previous)
+            _install(signal.SIGINT, previous_int)
         sys.exit(code if isinstance(code, int) else 0)
+
+
+def _interrupted_line(kind) -> int:
+    """The one line of an interrupted run; its exit status (130 Ctrl-C, 143 SIGTERM)."""
+    if kind is Terminated:
+        typer.echo("error: terminated (SIGTERM); no output was left half-written", err=True)
+        return 128 + signal.SIGTERM
+    typer.echo("error: interrupted; no output was left half-written", err=True)
+    return 128 + signal.SIGINT
 
 
 def _install(sig, handler):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 
 import pytest
@@ -63,3 +64,43 @@ def test_executor_settings_are_checked():
         ExecutorSettings("dask")
     with pytest.raises(ValueError, match="executor ray"):
         ExecutorSettings("local", address="auto")
+
+
+@pytest.mark.slow
+def test_a_bad_ray_address_is_one_line_within_seconds(tmp_path):
+    import time
+
+    from conftest import cli_one_line_error
+
+    t = time.perf_counter()
+    line = cli_one_line_error(["bench", str(tmp_path), "--executor", "ray", "--address", "127.0.0.1:1",
+                               "--out", str(tmp_path / "b")])
+    assert "--address 127.0.0.1:1: cannot reach a Ray cluster there" in line, line
+    assert time.perf_counter() - t < 30 and not (tmp_path / "b").exists()
+
+
+@pytest.mark.slow
+def test_a_failing_case_on_ray_is_one_line_in_its_row(small_case_dir, tmp_path):
+    """On Ray as locally: the broken case is a row with its one line (no remote traceback), a
+    case without gt/ has its Dice, the tables are written, exit status 2."""
+    import json
+    import shutil
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    cases = tmp_path / "cases"
+    shutil.copytree(small_case_dir, cases / "b")
+    shutil.rmtree(cases / "b" / "gt")
+    (cases / "a").mkdir(parents=True)
+    (cases / "a" / "case.json").write_text("{")
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "v2r", "bench", str(cases), "--pipeline", "rigid", "--executor", "ray",
+                        "--workers", "1", "--out", str(out), "--no-reports"], capture_output=True, text=True,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=600)
+    assert r.returncode == 2, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr and "RayTaskError" not in r.stderr
+    rows = json.loads((out / "bench.json").read_text())["rows"]
+    assert rows[0]["status"] == "bad input" and rows[0]["error"].startswith(str(cases / "a" / "case.json"))
+    assert 0 < rows[1]["dice"] <= 1

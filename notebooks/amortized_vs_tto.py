@@ -54,7 +54,7 @@ print(f"cases: {CASES}\nmethods: {METHODS}\noutputs: {OUT}")
 from v2r.compare import CompareSettings, compare
 
 result = compare(CASES, OUT / "compare", CompareSettings(methods=METHODS, isolate=ISOLATE), overwrite=True,
-                 progress=lambda done, total, case, method: print(f"[{done}/{total}] {case}: {method}"))
+                 progress=lambda done, total, row: print(f"[{done}/{total}] {row['case']}: {row['method']}"))
 print((OUT / "compare" / "table.md").read_text())
 
 # %% [markdown]

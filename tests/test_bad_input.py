@@ -313,3 +313,104 @@ def test_cameras_smaller_than_the_render_size_register(small_camera_cases, tmp_p
     assert result["gt"]["tre_mean_mm"] < 30
     tiny = [w for w in result["warnings"] if "px image: its mask tells little" in w]
     assert bool(tiny) == (size == "1x1") and (not tiny or "warning: " + tiny[0] in res.output)
+
+
+# ---------------------------------------------------------------- options
+
+# (command, option, a bad value, what the line says): every numeric option of every command
+# has a row (test_every_numeric_option_has_a_range_and_a_row), and so has every choice
+BAD_OPTIONS = [
+    ("synth", "--mesh-scale", "0", "0.0 is outside (0, inf)"),
+    ("synth", "--seed", "-1", "-1 is outside [0, 4294967295]"),
+    ("synth", "--views", "0", "0 is outside [1, 100]"),
+    ("synth", "--deform", "bogus", "'bogus' is not one of none, smooth, fem"),
+    ("synth", "--amplitude", "9-3", "range '9-3' has low > high"),
+    ("synth", "--visible-fraction", "1.5", "1.5 is outside (0, 1]"),
+    ("synth", "--width", "8", "8 is outside [16, 8192]"),
+    ("synth", "--height", "nan", "valid integer"),
+    ("synth", "--occluders", "0-99", "99 is outside [0, 10]"),
+    ("synth", "--scale", "nan", "nan is outside (0, 10]"),
+    ("synth", "--max-points", "0", "0 is outside [1, inf)"),
+    ("convert-units", "--from", "km", "'km' is not one of mm, cm, m"),
+    ("register", "--seed", "4294967296", "4294967296 is outside [0, 4294967295]"),
+    ("register", "--threads", "-1", "-1 is outside [0, 256]"),
+    ("register", "--mode", "bogus", "'bogus' is not one of rigid, tto, cpd, amortized, amortized+tto"),
+    ("register", "--scale", "bogus", "'bogus' is not one of bounded, fixed"),
+    ("register", "--device", "cuda:99", "'cuda:99' is not one of auto, cpu, cuda"),
+    ("prepare", "--seed", "-1", "-1 is outside [0, 4294967295]"),
+    ("train", "--threads", "0", "0 is outside [1, 256]"),
+    ("compare", "--seed", "1.5", "valid integer"),
+    ("compare", "--threads", "0", "0 is outside [1, 256]"),
+    ("compare", "--workers", "100000", "100000 is outside [1, 256]"),
+    ("compare", "--methods", "tto,bogus", "'bogus' is not one of tto, amortized, amortized+tto, rigid"),
+    ("compare", "--methods", ",", "give at least one of tto"),
+    ("compare", "--executor", "bogus", "'bogus' is not one of local, ray"),
+    ("bench", "--seed", "-1", "-1 is outside [0, 4294967295]"),
+    ("bench", "--workers", "0", "0 is outside [1, 256]"),
+    ("bench", "--threads", "1000", "1000 is outside [1, 256]"),
+    ("bench", "--limit", "-1", "-1 is outside [0, inf)"),
+    ("bench", "--init", "bogus", "'bogus' is not one of seed, truth"),
+    ("bench", "--executor", "bogus", "'bogus' is not one of local, ray"),
+    ("import p2ilreg", "--part", "bogus", "'bogus' is not one of real, syn"),
+    ("import p2ilreg", "--split", "bogus", "'bogus' is not one of train, test, all"),
+    ("import p2ilreg", "--syn-axes", "bogus", "'bogus' is not one of auto, blender, opencv"),
+    ("import p2ilreg", "--views", "0", "0 is outside [1, inf)"),
+    ("import p2ilreg", "--max-points", "0", "0 is outside [1, inf)"),
+    ("import p2ilreg", "--min-cloud-in-mask", "2", "2.0 is outside [0, 1]"),
+    ("import rgbd", "--mesh-units", "km", "'km' is not one of mm, cm, m"),
+    ("import rgbd", "--depth-scale", "inf", "inf is outside (0, inf)"),
+    ("import rgbd", "--views", "0", "0 is outside [1, inf)"),
+    ("import rgbd", "--max-points", "0", "0 is outside [1, inf)"),
+]
+
+
+def _command_args(command: str, out: Path) -> list[str]:
+    """The command with valid arguments: only the option under test is wrong."""
+    o = str(out)
+    return {"synth": ["synth", o, "--mesh", str(LIVER)], "convert-units": ["convert-units", str(CASE), o],
+            "register": ["register", str(CASE), "--out", o, "--pipeline", "rigid"],
+            "prepare": ["prepare", str(LIVER), "--out", o], "train": ["train", o],
+            "compare": ["compare", str(CASE), "--out", o], "bench": ["bench", str(CASE), "--out", o],
+            "import p2ilreg": ["import", "p2ilreg", str(CASES), o],
+            "import rgbd": ["import", "rgbd", str(CASES), o, "--mesh", str(LIVER)]}[command]
+
+
+@pytest.mark.parametrize("command, option, value, problem", BAD_OPTIONS,
+                         ids=[f"{c}{o}={v}" for c, o, v, _ in BAD_OPTIONS])
+def test_every_option_is_checked_before_any_work(tmp_path, command, option, value, problem):
+    line = cli_one_line_error(_command_args(command, tmp_path / "o") + [option, value])
+    assert line.startswith(f"error: {option}: ") and problem in line, line
+    assert list(tmp_path.iterdir()) == []
+
+
+def _commands(group, prefix=""):
+    for name, cmd in group.commands.items():
+        if hasattr(cmd, "commands"):
+            yield from _commands(cmd, f"{prefix}{name} ")
+        else:
+            yield prefix + name, cmd
+
+
+def _numeric(param) -> bool:
+    import typing
+
+    hint = param.type_descriptor.annotation
+    args = [a for a in typing.get_args(hint) if a is not type(None)] or [hint]
+    return any(a in (int, float) for a in args)
+
+
+def test_every_numeric_option_has_a_range_and_a_row():
+    """A new number option without a range check (``cli_support.in_range``, or a setting's
+    ``RANGES`` by ``setting_range``), or without a row in BAD_OPTIONS, fails here."""
+    import typer
+
+    from v2r.cli_support import in_range
+
+    numeric = {(c, max(p.opts, key=len)): p for c, cmd in _commands(typer.main.get_command(app)) for p in cmd.params
+               if p.param_type_name == "option" and _numeric(p)}
+    assert len(numeric) > 20  # the introspection still finds them
+    unranged = sorted(k for k, p in numeric.items() if getattr(p.callback, "__qualname__", "") !=
+                      in_range(None).__qualname__)
+    assert unranged == [], f"numeric options without a range callback: {unranged}"
+    missing = sorted(set(numeric) - {(c, o) for c, o, _, _ in BAD_OPTIONS})
+    assert missing == [], f"numeric options without a row in BAD_OPTIONS: {missing}"

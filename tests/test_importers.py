@@ -252,7 +252,7 @@ BAD = {
         ["--part", "syn"], "camPose.yml", "not a rotation"),
     "syn id without rank": (_write("test_syn.txt", "ptsLiverCamX\n"), ["--part", "syn"], "test_syn.txt", "5-digit rank"),
     "unknown patient": (lambda s: None, ["--patients", "07"], "07", "missing (not a P2I-LReg patient folder)"),
-    "unknown part": (lambda s: None, ["--part", "both"], "", "unknown part 'both'"),
+    "unknown part": (lambda s: None, ["--part", "both"], "--part", "'both' is not one of real, syn"),
     "views 0": (lambda s: None, ["--views", "0"], "--views", "0 is outside [1, inf)"),
 }
 

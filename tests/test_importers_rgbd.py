@@ -191,7 +191,7 @@ BAD = {
                          "unreadable depth array"),
     "no frames": (lambda s: [p.unlink() for p in s.glob("*_*.*")], [], "cap", "no frame found"),
     "bad depth scale": (lambda s: None, ["--depth-scale", "-1"], "--depth-scale", "-1.0 is outside (0, inf)"),
-    "bad mesh unit": (lambda s: None, ["--mesh-units", "inch"], "", "unknown mesh unit 'inch'"),
+    "bad mesh unit": (lambda s: None, ["--mesh-units", "inch"], "--mesh-units", "'inch' is not one of mm, cm, m"),
 }
 
 

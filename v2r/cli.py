@@ -10,7 +10,7 @@ from typing import NamedTuple, Optional
 
 import typer
 
-from .cli_support import SEED_RANGE, OneLineErrors, in_range, parse_range, setting_range
+from .cli_support import SEED_RANGE, OneLineErrors, in_range, one_of, parse_list, parse_range, setting_range
 from .errors import InputError
 from .outdir import claim
 
@@ -89,7 +89,8 @@ def synth(
     views: int = typer.Option(3, callback=setting_range("synth:SynthSettings", "views"), help="number of views F"),
     deform: str = typer.Option("smooth", help="deformation: none | smooth (RBF pushes and a bending) | "
                                               "fem (linear elasticity: instruments pressing or lifting, "
-                                              "pneumoperitoneum pressure, posterior side held)"),
+                                              "pneumoperitoneum pressure, posterior side held)",
+                                              callback=one_of("synth:DEFORMATIONS")),
     # LOW-HIGH options arrive parsed, as (low, high) tuples
     amplitude: Optional[str] = typer.Option(None, callback=setting_range("synth:SynthSettings", "amplitude_mm",
                                                                          parse_range),
@@ -118,10 +119,8 @@ def synth(
 ):
     """Write a synthetic case with ground truth (gt/) from a real liver mesh."""
     from .case import load_mesh, read_camera, save_case
-    from .synth import DEFORMATIONS, SynthSettings, synthesize
+    from .synth import SynthSettings, synthesize
 
-    if deform not in DEFORMATIONS:
-        raise InputError(None, f"unknown deformation {deform!r} (choose from {', '.join(DEFORMATIONS)})")
     claim(out_dir, inputs=(mesh, camera), overwrite=overwrite)
     m = load_mesh(mesh, mesh_scale)
     kw = {}
@@ -142,16 +141,16 @@ def synth(
 def convert_units(
     case_dir: Path = typer.Argument(..., help="case whose lengths are not in mm"),
     out_dir: Path = typer.Argument(..., help="where to write the case in mm"),
-    from_units: str = typer.Option(..., "--from", help="the case's unit: m or cm"),
+    from_units: str = typer.Option(..., "--from", callback=one_of("units:UNIT_MM"), help="the case's unit: m or cm"),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
 ):
     """Rewrite a case given in metres (or cm) in millimetres."""
-    from .case import load_case, save_case
+    from .case import UNIT_SCALE, load_case, save_case
 
     claim(out_dir, inputs=(case_dir,), overwrite=overwrite)
     case = load_case(case_dir, from_units=from_units)
     save_case(case, out_dir, overwrite=overwrite)
-    typer.echo(f"wrote {out_dir} in mm (lengths x {1000 if from_units == 'm' else 10:g})")
+    typer.echo(f"wrote {out_dir} in mm (lengths x {UNIT_SCALE[from_units]:g})")
 
 
 class StageProgress:
@@ -208,7 +207,7 @@ def register(
                                                       ".toml (default: the shipped pipeline of --mode, else tto)"),
     mode: Optional[str] = typer.Option(None, help="rigid | tto | cpd | amortized | amortized+tto: the shipped "
                                                   "pipeline of that mode (with --pipeline: must be that "
-                                                  "pipeline's mode)"),
+                                                  "pipeline's mode)", callback=one_of("pipeline:FITS")),
     checkpoint: Optional[Path] = typer.Option(None, help="amortized modes: the network checkpoint (default: the "
                                                          "pipeline's, else the shipped one)"),
     seed: int = typer.Option(0, callback=in_range(SEED_RANGE),
@@ -217,7 +216,8 @@ def register(
                                                   "OUT/<case folder name>)"),
     quiet: bool = typer.Option(False, help="no progress lines and no summary (warnings still go to stderr)"),
     strict: bool = typer.Option(False, help="exit with code 3 when a registration has low confidence"),
-    scale: Optional[str] = typer.Option(None, help="bounded | fixed: override the pipeline's scale mode"),
+    scale: Optional[str] = typer.Option(None, help="bounded | fixed: override the pipeline's scale mode",
+                                        callback=one_of("rigid.seed:SCALES")),
     overwrite: bool = typer.Option(False, help="replace OUT_DIR even if it holds something other than a "
                                                 "previous result"),
     threads: int = typer.Option(0, callback=in_range("[0, 256]"),
@@ -232,7 +232,7 @@ def register(
                                                     "~/.cache/v2r; see `v2r prepare`)"),
     no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the patient cache"),
     device: str = typer.Option("cpu", help="auto | cpu | cuda: where the amortized network runs (the TTO runs "
-                                           "on the CPU for now; see v2r/device.py)"),
+                                           "on the CPU for now; see v2r/device.py)", callback=one_of("device:DEVICES")),
 ):
     """Register the preop liver to each case's views and write result.json, meshes and overlays.
 
@@ -670,8 +670,10 @@ def train(
 def compare(
     cases_dir: Path = typer.Argument(..., help="a folder of cases (sub-folders with case.json), or one case"),
     out: Optional[Path] = typer.Option(None, help="output folder (default CASES_DIR/v2r-compare)"),
+    # arrives parsed, as a tuple of method names
     methods: str = typer.Option("tto,amortized,amortized+tto", help="comma-separated: tto, amortized, "
-                                                                     "amortized+tto, rigid (the FPFH seed alone)"),
+                                                                     "amortized+tto, rigid (the FPFH seed alone)",
+                                                                     callback=one_of("compare:METHODS", parse_list)),
     checkpoint: Optional[Path] = typer.Option(None, help="the amortized network (default: the shipped one)"),
     seed: int = typer.Option(0, callback=setting_range("compare:CompareSettings", "seed"), help="the registrations' seed"),
     threads: int = typer.Option(1, callback=setting_range("compare:CompareSettings", "threads"), help="torch threads per run"),
@@ -679,10 +681,12 @@ def compare(
                                             "memory); --no-isolate runs all in this process"),
     overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
                                                "comparison"),
-    executor: str = typer.Option("local", help="local (fresh processes here) | ray (one Ray task per run)"),
+    executor: str = typer.Option("local", help="local (fresh processes here) | ray (one Ray task per run)",
+                                 callback=one_of("executors:EXECUTORS")),
     address: Optional[str] = typer.Option(None, help="--executor ray: the cluster (auto, HOST:6379, "
                                                      "ray://HOST:10001); default a local instance"),
-    workers: int = typer.Option(1, min=1, help="--executor ray without --address: CPUs of the local instance"),
+    workers: int = typer.Option(1, help="--executor ray without --address: CPUs of the local instance",
+                                callback=in_range("[1, 256]")),
     ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
                                                 "(no shared folder needed)"),
 ):
@@ -697,7 +701,7 @@ def compare(
     from .compare import CompareSettings, compare as run, default_out, out_rules
 
     try:
-        s = CompareSettings(tuple(m.strip() for m in methods.split(",") if m.strip()), seed,
+        s = CompareSettings(methods, seed,
                             str(checkpoint) if checkpoint else "", threads, isolate)
     except ValueError as e:
         raise InputError(None, str(e)) from None
@@ -729,11 +733,11 @@ def bench(
     limit: int = typer.Option(0, callback=in_range("[0, inf)"), help="only the first N cases (0 = all)"),
     init: str = typer.Option("seed", help="seed | truth: start every pipeline from its rigid seed, or exactly "
                                           "at gt/transform.json (the error of the fit alone; the 'rigid' row is "
-                                          "then the true pose)"),
+                                          "then the true pose)", callback=one_of(("seed", "truth"))),
     reports: bool = typer.Option(True, help="also write every run's outputs (report.html, ...) under "
                                             "OUT/cases/ and an index.html linking them"),
     executor: str = typer.Option("local", help="local (a process pool of --workers) | ray (one Ray task per case, "
-                                               "--threads CPUs each)"),
+                                               "--threads CPUs each)", callback=one_of("executors:EXECUTORS")),
     address: Optional[str] = typer.Option(None, help="--executor ray: the cluster (auto, HOST:6379, "
                                                      "ray://HOST:10001); default a local instance of --workers CPUs"),
     ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
@@ -752,8 +756,6 @@ def bench(
     from .bench import find_cases, markdown, out_rules, report_staging, run_bench, summarize, write_tables
     from .pipeline import load_pipeline
 
-    if init not in ("seed", "truth"):
-        raise InputError(None, f"--init must be seed or truth, got {init!r}")
     ex = _executor(executor, address, workers, ship_cases)
     settings = [load_pipeline(p) for p in pipeline]
     if init == "truth":
@@ -819,12 +821,15 @@ app.add_typer(import_app, name="import")
 def import_p2ilreg(
     src: Path = typer.Argument(..., help="P2I-LReg root (folders 01 ... 21) or one patient folder"),
     out_dir: Path = typer.Argument(..., help="folder to write the cases to"),
-    part: str = typer.Option("real", help="real | syn (synthetic frames, with ground truth)"),
-    split: str = typer.Option("test", help="train | test | all (frames of test_<part>.txt, ...)"),
+    part: str = typer.Option("real", help="real | syn (synthetic frames, with ground truth)",
+                             callback=one_of("importers.p2ilreg:PARTS")),
+    split: str = typer.Option("test", help="train | test | all (frames of test_<part>.txt, ...)",
+                              callback=one_of("importers.p2ilreg:SPLITS")),
     views: int = typer.Option(3, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "views"),
                               help="consecutive frames per case (F); 1 = one view per case"),
     patients: str = typer.Option("", help="comma-separated patient folders, e.g. 01,05 (default: all)"),
-    syn_axes: str = typer.Option("auto", help="camera axes of syn/camPose.yml and syn clouds: auto | blender | opencv"),
+    syn_axes: str = typer.Option("auto", help="camera axes of syn/camPose.yml and syn clouds: auto | blender | opencv",
+                                 callback=one_of("importers.p2ilreg:AXES")),
     max_points: Optional[int] = typer.Option(None, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "max_points"),
                                              help="keep at most this many points per view (default: all)"),
     min_cloud_in_mask: float = typer.Option(0.5, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "min_cloud_in_mask"),
@@ -849,7 +854,7 @@ def import_rgbd(
                                          "and intrinsics.json|.yml"),
     out_dir: Path = typer.Argument(..., help="folder to write the cases to"),
     mesh: Path = typer.Option(..., help="preop liver mesh (PLY/OBJ/STL/OFF)"),
-    mesh_units: str = typer.Option("mm", help="unit of the mesh file: mm | cm | m"),
+    mesh_units: str = typer.Option("mm", callback=one_of("units:UNIT_MM"), help="unit of the mesh file: mm | cm | m"),
     depth_scale: float = typer.Option(1.0, callback=setting_range("importers.rgbd:RGBDSettings", "depth_scale"),
                                       help="mm per unit of the depth files (1000 for metres, 0.1 for 0.1 mm)"),
     views: int = typer.Option(3, callback=setting_range("importers.rgbd:RGBDSettings", "views"),

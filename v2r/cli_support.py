@@ -148,14 +148,34 @@ def in_range(spec, parse=None):
 
 def setting_range(cls: str, name: str, parse=None):
     """:func:`in_range` with the range of field ``name`` of the settings dataclass ``cls``
-    (``"module:Class"`` under v2r, imported when the option is parsed: ``v2r --help`` stays
-    light), the range stated once, in its ``RANGES``."""
+    (``"module:Class"`` under v2r), the range stated once, in its ``RANGES``."""
+    return in_range(lambda: ranges_of(_named(cls))[name], parse)
 
-    def spec():
-        module, _, qual = cls.partition(":")
-        return ranges_of(getattr(importlib.import_module(f"v2r.{module}"), qual))[name]
 
-    return in_range(spec, parse)
+def one_of(choices, parse=None):
+    """A typer callback refusing a value not among ``choices`` (a tuple, or ``"module:NAME"``
+    of one under v2r: the list the library checks, stated once); ``parse`` turns the text
+    into a tuple of values first (e.g. a comma-separated list), each of which must be one."""
+
+    def check(value):
+        if value is None:
+            return value
+        allowed = tuple(_named(choices) if isinstance(choices, str) else choices)
+        values = parse(value) if parse is not None else (value,)
+        bad = [v for v in values if v not in allowed]
+        if bad or not values:
+            raise typer.BadParameter(f"{f'{bad[0]!r} is not one' if bad else 'give at least one'} of "
+                                     f"{', '.join(allowed)}")
+        return values if parse is not None else value
+
+    return check
+
+
+def _named(spec: str):
+    """``"module:NAME"``: that name of module ``v2r.module``, imported when an option is parsed
+    (not when the CLI is: ``v2r --help`` stays light)."""
+    module, _, qual = spec.partition(":")
+    return getattr(importlib.import_module(f"v2r.{module}"), qual)
 
 
 def parse_range(text: str, cast=float) -> tuple:
@@ -168,3 +188,8 @@ def parse_range(text: str, cast=float) -> tuple:
     if lo > hi:
         raise InputError(None, f"range {text!r} has low > high")
     return lo, hi
+
+
+def parse_list(text: str) -> tuple[str, ...]:
+    """'tto, rigid' -> ('tto', 'rigid'); empty items dropped."""
+    return tuple(t.strip() for t in text.split(",") if t.strip())

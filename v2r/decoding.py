@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, first_line
 
 # 40 million pixels: more than an 8K frame (33 MP); a mask of it is 40 MB, decoded.
 MAX_PIXELS = 40_000_000
@@ -73,7 +73,7 @@ def image_header(path: str | Path, what: str = "image") -> tuple[str, int, int]:
         raise InputError(path, f"{what} declares more pixels than v2r decodes ({MAX_PIXELS / 1e6:g} million)") from None
     except (OSError, UnidentifiedImageError, ValueError, SyntaxError, struct.error) as e:
         raise InputError(path, f"unreadable {what} ({fmt if fmt != 'unknown' else 'not an image file'}: "
-                               f"{str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+                               f"{first_line(e)})") from None
 
 
 def _exr_size(path: Path, what: str) -> tuple[int, int]:
@@ -131,7 +131,7 @@ def decode_image(path: str | Path, what: str = "image", size: tuple[int, int] | 
                 im = im.convert("I;16")
             arr = np.asarray(im)
     except (OSError, UnidentifiedImageError, ValueError, SyntaxError, struct.error, EOFError) as e:
-        raise InputError(path, f"unreadable {what} ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        raise InputError(path, f"unreadable {what} ({first_line(e)})") from None
     return arr
 
 

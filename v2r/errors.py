@@ -18,3 +18,12 @@ class InputError(Exception):
 
     def __reduce__(self):  # pickled with its own arguments (a forked child's error, v2r.ahead)
         return type(self), (self.path, self.problem)
+
+
+def first_line(e: BaseException, typed: bool = False) -> str:
+    """The first line of an exception's message for a one-line error, or its type's name
+    when it has none (an empty file gives torch an ``EOFError()``); ``typed``: after its type's name."""
+    lines = str(e).strip().splitlines()
+    if not lines:
+        return type(e).__name__
+    return f"{type(e).__name__}: {lines[0]}" if typed else lines[0]

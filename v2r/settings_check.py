@@ -23,7 +23,7 @@ import typing
 from pathlib import Path
 from typing import NamedTuple
 
-from .errors import InputError
+from .errors import InputError, first_line
 
 try:
     import tomllib
@@ -127,7 +127,7 @@ def read_toml(path: str | Path, what: str = "TOML file") -> dict:
         with open(path, "rb") as f:
             return tomllib.load(f)
     except (OSError, UnicodeDecodeError, RecursionError, ValueError) as e:  # TOMLDecodeError is a ValueError
-        raise InputError(path, f"not valid TOML ({str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
+        raise InputError(path, f"not valid TOML ({first_line(e)})") from None
 
 
 def section_from_dict(cls: type, table: dict, path: Path | None, section: str, start=None):

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from ..errors import InputError
+from ..errors import InputError, first_line
 from .network import NetworkSettings, Vis2RegNet
 
 FORMAT = "v2r-checkpoint/1"
@@ -66,7 +66,7 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         d = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several kinds for corrupt or foreign files
-        raise InputError(path, f"not a readable v2r checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})") \
+        raise InputError(path, f"not a readable v2r checkpoint ({first_line(e, typed=True)[:160]})") \
             from None
     if not isinstance(d, dict) or d.get("format") != FORMAT:
         got = d.get("format") if isinstance(d, dict) else type(d).__name__
@@ -88,7 +88,7 @@ def network_from_checkpoint(d: dict, path: str | Path | None = None) -> Vis2RegN
     try:
         net.load_state_dict(d["model"], strict=True)
     except RuntimeError as e:
-        first = str(e).splitlines()[0][:160]
+        first = first_line(e)[:160]
         raise InputError(path, f"checkpoint's weights do not fit its network ({first})") from None
     return net.eval()
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..decoding import check_pixels
-from ..errors import InputError
+from ..errors import InputError, first_line
 from ..jsonio import read_json
 
 K_KEYS = ("K", "camera_matrix", "cameraMatrix", "cam_K")
@@ -81,7 +81,7 @@ def read_yaml(path: str | Path, strings: bool = False):
     except RecursionError:
         raise InputError(path, "not valid YAML (nested too deeply)") from None
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
-        raise InputError(path, f"not valid YAML ({str(e).splitlines()[0]})") from None
+        raise InputError(path, f"not valid YAML ({first_line(e)})") from None
 
 
 def _number(path: Path, value, what: str) -> float:

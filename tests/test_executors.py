@@ -104,3 +104,94 @@ def test_a_failing_case_on_ray_is_one_line_in_its_row(small_case_dir, tmp_path):
     rows = json.loads((out / "bench.json").read_text())["rows"]
     assert rows[0]["status"] == "bad input" and rows[0]["error"].startswith(str(cases / "a" / "case.json"))
     assert 0 < rows[1]["dice"] <= 1
+
+
+# ---------------------------------------------------------------- workers that die natively
+
+@pytest.mark.parametrize("workers, fresh", [(2, False), (3, False), (1, True)])
+def test_a_worker_that_dies_natively_fails_its_own_job_only(monkeypatch, workers, fresh):
+    """SIGKILL (the OOM killer) and SIGABRT (a corrupted heap) in a worker: that job's result
+    is its failure, the pool is rebuilt for the others, nothing hangs."""
+    import signal
+
+    from crash_fixture import SIGNAL, square_unless_doomed
+
+    from v2r.executors import run_local
+
+    for sig in ("SIGKILL", "SIGABRT"):
+        monkeypatch.setenv(SIGNAL, sig)
+        signal.alarm(120)  # a lost job would hang the suite instead of failing it
+        try:
+            got = dict(run_local(square_unless_doomed, list(range(7)), workers, fresh=fresh,
+                                 failed=lambda job, e: str(e)))
+        finally:
+            signal.alarm(0)
+        died = f"its worker process was killed by {sig} (a native crash or out of memory)"
+        assert got == {0: 0, 1: 1, 2: died, 3: 9, 4: died, 5: 25, 6: 36}, got
+
+
+@pytest.fixture
+def three_cases(tmp_path):
+    """Cases a, b, c (copies of the shipped rigid case); b's worker will die."""
+    from conftest import CASES
+
+    for name in ("a", "b", "c"):
+        shutil.copytree(CASES / "p2ilf-rigid", tmp_path / "cases" / name)
+    return tmp_path / "cases"
+
+
+def _invoke_with_alarm(args):
+    import signal
+
+    from typer.testing import CliRunner
+
+    from v2r.cli import app
+
+    signal.alarm(300)  # a lost worker would hang the suite instead of failing it
+    try:
+        return CliRunner().invoke(app, args)
+    finally:
+        signal.alarm(0)
+
+
+@pytest.mark.slow
+def test_compare_isolated_survives_a_worker_killed_by_sigabrt(three_cases, tmp_path, monkeypatch):
+    """compare's default fresh process per run: the one that aborts natively (TetGen's
+    "malloc(): invalid size") is its failed row; the others run; exit 1; the table is written."""
+    import json
+
+    import crash_fixture
+
+    from v2r import compare
+
+    monkeypatch.setenv(crash_fixture.SIGNAL, "SIGABRT")
+    monkeypatch.setattr(compare, "_run_job", crash_fixture.compare_job)  # pickled by name: the spawned worker's
+    out = tmp_path / "cmp"
+    res = _invoke_with_alarm(["compare", str(three_cases), "--methods", "rigid", "--out", str(out)])
+    assert res.exit_code == 1 and "Traceback" not in res.output, res.output
+    rows = {r["case"]: r for r in json.loads((out / "results.json").read_text())["rows"]}
+    assert rows["b"]["status"] == "failed" and "killed by SIGABRT" in rows["b"]["error"], rows["b"]
+    assert "error" not in rows["a"] and "error" not in rows["c"], rows
+    assert "v2r compare: [2/3] b rigid error: WorkerDied: its worker process was killed by SIGABRT" in res.stderr
+
+
+@pytest.mark.slow
+def test_bench_workers_survives_a_worker_killed_by_sigkill(three_cases, tmp_path, monkeypatch):
+    """bench --workers 2: a worker killed (the OOM killer's SIGKILL) broke the whole pool
+    (BrokenProcessPool); now it is that case's failed row and the other cases run."""
+    import json
+
+    import crash_fixture
+
+    from v2r import bench
+
+    monkeypatch.setenv(crash_fixture.SIGNAL, "SIGKILL")
+    monkeypatch.setattr(bench, "bench_case", crash_fixture.bench_case)
+    out = tmp_path / "bench"
+    res = _invoke_with_alarm(["bench", str(three_cases), "--pipeline", "rigid", "--workers", "2", "--no-reports",
+                              "--out", str(out)])
+    assert res.exit_code == 1 and "Traceback" not in res.output, res.output
+    rows = json.loads((out / "bench.json").read_text())["rows"]
+    assert [r["case"] for r in rows] == ["a", "b", "c"], rows
+    assert rows[1]["status"] == "failed" and "killed by SIGKILL" in rows[1]["error"], rows[1]
+    assert rows[0]["status"] == rows[2]["status"] == "ok", rows

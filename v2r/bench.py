@@ -249,14 +249,15 @@ def run_bench(case_dirs: list[Path], pipelines: list, seed: int = 0, workers: in
             if progress:
                 progress(i + 1, len(jobs), rows)
         return rows
-    from concurrent.futures import ProcessPoolExecutor
+    from .executors import run_local
 
-    with ProcessPoolExecutor(workers) as ex:
-        for i, r in enumerate(ex.map(bench_case, jobs)):
-            rows += r
-            if progress:
-                progress(i + 1, len(jobs), rows)
-    return rows
+    by_job = {}
+    for done, (i, r) in enumerate(run_local(bench_case, jobs, workers, failed=failed_rows)):
+        by_job[i] = r
+        rows += r
+        if progress:
+            progress(done + 1, len(jobs), rows)
+    return [row for i in sorted(by_job) for row in by_job[i]]  # the tables in case order, however they finished
 
 
 def summarize(rows: list[dict], reference: str | None = "rigid") -> list[dict]:

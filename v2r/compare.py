@@ -213,11 +213,13 @@ def _compare(cases_dir, cases, out_dir: Path, settings: CompareSettings, progres
     elif settings.isolate:
         import multiprocessing as mp
 
-        ctx = mp.get_context("spawn")
-        for k, job in enumerate(jobs):
-            # A fresh interpreter per run: its peak memory and timings are its own.
-            with ctx.Pool(1) as pool:
-                rows.append(pool.apply(_run_job, (job,)))
+        from .executors import run_local
+
+        # A fresh interpreter per run: its peak memory and timings are its own, and its native crash
+        # is its own failed row
+        for k, (_, row) in enumerate(run_local(_run_job, jobs, failed=_failed, fresh=True,
+                                               context=mp.get_context("spawn"))):
+            rows.append(row)
             if progress:
                 progress(k + 1, len(jobs), rows[-1])
     else:

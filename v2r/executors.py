@@ -54,6 +54,105 @@ class ExecutorSettings:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
 
+class WorkerDied(Exception):
+    """The process running a job ended without its result: a native crash (SIGABRT from a
+    corrupted heap, SIGSEGV), the OOM killer's SIGKILL, or an exit from native code."""
+
+    def __init__(self, exitcode: int | None):
+        import signal
+
+        how = (f"was killed by {signal.Signals(-exitcode).name}" if exitcode is not None and exitcode < 0
+               and -exitcode in signal.valid_signals() else f"exited with code {exitcode}" if exitcode is not None
+               else "died")
+        super().__init__(f"its worker process {how} (a native crash or out of memory)")
+
+
+def run_local(fn: Callable, jobs: Sequence, workers: int = 1, failed: Callable | None = None, fresh: bool = False,
+              context=None):
+    """Yield ``(index, fn(job))`` for each job, run in ``workers`` worker processes (in the
+    order they finish), or each in a fresh process of its own with ``fresh``.
+
+    A worker that dies natively (SIGABRT, SIGKILL: nothing Python can catch) takes no other
+    job with it and stops nothing: its job's result is ``failed(job, WorkerDied)`` (None:
+    raised). A dead worker breaks a process pool, failing every job in flight there; those
+    are run again each alone, so that only the one that kills its own process fails, and
+    the pool is rebuilt for the rest. context: a multiprocessing context (default the platform's).
+    """
+    import multiprocessing as mp
+    from collections import deque
+
+    ctx = context or mp.get_context()
+    todo = deque(() if fresh else range(len(jobs)))
+    alone = deque(range(len(jobs)) if fresh else ())
+    while todo or alone:
+        if alone:  # a job alone in its own process: its death is its own
+            i = alone.popleft()
+            try:
+                yield i, _in_own_process(fn, jobs[i], ctx)
+            except WorkerDied as e:
+                if failed is None:
+                    raise
+                yield i, failed(jobs[i], e)
+            continue
+        broken = []
+        yield from _in_pool(fn, jobs, todo, workers, ctx, broken)
+        alone.extend(sorted(broken))
+
+
+def _in_pool(fn, jobs, todo, workers: int, ctx, broken: list):
+    """Jobs from ``todo`` in a pool of ``workers``, at most ``workers`` in flight (so that a
+    broken pool fails only those), until it is empty or the pool breaks: the jobs it failed
+    are added to ``broken``."""
+    from concurrent.futures import ALL_COMPLETED, FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        running = {}
+        while todo or running:
+            while todo and len(running) < workers and not broken:
+                i = todo.popleft()
+                running[pool.submit(fn, jobs[i])] = i
+            if not running:
+                return
+            done, _ = wait(running, return_when=ALL_COMPLETED if broken else FIRST_COMPLETED)
+            for f in done:
+                i = running.pop(f)
+                try:
+                    result = f.result()
+                except BrokenProcessPool:
+                    broken.append(i)
+                    continue
+                yield i, result
+            if broken and not running:
+                return
+
+
+def _in_own_process(fn, job, ctx):
+    """``fn(job)`` in a new process; :class:`WorkerDied` when it ends without a result."""
+    receive, send = ctx.Pipe(duplex=False)
+    p = ctx.Process(target=_serve, args=(send, fn, job), daemon=True)
+    p.start()
+    send.close()
+    try:
+        result = receive.recv()
+    except EOFError:  # the child's end closed unsent: it died
+        p.join()
+        raise WorkerDied(p.exitcode) from None
+    except BaseException:  # an interruption: the child is not left running on its own
+        p.terminate()
+        p.join()
+        raise
+    finally:
+        receive.close()
+    p.join()
+    return result
+
+
+def _serve(send, fn, job) -> None:
+    send.send(fn(job))
+    send.close()
+
+
 def check_available(settings: ExecutorSettings) -> None:
     """Raise an InputError now (before any work) when the executor cannot run here."""
     if settings.kind == "ray":

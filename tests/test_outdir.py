@@ -208,3 +208,45 @@ def test_a_signal_swallowed_by_a_library_still_stops_the_run(tmp_path, module, s
                        env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=300)
     assert r.returncode == code and (r.stdout + r.stderr).strip().splitlines() == [line], r.stdout + r.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def _catches(pid: int, sig: int) -> bool:
+    """Whether process ``pid`` has a handler for ``sig`` installed (Linux: SigCgt)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    mask = int(next(ln.split()[1] for ln in status.splitlines() if ln.startswith("SigCgt:")), 16)
+    return bool(mask >> (sig - 1) & 1)
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads the signal mask from /proc")
+@pytest.mark.parametrize("sig, code, line", [
+    (signal.SIGTERM, 143, "error: terminated (SIGTERM); no output was left half-written"),
+    (signal.SIGINT, 130, "error: interrupted; no output was left half-written"),
+])
+def test_a_signal_while_the_cli_is_imported_is_one_line(tmp_path, sig, code, line):
+    """SIGTERM 0.1-0.3 s after `v2r register` starts, while typer and the CLI were imported,
+    killed it with exit 143 and no line (Ctrl-C then: a KeyboardInterrupt traceback). The
+    handler is the console script's first statement: the signal is sent the moment it is
+    there (-X importtime shows it came while the CLI was imported), and gives the one line,
+    the status, and nothing on disk."""
+    import time
+
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-X", "importtime", "-m", "v2r", "register", str(CASE), "--out", str(out),
+                          "--no-cache"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
+    start = time.monotonic()
+    # Python catches SIGINT itself from its start: for it, wait for the console's SIGTERM handler
+    while not _catches(p.pid, signal.SIGTERM) and p.poll() is None and time.monotonic() - start < 30:
+        time.sleep(0.002)
+    p.send_signal(sig)
+    stdout, stderr = p.communicate(timeout=120)
+    imported = [ln.split("|")[-1].strip() for ln in stderr.splitlines() if ln.startswith("import time:")]
+    said = [ln for ln in (stdout + stderr).splitlines() if ln.strip() and not ln.startswith("import time:")]
+    assert p.returncode == code and said == [line], (p.returncode, "\n".join(said))
+    # it came before the app's own handlers could be there (typer and v2r.cli_support imported)
+    assert "v2r.console" in imported and "v2r.cli_support" not in imported, [m for m in imported if "v2r" in m]
+    assert list(tmp_path.iterdir()) == []

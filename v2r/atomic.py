@@ -8,36 +8,8 @@ import shutil
 from pathlib import Path
 
 from .errors import InputError
+from .interrupt import check_interrupted
 from .outdir import check_location, hold, new_sibling, sweep_stale
-
-
-# The interruption (SIGTERM, Ctrl-C) this process was sent, once the CLI's handler saw it. A
-# library that catches BaseException around an optional import (trimesh does) may swallow the
-# exception the handler raised; the run then stops at the next output instead of completing it.
-_INTERRUPTED: list[type[BaseException]] = []
-
-
-def note_interrupt(kind: type[BaseException]) -> None:
-    """Remember that the run was interrupted (the CLI's signal handlers call it)."""
-    if not _INTERRUPTED:
-        _INTERRUPTED.append(kind)
-
-
-def clear_interrupt() -> None:
-    """Forget an earlier interruption (a new command starts in this process)."""
-    _INTERRUPTED.clear()
-
-
-def interrupted() -> type[BaseException] | None:
-    """The kind of interruption this process was sent, or None."""
-    return _INTERRUPTED[0] if _INTERRUPTED else None
-
-
-def check_interrupted() -> None:
-    """Raise the interruption again where it may have been swallowed: before an output is
-    moved into place, and between the stages of a run."""
-    if _INTERRUPTED:
-        raise _INTERRUPTED[0]()
 
 
 @contextlib.contextmanager

@@ -21,7 +21,7 @@ app = typer.Typer(cls=OneLineErrors, add_completion=False, no_args_is_help=True,
 
 
 def main() -> None:
-    """The console script ``v2r``: the app, then a fast exit.
+    """The app, then a fast exit (the console script's, after :mod:`v2r.console` has set up the signals).
 
     Everything the command writes is complete when the app returns (outputs are moved into
     place atomically, the summary is printed), so the interpreter's teardown is skipped:
@@ -170,7 +170,7 @@ class StageProgress:
             typer.echo(line, err=not summary)
 
     def __call__(self, stage: str, value: float, fraction: float | None = None):
-        from .atomic import check_interrupted
+        from .interrupt import check_interrupted
 
         check_interrupted()  # between stages: an interruption a library swallowed stops the run here
         if self.quiet:

@@ -16,7 +16,8 @@ import warnings
 import typer
 from typer.core import TyperGroup
 
-from .atomic import check_interrupted, clear_interrupt, interrupted, note_interrupt
+from .interrupt import (Terminated, check_interrupted, clear_interrupt, interrupted, interruption_line, on_sigint,
+                        on_sigterm)
 from .errors import InputError
 from .outdir import release
 from .settings_check import range_problem, ranges_of
@@ -27,20 +28,6 @@ QUIET_LOGGERS = ("trimesh",)
 # click's exceptions as this typer raises them (recent typers vendor click as typer._click)
 _click = sys.modules[typer.BadParameter.__module__]
 _NO_ARGS = getattr(_click, "NoArgsIsHelpError", ())  # click >= 8.2: called with no arguments
-
-
-class Terminated(BaseException):
-    """SIGTERM arrived: unwinds like KeyboardInterrupt (``finally`` and ``atomic_dir`` clean up)."""
-
-
-def _on_sigterm(signum, frame):
-    note_interrupt(Terminated)
-    raise Terminated()
-
-
-def _on_sigint(signum, frame):
-    note_interrupt(KeyboardInterrupt)
-    raise KeyboardInterrupt()
 
 
 def usage_line(e) -> str:
@@ -80,8 +67,8 @@ class OneLineErrors(TyperGroup):
         if not standalone_mode:
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         clear_interrupt()
-        previous = _install(signal.SIGTERM, _on_sigterm)
-        previous_int = _install(signal.SIGINT, _on_sigint)
+        previous = _install(signal.SIGTERM, on_sigterm)
+        previous_int = _install(signal.SIGINT, on_sigint)
         code = 1
         try:
             with quiet_libraries():
@@ -111,12 +98,10 @@ class OneLineErrors(TyperGroup):
 
 
 def _interrupted_line(kind) -> int:
-    """The one line of an interrupted run; its exit status (130 Ctrl-C, 143 SIGTERM)."""
-    if kind is Terminated:
-        typer.echo("error: terminated (SIGTERM); no output was left half-written", err=True)
-        return 128 + signal.SIGTERM
-    typer.echo("error: interrupted; no output was left half-written", err=True)
-    return 128 + signal.SIGINT
+    """Print the one line of an interrupted run; its exit status."""
+    line, code = interruption_line(kind)
+    typer.echo(line, err=True)
+    return code
 
 
 def _install(sig, handler):

@@ -1,5 +1,5 @@
 """Would a wider search repair the gross rigid seeds? Multi-start around the seed's candidates,
-scored by the default's own start ranking (issue 12, docs/tto.md "Tried after the new default").
+scored by the default's own start ranking (issue 12, docs/research/tto-log.md "Tried after the new default").
 
     python -m benchmarks.multistart CASES_DIR CASE [CASE ...] [--deg 10,20,30] [--tto warmup_iters=20]
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from v2r.errors import InputError
-from v2r.pipeline import (PipelineSettings, load_pipeline, register, settings_from_dict, settings_to_dict,
-                          shipped_pipelines, with_overrides)
+from v2r.pipeline import (PipelineSettings, load_pipeline, pipeline_for_mode, register, research_pipelines,
+                          settings_from_dict, settings_to_dict, shipped_pipelines, with_overrides)
 from v2r.rigid import RigidSettings
 
 from conftest import cli_one_line_error
@@ -27,6 +27,28 @@ def test_unknown_pipeline_name_lists_the_valid_ones():
         load_pipeline("rigidd")
     msg = str(e.value)
     assert "rigidd" in msg and "rigid" in msg.replace("rigidd", "") and "\n" not in msg
+
+
+def test_the_user_list_holds_the_user_pipelines_and_research_ones_are_still_found():
+    assert shipped_pipelines() == ["amortized", "amortized-tto", "rigid", "tto"]
+    assert {"research/vis2reg-paper", "research/no-vis", "research/tto-joint", "research/cpd"} <= set(research_pipelines())
+    # by research/NAME and by the bare name a bench run or a base line used before the move
+    assert load_pipeline("research/no-vis") == load_pipeline("no-vis")
+    assert load_pipeline("research/no-vis").tto.weights.vis == 0.0
+    assert pipeline_for_mode("cpd") == "research/cpd" and pipeline_for_mode("tto") == "tto"
+    with pytest.raises(InputError, match="research/vis2reg-paper"):  # the error lists them
+        load_pipeline("vis2reg")
+
+
+def test_a_base_path_is_read_relative_to_the_file_not_the_working_directory(tmp_path, monkeypatch):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "parent.toml").write_text('mode = "rigid"\n[rigid]\nmax_samples = 1234\n')
+    (tmp_path / "sub" / "child.toml").write_text('base = "parent.toml"\n[rigid]\nscale = "fixed"\n')
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    s = load_pipeline(tmp_path / "sub" / "child.toml")
+    assert s.rigid.max_samples == 1234 and s.rigid.scale == "fixed"
 
 
 def test_toml_file_values_and_unknown_keys(tmp_path):

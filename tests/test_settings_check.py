@@ -45,9 +45,9 @@ def test_every_numeric_field_has_a_range_and_the_defaults_lie_in_it(cls):
 
 
 def test_every_shipped_pipeline_lies_in_range():
-    from v2r.pipeline import load_pipeline, shipped_pipelines
+    from v2r.pipeline import load_pipeline, research_pipelines, shipped_pipelines
 
-    for name in shipped_pipelines():
+    for name in shipped_pipelines() + research_pipelines():
         assert range_errors(load_pipeline(name)) == [], name
 
 

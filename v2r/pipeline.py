@@ -429,41 +429,64 @@ def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init
 
 # ---------------------------------------------------------------- loading settings
 
+RESEARCH = "research"  # pipelines/research/: the paper's, its ablations, toggles and old defaults
+
+
 def shipped_pipelines(folder: Path = PIPELINES_DIR) -> list[str]:
-    """Names of the pipelines shipped in ``pipelines/``."""
+    """Names of the user pipelines shipped in ``pipelines/`` (the research ones:
+    :func:`research_pipelines`)."""
     return sorted(p.stem for p in folder.glob("*.toml")) if folder.is_dir() else []
+
+
+def research_pipelines(folder: Path = PIPELINES_DIR) -> list[str]:
+    """Names of the research pipelines shipped in ``pipelines/research/``, as ``research/NAME``."""
+    return [f"{RESEARCH}/{n}" for n in shipped_pipelines(folder / RESEARCH)]
+
+
+def _shipped_files(folder: Path = PIPELINES_DIR) -> dict[str, Path]:
+    """Every name a shipped pipeline answers to: ``NAME`` for a user pipeline, ``research/NAME``
+    and, where no user pipeline has it, the bare ``NAME`` for a research one (so bench runs and
+    ``base =`` lines written before the move still find them)."""
+    research = {n.split("/", 1)[1]: folder / f"{n}.toml" for n in research_pipelines(folder)}
+    return {**research, **{f"{RESEARCH}/{n}": f for n, f in research.items()},
+            **{n: folder / f"{n}.toml" for n in shipped_pipelines(folder)}}
 
 
 def _looks_like_path(text: str) -> bool:
     return text.endswith(".toml") or "/" in text or "\\" in text
 
 
-def load_pipeline(name_or_path: str | Path, _chain: tuple = ()) -> PipelineSettings:
-    """Settings of a shipped pipeline (``"rigid"``) or of a .toml file.
+def load_pipeline(name_or_path: str | Path, _chain: tuple = (), _folder: Path | None = None) -> PipelineSettings:
+    """Settings of a shipped pipeline (``"rigid"``, ``"research/vis2reg-paper"``) or of a .toml file.
 
+    A relative path is read from ``_folder`` when given (a ``base =`` line: the folder of the
+    file that names it), else from the working directory.
     Raises InputError (one line) for an unknown name, an unreadable file, an unknown
     key or section (listing the valid ones), or a value of the wrong type or outside its
     range (``RANGES`` of each settings dataclass, :mod:`v2r.settings_check`).
     """
     text = str(name_or_path)
-    if isinstance(name_or_path, Path) or _looks_like_path(text):
+    shipped = _shipped_files()
+    if not isinstance(name_or_path, Path) and text in shipped:
+        path = shipped[text]
+    elif isinstance(name_or_path, Path) or _looks_like_path(text):
         path = Path(name_or_path)
+        if _folder is not None and not path.is_absolute():
+            path = _folder / path
         if not path.is_file():
             raise InputError(path, "pipeline file missing")
     else:
-        valid = shipped_pipelines()
-        if text not in valid:
-            raise InputError(None, f"unknown pipeline {text!r}; valid pipelines: {', '.join(valid) or '(none)'}"
-                                   " (or a path to a .toml file)")
-        path = PIPELINES_DIR / f"{text}.toml"
+        valid = shipped_pipelines() + research_pipelines()
+        raise InputError(None, f"unknown pipeline {text!r}; valid pipelines: {', '.join(valid) or '(none)'}"
+                               " (or a path to a .toml file)")
     return settings_from_dict(read_toml(path, "pipeline file"), path, _chain)
 
 
 def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ()) -> PipelineSettings:
     """PipelineSettings from a parsed TOML table; unknown keys are InputErrors naming the valid ones.
 
-    ``base = "NAME"`` starts from another shipped pipeline (or .toml path) and changes only
-    the keys given, so an ablation states just what it ablates.
+    ``base = "NAME"`` starts from another shipped pipeline (or a .toml path, relative to this
+    file's folder) and changes only the keys given, so an ablation states just what it ablates.
     """
     unknown = [k for k in data if k not in TOP_LEVEL and k not in SECTIONS]
     if unknown:
@@ -480,7 +503,7 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
         ref = top.pop("base")
         if ref in _chain:
             raise InputError(path, f"pipeline base {ref!r} includes itself")
-        base = load_pipeline(ref, _chain + (ref,))
+        base = load_pipeline(ref, _chain + (ref,), Path(path).parent if path is not None else None)
     if "name" not in top and path is not None:
         top["name"] = Path(path).stem
     mode = top.get("mode", base.mode if base is not None else "rigid")
@@ -518,7 +541,7 @@ def pipeline_for_mode(mode: str) -> str:
     """The shipped pipeline of a mode: the one named like it, else the first whose mode it is."""
     if mode not in FITS:
         raise InputError(None, f"unknown mode {mode!r}; valid modes: {', '.join(FITS)}")
-    names = shipped_pipelines()
+    names = shipped_pipelines() + research_pipelines()
     if mode in names:
         return mode
     for n in names:

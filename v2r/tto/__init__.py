@@ -13,7 +13,7 @@ visibility-aware losses, views rendered at a low working resolution:
 2. joint: everything, AdamW with a cosine schedule, gradient clipping (SIREN with
    ω₀ = 30 can diverge without it), early stopping on a loss plateau.
 
-The paper's configuration is one point of :class:`TTOSettings` (``pipelines/vis2reg-paper.toml``).
+The paper's configuration is one point of :class:`TTOSettings` (``pipelines/research/vis2reg-paper.toml``).
 Beyond it, measured on realistic partial views (``docs/tto.md``):
 
 - ``deformation = "nodes"``: Δ is the displacement of the nodes of a coarse linear-elastic

@@ -19,6 +19,23 @@ from .outdir import claim
 app = typer.Typer(cls=OneLineErrors, add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="v2r: visibility-aware 3D-2D registration of a preoperative liver to laparoscopic views (mm).")
 
+# --threads means the same in every command that has it (v2r.threads.thread_count)
+AUTO_THREADS = "0 = the cores no other process keeps busy"
+
+
+def _version(value: bool):
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"v2r {version('v2r')}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _app(version: bool = typer.Option(False, "--version", is_eager=True, callback=_version,
+                                      help="print v2r's version and exit")):
+    pass  # the app's own options; its help is the Typer's
+
 
 def main() -> None:
     """The console script ``v2r``: the app, then a fast exit.
@@ -221,7 +238,7 @@ def register(
     overwrite: bool = typer.Option(False, help="replace OUT_DIR even if it holds something other than a "
                                                 "previous result"),
     threads: int = typer.Option(0, callback=in_range("[0, 256]"),
-                                help="torch threads (0 = the cores no other process keeps busy, chosen as each "
+                                help=f"torch threads ({AUTO_THREADS}, chosen as each "
                                      "case starts; in a batch, less the children of ours beside each fit); with 1 the "
                                      "result is bit-identical run to run"),
     init: Optional[Path] = typer.Option(None, help="start from this pose instead of the global rigid search: a "
@@ -243,9 +260,10 @@ def register(
     import time
 
     from .device import resolve_device
-    from .pipeline import load_pipeline, pipeline_for_mode, preflight, with_overrides
+    from .pipeline import load_pipeline, mode_named, pipeline_for_mode, preflight, with_overrides
 
     t0 = time.perf_counter()
+    mode = mode_named(mode) if mode is not None else None
     settings = load_pipeline(pipeline if pipeline is not None else pipeline_for_mode(mode) if mode else "tto")
     if mode is not None and settings.mode != mode:
         raise InputError(None, f"pipeline {settings.name!r} has mode {settings.mode!r}, not --mode {mode!r}")
@@ -533,7 +551,9 @@ def _batch_summary(rows: list[dict], seconds: float) -> list[str]:
 @cli_errors
 def prepare(
     preop: Path = typer.Argument(..., help="preop liver mesh (PLY/OBJ/STL/OFF, mm), e.g. CASE_DIR/preop.ply"),
-    out: Optional[Path] = typer.Option(None, help="cache folder (default $V2R_CACHE, else ~/.cache/v2r)"),
+    cache: Optional[Path] = typer.Option(None, help="patient cache folder (default $V2R_CACHE, else ~/.cache/v2r), "
+                                                    "as `v2r register --cache`"),
+    out: Optional[Path] = typer.Option(None, hidden=True, help="deprecated: --cache"),
     pipeline: Optional[str] = typer.Option(None, help="the pipeline that will register against it (default tto)"),
     seed: int = typer.Option(0, callback=in_range(SEED_RANGE),
                              help="the seed the registrations will use (the samples depend on it)"),
@@ -547,7 +567,10 @@ def prepare(
     from .case import load_mesh
     from .pipeline import load_pipeline, prepare as run
 
-    root = out if out is not None else patient_cache.default_root()
+    if out is not None:
+        typer.echo("warning: prepare --out is deprecated; it is --cache, as in register", err=True)
+    folder = cache if cache is not None else out
+    root = folder if folder is not None else patient_cache.default_root()
     why = patient_cache.unusable(root)  # filling the cache is this command's whole work
     if why:
         raise InputError(root, why)
@@ -642,8 +665,8 @@ def train(
     cache: Optional[Path] = typer.Option(None, help="where the synthetic training cases are cached "
                                                     "(default OUT_DIR/cache)"),
     resume: bool = typer.Option(False, help="continue the run in OUT_DIR from its checkpoint.pt"),
-    threads: int = typer.Option(1, callback=in_range("[1, 256]"), help="torch threads (1: bit-reproducible, and on "
-                                                                      "a shared 2-core machine often as fast)"),
+    threads: int = typer.Option(0, callback=in_range("[0, 256]"), help=f"torch threads ({AUTO_THREADS}; 1: "
+                                                                      "bit-reproducible)"),
     quiet: bool = typer.Option(False, help="no progress bars"),
 ):
     """Train the amortized network: stage 1 (matcher, supervised), stage 2 (field, self-supervised)."""
@@ -652,8 +675,9 @@ def train(
     import torch
 
     from .amortized.training import DEFAULT_CONFIG, load_train_config, train as run
+    from .threads import thread_count
 
-    torch.set_num_threads(threads)
+    torch.set_num_threads(thread_count(threads))
     settings = load_train_config(config or DEFAULT_CONFIG, data_dir)
     claim(out_dir, overwrite=True)  # the location, and one run at a time (train() has its own resume rules)
     bars = _StageBars(quiet)
@@ -670,11 +694,12 @@ def train(
 def compare(
     cases_dir: Path = typer.Argument(..., help="a folder of cases (sub-folders with case.json), or one case"),
     out: Optional[Path] = typer.Option(None, help="output folder (default CASES_DIR/v2r-compare)"),
-    methods: str = typer.Option("tto,amortized,amortized+tto", help="comma-separated: tto, amortized, "
-                                                                     "amortized+tto, rigid (the FPFH seed alone)"),
+    methods: str = typer.Option("tto,amortized,amortized+tto", help="comma-separated modes: tto, amortized, "
+                                                                     "amortized+tto (or amortized-tto, its "
+                                                                     "pipeline's name), rigid (the FPFH seed alone)"),
     checkpoint: Optional[Path] = typer.Option(None, help="the amortized network (default: the shipped one)"),
     seed: int = typer.Option(0, callback=setting_range("compare:CompareSettings", "seed"), help="the registrations' seed"),
-    threads: int = typer.Option(1, callback=setting_range("compare:CompareSettings", "threads"), help="torch threads per run"),
+    threads: int = typer.Option(0, callback=in_range("[0, 256]"), help=f"torch threads per run ({AUTO_THREADS})"),
     isolate: bool = typer.Option(True, help="one fresh process per case and method (its own seconds and peak "
                                             "memory); --no-isolate runs all in this process"),
     overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
@@ -685,6 +710,7 @@ def compare(
     workers: int = typer.Option(1, min=1, help="--executor ray without --address: CPUs of the local instance"),
     ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
                                                 "(no shared folder needed)"),
+    quiet: bool = typer.Option(False, help="no progress lines"),
 ):
     """Run TTO, amortized and amortized+tto on the same cases: table (Markdown, CSV, JSON) and plots.
 
@@ -695,18 +721,23 @@ def compare(
     """
     from .bench import find_cases
     from .compare import CompareSettings, compare as run, default_out, out_rules
+    from .pipeline import mode_named
+    from .threads import thread_count
 
     try:
-        s = CompareSettings(tuple(m.strip() for m in methods.split(",") if m.strip()), seed,
-                            str(checkpoint) if checkpoint else "", threads, isolate)
+        s = CompareSettings(tuple(mode_named(m.strip()) for m in methods.split(",") if m.strip()), seed,
+                            str(checkpoint) if checkpoint else "", thread_count(threads), isolate)
     except ValueError as e:
         raise InputError(None, str(e)) from None
     ex = _executor(executor, address, workers, ship_cases)
     out_dir = out if out is not None else default_out(cases_dir)
     claim(out_dir, **out_rules(cases_dir, find_cases(cases_dir), overwrite))  # before any work; held meanwhile
-    result = run(cases_dir, out_dir, s, lambda done, total, row: typer.echo(
-        f"v2r compare: [{done}/{total}] {row['case']} {row['method']}"
-        + (f" error: {row['error']}" if "error" in row else ""), err=True), overwrite, ex)
+    def progress(done, total, row):
+        if not quiet or "error" in row:  # --quiet keeps a failed run's line
+            typer.echo(f"v2r compare: [{done}/{total}] {row['case']} {row['method']}"
+                       + (f" error: {row['error']}" if "error" in row else ""), err=True)
+
+    result = run(cases_dir, out_dir, s, progress, overwrite, ex)
     typer.echo((out_dir / "table.md").read_text())
     typer.echo(f"wrote {out_dir}: table.md, results.csv, results.json, boxplots.png, time_vs_accuracy.png, "
                "index.html, cases/")
@@ -724,7 +755,8 @@ def bench(
     out: Path = typer.Option(Path("bench-out"), help="folder for bench.md, bench.csv, bench.json"),
     seed: int = typer.Option(0, callback=in_range(SEED_RANGE), help="random seed of every registration"),
     workers: int = typer.Option(1, callback=in_range("[1, 256]"), help="cases run in parallel processes"),
-    threads: int = typer.Option(1, callback=in_range("[1, 256]"), help="torch threads per process"),
+    threads: int = typer.Option(0, callback=in_range("[0, 256]"), help=f"torch threads per process ({AUTO_THREADS}, "
+                                                                       "shared among --workers)"),
     bounds: bool = typer.Option(False, help="add the information bounds of cases with ground truth"),
     limit: int = typer.Option(0, callback=in_range("[0, inf)"), help="only the first N cases (0 = all)"),
     init: str = typer.Option("seed", help="seed | truth: start every pipeline from its rigid seed, or exactly "
@@ -741,6 +773,7 @@ def bench(
     overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
                                                "bench"),
     strict: bool = typer.Option(False, help="exit with code 3 when a registration has low confidence"),
+    quiet: bool = typer.Option(False, help="no progress lines"),
 ):
     """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory.
 
@@ -751,6 +784,9 @@ def bench(
     """
     from .bench import find_cases, markdown, out_rules, report_staging, run_bench, summarize, write_tables
     from .pipeline import load_pipeline
+    from .threads import thread_count
+
+    threads = thread_count(threads, workers)
 
     if init not in ("seed", "truth"):
         raise InputError(None, f"--init must be seed or truth, got {init!r}")
@@ -768,6 +804,8 @@ def bench(
 
     def progress(done, total, rows):
         last = [r for r in rows if r["pipeline"] != "bound"][-len(settings):]
+        if quiet and not any("error" in r for r in last):  # --quiet keeps a failed case's line
+            return
         typer.echo(f"v2r bench: {done}/{total} {last[0]['case']}: " + ", ".join(_bench_progress(r) for r in last),
                    err=True)
 

@@ -168,3 +168,39 @@ def parse_range(text: str, cast=float) -> tuple:
     if lo > hi:
         raise InputError(None, f"range {text!r} has low > high")
     return lo, hi
+
+
+def readable_help() -> None:
+    """Help text in the usual notation: ``CASE_DIR`` for an argument (this typer writes a
+    required one as ``{case_dir}``), ``INTEGER`` / ``PATH`` / ``TEXT`` for an option's value
+    (``<int>``), and nothing after a flag (``<bool>``). Typer's own display methods are
+    replaced where this version has them; an older or newer typer keeps its own text."""
+    from typer import core
+
+    def name(param) -> str:
+        return param.metavar if param.metavar is not None else param.name.upper()
+
+    def usage(self) -> str:
+        text = name(self) if self.required else f"[{name(self)}]"
+        return text + ("..." if self.nargs != 1 else "")
+
+    def column(self) -> str:
+        return name(self) + ("..." if self.metavar is None and self.nargs != 1 else "")
+
+    def value_type(self, ctx):
+        if getattr(self, "is_flag", False) or getattr(self, "count", False):
+            return None
+        if getattr(self, "metavar", None) is not None and isinstance(self, core.TyperOption):
+            return self.metavar
+        label = self.display_type(ctx).strip("<>")  # "int", "path", "list[str]", "a|b", ...
+        return {"int": "INTEGER", "float": "FLOAT", "str": "TEXT", "list[str]": "TEXT"}.get(label, label.upper())
+
+    arg, opt = core.TyperArgument, core.TyperOption
+    if hasattr(arg, "_usage_display_name") and hasattr(arg, "_rich_display_name"):
+        arg._usage_display_name, arg._rich_display_name = usage, column
+    for cls in (arg, opt):
+        if hasattr(cls, "display_type_rich"):
+            cls.display_type_rich = value_type
+
+
+readable_help()

@@ -537,6 +537,14 @@ def with_overrides(settings: PipelineSettings, *, scale: str | None = None,
     return settings
 
 
+def mode_named(text: str) -> str:
+    """A mode from its own name or from the name of its shipped pipeline, the one spelling a user
+    sees in ``--pipeline`` (``amortized-tto`` is the pipeline of mode ``amortized+tto``)."""
+    if text in FITS or text not in shipped_pipelines():
+        return text
+    return load_pipeline(text).mode
+
+
 def pipeline_for_mode(mode: str) -> str:
     """The shipped pipeline of a mode: the one named like it, else the first whose mode it is."""
     if mode not in FITS:

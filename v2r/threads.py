@@ -75,6 +75,12 @@ def free_cores() -> int:
     return min(max(n - busy_cores(), 1), n)
 
 
+def thread_count(requested: int = 0, share: int = 1) -> int:
+    """``requested`` if > 0, else the free cores shared by ``share`` processes run side by side
+    (a benchmark's workers), at least 1 each: what ``--threads 0`` means in every command."""
+    return requested if requested > 0 else max(free_cores() // max(share, 1), 1)
+
+
 class torch_threads:
     """``with torch_threads(requested) as n:`` torch's intra-op threads (torch imported
     before the block) and :func:`workers` are ``requested`` if > 0, else :func:`free_cores`,
@@ -91,7 +97,7 @@ class torch_threads:
         # imported before it (:func:`v2r.pipeline.import_fit`, the amortized network's load).
         self.torch = sys.modules.get("torch")
         self.before = (self.torch.get_num_threads() if self.torch else None), _workers
-        n = self.requested if self.requested > 0 else free_cores()
+        n = thread_count(self.requested)
         if self.torch:
             self.torch.set_num_threads(n)
         _workers = n

@@ -27,14 +27,28 @@ def cli_one_line_error(args) -> str:
     return lines[0]
 
 
+# The tests' one tiny pipeline: the default's stages (start, the rigid warm-up, elastic ICP; its
+# `iters = 0` kept, so no SIREN phase), shrunk so that a fit takes a second or two: few samples,
+# a coarse working resolution, a short warm-up.
+TINY_TTO = dict(max_points=1500, obs_points=800, resolution=96, warmup_iters=10, patience=1000)
+# The TTO's joint SIREN phase on top, for the tests of that phase alone (the default never runs it;
+# `research/tto-joint` and the fit's own tests do).
+SIREN_PHASE = dict(iters=40, elastic_vertices=600)
+
+
 def small_tto(settings, **kw):
-    """A pipeline's TTO settings (:class:`v2r.tto.TTOSettings`) shrunk for a test: few samples,
-    a coarse working resolution, few iterations, so that a fit takes a second or two."""
+    """A pipeline's TTO settings (:class:`v2r.tto.TTOSettings`) shrunk for a test (TINY_TTO, then kw)."""
     from dataclasses import replace
 
-    base = dict(max_points=1500, obs_points=800, resolution=96, warmup_iters=10, iters=40, patience=1000,
-                elastic_vertices=600)
-    return replace(settings, **(base | kw))
+    return replace(settings, **(TINY_TTO | kw))
+
+
+def tiny_pipeline(folder: Path, **tto_keys) -> Path:
+    """``folder/tiny.toml``: the default pipeline (``base = "tto"``) with TINY_TTO, then ``tto_keys``."""
+    keys = TINY_TTO | tto_keys
+    path = Path(folder) / "tiny.toml"
+    path.write_text('name = "tiny"\nbase = "tto"\n\n[tto]\n' + "".join(f"{k} = {v!r}\n" for k, v in keys.items()))
+    return path
 
 
 def data_file(rel: str) -> Path:
@@ -96,20 +110,15 @@ def _one_torch_thread():
     torch.set_num_threads(1)
 
 
-TINY_TTO = ('name = "tiny"\nbase = "tto"\n\n[tto]\nmax_points = 1500\nobs_points = 800\nresolution = 96\n'
-            'warmup_iters = 5\niters = 25\nelastic_vertices = 600\n')
-
-
 @pytest.fixture(scope="session")
 def tto_result_dir(small_case_dir, tmp_path_factory):
-    """``v2r register`` with a tiny TTO pipeline on the small case: its output folder (do not modify)."""
+    """``v2r register`` with the tiny pipeline on the small case: its output folder (do not modify)."""
     from typer.testing import CliRunner
 
     from v2r.cli import app
 
     root = tmp_path_factory.mktemp("tto-result")
-    toml = root / "tiny.toml"
-    toml.write_text(TINY_TTO)
+    toml = tiny_pipeline(root)
     out = root / "out"
     res = CliRunner().invoke(app, ["register", str(small_case_dir), "--pipeline", str(toml), "--out", str(out),
                                    "--threads", "1", "--quiet"])

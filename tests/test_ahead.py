@@ -20,7 +20,13 @@ from v2r import ahead, cache
 from v2r.cli import app
 from v2r.errors import InputError
 
+from conftest import tiny_pipeline
+
 KIND = cache.Kind("test-ahead", 1, lambda x: {"x": x}, lambda d: d["x"])
+# `v2r register` in a fresh process that sees two free cores whatever the machine's load: the seed
+# then runs ahead wherever fork exists (cli._load_ahead asks v2r.threads at call time).
+TWO_FREE_CORES = ("import v2r.threads as t\nt.free_cores = t.usable_cores = lambda: 2\n"
+                  "from v2r.cli import main\nmain()")
 fork_only = pytest.mark.skipif(not ahead.can_fork(), reason="os.fork is not available on this platform")
 
 
@@ -104,20 +110,18 @@ def test_the_seed_run_ahead_is_the_seed_run_here(small_case):
 
 
 def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case_dir, tmp_path):
-    pipeline = tmp_path / "tiny.toml"
-    pipeline.write_text('base = "tto"\n[tto]\nmax_points = 800\nobs_points = 300\nresolution = 64\n'
-                        "warmup_iters = 2\niters = 4\n")
+    pipeline = tiny_pipeline(tmp_path)
     args = ["register", str(small_case_dir), "--pipeline", str(pipeline), "--threads", "1", "--quiet", "--no-cache"]
     res = CliRunner().invoke(app, args + ["--out", str(tmp_path / "here")])
     assert res.exit_code == 0, res.output
-    p = subprocess.run([sys.executable, "-m", "v2r", *args, "--out", str(tmp_path / "fresh")], capture_output=True,
-                       text=True, timeout=300)
+    p = subprocess.run([sys.executable, "-c", TWO_FREE_CORES, *args, "--out", str(tmp_path / "fresh")],
+                       capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     here = json.loads((tmp_path / "here" / "result.json").read_text())
     fresh = json.loads((tmp_path / "fresh" / "result.json").read_text())
     assert here["extra"]["rigid_seed"]["ran_ahead"] is False  # torch is imported in the test process
-    # in a fresh process it is run ahead wherever fork exists and a second core is free
-    assert isinstance(fresh["extra"]["rigid_seed"]["ran_ahead"], bool)
+    # in a fresh process with a second core free it is run ahead wherever fork exists
+    assert fresh["extra"]["rigid_seed"]["ran_ahead"] is ahead.can_fork()
     assert fresh["transform"] == here["transform"]
     # what the seed's child fetched is recorded as if fetched here (--no-cache: all "off")
     items = fresh["extra"]["cache"]["items"]
@@ -128,19 +132,23 @@ def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case
     # where it served them) are the ones computed here
     for key in ("dice_per_view", "chamfer_obs_to_surface_mm", "chamfer_sym_visible_mm", "rigid_metrics", "gt"):
         assert fresh[key] == here[key], key
-    assert fresh["extra"].get("outputs_ray_casts") in (None, "the seed's child")
+    assert fresh["extra"].get("outputs_ray_casts") == ("the seed's child" if ahead.can_fork() else None)
     assert "outputs_ray_casts" not in here["extra"]
 
 
-def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own_result(small_case_dir, tmp_path):
+def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own_result(small_case_dir, tmp_path,
+                                                                                        monkeypatch):
     import shutil
+
+    import v2r.threads
+
+    for name in ("free_cores", "usable_cores"):  # a second core free whatever the machine's load
+        monkeypatch.setattr(v2r.threads, name, lambda: 2)
 
     for name in ("a", "b"):
         shutil.copytree(small_case_dir, tmp_path / name)
     (tmp_path / "c").mkdir()  # not a case: its load fails while b is still being registered
-    pipeline = tmp_path / "tiny.toml"
-    pipeline.write_text('base = "tto"\n[tto]\nmax_points = 800\nobs_points = 300\nresolution = 64\n'
-                        "warmup_iters = 2\niters = 4\n")
+    pipeline = tiny_pipeline(tmp_path)
     common = ["--pipeline", str(pipeline), "--threads", "1", "--quiet", "--no-cache"]
     res = CliRunner().invoke(app, ["register", *(str(tmp_path / n) for n in "abc"), "--out", str(tmp_path / "batch"),
                                    *common])
@@ -151,7 +159,7 @@ def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own
     assert single.exit_code == 0, single.output
     ran = [json.loads((tmp_path / "batch" / n / "result.json").read_text())["extra"]["rigid_seed"]["ran_ahead"]
            for n in "ab"]
-    assert ran[0] is False and isinstance(ran[1], bool)  # b's seed beside a's outputs, where a core is free
+    assert ran == [False, ahead.can_fork()]  # a's seed here (torch is imported), b's beside a's fit and outputs
     for n in "ab":
         for name in ("warped.ply", "deformation.npz"):
             assert (tmp_path / "batch" / n / name).read_bytes() == (tmp_path / "single" / name).read_bytes(), (n, name)

@@ -16,7 +16,7 @@ from v2r.metrics import evaluate
 from v2r.peers import CPDSettings, fit_cpd
 from v2r.pipeline import load_pipeline
 
-from conftest import cli_one_line_error
+from conftest import cli_one_line_error, tiny_pipeline
 
 
 @pytest.mark.slow
@@ -83,9 +83,7 @@ def test_a_bench_row_scores_the_registration_register_gives(small_case_dir, smal
 
     cases = tmp_path / "cases"
     shutil.copytree(small_case_dir, cases / "a")
-    tiny = tmp_path / "tiny.toml"
-    tiny.write_text('base = "tto"\n[tto]\nmax_points = 800\nobs_points = 300\nresolution = 64\n'
-                    "warmup_iters = 2\niters = 4\n")
+    tiny = tiny_pipeline(tmp_path)
     settings = load_pipeline(str(tiny))
     row = run_bench(find_cases(cases), [settings], threads=1)[0]
     with torch_threads(1):

@@ -15,17 +15,10 @@ from conftest import CASES
 from v2r import cache
 from v2r.cli import app
 
+from conftest import tiny_pipeline
+
 KIND = cache.Kind("test-item", 1, lambda x: {"x": x}, lambda d: d["x"])
 
-# A TTO pipeline cut short: the test is about what is prepared and reused, not the fit.
-TINY_TTO = """base = "tto"
-[tto]
-warmup_iters = 1
-iters = 2
-max_points = 800
-obs_points = 300
-resolution = 64
-"""
 
 
 def test_fetch_reuses_and_rebuilds_what_cannot_be_trusted(tmp_path):
@@ -106,12 +99,11 @@ def test_remember_builds_once_per_content_and_never_touches_the_disk(tmp_path):
 def test_prepare_then_register_reuses_it_and_rebuilds_a_corrupt_entry(small_case_dir, tmp_path):
     case = tmp_path / "case"
     shutil.copytree(small_case_dir, case)
-    tiny = tmp_path / "tiny.toml"
-    tiny.write_text(TINY_TTO)
+    tiny = tiny_pipeline(tmp_path)
     store = tmp_path / "cache"
     runner = CliRunner()
     cache.clear_memory()
-    res = runner.invoke(app, ["prepare", str(case / "preop.ply"), "--out", str(store), "--pipeline", str(tiny)])
+    res = runner.invoke(app, ["prepare", str(case / "preop.ply"), "--cache", str(store), "--pipeline", str(tiny)])
     assert res.exit_code == 0, res.output
     names = {"rigid-surface", "rigid-features", "surface-samples", "elastic"}
     # the volume mesh of the outputs (deformation.npz) is prepared too

@@ -16,7 +16,12 @@ from v2r.pipeline import load_pipeline, settings_to_dict
 from v2r.synth import synthesize
 from v2r.tto import TTOSettings, fit_tto, robust_valid
 
-from conftest import small_tto as small
+from conftest import SIREN_PHASE, small_tto, tiny_pipeline
+
+
+def small(settings, **kw):
+    """The fit's own tests: the shrunk settings with the SIREN phase on (SIREN_PHASE), then kw."""
+    return small_tto(settings, **(SIREN_PHASE | kw))
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +39,8 @@ def tto():
 
 @pytest.fixture(scope="module")
 def fit(small_case, tto, one_thread):
-    """The shipped default fitted from the true rigid pose of the small deformed case."""
+    """The TTO with its SIREN phase (the default's settings otherwise) fitted from the true
+    rigid pose of the small deformed case."""
     return fit_tto(small_case, small_case.gt.transform, small(tto), seed=0)
 
 
@@ -193,9 +199,8 @@ def test_register_cli_writes_the_tto_outputs_and_reports_divergence(small_case_d
 
     from v2r.cli import app
 
-    toml = tmp_path / "tiny.toml"
-    toml.write_text('name = "tiny"\nbase = "tto"\n\n[tto]\nmax_points = 1500\nobs_points = 800\nresolution = 96\n'
-                    'warmup_iters = 5\niters = 20\nelastic_vertices = 600\nmax_displacement_mm = 0.05\n')
+    # the SIREN phase, whose divergence this is about (25 iterations in all)
+    toml = tiny_pipeline(tmp_path, warmup_iters=5, iters=20, elastic_vertices=600, max_displacement_mm=0.05)
     out = tmp_path / "o"
     res = CliRunner().invoke(app, ["register", str(small_case_dir), "--pipeline", str(toml), "--out", str(out),
                                    "--threads", "1"])

@@ -35,6 +35,8 @@ def test_cli_device_errors_are_one_line(small_case_dir, tmp_path):
 
 def test_the_network_follows_its_device(small_case):
     """The network's inputs go where its weights are; on the CPU the matches are unchanged."""
+    import copy
+
     import numpy as np
 
     from v2r.amortized.checkpoint import load_network
@@ -45,6 +47,22 @@ def test_the_network_follows_its_device(small_case):
     net = load_network()
     x = prepare_inputs(small_case, net.settings.inputs, 0)
     a = network_matches(net, x, AmortizedSettings())
-    b = network_matches(net.to(resolve_device("cpu")), x, AmortizedSettings())
+    # Weights on another device (torch's "meta" device exists on every machine): every input
+    # tensor the matcher is given is there too. On the CPU the matches are as before.
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def record(t):
+        seen.extend(v.device.type for v in vars(t).values() if isinstance(v, torch.Tensor))
+        raise Stop
+
+    meta = copy.deepcopy(net).to("meta")  # a copy: load_network keeps the one it loaded
+    meta.match = record
+    with pytest.raises(Stop):
+        network_matches(meta, x, AmortizedSettings())
+    assert seen and set(seen) == {"meta"}, seen
+    b = network_matches(copy.deepcopy(net).to(resolve_device("cpu")), x, AmortizedSettings())
     np.testing.assert_array_equal(a.model_points, b.model_points)
     np.testing.assert_array_equal(a.confidence, b.confidence)

@@ -38,6 +38,7 @@ def local_ray():
     ray.shutdown()
 
 
+@pytest.mark.slow  # a local Ray instance: ~5 s to start, ~25 s in all
 def test_ray_rows_equal_the_local_pool_rows(two_cases, local_ray):
     rigid = load_pipeline("rigid")
     local = run_bench(two_cases, [rigid], workers=2, threads=1)
@@ -49,6 +50,7 @@ def test_ray_rows_equal_the_local_pool_rows(two_cases, local_ray):
     assert [r["case"] for r in shipped] == ["a", "b"]
 
 
+@pytest.mark.slow  # a local Ray instance: ~5 s to start, ~25 s in all
 def test_compare_on_ray_gives_the_local_rows(two_cases, local_ray, tmp_path):
     from v2r.compare import CompareSettings, compare
 

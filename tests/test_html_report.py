@@ -65,6 +65,7 @@ def _open(page_url: str, screenshot: Path):
     return errors, remote, facts
 
 
+@pytest.mark.slow  # headless Chromium: ~18 s on 2 cores
 def test_report_html_loads_offline_and_draws_webgl(tto_result_dir):
     import cv2
 

@@ -10,9 +10,10 @@
 # %% [markdown]
 # # Amortized Vis2Reg vs test-time optimisation
 #
-# This notebook (a jupytext percent script: open it in Jupyter with jupytext, or run it
-# with `python notebooks/amortized_vs_tto.py`) registers the shipped example cases with
-# the three methods of `v2r compare`:
+# This notebook (a jupytext percent script, shipped executed beside it as
+# `amortized_vs_tto.ipynb`: open either in Jupyter, or run `python notebooks/amortized_vs_tto.py`;
+# `pip install -e ".[notebook]"`) registers the shipped example cases with the three methods
+# of `v2r compare`:
 #
 # - **tto**: the default pipeline: the FPFH rigid seed, then the per-case optimisation;
 # - **amortized**: the trained network, one forward pass (its matches seed PROSAC + ICP,
@@ -39,22 +40,37 @@ except NameError:
     matplotlib.use("Agg")  # run as a script: figures are saved, no windows open
 import matplotlib.pyplot as plt
 
-ROOT = Path(__file__).resolve().parents[1] if "__file__" in globals() else Path.cwd().parent
+# the repository: this file's folder's parent, or in Jupyter the parent of notebooks/
+ROOT = Path(__file__).resolve().parents[1] if "__file__" in globals() else Path.cwd().resolve().parent
 CASES = Path(os.environ.get("V2R_NB_CASES", ROOT / "cases"))
 METHODS = tuple(os.environ.get("V2R_NB_METHODS", "tto,amortized,amortized+tto").split(","))
 OUT = Path(os.environ.get("V2R_NB_OUT", ROOT / "notebooks" / "out"))
 ISOLATE = os.environ.get("V2R_NB_ISOLATE", "1") == "1"
-print(f"cases: {CASES}\nmethods: {METHODS}\noutputs: {OUT}")
+
+
+def shown(p: Path) -> str:
+    """A path as printed: relative to the repository where it lies inside it."""
+    return str(p.relative_to(ROOT)) if p.is_relative_to(ROOT) else str(p)
+
+
+print(f"cases: {shown(CASES)}\nmethods: {METHODS}\noutputs: {shown(OUT)}")
 
 # %% [markdown]
 # ## The comparison
-# `v2r.compare.compare` is what `v2r compare CASES_DIR` runs.
+# `v2r compare CASES_DIR`, as a user types it: every method on every case, each run in a fresh
+# process (its own seconds and peak memory). A command of its own, not `v2r.compare.compare`
+# called here: its fresh processes are spawned, and a spawned process imports the script that
+# started it, which here would be this notebook, run again in every one of them.
 
 # %%
-from v2r.compare import CompareSettings, compare
+import subprocess
+import sys
 
-result = compare(CASES, OUT / "compare", CompareSettings(methods=METHODS, isolate=ISOLATE), overwrite=True,
-                 progress=lambda done, total, row: print(f"[{done}/{total}] {row['case']}: {row['method']}"))
+command = [sys.executable, "-m", "v2r", "compare", str(CASES), "--out", str(OUT / "compare"), "--overwrite",
+           "--methods", ",".join(METHODS), "--threads", "1", "--quiet"] + ([] if ISOLATE else ["--no-isolate"])
+run = subprocess.run(command, capture_output=True, text=True)
+if run.returncode:
+    raise RuntimeError(f"v2r compare failed:\n{run.stderr[-3000:]}")
 print((OUT / "compare" / "table.md").read_text())
 
 # %% [markdown]
@@ -103,4 +119,4 @@ for ax, (method, img, d, tre, rre) in zip(axes[0], panels):
 fig.tight_layout()
 fig.savefig(OUT / "overlays.png", dpi=100)
 plt.show()
-print(f"overlays: {OUT / 'overlays.png'}")
+print(f"overlays: {shown(OUT / 'overlays.png')}")

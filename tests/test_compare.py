@@ -80,16 +80,62 @@ def test_find_cases(small_case_dir, tmp_path):
         find_cases(tmp_path)
 
 
+NOTEBOOK = ROOT / "notebooks" / "amortized_vs_tto.py"
+
+
+def _figures(nb) -> int:
+    """How many figures (PNG outputs) an executed notebook shows."""
+    return sum("image/png" in o.get("data", {}) for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+
+
+def _notebook_env(case_dir, out) -> dict:
+    return {"V2R_NB_CASES": str(case_dir), "V2R_NB_METHODS": "amortized", "V2R_NB_OUT": str(out),
+            "PYTHONPATH": str(ROOT)}
+
+
 @pytest.mark.slow
-def test_notebook_executes(small_case_dir, tmp_path):
-    """The notebook runs top to bottom on a small case (as a plain script: no Jupyter needed)."""
-    env = dict(os.environ, V2R_NB_CASES=str(small_case_dir), V2R_NB_METHODS="amortized", V2R_NB_OUT=str(tmp_path),
-               V2R_NB_ISOLATE="0", MPLBACKEND="Agg", PYTHONPATH=str(ROOT))
-    res = subprocess.run([sys.executable, str(ROOT / "notebooks" / "amortized_vs_tto.py")], env=env,
-                         capture_output=True, text=True, timeout=600)
+def test_the_notebook_runs_as_a_script(small_case_dir, tmp_path):
+    """`python notebooks/amortized_vs_tto.py` as the README says, its runs isolated (the default):
+    it ends (a script whose compare spawned workers would import it again would not)."""
+    env = dict(os.environ, MPLBACKEND="Agg", **_notebook_env(small_case_dir, tmp_path))
+    env.pop("V2R_NB_ISOLATE", None)
+    res = subprocess.run([sys.executable, str(NOTEBOOK)], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
+    assert "freeze_support" not in res.stderr
     assert (tmp_path / "compare" / "table.md").is_file() and (tmp_path / "overlays.png").is_file()
     assert (tmp_path / "overlay_amortized.png").is_file() and "| amortized |" in res.stdout
+    assert json.loads((tmp_path / "compare" / "results.json").read_text())["isolated"] is True
+
+
+@pytest.mark.slow
+def test_the_shipped_ipynb_executes_in_a_kernel_and_shows_its_figures(small_case_dir, tmp_path, monkeypatch):
+    """The .ipynb executed as Jupyter does (nbclient, an IPython kernel with its inline backend):
+    no error, and the figures are in its outputs (a backend switched to Agg would leave none)."""
+    import nbclient
+    import nbformat
+
+    for k, v in _notebook_env(small_case_dir, tmp_path).items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel's own (inline) backend
+    nb = nbformat.read(NOTEBOOK.with_suffix(".ipynb"), as_version=4)
+    for c in nb.cells:
+        if c.cell_type == "code":
+            c.outputs = []
+    nbclient.NotebookClient(nb, kernel_name="python3", timeout=600,
+                            resources={"metadata": {"path": str(NOTEBOOK.parent)}}).execute()
+    assert _figures(nb) >= 3, _figures(nb)  # box plots, time vs accuracy, overlays
+    assert (tmp_path / "overlays.png").is_file()
+
+
+def test_the_shipped_ipynb_is_the_jupytext_source_executed():
+    """notebooks/amortized_vs_tto.ipynb holds the .py's cells, with their outputs and figures."""
+    import jupytext
+    import nbformat
+
+    src = jupytext.read(NOTEBOOK)
+    shipped = nbformat.read(NOTEBOOK.with_suffix(".ipynb"), as_version=4)
+    assert [(c.cell_type, c.source) for c in shipped.cells] == [(c.cell_type, c.source) for c in src.cells]
+    assert _figures(shipped) >= 3 and all(c.outputs for c in shipped.cells if c.cell_type == "code")
 
 
 def test_compare_one_case_into_its_default_folder(small_case_dir, tmp_path):

@@ -452,15 +452,12 @@ def plot_tre_vs_seen(rows: list[dict], path: Path) -> bool:
             and r.get("seen_vertex_fraction") is not None and "error" not in r]
     if not runs:
         return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .plot import agg_figure
 
     names = list(dict.fromkeys(r["pipeline"] for r in runs))
     rigid = {r["case"]: r["tre_mean_mm"] for r in runs if r["pipeline"] == "rigid"}
     panels = 2 if rigid and len(names) > 1 else 1
-    fig, axes = plt.subplots(1, panels, figsize=(6.2 * panels, 4.4), squeeze=False)
+    fig, axes = agg_figure(1, panels, figsize=(6.2 * panels, 4.4))
     for i, name in enumerate(names):
         sel = [r for r in runs if r["pipeline"] == name]
         x = np.array([100 * r["seen_vertex_fraction"] for r in sel])
@@ -482,5 +479,4 @@ def plot_tre_vs_seen(rows: list[dict], path: Path) -> bool:
         axes[0, 1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return True

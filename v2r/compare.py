@@ -357,10 +357,7 @@ def markdown_table(summary: dict, rows: list[dict], settings: CompareSettings) -
 def plot_boxes(rows: list[dict], methods, path: Path) -> list[str]:
     """boxplots.png: one panel per figure that some row has, one box per method. Returns the
     keys of the panels drawn."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .plot import agg_figure
 
     # Only the figures some case has: without ground truth there is no TRE or RRE to draw.
     keys = [f for f in FIGURES if f[0] not in ("chamfer_obs_to_surface_mm", "rte_centre_mm", "tre_seen_p95_mm",
@@ -368,7 +365,7 @@ def plot_boxes(rows: list[dict], methods, path: Path) -> list[str]:
             and any(r.get(f[0]) is not None and np.isfinite(r[f[0]]) for r in rows)]
     cols = min(5, max(len(keys), 1))
     n_rows = math.ceil(len(keys) / cols)
-    fig, axes = plt.subplots(n_rows, cols, figsize=(3.2 * cols, 3.0 * n_rows), squeeze=False)
+    fig, axes = agg_figure(n_rows, cols, figsize=(3.2 * cols, 3.0 * n_rows))
     for ax, (key, label, unit) in zip(axes.flat, keys):
         data = [[r[key] for r in rows if r["method"] == m and r.get(key) is not None and np.isfinite(r[key])]
                 for m in methods]
@@ -382,19 +379,15 @@ def plot_boxes(rows: list[dict], methods, path: Path) -> list[str]:
         ax.axis("off")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     return [k for k, _, _ in keys]
 
 
 def plot_time_accuracy(rows: list[dict], methods, path: Path) -> None:
     """Seconds per case against TRE mean (or Dice without ground truth), one colour per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .plot import agg_figure
 
     key = "tre_mean_mm" if any(r.get("tre_mean_mm") is not None for r in rows) else "dice"
-    fig, ax = plt.subplots(figsize=(6, 4.2))
+    fig, ((ax,),) = agg_figure(figsize=(6, 4.2))
     for i, m in enumerate(methods):
         pts = [(r["seconds"], r[key]) for r in rows if r["method"] == m and r.get(key) is not None]
         if not pts:
@@ -409,4 +402,3 @@ def plot_time_accuracy(rows: list[dict], methods, path: Path) -> None:
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

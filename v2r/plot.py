@@ -20,6 +20,18 @@ PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 1
 _FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX
 
 
+def agg_figure(rows: int = 1, cols: int = 1, **figure_kw):
+    """A matplotlib figure and its (rows, cols) axes on a canvas of their own (Agg), without
+    pyplot: nothing global changes (``matplotlib.use`` would switch a Jupyter kernel's backend,
+    and its figures would no longer show), and nothing is left open to close."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(**figure_kw)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(rows, cols, squeeze=False)
+
+
 class Series(NamedTuple):
     """One curve: y values (NaN or ≤ 0 leave a gap on the log axis), its legend label, line width (px),
     colour (RGB; None: the next of PALETTE)."""

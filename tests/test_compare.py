@@ -116,6 +116,7 @@ def test_the_shipped_ipynb_executes_in_a_kernel_and_shows_its_figures(small_case
 
     for k, v in _notebook_env(small_case_dir, tmp_path).items():
         monkeypatch.setenv(k, v)
+    monkeypatch.setenv("V2R_NB_ISOLATE", "0")  # the figures are the point here; the script test isolates
     monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel's own (inline) backend
     nb = nbformat.read(NOTEBOOK.with_suffix(".ipynb"), as_version=4)
     for c in nb.cells:

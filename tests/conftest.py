@@ -30,10 +30,10 @@ def cli_one_line_error(args) -> str:
 # The tests' one tiny pipeline: the default's stages (start, the rigid warm-up, elastic ICP; its
 # `iters = 0` kept, so no SIREN phase), shrunk so that a fit takes a second or two: few samples,
 # a coarse working resolution, a short warm-up.
-TINY_TTO = dict(max_points=1500, obs_points=800, resolution=96, warmup_iters=10, patience=1000)
+TINY_TTO = dict(max_points=800, obs_points=300, resolution=64, warmup_iters=5, patience=1000)
 # The TTO's joint SIREN phase on top, for the tests of that phase alone (the default never runs it;
-# `research/tto-joint` and the fit's own tests do).
-SIREN_PHASE = dict(iters=40, elastic_vertices=600)
+# `research/tto-joint` and the fit's own tests do), at the finer sampling its assertions were set on.
+SIREN_PHASE = dict(max_points=1500, obs_points=800, resolution=96, warmup_iters=10, iters=40, elastic_vertices=600)
 
 
 def small_tto(settings, **kw):

@@ -87,6 +87,7 @@ def test_leaving_early_kills_the_child():
         os.waitpid(pid, 0)  # reaped: no zombie left behind
 
 
+@pytest.mark.slow
 @fork_only
 def test_the_seed_run_ahead_is_the_seed_run_here(small_case):
     from v2r.metrics import seed_metrics, vertices_digest
@@ -109,6 +110,7 @@ def test_the_seed_run_ahead_is_the_seed_run_here(small_case):
         assert np.array_equal(scored.reference["seen"], mine.reference["seen"])
 
 
+@pytest.mark.slow
 def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case_dir, tmp_path):
     pipeline = tiny_pipeline(tmp_path)
     args = ["register", str(small_case_dir), "--pipeline", str(pipeline), "--threads", "1", "--quiet", "--no-cache"]
@@ -136,6 +138,7 @@ def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case
     assert "outputs_ray_casts" not in here["extra"]
 
 
+@pytest.mark.slow
 def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own_result(small_case_dir, tmp_path,
                                                                                         monkeypatch):
     import shutil

@@ -252,6 +252,7 @@ def test_self_supervised_objective_trains_only_the_field_side(small_case, small_
     assert float((d_full - d_rigid).abs().max()) > 0.05 * size  # the full Δ was not rigid: something was removed
 
 
+@pytest.mark.slow
 def test_supervised_field_term_is_the_surface_error_and_trains_the_field(small_case, small_inputs):
     """truth_mm is the mean distance of the warped samples to their true positions, it is
     the only term when the six are off, and a few steps on it lower it."""

@@ -51,6 +51,7 @@ def test_morphs_keep_the_faces_and_are_deterministic(livers):
     assert kind == "fem" and np.linalg.norm(f.vertices - mesh.vertices, axis=1).max() == pytest.approx(20.0, rel=0.05)
 
 
+@pytest.mark.slow
 def test_interpolation_goes_from_one_liver_to_the_other(livers):
     (_, a), (_, b) = livers
     m = align_similarity(b, a)
@@ -65,6 +66,7 @@ def test_interpolation_goes_from_one_liver_to_the_other(livers):
     assert np.array_equal(interpolate_livers(a, b, 0.5).faces, a.faces)
 
 
+@pytest.mark.slow
 def test_patients_are_split_by_source_liver(livers):
     """Training patients (morphs and interpolations) never come from the validation liver;
     validation patients come from it alone."""

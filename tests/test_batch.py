@@ -19,6 +19,7 @@ def _cases(small_case_dir, root):
     return [root / n for n in ("a", "b", "c")]
 
 
+@pytest.mark.slow
 def test_a_failing_case_in_the_middle_does_not_stop_the_others(small_case_dir, tmp_path):
     cases = _cases(small_case_dir, tmp_path / "cases")
     res = CliRunner().invoke(app, ["register", *map(str, cases), "--pipeline", "rigid", "--out",
@@ -35,6 +36,7 @@ def test_a_failing_case_in_the_middle_does_not_stop_the_others(small_case_dir, t
     assert "registered 2 of 3 cases" in res.output
 
 
+@pytest.mark.slow
 def test_batch_default_outputs_and_exit_codes(small_case_dir, tmp_path):
     root = tmp_path / "cases"
     cases = _cases(small_case_dir, root)
@@ -102,6 +104,7 @@ def test_spread_runs_each_call_on_one_thread_in_the_callers_context(tmp_path):
     assert single[0][1:3] == (2, 2) and single[0][4] == main  # one call: here, with the block's threads
 
 
+@pytest.mark.slow
 def test_each_case_of_a_batch_prints_as_one_block_in_order(small_case_dir, tmp_path):
     # outputs are written in a forked child while the next case is fitted; the lines still
     # come case by case, and the failing case's error inside its own block

@@ -66,6 +66,7 @@ def test_run_bench_rows_summary_and_tables(small_case_dir, tmp_path):
     assert len(json.loads((out / "bench.json").read_text())["rows"]) == 3
 
 
+@pytest.mark.slow
 def test_bench_cli(small_case_dir, tmp_path):
     res = CliRunner().invoke(app, ["bench", str(small_case_dir), "--pipeline", "rigid", "--out", str(tmp_path / "b")])
     assert res.exit_code == 0, res.output
@@ -74,6 +75,7 @@ def test_bench_cli(small_case_dir, tmp_path):
     assert res.exit_code == 2 and "nope" in res.output and not (tmp_path / "c").exists()
 
 
+@pytest.mark.slow
 def test_a_bench_row_scores_the_registration_register_gives(small_case_dir, small_case, tmp_path):
     """A bench row scores exactly the registration ``register`` returns for the case with one
     torch thread: the bench's shared seed is computed as ``register``'s first stage computes

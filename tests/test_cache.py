@@ -96,6 +96,7 @@ def test_remember_builds_once_per_content_and_never_touches_the_disk(tmp_path):
     cache.clear_memory()
 
 
+@pytest.mark.slow
 def test_prepare_then_register_reuses_it_and_rebuilds_a_corrupt_entry(small_case_dir, tmp_path):
     case = tmp_path / "case"
     shutil.copytree(small_case_dir, case)

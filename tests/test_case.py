@@ -89,6 +89,7 @@ def test_bad_input_is_one_line_exit_2(name, small_case_dir, tmp_path):
     assert "Traceback" not in res.output
 
 
+@pytest.mark.slow
 def test_cli_error_has_no_traceback_in_a_real_process(tmp_path):
     p = subprocess.run([sys.executable, "-m", "v2r", "check", str(tmp_path / "nope")], capture_output=True, text=True)
     assert p.returncode == 2
@@ -96,6 +97,7 @@ def test_cli_error_has_no_traceback_in_a_real_process(tmp_path):
     assert "Traceback" not in p.stderr
 
 
+@pytest.mark.slow
 def test_console_script_flushes_everything_before_its_fast_exit():
     # v2r.cli.main ends with os._exit: what sits in a pipe's buffer must still come out
     from conftest import CASES

@@ -192,6 +192,7 @@ def test_rigid_free_extrapolation_carries_no_rigid_part_and_does_better(model, l
         assert np.abs(outs["hard"][s] - u[s]).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_hard_normal_constraints_hold_exactly(model, liver_mesh):
     x = liver_mesh.vertices
     normals = outward_vertex_normals(x, liver_mesh.faces)
@@ -263,6 +264,7 @@ def test_cache_returns_the_same_model(liver_mesh, model, tmp_path, monkeypatch):
     assert el.mesh_key(moved, liver_mesh.faces, s) != a.key
 
 
+@pytest.mark.slow
 def test_inconsistent_winding_is_repaired_on_a_copy(liver_mesh, model):
     faces = np.array(liver_mesh.faces)
     faces[::3] = faces[::3, ::-1]

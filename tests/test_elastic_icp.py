@@ -34,6 +34,7 @@ def mean_tre(case, warped):
     return float(np.linalg.norm(warped - case.gt.deformed, axis=1).mean())
 
 
+@pytest.mark.slow
 def test_from_the_true_pose_and_exact_clouds_it_reaches_the_information_bound(fem_case):
     """With noise-free clouds at the true pose, the fit is what the normal-only information
     bound assumes (the seen surface's normal displacement carried by the elastic prior): it
@@ -52,6 +53,7 @@ def test_from_the_true_pose_and_exact_clouds_it_reaches_the_information_bound(fe
     assert r.iterations >= 2 and r.rms_mm[-1] < 0.3 * r.rms_mm[0]
 
 
+@pytest.mark.slow
 def test_the_fits_depth_corrections_are_applied_and_reported(fem_case):
     """Exact clouds pushed 3 % deeper: with the correction the fit before found (here the exact
     one) the result is the unbiased one's; with ``depth_from = "none"`` the bias is taken up as
@@ -109,6 +111,7 @@ def _turned(tf, centre, degrees: float):
     return turned_about(tf, np.radians(degrees) * np.array([1.0, 0.0, 0.0]), centre)
 
 
+@pytest.mark.slow
 def test_a_moving_pose_takes_out_a_rotated_start_that_a_held_pose_keeps(fem_case):
     """From the true pose turned 4° (exact clouds), ``pose = "prior"`` with the default prior
     (centred on that start, but weak: 1e-3 of the data's weight) turns the pose back and ends
@@ -130,6 +133,7 @@ def test_a_moving_pose_takes_out_a_rotated_start_that_a_held_pose_keeps(fem_case
     assert float(t.norm()) < 1e-3 * scale and float(omega.norm()) * 100.0 < 1e-2 * scale, (t, omega)
 
 
+@pytest.mark.slow
 def test_a_strong_pose_prior_keeps_the_pose_at_its_anchor(fem_case):
     """The same turned start with a prior of σ 1° and 1 mm at full data weight, centred on the
     start: the pose stays within a fraction of it, so the prior, not the data, decides."""
@@ -215,6 +219,7 @@ def test_pose_information_says_a_deformation_can_imitate_a_turn_of_the_seen_patc
     assert np.allclose(weaker.rotation_tolerance_deg(False), 2.0 * held)
 
 
+@pytest.mark.slow
 def test_a_denser_cloud_of_the_same_surface_weighs_the_same(fem_case):
     """Every observed point given twice (a cloud twice as dense, no new information): with
     ``data_points`` at the original size each spring halves, so the fit is the original's;

@@ -132,6 +132,7 @@ def test_compare_boxes_only_the_metrics_some_case_has(tmp_path):
     assert "tre_mean_mm" in plot_boxes(rows, ("tto", "amortized"), tmp_path / "c.png")
 
 
+@pytest.mark.slow
 def test_bench_index_links_reports_and_draws_tre_against_seen(small_case_dir, tmp_path):
     from typer.testing import CliRunner
 

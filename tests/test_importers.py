@@ -161,6 +161,7 @@ def test_one_view_per_case_all_splits_and_patients(ds, tmp_path):
     assert index["cases"][1]["frames"] == ["frame_100_json"]  # 9 < 100 numerically
 
 
+@pytest.mark.slow
 def test_true_image_size(tmp_path, liver_mesh):
     """The dataset's real 1080 x 1920 frames (rows x columns) import with their own K."""
     size = (1080, 1920)

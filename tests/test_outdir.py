@@ -83,6 +83,7 @@ def test_a_second_run_into_a_held_folder_stops_at_once(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == []  # no lock file, no empty folder left
 
 
+@pytest.mark.slow
 def test_sigterm_while_writing_leaves_nothing(tmp_path):
     """SIGTERM arrives while the outputs are written: one line, exit 143, no folder, no temporary."""
     out = tmp_path / "synth"

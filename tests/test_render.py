@@ -243,6 +243,7 @@ def test_silhouette_and_depth_match_the_ray_cast(dense_view):
     assert np.mean(err < 1.0) > 0.9
 
 
+@pytest.mark.slow
 def test_visible_domain_lies_on_the_mesh(dense_view):
     cam, pts, verts, faces, ray = dense_view
     s, d, _ = render_points(pts, cam)
@@ -345,6 +346,7 @@ def test_splat_radius_follows_the_spacing():
     assert sil.shape == (64, 64)
 
 
+@pytest.mark.slow
 def test_public_api_is_lazy():
     import subprocess
     import sys

@@ -89,6 +89,7 @@ def test_overlay_without_image_uses_the_mask(small_case):
     assert (np.abs(img.astype(int) - np.array(MASK_RGB)).sum(-1) < 30).sum() > 50
 
 
+@pytest.mark.slow
 def test_rerun_replaces_a_previous_result_but_not_other_folders(registered, tmp_path):
     case, out, _ = registered
     runner = CliRunner()
@@ -107,6 +108,7 @@ def test_rerun_replaces_a_previous_result_but_not_other_folders(registered, tmp_
     assert res.exit_code == 2 and (case / "case.json").exists()
 
 
+@pytest.mark.slow
 def test_low_confidence_still_writes_outputs_and_strict_exits_3(small_case, tmp_path):
     """Clouds thinned to a few dozen points: outputs are written, with a warning; --strict fails."""
     from dataclasses import replace

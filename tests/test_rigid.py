@@ -218,6 +218,7 @@ def test_a_shrunken_liver_is_never_preferred(clean_case):
 
 # ---------------------------------------------------------------- rigid_seed
 
+@pytest.mark.slow
 def test_rigid_seed_registers_a_clean_case_and_is_reproducible(clean_case):
     a = rigid_seed(clean_case, RigidSettings(), seed=3)
     e = rigid_errors(a.transform, clean_case.gt.transform)
@@ -254,6 +255,7 @@ def test_rigid_seed_takes_external_matches_with_confidence(clean_case):
         rigid_seed(clean_case, RigidSettings(method="weak"), seed=0, matches=m)
 
 
+@pytest.mark.slow
 def test_true_scale_1_1_is_recovered(liver_mesh, rigid_settings):
     case = synthesize(liver_mesh, 22, replace(rigid_settings, scale=1.1))
     r = rigid_seed(case, RigidSettings(), seed=0)

@@ -41,6 +41,7 @@ def test_init_reproduces_a_given_pose_on_a_rigid_case(deg, mm):
     assert err["rre_deg"] < 0.6 and err["rte_centre_mm"] < 2.0, err
 
 
+@pytest.mark.slow
 def test_init_cli_reads_a_result_or_gt_transform_and_refuses_bad_files(tmp_path):
     from typer.testing import CliRunner
 
@@ -121,6 +122,7 @@ def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(sm
     assert warmup.depth_corrections == again.depth_corrections
 
 
+@pytest.mark.slow
 def test_the_ranking_is_the_same_whether_its_warm_ups_run_side_by_side_or_in_turn(small_case):
     from v2r.threads import torch_threads
 
@@ -168,6 +170,7 @@ def _twenty_degrees_off(case):
     return s.rigid, tto, off
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", ["prosac", "network"])
 def test_an_ambiguous_seed_20_degrees_off_is_searched_around_and_recovered(small_case, method):
     """An ambiguous seed of a global search (FPFH's, or the network's matches: amortized+tto

@@ -72,6 +72,7 @@ def test_fem_displacement_is_smooth_and_without_rigid_part(liver_mesh):
         assert np.linalg.norm(fit.translation) < 0.05
 
 
+@pytest.mark.slow
 def test_the_fixed_region_stays_and_the_patches_move(liver_mesh):
     for seed in (0, 3):
         d = _draw(liver_mesh, seed)

@@ -61,7 +61,10 @@ def test_help_is_readable(path):
 
 
 def test_prepare_names_the_cache_folder_cache_and_keeps_out_as_a_deprecated_alias(tmp_path):
-    preop = CASES / "p2ilf-rigid" / "preop.ply"
+    import trimesh
+
+    preop = tmp_path / "preop.ply"  # a liver-sized sphere: prepared in a fraction of the liver's time
+    trimesh.creation.icosphere(subdivisions=3, radius=70.0).export(preop)
     runner = CliRunner()
     res = runner.invoke(app, ["prepare", str(preop), "--pipeline", "rigid", "--cache", str(tmp_path / "a")])
     assert res.exit_code == 0 and "deprecated" not in res.output, res.output

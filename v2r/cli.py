@@ -221,8 +221,9 @@ class StageProgress:
 def register(
     case_dirs: list[Path] = typer.Argument(..., help="case folder(s) (docs/case-format.md); several (or a shell "
                                                      "glob) run in this one process, each to its own output folder"),
-    pipeline: Optional[str] = typer.Option(None, help="a shipped pipeline name (pipelines/*.toml) or a path to a "
-                                                      ".toml (default: the shipped pipeline of --mode, else tto)"),
+    pipeline: Optional[str] = typer.Option(None, help="a shipped pipeline (tto, rigid, amortized, amortized-tto; "
+                                                      "research/NAME) or a path to a .toml (default: the shipped "
+                                                      "pipeline of --mode, else tto)"),
     mode: Optional[str] = typer.Option(None, help="rigid | tto | cpd | amortized | amortized+tto: the shipped "
                                                   "pipeline of that mode (with --pipeline: must be that "
                                                   "pipeline's mode)"),
@@ -751,7 +752,7 @@ def compare(
 def bench(
     cases_dir: Path = typer.Argument(..., help="a folder of cases (or one case)"),
     pipeline: list[str] = typer.Option(["tto", "rigid"], help="pipelines to run (repeat the option); a shipped "
-                                                              "name or a .toml path"),
+                                                              "name (research/NAME too) or a .toml path"),
     out: Path = typer.Option(Path("bench-out"), help="folder for bench.md, bench.csv, bench.json"),
     seed: int = typer.Option(0, callback=in_range(SEED_RANGE), help="random seed of every registration"),
     workers: int = typer.Option(1, callback=in_range("[1, 256]"), help="cases run in parallel processes"),

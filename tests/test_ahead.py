@@ -168,6 +168,7 @@ def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own
             assert (tmp_path / "batch" / n / name).read_bytes() == (tmp_path / "single" / name).read_bytes(), (n, name)
 
 
+@pytest.mark.slow
 @fork_only
 def test_the_volume_mesh_built_in_a_child_is_the_one_built_here_and_then_held(small_case, tmp_path):
     from v2r.deformation import MAX_VOLUME, MIN_RATIO, VOLUME_MESH, _volume_key, volume_mesh

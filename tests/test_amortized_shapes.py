@@ -38,6 +38,7 @@ def test_anisotropic_scaling_stays_in_its_range():
         assert np.allclose(w.mean(0), v.mean(0))
 
 
+@pytest.mark.slow
 def test_morphs_keep_the_faces_and_are_deterministic(livers):
     _, mesh = livers[1]
     s = ShapeSettings(fem_fraction=0.0, smooth_mm=(30.0, 30.0), scale=(1.0, 1.0))

@@ -90,6 +90,7 @@ def test_rigid_registration_has_zero_displacement(liver_mesh):
     np.testing.assert_allclose(vd.apply(pts), TF.apply(pts), atol=1e-9)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["siren", "nodes"])
 def test_tto_field_is_carried_inside(small_case, kind):
     """The trained deformation evaluated directly (TTOResult.displacement_at) against the volume
@@ -111,6 +112,7 @@ def test_tto_field_is_carried_inside(small_case, kind):
     assert err.mean() < 0.25 * size and np.isfinite(err).all()
 
 
+@pytest.mark.slow
 def test_cpd_field_reproduces_its_vertices(small_case):
     from v2r.peers import CPDSettings, fit_cpd_field
 

@@ -121,6 +121,7 @@ def _field_and_seen(model, liver_mesh, seed):
     return u, seen, ids
 
 
+@pytest.mark.slow
 def test_extrapolate_recovers_a_field_from_its_sources(model, liver_mesh):
     """Seen vertices that include every constrained one determine the model's own field."""
     u, _, sources = _field_and_seen(model, liver_mesh, 3)

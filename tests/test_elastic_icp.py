@@ -199,6 +199,7 @@ def test_the_pose_prior_of_views_from_opposite_sides_is_finite():
     assert p[5, 5] == pytest.approx(1.0 / np.radians(4.0) ** 2) and p[3, 3] == pytest.approx(1.0 / np.radians(2.0) ** 2)
 
 
+@pytest.mark.slow
 def test_pose_information_says_a_deformation_can_imitate_a_turn_of_the_seen_patch(fem_case):
     """At the end of the fit, the clouds pin the rotation to a few degrees per mm² of mean
     squared residual with the liver held; once it may deform, far less (marginalising the

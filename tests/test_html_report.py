@@ -121,6 +121,7 @@ def test_log_chart_draws_the_positive_values_and_omits_empty_series():
     assert (np.abs(img.astype(int) - (180, 119, 31)).sum(-1) < 30).sum() > 50
 
 
+@pytest.mark.slow
 def test_compare_boxes_only_the_metrics_some_case_has(tmp_path):
     from v2r.compare import plot_boxes
 

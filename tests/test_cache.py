@@ -185,7 +185,7 @@ def test_prepare_refuses_an_unusable_cache_before_any_work(tmp_path):
     preop = CASES / "p2ilf-rigid" / "preop.ply"
     for where, problem in ((tmp_path / "file" / "c", "which is a file"), (Path("/proc/v2r"), "cannot create"),
                            (Path("/sys/v2r"), "cannot create"), (tmp_path / "file", "exists and is not a folder")):
-        line = cli_one_line_error(["prepare", str(preop), "--out", str(where)])
+        line = cli_one_line_error(["prepare", str(preop), "--cache", str(where)])
         assert line.startswith(f"error: {where}: ") and problem in line, line
-    line = cli_one_line_error(["prepare", str(preop), "--seed", "-1", "--out", str(tmp_path / "c")])
+    line = cli_one_line_error(["prepare", str(preop), "--seed", "-1", "--cache", str(tmp_path / "c")])
     assert line.startswith("error: --seed: ") and not (tmp_path / "c").exists()

@@ -387,7 +387,8 @@ def plot_time_accuracy(rows: list[dict], methods, path: Path) -> None:
     from .plot import agg_figure
 
     key = "tre_mean_mm" if any(r.get("tre_mean_mm") is not None for r in rows) else "dice"
-    fig, ((ax,),) = agg_figure(figsize=(6, 4.2))
+    fig, axes = agg_figure(figsize=(6, 4.2))
+    ax = axes[0, 0]
     for i, m in enumerate(methods):
         pts = [(r["seconds"], r[key]) for r in rows if r["method"] == m and r.get(key) is not None]
         if not pts:

@@ -38,6 +38,7 @@ def test_anisotropic_scaling_stays_in_its_range():
         assert np.allclose(w.mean(0), v.mean(0))
 
 
+@pytest.mark.slow
 def test_morphs_keep_the_faces_and_are_deterministic(livers):
     _, mesh = livers[1]
     s = ShapeSettings(fem_fraction=0.0, smooth_mm=(30.0, 30.0), scale=(1.0, 1.0))
@@ -51,6 +52,7 @@ def test_morphs_keep_the_faces_and_are_deterministic(livers):
     assert kind == "fem" and np.linalg.norm(f.vertices - mesh.vertices, axis=1).max() == pytest.approx(20.0, rel=0.05)
 
 
+@pytest.mark.slow
 def test_interpolation_goes_from_one_liver_to_the_other(livers):
     (_, a), (_, b) = livers
     m = align_similarity(b, a)
@@ -65,6 +67,7 @@ def test_interpolation_goes_from_one_liver_to_the_other(livers):
     assert np.array_equal(interpolate_livers(a, b, 0.5).faces, a.faces)
 
 
+@pytest.mark.slow
 def test_patients_are_split_by_source_liver(livers):
     """Training patients (morphs and interpolations) never come from the validation liver;
     validation patients come from it alone."""

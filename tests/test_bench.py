@@ -16,7 +16,7 @@ from v2r.metrics import evaluate
 from v2r.peers import CPDSettings, fit_cpd
 from v2r.pipeline import load_pipeline
 
-from conftest import cli_one_line_error
+from conftest import cli_one_line_error, tiny_pipeline
 
 
 @pytest.mark.slow
@@ -66,6 +66,7 @@ def test_run_bench_rows_summary_and_tables(small_case_dir, tmp_path):
     assert len(json.loads((out / "bench.json").read_text())["rows"]) == 3
 
 
+@pytest.mark.slow
 def test_bench_cli(small_case_dir, tmp_path):
     res = CliRunner().invoke(app, ["bench", str(small_case_dir), "--pipeline", "rigid", "--out", str(tmp_path / "b")])
     assert res.exit_code == 0, res.output
@@ -74,6 +75,7 @@ def test_bench_cli(small_case_dir, tmp_path):
     assert res.exit_code == 2 and "nope" in res.output and not (tmp_path / "c").exists()
 
 
+@pytest.mark.slow
 def test_a_bench_row_scores_the_registration_register_gives(small_case_dir, small_case, tmp_path):
     """A bench row scores exactly the registration ``register`` returns for the case with one
     torch thread: the bench's shared seed is computed as ``register``'s first stage computes
@@ -83,9 +85,7 @@ def test_a_bench_row_scores_the_registration_register_gives(small_case_dir, smal
 
     cases = tmp_path / "cases"
     shutil.copytree(small_case_dir, cases / "a")
-    tiny = tmp_path / "tiny.toml"
-    tiny.write_text('base = "tto"\n[tto]\nmax_points = 800\nobs_points = 300\nresolution = 64\n'
-                    "warmup_iters = 2\niters = 4\n")
+    tiny = tiny_pipeline(tmp_path)
     settings = load_pipeline(str(tiny))
     row = run_bench(find_cases(cases), [settings], threads=1)[0]
     with torch_threads(1):

@@ -15,17 +15,10 @@ from conftest import CASES
 from v2r import cache
 from v2r.cli import app
 
+from conftest import tiny_pipeline
+
 KIND = cache.Kind("test-item", 1, lambda x: {"x": x}, lambda d: d["x"])
 
-# A TTO pipeline cut short: the test is about what is prepared and reused, not the fit.
-TINY_TTO = """base = "tto"
-[tto]
-warmup_iters = 1
-iters = 2
-max_points = 800
-obs_points = 300
-resolution = 64
-"""
 
 
 def test_fetch_reuses_and_rebuilds_what_cannot_be_trusted(tmp_path):
@@ -103,15 +96,15 @@ def test_remember_builds_once_per_content_and_never_touches_the_disk(tmp_path):
     cache.clear_memory()
 
 
+@pytest.mark.slow
 def test_prepare_then_register_reuses_it_and_rebuilds_a_corrupt_entry(small_case_dir, tmp_path):
     case = tmp_path / "case"
     shutil.copytree(small_case_dir, case)
-    tiny = tmp_path / "tiny.toml"
-    tiny.write_text(TINY_TTO)
+    tiny = tiny_pipeline(tmp_path)
     store = tmp_path / "cache"
     runner = CliRunner()
     cache.clear_memory()
-    res = runner.invoke(app, ["prepare", str(case / "preop.ply"), "--out", str(store), "--pipeline", str(tiny)])
+    res = runner.invoke(app, ["prepare", str(case / "preop.ply"), "--cache", str(store), "--pipeline", str(tiny)])
     assert res.exit_code == 0, res.output
     names = {"rigid-surface", "rigid-features", "surface-samples", "elastic"}
     # the volume mesh of the outputs (deformation.npz) is prepared too
@@ -192,7 +185,7 @@ def test_prepare_refuses_an_unusable_cache_before_any_work(tmp_path):
     preop = CASES / "p2ilf-rigid" / "preop.ply"
     for where, problem in ((tmp_path / "file" / "c", "which is a file"), (Path("/proc/v2r"), "cannot create"),
                            (Path("/sys/v2r"), "cannot create"), (tmp_path / "file", "exists and is not a folder")):
-        line = cli_one_line_error(["prepare", str(preop), "--out", str(where)])
+        line = cli_one_line_error(["prepare", str(preop), "--cache", str(where)])
         assert line.startswith(f"error: {where}: ") and problem in line, line
-    line = cli_one_line_error(["prepare", str(preop), "--seed", "-1", "--out", str(tmp_path / "c")])
+    line = cli_one_line_error(["prepare", str(preop), "--seed", "-1", "--cache", str(tmp_path / "c")])
     assert line.startswith("error: --seed: ") and not (tmp_path / "c").exists()

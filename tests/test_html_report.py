@@ -65,6 +65,7 @@ def _open(page_url: str, screenshot: Path):
     return errors, remote, facts
 
 
+@pytest.mark.slow  # headless Chromium: ~18 s on 2 cores
 def test_report_html_loads_offline_and_draws_webgl(tto_result_dir):
     import cv2
 
@@ -120,6 +121,7 @@ def test_log_chart_draws_the_positive_values_and_omits_empty_series():
     assert (np.abs(img.astype(int) - (180, 119, 31)).sum(-1) < 30).sum() > 50
 
 
+@pytest.mark.slow
 def test_compare_boxes_only_the_metrics_some_case_has(tmp_path):
     from v2r.compare import plot_boxes
 
@@ -131,6 +133,7 @@ def test_compare_boxes_only_the_metrics_some_case_has(tmp_path):
     assert "tre_mean_mm" in plot_boxes(rows, ("tto", "amortized"), tmp_path / "c.png")
 
 
+@pytest.mark.slow
 def test_bench_index_links_reports_and_draws_tre_against_seen(small_case_dir, tmp_path):
     from typer.testing import CliRunner
 

@@ -137,21 +137,26 @@ def setting_range(cls: str, name: str, parse=None):
     return in_range(lambda: ranges_of(_named(cls))[name], parse)
 
 
-def one_of(choices, parse=None):
+def one_of(choices, parse=None, alias=None):
     """A typer callback refusing a value not among ``choices`` (a tuple, or ``"module:NAME"``
     of one under v2r: the list the library checks, stated once); ``parse`` turns the text
-    into a tuple of values first (e.g. a comma-separated list), each of which must be one."""
+    into a tuple of values first (e.g. a comma-separated list), each of which must be one;
+    ``alias`` (a function or ``"module:NAME"``) maps another spelling to its value first (a
+    mode named by its pipeline)."""
 
     def check(value):
         if value is None:
             return value
         allowed = tuple(_named(choices) if isinstance(choices, str) else choices)
         values = parse(value) if parse is not None else (value,)
+        if alias is not None:
+            spell = _named(alias) if isinstance(alias, str) else alias
+            values = tuple(spell(v) for v in values)
         bad = [v for v in values if v not in allowed]
         if bad or not values:
             raise typer.BadParameter(f"{f'{bad[0]!r} is not one' if bad else 'give at least one'} of "
                                      f"{', '.join(allowed)}")
-        return values if parse is not None else value
+        return values if parse is not None else values[0]
 
     return check
 
@@ -178,3 +183,39 @@ def parse_range(text: str, cast=float) -> tuple:
 def parse_list(text: str) -> tuple[str, ...]:
     """'tto, rigid' -> ('tto', 'rigid'); empty items dropped."""
     return tuple(t.strip() for t in text.split(",") if t.strip())
+
+
+def readable_help() -> None:
+    """Help text in the usual notation: ``CASE_DIR`` for an argument (this typer writes a
+    required one as ``{case_dir}``), ``INTEGER`` / ``PATH`` / ``TEXT`` for an option's value
+    (``<int>``), and nothing after a flag (``<bool>``). Typer's own display methods are
+    replaced where this version has them; an older or newer typer keeps its own text."""
+    from typer import core
+
+    def name(param) -> str:
+        return param.metavar if param.metavar is not None else param.name.upper()
+
+    def usage(self) -> str:
+        text = name(self) if self.required else f"[{name(self)}]"
+        return text + ("..." if self.nargs != 1 else "")
+
+    def column(self) -> str:
+        return name(self) + ("..." if self.metavar is None and self.nargs != 1 else "")
+
+    def value_type(self, ctx):
+        if getattr(self, "is_flag", False) or getattr(self, "count", False):
+            return None
+        if getattr(self, "metavar", None) is not None and isinstance(self, core.TyperOption):
+            return self.metavar
+        label = self.display_type(ctx).strip("<>")  # "int", "path", "list[str]", "a|b", ...
+        return {"int": "INTEGER", "float": "FLOAT", "str": "TEXT", "list[str]": "TEXT"}.get(label, label.upper())
+
+    arg, opt = core.TyperArgument, core.TyperOption
+    if hasattr(arg, "_usage_display_name") and hasattr(arg, "_rich_display_name"):
+        arg._usage_display_name, arg._rich_display_name = usage, column
+    for cls in (arg, opt):
+        if hasattr(cls, "display_type_rich"):
+            cls.display_type_rich = value_type
+
+
+readable_help()

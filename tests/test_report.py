@@ -124,3 +124,94 @@ def test_low_confidence_still_writes_outputs_and_strict_exits_3(small_case, tmp_
     assert {p.name for p in (case / "v2r-out").iterdir()} == FILES
     res = runner.invoke(app, ["register", str(case), "--pipeline", "rigid", "--quiet", "--strict"])
     assert res.exit_code == 3 and "warning:" in res.output
+
+
+# ---------------------------------------------------------------- distance to data (v2r.confidence)
+
+def _ply_properties(path):
+    """A PLY's vertex records (x, y, z and the extra properties), as trimesh reads them."""
+    return trimesh.load(path, process=False).metadata["_ply_raw"]["vertex"]["data"]
+
+
+def test_distance_to_data_is_zero_on_the_data_and_grows_away_from_it():
+    from v2r.confidence import CALIBRATION, confidence_at
+
+    rng = np.random.default_rng(0)
+    data = np.c_[rng.uniform(0, 50, (4000, 2)), np.zeros(4000)]  # a seen patch, z = 0
+    above = np.c_[rng.uniform(10, 40, (50, 2)), np.zeros(50)] + [0, 0, 1.0] * np.arange(50)[:, None]
+    c = confidence_at(above, data)
+    assert c.distance_mm[0] < 1.0 and np.all(np.diff(c.distance_mm[1:]) > 0)  # on the patch, then farther
+    np.testing.assert_allclose(c.distance_mm[5:], np.arange(5, 50), rtol=0.02)
+    np.testing.assert_array_equal(c.uncertainty_mm, CALIBRATION.band(c.distance_mm))
+    assert np.all(np.diff(CALIBRATION.band(np.linspace(0, 500, 50))) >= 0)
+    assert CALIBRATION.band(np.array([0.0]))[0] == CALIBRATION.floor_mm
+
+
+def test_data_points_follow_the_fits_depth_corrections(small_case):
+    from v2r.confidence import data_points
+
+    plain = data_points(small_case)
+    assert len(plain) == sum(len(v.points) for v in small_case.views)
+    np.testing.assert_allclose(plain[: len(small_case.views[0].points)], small_case.views[0].points_world)
+    scaled = data_points(small_case, [{"scale": 1.1, "tilt_x": 0.0, "tilt_y": 0.0}] * 3)
+    w = small_case.views[0].camera.world_from_camera
+    n0 = len(small_case.views[0].points)
+    np.testing.assert_allclose((scaled[:n0] - w[:3, 3]), 1.1 * (plain[:n0] - w[:3, 3]))
+    far = data_points(small_case, surface=plain[:1], gate_mm=1e-9)  # gated by a one-point "surface"
+    assert len(far) >= 1 and np.allclose(far[0], plain[0])
+
+
+def test_register_writes_the_distance_to_data_map(registered, small_case):
+    import meshio
+
+    from v2r.confidence import CALIBRATION
+    from v2r.deformation import VolumeDeformation
+
+    case, out, _ = registered
+    r = json.loads((out / "result.json").read_text())
+    s = r["distance_to_data"]
+    assert set(s["fraction_within_mm"]) == {"5", "10", "20"} and s["frame"].startswith("world")
+    assert set(s["files"]) == {"warped.ply", "warped.vtp", "deformation.npz", "deformation.vtu"}
+    v = _ply_properties(out / "warped.ply")
+    d, u = v["distance_to_data_mm"].astype(float), v["uncertainty_mm"].astype(float)
+    assert abs(s["max_mm"] - d.max()) < 1e-3 and abs(s["fraction_within_mm"]["10"] - np.mean(d <= 10)) < 1e-3
+    np.testing.assert_allclose(u, CALIBRATION.band(d), atol=1e-4)
+    # the seen vertices are on the data, the unseen far from it: the rigid fit used the clouds as given
+    from scipy.spatial import cKDTree
+
+    cloud = np.concatenate([vw.points_world for vw in small_case.views])
+    warped = trimesh.load(out / "warped.ply", process=False).vertices
+    cloud = cloud[cKDTree(warped).query(cloud)[0] <= 20.0]  # the points the fit could match
+    near, _ = cKDTree(cloud).query(warped)
+    np.testing.assert_allclose(d, near, atol=1e-3)
+    assert d.min() < 1.0 and d.max() > 20.0
+    vd = VolumeDeformation.load(out / "deformation.npz")
+    np.testing.assert_allclose(vd.confidence.distance_mm[: len(d)], d, atol=1e-4)  # surface = the first nodes
+    m = meshio.read(out / "deformation.vtu")
+    np.testing.assert_array_equal(m.point_data["distance_to_data_mm"], vd.confidence.distance_mm)
+    np.testing.assert_array_equal(m.point_data["uncertainty_mm"], vd.confidence.uncertainty_mm)
+    # interior nodes lie below the surface, most of them farther from data than the seen surface
+    assert np.median(vd.confidence.distance_mm[vd.n_surface:]) > 5.0
+
+
+def test_the_maps_add_fields_and_leave_the_geometry_bit_for_bit(tmp_path, small_case):
+    from v2r.case import write_mesh
+    from v2r.confidence import confidence_at
+    from v2r.deformation import VolumeDeformation
+
+    v, f = np.asarray(small_case.preop.vertices), np.asarray(small_case.preop.faces)
+    vd = VolumeDeformation.build(v, f, Similarity(1.0, np.eye(3), np.array([1.0, 2.0, 3.0])),
+                                 lambda p: 0.01 * np.sin(p))
+    with_maps = vd.with_confidence(confidence_at(vd.world_nodes(), small_case.views[0].points_world))
+    vd.save(tmp_path / "a.npz")
+    with_maps.save(tmp_path / "b.npz")
+    a, b = np.load(tmp_path / "a.npz"), np.load(tmp_path / "b.npz")
+    assert set(b.files) - set(a.files) == {"distance_to_data_mm", "uncertainty_mm"}
+    assert all(a[k].tobytes() == b[k].tobytes() for k in a.files)
+    write_mesh(tmp_path / "a.ply", v, f)
+    write_mesh(tmp_path / "b.ply", v, f, with_maps.confidence.take(slice(0, len(v))).arrays())
+    pa, pb = _ply_properties(tmp_path / "a.ply"), _ply_properties(tmp_path / "b.ply")
+    assert all(pa[k].tobytes() == pb[k].tobytes() for k in "xyz")
+    pts = np.r_[v[:50], vd.nodes[-50:]]
+    assert vd.warp(pts).displacement.tobytes() == with_maps.warp(pts).displacement.tobytes()
+    assert vd.warp(pts).confidence is None and with_maps.warp(pts).confidence.distance_mm.shape == (100,)

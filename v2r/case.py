@@ -377,10 +377,13 @@ def write_points(path: Path, points: np.ndarray) -> None:
     trimesh.PointCloud(np.asarray(points, dtype=np.float32)).export(str(path), file_type="ply")
 
 
-def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Binary PLY mesh, vertices in mm, vertex order and faces as given."""
-    trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False).export(
-        str(path), file_type="ply")
+def write_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray, vertex_data: dict | None = None) -> None:
+    """Binary PLY mesh, vertices in mm, vertex order and faces as given. vertex_data: name ->
+    (V,) values, written as extra float32 vertex properties after x, y, z."""
+    mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
+    for name, values in (vertex_data or {}).items():
+        mesh.vertex_attributes[name] = np.asarray(values, dtype=np.float32)
+    mesh.export(str(path), file_type="ply")
 
 
 def write_case_to(folder: Path, case: Case, preop_name: str = "preop.ply") -> None:

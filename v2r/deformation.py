@@ -23,7 +23,10 @@ exactly as ``warped.ply`` maps it.
 named world): ``nodes`` (n, 3) float64, the first V being the preop vertices in order;
 ``tets`` (T, 4) int64 node indices; ``displacement`` (n, 3) float64 Δ at the nodes;
 ``faces`` (F, 3) int64, the preop triangles (indices into the first V nodes); ``scale``,
-``rotation`` (3, 3), ``translation`` (3,) mm: the similarity preop -> world.
+``rotation`` (3, 3), ``translation`` (3,) mm: the similarity preop -> world. Optional (files
+written since the distance-to-data map, :mod:`v2r.confidence`; a file without them is read as
+before): ``distance_to_data_mm`` (n,) and ``uncertainty_mm`` (n,) float64 at the nodes, mm,
+the distance measured in the world frame at the nodes' registered positions.
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ from typing import Callable, NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .confidence import NAMES as CONFIDENCE_NAMES
+from .confidence import Confidence
 from .errors import InputError
 from .transform import Similarity, checked_similarity
 
@@ -50,12 +55,15 @@ class Warped(NamedTuple):
     """What :meth:`VolumeDeformation.warp` returns.
 
     points: (N, 3) world mm. displacement: (N, 3) Δ, preop frame, mm. outside_mm: (N,)
-    distance outside the preop surface, mm (0 inside or on it).
+    distance outside the preop surface, mm (0 inside or on it). confidence: the nodes'
+    distance to data and uncertainty carried to the points by the same rule as Δ
+    (:class:`v2r.confidence.Confidence`), or None for a deformation written without them.
     """
 
     points: np.ndarray
     displacement: np.ndarray
     outside_mm: np.ndarray
+    confidence: Confidence | None = None
 
     def warning(self) -> str | None:
         """One line when some points lie outside the preop volume, else None."""
@@ -72,7 +80,8 @@ class VolumeDeformation:
 
     nodes: (n, 3) float64 preop mm, the first V the preop vertices. tets: (T, 4) int64.
     displacement: (n, 3) float64 Δ at the nodes, preop frame, mm. faces: (F, 3) int64 preop
-    triangles. transform: the similarity preop -> world.
+    triangles. transform: the similarity preop -> world. confidence: the distance to data and
+    uncertainty at the nodes (:meth:`with_confidence`), or None.
     """
 
     nodes: np.ndarray
@@ -80,6 +89,7 @@ class VolumeDeformation:
     displacement: np.ndarray
     faces: np.ndarray
     transform: Similarity
+    confidence: Confidence | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -102,38 +112,60 @@ class VolumeDeformation:
                              f"expected finite {nodes.shape}")
         return cls(nodes, tets, disp, f, transform)
 
+    def world_nodes(self) -> np.ndarray:
+        """(n, 3) the nodes' registered positions ``s R (x + Δ) + t``, world mm."""
+        return self.transform.apply(self.nodes + self.displacement)
+
+    def with_confidence(self, confidence: Confidence) -> "VolumeDeformation":
+        """The same deformation with the nodes' distance to data and uncertainty ((n,) each)."""
+        if confidence.distance_mm.shape != (len(self.nodes),):
+            raise ValueError(f"confidence of {confidence.distance_mm.shape} for {len(self.nodes)} nodes")
+        return VolumeDeformation(self.nodes, self.tets, self.displacement, self.faces, self.transform, confidence)
+
     # ------------------------------------------------------------ evaluation
 
     def displacement_at(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Δ at preop points (N, 3) mm -> (Δ (N, 3) mm, outside distance (N,) mm)."""
+        where = self._where(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        return self._values(where, self.displacement), where.outside_mm
+
+    def warp(self, points: np.ndarray) -> Warped:
+        """Preop points (N, 3) mm -> :class:`Warped` (world points, Δ, how far outside, the
+        confidence maps there when the deformation has them)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        where = self._where(p)
+        d = self._values(where, self.displacement)
+        conf = None
+        if self.confidence is not None:
+            c = self._values(where, np.stack(self.confidence, 1))
+            conf = Confidence(c[:, 0], c[:, 1])
+        return Warped(self.transform.apply(p + d), d, where.outside_mm, conf)
+
+    def _where(self, p: np.ndarray) -> "_Where":
+        """Where each preop point (N, 3) mm takes its values from (the module doc's rules)."""
         surf = self._surface()
         dist, closest, tri, inside = surf.query(p)
         tol = 1e-6 * surf.diagonal
         on_or_out = (dist <= tol) | ~inside
-        out = np.empty_like(p)
-        if on_or_out.any():
-            out[on_or_out] = self._on_surface(closest[on_or_out], tri[on_or_out])
         rest = np.nonzero(~on_or_out)[0]
-        if len(rest):
-            tet_idx, bary = self._locator().locate(p[rest])
-            out[rest] = np.einsum("nk,nkc->nc", bary, self.displacement[self.tets[tet_idx]])
-        return out, np.where(inside, 0.0, dist)
+        tet_idx, bary = self._locator().locate(p[rest]) if len(rest) else (np.zeros(0, np.int64), np.zeros((0, 4)))
+        corners = self.faces[tri[on_or_out]]
+        return _Where(on_or_out, corners, _triangle_barycentric(self.nodes[corners], closest[on_or_out]),
+                      rest, self.tets[tet_idx], bary, np.where(inside, 0.0, dist))
 
-    def warp(self, points: np.ndarray) -> Warped:
-        """Preop points (N, 3) mm -> :class:`Warped` (world points, Δ, how far outside)."""
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        d, outside = self.displacement_at(p)
-        return Warped(self.transform.apply(p + d), d, outside)
+    @staticmethod
+    def _values(where: "_Where", values: np.ndarray) -> np.ndarray:
+        """(n, k) node values -> (N, k) at the points of ``where``."""
+        out = np.empty((len(where.on_or_out), values.shape[1]))
+        if where.on_or_out.any():
+            out[where.on_or_out] = np.einsum("nk,nkc->nc", where.tri_weights, values[where.tri_corners])
+        if len(where.rest):
+            out[where.rest] = np.einsum("nk,nkc->nc", where.tet_weights, values[where.tet_corners])
+        return out
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """Preop points (N, 3) mm -> world points (N, 3) mm, ``s R (x + Δ(x)) + t``."""
         return self.warp(points).points
-
-    def _on_surface(self, closest: np.ndarray, tri: np.ndarray) -> np.ndarray:
-        corners = self.faces[tri]
-        w = _triangle_barycentric(self.nodes[corners], closest)
-        return np.einsum("nk,nkc->nc", w, self.displacement[corners])
 
     def _surface(self) -> "_Surface":
         if "surface" not in self._cache:
@@ -150,10 +182,11 @@ class VolumeDeformation:
     def save(self, path: str | Path) -> None:
         """``deformation.npz`` (the module doc gives the convention)."""
         tf = self.transform
+        optional = {} if self.confidence is None else self.confidence.arrays()
         with open(path, "wb") as fh:
             np.savez_compressed(fh, format=np.array(FORMAT), nodes=self.nodes, tets=self.tets,
                                 displacement=self.displacement, faces=self.faces, scale=np.array(tf.scale),
-                                rotation=tf.rotation, translation=tf.translation)
+                                rotation=tf.rotation, translation=tf.translation, **optional)
 
     @classmethod
     def load(cls, path: str | Path) -> "VolumeDeformation":
@@ -166,6 +199,7 @@ class VolumeDeformation:
                 if str(d["format"]) != FORMAT:
                     raise InputError(path, f"format {str(d['format'])!r}, expected {FORMAT!r}")
                 a = {k: d[k] for k in ("nodes", "tets", "displacement", "faces", "scale", "rotation", "translation")}
+                a |= {k: d[k] for k in CONFIDENCE_NAMES if k in d.files}
         except InputError:
             raise
         except Exception as e:  # noqa: BLE001 - zip, key and value errors alike
@@ -180,7 +214,7 @@ class VolumeDeformation:
                 raise InputError(path, f"{k} holds NaN or inf ({int((~np.isfinite(a[k]).all(1)).sum())} rows)")
         transform = checked_similarity(a["scale"], a["rotation"], a["translation"], path)
         return cls(a["nodes"].astype(np.float64), a["tets"].astype(np.int64), a["displacement"].astype(np.float64),
-                   a["faces"].astype(np.int64), transform)
+                   a["faces"].astype(np.int64), transform, _checked_confidence(path, a, n))
 
     def write_vtu(self, path: str | Path) -> None:
         """The volume mesh as VTK XML unstructured grid (meshio): tetrahedra, points in the preop
@@ -191,7 +225,38 @@ class VolumeDeformation:
 
         meshio.write(str(path), meshio.Mesh(self.nodes, [("tetra", self.tets)], point_data={
             "displacement_mm": self.displacement,
-            "displacement_magnitude_mm": np.linalg.norm(self.displacement, axis=1)}), file_format="vtu")
+            "displacement_magnitude_mm": np.linalg.norm(self.displacement, axis=1),
+            **({} if self.confidence is None else self.confidence.arrays())}), file_format="vtu")
+
+
+def _checked_confidence(path: Path, a: dict, n: int) -> Confidence | None:
+    """The optional maps of a ``deformation.npz`` (module doc): both or neither, (n,) each,
+    not NaN and not negative (inf: a node with no data at all); InputError otherwise."""
+    present = [k for k in CONFIDENCE_NAMES if k in a]
+    if not present:
+        return None
+    if len(present) != len(CONFIDENCE_NAMES):
+        raise InputError(path, f"holds {present[0]} without {[k for k in CONFIDENCE_NAMES if k not in a][0]}")
+    for k in CONFIDENCE_NAMES:
+        if a[k].shape != (n,) or np.isnan(a[k]).any() or (a[k] < 0).any():
+            raise InputError(path, f"{k} must be {n} values, none NaN or negative")
+    return Confidence(*(a[k].astype(np.float64) for k in CONFIDENCE_NAMES))
+
+
+class _Where(NamedTuple):
+    """Where N points take their values (:meth:`VolumeDeformation._where`). on_or_out: (N,)
+    bool, on or outside the surface: tri_corners (S, 3) node indices of their nearest
+    triangles and tri_weights (S, 3) the closest points' barycentrics; rest: (R,) indices of
+    the inside points, tet_corners (R, 4) their tetrahedra's nodes, tet_weights (R, 4).
+    outside_mm: (N,) distance outside the surface (0 inside)."""
+
+    on_or_out: np.ndarray
+    tri_corners: np.ndarray
+    tri_weights: np.ndarray
+    rest: np.ndarray
+    tet_corners: np.ndarray
+    tet_weights: np.ndarray
+    outside_mm: np.ndarray
 
 
 def _triangle_barycentric(corners: np.ndarray, points: np.ndarray) -> np.ndarray:

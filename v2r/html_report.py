@@ -5,7 +5,8 @@ The page is one self-contained file: plotly's JavaScript inline (or, for the man
 a benchmark, one shared ``plotly.min.js`` beside them, still local), the overlays as
 base64 PNG, no request to any server. It shows an interactive 3-D view in the world frame
 (view0's camera, mm): the preop at the rigid seed's pose, the registered liver coloured by
-|Δ| (mm), the observed points and the camera frustum of each view; with ground truth, the
+|Δ|, by its distance to data or by the uncertainty band (mm; buttons switch between them,
+:mod:`v2r.confidence`), the observed points and the camera frustum of each view; with ground truth, the
 registered surface coloured by TRE (mm); for the TTO modes the loss terms per iteration; then
 the overlays, the metrics, the confidence and its reasons, the warnings, the timings per
 stage and the files written.
@@ -62,15 +63,16 @@ def _typed(a) -> dict:
 
 
 def _mesh_trace(vertices, faces, name, colour=None, intensity=None, cmax=None, bar_title=None, opacity=1.0,
-                bar_x=1.0) -> dict:
+                bar_x=1.0, colorscale="Viridis", visible=True) -> dict:
     v, f = np.asarray(vertices), np.asarray(faces)
     kw = dict(type="mesh3d", x=_typed(v[:, 0]), y=_typed(v[:, 1]), z=_typed(v[:, 2]), i=_typed(f[:, 0]),
               j=_typed(f[:, 1]), k=_typed(f[:, 2]), name=name, showlegend=True,
-              opacity=opacity, flatshading=False, lighting=dict(ambient=0.45, diffuse=0.7, specular=0.15))
+              opacity=opacity, flatshading=False, lighting=dict(ambient=0.45, diffuse=0.7, specular=0.15),
+              visible=visible)
     if intensity is None:
         kw["color"] = colour
     else:
-        kw.update(intensity=_typed(intensity), colorscale="Viridis", cmin=0.0, cmax=max(float(cmax), 1e-6),
+        kw.update(intensity=_typed(intensity), colorscale=colorscale, cmin=0.0, cmax=max(float(cmax), 1e-6),
                   colorbar=dict(title=dict(text=bar_title), x=bar_x, len=0.75),
                   hovertemplate=f"{bar_title}: %{{intensity:.2f}}<extra>{name}</extra>")
     return kw
@@ -92,16 +94,27 @@ def _frustum(camera, depth: float):
     return [np.nan * np.ones(3) if p is None else p for p in seq]
 
 
-def scene_figure(case, registration, displacement_norm: np.ndarray, rng: np.random.Generator) -> dict:
-    """The 3-D view: preop at the rigid seed, the registered liver by |Δ|, clouds, frusta (world mm).
-    A plotly figure as a plain dict (see :func:`_fig_div`)."""
+# The registered liver's colourings in the 3-D view: (button label, colour bar title, colour scale).
+COLOURINGS = (("|Δ|", "|Δ| (mm)", "Viridis"), ("distance to data", "distance to data (mm)", "Cividis"),
+              ("uncertainty", "uncertainty (mm)", "YlOrRd"))
+
+
+def scene_figure(case, registration, displacement_norm: np.ndarray, rng: np.random.Generator,
+                 confidence=None, colour_by: str = "|Δ|") -> dict:
+    """The 3-D view: preop at the rigid seed, the registered liver by |Δ| or, with
+    ``confidence`` (its vertices' :class:`v2r.confidence.Confidence`), by distance to data or
+    uncertainty (one trace each, buttons show one; ``colour_by`` the one shown first), clouds,
+    frusta (world mm). A plotly figure as a plain dict (see :func:`_fig_div`)."""
     faces = np.asarray(case.preop.faces)
+    # A rigid registration has Δ = 0: a 0-1 mm scale rather than one to round-off.
+    maps = [displacement_norm] + ([] if confidence is None else [confidence.distance_mm, confidence.uncertainty_mm])
+    colourings = COLOURINGS[:len(maps)]
     data = [_mesh_trace(registration.rigid_vertices, faces, "preop at the rigid seed (rigid.ply)",
-                        colour="#bbbbbb", opacity=0.25),
-            # A rigid registration has Δ = 0: a 0-1 mm scale rather than one to round-off.
-            _mesh_trace(registration.warped_vertices, faces, "registered liver (warped.ply)",
-                        intensity=displacement_norm, cmax=max(float(displacement_norm.max()), 1.0),
-                        bar_title="|Δ| (mm)")]
+                        colour="#bbbbbb", opacity=0.25)]
+    data += [_mesh_trace(registration.warped_vertices, faces, f"registered liver (warped.ply), {label}",
+                         intensity=m, cmax=max(float(np.max(m[np.isfinite(m)], initial=0.0)), 1.0), bar_title=bar,
+                         colorscale=scale, visible=label == colour_by)
+             for m, (label, bar, scale) in zip(maps, colourings)]
     for k, v in enumerate(case.views):
         colour = VIEW_COLOURS[k % len(VIEW_COLOURS)]
         pts = v.points_world
@@ -113,7 +126,15 @@ def scene_figure(case, registration, displacement_norm: np.ndarray, rng: np.rand
         seg = np.array(_frustum(v.camera, depth))
         data.append(dict(type="scatter3d", x=seg[:, 0], y=seg[:, 1], z=seg[:, 2], mode="lines",
                          name=f"{v.name} camera", line=dict(color=colour, width=3)))
-    return {"data": data, "layout": _layout("world frame = view0's camera (x right, y down, z forward), mm")}
+    layout = _layout("world frame = view0's camera (x right, y down, z forward), mm")
+    if len(maps) > 1:
+        shown = list(range(1, 1 + len(maps)))
+        layout["updatemenus"] = [dict(type="buttons", direction="right", x=1.0, xanchor="right", y=1.04,
+                                      showactive=True, active=[c[0] for c in colourings].index(colour_by),
+                                      buttons=[dict(label=f"colour by {label}", method="restyle",
+                                                    args=[{"visible": [j == i for j in range(len(maps))]}, shown])
+                                               for i, (label, _, _) in enumerate(colourings)])]
+    return {"data": data, "layout": layout}
 
 
 def tre_figure(case, registration) -> dict:
@@ -209,10 +230,13 @@ def metrics_rows(result: dict) -> list[list[str]]:
 
 
 def write_report(path: str | Path, case, registration, result: dict, overlays: list[bytes],
-                 displacement_norm: np.ndarray, files: dict, plotlyjs: str = "inline") -> None:
+                 displacement_norm: np.ndarray, files: dict, plotlyjs: str = "inline", confidence=None,
+                 colour_by: str = "|Δ|") -> None:
     """``report.html`` of one registration (module doc). result: its result.json content;
     overlays: PNG bytes per view; displacement_norm: (V,) |Δ| at the vertices, mm;
-    files: name -> description of the files beside it; plotlyjs: see :func:`plotly_script`."""
+    files: name -> description of the files beside it; plotlyjs: see :func:`plotly_script`;
+    confidence: the vertices' distance to data and uncertainty (:class:`v2r.confidence.Confidence`),
+    None: the view colours by |Δ| alone; colour_by: the colouring shown first (:data:`COLOURINGS`)."""
     rng = np.random.default_rng(0)
     title = f"v2r registration — {Path(str(result['case'])).name} — pipeline {result['pipeline']}"
     conf = result["confidence"]
@@ -227,7 +251,8 @@ def write_report(path: str | Path, case, registration, result: dict, overlays: l
                  f"reasons: {html.escape(reasons)}</div>")
     parts.append("<h2>Warnings</h2>" + ("<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in result["warnings"])
                                          + "</ul>" if result["warnings"] else "<p>none</p>"))
-    parts.append("<h2>3-D view</h2>" + _fig_div(scene_figure(case, registration, displacement_norm, rng), "v2r-scene"))
+    parts.append("<h2>3-D view</h2>" + _distance_note(result)
+                 + _fig_div(scene_figure(case, registration, displacement_norm, rng, confidence, colour_by), "v2r-scene"))
     if case.gt is not None:
         parts.append("<h2>Error against the ground truth</h2>" + _fig_div(tre_figure(case, registration), "v2r-tre"))
     curve = (result.get("extra") or {}).get("tto", {}).get("loss_curve")
@@ -243,6 +268,20 @@ def write_report(path: str | Path, case, registration, result: dict, overlays: l
     parts.append("<h2>Files</h2>" + _table([[f'<a href="{html.escape(n)}">{html.escape(n)}</a>', html.escape(d)]
                                             for n, d in files.items()], ["file", "frame, units, content"], "files"))
     _write_page(path, title, "\n".join(parts), plotlyjs)
+
+
+def _distance_note(result: dict) -> str:
+    """What the distance-to-data map says, in a sentence (none without one)."""
+    s = result.get("distance_to_data")
+    if not s:
+        return ""
+    from .confidence import summary_line
+
+    u = s["uncertainty"]
+    return (f'<p id="distance-to-data">{html.escape(summary_line(s)[0].upper() + summary_line(s)[1:])}. '
+            "Far from the data the surface is the elastic model's extrapolation: the uncertainty band "
+            f"(min({u['floor_mm']:.1f} + {u['slope']:.2f} · distance, {u['cap_mm']:.0f}) mm, the 90th percentile "
+            "of the error at that distance on synthetic cases) says how far to trust it.</p>")
 
 
 def _write_page(path, title: str, body: str, plotlyjs: str | None) -> None:

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_dir
+from .confidence import summary as distance_summary
+from .confidence import summary_line as distance_line
 from .case import write_mesh
 from .jsonio import json_safe, write_json
 from .metrics import SeedMetrics, evaluate, reference_metrics, vertices_digest
@@ -139,19 +141,24 @@ def figures(case, warped: np.ndarray, transform, seed_metrics: SeedMetrics | Non
 OUTPUT_FILES = {
     "result.json": "format v2r-result/1: transform (similarity preop -> world, mm), metrics (mm, degrees), "
                    "confidence, warnings, timings (s), settings, and this list",
-    "warped.ply": "the registered liver, world frame (view0's camera), mm: s R (x + Δ(x)) + t at the preop vertices",
+    "warped.ply": "the registered liver, world frame (view0's camera), mm: s R (x + Δ(x)) + t at the preop vertices; "
+                  "vertex properties distance_to_data_mm and uncertainty_mm (float32, mm)",
     "rigid.ply": "the preop liver at the rigid seed's pose, world frame, mm",
     "warped.vtp": "warped.ply as VTK PolyData (ParaView, 3D Slicer), world frame, mm; point data "
-                  "displacement_mm (Δ, preop frame) and displacement_magnitude_mm",
+                  "displacement_mm (Δ, preop frame), displacement_magnitude_mm, distance_to_data_mm (world frame) "
+                  "and uncertainty_mm",
     "deformation.npz": "format v2r-deformation/1: tetrahedral mesh of the preop volume (nodes in the preop frame, "
-                       "mm, the first V the preop vertices), Δ at its nodes (preop frame, mm), the similarity; "
+                       "mm, the first V the preop vertices), Δ at its nodes (preop frame, mm), the similarity, "
+                       "distance_to_data_mm and uncertainty_mm at the nodes; "
                        "x_world = s R (x + Δ(x)) + t, P1 inside, nearest surface point outside (v2r warp)",
     "deformation.vtu": "the same volume mesh as VTK unstructured grid (tetrahedra), preop frame, mm; point data "
-                       "displacement_mm (Δ) and displacement_magnitude_mm",
+                       "displacement_mm (Δ), displacement_magnitude_mm, distance_to_data_mm (measured in the world "
+                       "frame) and uncertainty_mm",
     "transform.txt": "4 x 4 homogeneous preop -> world matrix [s R | t] (mm), then its inverse",
     "transform.tfm": "ITK text transform (3D Slicer): world -> preop, ITK's fixed -> moving (resampling) "
                      "direction, LPS as the mesh files are read; Slicer applies its inverse to models",
-    "report.html": "self-contained page: 3-D view (world frame, mm), overlays, metrics, confidence, warnings, timings",
+    "report.html": "self-contained page: 3-D view (world frame, mm; the registered liver by |Δ|, distance to data "
+                   "or uncertainty), overlays, metrics, confidence, warnings, timings",
     "overlay_viewK.png": "view K's image with the registered mesh's ray-cast silhouette and the mask contour (pixels)",
     "loss.png": "TTO modes: the loss terms per iteration",
 }
@@ -175,6 +182,7 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     """
     import time
 
+    from .confidence import registration_confidence
     from .deformation import VolumeDeformation, volume_mesh_ahead
     from .exports import write_itk_transform, write_transform_txt, write_vtp
     from .html_report import write_report
@@ -199,13 +207,17 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
             if tetgen is not None:
                 tetgen.result()
             volume = VolumeDeformation.build(vertices, faces, r.transform, r.displacement_at)
+    # at the nodes' registered positions: the first V are the preop vertices, so the surface's
+    # maps are the volume's own, in every file
+    volume = volume.with_confidence(registration_confidence(case, r, volume.world_nodes(), _gate_mm(settings)))
     surface = volume.warp(vertices)
     norm = np.linalg.norm(surface.displacement, axis=1)
+    conf = volume.confidence.take(slice(0, len(vertices)))
     with atomic_dir(out_dir, overwrite=True) as tmp:
-        write_mesh(tmp / "warped.ply", r.warped_vertices, faces)
+        write_mesh(tmp / "warped.ply", r.warped_vertices, faces, conf.arrays())
         write_mesh(tmp / "rigid.ply", r.rigid_vertices, faces)
         write_vtp(tmp / "warped.vtp", r.warped_vertices, faces,
-                  {"displacement_mm": surface.displacement, "displacement_magnitude_mm": norm})
+                  {"displacement_mm": surface.displacement, "displacement_magnitude_mm": norm, **conf.arrays()})
         volume.save(tmp / "deformation.npz")
         volume.write_vtu(tmp / "deformation.vtu")
         write_transform_txt(tmp / "transform.txt", r.transform)
@@ -217,6 +229,11 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
             result["extra"]["outputs_ray_casts"] = "the seed's child" if asked.served == "child" else \
                 "here (the seed's child was gone)"
         _volume_entries(result, case, r, volume, surface, record)
+        result["distance_to_data"] = {**distance_summary(conf), "files": {
+            "warped.ply": "vertex properties distance_to_data_mm, uncertainty_mm",
+            "warped.vtp": "point data distance_to_data_mm, uncertainty_mm",
+            "deformation.npz": "arrays distance_to_data_mm, uncertainty_mm at the nodes",
+            "deformation.vtu": "point data distance_to_data_mm, uncertainty_mm"}}
         # encoded once: the same bytes are the file and report.html's embedded image
         for k, png in enumerate(overlays):
             (tmp / f"overlay_view{k}.png").write_bytes(png)
@@ -225,11 +242,19 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
             plot_loss(tmp / "loss.png", curve, f"{case.path or case.name} - pipeline {r.pipeline}")
         result["timings_s"]["outputs"] = time.perf_counter() - t
         result = json_safe(result)
-        write_report(tmp / "report.html", case, r, result, overlays, norm, result["files"], plotlyjs)
+        write_report(tmp / "report.html", case, r, result, overlays, norm, result["files"], plotlyjs, conf)
         write_json(tmp / "result.json", result)
     if progress:
         progress("outputs", result["timings_s"]["outputs"])
     return result
+
+
+def _gate_mm(settings) -> float:
+    """The distance beyond which an observed point was not used: elastic ICP's, the default's
+    data term (the outputs of any mode measure the same way)."""
+    from .confidence import GATE_MM
+
+    return float(getattr(getattr(settings, "elastic_icp", None), "max_distance_mm", GATE_MM))
 
 
 def _volume_entries(result: dict, case, registration, volume, surface, record: dict) -> None:
@@ -398,6 +423,8 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
     if e:
         lines.append(f"  elastic ICP: {e['iterations']} steps, max |Δ| {e['max_displacement_mm']:.1f} mm; pose moved "
                      f"{e['pose_moved_deg']:.2f} deg, {e['pose_moved_mm']:.2f} mm")
+    if result.get("distance_to_data"):
+        lines.append("  " + distance_line(result["distance_to_data"]))
     g = result.get("gt")
     if g:
         lines.append(f"  vs gt: TRE mean {mm(g.get('tre_mean_mm'))} (seen {mm(g.get('tre_seen_mean_mm'))}, "

@@ -1,0 +1,153 @@
+"""Calibrate the uncertainty band of the distance-to-data map (v2r.confidence) on synthetic
+cases with ground truth: per-vertex (and subsurface-target) error of a pipeline against the
+distance to the data the fit used.
+
+    python benchmarks/uncertainty.py CASE_DIR... [--pipeline tto] [--held-out N] [--md OUT.md]
+
+Registers every case (``v2r.pipeline.register``, seed 0), maps its vertices and its
+``gt/targets.ply`` through the volume deformation, takes each one's distance to data
+(:func:`v2r.confidence.confidence_at`, world frame) and error (mm, against ``gt/``), then
+fits the band ``floor + slope · d`` as the 90th percentile of the error (quantile regression,
+pinball loss) on all but the last ``--held-out`` cases, and reports per distance bin the
+counts, median and p90 error, and how often the band covers the error, on the fitted and on
+the held-out cases. Prints a markdown table (written to ``--md`` when given).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+BINS_MM = (0.0, 2.0, 5.0, 10.0, 20.0, 30.0, 50.0, np.inf)
+QUANTILE = 0.9
+
+
+def measure(case_dir: Path, pipeline: str) -> dict:
+    """{distance, error, target_distance, target_error}: (N,) arrays, mm, of one case."""
+    import torch
+
+    torch.set_num_threads(1)
+    from v2r.case import load_case
+    from v2r.confidence import registration_confidence
+    from v2r.deformation import VolumeDeformation
+    from v2r.pipeline import load_pipeline, register
+
+    case = load_case(case_dir)
+    settings = load_pipeline(pipeline)
+    reg = register(case, settings, 0)
+    v, f = np.asarray(case.preop.vertices), np.asarray(case.preop.faces)
+    gate = settings.elastic_icp.max_distance_mm
+    out = {"low_confidence": np.array(reg.low_confidence),
+           "distance": registration_confidence(case, reg, reg.warped_vertices, gate).distance_mm,
+           "error": np.linalg.norm(reg.warped_vertices - case.gt.deformed, axis=1)}
+    if case.gt.targets is not None:
+        vd = VolumeDeformation.build(v, f, reg.transform, reg.displacement_at)
+        pred = vd.apply(case.gt.targets)
+        out["target_distance"] = registration_confidence(case, reg, pred, gate).distance_mm
+        out["target_error"] = np.linalg.norm(pred - case.gt.targets_deformed, axis=1)
+    return out
+
+
+def fit_band(d: np.ndarray, e: np.ndarray, q: float = QUANTILE) -> tuple[float, float]:
+    """(floor, slope) of the line whose q-quantile regression of e on d is best (pinball
+    loss, both ≥ 0)."""
+    from scipy.optimize import minimize
+
+    def pinball(p):
+        r = e - (p[0] + p[1] * d)
+        return np.mean(np.maximum(q * r, (q - 1) * r))
+
+    x0 = np.array([np.quantile(e, q), 0.0])
+    best = minimize(pinball, x0, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 4000})
+    return float(max(best.x[0], 0.0)), float(max(best.x[1], 0.0))
+
+
+def rows(d, e, band) -> list[str]:
+    out = []
+    for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:]):
+        k = (d >= lo) & (d < hi)
+        if not k.any():
+            continue
+        label = f"{lo:g}-{hi:g}" if np.isfinite(hi) else f"≥ {lo:g}"
+        out.append(f"| {label} | {int(k.sum())} | {np.median(e[k]):.2f} | {np.quantile(e[k], QUANTILE):.2f} | "
+                   f"{np.median(band[k]):.2f} | {np.mean(e[k] <= band[k]):.0%} |")
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("cases", nargs="+", type=Path)
+    ap.add_argument("--pipeline", default="tto")
+    ap.add_argument("--held-out", type=int, default=2)
+    ap.add_argument("--raw", type=Path, default=None, help="folder of per-case arrays (reused when present)")
+    ap.add_argument("--md", type=Path, default=None)
+    a = ap.parse_args()
+    per = {}
+    for c in a.cases:
+        cached = a.raw / f"{c.name}.npz" if a.raw else None
+        if cached is not None and cached.exists():
+            per[c.name] = dict(np.load(cached))
+        else:
+            per[c.name] = measure(c, a.pipeline)
+            if cached is not None:
+                cached.parent.mkdir(parents=True, exist_ok=True)
+                np.savez(cached, **per[c.name])
+        m = per[c.name]
+        print(f"{c.name}: TRE mean {m['error'].mean():.2f} mm, distance median {np.median(m['distance']):.1f} mm",
+              file=sys.stderr)
+    # the band describes a sound pose: a result flagged low-confidence is wrong as a whole
+    names = [n for n in per if not per[n]["low_confidence"]]
+    flagged = [n for n in per if per[n]["low_confidence"]]
+    fit_names, held = names[: len(names) - a.held_out], names[len(names) - a.held_out:]
+
+    def pooled(ns, key):
+        return np.concatenate([per[n][key] for n in ns if key in per[n]]) if ns else np.zeros(0)
+
+    d, e = pooled(fit_names, "distance"), pooled(fit_names, "error")
+    floor, slope = fit_band(d, e)
+    cap = floor + slope * float(np.quantile(d, 0.99))
+    from scipy.stats import spearmanr
+
+    def band(x):
+        return np.minimum(floor + slope * x, cap)
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    lines = [f"# Uncertainty band of the distance-to-data map ({datetime.date.today().isoformat()}, commit {commit})",
+             "", "```", "python benchmarks/uncertainty.py " + " ".join(str(c) for c in a.cases)
+             + f" --pipeline {a.pipeline} --held-out {a.held_out}", "```", "",
+             f"Pipeline `{a.pipeline}`, seed 0; fitted on {', '.join(fit_names)}; held out: {', '.join(held) or 'none'}; "
+             f"left out as low-confidence results: {', '.join(flagged) or 'none'}.",
+             "", "Per case: mean TRE, its Spearman correlation with the distance to data, the seen fraction "
+             "(distance ≤ 2 mm).", "", "| case | vertices | TRE mean (mm) | Spearman ρ(d, error) | d ≤ 2 mm |",
+             "|---|---|---|---|---|"]
+    for n in per:
+        m = per[n]
+        role = " (held out)" if n in held else " (low confidence, left out)" if n in flagged else ""
+        lines.append(f"| {n}{role} | {len(m['error'])} | {m['error'].mean():.2f} | "
+                     f"{spearmanr(m['distance'], m['error']).statistic:.2f} | {np.mean(m['distance'] <= 2):.0%} |")
+    lines += ["", f"Band: **uncertainty_mm = min({floor:.2f} + {slope:.3f} · d, {cap:.1f})** (the {QUANTILE:.0%} "
+              f"quantile regression of the per-vertex error on d over {len(d)} vertices; the cap is the band at "
+              f"the 99th percentile of d, {np.quantile(d, 0.99):.0f} mm, beyond which nothing was measured).", ""]
+    head = ["| d (mm) | n | median error (mm) | p90 error (mm) | band (mm) | covered |", "|---|---|---|---|---|---|"]
+    for title, ns, key in (("Surface vertices, fitted cases", fit_names, ""),
+                           ("Surface vertices, held-out cases", held, ""),
+                           ("Subsurface targets (gt/targets.ply), all cases not flagged", names, "target_"),
+                           ("Surface vertices, the low-confidence results", flagged, "")):
+        dd, ee = pooled(ns, key + "distance"), pooled(ns, key + "error")
+        if len(dd):
+            lines += [f"### {title}", "", *head, *rows(dd, ee, band(dd)),
+                      f"| all | {len(dd)} | {np.median(ee):.2f} | {np.quantile(ee, QUANTILE):.2f} | "
+                      f"{np.median(band(dd)):.2f} | {np.mean(ee <= band(dd)):.0%} |", ""]
+    text = "\n".join(lines)
+    print(text)
+    if a.md:
+        a.md.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -95,6 +95,8 @@ def test_point_cloud_ply_and_json(tto_result_dir, tmp_path):
     trimesh.PointCloud(inner).export(tmp_path / "c.ply")
     _warp(tto_result_dir, tmp_path / "c.ply", "--out", tmp_path / "cw.ply")
     np.testing.assert_allclose(trimesh.load(tmp_path / "cw.ply").vertices, vd.apply(inner), atol=1e-4)
+    raw = trimesh.load(tmp_path / "cw.ply").metadata["_ply_raw"]["vertex"]["data"]
+    np.testing.assert_allclose(raw["distance_to_data_mm"], vd.warp(inner).confidence.distance_mm, atol=1e-4)
     # A 3D Slicer markups file in RAS: coordinates negated in x and y against the preop file.
     ras = inner * [-1, -1, 1]
     doc = {"markups": [{"type": "Fiducial", "coordinateSystem": "RAS",
@@ -277,3 +279,91 @@ def test_a_garbage_vtp_is_one_line_without_vtk_log(tto_result_dir, tmp_path):
                        env={**os.environ, "PYTHONPATH": str(ROOT)}, timeout=120)
     lines = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith(f"error: {tmp_path / 'bad.vtp'}: "), lines
+
+
+# ---------------------------------------------------------------- distance to data through v2r warp
+
+def test_warp_carries_the_distance_to_data(tto_result_dir, small_case_dir, tmp_path):
+    import meshio
+
+    vd, inner = _interior(tto_result_dir, 6)
+    conf = vd.confidence
+    assert conf is not None and conf.distance_mm.shape == (len(vd.nodes),)
+    # the preop surface: its vertices are the first nodes, so they get the nodes' own values
+    res = _warp(tto_result_dir, small_case_dir / "preop.ply", "--out", tmp_path / "w.ply")
+    d_max = conf.distance_mm[: vd.n_surface].max()
+    assert f"distance to data: max {d_max:.1f} mm" in res.output
+    raw = trimesh.load(tmp_path / "w.ply", process=False).metadata["_ply_raw"]["vertex"]["data"]
+    np.testing.assert_allclose(raw["distance_to_data_mm"], conf.distance_mm[: vd.n_surface], atol=1e-4)
+    np.testing.assert_allclose(raw["uncertainty_mm"], conf.uncertainty_mm[: vd.n_surface], atol=1e-4)
+    # interior nodes as a .vtu cloud: point data equal to the nodes' values (P1 at a node is the node)
+    idx = np.arange(vd.n_surface, len(vd.nodes))[:: max(1, (len(vd.nodes) - vd.n_surface) // 6)][:6]
+    meshio.write(tmp_path / "t.vtu", meshio.Mesh(vd.nodes[idx], [("vertex", np.arange(len(idx))[:, None])]))
+    _warp(tto_result_dir, tmp_path / "t.vtu", "--out", tmp_path / "tw.vtu")
+    m = meshio.read(tmp_path / "tw.vtu")
+    np.testing.assert_allclose(m.point_data["distance_to_data_mm"], conf.distance_mm[idx], atol=1e-6)
+    # and between nodes: the interpolation of the nodes' values, within their range
+    mid = 0.5 * (vd.nodes[vd.tets[:20, 0]] + vd.nodes[vd.tets[:20, 1]])
+    w = vd.warp(mid).confidence
+    lo = np.minimum(conf.distance_mm[vd.tets[:20, 0]], conf.distance_mm[vd.tets[:20, 1]])
+    hi = np.maximum(conf.distance_mm[vd.tets[:20, 0]], conf.distance_mm[vd.tets[:20, 1]])
+    assert np.all(w.distance_mm >= lo - 1e-9) and np.all(w.distance_mm <= hi + 1e-9)
+
+
+def test_vtp_input_gets_the_maps_as_point_data(tto_result_dir, small_case_dir, tmp_path):
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+
+    from v2r.exports import write_vtp
+
+    vd = VolumeDeformation.load(tto_result_dir / "deformation.npz")
+    preop = trimesh.load(small_case_dir / "preop.ply", process=False)
+    write_vtp(tmp_path / "l.vtp", preop.vertices, preop.faces, {"label": np.arange(len(preop.vertices), dtype=float)})
+    _warp(tto_result_dir, tmp_path / "l.vtp", "--out", tmp_path / "lw.vtp")
+    r = vtkXMLPolyDataReader()
+    r.SetFileName(str(tmp_path / "lw.vtp"))
+    r.Update()
+    pd = r.GetOutput().GetPointData()
+    np.testing.assert_allclose(vtk_to_numpy(pd.GetArray("uncertainty_mm")), vd.confidence.uncertainty_mm[: vd.n_surface],
+                               atol=1e-6)
+    assert vtk_to_numpy(pd.GetArray("label"))[3] == 3.0  # the input's own data kept
+
+
+def test_a_deformation_without_the_maps_still_warps(tto_result_dir, small_case_dir, tmp_path):
+    import shutil
+
+    from v2r.confidence import NAMES
+
+    old = tmp_path / "old"
+    shutil.copytree(tto_result_dir, old)
+    with np.load(old / "deformation.npz") as z:
+        arrays = {k: z[k] for k in z.files if k not in NAMES}
+    np.savez(old / "deformation.npz", **arrays)  # as the files written before the maps
+    res = _warp(old, small_case_dir / "preop.ply", "--out", tmp_path / "w.ply")
+    assert "distance to data" not in res.output
+    assert VolumeDeformation.load(old / "deformation.npz").confidence is None
+    np.testing.assert_array_equal(trimesh.load(tmp_path / "w.ply", process=False).vertices,
+                                  trimesh.load(tto_result_dir / "warped.ply", process=False).vertices)
+    np.savez(old / "deformation.npz", **arrays, distance_to_data_mm=np.zeros(len(arrays["nodes"])))
+    line = cli_one_line_error(["warp", str(old), str(small_case_dir / "preop.ply"), "--out", str(tmp_path / "x.ply")])
+    assert "holds distance_to_data_mm without uncertainty_mm" in line, line
+
+
+def test_the_volume_files_carry_the_maps_for_paraview(tto_result_dir):
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader, vtkXMLUnstructuredGridReader
+
+    vd = VolumeDeformation.load(tto_result_dir / "deformation.npz")
+    r = vtkXMLUnstructuredGridReader()
+    r.SetFileName(str(tto_result_dir / "deformation.vtu"))
+    r.Update()
+    pd = r.GetOutput().GetPointData()
+    np.testing.assert_allclose(vtk_to_numpy(pd.GetArray("distance_to_data_mm")), vd.confidence.distance_mm)
+    np.testing.assert_allclose(vtk_to_numpy(pd.GetArray("uncertainty_mm")), vd.confidence.uncertainty_mm)
+    p = vtkXMLPolyDataReader()
+    p.SetFileName(str(tto_result_dir / "warped.vtp"))
+    p.Update()
+    d = vtk_to_numpy(p.GetOutput().GetPointData().GetArray("distance_to_data_mm"))
+    np.testing.assert_allclose(d, vd.confidence.distance_mm[: vd.n_surface])
+    r = json.loads((tto_result_dir / "result.json").read_text())["distance_to_data"]
+    assert abs(r["max_mm"] - d.max()) < 1e-9 and 0.0 < r["fraction_within_mm"]["5"] <= r["fraction_within_mm"]["20"]

@@ -583,6 +583,8 @@ def warp(
     if r.warning:
         typer.echo(f"warning: {r.warning}", err=True)
     typer.echo(f"warped {r.n_points} points of {input_path} -> {r.out} (world frame, mm)")
+    if r.confidence_line():
+        typer.echo(f"  {r.confidence_line()}")
 
 
 class _StageBars:

@@ -14,6 +14,12 @@ Formats, by suffix:
 - ``.json``: a 3D Slicer markups file (``markups[].controlPoints[].position``, LPS or RAS
   as its ``coordinateSystem`` says, kept), or ``{"points": [...]}`` / a list whose items
   are ``[x, y, z]``, ``{"position": [x, y, z], ...}`` or ``{"x": .., "y": .., "z": .., ...}``.
+
+Each warped point also gets the result's distance to data and uncertainty
+(:mod:`v2r.confidence`, carried from the volume mesh's nodes by the rule of Δ) when its
+``deformation.npz`` has them: as point data in the formats that hold per-point values
+(``.ply`` vertex properties, ``.vtk`` / ``.vtu`` / ``.vtp`` point data) and, for every format,
+in :class:`WarpResult` (``v2r warp`` prints the largest).
 """
 
 from __future__ import annotations
@@ -39,17 +45,31 @@ LPS_FROM_RAS = np.array([-1.0, -1.0, 1.0])
 
 
 class Geometry(NamedTuple):
-    """points: (N, 3) float64 mm, as read; save(points (N, 3), path): the same file with
-    these coordinates instead."""
+    """points: (N, 3) float64 mm, as read; save(points (N, 3), path, point_data): the same
+    file with these coordinates instead, and point_data (name -> (N,) values, or None) added
+    where the format holds per-point values (ignored elsewhere)."""
 
     points: np.ndarray
-    save: Callable[[np.ndarray, Path], None]
+    save: Callable[[np.ndarray, Path, dict | None], None]
 
 
 class WarpResult(NamedTuple):
+    """out: the file written; n_points; warning: points outside the preop volume, or None;
+    confidence: the points' :class:`v2r.confidence.Confidence`, or None for a result written
+    without the maps."""
+
     out: Path
     n_points: int
     warning: str | None
+    confidence: object = None
+
+    def confidence_line(self) -> str | None:
+        """One line: how far from data the input lies at most, and its band; None without maps."""
+        c = self.confidence
+        if c is None:
+            return None
+        return (f"distance to data: max {np.max(c.distance_mm):.1f} mm (median {np.median(c.distance_mm):.1f} mm), "
+                f"uncertainty up to {np.max(c.uncertainty_mm):.1f} mm over these {self.n_points} points")
 
 
 def default_out(result_dir: Path, input_path: Path) -> Path:
@@ -88,13 +108,13 @@ def warp_file(result_dir: str | Path, input_path: str | Path, out: str | Path | 
     with hold(out):  # one writer at a time; the file appears complete or not at all
         tmp = out.parent / f"{sibling_prefix(out, 'tmp')}{os.getpid()}{suffix}"
         try:
-            geom.save(warped.points, tmp)
+            geom.save(warped.points, tmp, None if warped.confidence is None else warped.confidence.arrays())
             os.replace(tmp, out)
         except OSError as e:
             raise InputError(out, f"could not write ({e.strerror or e}); nothing was written") from None
         finally:
             tmp.unlink(missing_ok=True)
-    return WarpResult(out, len(geom.points), warped.warning())
+    return WarpResult(out, len(geom.points), warped.warning(), warped.confidence)
 
 
 def check_units(path: Path, points: np.ndarray, liver: np.ndarray) -> None:
@@ -136,8 +156,13 @@ def _trimesh(path: Path) -> Geometry:
     if isinstance(g, trimesh.Scene):
         raise InputError(path, "holds a scene of several meshes; warp one mesh per file")
 
-    def save(points, out):
+    def save(points, out, point_data=None):
         g.vertices = points
+        if path.suffix.lower() == ".ply" and point_data:  # the other trimesh formats hold no per-point values
+            # a PointCloud has no vertex_attributes of its own, but trimesh's PLY writer reads them
+            attributes = getattr(g, "vertex_attributes", None)
+            g.vertex_attributes = {**(attributes or {}),
+                                   **{k: np.asarray(v, dtype=np.float32) for k, v in point_data.items()}}
         g.export(str(out), file_type=path.suffix.lower().lstrip("."))
     return Geometry(np.asarray(g.vertices), save)
 
@@ -147,8 +172,9 @@ def _meshio(path: Path) -> Geometry:
 
     m = meshio.read(str(path))
 
-    def save(points, out):
+    def save(points, out, point_data=None):
         m.points = np.asarray(points, dtype=np.float64)
+        m.point_data.update(point_data or {})
         meshio.write(str(out), m, file_format=path.suffix.lower().lstrip("."))
     return Geometry(np.asarray(m.points)[:, :3], save)
 
@@ -168,10 +194,14 @@ def _vtp(path: Path) -> Geometry:
     if poly is None or poly.GetPoints() is None:
         raise InputError(path, "not a VTK PolyData file, or it has no points")
 
-    def save(points, out):
+    def save(points, out, point_data=None):
         p = vtkPoints()
         p.SetData(numpy_to_vtk(np.ascontiguousarray(points, dtype=np.float64), deep=True))
         poly.SetPoints(p)
+        for name, values in (point_data or {}).items():
+            arr = numpy_to_vtk(np.ascontiguousarray(values, dtype=np.float64), deep=True)
+            arr.SetName(name)
+            poly.GetPointData().AddArray(arr)
         w = vtkXMLPolyDataWriter()
         w.SetFileName(str(out))
         w.SetInputData(poly)
@@ -194,7 +224,7 @@ def _xyz(path: Path) -> Geometry:
     if rows.shape[1] < 3:
         raise InputError(path, f"rows need x y z, got {rows.shape[1]} column(s)")
 
-    def save(points, out):
+    def save(points, out, point_data=None):
         np.savetxt(out, np.concatenate([points, rows[:, 3:]], 1), fmt="%.6f")
     return Geometry(rows[:, :3], save)
 
@@ -210,7 +240,7 @@ def _csv(path: Path) -> Geometry:
             raise InputError(path, f"row {i + 1 + (header is not None)}: expected x,y,z[,label] in mm, got {r!r}")
         pts.append([float(c) for c in r[:3]])
 
-    def save(points, out):
+    def save(points, out, point_data=None):
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         if header is not None:
@@ -262,7 +292,7 @@ def _json(path: Path) -> Geometry:
     # Slicer's RAS markups are the preop file's coordinates with x and y negated.
     pts[flips] *= LPS_FROM_RAS
 
-    def save(points, out):
+    def save(points, out, point_data=None):
         for (_, put, flip), p in zip(slots, points):
             put([float(c) for c in (p * LPS_FROM_RAS if flip else p)])
         Path(out).write_text(json.dumps(doc, indent=2) + "\n")

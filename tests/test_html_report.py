@@ -146,3 +146,47 @@ def test_bench_index_links_reports_and_draws_tre_against_seen(small_case_dir, tm
     assert '<script src="../../../plotly.min.js">' in (out / rel).read_text()
     assert json.loads((out / "bench.json").read_text())["rows"][0]["report"] == rel
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging left behind
+
+
+def show_colouring(page, label: str) -> dict:
+    """Click the 3-D view's "colour by LABEL" button; what the scene shows then (visible mesh
+    traces' names, colour bar titles)."""
+    page.locator("#v2r-scene g.updatemenu-button", has_text=f"colour by {label}").click()
+    page.wait_for_timeout(800)
+    return page.evaluate("""() => {
+        const g = document.getElementById('v2r-scene');
+        return {visible: g.data.filter(t => t.type === 'mesh3d' && t.visible !== false && t.intensity)
+                               .map(t => t.name),
+                bars: Array.from(g.querySelectorAll('.colorbar .cbtitle')).map(e => e.textContent)};
+    }""")
+
+
+def test_report_colours_the_liver_by_distance_to_data_and_uncertainty(tto_result_dir):
+    import cv2
+
+    text = (tto_result_dir / "report.html").read_text()
+    assert 'id="distance-to-data"' in text and "within 5 mm" in text
+    sync_playwright, exe = _browser()
+    errors = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=exe, args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                                                               "--no-sandbox"])
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+            page.goto((tto_result_dir / "report.html").resolve().as_uri(), wait_until="load", timeout=120_000)
+            page.wait_for_selector("#v2r-scene canvas", timeout=120_000)
+            first = show_colouring(page, "|Δ|")
+            shown = show_colouring(page, "uncertainty")
+            shot = artifact_dir() / "report-uncertainty.png"
+            page.locator("div#v2r-scene.plotly-graph-div").screenshot(path=str(shot))
+            distance = show_colouring(page, "distance to data")
+        finally:
+            browser.close()
+    assert errors == []
+    assert first["visible"] == ["registered liver (warped.ply), |Δ|"] and first["bars"] == ["|Δ| (mm)"]
+    assert shown["visible"] == ["registered liver (warped.ply), uncertainty"] and shown["bars"] == ["uncertainty (mm)"]
+    assert distance["bars"] == ["distance to data (mm)"]
+    scene = cv2.imread(str(shot))
+    assert scene is not None and len(np.unique(scene.reshape(-1, 3) // 8, axis=0)) > 200

@@ -63,7 +63,7 @@ def _typed(a) -> dict:
 
 
 def _mesh_trace(vertices, faces, name, colour=None, intensity=None, cmax=None, bar_title=None, opacity=1.0,
-                bar_x=1.0, colorscale="Viridis", visible=True) -> dict:
+                bar_x=1.0, colorscale="Viridis", visible=True, reversescale=False) -> dict:
     v, f = np.asarray(vertices), np.asarray(faces)
     kw = dict(type="mesh3d", x=_typed(v[:, 0]), y=_typed(v[:, 1]), z=_typed(v[:, 2]), i=_typed(f[:, 0]),
               j=_typed(f[:, 1]), k=_typed(f[:, 2]), name=name, showlegend=True,
@@ -72,7 +72,9 @@ def _mesh_trace(vertices, faces, name, colour=None, intensity=None, cmax=None, b
     if intensity is None:
         kw["color"] = colour
     else:
-        kw.update(intensity=_typed(intensity), colorscale=colorscale, cmin=0.0, cmax=max(float(cmax), 1e-6),
+        # brighter ambient light: a colour map must read on the shaded side too (pale yellow goes olive)
+        kw["lighting"] = dict(ambient=0.8, diffuse=0.35, specular=0.05)
+        kw.update(intensity=_typed(intensity), colorscale=colorscale, reversescale=reversescale, cmin=0.0, cmax=max(float(cmax), 1e-6),
                   colorbar=dict(title=dict(text=bar_title), x=bar_x, len=0.75),
                   hovertemplate=f"{bar_title}: %{{intensity:.2f}}<extra>{name}</extra>")
     return kw
@@ -94,9 +96,11 @@ def _frustum(camera, depth: float):
     return [np.nan * np.ones(3) if p is None else p for p in seq]
 
 
-# The registered liver's colourings in the 3-D view: (button label, colour bar title, colour scale).
-COLOURINGS = (("|Δ|", "|Δ| (mm)", "Viridis"), ("distance to data", "distance to data (mm)", "Cividis"),
-              ("uncertainty", "uncertainty (mm)", "YlOrRd"))
+# The registered liver's colourings in the 3-D view: (button label, colour bar title, colour
+# scale, reversed). plotly's YlOrRd starts at dark red: reversed, the trusted part is pale and
+# the extrapolated one dark red.
+COLOURINGS = (("|Δ|", "|Δ| (mm)", "Viridis", False), ("distance to data", "distance to data (mm)", "Cividis", False),
+              ("uncertainty", "uncertainty (mm)", "YlOrRd", True))
 
 
 def scene_figure(case, registration, displacement_norm: np.ndarray, rng: np.random.Generator,
@@ -113,8 +117,8 @@ def scene_figure(case, registration, displacement_norm: np.ndarray, rng: np.rand
                         colour="#bbbbbb", opacity=0.25)]
     data += [_mesh_trace(registration.warped_vertices, faces, f"registered liver (warped.ply), {label}",
                          intensity=m, cmax=max(float(np.max(m[np.isfinite(m)], initial=0.0)), 1.0), bar_title=bar,
-                         colorscale=scale, visible=label == colour_by)
-             for m, (label, bar, scale) in zip(maps, colourings)]
+                         colorscale=scale, visible=label == colour_by, reversescale=reverse)
+             for m, (label, bar, scale, reverse) in zip(maps, colourings)]
     for k, v in enumerate(case.views):
         colour = VIEW_COLOURS[k % len(VIEW_COLOURS)]
         pts = v.points_world
@@ -133,7 +137,7 @@ def scene_figure(case, registration, displacement_norm: np.ndarray, rng: np.rand
                                       showactive=True, active=[c[0] for c in colourings].index(colour_by),
                                       buttons=[dict(label=f"colour by {label}", method="restyle",
                                                     args=[{"visible": [j == i for j in range(len(maps))]}, shown])
-                                               for i, (label, _, _) in enumerate(colourings)])]
+                                               for i, (label, *_) in enumerate(colourings)])]
     return {"data": data, "layout": layout}
 
 

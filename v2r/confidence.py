@@ -55,7 +55,7 @@ class Calibration(NamedTuple):
 # Weak where it matters: on held-out cases it covered 81 % of the vertices, not 90 %, and on
 # the FEM cases the error hardly grows with distance (Spearman 0.25-0.5).
 CALIBRATION = Calibration(floor_mm=4.98, slope=0.212, cap_mm=31.5,
-                          source="benchmarks/results/uncertainty.md: default pipeline, 6 synthetic cases of the "
+                          source="benchmarks/results/uncertainty.md: default pipeline, 7 synthetic cases of the "
                                  "shipped liver (smooth and fem), 90th percentile of the per-vertex error")
 
 

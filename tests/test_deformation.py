@@ -135,19 +135,26 @@ def test_target_tre_through_the_volume_deformation(affine):
         target_tre(true[:3], true)
 
 
-def test_delaunay_fallback_keeps_the_surface_exact(liver_mesh, monkeypatch, affine):
-    """A surface TetGen refuses gets the carved Delaunay mesh: the vertices still map exactly
-    (through the triangles) and interior nodes carry their own values."""
-    import v2r.deformation as d
+def test_lattice_fallback_keeps_the_surface_exact(liver_mesh, monkeypatch, affine):
+    """A surface TetGen refuses gets a lattice of tets after the vertices: the vertices still
+    map exactly (through the triangles) and the lattice's nodes inside carry their own values."""
+    import v2r.volume as vol
     from v2r import cache
 
     _, field = affine
-    monkeypatch.setattr(d, "_tetgen_exact", lambda *a: None)
+
+    def refuse(*a):
+        raise RuntimeError("The input surface mesh contain self-intersections.")
+
+    monkeypatch.setattr(vol, "_tetgen_exact", refuse)
     cache.clear_memory()
     with cache.use(None):  # neither memory nor disk may hand back TetGen's mesh
         vd = VolumeDeformation.build(liver_mesh.vertices, liver_mesh.faces, TF, field)
     cache.clear_memory()
     v = np.asarray(liver_mesh.vertices)
     np.testing.assert_allclose(vd.apply(v), TF.apply(v + field(v)), atol=1e-5)
-    inner = vd.nodes[len(v):][::50]
-    np.testing.assert_allclose(vd.displacement_at(inner)[0], field(inner), atol=1e-9)
+    inner = vd.nodes[len(v):]
+    delta, outside = vd.displacement_at(inner)
+    inside = outside == 0
+    assert inside.sum() > 100 and vd.tets.min() >= len(v)  # the lattice's tets leave the vertices to the triangles
+    np.testing.assert_allclose(delta[inside], field(inner[inside]), atol=1e-9)

@@ -1,3 +1,5 @@
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -311,12 +313,10 @@ def test_a_self_intersecting_surface_falls_back_to_decimation(tmp_path, monkeypa
     assert abs(float(m.energy(torch.from_numpy(u)))) < 1e-9
 
 
-def test_tetgen_refusing_the_target_tries_finer_then_coarser_sizes(liver_mesh, monkeypatch):
+def test_tetgen_refusing_every_size_gives_a_lattice(liver_mesh, monkeypatch):
+    """TetGen is asked for the target, then finer and coarser decimations; where it refuses
+    them all (as it does real segmented livers after decimation) a lattice model serves."""
     import tetgen
-
-    tried = []
-    decimate = el._decimate
-    monkeypatch.setattr(el, "_decimate", lambda m, n: tried.append(n) or decimate(m, n))
 
     class Refusing:  # TetGen refusing every surface, as it does a self-intersecting one
         def __init__(self, v, f):
@@ -325,16 +325,14 @@ def test_tetgen_refusing_the_target_tries_finer_then_coarser_sizes(liver_mesh, m
         def tetrahedralize(self, **kw):
             raise RuntimeError("self-intersection")
 
-    monkeypatch.setattr(tetgen, "TetGen", Refusing)
+    monkeypatch.setattr(tetgen, "TetGen", Refusing)  # the forked child inherits it
     assert len(liver_mesh.vertices) > 2000
-    with pytest.raises(ValueError, match="could not tetrahedralise") as err:
-        el.tetrahedralize(liver_mesh.vertices, liver_mesh.faces,
-                          el.ElasticSettings(max_surface_vertices=500, coarse_vertices=500))
-    assert tried == [500, 1000, 250, 2000, 125]
-    assert str(err.value).count("self-intersection") == 5
+    mesh = el.tetrahedralize(liver_mesh.vertices, liver_mesh.faces,
+                             el.ElasticSettings(max_surface_vertices=500, coarse_vertices=500))
+    assert mesh.method == "lattice" and mesh.why.count("self-intersection") == 5
+    assert [int(n) for n in re.findall(r"decimated to (\d+) vertices", mesh.why)] == [500, 1000, 250, 2000, 125]
+    assert 0.8 * 550 < len(mesh.nodes) < 1.2 * 550 and len(mesh.tets) > len(mesh.nodes)
     monkeypatch.undo()
-    tried.clear()
-    monkeypatch.setattr(el, "_decimate", lambda m, n: tried.append(n) or decimate(m, n))
-    nodes, tets = el.tetrahedralize(liver_mesh.vertices, liver_mesh.faces,
-                                    el.ElasticSettings(max_surface_vertices=500, coarse_vertices=500))
-    assert tried == [500] and len(tets) > 0  # the target itself when TetGen takes it
+    mesh = el.tetrahedralize(liver_mesh.vertices, liver_mesh.faces,
+                             el.ElasticSettings(max_surface_vertices=500, coarse_vertices=500))
+    assert mesh.method == "tetgen-decimated" and mesh.why == "" and len(mesh.tets) > 0

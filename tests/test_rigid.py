@@ -322,3 +322,15 @@ def test_metric_pose_drops_the_scale_keeping_the_seen_part_on_the_data(small_cas
     off = np.linalg.norm(about_centre.apply(x[seen]) - truth.apply(x[seen]), axis=1).mean()
     assert off > 3.0 and moved < 0.3 * off
     assert metric_pose(small_case, metric) is metric
+
+
+def test_guided_samples_with_no_compatible_pair_are_all_empty():
+    """No two matches agree (a tiny view of a handled liver gave this): every sample is -1,
+    where the partners' lookup used to index an empty array."""
+    from v2r.rigid.prosac import guided_samples
+
+    out = guided_samples(np.zeros((12, 12), bool), 50, np.random.default_rng(0), 10)
+    assert out.shape == (50, 3) and (out == -1).all()
+    one = np.zeros((12, 12), bool)
+    one[0, 1] = one[1, 0] = True  # a pair, but no third member: still no valid sample
+    assert (guided_samples(one, 50, np.random.default_rng(0), 10) == -1).all()

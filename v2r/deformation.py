@@ -362,11 +362,12 @@ def volume_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = MIN_
     on it), a radius-edge bound ``min_ratio`` and a volume bound of ``max_volume`` h³ (h the
     mean surface edge), so interior nodes are about two edges apart: on the shipped liver
     (4002 vertices) 7.4 k nodes, 34 k tets, ~1 s, and P1 reproduces a fitted SIREN inside
-    within 0.1 mm on average (docs/outputs.md). A surface TetGen refuses (self-intersections) gets the Delaunay mesh
-    of :func:`v2r.synth_fem.volume_mesh` (surface vertices and an interior lattice, carved
-    by inside tests), whose boundary only approximates the surface; the surface vertices
-    stay exact either way (:class:`VolumeDeformation` maps surface points through the
-    triangles). Through the patient cache (:mod:`v2r.cache`, kind ``volume-mesh``).
+    within 0.1 mm on average (docs/outputs.md). TetGen runs in a forked child; a surface it
+    refuses (self-intersections), aborts on or cannot keep exact gets a lattice of
+    tetrahedra inside the surface after the V vertices, which its tets do not use
+    (:func:`v2r.volume.exact_mesh`); the surface vertices stay exact either way
+    (:class:`VolumeDeformation` maps surface points through the triangles). Through the
+    patient cache (:mod:`v2r.cache`, kind ``volume-mesh``).
     """
     from .cache import fetch
 
@@ -398,46 +399,20 @@ def volume_mesh_ahead(vertices: np.ndarray, faces: np.ndarray):
 
 
 def _build_volume_mesh(v: np.ndarray, f: np.ndarray, min_ratio: float, max_volume: float):
-    mesh = _tetgen_exact(v, f, min_ratio, max_volume)
-    if mesh is None:
-        from .synth_fem import volume_mesh as delaunay_mesh
+    from .volume import exact_mesh
 
-        nodes, tets, _ = delaunay_mesh(v, f)
-        mesh = (nodes, tets)
-    return mesh
+    mesh = exact_mesh(v, f, min_ratio, max_volume)
+    return mesh.nodes, mesh.tets
 
 
 def _volume_mesh_kind():
     from .cache import Kind
 
-    return Kind("volume-mesh", 1, lambda m: {"nodes": m[0], "tets": m[1]},
+    return Kind("volume-mesh", 2, lambda m: {"nodes": m[0], "tets": m[1]},  # 2: the lattice fallback
                 lambda d: (np.asarray(d["nodes"], np.float64), np.asarray(d["tets"], np.int64)))
 
 
 VOLUME_MESH = _volume_mesh_kind()
-
-
-def _tetgen_exact(v: np.ndarray, f: np.ndarray, min_ratio: float, max_volume: float):
-    """TetGen's mesh when its first nodes are exactly the vertices, else None."""
-    import tetgen
-    import trimesh
-
-    from .scratch import scratch_cwd
-
-    m = trimesh.Trimesh(v, f, process=False)
-    trimesh.repair.fix_winding(m)  # TetGen needs consistent winding; a copy is repaired
-    edge = float(m.edges_unique_length.mean())
-    try:
-        with scratch_cwd():
-            nodes, tets, *_ = tetgen.TetGen(m.vertices, m.faces).tetrahedralize(
-                quality=True, nobisect=True, minratio=min_ratio, fixedvolume=True,
-                maxvolume=max_volume * edge**3)
-    except RuntimeError:
-        return None
-    nodes = np.asarray(nodes, dtype=np.float64)
-    if len(tets) == 0 or len(nodes) < len(v) or np.abs(nodes[: len(v)] - v).max() > 1e-9 * np.ptp(v, 0).max():
-        return None  # duplicate vertices merged, or an ordering TetGen did not keep
-    return nodes, np.asarray(tets, dtype=np.int64)
 
 
 # ---------------------------------------------------------------- Δ of the fits

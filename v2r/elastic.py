@@ -31,7 +31,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from .cache import Kind, clear_memory, content_key, fetch, sparse_from_arrays, sparse_to_arrays
-from .scratch import scratch_cwd
+from .volume import VolumeMesh, coarse_mesh
 
 YOUNG_KPA = 4.0
 POISSON = 0.45
@@ -83,6 +83,8 @@ class ElasticModel:
     surface_nodes: (V,) int64, the node each preop vertex coincides with, or -1 where
       the vertex is linked barycentrically (a decimated surface).
     key: content hash of (vertices, faces, settings), the cache key.
+    method, notes, why: how the volume mesh was made, the doubts about the geometry it
+      shows, and why a lattice serves (:class:`v2r.volume.VolumeMesh`).
     """
 
     nodes: np.ndarray
@@ -93,6 +95,9 @@ class ElasticModel:
     surface_nodes: np.ndarray
     settings: ElasticSettings
     key: str
+    method: str = "tetgen"
+    notes: tuple[str, ...] = ()
+    why: str = ""
     _torch: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -199,10 +204,11 @@ def clear_cache() -> None:
 
 
 def _build(v: np.ndarray, f: np.ndarray, s: ElasticSettings, key: str) -> ElasticModel:
-    nodes, tets = tetrahedralize(v, f, s)
-    stiffness, vols = assemble_stiffness(nodes, tets, s.young_kpa, s.poisson)
-    interp, surface_nodes = surface_link(v, nodes, tets)
-    return ElasticModel(nodes, tets, stiffness, interp, vols, surface_nodes, s, key)
+    mesh = tetrahedralize(v, f, s)
+    stiffness, vols = assemble_stiffness(mesh.nodes, mesh.tets, s.young_kpa, s.poisson)
+    interp, surface_nodes = surface_link(v, mesh.nodes, mesh.tets)
+    return ElasticModel(mesh.nodes, mesh.tets, stiffness, interp, vols, surface_nodes, s, key, mesh.method,
+                        mesh.notes, mesh.why)
 
 
 def _encode(m: ElasticModel) -> dict[str, np.ndarray]:
@@ -210,6 +216,7 @@ def _encode(m: ElasticModel) -> dict[str, np.ndarray]:
     return {"nodes": m.nodes, "tets": m.tets, "node_volumes": m.node_volumes, "surface_nodes": m.surface_nodes,
             "material": np.array([s.young_kpa, s.poisson, s.radius_edge_ratio]),
             "sizes": np.array([s.max_surface_vertices, s.coarse_vertices]), "key": np.array(m.key),
+            "method": np.array(m.method), "notes": np.array(m.notes, dtype=str).reshape(-1), "why": np.array(m.why),
             **sparse_to_arrays("k", m.stiffness), **sparse_to_arrays("p", m.interp)}
 
 
@@ -217,64 +224,25 @@ def _decode(d: dict[str, np.ndarray]) -> ElasticModel:
     e, nu, ratio = (float(x) for x in d["material"])
     s = ElasticSettings(e, nu, int(d["sizes"][0]), int(d["sizes"][1]), ratio)
     return ElasticModel(d["nodes"], d["tets"], sparse_from_arrays("k", d), sparse_from_arrays("p", d),
-                        d["node_volumes"], d["surface_nodes"], s, str(d["key"]))
+                        d["node_volumes"], d["surface_nodes"], s, str(d["key"]), str(d["method"]),
+                        tuple(str(n) for n in d["notes"]), str(d["why"]))
 
 
-ELASTIC = Kind("elastic", 2, _encode, _decode)  # 2: the TetGen fallback sizes
+ELASTIC = Kind("elastic", 3, _encode, _decode)  # 3: the lattice fallback, method and notes
 
 
 def tetrahedralize(vertices: np.ndarray, faces: np.ndarray,
-                   settings: ElasticSettings = ElasticSettings()) -> tuple[np.ndarray, np.ndarray]:
-    """A coarse tetrahedral mesh of the volume inside a closed surface (TetGen).
+                   settings: ElasticSettings = ElasticSettings()) -> VolumeMesh:
+    """The elastic model's coarse tetrahedral mesh of the preop volume (:func:`v2r.volume.coarse_mesh`).
 
-    vertices: (V, 3) mm; faces: (F, 3). Returns nodes (n, 3) mm and tets (T, 4) int64.
-    A surface of up to ``max_surface_vertices`` is kept exactly (``-Y``: no Steiner points
-    on it, so its vertices are the first nodes); a larger one, or one TetGen refuses
-    (self-intersections), is decimated to ``coarse_vertices`` first, then, if TetGen refuses
-    that too, to 2, 1/2, 4 and 1/4 times as many (those at least 100; at most the surface itself).
+    vertices: (V, 3) mm; faces: (F, 3). A surface of up to ``max_surface_vertices`` is
+    kept as it is; a larger one, or one TetGen refuses (self-intersections), is decimated
+    to ``coarse_vertices`` first, then to 2, 1/2, 4 and 1/4 times as many; where TetGen
+    refuses every one, or aborts, a lattice of tetrahedra of about as many nodes serves.
+    Returns the :class:`v2r.volume.VolumeMesh` (nodes mm, tets, how it was made, notes).
     """
-    import tetgen
-
-    m = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64), process=False)
-    # TetGen needs a clean PLC; winding is repaired on a copy (P2ILF meshGT is inconsistent).
-    trimesh.repair.fix_winding(m)
-    full = len(m.vertices)
-    sizes = [full] if full <= settings.max_surface_vertices else []
-    # the target first; then, where TetGen refuses a decimation (it can fold a thin part into
-    # itself), finer and coarser ones in turn, the surface itself the finest
-    target = settings.coarse_vertices
-    for i, n in enumerate((target, 2 * target, target // 2, 4 * target, target // 4)):
-        n = min(n, full)
-        if (i == 0 or n >= 100) and n not in sizes:  # the fallbacks no coarser than 100
-            sizes.append(n)
-    errors = []
-    for n in sizes:
-        surf = m if n == full else _decimate(m, n)
-        try:
-            with scratch_cwd():
-                nodes, tets, *_ = tetgen.TetGen(surf.vertices, surf.faces).tetrahedralize(
-                    quality=True, nobisect=True, minratio=settings.radius_edge_ratio)
-        except RuntimeError as e:
-            errors.append(f"{len(surf.vertices)} vertices: {e}")
-            continue
-        if len(tets):
-            return np.asarray(nodes, dtype=np.float64), np.asarray(tets, dtype=np.int64)
-    raise ValueError("TetGen could not tetrahedralise the surface: " + "; ".join(errors))
-
-
-def _decimate(m: trimesh.Trimesh, n_vertices: int) -> trimesh.Trimesh:
-    """Quadric decimation to about ``n_vertices`` (open3d), merged and cleaned."""
-    from .open3d_light import open3d_module
-    o3d = open3d_module()
-
-    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertices), o3d.utility.Vector3iVector(m.faces))
-    om = om.simplify_quadric_decimation(int(2 * n_vertices))  # closed genus-0: F ≈ 2 V
-    om.remove_degenerate_triangles()
-    om.remove_duplicated_triangles()
-    om.remove_unreferenced_vertices()
-    out = trimesh.Trimesh(np.asarray(om.vertices), np.asarray(om.triangles), process=True)
-    trimesh.repair.fix_winding(out)
-    return out
+    return coarse_mesh(vertices, faces, settings.coarse_vertices, settings.radius_edge_ratio,
+                       settings.max_surface_vertices)
 
 
 def assemble_stiffness(nodes: np.ndarray, tets: np.ndarray, young_kpa: float = YOUNG_KPA,

@@ -115,7 +115,9 @@ class ElasticICPResult:
     warped: (V, 3) ``transform(x + Δ)``, world mm. depth_corrections: per view the
     {scale, tilt_x, tilt_y} applied to its depth (the TTO's ``depth_corrections`` format).
     rms_mm: the point-to-plane RMS of the matched points before each step. iterations, seconds. displacement_at: a function
-    (N, 3) preop points mm -> (N, 3) Δ mm, inside the volume too (P1 in the tet mesh)."""
+    (N, 3) preop points mm -> (N, 3) Δ mm, inside the volume too (P1 in the tet mesh).
+    volume_model: how the elastic model's mesh was made ({method, nodes, tets, notes},
+    :class:`v2r.volume.VolumeMesh`)."""
 
     transform: Similarity
     u: np.ndarray
@@ -128,9 +130,11 @@ class ElasticICPResult:
     displacement_at: object = None
     moved_deg: float = 0.0
     moved_mm: float = 0.0
+    volume_model: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {"iterations": self.iterations, "seconds": self.seconds, "depth_corrections": self.depth_corrections,
+                "volume_model": self.volume_model,
                 "pose_moved_deg": self.moved_deg, "pose_moved_mm": self.moved_mm,
                 "rms_mm": [float(r) for r in self.rms_mm],
                 "max_displacement_mm": float(np.linalg.norm(self.displacement, axis=1).max()),
@@ -411,8 +415,10 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     c = x.mean(0)[None]
     turned = float(np.degrees(np.linalg.norm(rigid_offset(transform, pose, c[0])[3:])))
     shifted = float(np.linalg.norm(pose.apply(c) - transform.apply(c)))
+    volume_model = {"method": model.method, "nodes": model.n_nodes, "tets": int(len(model.tets)),
+                    "notes": list(model.notes), "why_lattice": model.why or None}
     return ElasticICPResult(pose, u, disp, pose.apply(x + disp), corrections, rms, it,
-                            time.perf_counter() - t0, displacement_at, turned, shifted)
+                            time.perf_counter() - t0, displacement_at, turned, shifted, volume_model)
 
 
 class PoseInformation(NamedTuple):

@@ -140,7 +140,7 @@ def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra
     fit = _tto_fit(r, extra)
     fit.extra["tto"]["start"] = start.record
     fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, start.pose, seed)
-    return dataclasses.replace(fit, doubts=start.doubts, warnings=fit.warnings + start.doubts)
+    return dataclasses.replace(fit, doubts=fit.doubts + start.doubts, warnings=fit.warnings + start.doubts)
 
 
 def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, start: Similarity, seed: int) -> Fit:
@@ -150,10 +150,17 @@ def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, st
     if s.iters == 0:
         return fit
     from .elastic_icp import elastic_icp
+    from .volume import VolumeError
 
-    e = elastic_icp(case, fit.transform, s, depth_corrections, seed, anchor=start)
+    try:
+        e = elastic_icp(case, fit.transform, s, depth_corrections, seed, anchor=start)
+    except VolumeError as err:  # the documented fallback: the pose without a deformation, low-confidence
+        why = f"no elastic model of the preop could be built ({err}); the result is the rigid pose, undeformed"
+        return dataclasses.replace(fit, warnings=fit.warnings + (why,), doubts=fit.doubts + (why,),
+                                   extra={**fit.extra, "elastic_icp": {"skipped": why}})
+    notes = tuple(f"elastic model: {n}" for n in e.volume_model["notes"])
     return dataclasses.replace(fit, warped=e.warped, transform=e.transform, displacement_at=e.displacement_at,
-                               extra={**fit.extra, "elastic_icp": e.to_json()})
+                               extra={**fit.extra, "elastic_icp": e.to_json()}, warnings=fit.warnings + notes)
 
 
 def _tto_progress(progress):

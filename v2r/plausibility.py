@@ -24,6 +24,11 @@ CLOUD_OVER_PREOP = 3.0
 # An image smaller than this on a side still registers (the fit renders at its size), but its
 # mask tells little of the silhouette: the result leans on the cloud.
 MIN_IMAGE_SIDE = 16
+# Surface pieces besides the largest that are worth a warning: outside its bounding box (a
+# piece inside it is a vessel's or a cyst's inner wall) and above this share of the area.
+PIECE_AREA = 0.002
+# A second piece above this share of the area makes the preop "several livers".
+LARGE_PIECE_AREA = 0.2
 
 
 def check_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> list[str]:
@@ -60,7 +65,63 @@ def check_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> list[str]
             warnings.append(f"{path}: {int((far > FAR_UNREFERENCED * diag).sum())} vertices on no face lie up to "
                             f"{far.max():.0f} mm outside the surface; they widen its bounding box (the voxel "
                             "sizes follow it); remove them")
+    warnings += _piece_warnings(path, vertices, faces)
     return warnings
+
+
+def surface_pieces(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The connected pieces of a surface, vertices merged by position first (a triangle soup
+    is one piece): (label per face (F,), area per piece (K,) mm², largest first)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    scale = float(np.ptp(v[np.unique(f)], 0).max()) or 1.0
+    _, same = np.unique(np.round(v / (1e-7 * scale)), axis=0, return_inverse=True)
+    g = same.ravel()[f]
+    n = int(g.max()) + 1
+    adj = sp.csr_matrix((np.ones(2 * len(g)), (np.concatenate([g[:, 0], g[:, 1]]), np.concatenate([g[:, 1], g[:, 2]]))),
+                        shape=(n, n))
+    _, label = connected_components(adj, directed=False)
+    face_label = label[g[:, 0]]
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    pieces, face_label = np.unique(face_label, return_inverse=True)
+    piece_area = np.bincount(face_label, weights=area, minlength=len(pieces))
+    order = np.argsort(-piece_area, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return rank[face_label], piece_area[order]
+
+
+def _piece_warnings(path: Path, vertices: np.ndarray, faces: np.ndarray) -> list[str]:
+    """Floating islands and a preop of several large pieces (the volume models keep the
+    largest body; the rest moves with the nearest part of it, v2r.volume)."""
+    label, area = surface_pieces(vertices, faces)
+    if len(area) < 2:
+        return []
+    v = np.asarray(vertices, np.float64)
+    main = v[np.unique(faces[label == 0])]
+    lo, hi = main.min(0), main.max(0)
+    out = []
+    islands = []
+    for k in range(1, len(area)):
+        pts = v[np.unique(faces[label == k])]
+        if area[k] < PIECE_AREA * area.sum() or ((pts >= lo).all() and (pts <= hi).all()):
+            continue  # a speck, or an inner wall inside the liver's box
+        gap = float(np.linalg.norm(np.maximum(np.maximum(lo - pts, pts - hi), 0.0), axis=1).max())
+        islands.append((k, gap))
+    large = [k for k, _ in islands if area[k] >= LARGE_PIECE_AREA * area[0]]
+    if large:
+        out.append(f"{path}: {1 + len(large)} large separate surface pieces (areas "
+                   f"{', '.join(f'{area[k] / 100:.0f}' for k in [0, *large])} cm²): is it one liver? The largest is "
+                   "modelled as the liver and the others move with the nearest part of it")
+    small = [(k, g) for k, g in islands if k not in large]
+    if small:
+        out.append(f"{path}: {len(small)} floating piece(s) apart from the liver's surface ({sum(area[k] for k, _ in small) / 100:.1f} "
+                   f"cm², up to {max(g for _, g in small):.0f} mm outside its bounding box); they move with the "
+                   "nearest part of the liver: remove them if they are not liver")
+    return out
 
 
 def _unit_hint(size_mm: float, k: float, plausible: tuple[float, float]) -> str:

@@ -136,7 +136,8 @@ def volume_mesh(vertices: np.ndarray, faces: np.ndarray, spacing: float = FemSet
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    lo, hi = v.min(0), v.max(0)
+    used = np.unique(f)  # far unreferenced vertices neither size the lattice nor take part
+    lo, hi = v[used].min(0), v[used].max(0)
     h = spacing * float(np.linalg.norm(hi - lo))
     axes = [np.arange(a + 0.5 * h, b, h) for a, b in zip(lo, hi)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
@@ -146,7 +147,8 @@ def volume_mesh(vertices: np.ndarray, faces: np.ndarray, spacing: float = FemSet
     grid = grid[_inside(v, f, grid)]
     grid = grid[_surface_distance(v, f, grid) > 0.5 * h]  # no slivers against the surface
     pts = np.concatenate([v, grid])
-    tets = Delaunay(pts).simplices.astype(np.int64)
+    keep_pts = np.concatenate([np.isin(np.arange(len(v)), used), np.ones(len(grid), bool)])
+    tets = np.nonzero(keep_pts)[0][Delaunay(pts[keep_pts]).simplices].astype(np.int64)
     tets = tets[_inside(v, f, pts[tets].mean(1))]
     # Flat tets across the surface (four nearly coplanar vertices) carry no volume.
     e = pts[tets[:, 1:]] - pts[tets[:, :1]]
@@ -156,9 +158,11 @@ def volume_mesh(vertices: np.ndarray, faces: np.ndarray, spacing: float = FemSet
     rows = np.repeat(tets, 4, axis=1).ravel()
     cols = np.tile(tets, (1, 4)).ravel()
     _, label = connected_components(sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)), directed=False)
-    used = np.zeros(n, bool)
-    used[tets.ravel()] = True
-    main = np.bincount(label[used]).argmax()
+    in_tet = np.zeros(n, bool)
+    in_tet[tets.ravel()] = True
+    if not in_tet.any():
+        raise ValueError("the surface encloses no volume for the FEM mesh")
+    main = np.bincount(label[in_tet]).argmax()
     tets = tets[label[tets[:, 0]] == main]
     keep = np.zeros(n, bool)
     keep[tets.ravel()] = True

@@ -138,6 +138,8 @@ def guided_samples(compatible: np.ndarray, n_samples: int, rng: np.random.Genera
     # CSR rows of compatible partners in rank order; cum[a, n] = partners of a ranked below n.
     ptr = np.concatenate([[0], np.cumsum(compatible.sum(1))])
     partners = np.nonzero(compatible)[1]
+    if not len(partners):  # no two matches agree (few, or all inconsistent): no sample
+        return np.full((n_samples, 3), -1, np.int64)
     cum = np.concatenate([np.zeros((n_matches, 1), np.int64), np.cumsum(compatible, 1)], 1)
     count = cum[first, pool]
     kb = np.minimum((u[:, 1] * count).astype(np.int64), np.maximum(count - 1, 0))

@@ -17,11 +17,15 @@ import sys
 import tempfile
 
 
-def force_lattice() -> None:
-    """Make :func:`v2r.volume.coarse_mesh` skip TetGen (the bench's forked workers inherit it)."""
+def force_lattice(nodes_per_vertex: float | None = None) -> None:
+    """Make :func:`v2r.volume.coarse_mesh` skip TetGen (the bench's forked workers inherit
+    it), its lattice of ``nodes_per_vertex`` times the target's surface vertices (None: the
+    shipped ratio)."""
     from v2r import volume
     from v2r.contained import NativeFailure
 
+    if nodes_per_vertex is not None:
+        volume._lattice_nodes = lambda n: max(40, int(round(nodes_per_vertex * n)))
     run = volume.run_contained
 
     def no_coarse_tetgen(fn, *args, **kw):
@@ -40,10 +44,11 @@ def main(argv=None) -> int:
     ap.add_argument("--init", choices=("seed", "truth"), default="seed")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--limit", type=int, default=0)
+    ap.add_argument("--nodes-per-vertex", type=float, default=None, help="the lattice's size (--model lattice)")
     a = ap.parse_args(argv)
     os.environ["V2R_CACHE"] = tempfile.mkdtemp(prefix=f"v2r-cache-{a.model}-")
     if a.model == "lattice":
-        force_lattice()
+        force_lattice(a.nodes_per_vertex)
     from v2r.cli import app
 
     args = ["bench", a.cases, "--pipeline", "rigid", "--pipeline", "tto", "--seed", "0", "--workers",

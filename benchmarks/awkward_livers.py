@@ -10,6 +10,7 @@ the corpus does not depend on any patient's data:
 
     python -m benchmarks.awkward_livers OUT_DIR [--count N]   # writes OUT_DIR/*.ply, one line each
     python -m benchmarks.awkward_livers --check OUT_DIR        # what each volume model does on them
+    python -m benchmarks.awkward_livers --register OUT_DIR     # every user pipeline on a case of each
 
 Every length is in mm. The label volume uses CT-like voxels of 0.8 × 0.8 × 2.0 mm.
 """
@@ -215,9 +216,13 @@ def main(argv=None) -> int:
     ap.add_argument("out", type=Path)
     ap.add_argument("--count", type=int, default=6)
     ap.add_argument("--check", action="store_true", help="report what the volume models do on OUT's meshes")
+    ap.add_argument("--register", action="store_true", help="register a small synthetic case of each of OUT's "
+                                                            "meshes with every user pipeline (a table row each)")
     a = ap.parse_args(argv)
     if a.check:
         return check(a.out)
+    if a.register:
+        return register_all(a.out)
     a.out.mkdir(parents=True, exist_ok=True)
     for i in range(a.count):
         tunnels = i % 7  # genus 0 to 6
@@ -226,6 +231,51 @@ def main(argv=None) -> int:
         name = f"segmented-{i:02d}.ply"
         _write_ply(a.out / name, v, f)
         print(name, len(v), "vertices", "components/euler/genus", genus(v, f), flush=True)
+    return 0
+
+
+PIPELINES = ("tto", "rigid", "amortized", "amortized-tto")
+
+
+def register_all(folder: Path) -> int:
+    """A small synthetic case (320 x 180, seed 3) of each mesh in ``folder``, registered by
+    ``python -m v2r register`` (whatever v2r is on the path) with every user pipeline, in a
+    process each: a Markdown row per mesh with its pieces / Euler number / genus and, per
+    pipeline, ok (the elastic model's method for tto), or the exit code and last stderr line."""
+    import json
+    import subprocess
+    import tempfile
+
+    import trimesh
+
+    from v2r.case import save_case
+    from v2r.synth import SynthSettings, synthesize
+
+    print("| mesh | pieces / Euler / genus | " + " | ".join(PIPELINES) + " |")
+    print("|---|---|" + "---|" * len(PIPELINES))
+    for p in sorted(folder.glob("*.ply")):
+        m = trimesh.load(p, process=False)
+        v, f = np.asarray(m.vertices), np.asarray(m.faces)
+        tmp = Path(tempfile.mkdtemp(prefix="v2r-awkward-"))
+        try:
+            save_case(synthesize(trimesh.Trimesh(v, f, process=False), 3,
+                                 SynthSettings(width=320, height=180, occluders=(1, 1), max_points=3000)), tmp / "case")
+        except Exception as e:  # noqa: BLE001 - a mesh synth cannot use is a row too
+            print(f"| {p.stem} | {'/'.join(map(str, genus(v, f)))} | synth: {type(e).__name__}: {e} |", flush=True)
+            continue
+        cells = []
+        for pipeline in PIPELINES:
+            out = tmp / pipeline
+            r = subprocess.run([sys.executable, "-m", "v2r", "register", str(tmp / "case"), "--pipeline", pipeline,
+                                "--out", str(out), "--threads", "1", "--quiet"], capture_output=True, text=True)
+            if r.returncode == 0:
+                res = json.loads((out / "result.json").read_text())
+                vm = res.get("extra", {}).get("elastic_icp", {}).get("volume_model", {})
+                cells.append(f"ok{' (' + vm['method'] + ')' if vm else ''}")
+            else:
+                last = (r.stderr.strip().splitlines() or [""])[-1][:90].replace("|", "/")
+                cells.append(f"exit {r.returncode}: {last}")
+        print(f"| {p.stem} | {'/'.join(map(str, genus(v, f)))} | " + " | ".join(cells) + " |", flush=True)
     return 0
 
 

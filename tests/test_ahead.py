@@ -256,3 +256,31 @@ def test_a_child_that_is_not_serving_is_reaped_once_it_answered():
         assert early.pid is None
     with pytest.raises(ChildProcessError):
         os.waitpid(pid, 0)
+
+
+def _native_crash():
+    os.abort()  # as glibc does on a corrupted heap
+
+
+def _slow_in_the_child(parent: int) -> str:
+    if os.getpid() != parent:
+        import time
+
+        time.sleep(60)
+    return "here"
+
+
+@pytest.mark.skipif(not ahead.can_fork(), reason="no fork: nothing runs ahead")
+def test_a_child_that_crashes_in_native_code_is_one_failure_not_a_rerun_here():
+    """A crash (SIGABRT) would abort this process too if the work were redone here, so it is
+    one NativeFailure line; a child killed from outside (memory) still has its work redone."""
+    import signal
+
+    from v2r.errors import NativeFailure
+
+    a = ahead.start(_native_crash)
+    with pytest.raises(NativeFailure, match=r"^native crash: aborted in native code \(SIGABRT\)"):
+        a.result()
+    b = ahead.start(_slow_in_the_child, os.getpid())
+    os.kill(b.pid, signal.SIGKILL)
+    assert b.result() == "here"

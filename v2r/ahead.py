@@ -30,7 +30,10 @@ import warnings
 from typing import Any, Callable
 
 from . import cache
-from .errors import InputError
+from .errors import InputError, NativeFailure
+
+# Signals of a crash in native code (not of a kill from outside, whose work can be redone here)
+_CRASHES = {signal.SIGSEGV, signal.SIGABRT, signal.SIGBUS, signal.SIGILL, signal.SIGFPE}
 
 
 def can_fork() -> bool:
@@ -107,8 +110,15 @@ class Ahead:
             return
         try:
             self.answer, self.done = _receive(self.replies), True
-        except Exception:  # noqa: BLE001 - the child died without a word (killed, crashed): the work is done here
-            self.forked = False
+        except Exception:  # noqa: BLE001 - the child died without a word: killed, or crashed
+            crash = self._crash_signal()
+            if crash is not None:  # done here, it would abort this process too: one line instead
+                name = getattr(self.fn, "__name__", "work").strip("_").replace("_", " ")
+                self.answer = ("error", NativeFailure(f"{name}: aborted in native code ({crash}) in a forked "
+                                                      "child; nothing was written"), {}, {})
+                self.done = True
+                return
+            self.forked = False  # killed (memory, a signal): the work is done here
             self.cancel()
             return
         if self.requests is None or self.answer[0] != "ok":  # nothing more will come
@@ -153,6 +163,25 @@ class Ahead:
         except Exception:  # noqa: BLE001 - killed or crashed: the request is served here
             self.cancel()
             return None
+
+    def _crash_signal(self) -> str | None:
+        """The name of the signal that ended the child when it crashed (SIGSEGV, SIGABRT, SIGBUS,
+        SIGILL, SIGFPE), else None (it is still running, exited, or was killed); reaps it."""
+        try:
+            _, status = os.waitpid(self.pid, 0)
+        except ChildProcessError:
+            return None
+        self.pid = None
+        for f in (self.requests, self.replies):
+            if f is not None:
+                try:
+                    f.close()
+                except OSError:
+                    pass
+        self.requests = self.replies = None
+        if os.WIFSIGNALED(status) and os.WTERMSIG(status) in _CRASHES:
+            return signal.Signals(os.WTERMSIG(status)).name
+        return None
 
     def close(self) -> None:
         """Let the child go (a serving child ends when its requests end) and reap it."""

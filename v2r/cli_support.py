@@ -18,7 +18,7 @@ from typer.core import TyperGroup
 
 from .interrupt import (Terminated, check_interrupted, clear_interrupt, interrupted, interruption_line, on_sigint,
                         on_sigterm)
-from .errors import InputError
+from .errors import InputError, NativeFailure, first_line
 from .outdir import release
 from .settings_check import range_problem, ranges_of
 
@@ -84,6 +84,9 @@ class OneLineErrors(TyperGroup):
             code = _interrupted_line(KeyboardInterrupt)
         except Terminated:
             code = _interrupted_line(Terminated)
+        except NativeFailure as e:  # a crash kept in a child: its one line
+            typer.echo(f"error: {first_line(e)}", err=True)
+            code = 1
         except BaseException:
             # what an interruption left half-imported fails later (Open3D's "IntVector is already
             # registered"): the interruption is the cause, and the user's one line

@@ -21,10 +21,9 @@ import time
 from typing import Any, Callable
 
 from .ahead import _receive, _send, can_fork
+from .errors import NativeFailure
 
-
-class NativeFailure(RuntimeError):
-    """A contained call that failed: raised, aborted, or ran out of time (one line)."""
+__all__ = ["NativeFailure", "run_contained"]
 
 
 def run_contained(fn: Callable[..., Any], *args, what: str = "native code", timeout_s: float = 300.0) -> Any:

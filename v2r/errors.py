@@ -20,6 +20,12 @@ class InputError(Exception):
         return type(self), (self.path, self.problem)
 
 
+class NativeFailure(RuntimeError):
+    """Native code that failed in a forked child (raised, aborted, or ran out of time): one line,
+    and this process goes on (:mod:`v2r.contained`, :mod:`v2r.ahead`). The CLI prints it as
+    ``error: <what>: <how>``, exit 1."""
+
+
 def first_line(e: BaseException, typed: bool = False) -> str:
     """The first line of an exception's message for a one-line error, or its type's name
     when it has none (an empty file gives torch an ``EOFError()``); ``typed``: after its type's name."""

@@ -19,9 +19,9 @@ That needs no consistent winding, no manifold edges and no freedom from self-int
 holes in an open surface are closed by a morphological closing first, up to a few cells
 wide. The lattice covers every surface vertex, so each is linked inside a tet.
 
-Only the largest connected body is kept (cells joined through faces): an island of the
-preop then moves with the nearest part of the liver instead of floating free of the
-elastic energy, and ``notes`` says so. Lengths are mm throughout.
+The elastic model keeps only the largest connected body (tets, or cells, joined through
+faces): an island of the preop then moves with the nearest part of the liver instead of
+floating free of the elastic energy, and ``notes`` says so. Lengths are mm throughout.
 """
 
 from __future__ import annotations
@@ -197,9 +197,10 @@ def _mean_edge(v: np.ndarray, f: np.ndarray) -> float:
 
 
 def _checked(nodes: np.ndarray, tets: np.ndarray, keep_first: int = 0):
-    """TetGen's answer checked and cleaned: ((nodes, tets), notes). Tets of no volume go,
-    the rest are oriented positively, and only the largest body (tets joined through
-    faces) stays; nodes are kept as they are (the first ``keep_first`` must stay anyway)."""
+    """TetGen's answer checked and cleaned: ((nodes, tets), notes). Tets of no volume go and
+    the rest are oriented positively. With ``keep_first`` (the outputs' mesh, whose first nodes
+    must stay as they are) that is all; otherwise only the largest body (tets joined through
+    faces) stays, its nodes renumbered: an elastic body apart from the rest would float free."""
     nodes = np.asarray(nodes, np.float64)
     tets = np.asarray(tets, np.int64)
     if nodes.ndim != 2 or nodes.shape[1] != 3 or tets.ndim != 2 or tets.shape[1] != 4 or not len(tets):
@@ -211,13 +212,13 @@ def _checked(nodes: np.ndarray, tets: np.ndarray, keep_first: int = 0):
     good = vol > 1e-9 * scale**3
     if not good.any():
         raise VolumeError("TetGen's tetrahedra have no volume")
+    if keep_first:  # the outputs' mesh only interpolates Δ: a separate body does no harm there
+        return (nodes, tets[good]), ()
     tets, notes = _largest_body(tets[good], vol[good], len(nodes))
-    if not keep_first:
-        used = np.unique(tets)
-        renum = -np.ones(len(nodes), np.int64)
-        renum[used] = np.arange(len(used))
-        nodes, tets = nodes[used], renum[tets]
-    return (nodes, tets), notes
+    used = np.unique(tets)
+    renum = -np.ones(len(nodes), np.int64)
+    renum[used] = np.arange(len(used))
+    return (nodes[used], renum[tets]), notes
 
 
 def _oriented(nodes: np.ndarray, tets: np.ndarray):

@@ -160,3 +160,14 @@ def test_every_shipped_pipeline_registers_a_segmented_liver(tmp_path):
         assert (out / "warped.ply").is_file() and (out / "deformation.npz").is_file(), pipeline
         if pipeline == "tto":
             assert r["extra"]["elastic_icp"]["volume_model"]["method"] == "lattice"
+
+
+def test_far_unreferenced_vertices_do_not_widen_what_synth_draws(defect_meshes):
+    """`v2r synth` on a preop with vertices 5 m away drew its subsurface targets in their box
+    and found none inside ("found only 0 points"): the box is the surface's."""
+    from v2r.synth import interior_targets
+
+    v, f = defect_meshes["far-unreferenced"]
+    t = interior_targets(v, f, np.random.default_rng(0))
+    used = v[np.unique(f)]
+    assert t.shape == (64, 3) and (t >= used.min(0)).all() and (t <= used.max(0)).all()

@@ -97,7 +97,8 @@ def interior_targets(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gen
     from .synth_fem import _inside, _surface_distance
 
     x = np.asarray(vertices, dtype=np.float64)
-    lo, hi = x.min(0), x.max(0)
+    used = x[np.unique(np.asarray(faces))]  # far unreferenced vertices do not widen the box drawn in
+    lo, hi = used.min(0), used.max(0)
     margin = max(5.0, margin_fraction * float(np.linalg.norm(hi - lo)))
     found = np.zeros((0, 3))
     for _ in range(20):

@@ -166,7 +166,8 @@ def _bench_case(job: BenchJob) -> list[dict]:
 
     from .case import load_case
     from .metrics import evaluate, reference_metrics, target_tre
-    from .pipeline import SEEDS, register
+    from . import modes
+    from .pipeline import register
     from .rigid import rigid_seed
     from .rigid.seed import seed_from
 
@@ -181,7 +182,7 @@ def _bench_case(job: BenchJob) -> list[dict]:
     for settings in job.pipelines:
         with PeakMemory() as mem:
             # the amortized modes seed from the network's matches (``v2r bench`` refuses them --init truth)
-            own_seed = settings.mode in SEEDS
+            own_seed = modes.get(settings.mode).seed is not None
             if not own_seed and settings.rigid not in seeds:
                 t = time.perf_counter()
                 if job.init == "truth":
@@ -208,7 +209,7 @@ def _bench_case(job: BenchJob) -> list[dict]:
             vd = VolumeDeformation.build(case.preop.vertices, case.preop.faces, reg.transform, reg.displacement_at)
             m |= target_tre(vd.apply(case.gt.targets), case.gt.targets_deformed)
         row = dict(base, pipeline=settings.name, status="ok", seconds=seconds, peak_mem_mb=mem.peak,
-                   low_confidence=reg.low_confidence, diverged=bool(reg.extra.get("tto", {}).get("diverged", False)))
+                   low_confidence=reg.low_confidence, diverged=bool(modes.fit_summary(reg.mode, reg.extra).get("diverged", False)))
         row |= {k: v for k, v in m.items() if not isinstance(v, list)}
         if reg.low_confidence:
             row["status"] = "low confidence"

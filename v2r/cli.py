@@ -223,9 +223,9 @@ def register(
     pipeline: Optional[str] = typer.Option(None, help="a shipped pipeline (tto, rigid, amortized, amortized-tto; "
                                                       "research/NAME) or a path to a .toml (default: the shipped "
                                                       "pipeline of --mode, else tto)"),
-    mode: Optional[str] = typer.Option(None, help="rigid | tto | cpd | amortized | amortized+tto: the shipped "
+    mode: Optional[str] = typer.Option(None, help="a mode (v2r.modes; a wrong one lists them): the shipped "
                                                   "pipeline of that mode (with --pipeline: must be that "
-                                                  "pipeline's mode)", callback=one_of("pipeline:FITS", alias="pipeline:mode_named")),
+                                                  "pipeline's mode)", callback=one_of("modes:names", alias="pipeline:mode_named")),
     checkpoint: Optional[Path] = typer.Option(None, help="amortized modes: the network checkpoint (default: the "
                                                          "pipeline's, else the shipped one)"),
     seed: int = typer.Option(0, callback=in_range(SEED_RANGE),
@@ -260,6 +260,7 @@ def register(
     """
     import time
 
+    from . import modes
     from .device import resolve_device
     from .pipeline import load_pipeline, pipeline_for_mode, preflight, with_overrides
 
@@ -276,7 +277,7 @@ def register(
         from .transform import read_transform
 
         start = read_transform(init)
-    if dev is not None and dev.type != "cpu" and "tto" in settings.mode:
+    if dev is not None and dev.type != "cpu" and "tto" in modes.get(settings.mode).sections:
         typer.echo(f"warning: --device {device}: the TTO still runs on the CPU (only the network moves)", err=True)
     outs = _out_dirs(case_dirs, out)
     from .report import check_out_dir
@@ -697,10 +698,10 @@ def compare(
     cases_dir: Path = typer.Argument(..., help="a folder of cases (sub-folders with case.json), or one case"),
     out: Optional[Path] = typer.Option(None, help="output folder (default CASES_DIR/v2r-compare)"),
     # arrives parsed, as a tuple of modes (a mode may be named by its pipeline: amortized-tto)
-    methods: str = typer.Option("tto,amortized,amortized+tto", help="comma-separated modes: tto, amortized, "
-                                                                     "amortized+tto (or amortized-tto, its "
-                                                                     "pipeline's name), rigid (the FPFH seed alone)",
-                                callback=one_of("compare:METHODS", parse_list, alias="pipeline:mode_named")),
+    methods: Optional[str] = typer.Option(None, help="comma-separated modes, each run with its shipped pipeline "
+                                                     "(or named by it: amortized-tto); default: the modes compared "
+                                                     "by default (a wrong one lists those it can run)",
+                                          callback=one_of("modes:compared", parse_list, alias="pipeline:mode_named")),
     checkpoint: Optional[Path] = typer.Option(None, help="the amortized network (default: the shipped one)"),
     seed: int = typer.Option(0, callback=setting_range("compare:CompareSettings", "seed"), help="the registrations' seed"),
     threads: int = typer.Option(0, callback=in_range("[0, 256]"), help=f"torch threads per run ({AUTO_THREADS})"),
@@ -726,11 +727,11 @@ def compare(
     then nothing ran).
     """
     from .bench import find_cases
-    from .compare import CompareSettings, compare as run, default_out, out_rules
+    from .compare import CompareSettings, compare as run, default_methods, default_out, out_rules
     from .threads import thread_count
 
     try:
-        s = CompareSettings(methods, seed, str(checkpoint) if checkpoint else "", thread_count(threads), isolate)
+        s = CompareSettings(methods or default_methods(), seed, str(checkpoint) if checkpoint else "", thread_count(threads), isolate)
     except ValueError as e:
         raise InputError(None, str(e)) from None
     ex = _executor(executor, address, workers, ship_cases)
@@ -795,9 +796,9 @@ def bench(
     ex = _executor(executor, address, workers, ship_cases)
     settings = [load_pipeline(p) for p in pipeline]
     if init == "truth":
-        from .pipeline import SEEDS
+        from . import modes
 
-        own = [st.name for st in settings if st.mode in SEEDS]
+        own = [st.name for st in settings if modes.get(st.mode).seed is not None]
         if own:
             raise InputError(None, f"--init truth: pipeline {own[0]!r} seeds itself from its network; "
                                    "bench it from its own seed")

@@ -166,9 +166,11 @@ def one_of(choices, parse=None, alias=None):
 
 def _named(spec: str):
     """``"module:NAME"``: that name of module ``v2r.module``, imported when an option is parsed
-    (not when the CLI is: ``v2r --help`` stays light)."""
+    (not when the CLI is: ``v2r --help`` stays light); a function is called for its list (a
+    registry's, e.g. ``modes:names``)."""
     module, _, qual = spec.partition(":")
-    return getattr(importlib.import_module(f"v2r.{module}"), qual)
+    named = getattr(importlib.import_module(f"v2r.{module}"), qual)
+    return named() if callable(named) else named
 
 
 def parse_range(text: str, cast=float) -> tuple:

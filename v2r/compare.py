@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import resource
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -27,9 +27,8 @@ import numpy as np
 from .bench import _rss_mb, cell, failed_row, find_cases, known, move_runs, report_staging, write_run_outputs
 from .errors import InputError
 from .jsonio import json_safe, write_json
+from .modes import compared, get as get_mode
 
-METHODS = ("tto", "amortized", "amortized+tto", "rigid")
-DEFAULT_METHODS = ("tto", "amortized", "amortized+tto")
 # A registration whose rotation is this far off is a gross failure, whatever its Dice.
 GROSS_RRE_DEG = 10.0
 
@@ -47,11 +46,11 @@ FIGURES = (
 
 @dataclass(frozen=True)
 class CompareSettings:
-    """methods: which to run (of METHODS; ``rigid`` is the FPFH rigid seed alone). seed: the registrations' seed. checkpoint: the
+    """methods: which modes to run (of ``v2r.modes.compared()``; ``rigid`` is the FPFH rigid seed alone). seed: the registrations' seed. checkpoint: the
     amortized network ("" = the shipped one). threads: torch threads in each run. isolate:
     one fresh process per (case, method) (honest seconds and memory) or all in this one."""
 
-    methods: tuple[str, ...] = DEFAULT_METHODS
+    methods: tuple[str, ...] = field(default_factory=lambda: default_methods())
     seed: int = 0
     checkpoint: str = ""
     threads: int = 1
@@ -63,18 +62,22 @@ class CompareSettings:
     }
 
     def __post_init__(self):
-        bad = [m for m in self.methods if m not in METHODS]
+        bad = [m for m in self.methods if m not in compared()]
         if bad or not self.methods:
-            raise ValueError(f"unknown method {bad[0] if bad else '(none)'!r}; choose from {', '.join(METHODS)}")
+            raise ValueError(f"unknown method {bad[0] if bad else '(none)'!r}; choose from {', '.join(compared())}")
 
 
-def _registration(case, method: str, seed: int, checkpoint: str):
-    """Register with the shipped pipeline of ``method`` (``tto`` for TTO, from the FPFH seed).
-    Returns (the Registration, its settings)."""
-    from .pipeline import load_pipeline, pipeline_for_mode, register, with_overrides
+def default_methods() -> tuple[str, ...]:
+    """The modes a comparison runs when none are named (``Mode.compared == "default"``)."""
+    return compared("default")
 
-    s = with_overrides(load_pipeline(pipeline_for_mode(method)), checkpoint=checkpoint or None)
-    return register(case, s, seed), s
+
+def _settings(method: str, checkpoint: str):
+    """The shipped pipeline of mode ``method`` (``tto`` for TTO, from the FPFH seed)."""
+    from .pipeline import load_pipeline, pipeline_for_mode, with_overrides
+
+    checkpoint = checkpoint if checkpoint and "amortized" in get_mode(method).sections else None
+    return with_overrides(load_pipeline(pipeline_for_mode(method)), checkpoint=checkpoint)
 
 
 def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", threads: int = 1,
@@ -88,15 +91,14 @@ def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", thr
 
     torch.set_num_threads(threads)
     case = load_case(case_dir)
-    if method.startswith("amortized"):  # the network is loaded once per deployment, not per case
-        from .amortized.checkpoint import load_network
-
-        load_network(checkpoint or None)
     from .metrics import tre
+    from .pipeline import preflight, register
 
+    settings = _settings(method, checkpoint)
+    preflight(settings)  # what a mode loads beyond the case (the network) once per deployment, not per case
     rss0 = _rss_mb()
     t = time.perf_counter()
-    reg, settings = _registration(case, method, seed, checkpoint)
+    reg = register(case, settings, seed)
     seconds = time.perf_counter() - t
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # KiB on Linux
     m = evaluate(case, reg.warped_vertices, reg.transform)
@@ -190,10 +192,11 @@ def compare(cases_dir: str | Path, out_dir: str | Path, settings: CompareSetting
 
     cases = find_cases(cases_dir)
     out_dir = check(out_dir, **out_rules(cases_dir, cases, overwrite))
-    if "amortized" in " ".join(settings.methods):
-        from .amortized.checkpoint import load_network
+    from .pipeline import preflight
 
-        load_network(settings.checkpoint or None)  # a bad checkpoint fails now, not after the TTO runs
+    for m in settings.methods:  # a bad checkpoint fails now, not after the TTO runs
+        if get_mode(m).load is not None:
+            preflight(_settings(m, settings.checkpoint))
     with report_staging(out_dir) as staging:
         return _compare(cases_dir, cases, out_dir, settings, progress, staging, executor)
 

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .modes import fit_summary
+
 VIEW_COLOURS = ("#e6550d", "#31a354", "#756bb1", "#de2d26", "#3182bd", "#636363")
 MAX_POINTS_PER_VIEW = 2500
 
@@ -259,7 +261,7 @@ def write_report(path: str | Path, case, registration, result: dict, overlays: l
                  + _fig_div(scene_figure(case, registration, displacement_norm, rng, confidence, colour_by), "v2r-scene"))
     if case.gt is not None:
         parts.append("<h2>Error against the ground truth</h2>" + _fig_div(tre_figure(case, registration), "v2r-tre"))
-    curve = (result.get("extra") or {}).get("tto", {}).get("loss_curve")
+    curve = fit_summary(result["mode"], result.get("extra")).get("loss_curve")
     if curve:
         parts.append("<h2>Loss</h2>" + _fig_div(loss_figure(curve), "v2r-loss"))
     parts.append("<h2>Metrics</h2>" + _table(metrics_rows(result), ["metric", "value", "unit"], "metrics"))

@@ -3,14 +3,15 @@
 A pipeline is a mode plus one settings section per stage, each a frozen dataclass:
 
     name = "rigid"
-    mode = "rigid"           # which fit runs after the rigid seed (see FITS)
+    mode = "rigid"           # which fit runs after the rigid seed (a v2r.modes.Mode)
     [rigid]                  # RigidSettings; keys not given keep their defaults
     scale = "bounded"
 
 ``register(case, settings, seed)`` runs the rigid seed, then the mode's fit, and returns a
-:class:`Registration`. A new mode (e.g. ``tto``) adds a settings dataclass to SECTIONS, a
-field of that name to PipelineSettings, and a fit function to FITS; nothing else changes.
-Lengths in mm.
+:class:`Registration`. A mode is one :class:`v2r.modes.Mode` record (the shipped ones are at
+the end of the fits below) plus its pipeline TOML; a pipeline may hold only the sections its
+mode reads. A mode with settings of its own also adds their dataclass to SECTIONS and a field
+of that name to PipelineSettings. Lengths in mm.
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ from typing import TYPE_CHECKING, Callable, NamedTuple, Optional
 
 import numpy as np
 
+from . import modes
 from .errors import InputError
+from .modes import Mode
 from .amortized.settings import AmortizedSettings
 from .elastic_icp import ElasticICPSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
@@ -57,11 +60,15 @@ class PipelineSettings:
     cpd: CPDSettings = field(default_factory=CPDSettings)
     amortized: AmortizedSettings = field(default_factory=AmortizedSettings)
     elastic_icp: ElasticICPSettings = field(default_factory=ElasticICPSettings)
+    # the rigid warm-up that ranks the amortized seed against the FPFH one (amortized mode)
+    pose_ranking: TTOSettings = field(default_factory=TTOSettings)
 
 
-# TOML section -> settings dataclass. Keys outside these are errors.
+# TOML section -> settings dataclass. Keys outside these are errors, and so is a section the
+# pipeline's mode does not read (Mode.sections).
 SECTIONS: dict[str, type] = {"rigid": RigidSettings, "tto": TTOSettings, "cpd": CPDSettings,
-                             "amortized": AmortizedSettings, "elastic_icp": ElasticICPSettings}
+                             "amortized": AmortizedSettings, "elastic_icp": ElasticICPSettings,
+                             "pose_ranking": TTOSettings}
 TOP_LEVEL = ("name", "mode", "description", "base")
 
 
@@ -183,6 +190,12 @@ def _tto_fit(r, extra: dict | None = None) -> Fit:
     return Fit(r.warped, r.transform, {**(extra or {}), "tto": tto}, warnings, r.displacement_at)
 
 
+def _tto_line(t: dict) -> str:
+    """The TTO's summary (``extra["tto"]``) as ``v2r register`` prints it."""
+    return (f"TTO: {t['iterations']} iterations, {t['stopped']}; max |Δ| {t['max_displacement_mm']:.1f} mm; "
+            "depth scale per view " + " ".join(f"{d['scale']:.3f}" for d in t["depth_corrections"]))
+
+
 def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
     """Non-rigid Coherent Point Drift from the rigid seed (v2r.peers, the benchmark's peer)."""
     from .peers import fit_cpd_field
@@ -198,12 +211,17 @@ def _amortized_network(settings: PipelineSettings):
     return load_network(settings.amortized.checkpoint or None).to(current())
 
 
-def _seed_amortized(case, settings: PipelineSettings, seed: int) -> RigidSeed:
-    """The network's matches through the rigid seed's PROSAC + ICP, checked against the FPFH
-    seed (a NetworkSeed)."""
-    from .amortized.register import network_seed
+def _amortized_seed(ranking: str) -> Callable:
+    """The amortized modes' seed: the network's matches through the rigid seed's PROSAC + ICP,
+    checked against the FPFH seed (a NetworkSeed), a disagreement ranked by the rigid warm-up
+    of section ``ranking`` (the mode names which one it reads)."""
 
-    return network_seed(case, _amortized_network(settings), settings.amortized, settings.rigid, seed, settings.tto)
+    def seed_amortized(case, settings: PipelineSettings, seed: int) -> RigidSeed:
+        from .amortized.register import network_seed
+
+        return network_seed(case, _amortized_network(settings), settings.amortized, settings.rigid, seed,
+                            getattr(settings, ranking))
+    return seed_amortized
 
 
 def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float) -> dict:
@@ -240,15 +258,6 @@ def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result,
                            {"amortized": _amortized_extra(settings, seed_result, 0.0)})
 
 
-# mode -> fit(case, settings, seed, rigid seed, progress) -> Fit
-FITS: dict[str, Callable] = {"rigid": _fit_rigid, "tto": _fit_tto, "cpd": _fit_cpd,
-                             "amortized": _fit_amortized, "amortized+tto": _fit_amortized_tto}
-
-# mode -> seed(case, settings, seed) -> RigidSeed for the modes that find their own rigid
-# seed (the amortized network's matches); every other mode uses the FPFH seed.
-SEEDS: dict[str, Callable] = {"amortized": _seed_amortized, "amortized+tto": _seed_amortized}
-
-
 def _prepare_rigid(vertices, faces, settings: PipelineSettings, seed: int) -> None:
     from .rigid.seed import prepare_rigid
 
@@ -270,11 +279,26 @@ def _prepare_tto(vertices, faces, settings: PipelineSettings, seed: int) -> None
         preop_items(vertices, faces, settings.elastic_icp, seed)
 
 
-# mode -> what it derives from the preop alone (the patient cache, v2r.cache); a mode not
-# listed prepares the FPFH rigid seed, which every mode may run (the amortized ones fall back to it).
-PREPARES: dict[str, tuple[Callable, ...]] = {
-    "rigid": (_prepare_rigid,), "cpd": (_prepare_rigid,), "amortized": (_prepare_rigid,),
-    "tto": (_prepare_rigid, _prepare_tto), "amortized+tto": (_prepare_rigid, _prepare_tto)}
+def _load_network(settings: PipelineSettings) -> None:
+    _amortized_network(settings)
+
+
+# The shipped modes. Every one prepares the FPFH rigid seed (the amortized ones fall back to
+# it); the tto fits' modules (torch among them) are imported while the seed runs in a child
+# (the rigid and cpd fits need no torch; the amortized modes import it to load their network first).
+_TTO_MODULES = ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp")
+for _mode in (
+        Mode("rigid", _fit_rigid, ("rigid",), prepare=(_prepare_rigid,), deforms=False, compared="asked"),
+        Mode("tto", _fit_tto, ("rigid", "tto", "elastic_icp"), prepare=(_prepare_rigid, _prepare_tto),
+             modules=_TTO_MODULES, summary="tto", summary_line=_tto_line, compared="default"),
+        Mode("cpd", _fit_cpd, ("rigid", "cpd"), prepare=(_prepare_rigid,)),
+        Mode("amortized", _fit_amortized, ("rigid", "amortized", "pose_ranking"), seed=_amortized_seed("pose_ranking"),
+             load=_load_network, prepare=(_prepare_rigid,), compared="default"),
+        # its own [tto] ranks the seeds too: the warm-up it runs after them
+        Mode("amortized+tto", _fit_amortized_tto, ("rigid", "amortized", "tto", "elastic_icp"),
+             seed=_amortized_seed("tto"), load=_load_network, prepare=(_prepare_rigid, _prepare_tto),
+             modules=_TTO_MODULES, summary="tto", summary_line=_tto_line, compared="default")):
+    modes.add(_mode)
 
 
 def prepare(vertices: np.ndarray, faces: np.ndarray, settings: PipelineSettings, seed: int = 0) -> dict[str, str]:
@@ -286,7 +310,7 @@ def prepare(vertices: np.ndarray, faces: np.ndarray, settings: PipelineSettings,
     from .deformation import volume_mesh
 
     with cache.recording() as record:
-        for step in PREPARES.get(settings.mode, (_prepare_rigid,)):
+        for step in modes.get(settings.mode).prepare:
             step(vertices, faces, settings, seed)
         volume_mesh(vertices, faces)  # every mode's outputs map Δ through it
     return dict(record)
@@ -295,8 +319,9 @@ def prepare(vertices: np.ndarray, faces: np.ndarray, settings: PipelineSettings,
 def preflight(settings: PipelineSettings) -> None:
     """Load what the mode needs beyond the case (the amortized network) now, so that a
     missing or incompatible file stops with its InputError before any work is done."""
-    if settings.mode in SEEDS:
-        _amortized_network(settings)
+    load = modes.get(settings.mode).load
+    if load is not None:
+        load(settings)
 
 
 def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress | None = None,
@@ -313,8 +338,7 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     (``v2r register --init``) that replaces the global search; the seed's local refinement
     (trimmed ICP) still polishes it.
     """
-    if settings.mode not in FITS:
-        raise InputError(None, f"unknown mode {settings.mode!r} (valid modes: {', '.join(FITS)})")
+    modes.get(settings.mode)  # an unknown mode: its one line before any work
     from . import cache
     from .threads import one_blas_thread
 
@@ -327,9 +351,10 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
 
 def check_init(settings: PipelineSettings, init: Similarity | None) -> None:
     """InputError when ``init`` (``--init``) cannot replace this mode's rigid search."""
-    if init is not None and settings.mode in SEEDS:
+    if init is not None and modes.get(settings.mode).seed is not None:
+        others = ", ".join(n for n in modes.names() if modes.get(n).seed is None)
         raise InputError(None, f"--init replaces the rigid search, which mode {settings.mode!r} does with its "
-                               "network; use it with the rigid, tto or cpd modes")
+                               f"network; use it with the {others} modes")
 
 
 class Seeded(NamedTuple):
@@ -351,8 +376,8 @@ def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     t = time.perf_counter()
     if init is not None:
         rs = seed_from(case, init, settings.rigid, refine=True, seed=seed, method="init")
-    elif settings.mode in SEEDS:
-        rs = SEEDS[settings.mode](case, settings, seed)
+    elif modes.get(settings.mode).seed is not None:
+        rs = modes.get(settings.mode).seed(case, settings, seed)
     else:
         rs = rigid_seed(case, settings.rigid, seed)
     seconds = time.perf_counter() - t
@@ -378,29 +403,25 @@ def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity
 
     from . import ahead
 
-    imports_ahead = settings.mode in FIT_MODULES and "torch" not in sys.modules
-    fork = cores >= 2 and settings.mode not in SEEDS and (beside or imports_ahead)
-    score = fork and settings.mode != "rigid"
+    mode = modes.get(settings.mode)
+    imports_ahead = bool(mode.modules) and "torch" not in sys.modules
+    fork = cores >= 2 and mode.seed is None and (beside or imports_ahead)
+    score = fork and mode.deforms
     return ahead.start(seed_stage, case, settings, seed, init, score, fork=fork, serve=serve if score else None)
-
-
-# mode -> the modules its fit imports, torch among them, for :func:`import_fit` (the rigid
-# and cpd fits need no torch; the amortized modes import it to load their network first)
-_TTO_MODULES = ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp")
-FIT_MODULES: dict[str, tuple[str, ...]] = {"tto": _TTO_MODULES, "amortized+tto": _TTO_MODULES}
 
 
 def import_fit(settings: PipelineSettings) -> None:
     """Import what the mode's fit needs now (while :func:`seed_ahead`'s child runs the seed)."""
     import importlib
 
-    for name in FIT_MODULES.get(settings.mode, ()):
+    for name in modes.get(settings.mode).modules:
         importlib.import_module(name)
 
 
 def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init) -> Registration:
     timings: dict[str, float] = {}
-    if rigid is None or settings.mode in SEEDS:
+    mode = modes.get(settings.mode)
+    if rigid is None or mode.seed is not None:
         rs, timings["rigid_seed"] = seed_stage(case, settings, seed, init)[:2]
     else:
         rs, timings["rigid_seed"] = (rigid() if callable(rigid) else rigid)[:2]
@@ -409,8 +430,8 @@ def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init
     rigid_vertices = rs.transform.apply(case.preop.vertices)
 
     t = time.perf_counter()
-    fit = FITS[settings.mode](case, settings, seed, rs, progress)
-    if settings.mode != "rigid":
+    fit = mode.fit(case, settings, seed, rs, progress)
+    if mode.deforms:
         timings[settings.mode] = time.perf_counter() - t
         if progress:
             progress(settings.mode, timings[settings.mode])
@@ -439,21 +460,28 @@ def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init
 RESEARCH = "research"  # pipelines/research/: the paper's, its ablations, toggles and old defaults
 
 
-def shipped_pipelines(folder: Path = PIPELINES_DIR) -> list[str]:
+def _shipped(folder: Path | None) -> Path:
+    """``folder``, or ``PIPELINES_DIR`` read when called (a test may point it elsewhere)."""
+    return PIPELINES_DIR if folder is None else folder
+
+
+def shipped_pipelines(folder: Path | None = None) -> list[str]:
     """Names of the user pipelines shipped in ``pipelines/`` (the research ones:
     :func:`research_pipelines`)."""
+    folder = _shipped(folder)
     return sorted(p.stem for p in folder.glob("*.toml")) if folder.is_dir() else []
 
 
-def research_pipelines(folder: Path = PIPELINES_DIR) -> list[str]:
+def research_pipelines(folder: Path | None = None) -> list[str]:
     """Names of the research pipelines shipped in ``pipelines/research/``, as ``research/NAME``."""
-    return [f"{RESEARCH}/{n}" for n in shipped_pipelines(folder / RESEARCH)]
+    return [f"{RESEARCH}/{n}" for n in shipped_pipelines(_shipped(folder) / RESEARCH)]
 
 
-def _shipped_files(folder: Path = PIPELINES_DIR) -> dict[str, Path]:
+def _shipped_files(folder: Path | None = None) -> dict[str, Path]:
     """Every name a shipped pipeline answers to: ``NAME`` for a user pipeline, ``research/NAME``
     and, where no user pipeline has it, the bare ``NAME`` for a research one (so bench runs and
     ``base =`` lines written before the move still find them)."""
+    folder = _shipped(folder)
     research = {n.split("/", 1)[1]: folder / f"{n}.toml" for n in research_pipelines(folder)}
     return {**research, **{f"{RESEARCH}/{n}": f for n, f in research.items()},
             **{n: folder / f"{n}.toml" for n in shipped_pipelines(folder)}}
@@ -514,8 +542,12 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
     if "name" not in top and path is not None:
         top["name"] = Path(path).stem
     mode = top.get("mode", base.mode if base is not None else "rigid")
-    if mode not in FITS:
-        raise InputError(path, f"unknown mode {mode!r}; valid modes: {', '.join(FITS)}")
+    if modes.find(mode) is None:
+        raise InputError(path, f"unknown mode {mode!r}; valid modes: {', '.join(modes.names())}")
+    ignored = [k for k in data if k in SECTIONS and k not in modes.get(mode).sections]
+    if ignored:  # it would be silently inert
+        raise InputError(path, f"section [{ignored[0]}] is not read by mode {mode!r} (it reads "
+                               f"[{'], ['.join(modes.get(mode).sections)}])")
     sections = {}
     for name, cls in SECTIONS.items():
         table = data.get(name, {})
@@ -537,7 +569,7 @@ def with_overrides(settings: PipelineSettings, *, scale: str | None = None,
         except ValueError as e:
             raise InputError(None, str(e)) from None
     if checkpoint is not None:
-        if not settings.mode.startswith("amortized"):
+        if "amortized" not in modes.get(settings.mode).sections:
             raise InputError(None, f"--checkpoint applies to the amortized modes, not to mode {settings.mode!r}")
         settings = dataclasses.replace(settings, amortized=dataclasses.replace(settings.amortized,
                                                                                checkpoint=str(checkpoint)))
@@ -547,15 +579,14 @@ def with_overrides(settings: PipelineSettings, *, scale: str | None = None,
 def mode_named(text: str) -> str:
     """A mode from its own name or from the name of its shipped pipeline, the one spelling a user
     sees in ``--pipeline`` (``amortized-tto`` is the pipeline of mode ``amortized+tto``)."""
-    if text in FITS or text not in shipped_pipelines():
+    if modes.find(text) is not None or text not in shipped_pipelines():
         return text
     return load_pipeline(text).mode
 
 
 def pipeline_for_mode(mode: str) -> str:
     """The shipped pipeline of a mode: the one named like it, else the first whose mode it is."""
-    if mode not in FITS:
-        raise InputError(None, f"unknown mode {mode!r}; valid modes: {', '.join(FITS)}")
+    modes.get(mode)
     names = shipped_pipelines() + research_pipelines()
     if mode in names:
         return mode
@@ -566,8 +597,10 @@ def pipeline_for_mode(mode: str) -> str:
 
 
 def settings_to_dict(settings: PipelineSettings) -> dict:
-    """JSON-ready settings (tuples as lists), the inverse of :func:`settings_from_dict`."""
-    d = dataclasses.asdict(settings)
+    """JSON-ready settings (tuples as lists) of the sections the mode reads, the inverse of
+    :func:`settings_from_dict`."""
+    read = modes.get(settings.mode).sections
+    d = {k: v for k, v in dataclasses.asdict(settings).items() if k not in SECTIONS or k in read}
     return _lists(d)
 
 

@@ -21,6 +21,7 @@ from .case import write_mesh
 from .jsonio import json_safe, write_json
 from .metrics import SeedMetrics, evaluate, reference_metrics, vertices_digest
 from .metrics import seed_metrics as score_seed
+from .modes import find as find_mode, fit_summary, get as get_mode
 from .outdir import check, claim, own_output
 from .raycast import raycast_mesh
 
@@ -88,7 +89,7 @@ def result_dict(case, registration, settings, seed: int, seed_metrics: SeedMetri
     if seed_metrics is not None and seed_metrics.digest != vertices_digest(r.rigid_vertices):
         seed_metrics = None
     reference = None if seed_metrics is None else seed_metrics.reference
-    if seed_metrics is None and case.gt is not None and (metrics is None or r.mode != "rigid"):
+    if seed_metrics is None and case.gt is not None and (metrics is None or get_mode(r.mode).deforms):
         reference = reference_metrics(case)
     if metrics is None:
         metrics = evaluate(case, r.warped_vertices, r.transform, reference)
@@ -116,7 +117,7 @@ def result_dict(case, registration, settings, seed: int, seed_metrics: SeedMetri
     if case.gt is not None:
         out["gt"] = {k: v for k, v in metrics.items()
                      if k not in ("dice_per_view", "dice") and not k.startswith(("chamfer", "l3d"))}
-    if r.mode != "rigid":
+    if get_mode(r.mode).deforms:
         rm = seed_metrics.rigid if seed_metrics is not None else \
             evaluate(case, r.rigid_vertices, r.seed_transform or r.transform, reference)
         out["rigid_metrics"] = {k: v for k, v in rm.items() if not k.startswith("gt_dice")}
@@ -200,7 +201,7 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
 
     with tetgen or contextlib.nullcontext():
         if asked is None:
-            if seed_metrics is None and r.mode != "rigid" and r.seed_transform is not None:
+            if seed_metrics is None and get_mode(r.mode).deforms and r.seed_transform is not None:
                 seed_metrics = score_seed(case, r.seed_transform)  # its reference serves both poses
             metrics, overlays = figures(case, r.warped_vertices, r.transform, seed_metrics)
         with cache.recording() as record:  # its tet mesh comes from the patient cache too
@@ -237,7 +238,7 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
         # encoded once: the same bytes are the file and report.html's embedded image
         for k, png in enumerate(overlays):
             (tmp / f"overlay_view{k}.png").write_bytes(png)
-        curve = r.extra.get("tto", {}).get("loss_curve")
+        curve = fit_summary(r.mode, r.extra).get("loss_curve")
         if curve:
             plot_loss(tmp / "loss.png", curve, f"{case.path or case.name} - pipeline {r.pipeline}")
         result["timings_s"]["outputs"] = time.perf_counter() - t
@@ -282,7 +283,7 @@ def _volume_entries(result: dict, case, registration, volume, surface, record: d
     for n, d in OUTPUT_FILES.items():
         if n == "overlay_viewK.png":
             files |= {f"overlay_view{k}.png": d.replace("view K", f"view {k}") for k in range(len(case.views))}
-        elif n != "loss.png" or registration.extra.get("tto", {}).get("loss_curve"):
+        elif n != "loss.png" or fit_summary(registration.mode, registration.extra).get("loss_curve"):
             files[n] = d
     result["files"] = files
     result["transform_files"] = {
@@ -415,10 +416,10 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
         f"  confidence: inliers {c['inlier_ratio']:.0%}, trimmed RMS {c['rms_mm']:.2f} mm, "
         f"silhouette Dice {num(c['silhouette_dice'])}" + ("  [LOW CONFIDENCE]" if result["low_confidence"] else ""),
     ]
-    t = result.get("extra", {}).get("tto")
-    if t:
-        lines.append(f"  TTO: {t['iterations']} iterations, {t['stopped']}; max |Δ| {t['max_displacement_mm']:.1f} mm; "
-                     "depth scale per view " + " ".join(f"{d['scale']:.3f}" for d in t["depth_corrections"]))
+    mode = find_mode(result["mode"])
+    t = fit_summary(result["mode"], result.get("extra"))
+    if t and mode.summary_line is not None:
+        lines.append("  " + mode.summary_line(t))
     e = result.get("extra", {}).get("elastic_icp")
     if e:
         lines.append(f"  elastic ICP: {e['iterations']} steps, max |Δ| {e['max_displacement_mm']:.1f} mm; pose moved "

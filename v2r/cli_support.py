@@ -141,7 +141,7 @@ def setting_range(cls: str, name: str, parse=None):
 
 
 def one_of(choices, parse=None, alias=None):
-    """A typer callback refusing a value not among ``choices`` (a tuple, or ``"module:NAME"``
+    """A typer callback refusing a value not among ``choices`` (a tuple, a function giving one, or ``"module:NAME"``
     of one under v2r: the list the library checks, stated once); ``parse`` turns the text
     into a tuple of values first (e.g. a comma-separated list), each of which must be one;
     ``alias`` (a function or ``"module:NAME"``) maps another spelling to its value first (a
@@ -150,7 +150,8 @@ def one_of(choices, parse=None, alias=None):
     def check(value):
         if value is None:
             return value
-        allowed = tuple(_named(choices) if isinstance(choices, str) else choices)
+        allowed = _named(choices) if isinstance(choices, str) else choices
+        allowed = tuple(allowed() if callable(allowed) else allowed)  # a registry's list (modes:names)
         values = parse(value) if parse is not None else (value,)
         if alias is not None:
             spell = _named(alias) if isinstance(alias, str) else alias
@@ -166,11 +167,9 @@ def one_of(choices, parse=None, alias=None):
 
 def _named(spec: str):
     """``"module:NAME"``: that name of module ``v2r.module``, imported when an option is parsed
-    (not when the CLI is: ``v2r --help`` stays light); a function is called for its list (a
-    registry's, e.g. ``modes:names``)."""
+    (not when the CLI is: ``v2r --help`` stays light)."""
     module, _, qual = spec.partition(":")
-    named = getattr(importlib.import_module(f"v2r.{module}"), qual)
-    return named() if callable(named) else named
+    return getattr(importlib.import_module(f"v2r.{module}"), qual)
 
 
 def parse_range(text: str, cast=float) -> tuple:

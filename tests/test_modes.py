@@ -93,5 +93,5 @@ def test_every_shipped_pipeline_loads_and_round_trips():
 
 def test_compare_and_init_ask_the_registry():
     assert modes.compared("default") == ("tto", "amortized", "amortized+tto")
-    assert set(modes.compared()) == {"rigid", "tto", "amortized", "amortized+tto"}
+    assert modes.compared() == ("tto", "amortized", "amortized+tto", "rigid")
     assert [n for n in modes.names() if modes.get(n).seed is not None] == ["amortized", "amortized+tto"]

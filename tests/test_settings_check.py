@@ -79,7 +79,7 @@ def test_pipeline_values_out_of_range_name_the_key(tmp_path, section, key, value
 
     p = tmp_path / "bad.toml"
     text = "nan" if isinstance(value, float) and math.isnan(value) else repr(value)
-    p.write_text(f'mode = "rigid"\n[{section}]\n{key} = {text}\n')
+    p.write_text(f'mode = "tto"\n[{section}]\n{key} = {text}\n')  # a mode that reads all three
     with pytest.raises(InputError) as e:
         load_pipeline(p)
     assert str(e.value).startswith(f"{p}: [{section}] {key}: ") and where in str(e.value), str(e.value)

@@ -92,8 +92,8 @@ def find(name: str) -> Optional[Mode]:
 
 def compared(which: str = "asked") -> tuple[str, ...]:
     """The modes ``v2r compare`` runs by default (``"default"``) or may be asked for (``"asked"``: all it can run)."""
-    ok = ("default",) if which == "default" else ("default", "asked")
-    return tuple(n for n, m in _shipped().items() if m.compared in ok)
+    kinds = ("default",) if which == "default" else ("default", "asked")
+    return tuple(n for k in kinds for n, m in _shipped().items() if m.compared == k)  # the default ones first
 
 
 def fit_summary(mode: str, extra: dict | None) -> dict:

@@ -141,7 +141,7 @@ def setting_range(cls: str, name: str, parse=None):
 
 
 def one_of(choices, parse=None, alias=None):
-    """A typer callback refusing a value not among ``choices`` (a tuple, or ``"module:NAME"``
+    """A typer callback refusing a value not among ``choices`` (a tuple, a function giving one, or ``"module:NAME"``
     of one under v2r: the list the library checks, stated once); ``parse`` turns the text
     into a tuple of values first (e.g. a comma-separated list), each of which must be one;
     ``alias`` (a function or ``"module:NAME"``) maps another spelling to its value first (a
@@ -150,7 +150,8 @@ def one_of(choices, parse=None, alias=None):
     def check(value):
         if value is None:
             return value
-        allowed = tuple(_named(choices) if isinstance(choices, str) else choices)
+        allowed = _named(choices) if isinstance(choices, str) else choices
+        allowed = tuple(allowed() if callable(allowed) else allowed)  # a registry's list (modes:names)
         values = parse(value) if parse is not None else (value,)
         if alias is not None:
             spell = _named(alias) if isinstance(alias, str) else alias

@@ -373,7 +373,7 @@ def test_register_amortized_bad_input_exit_2(small_case_dir, tmp_path):
     corrupt.write_bytes(b"not a checkpoint" * 100)
     assert "corrupt.pt" in cli_one_line_error(base + ["--mode", "amortized+tto", "--checkpoint", str(corrupt)])
     assert "amortized modes" in cli_one_line_error(base + ["--checkpoint", str(tmp_path / "x.pt")])
-    assert "valid modes" in cli_one_line_error(base + ["--mode", "magic"])
+    assert "'magic' is not one of rigid, tto" in cli_one_line_error(base + ["--mode", "magic"])
     assert "not --mode" in cli_one_line_error(base + ["--mode", "amortized", "--pipeline", "rigid"])
     assert not (tmp_path / "o").exists()
 

@@ -25,7 +25,7 @@ def test_resolve_device():
 
 
 def test_cli_device_errors_are_one_line(small_case_dir, tmp_path):
-    assert "choose from auto, cpu, cuda" in cli_one_line_error(
+    assert "'tpu' is not one of auto, cpu, cuda" in cli_one_line_error(
         ["register", str(small_case_dir), "--device", "tpu", "--out", str(tmp_path / "o")])
     if not torch.cuda.is_available():
         assert "no CUDA GPU" in cli_one_line_error(

@@ -223,7 +223,7 @@ def test_a_view_without_known_pixels_reports_no_dice(case, tmp_path):
         cv2.imwrite(str(case / f"view{k}" / "ignore.png"), np.full((540, 960), 255, np.uint8))
     r = _register(case, tmp_path / "o")
     res = json.loads((tmp_path / "o" / "result.json").read_text())
-    assert res["dice"] is None and res["confidence"]["silhouette_dice"] is None and res["low_confidence"]
+    assert res["dice"] is None and res["rigid_seed_confidence"]["silhouette_dice"] is None and res["low_confidence"]
     assert any("no view has a known silhouette pixel" in w for w in res["warnings"])
 
 

@@ -24,7 +24,8 @@ def _toy_fit(case, settings, seed, seed_result, progress):
         return np.broadcast_to(DELTA_MM, np.shape(x)).astype(np.float64)
 
     warped = seed_result.transform.apply(case.preop.vertices + DELTA_MM)
-    return Fit(warped, extra={"toy": {"delta_mm": float(DELTA_MM[0]), "diverged": False}}, displacement_at=at)
+    return Fit(warped, extra={"toy": {"delta_mm": float(DELTA_MM[0]), "diverged": False}}, displacement_at=at,
+               source="the toy's constant shift")
 
 
 @pytest.fixture
@@ -54,6 +55,7 @@ def test_toy_mode_through_register_bench_and_compare(toy, small_case_dir, tmp_pa
     assert set(r["settings"]) == {"name", "mode", "description", "rigid"}  # only what it reads
     assert "rigid_metrics" in r  # it deforms: its rigid pose is scored apart
     assert r["deformation"]["max_displacement_mm"] == pytest.approx(0.5)
+    assert r["deformation"]["source"] == "the toy's constant shift"  # the Fit's own words, not the mode's name
     assert not (out / "loss.png").exists()  # its summary has no loss curve
 
     bench = tmp_path / "bench"

@@ -44,7 +44,8 @@ def test_result_json_schema(registered):
               "chamfer_sym_visible_sq_sum_mm2"):
         assert r[k] >= 0
     assert set(r["timings_s"]) >= {"rigid_seed", "outputs"}
-    assert set(r["confidence"]) >= {"inlier_ratio", "rms_mm", "silhouette_dice", "low_confidence"}
+    assert set(r["rigid_seed_confidence"]) >= {"inlier_ratio", "rms_mm", "silhouette_dice", "low_confidence"}
+    assert set(r["confidence"]) >= {"dice", "chamfer_obs_to_surface_mm", "low_confidence", "reasons"}
     assert isinstance(r["warnings"], list) and isinstance(r["low_confidence"], bool)
     assert set(r["versions"]) >= {"v2r", "numpy", "torch", "open3d"}
     g = r["gt"]
@@ -217,3 +218,80 @@ def test_the_maps_add_fields_and_leave_the_geometry_bit_for_bit(tmp_path, small_
     pts = np.r_[v[:50], vd.nodes[-50:]]
     assert vd.warp(pts).displacement.tobytes() == with_maps.warp(pts).displacement.tobytes()
     assert vd.warp(pts).confidence is None and with_maps.warp(pts).confidence.distance_mm.shape == (100,)
+
+
+@pytest.fixture(scope="module")
+def registered_tto(small_case_dir, tmp_path_factory):
+    """``v2r register`` with the tests' tiny default pipeline (pose warm-up, elastic ICP), its
+    progress shown: (out dir, CLI output)."""
+    from conftest import tiny_pipeline
+
+    root = tmp_path_factory.mktemp("reg-tto")
+    out = root / "out"
+    res = CliRunner().invoke(app, ["register", str(small_case_dir), "--pipeline", str(tiny_pipeline(root)),
+                                   "--out", str(out), "--threads", "1"])
+    assert res.exit_code == 0, res.output
+    return out, res.output
+
+
+def test_the_progress_and_the_summary_name_the_stages_that_ran(registered_tto):
+    out, text = registered_tto
+    assert "pose warm-up 5/5" in text and "tto 5/5" not in text
+    assert any(line.startswith("v2r register: elastic ICP") and line.endswith(" s") for line in text.splitlines())
+    warmup = next(line for line in text.splitlines() if line.strip().startswith("pose warm-up:"))
+    assert "5 iterations" in warmup and "ranked" in warmup and "depth scale per view" in warmup
+    assert "max |Δ|" not in warmup and "TTO" not in text  # the SIREN phase did not run
+    r = json.loads((out / "result.json").read_text())
+    assert r["extra"]["tto"]["siren_phase"] is False
+    assert {"pose_warmup", "elastic_icp"} <= set(r["timings_s"]) and "tto" not in r["timings_s"]
+
+
+def test_the_timings_add_up_to_the_total_printed(registered_tto):
+    import re
+
+    out, text = registered_tto
+    total = float(re.search(r"\) in ([0-9.]+) s ->", text).group(1))
+    t = json.loads((out / "result.json").read_text())["timings_s"]
+    assert list(t)[:2] == ["start", "load"] and {"imports", "outputs"} <= set(t)
+    assert abs(sum(t.values()) - total) < 0.1 + 0.03 * total, (t, total)
+
+
+def test_confidence_is_the_results_and_the_seeds_has_its_own_name(registered_tto, registered):
+    for out in (registered_tto[0], registered[1]):
+        r = json.loads((out / "result.json").read_text())
+        c, s = r["confidence"], r["rigid_seed_confidence"]
+        assert c["dice"] == r["dice"] and c["chamfer_obs_to_surface_mm"] == r["chamfer_obs_to_surface_mm"]
+        assert c["low_confidence"] == r["low_confidence"] and isinstance(c["reasons"], list)
+        assert set(s) >= {"inlier_ratio", "rms_mm", "silhouette_dice", "low_confidence", "reasons"}
+
+
+def test_an_older_result_json_still_reads_its_seed_confidence():
+    from v2r.report import seed_confidence
+
+    old = {"confidence": {"inlier_ratio": 0.5, "rms_mm": 1.0, "silhouette_dice": 0.9, "low_confidence": False}}
+    assert seed_confidence(old)["inlier_ratio"] == 0.5
+    assert seed_confidence({**old, "rigid_seed_confidence": {"inlier_ratio": 0.7}})["inlier_ratio"] == 0.7
+
+
+def test_the_deformation_names_the_stage_whose_field_it_is(registered_tto, registered):
+    from v2r.pipeline import ELASTIC_ICP_SOURCE
+
+    assert json.loads((registered_tto[0] / "result.json").read_text())["deformation"]["source"] == ELASTIC_ICP_SOURCE
+    assert json.loads((registered[1] / "result.json").read_text())["deformation"]["source"] == "zero (rigid)"
+
+
+def test_loss_png_shades_the_pose_warm_up_and_plots_elastic_icp_as_its_own_segment(tmp_path, registered_tto):
+    from v2r.plot import ELASTIC_ICP_SERIES, loss_series
+    from v2r.report import plot_loss
+
+    warm = [{"iteration": i, "phase": "rigid", "total": 2.0 - 0.1 * i, "l3d": 1.0, "sil": 0.5} for i in range(5)]
+    rms = [2.0, 1.5, 1.4]
+    ls = loss_series(warm, rms)
+    assert list(ls.iterations) == list(range(8)) and ls.warmup == (-0.5, 4.5)  # the warm-up shaded alone
+    total, icp = ls.series[0], ls.series[-1]
+    assert icp.label == ELASTIC_ICP_SERIES and np.isnan(icp.y[:5]).all() and list(icp.y[5:]) == rms
+    assert np.isfinite(total.y[:5]).all() and np.isnan(total.y[5:]).all()  # two segments, side by side
+    drawn, _, png = plot_loss(tmp_path / "loss.png", warm, "t", rms)
+    assert ELASTIC_ICP_SERIES in drawn and "total" in drawn and len(png) > 1000
+    out, _ = registered_tto  # and the register run drew it
+    assert (out / "loss.png").stat().st_size > 1000

@@ -443,6 +443,7 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     notes: warnings of the run's own (an unusable patient cache), the case's too.
     """
     import dataclasses
+    import time
 
     from . import ahead
     from . import cache as patient_cache
@@ -460,16 +461,21 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
         if isinstance(loaded, Exception):
             raise loaded
         seconds, case, early = loaded
+        # before the case's load: the settings, the network's preflight, the output checks
+        setup = time.perf_counter() - t0 - seconds if lines is None else None
         progress("load", seconds)
         with early:  # a single case's seed child lives on to serve the outputs' ray casts
+            t = time.perf_counter()
             import_fit(settings)
             early.wait()  # before the free cores are counted: the child would be one
+            waited = time.perf_counter() - t
             beside = int(behind) + (after_seed() if after_seed is not None else 0)
             # what runs beside in our own children holds a core each: a pool wider than what is
             # left waits at every parallel op (README, Threads)
             fit_threads = max(threads - beside, 1) if threads else 0
             with torch_threads(fit_threads) as n_threads, on_device(device):
                 reg = run(case, settings, seed, progress, rigid=early.result, init=init)
+            reg = dataclasses.replace(reg, timings=_run_timings(reg.timings, setup, seconds, waited, early.forked))
             stored = patient_cache.not_stored(reg.extra.get("cache", {}).get("items", {}))
             if notes or stored:
                 reg = dataclasses.replace(reg, warnings=(*reg.warnings, *notes, *stored))
@@ -488,6 +494,18 @@ def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite
     # the child writes what a single case would; its statuses of the patient cache come back
     return ahead.start(_write_case, case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0,
                        StageProgress(quiet, []), False, scored, fork=True)
+
+
+def _run_timings(stages: dict, setup: float | None, load: float, waited: float, forked: bool) -> dict:
+    """result.json's ``timings_s``: the registration's stages with the run's own parts around
+    them, so that they add up to the total ``v2r register`` prints. setup: the start before
+    the load (None in a batch, whose cases share it); waited: the fit's imports and the wait for
+    the seed. A seed forked beside the imports ran inside that wait: only the part of it beyond
+    the seed's own seconds is counted, as ``imports``."""
+    imports = max(waited - stages.get("rigid_seed", 0.0), 0.0) if forked else waited
+    head = ({} if setup is None else {"start": max(setup, 0.0)}) | {"load": load}
+    rigid = {k: v for k, v in stages.items() if k == "rigid_seed"}
+    return {**head, **rigid, "imports": imports, **{k: v for k, v in stages.items() if k != "rigid_seed"}}
 
 
 class _Written(NamedTuple):

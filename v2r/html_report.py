@@ -246,14 +246,17 @@ def write_report(path: str | Path, case, registration, result: dict, overlays: l
     rng = np.random.default_rng(0)
     title = f"v2r registration — {Path(str(result['case'])).name} — pipeline {result['pipeline']}"
     conf = result["confidence"]
+    seed = result.get("rigid_seed_confidence") or conf  # a result.json written before the name
     low = result["low_confidence"]
     parts = [f"<h1>{html.escape(title)}</h1>",
              f"<p>mode <code>{html.escape(result['mode'])}</code>, seed {result['seed']}, "
              f"v2r {html.escape(str(result['versions'].get('v2r', '?')))}. All lengths in mm.</p>"]
     reasons = "; ".join(conf.get("reasons") or []) or "none"
     parts.append(f'<div class="{"bad" if low else "ok"}" id="confidence"><b>Confidence: '
-                 f'{"LOW" if low else "ok"}</b> — inliers {_fmt(conf.get("inlier_ratio"), 2)}, trimmed RMS '
-                 f'{_fmt(conf.get("rms_mm"))} mm, silhouette Dice {_fmt(conf.get("silhouette_dice"), 3)}; '
+                 f'{"LOW" if low else "ok"}</b> — Dice {_fmt(conf.get("dice"), 3)}, Chamfer obs→surface '
+                 f'{_fmt(conf.get("chamfer_obs_to_surface_mm"))} mm; rigid seed: inliers '
+                 f'{_fmt(seed.get("inlier_ratio"), 2)}, trimmed RMS {_fmt(seed.get("rms_mm"))} mm, '
+                 f'silhouette Dice {_fmt(seed.get("silhouette_dice"), 3)}; '
                  f"reasons: {html.escape(reasons)}</div>")
     parts.append("<h2>Warnings</h2>" + ("<ul>" + "".join(f"<li>{html.escape(w)}</li>" for w in result["warnings"])
                                          + "</ul>" if result["warnings"] else "<p>none</p>"))

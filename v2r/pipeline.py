@@ -86,7 +86,8 @@ class Registration:
     JSON-ready details. rigid_seed: the full rigid-seed result (candidates, counts).
     displacement_at: the mode's Δ anywhere, (N, 3) preop points mm -> (N, 3) Δ mm, so that
     ``transform(x + Δ(x))`` maps preop geometry (:class:`v2r.deformation.VolumeDeformation`);
-    None when there is no deformation (the rigid pipeline).
+    None when there is no deformation (the rigid pipeline). deformation_source: which stage's
+    field ``displacement_at`` is, in words (:attr:`Fit.source`).
     """
 
     mode: str
@@ -101,6 +102,7 @@ class Registration:
     rigid_seed: Optional[RigidSeed] = None
     seed_transform: Optional[Similarity] = None
     displacement_at: Optional[Callable] = None
+    deformation_source: str = ""
 
     @property
     def low_confidence(self) -> bool:
@@ -115,7 +117,11 @@ class Fit:
     (None = the seed's); extra: JSON-ready details; warnings: for the user. displacement_at:
     the deformation as a function (N, 3) preop points, mm -> (N, 3) Δ, mm, inside the volume
     too, with ``warped = transform.apply(vertices + Δ(vertices))``; None = no deformation.
-    doubts: reasons the result may be wrong (they make it low-confidence)."""
+    doubts: reasons the result may be wrong (they make it low-confidence). source: which
+    stage's field ``displacement_at`` is, in words (result.json ``deformation.source``), so
+    that the outputs need not guess it from the mode. stages: seconds of the fit's own stages
+    in the order they ran ({timings key: seconds}; empty: the fit is one stage, named like the
+    mode), so that result.json and the progress lines name what ran."""
 
     warped: np.ndarray
     transform: Optional[Similarity] = None
@@ -123,6 +129,13 @@ class Fit:
     warnings: tuple[str, ...] = ()
     displacement_at: Optional[Callable] = None
     doubts: tuple[str, ...] = ()
+    source: str = ""
+    stages: dict = field(default_factory=dict)
+
+
+# A fit's stage as a timings key -> as the progress lines and the summary name it.
+STAGE_LABELS = {"pose_warmup": "pose warm-up", "elastic_icp": "elastic ICP", "tto": "tto"}
+ELASTIC_ICP_SOURCE = "elastic ICP's node displacements (linear-elastic model, P1)"
 
 
 def _fit_rigid(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
@@ -135,19 +148,32 @@ def _fit_tto(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
     candidate poses by the data (:func:`choose_start`)."""
     from .tto.start import fit_from
 
+    t = time.perf_counter()
     start = choose_start(case, seed_result, settings.tto, seed, rigid=settings.rigid)
-    return _tto_from_start(case, settings, seed, start, fit_from(case, start, settings.tto, seed,
-                                                                  _tto_progress(progress)))
+    r = fit_from(case, start, settings.tto, seed, _tto_progress(progress, settings.tto))
+    return _tto_from_start(case, settings, seed, start, r, started=t)
 
 
-def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra: dict | None = None) -> Fit:
+def _tto_stage(s: TTOSettings) -> str:
+    """The timings key of the TTO's run: with ``iters = 0`` only its rigid pose warm-up runs."""
+    return "pose_warmup" if s.iters == 0 else "tto"
+
+
+def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra: dict | None = None,
+                    started: float | None = None) -> Fit:
     """The Fit of a TTO run ``r`` from ``start`` (:func:`choose_start`): its record under
     ``extra["tto"]["start"]``, elastic ICP after it with the prior centred on the start, the
-    start's doubts (the tto and amortized+tto modes alike)."""
-    fit = _tto_fit(r, extra)
+    start's doubts (the tto and amortized+tto modes alike). started: when the TTO's part
+    began (``time.perf_counter``), so that it and elastic ICP are timed apart."""
+    fit = _tto_fit(r, extra, settings.tto)
     fit.extra["tto"]["start"] = start.record
+    t = time.perf_counter()
     fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, start.pose, seed)
-    return dataclasses.replace(fit, doubts=fit.doubts + start.doubts, warnings=fit.warnings + start.doubts)
+    stages = {} if started is None else {_tto_stage(settings.tto): t - started}
+    if "elastic_icp" in fit.extra:
+        stages["elastic_icp"] = time.perf_counter() - t
+    return dataclasses.replace(fit, doubts=fit.doubts + start.doubts, warnings=fit.warnings + start.doubts,
+                               stages=stages)
 
 
 def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, start: Similarity, seed: int) -> Fit:
@@ -167,33 +193,44 @@ def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, st
                                    extra={**fit.extra, "elastic_icp": {"skipped": why}})
     notes = tuple(f"elastic model: {n}" for n in e.volume_model["notes"])
     return dataclasses.replace(fit, warped=e.warped, transform=e.transform, displacement_at=e.displacement_at,
-                               extra={**fit.extra, "elastic_icp": e.to_json()}, warnings=fit.warnings + notes)
+                               extra={**fit.extra, "elastic_icp": e.to_json()}, warnings=fit.warnings + notes,
+                               source=ELASTIC_ICP_SOURCE)
 
 
-def _tto_progress(progress):
-    """fit_tto's progress(iteration, total, loss) as a pipeline Progress bar."""
+def _tto_progress(progress, s: TTOSettings):
+    """fit_tto's progress(iteration, total, loss) as a pipeline Progress bar, named for what
+    runs (the pose warm-up alone when the SIREN phase is off)."""
+    label = STAGE_LABELS[_tto_stage(s)]
 
     def step(it, total, loss):
         if progress:
-            progress(f"tto {it}/{total}", loss, fraction=it / max(total, 1))
+            progress(f"{label} {it}/{total}", loss, fraction=it / max(total, 1))
     return step
 
 
-def _tto_fit(r, extra: dict | None = None) -> Fit:
-    """A :class:`v2r.tto.TTOResult` as a Fit: its details under ``extra["tto"]``."""
+def _tto_fit(r, extra: dict | None = None, s: TTOSettings | None = None) -> Fit:
+    """A :class:`v2r.tto.TTOResult` as a Fit: its details under ``extra["tto"]``
+    (``siren_phase``: whether the joint SIREN phase ran, ``iters > 0``)."""
     norms = np.linalg.norm(r.displacement, axis=1)
-    tto = {"iterations": r.iterations, "stopped": r.stopped, "diverged": r.diverged,
+    siren = s is None or s.iters > 0
+    tto = {"iterations": r.iterations, "siren_phase": siren, "stopped": r.stopped, "diverged": r.diverged,
            "splat_dice_per_view": r.splat_dice, "depth_corrections": r.depth_corrections,
            "max_displacement_mm": float(norms.max()), "mean_displacement_mm": float(norms.mean()),
            "seconds": r.seconds, "loss_curve": r.curve}
     warnings = (f"TTO {r.stopped}",) if r.diverged else ()
-    return Fit(r.warped, r.transform, {**(extra or {}), "tto": tto}, warnings, r.displacement_at)
+    source = f"the TTO's {(s or TTOSettings()).deformation} field" if siren else "none (the pose warm-up only)"
+    return Fit(r.warped, r.transform, {**(extra or {}), "tto": tto}, warnings, r.displacement_at, source=source)
 
 
 def _tto_line(t: dict) -> str:
-    """The TTO's summary (``extra["tto"]``) as ``v2r register`` prints it."""
-    return (f"TTO: {t['iterations']} iterations, {t['stopped']}; max |Δ| {t['max_displacement_mm']:.1f} mm; "
-            "depth scale per view " + " ".join(f"{d['scale']:.3f}" for d in t["depth_corrections"]))
+    """The TTO's summary (``extra["tto"]``) as ``v2r register`` prints it: the pose warm-up's
+    line when the SIREN phase did not run (its max |Δ| would be 0 by construction)."""
+    depth = "depth scale per view " + " ".join(f"{d['scale']:.3f}" for d in t["depth_corrections"])
+    if not t.get("siren_phase", True):
+        ranked = int((t.get("start") or {}).get("candidates_tried", 1))
+        return f"pose warm-up: {t['iterations']} iterations, {ranked} candidate{'s' if ranked != 1 else ''} ranked; {depth}"
+    return (f"TTO (SIREN phase): {t['iterations']} iterations, {t['stopped']}; max |Δ| "
+            f"{t['max_displacement_mm']:.1f} mm; {depth}")
 
 
 def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
@@ -201,7 +238,7 @@ def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
     from .peers import fit_cpd_field
 
     r = fit_cpd_field(case, seed_result.transform, settings.cpd, seed)
-    return Fit(r.warped, displacement_at=r.displacement_at)
+    return Fit(r.warped, displacement_at=r.displacement_at, source="CPD's displacement field (Gaussian kernel)")
 
 
 def _amortized_network(settings: PipelineSettings):
@@ -242,7 +279,7 @@ def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, pro
 
     fit = amortized_fit(case, _amortized_network(settings), seed_result)
     return Fit(fit.warped, extra={"amortized": _amortized_extra(settings, seed_result, fit.seconds)},
-               displacement_at=fit.displacement_at)
+               displacement_at=fit.displacement_at, source="the network's field")
 
 
 def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
@@ -251,11 +288,12 @@ def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result,
     network's Δ at that pose, then the TTO and elastic ICP from there."""
     from .amortized.register import refine_with_tto
 
+    t = time.perf_counter()
     start = choose_start(case, seed_result, settings.tto, seed, rigid=settings.rigid)
     r = refine_with_tto(case, _amortized_network(settings), seed_result, settings.tto, seed,
-                        _tto_progress(progress), pose=start.pose)
+                        _tto_progress(progress, settings.tto), pose=start.pose)
     return _tto_from_start(case, settings, seed, start, r,
-                           {"amortized": _amortized_extra(settings, seed_result, 0.0)})
+                           {"amortized": _amortized_extra(settings, seed_result, 0.0)}, started=t)
 
 
 def _prepare_rigid(vertices, faces, settings: PipelineSettings, seed: int) -> None:
@@ -432,9 +470,11 @@ def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init
     t = time.perf_counter()
     fit = mode.fit(case, settings, seed, rs, progress)
     if mode.deforms:
-        timings[settings.mode] = time.perf_counter() - t
+        stages = fit.stages or {settings.mode: time.perf_counter() - t}
+        timings.update(stages)
         if progress:
-            progress(settings.mode, timings[settings.mode])
+            for stage, seconds in stages.items():
+                progress(STAGE_LABELS.get(stage, stage), seconds)
 
     warnings = [*case.warnings, *fit.warnings]
     if rs.low_confidence:
@@ -451,8 +491,9 @@ def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init
     confidence = rs.confidence()
     if fit.doubts:
         confidence = {**confidence, "low_confidence": True, "reasons": confidence["reasons"] + list(fit.doubts)}
+    source = fit.source or ("zero (rigid)" if fit.displacement_at is None else f"the {settings.mode} fit's field")
     return Registration(settings.mode, settings.name, transform, rigid_vertices, np.asarray(fit.warped), timings,
-                        confidence, tuple(warnings), extra, rs, rs.transform, fit.displacement_at)
+                        confidence, tuple(warnings), extra, rs, rs.transform, fit.displacement_at, source)
 
 
 # ---------------------------------------------------------------- loading settings

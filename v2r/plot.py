@@ -55,12 +55,20 @@ class LossSeries(NamedTuple):
     warmup: tuple[float, float] | None
 
 
-def loss_series(curve: list[dict]) -> LossSeries:
+ELASTIC_ICP_SERIES = "elastic ICP: RMS (mm)"
+
+
+def loss_series(curve: list[dict], elastic_rms: Sequence[float] | None = None) -> LossSeries:
     """The terms of ``extra.tto.loss_curve`` worth drawing on a log axis: the total and every
     term, except a term that is zero throughout or never above 1e-9 of the total (a round-off
     floor, such as the topology term of an undeformed warm-up), and, of each term, the values
     below 1e-6 of its own peak (the exact zeros of the deformation terms during the warm-up,
-    round-off floors), which would otherwise stretch the axis down to ~1e-14."""
+    round-off floors), which would otherwise stretch the axis down to ~1e-14.
+
+    elastic_rms: elastic ICP's point-to-plane RMS before each of its steps
+    (``extra.elastic_icp.rms_mm``), drawn as its own series on the steps after the TTO's last
+    iteration: in the default pipeline it makes the whole deformation, and without it the
+    chart would show only the pose warm-up."""
     it = np.array([c["iteration"] for c in curve])
     series = [Series(np.array([c["total"] for c in curve], dtype=float), "total", 2, (0, 0, 0))]
     skip = {"iteration", "phase", "total", "max_displacement_mm"}
@@ -71,6 +79,12 @@ def loss_series(curve: list[dict]) -> LossSeries:
         if peak > 1e-9 * total_peak:
             series.append(Series(np.where(np.abs(vals) > 1e-6 * peak, vals, np.nan), key))
     warm = [c["iteration"] for c in curve if c.get("phase") == "rigid"]
+    if elastic_rms:
+        n = len(elastic_rms)
+        series = [s._replace(y=np.concatenate([s.y, np.full(n, np.nan)])) for s in series]
+        series.append(Series(np.concatenate([np.full(len(it), np.nan), np.asarray(elastic_rms, dtype=float)]),
+                             ELASTIC_ICP_SERIES, 2, (200, 0, 120)))
+        it = np.concatenate([it, it.max() + 1 + np.arange(n)])
     return LossSeries(it, series, (min(warm) - 0.5, max(warm) + 0.5) if warm else None)
 
 

@@ -106,7 +106,8 @@ def result_dict(case, registration, settings, seed: int, seed_metrics: SeedMetri
         **{k: metrics[k] for k in ("chamfer_obs_to_surface_mm", "l3d_obs_to_surface_mm2",
                                    "chamfer_sym_visible_mm", "chamfer_sym_visible_sq_sum_mm2")},
         "timings_s": dict(r.timings),
-        "confidence": r.confidence,
+        "confidence": final_confidence(r, metrics),
+        "rigid_seed_confidence": r.rigid_seed.confidence() if r.rigid_seed is not None else r.confidence,
         "low_confidence": r.low_confidence,
         "warnings": list(r.warnings),
         "versions": versions(),
@@ -122,6 +123,22 @@ def result_dict(case, registration, settings, seed: int, seed_metrics: SeedMetri
             evaluate(case, r.rigid_vertices, r.seed_transform or r.transform, reference)
         out["rigid_metrics"] = {k: v for k, v in rm.items() if not k.startswith("gt_dice")}
     return json_safe(out)
+
+
+def final_confidence(registration, metrics: dict) -> dict:
+    """result.json's ``confidence``: the final result's own figures (its mean Dice and
+    Chamfer obs -> surface, mm) and whether to doubt it, with every reason (the rigid seed's
+    and the fit's). The seed's numbers are ``rigid_seed_confidence``: a fit may move far
+    from the seed, so they do not describe the result."""
+    return {"dice": metrics["dice"], "chamfer_obs_to_surface_mm": metrics["chamfer_obs_to_surface_mm"],
+            "low_confidence": registration.low_confidence,
+            "reasons": list(registration.confidence.get("reasons", []))}
+
+
+def seed_confidence(result: dict) -> dict:
+    """The rigid seed's confidence figures of a result.json: ``rigid_seed_confidence``, or, in
+    a file written before it had that name, ``confidence``."""
+    return result.get("rigid_seed_confidence") or result.get("confidence") or {}
 
 
 def figures(case, warped: np.ndarray, transform, seed_metrics: SeedMetrics | None = None
@@ -161,7 +178,8 @@ OUTPUT_FILES = {
     "report.html": "self-contained page: 3-D view (world frame, mm; the registered liver by |Δ|, distance to data "
                    "or uncertainty), overlays, metrics, confidence, warnings, timings",
     "overlay_viewK.png": "view K's image with the registered mesh's ray-cast silhouette and the mask contour (pixels)",
-    "loss.png": "TTO modes: the loss terms per iteration",
+    "loss.png": "TTO modes: the loss terms per pose warm-up iteration (shaded) and the SIREN phase's when it ran, "
+                "then elastic ICP's RMS (mm) per step",
 }
 
 
@@ -240,10 +258,13 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
             (tmp / f"overlay_view{k}.png").write_bytes(png)
         curve = fit_summary(r.mode, r.extra).get("loss_curve")
         if curve:
-            plot_loss(tmp / "loss.png", curve, f"{case.path or case.name} - pipeline {r.pipeline}")
+            plot_loss(tmp / "loss.png", curve, f"{case.path or case.name} - pipeline {r.pipeline}",
+                      r.extra.get("elastic_icp", {}).get("rms_mm"))
         result["timings_s"]["outputs"] = time.perf_counter() - t
         result = json_safe(result)
         write_report(tmp / "report.html", case, r, result, overlays, norm, result["files"], plotlyjs, conf)
+        # again, report.html's own writing included, so that timings_s adds up to the total printed
+        result["timings_s"]["outputs"] = time.perf_counter() - t
         write_json(tmp / "result.json", result)
     if progress:
         progress("outputs", result["timings_s"]["outputs"])
@@ -275,7 +296,8 @@ def _volume_entries(result: dict, case, registration, volume, surface, record: d
         "convention": "x_world = s R (x + Δ(x)) + t with (s, R, t) = transform; Δ in the preop frame, mm, "
                       "given at the nodes of a tetrahedral mesh of the preop volume (whose nodes include every "
                       "preop vertex), P1 interpolated inside, the nearest surface point's outside",
-        "source": "zero (rigid)" if registration.displacement_at is None else f"the {registration.mode} fit's field",
+        "source": registration.deformation_source or ("zero (rigid)" if registration.displacement_at is None
+                                                      else f"the {registration.mode} fit's field"),
         "nodes": int(len(volume.nodes)), "tets": int(len(volume.tets)),
         "max_displacement_mm": float(np.linalg.norm(volume.displacement, axis=1).max()),
         "surface_gap_to_warped_mm": gap}
@@ -295,16 +317,18 @@ def _volume_entries(result: dict, case, registration, volume, surface, record: d
 
 # ---------------------------------------------------------------- plots
 
-def plot_loss(path: Path | None, curve: list[dict], title: str) -> tuple[list[str], float, bytes]:
-    """loss.png: the total loss and each term per iteration (log scale), the rigid warm-up
-    shaded; the terms and values drawn are :func:`v2r.plot.loss_series`'. path: where to write
-    it (None: not written). Returns the curves drawn, the bottom of the y axis and the PNG's
-    bytes."""
+def plot_loss(path: Path | None, curve: list[dict], title: str, elastic_rms: list | None = None
+              ) -> tuple[list[str], float, bytes]:
+    """loss.png: the total loss and each term per iteration (log scale), the pose warm-up
+    shaded, then elastic ICP's RMS per step (``elastic_rms``, mm) as its own segment; the
+    terms and values drawn are :func:`v2r.plot.loss_series`'. path: where to write it (None:
+    not written). Returns the curves drawn, the bottom of the y axis and the PNG's bytes."""
     from .plot import log_chart, loss_series
 
-    ls = loss_series(curve)
-    chart = log_chart(ls.iterations, ls.series, title, "iteration", "loss (unweighted terms; mm^2 for distances)",
-                      shade=ls.warmup, shade_label="rigid warm-up")
+    ls = loss_series(curve, elastic_rms)
+    x_label = "iteration, then elastic ICP step" if elastic_rms else "iteration"
+    chart = log_chart(ls.iterations, ls.series, title, x_label, "loss (unweighted terms; mm^2 for distances)",
+                      shade=ls.warmup, shade_label="pose warm-up")
     if path is not None:
         Path(path).write_bytes(chart.png)
     return chart.labels, chart.y_min, chart.png
@@ -405,7 +429,7 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
 
     dice = " ".join(num(d) for d in result["dice_per_view"])
 
-    c = result["confidence"]
+    c = seed_confidence(result)
     lines = [
         f"registered {result['case']} with pipeline {result['pipeline']} (mode {result['mode']}, "
         f"seed {result['seed']}) in {seconds:.1f} s -> {out_dir}",
@@ -413,7 +437,7 @@ def summary_lines(result: dict, out_dir: Path, seconds: float) -> list[str]:
         f"{axis[2]:.3f}), translation ({t[0]:.1f}, {t[1]:.1f}, {t[2]:.1f}) mm",
         f"  Dice per view {dice} (mean {num(result['dice'])}); Chamfer obs->surface "
         f"{mm(result['chamfer_obs_to_surface_mm'])}, symmetric visible {mm(result['chamfer_sym_visible_mm'])}",
-        f"  confidence: inliers {c['inlier_ratio']:.0%}, trimmed RMS {c['rms_mm']:.2f} mm, "
+        f"  rigid seed: inliers {c['inlier_ratio']:.0%}, trimmed RMS {c['rms_mm']:.2f} mm, "
         f"silhouette Dice {num(c['silhouette_dice'])}" + ("  [LOW CONFIDENCE]" if result["low_confidence"] else ""),
     ]
     mode = find_mode(result["mode"])

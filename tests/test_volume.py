@@ -171,3 +171,17 @@ def test_far_unreferenced_vertices_do_not_widen_what_synth_draws(defect_meshes):
     t = interior_targets(v, f, np.random.default_rng(0))
     used = v[np.unique(f)]
     assert t.shape == (64, 3) and (t >= used.min(0)).all() and (t <= used.max(0)).all()
+
+
+def test_far_unreferenced_vertices_do_not_size_the_networks_voxels(small_case):
+    """The amortized modes ended in "knn_graph needs more than k = 16 points, got 7" on a
+    preop with vertices 5 m away: its voxels were sized by their box. They are the surface's."""
+    from dataclasses import replace
+
+    from v2r.amortized.inputs import prepare_inputs
+
+    v, f = np.asarray(small_case.preop.vertices), np.asarray(small_case.preop.faces)
+    far = trimesh.Trimesh(np.concatenate([v, v[:100] + [5000.0, 0.0, 0.0]]), f, process=False)
+    clean, doubtful = prepare_inputs(small_case), prepare_inputs(replace(small_case, preop=far))
+    assert doubtful.voxel_mm == clean.voxel_mm and len(doubtful.model_points) == len(clean.model_points)
+    np.testing.assert_array_equal(doubtful.centre, clean.centre)

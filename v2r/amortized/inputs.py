@@ -159,7 +159,8 @@ def prepare_inputs(case, settings: InputSettings = InputSettings(), seed: int = 
     rng = np.random.default_rng(seed)
     verts = np.asarray(case.preop.vertices, dtype=np.float64)
     faces = np.asarray(case.preop.faces, dtype=np.int64)
-    centre, half, diag = preop_frame(verts)
+    # the surface's frame: far vertices on no face (a doubtful preop, warned of) would size the voxels
+    centre, half, diag = preop_frame(verts[np.unique(faces)])
     voxel = settings.voxel_fraction * diag
     p, pn = model_cloud(verts, faces, voxel, settings, rng)
     q, qn = observed_cloud(case.views, voxel, settings, rng)

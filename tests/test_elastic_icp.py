@@ -237,3 +237,67 @@ def test_a_denser_cloud_of_the_same_surface_weighs_the_same(fem_case):
     assert np.allclose(twice.warped, once.warped, atol=1e-6)
     uncapped = elastic_icp(doubled, fem_case.gt.transform, replace(s, data_points=4 * n))
     assert np.abs(uncapped.warped - once.warped).max() > 1e-3
+
+
+def test_the_depth_design_moves_a_point_as_its_depth_model_says():
+    """A camera-frame point (x, y, z) under θ = (scale, tilt_x, tilt_y, shift) lands where
+    z' = scale z + tilt_x x + tilt_y y + shift puts it on its own ray (issue 34's depth model)."""
+    from v2r.elastic_icp import depth_design
+
+    rng = np.random.default_rng(0)
+    q = np.column_stack([rng.uniform(-30, 30, (50, 2)), rng.uniform(60, 140, 50)])  # camera frame, mm
+    turn = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    ray, slope = q @ turn.T, q[:, :2] / q[:, 2:3]  # the world ray of each point, camera at the origin
+    theta = np.array([1.02, -0.015, 0.01, 2.5])
+    moved = (depth_design(ray, slope) @ theta)[:, None] * ray @ turn  # back in the camera frame
+    z = 1.02 * q[:, 2] - 0.015 * q[:, 0] + 0.01 * q[:, 1] + 2.5
+    np.testing.assert_allclose(moved[:, 2], z, rtol=1e-12)
+    np.testing.assert_allclose(moved[:, :2] / moved[:, 2:3], slope, rtol=1e-12)  # on its ray
+
+
+@pytest.mark.parametrize("bad", [{"depth_model": "free"}])
+def test_an_unknown_depth_model_is_refused(bad):
+    with pytest.raises(ValueError, match="depth_model"):
+        ElasticICPSettings(**bad)
+
+
+def test_a_solved_depth_takes_up_a_tilted_and_scaled_view_that_the_held_one_bends_to(fem_case):
+    """Exact clouds at the true pose with each view's depth tilted 3 % across the image and
+    scaled 2 %: held at no correction, the nodes bend the seen surface to follow the bias; with
+    the depth solved (its prior loose enough to let the data speak) the liver ends nearer the
+    truth and the recovered factors undo part of the bias (not all: a scale of a seen patch
+    trades against a push of it along the line of sight, which the elastic model allows)."""
+    gt = fem_case.gt
+    clean = clean_views(fem_case)
+    views = []
+    for v in clean.views:
+        q = np.asarray(v.points)
+        views.append(dataclasses.replace(v, points=q * (1.02 + 0.03 * q[:, :1] / q[:, 2:3])))
+    biased = dataclasses.replace(clean, views=tuple(views))
+    s = ElasticICPSettings(iters=6)
+    held = elastic_icp(biased, gt.transform, s)
+    solved = elastic_icp(biased, gt.transform, replace(s, depth_model="solve", depth_prior_weight=0.01,
+                                                        depth_tilt_sigma=0.05))
+    assert mean_tre(biased, solved.warped) < mean_tre(biased, held.warped) - 0.2, (
+        mean_tre(biased, held.warped), mean_tre(biased, solved.warped))
+    for d in solved.depth_corrections:
+        # z (1.02 + 0.03 x/z) · f = z: f ≈ 0.980 − 0.029 x/z; both move that way
+        assert d["scale"] < 0.998 and d["tilt_x"] < -0.01 and abs(d["tilt_y"]) < 0.01, d
+        assert d["shift_mm"] == 0.0  # σ = 0: held
+    assert held.depth_corrections[0] == {"scale": 1.0, "tilt_x": 0.0, "tilt_y": 0.0}
+
+
+def test_each_views_robust_scale_follows_its_own_spread_within_its_bounds():
+    """``robust_scale = "view"``: a tight view gets a tight kernel (its spread times the factor),
+    a loose one is capped at ``robust_mm``, and a view of identical residuals stays at the floor;
+    the spread is about the view's median, so a biased but tight view is still tight."""
+    from v2r.elastic_icp import view_scales
+
+    rng = np.random.default_rng(0)
+    e = np.concatenate([rng.normal(0.0, 0.5, 2000), rng.normal(0.0, 5.0, 2000), np.full(10, 0.2),
+                        rng.normal(4.0, 0.5, 2000)])
+    view = np.repeat([0, 1, 2, 3], [2000, 2000, 10, 2000])
+    s = ElasticICPSettings(robust_scale="view", robust_view_factor=2.5, robust_floor_mm=1.0, robust_mm=3.0)
+    got = view_scales(e, view, s)
+    assert got.shape == (4,)
+    assert abs(got[0] - 1.25) < 0.1 and got[1] == 3.0 and got[2] == 1.0 and abs(got[3] - 1.25) < 0.1, got

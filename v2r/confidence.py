@@ -78,9 +78,10 @@ def data_points(case, depth_corrections=None, surface: np.ndarray | None = None,
                 gate_mm: float = GATE_MM) -> np.ndarray:
     """(M, 3) world mm: every view's observed cloud as the fit used it.
 
-    depth_corrections: per view {scale, tilt_x, tilt_y} the fit applied to its depth (the
-    TTO's / elastic ICP's record; None: as given); a point at camera-frame q then lies at
-    ``(scale + tilt · (q_x, q_y) / q_z) q`` (elastic ICP's rule). surface: (V, 3) world mm,
+    depth_corrections: per view {scale, tilt_x, tilt_y[, shift_mm]} the fit applied to its
+    depth (the TTO's / elastic ICP's record; None: as given); a point at camera-frame q then
+    lies at ``(scale + tilt · (q_x, q_y) / q_z + shift_mm / q_z) q`` (elastic ICP's rule,
+    :func:`v2r.elastic_icp.depth_design`). surface: (V, 3) world mm,
     the registered vertices; points farther than ``gate_mm`` from every vertex are left out
     (None: all kept)."""
     from scipy.spatial import cKDTree
@@ -89,8 +90,10 @@ def data_points(case, depth_corrections=None, surface: np.ndarray | None = None,
     for i, v in enumerate(case.views):
         q = np.asarray(v.points, dtype=np.float64).reshape(-1, 3)
         d = (depth_corrections or ())[i] if i < len(depth_corrections or ()) else {}
-        f = d.get("scale", 1.0) + (q[:, :2] / np.where(q[:, 2:3] != 0, q[:, 2:3], 1.0)) @ np.array(
-            [d.get("tilt_x", 0.0), d.get("tilt_y", 0.0)])
+        z = np.where(q[:, 2:3] != 0, q[:, 2:3], 1.0)
+        f = d.get("scale", 1.0) + (q[:, :2] / z) @ np.array([d.get("tilt_x", 0.0), d.get("tilt_y", 0.0)])
+        if "shift_mm" in d:  # elastic ICP's solved depth (depth_model = "solve")
+            f = f + d["shift_mm"] / z[:, 0]
         w = v.camera.world_from_camera
         out.append((f[:, None] * q) @ w[:3, :3].T + w[:3, 3])
     pts = np.concatenate(out) if out else np.zeros((0, 3))

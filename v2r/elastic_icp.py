@@ -31,6 +31,7 @@ torch, so ``pipeline.py`` can hold its settings.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -42,6 +43,8 @@ from .transform import Similarity
 
 DEPTH_FROM = ("fit", "none")
 POSES = ("held", "prior")
+DEPTH_MODELS = ("held", "solve")
+ROBUST_SCALES = ("fixed", "view")
 
 
 @dataclass(frozen=True)
@@ -72,6 +75,20 @@ class ElasticICPSettings:
     and about it (a turn in the image, which the silhouettes and the seen outline show);
     pose_prior_mm, pose_prior_axial_mm: σ of the translation across and along it, mm (any
     σ = 0: that part is free).
+    depth_model: "held" (the depth corrections of ``depth_from`` stay) or "solve" (issue 34:
+    each view's low-order depth error, z' = (scale + tilt · (x, y)/z) z + shift, is solved
+    with the nodes and the pose in every Gauss-Newton step, under a prior centred on where
+    ``depth_from`` left it: the warm-up's scale, which the silhouettes and the metric preop's
+    size set, tilt as it left it, shift 0; :func:`depth_design`). The prior's weight
+    (``depth_prior_weight``, relative to the view's matched data weight) prices a change of
+    one σ (``depth_scale_sigma``, ``depth_tilt_sigma`` as fractions of the depth,
+    ``depth_shift_mm``) like a 1 mm point-to-plane residual on each of the view's points;
+    σ = 0: that part is held (unlike the pose prior: a free depth scale trades exactly
+    against a push along the line of sight).
+    robust_scale: "fixed" (every view's Geman-McClure scale is ``robust_mm``) or "view" (each
+    view's is ``robust_view_factor`` × its residuals' robust spread, 1.4826 × their median
+    absolute deviation, re-estimated every step and kept within [``robust_floor_mm``,
+    ``robust_mm``]: a patch far off a view that otherwise fits well is trusted less).
     """
 
     iters: int = 0
@@ -91,6 +108,14 @@ class ElasticICPSettings:
     pose_prior_roll_deg: float = 4.0
     pose_prior_mm: float = 3.0
     pose_prior_axial_mm: float = 0.0
+    depth_model: str = "held"
+    depth_prior_weight: float = 1.0
+    depth_scale_sigma: float = 0.02
+    depth_tilt_sigma: float = 0.02
+    depth_shift_mm: float = 0.0
+    robust_scale: str = "fixed"
+    robust_view_factor: float = 2.5
+    robust_floor_mm: float = 1.0
 
     RANGES = {
         "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
@@ -98,6 +123,8 @@ class ElasticICPSettings:
         "obs_points": "[1, inf)", "data_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
         "pose_prior_roll_deg": "[0, 180]",
         "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)",
+        "depth_prior_weight": "(0, inf)", "depth_scale_sigma": "[0, 1)", "depth_tilt_sigma": "[0, 1)",
+        "depth_shift_mm": "[0, inf)", "robust_view_factor": "(0, inf)", "robust_floor_mm": "(0, inf)",
     }
 
     def __post_init__(self):
@@ -105,6 +132,16 @@ class ElasticICPSettings:
             raise ValueError(f"depth_from {self.depth_from!r} is not one of {', '.join(DEPTH_FROM)}")
         if self.pose not in POSES:
             raise ValueError(f"pose {self.pose!r} is not one of {', '.join(POSES)}")
+        if self.depth_model not in DEPTH_MODELS:
+            raise ValueError(f"depth_model {self.depth_model!r} is not one of {', '.join(DEPTH_MODELS)}")
+        if self.robust_scale not in ROBUST_SCALES:
+            raise ValueError(f"robust_scale {self.robust_scale!r} is not one of {', '.join(ROBUST_SCALES)}")
+
+    def depth_sigmas(self) -> np.ndarray:
+        """(4,) σ of the solved depth parts (scale, tilt_x, tilt_y, shift mm); 0: held."""
+        if self.depth_model != "solve":
+            return np.zeros(4)
+        return np.array([self.depth_scale_sigma, self.depth_tilt_sigma, self.depth_tilt_sigma, self.depth_shift_mm])
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,31 +212,67 @@ def observed_rays(case, count: int, seed: int = 0,
     return out
 
 
-def correspondences(y: np.ndarray, normals: np.ndarray, rays, factors, max_distance_mm: float):
+def depth_design(ray: np.ndarray, slope: np.ndarray) -> np.ndarray:
+    """(M, 4) design rows g of a view's observed points for its depth factors θ = (scale,
+    tilt_x, tilt_y, shift mm): the point lies at ``centre + (g · θ) ray``, g = (1, x/z, y/z,
+    1/z) with z its given camera-frame depth, mm (so the shift moves it by θ₃ mm in depth).
+    ray: (M, 3) :func:`observed_rays`' rays, mm; slope: (M, 2) their image slopes."""
+    z = np.linalg.norm(ray, axis=1) / np.sqrt(1.0 + (slope ** 2).sum(1))
+    return np.column_stack([np.ones(len(ray)), slope, 1.0 / np.where(z > 0, z, 1.0)])
+
+
+def view_scales(e: np.ndarray, view: np.ndarray, s: ElasticICPSettings) -> np.ndarray:
+    """(F,) each view's Geman-McClure scale, mm, from its matched residuals e (m,) mm with
+    view indices (m,) (``robust_scale = "view"``): ``robust_view_factor`` × 1.4826 × the
+    median absolute deviation, within [``robust_floor_mm``, ``robust_mm``] (a view with no
+    point: ``robust_mm``)."""
+    out = np.full(int(view.max()) + 1 if len(view) else 0, s.robust_mm)
+    for v in range(len(out)):
+        r = e[view == v]
+        if len(r):
+            spread = 1.4826 * np.median(np.abs(r - np.median(r)))
+            out[v] = np.clip(s.robust_view_factor * spread, s.robust_floor_mm, s.robust_mm)
+    return out
+
+
+def correspondences(y: np.ndarray, normals: np.ndarray, rays, factors, max_distance_mm: float,
+                    detail: bool = False):
     """Nearest front-facing model point of every observed point.
 
     y: (N, 3) model points, world mm; normals: (N, 3) their outward normals, world.
     rays: :func:`observed_rays`; factors: (F, 3) the views' depth scale and tilts (the point
-    lies at ``centre + (scale + tilt · slopes) ray``). Returns (sample index (m,), observed
-    point (m, 3) world mm, its view's weight (m,)) over all views, for the points within
-    ``max_distance_mm``.
+    lies at ``centre + (scale + tilt · slopes) ray``), or (F, 4) with a depth shift in mm
+    too (:func:`depth_design`). Returns (sample index (m,), observed point (m, 3) world mm,
+    its view's weight (m,)) over all views, for the points within ``max_distance_mm``; with
+    ``detail`` also (view index (m,), ray (m, 3) mm, design row (m, 4)) for the depth's
+    Jacobian.
     """
     from scipy.spatial import cKDTree
 
-    idx, pts, wts = [], [], []
+    idx, pts, wts, extra = [], [], [], []
     for i, (ray, centre, slope, weight) in enumerate(rays):
         front = np.nonzero(((centre - y) * normals).sum(1) > 0)[0]
         if len(front) == 0 or len(ray) == 0:
             continue
-        q = centre + (factors[i, 0] + slope @ factors[i, 1:])[:, None] * ray
+        if factors.shape[1] == 3:
+            q = centre + (factors[i, 0] + slope @ factors[i, 1:])[:, None] * ray
+        else:
+            g = depth_design(ray, slope)
+            q = centre + (g @ factors[i])[:, None] * ray
         d, j = cKDTree(y[front]).query(q, workers=workers())
         keep = d <= max_distance_mm
         idx.append(front[j[keep]])
         pts.append(q[keep])
         wts.append(np.full(int(keep.sum()), weight))
+        if detail:
+            extra.append((np.full(int(keep.sum()), i), ray[keep], depth_design(ray[keep], slope[keep])))
     if not idx:
-        return np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
-    return np.concatenate(idx), np.concatenate(pts), np.concatenate(wts)
+        empty = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0)
+        return empty + (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4))) if detail else empty
+    out = np.concatenate(idx), np.concatenate(pts), np.concatenate(wts)
+    if detail:
+        out += tuple(np.concatenate([e[k] for e in extra]) for k in range(3))
+    return out
 
 
 def pose_prior_matrix(case, transform: Similarity, centre: np.ndarray, s: ElasticICPSettings) -> np.ndarray:
@@ -260,12 +333,19 @@ class DataTerm(NamedTuple):
     point-to-plane residual of each matched observed point, mm. hessian: (3n, 3n) sparse
     JᵀWJ and gradient: (3n,) JᵀWe, with W the points' IRLS weights times their views' shares
     and J = d residual / d u. matched: the matched points' total weight in points (their
-    views' shares summed)."""
+    views' shares summed). With the depth solved (``depth_model = "solve"``), for the views'
+    depth factors θ (4F,: :func:`depth_design` per view) and D = d residual / d θ: cross
+    (3n, 4F) JᵀWD, depth_hessian (4F, 4F) DᵀWD, depth_gradient (4F,) DᵀWe and view_matched
+    (F,) each view's matched weight; None otherwise."""
 
     residuals: np.ndarray
     hessian: object
     gradient: np.ndarray
     matched: float
+    cross: np.ndarray | None = None
+    depth_hessian: np.ndarray | None = None
+    depth_gradient: np.ndarray | None = None
+    view_matched: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -295,12 +375,17 @@ class _Problem:
         sr = pose.scale * pose.rotation
         normals_w = self.ns @ pose.rotation.T
         y = pose.apply(self.xs + np.asarray(self.link @ u))
-        j, q, share = correspondences(y, normals_w, self.rays, self.factors, s.max_distance_mm)
+        solve_depth = self.factors.shape[1] == 4
+        per_view = s.robust_scale == "view"
+        found = correspondences(y, normals_w, self.rays, self.factors, s.max_distance_mm,
+                                detail=solve_depth or per_view)
+        j, q, share = found[:3]
         if len(j) == 0:
             return None
         nj = normals_w[j]
         e = ((y[j] - q) * nj).sum(1)
-        w = share * s.data_stiffness * self.k0 / (1.0 + (e / s.robust_mm) ** 2) ** 2
+        w = share * s.data_stiffness * self.k0 / (1.0 + (e / (view_scales(e, found[3], s)[found[3]] if per_view
+                                                             else s.robust_mm)) ** 2) ** 2
         # d e / d u is the sample's row (its normal carried back to the preop frame, times its
         # link row), the same for every point matched to it: the points' weights are summed per
         # sample first, so the products below grow with the samples matched, not the points.
@@ -311,7 +396,25 @@ class _Problem:
         lj = self.link[rows]
         n = self.model.n_nodes
         jac = elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ lj for c in range(3)], format="csr"), n)
-        return DataTerm(e, (jac.T @ sp.diags(wsum) @ jac).tocsr(), jac.T @ wesum, float(share.sum()))
+        if not solve_depth:
+            return DataTerm(e, (jac.T @ sp.diags(wsum) @ jac).tocsr(), jac.T @ wesum, float(share.sum()))
+        view, ray, g = found[3:]
+        views = len(self.rays)
+        # d e / d θ_v = −(n · ray) g: the observed point moves along its ray
+        dth = -(nj * ray).sum(1)[:, None] * g
+        cols = 4 * view[:, None] + np.arange(4)
+        wd = w[:, None] * dth
+        per_sample = np.zeros((len(rows), 4 * views))
+        np.add.at(per_sample, (at[:, None], cols), wd)
+        dh = np.zeros((views, 4, 4))
+        np.add.at(dh, view, wd[:, :, None] * dth[:, None, :])
+        dg = np.zeros((views, 4))
+        np.add.at(dg, view, wd * e[:, None])
+        import scipy.linalg
+
+        return DataTerm(e, (jac.T @ sp.diags(wsum) @ jac).tocsr(), jac.T @ wesum, float(share.sum()),
+                        np.asarray(jac.T @ per_sample), scipy.linalg.block_diag(*dh), dg.reshape(-1),
+                        np.bincount(view, weights=share, minlength=views))
 
 
 def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Problem:
@@ -326,11 +429,14 @@ def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Prob
     ns /= np.linalg.norm(ns, axis=1, keepdims=True).clip(1e-12)
     rays = observed_rays(case, s.obs_points, seed, weigh_as=s.data_points)
     # per view: depth scale, tilt along x/z, tilt along y/z
-    factors = np.zeros((len(rays), 3))
+    # (and a shift, mm, when the stage solves the depth: a fourth column)
+    factors = np.zeros((len(rays), 4 if s.depth_model == "solve" else 3))
     factors[:, 0] = 1.0
     if s.depth_from == "fit":
         for i, d in enumerate(depth_corrections or ()):
-            factors[i] = (d.get("scale", 1.0), d.get("tilt_x", 0.0), d.get("tilt_y", 0.0))
+            factors[i, :3] = (d.get("scale", 1.0), d.get("tilt_x", 0.0), d.get("tilt_y", 0.0))
+            if factors.shape[1] == 4:
+                factors[i, 3] = d.get("shift_mm", 0.0)
     # the small ridge gives modes nothing observes their least-norm value (elastic.RIDGE)
     a_const, k0 = elastic.regularised_stiffness(model)
     return _Problem(model, xs, link, ns, rays, factors, k0, a_const, elastic.rigid_rows(model))
@@ -369,12 +475,17 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
 
             anchor = metric_pose(case, anchor)
         prior = pose_prior_matrix(case, anchor, centre, s)
+    def prior_scaled(lin):
+        return s.pose_prior_weight * s.data_stiffness * k0 * lin.matched * prior
+
+    solve_depth = pb.factors.shape[1] == 4
+    factors0 = factors = pb.factors
     pose = transform
     u = np.zeros((n, 3))
     rms = []
     it = 0
     for it in range(1, s.iters + 1):
-        lin = pb.linearise(pose, u, s)
+        lin = dataclasses.replace(pb, factors=factors).linearise(pose, u, s) if solve_depth else pb.linearise(pose, u, s)
         if lin is None:
             it -= 1
             break
@@ -382,13 +493,21 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         h = (a_const + lin.hessian).tocsr()
         grad = a_const @ u.reshape(-1) + lin.gradient
         solve = elastic.spd_solver(h, pb.rigid_rows)
-        if not free_pose:
+        if solve_depth:
+            du, dp, dth = _depth_step(lin, h, grad, solve, basis if free_pose else None,
+                                      prior_scaled(lin) if free_pose else None,
+                                      rigid_offset(anchor, pose, centre) if free_pose else None,
+                                      factors - factors0, s, k0)
+            factors = factors + dth
+            if free_pose:
+                pose = pose.compose(small_motion(dp, centre))
+        elif not free_pose:
             du = solve(-grad, np.zeros(6)).reshape(-1, 3)
             dp = np.zeros(6)
         else:
             # the step is d = du + B dp with G du = 0: du eliminated for each dp, then the
             # 6 x 6 system of dp with the prior on the pose's offset from the anchor
-            pw = s.pose_prior_weight * s.data_stiffness * k0 * lin.matched * prior
+            pw = prior_scaled(lin)
             hb = h @ basis
             z, zb = solve(-grad), solve(hb)
             m6 = basis.T @ hb - hb.T @ zb + pw
@@ -410,8 +529,8 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
                               lambda: elastic.surface_link(p, model.nodes, model.tets)[0])
         return np.asarray(link @ u)
 
-    factors = pb.factors
-    corrections = [{"scale": float(f[0]), "tilt_x": float(f[1]), "tilt_y": float(f[2])} for f in factors]
+    corrections = [{"scale": float(f[0]), "tilt_x": float(f[1]), "tilt_y": float(f[2]),
+                    **({"shift_mm": float(f[3])} if solve_depth else {})} for f in factors]
     c = x.mean(0)[None]
     turned = float(np.degrees(np.linalg.norm(rigid_offset(transform, pose, c[0])[3:])))
     shifted = float(np.linalg.norm(pose.apply(c) - transform.apply(c)))
@@ -419,6 +538,39 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
                     "notes": list(model.notes), "why_lattice": model.why or None}
     return ElasticICPResult(pose, u, disp, pose.apply(x + disp), corrections, rms, it,
                             time.perf_counter() - t0, displacement_at, turned, shifted, volume_model)
+
+
+def _depth_step(lin: DataTerm, h, grad: np.ndarray, solve, basis, pose_prior, pose_offset, depth_offset: np.ndarray,
+                s: ElasticICPSettings, k0: float):
+    """One Gauss-Newton step of the nodes, the pose (``basis`` (3n, 6) and its scaled prior
+    (6, 6) at ``pose_offset`` (6,) from the anchor; None: held) and the views' depth factors
+    (``depth_offset`` (F, 4) from where the stage started them) together. The node step is
+    eliminated for each small step ζ = (dp, dθ) as in the pose-only step, then the (6 + k)
+    system of ζ is solved, its depth part under the prior of ``depth_model = "solve"``.
+    Returns (du (n, 3) mm, dp (6,), dθ (F, 4))."""
+    sig = s.depth_sigmas()
+    views = len(lin.view_matched)
+    act = np.array([4 * v + k for v in range(views) for k in range(4) if sig[k] > 0], dtype=np.int64)
+    # a σ step costs as much as a 1 mm residual on each of the view's matched points
+    pd = np.array([s.depth_prior_weight * s.data_stiffness * k0 * lin.view_matched[i // 4] / sig[i % 4] ** 2
+                   for i in act])
+    c = lin.cross[:, act]
+    blocks = [c] if basis is None else [h @ basis, c]
+    x = np.hstack([np.asarray(b) for b in blocks])
+    z, zx = solve(-grad), solve(x)
+    small_h = lin.depth_hessian[np.ix_(act, act)] + np.diag(pd)
+    small_g = lin.depth_gradient[act] + pd * depth_offset.reshape(-1)[act]
+    if basis is not None:
+        bc = basis.T @ c
+        small_h = np.block([[basis.T @ x[:, :6] + pose_prior, bc], [bc.T, small_h]])
+        small_g = np.concatenate([basis.T @ grad + pose_prior @ pose_offset, small_g])
+    m = small_h - x.T @ zx
+    zeta = np.linalg.solve(m + 1e-12 * np.trace(m) * np.eye(len(m)), -small_g - x.T @ z)
+    du = (z - zx @ zeta).reshape(-1, 3)
+    dp = zeta[:6] if basis is not None else np.zeros(6)
+    dth = np.zeros(4 * views)
+    dth[act] = zeta[-len(act):] if len(act) else 0.0
+    return du, dp, dth.reshape(views, 4)
 
 
 class PoseInformation(NamedTuple):

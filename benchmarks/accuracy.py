@@ -9,7 +9,10 @@ pipeline's own rigid seed (with ``--bounds``).
 Prints, per pipeline: from the truth, the mean surface / target TRE as a ratio of the true
 pose's and the cases worse than it by more than 0.5 mm; from the seed, the same against the
 seed on the cases whose seed is sound (RRE < 10°), the gross seed failures repaired (final
-RRE < 10°) and, of those not repaired, how many are flagged low-confidence; and the mean TRE
+RRE < 10°) and, of those not repaired, how many are flagged low-confidence; the cases whose
+seen surface ends worse than the true pose fits it by more than 0.5 mm (``tre_seen_mean_mm``
+against the ``--init truth`` run's rigid row; from the seed on its sound cases), issue 34's
+"do no harm" check; and the mean TRE
 over all cases against the aim (halfway from the true pose's TRE to the normal-only
 information bound), and both from-seed means against the same bound with the pose fitted too
 (``bound_posefree_normal``, the floor for a fit that starts from no pose). Lengths in mm.
@@ -40,6 +43,13 @@ def target(r: dict):
     return r.get("target_tre_mean_mm")
 
 
+def _seen_worse(fit: dict, true_pose: dict) -> bool:
+    """The fit's seen surface is worse than the true rigid pose's by more than the tolerance
+    (False where either row lacks the seen TRE)."""
+    a, b = fit.get("tre_seen_mean_mm"), true_pose.get("tre_seen_mean_mm")
+    return a is not None and b is not None and a > b + TOLERANCE_MM
+
+
 def mean(xs) -> float:
     xs = [x for x in xs if x is not None and np.isfinite(x)]
     return float(np.mean(xs)) if xs else float("nan")
@@ -67,8 +77,9 @@ def report(truth_dir: Path, seed_dir: Path) -> str:
            f"aim (halfway) {aim:.2f} mm.", "",
            "| pipeline | from truth: TRE | / true pose | targets / true pose | worse > 0.5 mm | from seed (sound): TRE "
            "| / seed | targets / seed | worse > 0.5 mm | gross repaired | unrepaired flagged | all cases: TRE | "
-           "targets | vs aim | sound vs pose-free bound | all vs pose-free bound |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "targets | vs aim | sound vs pose-free bound | all vs pose-free bound | seen > true pose's + 0.5 mm: "
+           "from truth | from seed (sound) |",
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in pipelines:
         ft, fs = by(tr, p), by(sd, p)
         ct = [c for c in cases if c in ft]
@@ -84,11 +95,13 @@ def report(truth_dir: Path, seed_dir: Path) -> str:
         repaired = [c for c in gross if c in fs and fs[c]["rre_deg"] < GROSS_DEG]
         unrepaired = [c for c in gross if c in fs and c not in repaired]
         flagged = sum(bool(fs[c].get("low_confidence")) for c in unrepaired)
+        seen_t = sum(_seen_worse(ft[c], truth_pose[c]) for c in ct)
+        seen_s = sum(_seen_worse(fs[c], truth_pose[c]) for c in cs)
         ta = mean(fs[c]["tre_mean_mm"] for c in cases if c in fs)
         tga = mean(target(fs[c]) for c in cases if c in fs)
         out.append(f"| {p} | {tt:.2f} | {ratio_t:.3f} | {tgt_t:.3f} | {worse_t}/{len(ct)} | {ts:.2f} | {ratio_s:.3f} | "
                    f"{tgt_s:.3f} | {worse_s}/{len(cs)} | {len(repaired)}/{len(gross)} | {flagged}/{len(unrepaired)} | "
-                   f"{ta:.2f} | {tga:.2f} | {ta - aim:+.2f} | {ts - b_free_sound:+.2f} | {ta - b_free:+.2f} |")
+                   f"{ta:.2f} | {tga:.2f} | {ta - aim:+.2f} | {ts - b_free_sound:+.2f} | {ta - b_free:+.2f} | {seen_t}/{len(ct)} | {seen_s}/{len(cs)} |")
     return "\n".join(out) + "\n"
 
 

@@ -301,3 +301,19 @@ def test_each_views_robust_scale_follows_its_own_spread_within_its_bounds():
     got = view_scales(e, view, s)
     assert got.shape == (4,)
     assert abs(got[0] - 1.25) < 0.1 and got[1] == 3.0 and got[2] == 1.0 and abs(got[3] - 1.25) < 0.1, got
+
+
+def test_a_depth_held_by_a_stiff_prior_gives_the_held_depths_fit_with_a_moving_pose(fem_case):
+    """The joint step of nodes, pose and depth (``_depth_step``) reduces to the pose-only step
+    when the depth prior holds it: the same warped liver and pose within a few hundredths of a mm,
+    from a turned start so that the pose has to move."""
+    from v2r.transform import Similarity, rotation_from_axis_angle
+
+    gt = fem_case.gt
+    turned = gt.transform.compose(Similarity(1.0, rotation_from_axis_angle(np.radians([2.0, 0.0, 1.0])), np.zeros(3)))
+    s = ElasticICPSettings(iters=4, pose="prior")
+    held = elastic_icp(fem_case, turned, s)
+    solved = elastic_icp(fem_case, turned, replace(s, depth_model="solve", depth_prior_weight=1e9))
+    assert np.abs(solved.warped - held.warped).max() < 0.05
+    assert abs(solved.moved_deg - held.moved_deg) < 0.01 and held.moved_deg > 0.1
+    assert max(abs(d["scale"] - 1.0) + abs(d["tilt_x"]) for d in solved.depth_corrections) < 1e-6

@@ -565,7 +565,10 @@ def _depth_step(lin: DataTerm, h, grad: np.ndarray, solve, basis, pose_prior, po
         small_h = np.block([[basis.T @ x[:, :6] + pose_prior, bc], [bc.T, small_h]])
         small_g = np.concatenate([basis.T @ grad + pose_prior @ pose_offset, small_g])
     m = small_h - x.T @ zx
-    zeta = np.linalg.solve(m + 1e-12 * np.trace(m) * np.eye(len(m)), -small_g - x.T @ z)
+    # the ridge scaled per unknown: the depth's and the pose's diagonals differ by orders of
+    # magnitude (a stiff depth prior's trace would damp the pose step)
+    d = np.abs(np.diag(m))
+    zeta = np.linalg.solve(m + 1e-12 * np.diag(np.where(d > 0, d, 1.0)), -small_g - x.T @ z)
     du = (z - zx @ zeta).reshape(-1, 3)
     dp = zeta[:6] if basis is not None else np.zeros(6)
     dth = np.zeros(4 * views)

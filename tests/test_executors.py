@@ -50,6 +50,29 @@ def test_ray_rows_equal_the_local_pool_rows(two_cases, local_ray):
     assert [r["case"] for r in shipped] == ["a", "b"]
 
 
+@pytest.mark.slow  # a local Ray instance
+def test_a_task_asking_for_more_cpus_than_a_node_has_still_runs(local_ray):
+    """--threads 0 on an idle machine asks each task for its cores; a local instance of
+    --workers 1 has one: Ray would wait for ever on the task. It asks for what a node has."""
+    import signal
+
+    from v2r.executors import _largest_node_cpus, run_jobs
+
+    assert _largest_node_cpus(local_ray) == 2
+
+    def stuck(*_):
+        raise TimeoutError("the task was never scheduled")
+
+    previous = signal.signal(signal.SIGALRM, stuck)
+    signal.alarm(120)
+    try:
+        # a builtin: the workers import nothing of the tests
+        assert run_jobs(abs, [-1, -2, 3], ExecutorSettings("ray", workers=2), cpus=64) == [1, 2, 3]
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+
+
 @pytest.mark.slow  # a local Ray instance: ~5 s to start, ~25 s in all
 def test_compare_on_ray_gives_the_local_rows(two_cases, local_ray, tmp_path):
     from v2r.compare import CompareSettings, compare

@@ -214,6 +214,9 @@ def run_jobs(fn: Callable, jobs: Sequence, settings: ExecutorSettings, cpus: int
             msg = " ".join(str(e).split())[:200] or type(e).__name__
             raise InputError(None, f"--executor ray: could not start or join Ray ({msg})") from None
     try:
+        # a task asking for more CPUs than any node has is never scheduled: Ray waits for ever
+        # (--threads 0 on an idle machine asks for its cores, a local instance has --workers)
+        cpus = max(1, min(cpus, _largest_node_cpus(ray)))
         task = ray.remote(num_cpus=cpus, max_calls=1 if fresh_process else 0)(_run_task)
         refs = []
         for job in jobs:
@@ -233,6 +236,15 @@ def run_jobs(fn: Callable, jobs: Sequence, settings: ExecutorSettings, cpus: int
     finally:
         if started:
             ray.shutdown()
+
+
+def _largest_node_cpus(ray) -> int:
+    """The CPUs of the cluster's largest live node (its total where nodes are not listed)."""
+    try:
+        sizes = [n.get("Resources", {}).get("CPU", 0) for n in ray.nodes() if n.get("Alive", True)]
+    except Exception:  # noqa: BLE001 - an older or remote API: the cluster's total instead
+        sizes = []
+    return int(max(sizes, default=ray.cluster_resources().get("CPU", 1)))
 
 
 def _run_task(fn: Callable, job, shipped: dict | None):

@@ -183,6 +183,9 @@ def test_register_keeps_what_warp_added_to_its_result_folder(tmp_path):
 
 _SIGNAL_DURING_IMPORT = (
     "import importlib.abc, os, signal, sys\n"
+    # one core: the seed runs here, not in a forked child, whatever the machine's load, so the
+    # import the signal interrupts is this process's own (a child's would take it alone)
+    "os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})\n"
     "name, sig = sys.argv[1], getattr(signal, sys.argv[2])\n"
     "class Hook(importlib.abc.MetaPathFinder):\n"
     "    def find_spec(self, n, path, target=None):\n"

@@ -166,20 +166,9 @@ class Ahead:
 
     def _crash_signal(self) -> str | None:
         """The name of the signal that ended the child when it crashed (SIGSEGV, SIGABRT, SIGBUS,
-        SIGILL, SIGFPE), else None (it is still running, exited, or was killed); reaps it."""
-        try:
-            _, status = os.waitpid(self.pid, 0)
-        except ChildProcessError:
-            return None
-        self.pid = None
-        for f in (self.requests, self.replies):
-            if f is not None:
-                try:
-                    f.close()
-                except OSError:
-                    pass
-        self.requests = self.replies = None
-        if os.WIFSIGNALED(status) and os.WTERMSIG(status) in _CRASHES:
+        SIGILL, SIGFPE), else None (it exited, or was killed from outside); reaps it."""
+        status = self._end(kill=False)
+        if status is not None and os.WIFSIGNALED(status) and os.WTERMSIG(status) in _CRASHES:
             return signal.Signals(os.WTERMSIG(status)).name
         return None
 
@@ -191,9 +180,11 @@ class Ahead:
         """Kill the child, if any, and reap it."""
         self._end(kill=True)
 
-    def _end(self, kill: bool) -> None:
+    def _end(self, kill: bool) -> int | None:
+        """Kill (``kill``) or let the child go, close its pipes and reap it: its wait status, or
+        None when there was none to reap."""
         if self.pid is None:
-            return
+            return None
         if kill:
             try:
                 os.kill(self.pid, signal.SIGKILL)
@@ -207,10 +198,11 @@ class Ahead:
                     pass
         self.requests = self.replies = None
         try:
-            os.waitpid(self.pid, 0)
+            _, status = os.waitpid(self.pid, 0)
         except ChildProcessError:  # reaped already
-            pass
+            status = None
         self.pid = None
+        return status
 
     def __enter__(self) -> "Ahead":
         return self

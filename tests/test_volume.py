@@ -82,7 +82,7 @@ def test_segmented_livers_get_both_volume_meshes(name):
     # rigid motions cost no energy; the body is one piece (no free-floating part)
     u = np.cross([0.0, 0.0, 0.01], coarse.nodes).ravel()
     assert abs(u @ (k @ u)) < 1e-8 * abs(k).max()
-    assert volume._largest_body(coarse.tets, np.ones(len(coarse.tets)), len(coarse.nodes))[1] == ()
+    assert volume._largest_body(coarse.tets, np.ones(len(coarse.tets)))[1] == ()
     exact = volume.exact_mesh(v, f)
     assert np.array_equal(exact.nodes[: len(v)], v) and len(exact.tets) > len(v)
 

@@ -214,7 +214,7 @@ def _checked(nodes: np.ndarray, tets: np.ndarray, keep_first: int = 0):
         raise VolumeError("TetGen's tetrahedra have no volume")
     if keep_first:  # the outputs' mesh only interpolates Δ: a separate body does no harm there
         return (nodes, tets[good]), ()
-    tets, notes = _largest_body(tets[good], vol[good], len(nodes))
+    tets, notes = _largest_body(tets[good], vol[good])
     used = np.unique(tets)
     renum = -np.ones(len(nodes), np.int64)
     renum[used] = np.arange(len(used))
@@ -230,7 +230,7 @@ def _oriented(nodes: np.ndarray, tets: np.ndarray):
     return tets, np.abs(det) / 6.0
 
 
-def _largest_body(tets: np.ndarray, vol: np.ndarray, n_nodes: int):
+def _largest_body(tets: np.ndarray, vol: np.ndarray):
     """The tets of the largest body joined through shared faces, and a note on what went."""
     import scipy.sparse as sp
     from scipy.sparse.csgraph import connected_components
@@ -272,7 +272,10 @@ def lattice_mesh(vertices: np.ndarray, faces: np.ndarray, spacing: float | None 
             if abs(n / n_nodes - 1) < 0.15:
                 break
             spacing *= (n / n_nodes) ** (1 / 3)
-    cells, origin, notes = _occupied_cells(v, f, spacing)
+        else:  # the last correction is not built yet
+            cells, origin, notes = _occupied_cells(v, f, spacing)
+    else:
+        cells, origin, notes = _occupied_cells(v, f, spacing)
     nodes, tets = _kuhn_tets(cells, origin, spacing)
     return nodes, tets, notes
 

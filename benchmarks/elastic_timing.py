@@ -32,7 +32,8 @@ def main():
         m = lv.load()
         v, f = m.vertices, m.faces
         s = elastic.ElasticSettings()
-        t_tet, (nodes, tets) = _median_time(lambda: elastic.tetrahedralize(v, f, s), a.runs)
+        t_tet, mesh = _median_time(lambda: elastic.tetrahedralize(v, f, s), a.runs)
+        nodes, tets = mesh.nodes, mesh.tets  # a v2r.volume.VolumeMesh
         t_asm, (k, _) = _median_time(lambda: elastic.assemble_stiffness(nodes, tets, s.young_kpa, s.poisson), a.runs)
         t_link, _ = _median_time(lambda: elastic.surface_link(v, nodes, tets), a.runs)
 

@@ -241,10 +241,32 @@ def fetch(kind: Kind, key_parts: tuple, build: Callable[[], Any]) -> Any:
     return _keep(mem_key, item)
 
 
+def key_of(kind: Kind, key_parts: tuple) -> str:
+    """The key :func:`fetch` files an item of ``kind`` for ``key_parts`` under."""
+    return content_key(FORMAT, kind.name, kind.version, *key_parts)
+
+
+def entry_path(kind: Kind, key_parts: tuple) -> Path | None:
+    """Where the active cache keeps that item (None: memory only); an item's own run files
+    may live beside it (the patient network's training folder)."""
+    c = _ACTIVE.get()
+    return None if c is None else c.path(kind, key_of(kind, key_parts))
+
+
+def put(kind: Kind, key_parts: tuple, item: Any) -> str | None:
+    """Store ``item`` under ``key_parts``, replacing what was there (an index that names the
+    latest of several items), in memory and in the active cache; returns why the disk could
+    not take it, or None."""
+    key = key_of(kind, key_parts)
+    _keep((kind.name, key), item)
+    c = _ACTIVE.get()
+    return None if c is None else c.write(kind, key, kind.encode(item))
+
+
 def held(kind: Kind, key_parts: tuple) -> bool:
     """Whether :func:`fetch` would find the item without building it: in memory, or as an
     entry of the active cache (not yet checked: a bad entry is still rebuilt by fetch)."""
-    key = content_key(FORMAT, kind.name, kind.version, *key_parts)
+    key = key_of(kind, key_parts)
     cache = _ACTIVE.get()
     return (kind.name, key) in _MEMORY or (cache is not None and cache.path(kind, key).is_file())
 

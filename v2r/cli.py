@@ -575,9 +575,23 @@ def prepare(
     out: Optional[Path] = typer.Option(None, hidden=True, help="deprecated: --cache"),
     pipeline: Optional[str] = typer.Option(None, help="the pipeline that will register against it (default tto)"),
     seed: int = typer.Option(0, callback=in_range(SEED_RANGE),
-                             help="the seed the registrations will use (the samples depend on it)"),
+                             help="the seed the registrations will use (the samples depend on it); with "
+                                  "--train-network also the training's"),
+    train_network: bool = typer.Option(False, "--train-network",
+                                       help="also train this patient's network for --mode amortized / "
+                                            "amortized+tto on simulations of this liver (CPU; resumable)"),
+    minutes: float = typer.Option(30.0, callback=in_range("(0, 1440]"),
+                                  help="--train-network: the training's budget, as a count of simulated cases "
+                                       "and steps for about this long on 2 cores (the same seed gives the same "
+                                       "network); a run that overruns it by half stops, keeping its best"),
+    steps: Optional[int] = typer.Option(None, callback=in_range("[0, 10000000]"),
+                                        help="--train-network: this many steps instead of --minutes' count"),
+    workers: int = typer.Option(2, callback=in_range("[1, 64]"),
+                                help="--train-network: processes simulating cases side by side"),
+    quiet: bool = typer.Option(False, help="no progress lines"),
 ):
-    """Prepare a patient once: everything that depends only on the preop mesh, into the cache."""
+    """Prepare a patient once: everything that depends only on the preop mesh, into the cache
+    (with --train-network, this liver's own network too)."""
     import time
 
     import numpy as np
@@ -605,6 +619,44 @@ def prepare(
                f"-> {store.root}")
     for name, status in items.items():
         typer.echo(f"  {name}: {status}")
+    if train_network:
+        _train_patient_network(mesh, store, minutes, steps, workers, seed, quiet)
+
+
+def _train_patient_network(mesh, store, minutes: float, steps: int | None, workers: int, seed: int,
+                           quiet: bool) -> None:
+    """``v2r prepare --train-network``: train (or find, or resume) the patient network, then
+    say where it and its validation curve are."""
+    import dataclasses
+    import time
+
+    import numpy as np
+
+    from . import cache as patient_cache
+    from .amortized.patient_store import train_into_cache
+    from .amortized.patient_training import PatientTrainSettings, budget_for_minutes
+
+    s = budget_for_minutes(minutes, PatientTrainSettings(seed=seed))
+    if steps is not None:
+        s = dataclasses.replace(s, steps=steps)
+    bars = _StageBars(quiet)
+    t = time.perf_counter()
+    with patient_cache.use(store):
+        try:
+            r = train_into_cache(np.asarray(mesh.vertices), np.asarray(mesh.faces), s, workers,
+                                 deadline_s=1.5 * 60.0 * minutes if steps is None else None, progress=bars)
+        finally:
+            bars.close()
+    m = r.network.meta
+    typer.echo(f"patient network ({r.status}): {m['steps_done']} steps on {s.cases} simulated cases in "
+               f"{time.perf_counter() - t:.1f} s; validation on {s.val_cases} fresh cases of this liver: "
+               f"mean vertex error {m['best_val_mm']:.2f} mm (step {m['best_step']}; "
+               f"{m['seed_val_mm']:.2f} mm at the seed)")
+    if m["stopped_by_clock"]:
+        typer.echo(f"warning: the clock stopped the training at step {m['steps_done']} of {s.steps}; the "
+                   f"network is its best so far and another run may differ", err=True)
+    if r.folder is not None:
+        typer.echo(f"  validation curve: {r.folder / 'curve.png'} ({r.folder / 'curve.csv'})")
 
 
 @app.command()

@@ -16,6 +16,8 @@ per method and metric some case has), ``time_vs_accuracy.png``, every run's
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 import resource
 import time
@@ -80,10 +82,36 @@ def _settings(method: str, checkpoint: str):
     return with_overrides(load_pipeline(pipeline_for_mode(method)), checkpoint=checkpoint)
 
 
+PATIENT_LABEL = " (patient network)"
+
+
+def patient_network_held(case_dir: str | Path) -> bool:
+    """Whether the default patient cache holds a patient network for this case's preop."""
+    from . import cache
+    from .amortized.patient_store import INDEX, _preop_parts
+    from .case import load_case
+
+    store, _ = cache.open_store()
+    if store is None:
+        return False
+    preop = load_case(case_dir).preop
+    with cache.use(store):
+        return cache.held(INDEX, _preop_parts(preop.vertices, preop.faces))
+
+
 def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", threads: int = 1,
-            reports_dir: str = "") -> dict:
+            reports_dir: str = "", network: str = "") -> dict:
     """Register one case with one method; its row of the comparison (JSON-ready). With
-    ``reports_dir`` the run's outputs are written there too (after the clock stops)."""
+    ``reports_dir`` the run's outputs are written there too (after the clock stops).
+    network: the amortized modes' ``[amortized] network`` ("" the pipeline's; ``patient``
+    reads the default patient cache, and the row's method says so)."""
+    if network:
+        from . import cache
+
+        store, _ = cache.open_store()
+        with cache.use(store):
+            return run_one(case_dir, method + (PATIENT_LABEL if network == "patient" else ""), seed, checkpoint,
+                           threads, reports_dir)
     import torch
 
     from .case import load_case
@@ -94,7 +122,11 @@ def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", thr
     from .metrics import tre
     from .pipeline import preflight, register
 
-    settings = _settings(method, checkpoint)
+    settings = _settings(method.removesuffix(PATIENT_LABEL), checkpoint)
+    if method.endswith(PATIENT_LABEL):
+        settings = dataclasses.replace(settings, amortized=dataclasses.replace(settings.amortized, network="patient"))
+    elif "amortized" in get_mode(method).sections:
+        settings = dataclasses.replace(settings, amortized=dataclasses.replace(settings.amortized, network="shipped"))
     preflight(settings)  # what a mode loads beyond the case (the network) once per deployment, not per case
     rss0 = _rss_mb()
     t = time.perf_counter()
@@ -145,19 +177,21 @@ class CompareJob:
     checkpoint: str = ""
     threads: int = 1
     reports_dir: str = ""
+    network: str = ""
 
 
 def _run_job(job: CompareJob) -> dict:
     """:func:`run_one`, or its failure as a row: one case does not stop the comparison."""
     t = time.perf_counter()
     try:
-        return run_one(job.case_dir, job.method, job.seed, job.checkpoint, job.threads, job.reports_dir)
+        return run_one(job.case_dir, job.method, job.seed, job.checkpoint, job.threads, job.reports_dir, job.network)
     except Exception as e:  # noqa: BLE001 - the row says what went wrong; the other runs go on
         return _failed(job, e, time.perf_counter() - t)
 
 
 def _failed(job: CompareJob, e: BaseException, seconds: float = 0.0) -> dict:
-    return failed_row({"case": Path(job.case_dir).name, "method": job.method}, e, seconds)
+    label = job.method + (PATIENT_LABEL if job.network == "patient" else "")
+    return failed_row({"case": Path(job.case_dir).name, "method": label}, e, seconds)
 
 
 # What a compare folder holds: replaced by the next compare only when it holds nothing else.
@@ -207,6 +241,12 @@ def _compare(cases_dir, cases, out_dir: Path, settings: CompareSettings, progres
 
     jobs = [CompareJob(str(c), m, settings.seed, settings.checkpoint, settings.threads, str(staging))
             for c in cases for m in settings.methods]
+    # both networks where the patient cache holds a patient network for a case's preop
+    amortized = [m for m in settings.methods if "amortized" in get_mode(m).sections]
+    held = {str(c) for c in cases if amortized and patient_network_held(c)}
+    jobs += [CompareJob(str(c), m, settings.seed, settings.checkpoint, settings.threads, str(staging), "patient")
+             for c in cases if str(c) in held for m in amortized]
+    labels = tuple(settings.methods) + tuple(m + PATIENT_LABEL for m in amortized if held)
     rows = []
     if executor is not None and executor.kind == "ray":
         from .executors import run_jobs
@@ -230,9 +270,7 @@ def _compare(cases_dir, cases, out_dir: Path, settings: CompareSettings, progres
             rows.append(_run_job(job))
             if progress:
                 progress(k + 1, len(jobs), rows[-1])
-    summary = summarise(rows, settings.methods)
-    import dataclasses
-
+    summary = summarise(rows, labels)
     result = {"format": "v2r-compare/1", "cases_dir": str(cases_dir), "settings": settings.__dict__,
               "executor": dataclasses.asdict(executor) if executor is not None else {"kind": "local"},
               "isolated": settings.isolate, "rows": rows, "summary": summary}
@@ -240,8 +278,8 @@ def _compare(cases_dir, cases, out_dir: Path, settings: CompareSettings, progres
         write_json(tmp / "results.json", json_safe(result))
         write_csv(rows, tmp / "results.csv")
         (tmp / "table.md").write_text(markdown_table(summary, rows, settings))
-        plot_boxes(rows, settings.methods, tmp / "boxplots.png")
-        plot_time_accuracy(rows, settings.methods, tmp / "time_vs_accuracy.png")
+        plot_boxes(rows, labels, tmp / "boxplots.png")
+        plot_time_accuracy(rows, labels, tmp / "time_vs_accuracy.png")
         move_runs(staging, tmp)
         write_compare_index(tmp / "index.html", rows, settings)
     return result

@@ -443,7 +443,7 @@ def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Prob
 
 
 def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth_corrections=None,
-                seed: int = 0, anchor: Similarity | None = None) -> ElasticICPResult:
+                seed: int = 0, anchor: Similarity | None = None, start: np.ndarray | None = None) -> ElasticICPResult:
     """Fit the elastic model's node displacements to ``case``'s clouds at the pose ``transform``.
 
     transform: preop -> world similarity (the fit's pose). depth_corrections: per view
@@ -454,6 +454,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     the part the views see kept in place, :func:`v2r.rigid.seed.metric_pose`): each step solves for the rigid-free node displacements and a small rigid
     motion together (:func:`pose_prior_matrix`, weighted by ``pose_prior_weight`` times the
     matched points' total data weight).
+    start: (n, 3) node displacements to start from, mm (the patient network's; None: zero).
     Deterministic: no randomness beyond ``seed``'s subsampling.
     """
 
@@ -481,7 +482,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     solve_depth = pb.factors.shape[1] == 4
     factors0 = factors = pb.factors
     pose = transform
-    u = np.zeros((n, 3))
+    u = np.zeros((n, 3)) if start is None or len(start) != n else np.array(start, dtype=np.float64)
     rms = []
     it = 0
     for it in range(1, s.iters + 1):

@@ -134,7 +134,7 @@ class Fit:
 
 
 # A fit's stage as a timings key -> as the progress lines and the summary name it.
-STAGE_LABELS = {"pose_warmup": "pose warm-up", "elastic_icp": "elastic ICP", "tto": "tto"}
+STAGE_LABELS = {"pose_warmup": "pose warm-up", "elastic_icp": "elastic ICP", "tto": "tto", "patient_network": "patient network"}
 ELASTIC_ICP_SOURCE = "elastic ICP's node displacements (linear-elastic model, P1)"
 
 
@@ -256,16 +256,59 @@ def _amortized_seed(ranking: str) -> Callable:
     def seed_amortized(case, settings: PipelineSettings, seed: int) -> RigidSeed:
         from .amortized.register import network_seed
 
+        if _patient_network(case, settings) is not None:  # its own candidates are ranked by its fit
+            return rigid_seed(case, settings.rigid, seed)
         return network_seed(case, _amortized_network(settings), settings.amortized, settings.rigid, seed,
                             getattr(settings, ranking))
     return seed_amortized
+
+
+# The shipped network crosses livers: on a liver it never saw it adds little to its pose (issue 33).
+NOT_TRAINED = ("the amortized network was not trained for this liver: the patient cache holds no patient "
+               "network for this preop (`v2r prepare PREOP --train-network` trains one); the shipped "
+               "network was used")
+PATIENT_SOURCE = "the patient network's elastic modes (linear-elastic model, P1)"
+
+
+def _patient_network(case, settings: PipelineSettings):
+    """The patient network the cache holds for this case's preop ([amortized] network
+    ``auto`` / ``patient``), or None (``shipped``, or none held under ``auto``)."""
+    which = settings.amortized.network
+    if which == "shipped":
+        return None
+    from .amortized.patient_store import patient_network
+
+    pn = patient_network(case.preop.vertices, case.preop.faces)
+    if pn is None and which == "patient":
+        raise InputError(case.path, "no patient network for this preop in the patient cache "
+                                    "([amortized] network = \"patient\"); run `v2r prepare PREOP --train-network`")
+    return pn
+
+
+def _patient_extra(pn, pf) -> dict:
+    """result.json ``extra.amortized`` of a registration by the patient network."""
+    m = pn.meta
+    return {"network": {"which": "patient", "key": pn.key, "steps": m["steps_done"],
+                        "stopped_by_clock": m["stopped_by_clock"], "validation_mm": m["best_val_mm"],
+                        "trained_for_this_liver": True},
+            "seed": {"source": "fpfh"}, "patient": pf.record, "timings_s": {"network": pf.seconds}}
+
+
+def _patient_fit(case, settings: PipelineSettings, seed: int, seed_result, pn) -> Fit:
+    from .amortized.patient_register import patient_fit
+
+    pf = patient_fit(case, pn, seed_result, seed, settings.amortized.patient_passes)
+    return Fit(pf.warped, pf.transform, {"amortized": _patient_extra(pn, pf)}, pf.doubts, pf.displacement_at,
+               pf.doubts, PATIENT_SOURCE, {"patient_network": pf.seconds}), pf
 
 
 def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float) -> dict:
     from .amortized.checkpoint import default_checkpoint
 
     conf = seed_result.match_confidence
-    return {"checkpoint": settings.amortized.checkpoint or str(default_checkpoint()),
+    return {"network": {"which": "shipped", "checkpoint": settings.amortized.checkpoint or str(default_checkpoint()),
+                        "trained_for_this_liver": False},
+            "checkpoint": settings.amortized.checkpoint or str(default_checkpoint()),
             "network_matches": int(len(conf)),
             "match_confidence_median": float(np.median(conf)) if len(conf) else None,
             "fallback": bool(getattr(seed_result, "fallback", False)),
@@ -277,9 +320,12 @@ def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, pro
     """One forward pass of the network's field at the seed."""
     from .amortized.register import amortized_fit
 
+    pn = _patient_network(case, settings)
+    if pn is not None:
+        return _patient_fit(case, settings, seed, seed_result, pn)[0]
     fit = amortized_fit(case, _amortized_network(settings), seed_result)
     return Fit(fit.warped, extra={"amortized": _amortized_extra(settings, seed_result, fit.seconds)},
-               displacement_at=fit.displacement_at, source="the network's field")
+               warnings=(NOT_TRAINED,), displacement_at=fit.displacement_at, source="the network's field")
 
 
 def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
@@ -288,12 +334,36 @@ def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result,
     network's Δ at that pose, then the TTO and elastic ICP from there."""
     from .amortized.register import refine_with_tto
 
+    pn = _patient_network(case, settings)
+    if pn is not None:
+        return _patient_refined(case, settings, seed, seed_result, pn)
     t = time.perf_counter()
     start = choose_start(case, seed_result, settings.tto, seed, rigid=settings.rigid)
     r = refine_with_tto(case, _amortized_network(settings), seed_result, settings.tto, seed,
                         _tto_progress(progress, settings.tto), pose=start.pose)
-    return _tto_from_start(case, settings, seed, start, r,
-                           {"amortized": _amortized_extra(settings, seed_result, 0.0)}, started=t)
+    fit = _tto_from_start(case, settings, seed, start, r,
+                          {"amortized": _amortized_extra(settings, seed_result, 0.0)}, started=t)
+    return dataclasses.replace(fit, warnings=fit.warnings + (NOT_TRAINED,))
+
+
+def _patient_refined(case, settings: PipelineSettings, seed: int, seed_result, pn) -> Fit:
+    """amortized+tto with the patient network: elastic ICP from the network's pose and node
+    displacements (its prior centred on that pose), ``[amortized] patient_refine_iters``
+    steps; no warm-up (the network's fit ranked the seed's candidates)."""
+    fit, pf = _patient_fit(case, settings, seed, seed_result, pn)
+    s = dataclasses.replace(settings.elastic_icp, iters=settings.amortized.patient_refine_iters)
+    if s.iters == 0:
+        return fit
+    from .elastic_icp import elastic_icp
+
+    t = time.perf_counter()
+    same_model = s.elastic_vertices == pn.meta["settings"]["elastic_vertices"]
+    e = elastic_icp(case, pf.transform, s, None, seed, anchor=pf.transform,
+                    start=pf.u_nodes if same_model else None)
+    extra = {**fit.extra, "elastic_icp": {**e.to_json(), "from_network": same_model}}
+    return dataclasses.replace(fit, warped=e.warped, transform=e.transform, displacement_at=e.displacement_at,
+                               extra=extra, source=ELASTIC_ICP_SOURCE,
+                               stages={**fit.stages, "elastic_icp": time.perf_counter() - t})
 
 
 def _prepare_rigid(vertices, faces, settings: PipelineSettings, seed: int) -> None:

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+NETWORKS = ("auto", "patient", "shipped")
+
 
 @dataclass(frozen=True)
 class AmortizedSettings:
@@ -29,6 +31,14 @@ class AmortizedSettings:
     ``amortized+tto`` is the pipeline's
     ``[tto]`` section (``pipelines/amortized-tto.toml``: the default ``tto`` pipeline's,
     with fewer iterations).
+
+    network: which network registers: ``auto`` the patient's when the patient cache holds
+    one for this preop (``v2r prepare PREOP --train-network``), else the shipped one with a
+    warning; ``patient`` (none is an error) or ``shipped``. With the patient's network the
+    seed is the FPFH seed; ``patient_passes`` forward passes from each of its distinct
+    candidates (the data pick one: :mod:`v2r.amortized.patient_register`), and
+    ``amortized+tto`` then runs ``patient_refine_iters`` steps of elastic ICP from the
+    network's pose and deformation instead of the TTO's warm-up and ``[elastic_icp] iters``.
     """
 
     checkpoint: str = ""
@@ -38,14 +48,20 @@ class AmortizedSettings:
     fallback: bool = True
     check_seed: bool = True
     agree_deg: float = 5.0
+    network: str = "auto"
+    patient_passes: int = 2
+    patient_refine_iters: int = 3
 
     # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
     RANGES = {
-        "min_confidence": "[0, 1]", "max_matches": "[3, inf)", "agree_deg": "[0, 180]"
+        "min_confidence": "[0, 1]", "max_matches": "[3, inf)", "agree_deg": "[0, 180]",
+        "patient_passes": "[1, 10]", "patient_refine_iters": "[0, 100]"
     }
 
     def __post_init__(self):
         if not 0.0 <= self.min_confidence <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+        if self.network not in NETWORKS:
+            raise ValueError(f"network must be one of {', '.join(NETWORKS)}, got {self.network!r}")
         if self.max_matches < 3:
             raise ValueError(f"max_matches must be >= 3, got {self.max_matches}")

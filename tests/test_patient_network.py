@@ -1,0 +1,162 @@
+"""v2r.amortized.patient*: the patient network trained on simulations of one liver (issue 33).
+
+A tiny training (two simulated cases, a few steps, a tiny network) on the shipped liver runs,
+resumes where an interrupted run stopped with the same network, gives the same network from
+the same seed (one torch thread), is stored in the patient cache and picked up by the
+amortized mode; without it the mode warns that its network was not trained for this liver,
+and result.json names the network either way.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from v2r import cache
+from v2r.amortized.patient import PatientNetSettings, elastic_modes, farthest_samples
+from v2r.amortized.patient_store import patient_network, train_into_cache
+from v2r.amortized.patient_training import PatientTrainSettings, train_patient
+from v2r.cli import app
+
+TINY = PatientTrainSettings(net=PatientNetSettings(samples=32, modes=4, point_hidden=8, point_out=4, hidden=16),
+                            cases=2, val_cases=1, steps=4, batch=4, val_every=2, checkpoint_every=1,
+                            loss_vertices=64, obs_points=500, views=1)
+
+
+def _weights(net) -> dict:
+    return {k: v.detach().clone() for k, v in net.net.state_dict().items()}
+
+
+def _same(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(liver_mesh, tmp_path_factory):
+    """One tiny training in a run folder: (network, record, folder)."""
+    folder = tmp_path_factory.mktemp("patient") / "run"
+    net, rec = train_patient(liver_mesh.vertices, liver_mesh.faces, TINY, folder)
+    return net, rec, folder
+
+
+def test_modes_and_samples_are_the_elastic_models(liver_mesh):
+    from v2r.elastic_icp import ElasticICPSettings, preop_items
+
+    model = preop_items(np.asarray(liver_mesh.vertices), np.asarray(liver_mesh.faces), ElasticICPSettings())[0]
+    modes = elastic_modes(model, 5)
+    assert modes.shape == (5, model.n_nodes, 3)
+    at = np.stack([np.asarray(model.interp @ m) for m in modes])
+    np.testing.assert_allclose(np.linalg.norm(at, axis=2).max(1), 1.0, rtol=1e-9)
+    # no mode moves the liver rigidly: each is (mass-)orthogonal to the translations
+    w = np.repeat(model.node_volumes, 1)[:, None]
+    assert np.abs((modes * w).sum(1)).max() < 1e-6 * np.abs(modes * w).sum(1).max() + 1e-9
+    idx = farthest_samples(np.asarray(liver_mesh.vertices), 50)
+    assert len(np.unique(idx)) == 50
+
+
+def test_tiny_training_runs_and_writes_its_curve(tiny_run):
+    net, rec, folder = tiny_run
+    assert rec.steps_done == TINY.steps and not rec.stopped_by_clock
+    assert [int(r[0]) for r in rec.curve] == [0, 2, 4]
+    assert all(np.isfinite(r[2]) and r[2] > 0 for r in rec.curve)
+    lines = (folder / "curve.csv").read_text().splitlines()
+    assert lines[0].startswith("step,") and len(lines) == 1 + len(rec.curve)
+    assert (folder / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(list((folder / "cases").glob("*.npz"))) == TINY.cases + TINY.val_cases
+
+
+def test_same_seed_same_network_and_resume_is_exact(tiny_run, liver_mesh, tmp_path):
+    net, _, folder = tiny_run
+    # the same seed in a fresh folder (its simulated cases copied, to save their time): the same weights
+    again = tmp_path / "again"
+    shutil.copytree(folder / "cases", again / "cases")
+    other, _ = train_patient(liver_mesh.vertices, liver_mesh.faces, TINY, again)
+    assert _same(_weights(net), _weights(other))
+    # a run interrupted after step 3 resumes from its checkpoint and ends with the same network
+    cut = tmp_path / "cut"
+    shutil.copytree(folder / "cases", cut / "cases")
+
+    def stop(stage, step, total, info):
+        if stage == "train" and step == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train_patient(liver_mesh.vertices, liver_mesh.faces, TINY, cut, progress=stop)
+    resumed, rec = train_patient(liver_mesh.vertices, liver_mesh.faces, TINY, cut)
+    assert rec.resumed_from == 3
+    assert _same(_weights(net), _weights(resumed))
+    # another seed: another network
+    seeded, _ = train_patient(liver_mesh.vertices, liver_mesh.faces, dataclasses.replace(TINY, seed=1), None)
+    assert not _same(_weights(net), _weights(seeded))
+
+
+@pytest.mark.slow
+def test_cache_holds_it_and_amortized_uses_it(liver_mesh, small_case, tmp_path):
+    from v2r.pipeline import load_pipeline, register
+
+    store = cache.Cache(tmp_path / "cache")
+    pipe = load_pipeline("amortized")
+    cache.clear_memory()
+    with cache.use(store):
+        assert patient_network(small_case.preop.vertices, small_case.preop.faces) is None
+        shipped = register(small_case, pipe, 0)
+        trained = train_into_cache(liver_mesh.vertices, liver_mesh.faces, TINY)
+        assert trained.status == "miss" and (trained.folder / "curve.csv").is_file()
+        assert trained.folder.parent == store.root
+        cache.clear_memory()
+        assert train_into_cache(liver_mesh.vertices, liver_mesh.faces, TINY).status == "hit"
+        cache.clear_memory()
+        found = patient_network(small_case.preop.vertices, small_case.preop.faces)
+        assert found is not None and found.key == trained.network.key
+        patient = register(small_case, pipe, 0)
+    assert shipped.extra["amortized"]["network"]["which"] == "shipped"
+    assert any("not trained for this liver" in w for w in shipped.warnings)
+    net = patient.extra["amortized"]["network"]
+    assert net["which"] == "patient" and net["key"] == trained.network.key
+    assert not any("not trained for this liver" in w for w in patient.warnings)
+    assert patient.transform.scale == 1.0  # metric, as the default's
+    assert "patient_network" in patient.timings
+    cache.clear_memory()
+
+
+@pytest.mark.slow
+def test_prepare_train_network_then_register_names_it(tmp_path):
+    """The CLI: ``v2r prepare --train-network`` reports its curve; ``register --mode amortized``
+    names the patient network in result.json; without one it warns on stderr and in result.json."""
+    from conftest import CASES
+
+    case = CASES / "p2ilf-deformed"
+    runner = CliRunner()
+    root = tmp_path / "cache"
+    out = tmp_path / "shipped"
+    res = runner.invoke(app, ["register", str(case), "--mode", "amortized", "--cache", str(root), "--out", str(out),
+                              "--threads", "1", "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert "not trained for this liver" in res.stderr
+    r = json.loads((out / "result.json").read_text())
+    assert r["extra"]["amortized"]["network"]["which"] == "shipped"
+    assert any("not trained for this liver" in w for w in r["warnings"])
+    cache.clear_memory()
+    res = runner.invoke(app, ["prepare", str(case / "preop.ply"), "--pipeline", "amortized", "--cache", str(root),
+                              "--train-network", "--minutes", "0.1", "--steps", "3", "--workers", "1", "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert "patient network (miss)" in res.stdout and "validation curve:" in res.stdout
+    curve = Path(res.stdout.split("validation curve: ")[1].split(" ")[0])
+    assert curve.name == "curve.png" and curve.is_file() and curve.parent.parent == root
+    cache.clear_memory()
+    out = tmp_path / "patient"
+    res = runner.invoke(app, ["register", str(case), "--mode", "amortized", "--cache", str(root), "--out", str(out),
+                              "--threads", "1", "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert "not trained for this liver" not in res.stderr
+    r = json.loads((out / "result.json").read_text())
+    assert r["extra"]["amortized"]["network"]["which"] == "patient"
+    assert r["transform"]["scale"] == 1.0
+    cache.clear_memory()

@@ -1,0 +1,234 @@
+"""The patient network: trained on simulations of one liver, it corrects the seed's pose and
+deforms the liver in that liver's own elastic basis, in one forward pass.
+
+The preop mesh is the same in every case of a patient, so its vertices are a fixed set: the
+network reads ``N`` fixed preop samples (farthest points), each with what the observed clouds
+say about it at the seed's pose, expressed in the seed-posed preop frame
+(:func:`patient_features`), and returns a small rigid correction about the liver's centre and
+the coefficients of the ``K`` lowest vibration modes of the linear-elastic volume model
+(:mod:`v2r.elastic`, the model elastic ICP solves on), so the deformation is defined inside the
+volume too and starts elastic ICP (``amortized+tto``) directly.
+
+Shapes are in the docstrings; lengths in mm, preop frame unless said. No randomness at
+inference: the same case, network and seed give the same result.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..transform import Similarity, rotation_from_axis_angle
+
+# Offsets beyond this are clipped: a point that far is not this sample's data, mm.
+CLIP_MM = 30.0
+# The features' length scale, mm (inputs of order one).
+FEATURE_MM = 10.0
+FEATURES = 8
+# Output scales: the network's raw outputs are of order one.
+ROTATION_SCALE = 0.1   # rad
+TRANSLATION_SCALE = 10.0  # mm
+MODE_SCALE = 10.0      # mm (modes are normalised to a 1 mm largest vertex displacement)
+
+
+@dataclass(frozen=True)
+class PatientNetSettings:
+    """The network and its inputs. samples: preop points read (N). modes: elastic modes
+    predicted (K). point_hidden / point_out: the shared per-sample encoder's widths. hidden:
+    the head's width."""
+
+    samples: int = 512
+    modes: int = 32
+    point_hidden: int = 32
+    point_out: int = 16
+    hidden: int = 256
+
+    RANGES = {"samples": "[8, 4096]", "modes": "[1, 256]", "point_hidden": "[1, 1024]",
+              "point_out": "[1, 256]", "hidden": "[1, 4096]"}
+
+
+class PatientNet(nn.Module):
+    """A shared per-sample encoder (features -> point_out) then an MLP over the N samples in
+    their fixed order (the preop is this patient's) -> (6 + K): rotation ω (3), translation
+    τ (3), mode coefficients α (K), each scaled to order one."""
+
+    def __init__(self, s: PatientNetSettings):
+        super().__init__()
+        self.s = s
+        self.point = nn.Sequential(nn.Linear(FEATURES, s.point_hidden), nn.ReLU(),
+                                   nn.Linear(s.point_hidden, s.point_out), nn.ReLU())
+        self.head = nn.Sequential(nn.Linear(s.samples * s.point_out, s.hidden), nn.ReLU(),
+                                  nn.Linear(s.hidden, s.hidden), nn.ReLU(),
+                                  nn.Linear(s.hidden, 6 + s.modes))
+        nn.init.zeros_(self.head[-1].weight)  # starts at "no correction": the seed itself
+        nn.init.zeros_(self.head[-1].bias)
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """features: (B, N, FEATURES) float32 -> (B, 6 + K) raw outputs."""
+        b = features.shape[0]
+        return self.head(self.point(features).reshape(b, -1))
+
+
+class Outputs(NamedTuple):
+    """The network's answer in physical units. omega: (B, 3) rad, tau: (B, 3) mm, alpha: (B, K) mm."""
+
+    omega: torch.Tensor
+    tau: torch.Tensor
+    alpha: torch.Tensor
+
+
+def split_outputs(raw: torch.Tensor) -> Outputs:
+    """(B, 6 + K) raw -> :class:`Outputs`."""
+    return Outputs(raw[:, :3] * ROTATION_SCALE, raw[:, 3:6] * TRANSLATION_SCALE, raw[:, 6:] * MODE_SCALE)
+
+
+def predicted_offsets(out: Outputs, points: torch.Tensor, centre: torch.Tensor, modes: torch.Tensor) -> torch.Tensor:
+    """The linearised displacement the outputs give at preop points, seed frame:
+    ω × (x - c) + τ + Σ α_k φ_k(x). points: (P, 3); centre: (3,); modes: (K, P, 3) mm per unit
+    α -> (B, P, 3) mm."""
+    rel = (points - centre)[None].expand(out.omega.shape[0], -1, -1)
+    rot = torch.cross(out.omega[:, None, :].expand_as(rel), rel, dim=2)
+    return rot + out.tau[:, None, :] + torch.einsum("bk,kpd->bpd", out.alpha, modes)
+
+
+# ---------------------------------------------------------------- the preop's fixed parts
+
+def farthest_samples(points: np.ndarray, count: int) -> np.ndarray:
+    """(count,) indices of ``points`` (V, 3) by farthest-point sampling from the point nearest
+    the centroid: deterministic, even over the surface."""
+    x = np.asarray(points, dtype=np.float64)
+    count = min(count, len(x))
+    first = int(np.argmin(((x - x.mean(0)) ** 2).sum(1)))
+    chosen = np.empty(count, np.int64)
+    chosen[0] = first
+    d = ((x - x[first]) ** 2).sum(1)
+    for i in range(1, count):
+        chosen[i] = int(np.argmax(d))
+        d = np.minimum(d, ((x - x[chosen[i]]) ** 2).sum(1))
+    return chosen
+
+
+def elastic_modes(model, count: int) -> np.ndarray:
+    """(count, n, 3) the lowest non-rigid vibration modes of the elastic model ``model``
+    (:class:`v2r.elastic.ElasticModel`; K φ = λ M φ, M the lumped node volumes), node
+    displacements scaled so that each mode's largest preop-vertex displacement is 1 mm, sign
+    fixed (largest component positive). Deterministic (a fixed start vector)."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import eigsh
+
+    k = sp.csr_matrix(model.stiffness, dtype=np.float64)
+    n3 = k.shape[0]
+    m = sp.diags(np.repeat(np.asarray(model.node_volumes, dtype=np.float64), 3))
+    shift = -1e-6 * float(np.abs(k.diagonal()).mean()) / float(m.diagonal().mean())
+    want = min(count + 6, n3 - 1)
+    vals, vecs = eigsh(k, k=want, M=m, sigma=shift, which="LM", v0=np.ones(n3))
+    order = np.argsort(vals)[6:6 + count]  # the six lowest are the rigid motions
+    out = []
+    for j in order:
+        u = vecs[:, j].reshape(-1, 3)
+        at = np.asarray(model.interp @ u)
+        u = u / max(float(np.linalg.norm(at, axis=1).max()), 1e-12)
+        flat = u.reshape(-1)
+        u = u * (1.0 if flat[np.argmax(np.abs(flat))] >= 0 else -1.0)
+        out.append(u)
+    return np.stack(out)
+
+
+# ---------------------------------------------------------------- the inputs
+
+@dataclass(frozen=True, eq=False)
+class Preop:
+    """What the features need of the preop, computed once per patient. vertices: (V, 3);
+    samples: (N,) vertex indices the network reads; owner: (V,) the sample each vertex is
+    nearest to; tree: a cKDTree of the vertices."""
+
+    vertices: np.ndarray
+    samples: np.ndarray
+    owner: np.ndarray
+    tree: object
+
+    @staticmethod
+    def of(vertices: np.ndarray, samples: np.ndarray) -> "Preop":
+        from scipy.spatial import cKDTree
+
+        x = np.asarray(vertices, dtype=np.float64)
+        owner = cKDTree(x[samples]).query(x)[1]
+        return Preop(x, np.asarray(samples, np.int64), owner.astype(np.int64), cKDTree(x))
+
+
+def patient_features(preop: Preop, observed: np.ndarray, observed_tree, pose: Similarity) -> np.ndarray:
+    """(N, FEATURES) float32 what the observed clouds say about each preop sample at ``pose``
+    (a metric rigid pose, preop -> world), in the seed-posed preop frame, mm / FEATURE_MM:
+
+    - the offset from the posed sample to its nearest observed point (3) and how near that
+      point is (exp(-d / 5 mm)), zero beyond CLIP_MM;
+    - the mean offset of the observed points whose nearest preop vertex belongs to this
+      sample (3), within CLIP_MM, and how many there are (log1p, scaled).
+
+    observed: (M, 3) world mm; observed_tree: its cKDTree (built once per case).
+    """
+    r, t = pose.rotation, pose.translation
+    xs = preop.vertices[preop.samples] @ r.T * pose.scale + t
+    # bounded queries: beyond CLIP_MM a point is no sample's data (and the search prunes)
+    d, j = observed_tree.query(xs, distance_upper_bound=CLIP_MM)
+    found = np.isfinite(d)
+    off = np.zeros_like(xs)
+    off[found] = (observed[j[found]] - xs[found]) @ r  # world offsets turned into the preop frame
+    near = np.where(found, np.exp(-np.where(found, d, 0.0) / 5.0), 0.0)
+    q = (observed - t) @ r / pose.scale
+    dv, jv = preop.tree.query(q, distance_upper_bound=CLIP_MM)
+    keep = np.isfinite(dv)
+    owner = preop.owner[jv[keep]]
+    n = len(preop.samples)
+    count = np.bincount(owner, minlength=n).astype(np.float64)
+    pull = np.zeros((n, 3))
+    for axis in range(3):
+        pull[:, axis] = np.bincount(owner, weights=(q[keep] - preop.vertices[jv[keep]])[:, axis], minlength=n)
+    pull /= np.maximum(count, 1.0)[:, None]
+    f = np.concatenate([off / FEATURE_MM, near[:, None], pull / FEATURE_MM,
+                        np.log1p(count)[:, None] / 3.0], axis=1)
+    return f.astype(np.float32)
+
+
+def corrected_pose(pose: Similarity, omega: np.ndarray, tau: np.ndarray, centre: np.ndarray) -> Similarity:
+    """``pose`` after the network's rigid correction in the seed frame: x -> pose(R_ω (x - c) + c + τ).
+    omega: (3,) rad; tau: (3,) mm; centre: (3,) preop mm."""
+    rw = rotation_from_axis_angle(np.asarray(omega, dtype=np.float64))
+    inner = Similarity(1.0, rw, np.asarray(centre) - rw @ np.asarray(centre) + np.asarray(tau))
+    return pose.compose(inner)
+
+
+# ---------------------------------------------------------------- a trained network
+
+@dataclass(frozen=True, eq=False)
+class PatientNetwork:
+    """A trained patient network with the preop parts it was trained on. net: the module
+    (eval mode). modes_nodes: (K, n, 3) node modes of ``model``; modes_vertices: (K, V, 3) at
+    the preop vertices; centre: (3,) the rotation centre (the vertices' mean); preop: the
+    inputs' fixed parts; model: the elastic model (:mod:`v2r.elastic`); key: the cache key;
+    meta: JSON-ready training record (settings, steps, validation)."""
+
+    net: PatientNet
+    modes_nodes: np.ndarray
+    modes_vertices: np.ndarray
+    centre: np.ndarray
+    preop: Preop
+    model: object
+    key: str
+    meta: dict
+
+    def predict(self, case_obs: np.ndarray, obs_tree, pose: Similarity) -> tuple[Similarity, np.ndarray, np.ndarray, float]:
+        """One forward pass at ``pose`` (metric). case_obs: (M, 3) world mm. Returns (the
+        corrected pose, node displacements (n, 3), vertex displacements (V, 3), the rotation
+        correction in degrees)."""
+        f = patient_features(self.preop, case_obs, obs_tree, pose)
+        with torch.no_grad():
+            o = split_outputs(self.net(torch.from_numpy(f)[None]))
+        omega, tau, alpha = (o.omega[0].double().numpy(), o.tau[0].double().numpy(), o.alpha[0].double().numpy())
+        u = np.tensordot(alpha, self.modes_nodes, axes=1)
+        disp = np.tensordot(alpha, self.modes_vertices, axes=1)
+        return corrected_pose(pose, omega, tau, self.centre), u, disp, float(np.degrees(np.linalg.norm(omega)))

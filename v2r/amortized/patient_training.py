@@ -1,0 +1,405 @@
+"""Training the patient network (:mod:`v2r.amortized.patient`) on simulations of one liver, on CPU.
+
+Every case is ``v2r synth``'s (:func:`v2r.synth.synthesize`) of *this* preop: smooth and FEM
+deformations (instrument presses, pneumoperitoneum), laparoscope-like views of 10-40 % of
+the surface, depth bias and noise, occluders. Each training step draws fresh seed poses
+about the truth (a rigid error up to ``max_deg`` / ``max_mm``), so a case serves many steps.
+The loss is the squared distance, at fixed preop vertices seen or not, between the network's
+linearised correction and the true one in the seed frame (:func:`v2r.amortized.patient.predicted_offsets`).
+
+The budget is a number of cases and steps, derived from ``--minutes`` once
+(:func:`budget_for_minutes`), so that a seed gives the same network whatever the load; the
+wall clock only stops a run that overruns it (then said in its record). Resumable: the cases
+and a checkpoint (weights, optimiser, step, best-so-far) live in the run's folder, written
+atomically; a resumed run ends bit-identical to an uninterrupted one (one torch thread).
+The validation curve (fresh cases of the same liver, other seeds) is ``curve.csv`` / ``curve.png``
+there. Lengths in mm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+
+from ..transform import Similarity, rotation_from_axis_angle
+from .patient import (PatientNet, PatientNetSettings, PatientNetwork, Preop, corrected_pose, elastic_modes,
+                      farthest_samples, patient_features, predicted_offsets, split_outputs)
+
+# Measured on this project's 2-core machine (benchmarks/results/patient-network.md): a
+# simulated case ~1.5 s of one core (smooth ~1.0, FEM ~2.2), a step of 32 samples ~0.1 s.
+CASES_PER_MINUTE = 14
+STEPS_PER_MINUTE = 300
+
+
+@dataclass(frozen=True)
+class PatientTrainSettings:
+    """One training run. cases / val_cases: simulated cases to train / validate on. steps:
+    optimiser steps of ``batch`` samples. max_deg / max_mm: the largest seed error drawn about
+    the truth. loss_vertices: fixed preop vertices the loss reads. views: per case.
+    val_every / checkpoint_every: steps. elastic_vertices: the elastic model's surface size
+    (elastic ICP's, so that ``amortized+tto`` starts on the same nodes)."""
+
+    net: PatientNetSettings = field(default_factory=PatientNetSettings)
+    cases: int = 420
+    val_cases: int = 24
+    steps: int = 9000
+    batch: int = 32
+    lr: float = 1e-3
+    max_deg: float = 12.0
+    max_mm: float = 15.0
+    loss_vertices: int = 1024
+    views: int = 3
+    obs_points: int = 2500
+    val_every: int = 250
+    checkpoint_every: int = 250
+    elastic_vertices: int = 300
+    seed: int = 0
+
+    RANGES = {"cases": "[1, 100000]", "val_cases": "[1, 10000]", "steps": "[0, 10000000]", "batch": "[1, 4096]",
+              "lr": "(0, 1)", "max_deg": "[0, 90]", "max_mm": "[0, 200]", "loss_vertices": "[8, 100000]",
+              "views": "[1, 20]", "obs_points": "[16, 1000000]", "val_every": "[1, inf)",
+              "checkpoint_every": "[1, inf)", "elastic_vertices": "[20, 100000]"}
+
+
+def budget_for_minutes(minutes: float, settings: PatientTrainSettings = PatientTrainSettings()) -> PatientTrainSettings:
+    """``settings`` with its cases and steps for a run of about ``minutes`` on 2 cores (the
+    rates above): a step count, not a clock, so the same seed gives the same network."""
+    cases = max(4, int(round(CASES_PER_MINUTE * minutes)))
+    return dataclasses.replace(settings, cases=cases, val_cases=max(2, min(24, cases // 15)),
+                               steps=max(1, int(round(STEPS_PER_MINUTE * minutes))))
+
+
+# ---------------------------------------------------------------- simulated cases
+
+def _deform(index: int) -> str:
+    return ("smooth", "fem")[index % 2]
+
+
+def simulate_case(vertices: np.ndarray, faces: np.ndarray, seed, deform: str, views: int, obs_points: int) -> dict:
+    """One synthetic case of this preop (:func:`v2r.synth.synthesize`) as what training reads:
+    obs (M, 3) float32 world mm (all views, subsampled), target (V, 3) float32 the deformed
+    preop vertices, world mm. seed: an int or a sequence (numpy SeedSequence entropy)."""
+    import trimesh
+
+    from ..synth import SynthSettings, synthesize
+
+    mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
+    entropy = int(np.random.SeedSequence(seed).generate_state(1)[0])
+    case = synthesize(mesh, entropy, SynthSettings(views=views, deform=deform, write_image=False, targets=0))
+    obs = np.concatenate([v.points_world for v in case.views if len(v.points)] or [np.zeros((0, 3))])
+    if len(obs) > obs_points:
+        obs = obs[np.sort(np.random.default_rng(entropy).choice(len(obs), obs_points, replace=False))]
+    return {"obs": obs.astype(np.float32), "target": np.asarray(case.gt.deformed, np.float32)}
+
+
+def _save_npz(path: Path, **arrays) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+
+
+def _one_case(args) -> dict:
+    vertices, faces, seed, deform, views, obs_points = args
+    return simulate_case(vertices, faces, seed, deform, views, obs_points)
+
+
+def simulated_cases(vertices, faces, s: PatientTrainSettings, split: str, count: int, folder: Path | None,
+                    workers: int = 1, progress: Callable | None = None) -> list[dict]:
+    """``count`` cases of ``split`` ("train" | "val": other seeds), each kept in
+    ``folder/cases`` once made (a resumed run makes only the missing ones); ``workers``
+    processes simulate side by side (each case from its own seed: the same cases whatever
+    the count)."""
+    tag = {"train": 1, "val": 2}[split]
+    jobs = [(i, (vertices, faces, [s.seed, tag, i], _deform(i), s.views, s.obs_points)) for i in range(count)]
+    out: dict[int, dict] = {}
+    todo = []
+    for i, job in jobs:
+        path = None if folder is None else folder / "cases" / f"{split}-{i:05d}.npz"
+        if path is not None and path.is_file():
+            try:
+                with np.load(path) as z:
+                    out[i] = {"obs": z["obs"], "target": z["target"]}
+                continue
+            except Exception:  # noqa: BLE001 - a torn file is made again
+                pass
+        todo.append((i, job, path))
+    if folder is not None:
+        (folder / "cases").mkdir(parents=True, exist_ok=True)
+
+    def keep(i, c, path):
+        out[i] = c
+        if path is not None:
+            _save_npz(path, **c)
+        if progress:
+            progress(f"simulate {split}", len(out), count, {"case": i})
+
+    if workers > 1 and len(todo) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
+            for (i, _, path), c in zip(todo, pool.map(_one_case, [j for _, j, _ in todo])):
+                keep(i, c, path)
+    else:
+        for i, job, path in todo:
+            keep(i, _one_case(job), path)
+    return [out[i] for i in range(count)]
+
+
+# ---------------------------------------------------------------- samples
+
+def seed_pose(truth: Similarity, centre: np.ndarray, rng: np.random.Generator, max_deg: float, max_mm: float) -> Similarity:
+    """A seed pose: ``truth`` (metric) moved by a random rotation about ``centre`` (angle
+    uniform in [0, max_deg]) and a translation (length uniform in [0, max_mm]), preop frame."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    rot = rotation_from_axis_angle(axis * np.radians(rng.uniform(0, max_deg)))
+    shift = rng.normal(size=3)
+    shift *= rng.uniform(0, max_mm) / np.linalg.norm(shift)
+    return truth.compose(Similarity(1.0, rot, centre - rot @ centre + shift))
+
+
+def truth_pose(x: np.ndarray, target: np.ndarray) -> Similarity:
+    """The metric rigid pose preop -> world that best fits the deformed vertices (the pose
+    that the deformation's own rigid part is measured from)."""
+    from ..transform import umeyama
+
+    return umeyama(x, target, with_scale=False)
+
+
+class _Setup:
+    """The preop's fixed parts of a run: elastic model and modes, samples, loss vertices."""
+
+    def __init__(self, vertices, faces, s: PatientTrainSettings):
+        from ..elastic_icp import ElasticICPSettings, preop_items
+
+        self.x = np.asarray(vertices, dtype=np.float64)
+        self.model = preop_items(self.x, np.asarray(faces), ElasticICPSettings(elastic_vertices=s.elastic_vertices),
+                                 s.seed)[0]
+        self.modes_nodes = elastic_modes(self.model, s.net.modes)
+        self.modes_vertices = np.stack([np.asarray(self.model.interp @ m) for m in self.modes_nodes])
+        self.samples = farthest_samples(self.x, s.net.samples)
+        self.loss_ids = farthest_samples(self.x, s.loss_vertices)
+        self.centre = self.x.mean(0)
+        self.preop = Preop.of(self.x, self.samples)
+        self.t_points = torch.from_numpy(self.x[self.loss_ids]).float()
+        self.t_centre = torch.from_numpy(self.centre).float()
+        self.t_modes = torch.from_numpy(self.modes_vertices[:, self.loss_ids]).float()
+
+
+def _prepared(cases: list[dict], x: np.ndarray) -> list[tuple]:
+    from scipy.spatial import cKDTree
+
+    return [(c["obs"].astype(np.float64), cKDTree(c["obs"]), c["target"].astype(np.float64),
+             truth_pose(x, c["target"].astype(np.float64))) for c in cases]
+
+
+def _batch(setup: _Setup, cases: list[tuple], rng: np.random.Generator, size: int, s: PatientTrainSettings,
+           which: np.ndarray | None = None):
+    """(features (B, N, F), targets (B, L, 3) in the seed frame, seeds, case indices)."""
+    idx = rng.integers(len(cases), size=size) if which is None else which
+    feats, targets, poses = [], [], []
+    for i in idx:
+        obs, tree, target, truth = cases[i]
+        pose = seed_pose(truth, setup.centre, rng, s.max_deg, s.max_mm)
+        feats.append(patient_features(setup.preop, obs, tree, pose))
+        y = target[setup.loss_ids]
+        targets.append((y - pose.translation) @ pose.rotation - setup.x[setup.loss_ids])
+        poses.append(pose)
+    return (torch.from_numpy(np.stack(feats)), torch.from_numpy(np.stack(targets)).float(), poses, idx)
+
+
+def _val_error(setup: _Setup, net: PatientNet, val: list[tuple], s: PatientTrainSettings) -> tuple[float, float]:
+    """(mean vertex error after the network, at the seed), mm, over every preop vertex of the
+    validation cases, each from two fixed seed poses: the deformed liver, seen or not."""
+    rng = np.random.default_rng([s.seed, 4])
+    which = np.repeat(np.arange(len(val)), 2)
+    f, _, poses, idx = _batch(setup, val, rng, len(which), s, which)
+    with torch.no_grad():
+        o = split_outputs(net(f))
+    after, before = [], []
+    for b, (pose, i) in enumerate(zip(poses, idx)):
+        target = val[i][2]
+        disp = np.tensordot(o.alpha[b].double().numpy(), setup.modes_vertices, axes=1)
+        final = corrected_pose(pose, o.omega[b].double().numpy(), o.tau[b].double().numpy(), setup.centre)
+        after.append(np.linalg.norm(final.apply(setup.x + disp) - target, axis=1).mean())
+        before.append(np.linalg.norm(pose.apply(setup.x) - target, axis=1).mean())
+    return float(np.mean(after)), float(np.mean(before))
+
+
+# ---------------------------------------------------------------- the run
+
+@dataclass
+class TrainRecord:
+    """What a run did: steps done, whether the clock stopped it, its curve rows
+    (step, train loss mm², validation error mm, at the seed mm, seconds), the best
+    validation error and its step, the seconds simulating and training."""
+
+    steps_done: int = 0
+    stopped_by_clock: bool = False
+    curve: list = field(default_factory=list)
+    best_val_mm: float = float("inf")
+    best_step: int = 0
+    simulate_s: float = 0.0
+    train_s: float = 0.0
+    resumed_from: int = 0
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+        os.replace(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+
+
+def write_curve(folder: Path, curve: list) -> tuple[Path, Path]:
+    """``curve.csv`` and ``curve.png`` (the validation error against steps, log y) in ``folder``."""
+    from ..plot import Series, log_chart
+
+    csv = folder / "curve.csv"
+    lines = ["step,train_loss_mm2,val_vertex_error_mm,val_seed_error_mm,seconds"]
+    lines += [f"{int(r[0])},{r[1]:.6g},{r[2]:.6g},{r[3]:.6g},{r[4]:.3f}" for r in curve]
+    fd, tmp = tempfile.mkstemp(prefix=".curve-", suffix=".tmp", dir=folder)
+    with os.fdopen(fd, "w") as f:
+        f.write("\n".join(lines) + "\n")
+    os.replace(tmp, csv)
+    png = folder / "curve.png"
+    if curve:
+        a = np.asarray(curve, dtype=np.float64)
+        chart = log_chart(a[:, 0], [Series(a[:, 2], "validation: vertex error after the network, mm", 2),
+                                    Series(a[:, 3], "validation: at the seed, mm"),
+                                    Series(a[:, 1], "training loss, mm²")],
+                          title="patient network: fresh simulated cases of this liver", x_label="step",
+                          y_label="mm")
+        fd, tmp = tempfile.mkstemp(prefix=".curve-", suffix=".tmp", dir=folder)
+        with os.fdopen(fd, "wb") as f:
+            f.write(chart.png)
+        os.replace(tmp, png)
+    return csv, png
+
+
+def train_patient(vertices: np.ndarray, faces: np.ndarray, s: PatientTrainSettings, folder: Path | None = None,
+                  workers: int = 1, deadline_s: float | None = None,
+                  progress: Optional[Callable[[str, int, int, dict], None]] = None) -> tuple[PatientNetwork, TrainRecord]:
+    """Train the patient network of one preop (vertices (V, 3) mm, faces (F, 3)).
+
+    folder: the run's folder (cases, checkpoint.pt, curve.csv/.png; resumed from when it
+    holds them; None: in memory only). workers: simulation processes. deadline_s: seconds
+    after which training stops (keeping the best validation so far; the record says so);
+    None: none. progress(stage, step, total, info) (``v2r train``'s bar). Torch runs on one thread here (bit-identical
+    from the same seed). Returns the network (its best validation checkpoint) and the record.
+    """
+    t0 = time.perf_counter()
+    setup = _Setup(vertices, faces, s)
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+    train = _prepared(simulated_cases(vertices, faces, s, "train", s.cases, folder, workers, progress), setup.x)
+    val = _prepared(simulated_cases(vertices, faces, s, "val", s.val_cases, folder, workers, progress), setup.x)
+    rec = TrainRecord(simulate_s=time.perf_counter() - t0)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(s.seed)
+        net = PatientNet(s.net)
+        opt = torch.optim.Adam(net.parameters(), lr=s.lr)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.5 * (1 + np.cos(np.pi * min(k, s.steps) / max(s.steps, 1))))
+        best = {k: v.clone() for k, v in net.state_dict().items()}
+        ckpt = None if folder is None else folder / "checkpoint.pt"
+        start = 0
+        if ckpt is not None and ckpt.is_file():
+            state = torch.load(ckpt, weights_only=False)
+            if state.get("settings") == repr(s):
+                net.load_state_dict(state["net"])
+                opt.load_state_dict(state["opt"])
+                sched.load_state_dict(state["sched"])
+                best = state["best"]
+                start = rec.resumed_from = int(state["step"])
+                rec.curve, rec.best_val_mm, rec.best_step = state["curve"], state["best_val_mm"], state["best_step"]
+        if start == 0:
+            v_after, v_before = _val_error(setup, net, val, s)
+            rec.curve.append((0, float("nan"), v_after, v_before, time.perf_counter() - t0))
+            rec.best_val_mm, rec.best_step = v_after, 0
+        t_train = time.perf_counter()
+        losses = []
+        step = start
+        for step in range(start + 1, s.steps + 1):
+            rng = np.random.default_rng([s.seed, 3, step])  # per step: a resumed run draws the same
+            f, target, _, _ = _batch(setup, train, rng, s.batch, s)
+            pred = predicted_offsets(split_outputs(net(f)), setup.t_points, setup.t_centre, setup.t_modes)
+            loss = ((pred - target) ** 2).sum(2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(loss.detach()))
+            if step % s.val_every == 0 or step == s.steps:
+                v_after, v_before = _val_error(setup, net, val, s)
+                rec.curve.append((step, float(np.mean(losses)), v_after, v_before, time.perf_counter() - t0))
+                losses = []
+                if v_after < rec.best_val_mm:
+                    rec.best_val_mm, rec.best_step = v_after, step
+                    best = {k: v.clone() for k, v in net.state_dict().items()}
+            if ckpt is not None and (step % s.checkpoint_every == 0 or step == s.steps):
+                _atomic_torch_save({"settings": repr(s), "net": net.state_dict(), "opt": opt.state_dict(),
+                                    "sched": sched.state_dict(), "best": best, "step": step, "curve": rec.curve,
+                                    "best_val_mm": rec.best_val_mm, "best_step": rec.best_step}, ckpt)
+            if progress:
+                info = {"loss": float(loss.detach())}
+                if step % s.val_every == 0 or step == s.steps:
+                    info["val_truth_mm"] = rec.curve[-1][2]
+                progress("train", step, s.steps, info)
+            if deadline_s is not None and time.perf_counter() - t0 > deadline_s and step < s.steps:
+                rec.stopped_by_clock = True
+                break
+        rec.steps_done = step
+        rec.train_s = time.perf_counter() - t_train
+        net.load_state_dict(best)
+        net.eval()
+    finally:
+        torch.set_num_threads(threads)
+    if folder is not None:
+        write_curve(folder, rec.curve)
+    meta = {"settings": dataclasses.asdict(s), "steps_done": rec.steps_done, "stopped_by_clock": rec.stopped_by_clock,
+            "best_val_mm": rec.best_val_mm, "best_step": rec.best_step, "seed_val_mm": rec.curve[0][3],
+            "simulate_s": rec.simulate_s, "train_s": rec.train_s, "resumed_from": rec.resumed_from}
+    return PatientNetwork(net, setup.modes_nodes, setup.modes_vertices, setup.centre, setup.preop, setup.model,
+                          "", meta), rec
+
+
+def network_arrays(p: PatientNetwork) -> dict[str, np.ndarray]:
+    """A patient network as arrays (the patient cache's entry): weights, modes, samples, meta."""
+    arrays = {f"w/{k}": v.detach().cpu().numpy() for k, v in p.net.state_dict().items()}
+    arrays.update(modes_nodes=p.modes_nodes, modes_vertices=p.modes_vertices, centre=p.centre,
+                  samples=p.preop.samples, vertices=p.preop.vertices,
+                  meta=np.array(json.dumps(p.meta)))
+    return arrays
+
+
+def network_from_arrays(d: dict[str, np.ndarray], model=None) -> PatientNetwork:
+    """The inverse of :func:`network_arrays` (``model``: the elastic model, for ``displacement_at``)."""
+    meta = json.loads(str(d["meta"]))
+    ns = PatientNetSettings(**meta["settings"]["net"])
+    net = PatientNet(ns)
+    net.load_state_dict({k[2:]: torch.from_numpy(np.array(v)) for k, v in d.items() if k.startswith("w/")})
+    net.eval()
+    return PatientNetwork(net, np.array(d["modes_nodes"]), np.array(d["modes_vertices"]), np.array(d["centre"]),
+                          Preop.of(np.array(d["vertices"]), np.array(d["samples"])), model, "", meta)

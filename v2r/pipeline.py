@@ -297,7 +297,8 @@ def _patient_extra(pn, pf) -> dict:
 def _patient_fit(case, settings: PipelineSettings, seed: int, seed_result, pn) -> Fit:
     from .amortized.patient_register import patient_fit
 
-    pf = patient_fit(case, pn, seed_result, seed, settings.amortized.patient_passes)
+    pf = patient_fit(case, pn, seed_result, seed, settings.amortized.patient_passes,
+                     settings.amortized.patient_modal_iters)
     return Fit(pf.warped, pf.transform, {"amortized": _patient_extra(pn, pf)}, pf.doubts, pf.displacement_at,
                pf.doubts, PATIENT_SOURCE, {"patient_network": pf.seconds}), pf
 

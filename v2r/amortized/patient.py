@@ -39,16 +39,17 @@ MODE_SCALE = 10.0      # mm (modes are normalised to a 1 mm largest vertex displ
 class PatientNetSettings:
     """The network and its inputs. samples: preop points read (N). modes: elastic modes
     predicted (K). point_hidden / point_out: the shared per-sample encoder's widths. hidden:
-    the head's width."""
+    the head's width; dropout: of its input while training (a patient's cases are few)."""
 
     samples: int = 512
     modes: int = 32
     point_hidden: int = 32
-    point_out: int = 16
-    hidden: int = 256
+    point_out: int = 8
+    hidden: int = 128
+    dropout: float = 0.2
 
     RANGES = {"samples": "[8, 4096]", "modes": "[1, 256]", "point_hidden": "[1, 1024]",
-              "point_out": "[1, 256]", "hidden": "[1, 4096]"}
+              "point_out": "[1, 256]", "hidden": "[1, 4096]", "dropout": "[0, 1)"}
 
 
 class PatientNet(nn.Module):
@@ -61,7 +62,7 @@ class PatientNet(nn.Module):
         self.s = s
         self.point = nn.Sequential(nn.Linear(FEATURES, s.point_hidden), nn.ReLU(),
                                    nn.Linear(s.point_hidden, s.point_out), nn.ReLU())
-        self.head = nn.Sequential(nn.Linear(s.samples * s.point_out, s.hidden), nn.ReLU(),
+        self.head = nn.Sequential(nn.Dropout(s.dropout), nn.Linear(s.samples * s.point_out, s.hidden), nn.ReLU(),
                                   nn.Linear(s.hidden, s.hidden), nn.ReLU(),
                                   nn.Linear(s.hidden, 6 + s.modes))
         nn.init.zeros_(self.head[-1].weight)  # starts at "no correction": the seed itself
@@ -202,6 +203,76 @@ def corrected_pose(pose: Similarity, omega: np.ndarray, tau: np.ndarray, centre:
     return pose.compose(inner)
 
 
+# ---------------------------------------------------------------- the data's last word
+
+@dataclass(frozen=True)
+class ModalPrior:
+    """The deformations this liver's simulations drew, in its modal basis: mean (K,) and
+    inverse covariance (K, K) of the modes' coefficients (mm), fitted at training."""
+
+    mean: np.ndarray
+    precision: np.ndarray
+
+
+def modal_prior(x: np.ndarray, targets: list[np.ndarray], modes_vertices: np.ndarray, ridge: float = 1e-2) -> ModalPrior:
+    """The coefficients' statistics over simulated cases: each case's deformation (its targets
+    (V, 3) world mm less their best rigid fit) projected on the modes (K, V, 3) by least squares."""
+    from ..transform import umeyama
+
+    a = modes_vertices.reshape(len(modes_vertices), -1).T  # (3V, K)
+    coeffs = []
+    for y in targets:
+        pose = umeyama(x, y, with_scale=False)
+        d = (y - pose.translation) @ pose.rotation - x
+        coeffs.append(np.linalg.lstsq(a, d.reshape(-1), rcond=None)[0])
+    c = np.asarray(coeffs)
+    cov = np.cov(c.T) if len(c) > 1 else np.eye(a.shape[1])
+    cov = np.atleast_2d(cov) + ridge * np.trace(np.atleast_2d(cov)) / a.shape[1] * np.eye(a.shape[1])
+    return ModalPrior(c.mean(0), np.linalg.inv(cov))
+
+
+def modal_refine(x: np.ndarray, normals: np.ndarray, modes_vertices: np.ndarray, prior: ModalPrior, centre: np.ndarray,
+                 observed: np.ndarray, pose: Similarity, alpha: np.ndarray, iters: int = 4, sigma_mm: float = 1.5,
+                 max_mm: float = 10.0, trim: float = 0.8, pose_sigma_deg: float = 3.0,
+                 pose_sigma_mm: float = 5.0) -> tuple[Similarity, np.ndarray]:
+    """Gauss-Newton on the observed points (point-to-plane, the worst ``1 - trim`` and those
+    beyond ``max_mm`` left out) of a small rigid motion about ``centre`` and the modes'
+    coefficients, under this liver's prior on the coefficients (:class:`ModalPrior`) and a
+    prior on the motion away from ``pose`` (σ ``pose_sigma_deg`` / ``pose_sigma_mm``).
+    x, normals: (V, 3) preop vertices and outward normals; modes_vertices: (K, V, 3);
+    observed: (M, 3) world mm; alpha: (K,) the start. Returns (pose, alpha)."""
+    from scipy.spatial import cKDTree
+
+    k = len(alpha)
+    alpha = np.asarray(alpha, dtype=np.float64).copy()
+    moved = np.zeros(6)
+    p_pose = np.diag(np.r_[np.full(3, 1.0 / np.radians(pose_sigma_deg) ** 2), np.full(3, 1.0 / pose_sigma_mm ** 2)])
+    for _ in range(iters):
+        shape = x + np.tensordot(alpha, modes_vertices, axes=1)
+        q = (observed - pose.translation) @ pose.rotation / pose.scale
+        d, j = cKDTree(shape).query(q, distance_upper_bound=max_mm)
+        ok = np.isfinite(d)
+        if ok.sum() < 10:
+            break
+        q, j, d = q[ok], j[ok], d[ok]
+        keep = d <= np.quantile(d, trim)
+        q, j = q[keep], j[keep]
+        n = normals[j]
+        e = ((q - shape[j]) * n).sum(1)
+        jac = np.concatenate([np.cross(shape[j] - centre, n), n, np.einsum("kpd,pd->pk", modes_vertices[:, j], n)], 1)
+        h = jac.T @ jac / sigma_mm ** 2
+        g = jac.T @ e / sigma_mm ** 2
+        h[:6, :6] += p_pose
+        g[:6] -= p_pose @ moved
+        h[6:, 6:] += prior.precision
+        g[6:] -= prior.precision @ (alpha - prior.mean)
+        step = np.linalg.solve(h + 1e-9 * np.trace(h) / len(h) * np.eye(len(h)), g)
+        pose = corrected_pose(pose, step[:3], step[3:6], centre)
+        moved += step[:6]
+        alpha += step[6:6 + k]
+    return pose, alpha
+
+
 # ---------------------------------------------------------------- a trained network
 
 @dataclass(frozen=True, eq=False)
@@ -220,15 +291,25 @@ class PatientNetwork:
     model: object
     key: str
     meta: dict
+    normals: np.ndarray = None
+    prior: ModalPrior = None
 
-    def predict(self, case_obs: np.ndarray, obs_tree, pose: Similarity) -> tuple[Similarity, np.ndarray, np.ndarray, float]:
+    def predict(self, case_obs: np.ndarray, obs_tree, pose: Similarity) -> tuple[Similarity, np.ndarray]:
         """One forward pass at ``pose`` (metric). case_obs: (M, 3) world mm. Returns (the
-        corrected pose, node displacements (n, 3), vertex displacements (V, 3), the rotation
-        correction in degrees)."""
+        corrected pose, the modes' coefficients (K,) mm)."""
         f = patient_features(self.preop, case_obs, obs_tree, pose)
         with torch.no_grad():
             o = split_outputs(self.net(torch.from_numpy(f)[None]))
         omega, tau, alpha = (o.omega[0].double().numpy(), o.tau[0].double().numpy(), o.alpha[0].double().numpy())
-        u = np.tensordot(alpha, self.modes_nodes, axes=1)
-        disp = np.tensordot(alpha, self.modes_vertices, axes=1)
-        return corrected_pose(pose, omega, tau, self.centre), u, disp, float(np.degrees(np.linalg.norm(omega)))
+        return corrected_pose(pose, omega, tau, self.centre), alpha
+
+    def refine(self, case_obs: np.ndarray, pose: Similarity, alpha: np.ndarray, iters: int) -> tuple[Similarity, np.ndarray]:
+        """:func:`modal_refine` under this liver's prior from the network's answer."""
+        if iters == 0 or self.prior is None:
+            return pose, alpha
+        return modal_refine(self.preop.vertices, self.normals, self.modes_vertices, self.prior, self.centre,
+                            case_obs, pose, alpha, iters)
+
+    def deformation(self, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(node displacements (n, 3), vertex displacements (V, 3)), mm, of coefficients (K,)."""
+        return np.tensordot(alpha, self.modes_nodes, axes=1), np.tensordot(alpha, self.modes_vertices, axes=1)

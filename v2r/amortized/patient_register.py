@@ -54,7 +54,8 @@ def observed_points(case, count: int, seed: int = 0) -> np.ndarray:
     return obs
 
 
-def _fit_score(obs_tree_query, warped: np.ndarray, obs: np.ndarray) -> float:
+def _fit_score(warped: np.ndarray, obs: np.ndarray) -> float:
+    """The observed points' trimmed (``TRIM``) mean distance to the nearest warped vertex, mm."""
     from scipy.spatial import cKDTree
 
     d = np.sort(cKDTree(warped).query(obs)[0])
@@ -74,10 +75,12 @@ def distinct_poses(seed_result, limit: int = 3) -> list[Similarity]:
     return poses
 
 
-def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: int = 2) -> PatientFit:
+def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: int = 2,
+                refine_iters: int = 4) -> PatientFit:
     """The network's pose and deformation of ``case`` from the seed's candidates (see the
     module doc). passes: forward passes per candidate, each from the previous pass's pose
-    (the deformation is the last pass's)."""
+    (the deformation is the last pass's); refine_iters: Gauss-Newton steps of the data on
+    the pose and the modes under this liver's prior after them (:func:`v2r.amortized.patient.modal_refine`)."""
     from scipy.spatial import cKDTree
 
     from ..rigid.prosac import rotation_angle_deg
@@ -91,9 +94,11 @@ def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: in
     for start in distinct_poses(seed_result):
         pose = metric_pose(case, start)
         for _ in range(passes):
-            pose, u, disp, turned = pn.predict(obs, tree, pose)
+            pose, alpha = pn.predict(obs, tree, pose)
+        pose, alpha = pn.refine(obs, pose, alpha, refine_iters)
+        u, disp = pn.deformation(alpha)
         warped = pose.apply(x + disp)
-        tried.append((_fit_score(None, warped, obs), pose, u, disp, warped, start))
+        tried.append((_fit_score(warped, obs), pose, u, disp, warped, start))
     order = sorted(range(len(tried)), key=lambda i: tried[i][0])
     score, pose, u, disp, warped, start = tried[order[0]]
     turned = float(rotation_angle_deg(pose.rotation, start.rotation))
@@ -123,6 +128,7 @@ def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: in
     record = {"candidates": [{"fit_mm": t[0], "turned_deg": float(rotation_angle_deg(t[1].rotation, t[5].rotation))}
                              for t in tried],
               "chosen": int(order[0]), "fit_mm": score, "turned_deg": turned,
-              "max_displacement_mm": float(np.linalg.norm(disp, axis=1).max()), "passes": passes}
+              "max_displacement_mm": float(np.linalg.norm(disp, axis=1).max()), "passes": passes,
+              "refine_iters": refine_iters}
     return PatientFit(pose, u, disp, warped, time.perf_counter() - t0, record, tuple(doubts),
                       displacement_at if model is not None else None)

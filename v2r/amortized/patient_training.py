@@ -31,8 +31,9 @@ import numpy as np
 import torch
 
 from ..transform import Similarity, rotation_from_axis_angle
-from .patient import (PatientNet, PatientNetSettings, PatientNetwork, Preop, corrected_pose, elastic_modes,
-                      farthest_samples, patient_features, predicted_offsets, split_outputs)
+from .patient import (ModalPrior, PatientNet, PatientNetSettings, PatientNetwork, Preop, corrected_pose,
+                      elastic_modes, farthest_samples, modal_prior, patient_features, predicted_offsets,
+                      split_outputs)
 
 # Measured on this project's 2-core machine (benchmarks/results/patient-network.md): a
 # simulated case ~1.5 s of one core (smooth ~1.0, FEM ~2.2), a step of 32 samples ~0.1 s.
@@ -54,6 +55,7 @@ class PatientTrainSettings:
     steps: int = 9000
     batch: int = 32
     lr: float = 1e-3
+    weight_decay: float = 1e-2
     max_deg: float = 12.0
     max_mm: float = 15.0
     loss_vertices: int = 1024
@@ -65,7 +67,7 @@ class PatientTrainSettings:
     seed: int = 0
 
     RANGES = {"cases": "[1, 100000]", "val_cases": "[1, 10000]", "steps": "[0, 10000000]", "batch": "[1, 4096]",
-              "lr": "(0, 1)", "max_deg": "[0, 90]", "max_mm": "[0, 200]", "loss_vertices": "[8, 100000]",
+              "lr": "(0, 1)", "weight_decay": "[0, 1)", "max_deg": "[0, 90]", "max_mm": "[0, 200]", "loss_vertices": "[8, 100000]",
               "views": "[1, 20]", "obs_points": "[16, 1000000]", "val_every": "[1, inf)",
               "checkpoint_every": "[1, inf)", "elastic_vertices": "[20, 100000]"}
 
@@ -86,8 +88,8 @@ def _deform(index: int) -> str:
 
 def simulate_case(vertices: np.ndarray, faces: np.ndarray, seed, deform: str, views: int, obs_points: int) -> dict:
     """One synthetic case of this preop (:func:`v2r.synth.synthesize`) as what training reads:
-    obs (M, 3) float32 world mm (all views, subsampled), target (V, 3) float32 the deformed
-    preop vertices, world mm. seed: an int or a sequence (numpy SeedSequence entropy)."""
+    obs (M, 3) float32 world mm (all views, subsampled), view (M,) int8 which view each is
+    from, target (V, 3) float32 the deformed preop vertices, world mm. seed: an int or a sequence (numpy SeedSequence entropy)."""
     import trimesh
 
     from ..synth import SynthSettings, synthesize
@@ -95,10 +97,13 @@ def simulate_case(vertices: np.ndarray, faces: np.ndarray, seed, deform: str, vi
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
     entropy = int(np.random.SeedSequence(seed).generate_state(1)[0])
     case = synthesize(mesh, entropy, SynthSettings(views=views, deform=deform, write_image=False, targets=0))
-    obs = np.concatenate([v.points_world for v in case.views if len(v.points)] or [np.zeros((0, 3))])
+    clouds = [v.points_world for v in case.views]
+    obs = np.concatenate(clouds)
+    view = np.concatenate([np.full(len(c), i, np.int8) for i, c in enumerate(clouds)])
     if len(obs) > obs_points:
-        obs = obs[np.sort(np.random.default_rng(entropy).choice(len(obs), obs_points, replace=False))]
-    return {"obs": obs.astype(np.float32), "target": np.asarray(case.gt.deformed, np.float32)}
+        keep = np.sort(np.random.default_rng(entropy).choice(len(obs), obs_points, replace=False))
+        obs, view = obs[keep], view[keep]
+    return {"obs": obs.astype(np.float32), "view": view, "target": np.asarray(case.gt.deformed, np.float32)}
 
 
 def _save_npz(path: Path, **arrays) -> None:
@@ -132,7 +137,7 @@ def simulated_cases(vertices, faces, s: PatientTrainSettings, split: str, count:
         if path is not None and path.is_file():
             try:
                 with np.load(path) as z:
-                    out[i] = {"obs": z["obs"], "target": z["target"]}
+                    out[i] = {k: z[k] for k in ("obs", "view", "target")}
                 continue
             except Exception:  # noqa: BLE001 - a torn file is made again
                 pass
@@ -186,6 +191,7 @@ class _Setup:
 
     def __init__(self, vertices, faces, s: PatientTrainSettings):
         from ..elastic_icp import ElasticICPSettings, preop_items
+        from ..mesh import outward_vertex_normals
 
         self.x = np.asarray(vertices, dtype=np.float64)
         self.model = preop_items(self.x, np.asarray(faces), ElasticICPSettings(elastic_vertices=s.elastic_vertices),
@@ -199,23 +205,46 @@ class _Setup:
         self.t_points = torch.from_numpy(self.x[self.loss_ids]).float()
         self.t_centre = torch.from_numpy(self.centre).float()
         self.t_modes = torch.from_numpy(self.modes_vertices[:, self.loss_ids]).float()
+        self.normals = outward_vertex_normals(self.x, np.asarray(faces))
 
 
 def _prepared(cases: list[dict], x: np.ndarray) -> list[tuple]:
     from scipy.spatial import cKDTree
 
     return [(c["obs"].astype(np.float64), cKDTree(c["obs"]), c["target"].astype(np.float64),
-             truth_pose(x, c["target"].astype(np.float64))) for c in cases]
+             truth_pose(x, c["target"].astype(np.float64)), c["view"]) for c in cases]
+
+
+def _augmented(obs: np.ndarray, view: np.ndarray, rng: np.random.Generator):
+    """A case's clouds as another case might show them: half the time a random non-empty
+    subset of its views, and a random 40-100 % of the points (the surface seen and the
+    density vary; a case serves more steps before it is learnt by heart)."""
+    from scipy.spatial import cKDTree
+
+    keep = rng.uniform(size=len(obs)) < rng.uniform(0.4, 1.0)
+    views = np.unique(view)
+    if len(views) > 1 and rng.uniform() < 0.5:
+        chosen = views[rng.uniform(size=len(views)) < 0.5]
+        chosen = chosen if len(chosen) else views[rng.integers(len(views))][None]
+        keep &= np.isin(view, chosen)
+    if keep.sum() < 16:
+        keep[:] = True
+    return obs[keep], cKDTree(obs[keep])
 
 
 def _batch(setup: _Setup, cases: list[tuple], rng: np.random.Generator, size: int, s: PatientTrainSettings,
            which: np.ndarray | None = None):
-    """(features (B, N, F), targets (B, L, 3) in the seed frame, seeds, case indices)."""
+    """(features (B, N, F), targets (B, L, 3) in the seed frame, seeds, case indices); drawn
+    cases (``which`` None) are augmented (:func:`_augmented`), given ones are not (validation)."""
     idx = rng.integers(len(cases), size=size) if which is None else which
     feats, targets, poses = [], [], []
     for i in idx:
-        obs, tree, target, truth = cases[i]
-        pose = seed_pose(truth, setup.centre, rng, s.max_deg, s.max_mm)
+        obs, tree, target, truth, view = cases[i]
+        if which is None:
+            obs, tree = _augmented(obs, view, rng)
+        # half of the seeds near the truth (the FPFH seed after its ICP is mostly a few degrees off)
+        reach = 1.0 if rng.uniform() < 0.5 else 0.3
+        pose = seed_pose(truth, setup.centre, rng, reach * s.max_deg, reach * s.max_mm)
         feats.append(patient_features(setup.preop, obs, tree, pose))
         y = target[setup.loss_ids]
         targets.append((y - pose.translation) @ pose.rotation - setup.x[setup.loss_ids])
@@ -229,8 +258,11 @@ def _val_error(setup: _Setup, net: PatientNet, val: list[tuple], s: PatientTrain
     rng = np.random.default_rng([s.seed, 4])
     which = np.repeat(np.arange(len(val)), 2)
     f, _, poses, idx = _batch(setup, val, rng, len(which), s, which)
+    was = net.training
+    net.eval()
     with torch.no_grad():
         o = split_outputs(net(f))
+    net.train(was)
     after, before = [], []
     for b, (pose, i) in enumerate(zip(poses, idx)):
         target = val[i][2]
@@ -314,13 +346,22 @@ def train_patient(vertices: np.ndarray, faces: np.ndarray, s: PatientTrainSettin
     train = _prepared(simulated_cases(vertices, faces, s, "train", s.cases, folder, workers, progress), setup.x)
     val = _prepared(simulated_cases(vertices, faces, s, "val", s.val_cases, folder, workers, progress), setup.x)
     rec = TrainRecord(simulate_s=time.perf_counter() - t0)
+    # the deformations this liver's simulations drew, as the refinement's prior
+    setup.prior = modal_prior(setup.x, [c[2] for c in train], setup.modes_vertices)
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    try:
+    # dropout and the initialisation draw from torch's global generator: seeded here, restored after
+    with torch.random.fork_rng(devices=[]):
         torch.manual_seed(s.seed)
+        return _train(vertices, faces, s, folder, deadline_s, progress, setup, train, val, rec, t0, threads)
+
+
+def _train(vertices, faces, s, folder, deadline_s, progress, setup, train, val, rec, t0, threads):
+    """train_patient's optimisation, inside its forked torch generator."""
+    try:
         net = PatientNet(s.net)
-        opt = torch.optim.Adam(net.parameters(), lr=s.lr)
+        opt = torch.optim.AdamW(net.parameters(), lr=s.lr, weight_decay=s.weight_decay)
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda k: 0.5 * (1 + np.cos(np.pi * min(k, s.steps) / max(s.steps, 1))))
         best = {k: v.clone() for k, v in net.state_dict().items()}
         ckpt = None if folder is None else folder / "checkpoint.pt"
@@ -332,6 +373,7 @@ def train_patient(vertices: np.ndarray, faces: np.ndarray, s: PatientTrainSettin
                 opt.load_state_dict(state["opt"])
                 sched.load_state_dict(state["sched"])
                 best = state["best"]
+                torch.set_rng_state(state["torch_rng"])  # dropout goes on drawing where it stopped
                 start = rec.resumed_from = int(state["step"])
                 rec.curve, rec.best_val_mm, rec.best_step = state["curve"], state["best_val_mm"], state["best_step"]
         if start == 0:
@@ -339,6 +381,7 @@ def train_patient(vertices: np.ndarray, faces: np.ndarray, s: PatientTrainSettin
             rec.curve.append((0, float("nan"), v_after, v_before, time.perf_counter() - t0))
             rec.best_val_mm, rec.best_step = v_after, 0
         t_train = time.perf_counter()
+        net.train()
         losses = []
         step = start
         for step in range(start + 1, s.steps + 1):
@@ -361,7 +404,8 @@ def train_patient(vertices: np.ndarray, faces: np.ndarray, s: PatientTrainSettin
             if ckpt is not None and (step % s.checkpoint_every == 0 or step == s.steps):
                 _atomic_torch_save({"settings": repr(s), "net": net.state_dict(), "opt": opt.state_dict(),
                                     "sched": sched.state_dict(), "best": best, "step": step, "curve": rec.curve,
-                                    "best_val_mm": rec.best_val_mm, "best_step": rec.best_step}, ckpt)
+                                    "best_val_mm": rec.best_val_mm, "best_step": rec.best_step,
+                                    "torch_rng": torch.get_rng_state()}, ckpt)
             if progress:
                 info = {"loss": float(loss.detach())}
                 if step % s.val_every == 0 or step == s.steps:
@@ -382,14 +426,15 @@ def train_patient(vertices: np.ndarray, faces: np.ndarray, s: PatientTrainSettin
             "best_val_mm": rec.best_val_mm, "best_step": rec.best_step, "seed_val_mm": rec.curve[0][3],
             "simulate_s": rec.simulate_s, "train_s": rec.train_s, "resumed_from": rec.resumed_from}
     return PatientNetwork(net, setup.modes_nodes, setup.modes_vertices, setup.centre, setup.preop, setup.model,
-                          "", meta), rec
+                          "", meta, setup.normals, setup.prior), rec
 
 
 def network_arrays(p: PatientNetwork) -> dict[str, np.ndarray]:
     """A patient network as arrays (the patient cache's entry): weights, modes, samples, meta."""
     arrays = {f"w/{k}": v.detach().cpu().numpy() for k, v in p.net.state_dict().items()}
     arrays.update(modes_nodes=p.modes_nodes, modes_vertices=p.modes_vertices, centre=p.centre,
-                  samples=p.preop.samples, vertices=p.preop.vertices,
+                  samples=p.preop.samples, vertices=p.preop.vertices, normals=p.normals,
+                  prior_mean=p.prior.mean, prior_precision=p.prior.precision,
                   meta=np.array(json.dumps(p.meta)))
     return arrays
 
@@ -402,4 +447,5 @@ def network_from_arrays(d: dict[str, np.ndarray], model=None) -> PatientNetwork:
     net.load_state_dict({k[2:]: torch.from_numpy(np.array(v)) for k, v in d.items() if k.startswith("w/")})
     net.eval()
     return PatientNetwork(net, np.array(d["modes_nodes"]), np.array(d["modes_vertices"]), np.array(d["centre"]),
-                          Preop.of(np.array(d["vertices"]), np.array(d["samples"])), model, "", meta)
+                          Preop.of(np.array(d["vertices"]), np.array(d["samples"])), model, "", meta,
+                          np.array(d["normals"]), ModalPrior(np.array(d["prior_mean"]), np.array(d["prior_precision"])))

@@ -36,7 +36,9 @@ class AmortizedSettings:
     one for this preop (``v2r prepare PREOP --train-network``), else the shipped one with a
     warning; ``patient`` (none is an error) or ``shipped``. With the patient's network the
     seed is the FPFH seed; ``patient_passes`` forward passes from each of its distinct
-    candidates (the data pick one: :mod:`v2r.amortized.patient_register`), and
+    candidates, then ``patient_modal_iters`` Gauss-Newton steps of the data on the pose and
+    the modes under the liver's simulated prior (the data pick a candidate:
+    :mod:`v2r.amortized.patient_register`), and
     ``amortized+tto`` then runs ``patient_refine_iters`` steps of elastic ICP from the
     network's pose and deformation instead of the TTO's warm-up and ``[elastic_icp] iters``.
     """
@@ -50,12 +52,13 @@ class AmortizedSettings:
     agree_deg: float = 5.0
     network: str = "auto"
     patient_passes: int = 2
+    patient_modal_iters: int = 4
     patient_refine_iters: int = 3
 
     # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
     RANGES = {
         "min_confidence": "[0, 1]", "max_matches": "[3, inf)", "agree_deg": "[0, 180]",
-        "patient_passes": "[1, 10]", "patient_refine_iters": "[0, 100]"
+        "patient_passes": "[1, 10]", "patient_modal_iters": "[0, 100]", "patient_refine_iters": "[0, 100]"
     }
 
     def __post_init__(self):

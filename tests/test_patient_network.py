@@ -61,6 +61,7 @@ def test_modes_and_samples_are_the_elastic_models(liver_mesh):
     assert len(np.unique(idx)) == 50
 
 
+@pytest.mark.slow
 def test_tiny_training_runs_and_writes_its_curve(tiny_run):
     net, rec, folder = tiny_run
     assert rec.steps_done == TINY.steps and not rec.stopped_by_clock
@@ -72,6 +73,7 @@ def test_tiny_training_runs_and_writes_its_curve(tiny_run):
     assert len(list((folder / "cases").glob("*.npz"))) == TINY.cases + TINY.val_cases
 
 
+@pytest.mark.slow
 def test_same_seed_same_network_and_resume_is_exact(tiny_run, liver_mesh, tmp_path):
     net, _, folder = tiny_run
     # the same seed in a fresh folder (its simulated cases copied, to save their time): the same weights
@@ -95,6 +97,23 @@ def test_same_seed_same_network_and_resume_is_exact(tiny_run, liver_mesh, tmp_pa
     # another seed: another network
     seeded, _ = train_patient(liver_mesh.vertices, liver_mesh.faces, dataclasses.replace(TINY, seed=1), None)
     assert not _same(_weights(net), _weights(seeded))
+
+
+@pytest.mark.slow
+def test_a_gross_seed_is_flagged_not_returned_silently(tiny_run, small_case):
+    """A seed 30 deg off the truth: the patient fit says so (low-confidence doubts)."""
+    from v2r.amortized.patient_register import patient_fit
+    from v2r.rigid.seed import seed_from
+    from v2r.transform import turned_about
+
+    net, _, _ = tiny_run
+    truth = small_case.gt.transform
+    centre = np.asarray(small_case.preop.vertices).mean(0)
+    good = patient_fit(small_case, net, seed_from(small_case, truth, refine=False))
+    bad = patient_fit(small_case, net, seed_from(small_case, turned_about(truth, np.radians([0, 30, 0]), centre),
+                                                 refine=False))
+    assert bad.doubts and bad.record["fit_mm"] > good.record["fit_mm"]
+    assert bad.transform.scale == 1.0
 
 
 @pytest.mark.slow

@@ -583,7 +583,7 @@ def prepare(
     minutes: float = typer.Option(30.0, callback=in_range("(0, 1440]"),
                                   help="--train-network: the training's budget, as a count of simulated cases "
                                        "and steps for about this long on 2 cores (the same seed gives the same "
-                                       "network); a run that overruns it by half stops, keeping its best"),
+                                       "network); a run that overruns it twice over stops, keeping its best"),
     steps: Optional[int] = typer.Option(None, callback=in_range("[0, 10000000]"),
                                         help="--train-network: this many steps instead of --minutes' count"),
     workers: int = typer.Option(2, callback=in_range("[1, 64]"),
@@ -644,7 +644,7 @@ def _train_patient_network(mesh, store, minutes: float, steps: int | None, worke
     with patient_cache.use(store):
         try:
             r = train_into_cache(np.asarray(mesh.vertices), np.asarray(mesh.faces), s, workers,
-                                 deadline_s=1.5 * 60.0 * minutes if steps is None else None, progress=bars)
+                                 deadline_s=2.0 * 60.0 * minutes if steps is None else None, progress=bars)
         finally:
             bars.close()
     m = r.network.meta

@@ -36,9 +36,10 @@ from .patient import (ModalPrior, PatientNet, PatientNetSettings, PatientNetwork
                       split_outputs)
 
 # Measured on this project's 2-core machine (benchmarks/results/patient-network.md): a
-# simulated case ~1.5 s of one core (smooth ~1.0, FEM ~2.2), a step of 32 samples ~0.1 s.
-CASES_PER_MINUTE = 14
-STEPS_PER_MINUTE = 300
+# simulated case at 480 x 270 ~0.35 s (smooth) / ~1.2 s (FEM) of one core when idle, about
+# three times that with the other engineers' jobs beside it; a step of 32 samples ~0.15 s.
+CASES_PER_MINUTE = 20
+STEPS_PER_MINUTE = 250
 
 
 @dataclass(frozen=True)
@@ -61,6 +62,8 @@ class PatientTrainSettings:
     loss_vertices: int = 1024
     views: int = 3
     obs_points: int = 2500
+    sim_width: int = 480
+    sim_height: int = 270
     val_every: int = 250
     checkpoint_every: int = 250
     elastic_vertices: int = 300
@@ -68,7 +71,7 @@ class PatientTrainSettings:
 
     RANGES = {"cases": "[1, 100000]", "val_cases": "[1, 10000]", "steps": "[0, 10000000]", "batch": "[1, 4096]",
               "lr": "(0, 1)", "weight_decay": "[0, 1)", "max_deg": "[0, 90]", "max_mm": "[0, 200]", "loss_vertices": "[8, 100000]",
-              "views": "[1, 20]", "obs_points": "[16, 1000000]", "val_every": "[1, inf)",
+              "views": "[1, 20]", "obs_points": "[16, 1000000]", "sim_width": "[16, 8192]", "sim_height": "[16, 8192]", "val_every": "[1, inf)",
               "checkpoint_every": "[1, inf)", "elastic_vertices": "[20, 100000]"}
 
 
@@ -86,7 +89,8 @@ def _deform(index: int) -> str:
     return ("smooth", "fem")[index % 2]
 
 
-def simulate_case(vertices: np.ndarray, faces: np.ndarray, seed, deform: str, views: int, obs_points: int) -> dict:
+def simulate_case(vertices: np.ndarray, faces: np.ndarray, seed, deform: str, views: int, obs_points: int,
+                  size: tuple[int, int] = (480, 270)) -> dict:
     """One synthetic case of this preop (:func:`v2r.synth.synthesize`) as what training reads:
     obs (M, 3) float32 world mm (all views, subsampled), view (M,) int8 which view each is
     from, target (V, 3) float32 the deformed preop vertices, world mm. seed: an int or a sequence (numpy SeedSequence entropy)."""
@@ -96,7 +100,8 @@ def simulate_case(vertices: np.ndarray, faces: np.ndarray, seed, deform: str, vi
 
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
     entropy = int(np.random.SeedSequence(seed).generate_state(1)[0])
-    case = synthesize(mesh, entropy, SynthSettings(views=views, deform=deform, write_image=False, targets=0))
+    case = synthesize(mesh, entropy, SynthSettings(views=views, deform=deform, write_image=False, targets=0,
+                                                   width=size[0], height=size[1]))
     clouds = [v.points_world for v in case.views]
     obs = np.concatenate(clouds)
     view = np.concatenate([np.full(len(c), i, np.int8) for i, c in enumerate(clouds)])
@@ -118,8 +123,7 @@ def _save_npz(path: Path, **arrays) -> None:
 
 
 def _one_case(args) -> dict:
-    vertices, faces, seed, deform, views, obs_points = args
-    return simulate_case(vertices, faces, seed, deform, views, obs_points)
+    return simulate_case(*args)
 
 
 def simulated_cases(vertices, faces, s: PatientTrainSettings, split: str, count: int, folder: Path | None,
@@ -129,7 +133,8 @@ def simulated_cases(vertices, faces, s: PatientTrainSettings, split: str, count:
     processes simulate side by side (each case from its own seed: the same cases whatever
     the count)."""
     tag = {"train": 1, "val": 2}[split]
-    jobs = [(i, (vertices, faces, [s.seed, tag, i], _deform(i), s.views, s.obs_points)) for i in range(count)]
+    jobs = [(i, (vertices, faces, [s.seed, tag, i], _deform(i), s.views, s.obs_points, (s.sim_width, s.sim_height)))
+            for i in range(count)]
     out: dict[int, dict] = {}
     todo = []
     for i, job in jobs:

@@ -179,3 +179,26 @@ def test_prepare_train_network_then_register_names_it(tmp_path):
     assert r["extra"]["amortized"]["network"]["which"] == "patient"
     assert r["transform"]["scale"] == 1.0
     cache.clear_memory()
+
+
+@pytest.mark.slow
+def test_compare_shows_both_networks(small_case_dir, small_case, tmp_path, monkeypatch):
+    """With a patient network in the (default) patient cache for the case's preop, ``v2r
+    compare`` runs the amortized mode with it and with the shipped network, as two rows."""
+    root = tmp_path / "default-cache"
+    monkeypatch.setenv("V2R_CACHE", str(root))
+    case = tmp_path / "cases" / "one"
+    shutil.copytree(small_case_dir, case)
+    cache.clear_memory()
+    with cache.use(cache.Cache(root)):
+        train_into_cache(small_case.preop.vertices, small_case.preop.faces, TINY)
+    cache.clear_memory()
+    res = CliRunner().invoke(app, ["compare", str(case.parent), "--methods", "amortized", "--no-isolate",
+                                   "--out", str(tmp_path / "cmp")])
+    assert res.exit_code == 0, res.output
+    rows = json.loads((tmp_path / "cmp" / "results.json").read_text())["rows"]
+    assert sorted(r["method"] for r in rows) == ["amortized", "amortized (patient network)"]
+    assert all("error" not in r for r in rows)
+    table = (tmp_path / "cmp" / "table.md").read_text()
+    assert "| amortized (patient network) |" in table
+    cache.clear_memory()

@@ -66,7 +66,7 @@ def report(truth_dir: Path, seed_dir: Path) -> str:
     t_true = mean(truth_pose[c]["tre_mean_mm"] for c in cases)
     b_norm = mean(bounds[c]["bound_normal_tre_mean_mm"] for c in cases if c in bounds)
     aim = 0.5 * (t_true + b_norm)
-    # the same bound with the pose fitted too: the floor from no pose (v2r.bounds)
+    # the same bound with the pose fitted too: the floor from no pose (v2r.evaluation.bounds)
     free = {c: bounds[c].get("bound_posefree_normal_tre_mean_mm") for c in cases if c in bounds}
     b_free, b_free_sound = mean(free.get(c) for c in cases), mean(free.get(c) for c in sound)
     out = [f"{len(cases)} cases ({len(sound)} with a sound seed, {len(gross)} gross seed failures: "

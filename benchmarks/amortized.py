@@ -45,7 +45,7 @@ def main():
     from v2r.amortized.network import as_tensors
     from v2r.amortized.register import amortized_fit, network_seed
     from v2r.amortized.settings import AmortizedSettings
-    from v2r.case import load_case
+    from v2r.io.case import load_case
     from v2r.rigid import RigidSettings
 
     case = load_case(a.case)

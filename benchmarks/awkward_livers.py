@@ -248,8 +248,8 @@ def register_all(folder: Path) -> int:
 
     import trimesh
 
-    from v2r.case import save_case
-    from v2r.synth import SynthSettings, synthesize
+    from v2r.io.case import save_case
+    from v2r.synth.cases import SynthSettings, synthesize
 
     print("| mesh | pieces / Euler / genus | " + " | ".join(PIPELINES) + " |")
     print("|---|---|" + "---|" * len(PIPELINES))
@@ -285,7 +285,7 @@ def check(folder: Path) -> int:
 
     import trimesh
 
-    from v2r import volume
+    from v2r.geometry import volume
     for p in sorted(folder.glob("*.ply")):
         m = trimesh.load(p, process=False)
         for name, fn in (("elastic-300", lambda v, f: volume.coarse_mesh(v, f, 300)),

@@ -45,8 +45,8 @@ def bench_grid(n: int, livers: list[Liver] | None = None, base_seed: int = 1000)
 
 def ensure_case(bc: BenchCase, cache: Path, width: int = 960, height: int = 540) -> Path:
     """Synthesize ``bc`` into ``cache/<name>`` unless it is already there; returns the folder."""
-    from v2r.case import save_case
-    from v2r.synth import SynthSettings, synthesize
+    from v2r.io.case import save_case
+    from v2r.synth.cases import SynthSettings, synthesize
 
     folder = Path(cache) / bc.name
     if (folder / "case.json").is_file():
@@ -78,8 +78,8 @@ def deformed_grid(n: int, livers: list[Liver] | None = None, base_seed: int = 20
 
 def ensure_deformed(n: int, cache: Path) -> list[Path]:
     """Synthesize the first ``n`` cases of :func:`deformed_grid` into ``cache`` (kept across runs)."""
-    from v2r.case import save_case
-    from v2r.synth import SynthSettings, synthesize
+    from v2r.io.case import save_case
+    from v2r.synth.cases import SynthSettings, synthesize
 
     folders = []
     for name, liver, deform, seed in deformed_grid(n):

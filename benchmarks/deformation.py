@@ -1,4 +1,4 @@
-"""The volume deformation (v2r.deformation): how well P1 on the tet mesh carries a fitted
+"""The volume deformation (v2r.nonrigid.deformation): how well P1 on the tet mesh carries a fitted
 field inside the liver, and what building and warping cost.
 
     python benchmarks/deformation.py [CASE_DIR] [--pipeline tto]
@@ -24,8 +24,8 @@ def main():
     ap.add_argument("--points", type=int, default=3000)
     a = ap.parse_args()
     torch.set_num_threads(1)
-    from v2r.case import load_case
-    from v2r.deformation import VolumeDeformation, _Surface, volume_mesh
+    from v2r.io.case import load_case
+    from v2r.nonrigid.deformation import VolumeDeformation, _Surface, volume_mesh
     from v2r.pipeline import load_pipeline, register
 
     case = load_case(a.case)

@@ -3,9 +3,9 @@ displacement of the seen vertices into the unseen liver.
 
 For each synthetic case (several livers, ``smooth`` and ``fem`` deformations, default
 settings: 10-40 % of the surface seen, instruments, depth noise), the true displacement of
-every seen vertex (seen = ``v2r.metrics.seen_vertices`` of the true deformed mesh), in the
-preop frame, is extrapolated with :func:`v2r.elastic.extrapolate` (full 3-D) and
-:func:`v2r.elastic.extrapolate_normal` (its normal component only), and the mean TRE that
+every seen vertex (seen = ``v2r.evaluation.metrics.seen_vertices`` of the true deformed mesh), in the
+preop frame, is extrapolated with :func:`v2r.nonrigid.elastic.extrapolate` (full 3-D) and
+:func:`v2r.nonrigid.elastic.extrapolate_normal` (its normal component only), and the mean TRE that
 leaves is reported beside the TRE at the true rigid pose (no displacement). ``*_anchored``
 adds ``rigid_free=True``: the extrapolated field may carry no rigid part (the convention of
 the ground truth, whose rigid part is the pose; a TTO field with its rigid modes removed).
@@ -23,10 +23,10 @@ from dataclasses import replace
 import numpy as np
 
 from benchmarks.livers import shared_livers
-from v2r import elastic
-from v2r.mesh import outward_vertex_normals
-from v2r.metrics import seen_vertices
-from v2r.synth import SynthSettings, synthesize
+from v2r.nonrigid import elastic
+from v2r.geometry.mesh import outward_vertex_normals
+from v2r.evaluation.metrics import seen_vertices
+from v2r.synth.cases import SynthSettings, synthesize
 
 
 KINDS = ("rigid", "full", "normal", "full_anchored", "normal_anchored")

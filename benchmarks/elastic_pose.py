@@ -17,7 +17,7 @@ default start) and ``depth=fit|ones|relative|half|oracle`` (:func:`depth_variant
 fit); ``iters=0`` scores the pose it would start from, undeformed. The variant
 ``rigid0:iters=0,from=seed`` is the reference the summary needs (the seed, or the true pose).
 information: how well the clouds pin the pose where the default's elastic ICP ends
-(:func:`v2r.elastic_icp.pose_information`), per case: the rotations that raise the mean
+(:func:`v2r.nonrigid.elastic_icp.pose_information`), per case: the rotations that raise the mean
 squared residual by 1 mm², the liver held and re-deformed, beside the pose's true error.
 search: whether more of the data than the default uses would move the pose nearer the truth,
 from the seed's start: (a) turned starts (±deg about view0's axes through the posed centroid,
@@ -57,7 +57,7 @@ def _typed(settings, text: str) -> dict:
 def stage(cases: list[Path], out: Path, tto_changes: str) -> None:
     import torch
 
-    from v2r.case import load_case
+    from v2r.io.case import load_case
     from v2r.pipeline import load_pipeline
     from v2r.rigid import rigid_seed
     from v2r.rigid.seed import seed_from
@@ -84,8 +84,8 @@ def stage(cases: list[Path], out: Path, tto_changes: str) -> None:
 
 
 def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> None:
-    from v2r.case import load_case
-    from v2r.elastic_icp import elastic_icp
+    from v2r.io.case import load_case
+    from v2r.nonrigid.elastic_icp import elastic_icp
     from v2r.pipeline import load_pipeline
     from v2r.rigid.prosac import rotation_angle_deg
 
@@ -121,8 +121,8 @@ def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> No
 
 
 def information(cache: Path, cases_dir: Path, start: str) -> None:
-    from v2r.case import load_case
-    from v2r.elastic_icp import elastic_icp, pose_information
+    from v2r.io.case import load_case
+    from v2r.nonrigid.elastic_icp import elastic_icp, pose_information
     from v2r.pipeline import load_pipeline
     from v2r.rigid.prosac import rotation_angle_deg
 
@@ -144,7 +144,7 @@ def information(cache: Path, cases_dir: Path, start: str) -> None:
 def _mismatch(case, warped: np.ndarray) -> float:
     """Silhouette mismatch of a world-frame mesh: mask pixels it misses plus pixels it covers
     outside the mask, over the mask's pixels, ignored pixels skipped, all views."""
-    from v2r.metrics import silhouette
+    from v2r.evaluation.metrics import silhouette
 
     f = np.asarray(case.preop.faces)
     bad = total = 0
@@ -159,11 +159,11 @@ def _mismatch(case, warped: np.ndarray) -> float:
 def search(cache: Path, cases_dir: Path, out: Path, degs: list[float], rounds: int) -> str:
     import torch
 
-    from v2r.case import load_case
-    from v2r.elastic_icp import elastic_icp
+    from v2r.io.case import load_case
+    from v2r.nonrigid.elastic_icp import elastic_icp
     from v2r.pipeline import load_pipeline
     from v2r.rigid.prosac import rotation_angle_deg
-    from v2r.transform import turned_about
+    from v2r.geometry.transform import turned_about
     from v2r.tto.fit import fit_tto
 
     torch.set_num_threads(1)

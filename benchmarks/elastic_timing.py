@@ -1,5 +1,5 @@
-"""Setup and solve times of the elastic prior (v2r.elastic) and of the FEM synthetic
-deformation (v2r.synth_fem) on the benchmark livers: medians of a few runs, seconds.
+"""Setup and solve times of the elastic prior (v2r.nonrigid.elastic) and of the FEM synthetic
+deformation (v2r.synth.fem) on the benchmark livers: medians of a few runs, seconds.
 
     PYTHONPATH=$PWD python -m benchmarks.elastic_timing [--runs 5]
 """
@@ -12,7 +12,8 @@ import time
 import numpy as np
 
 from benchmarks.livers import shared_livers
-from v2r import elastic, synth_fem
+from v2r.nonrigid import elastic
+from v2r.synth import fem as synth_fem
 
 
 def _median_time(fn, runs: int) -> tuple[float, object]:
@@ -33,7 +34,7 @@ def main():
         v, f = m.vertices, m.faces
         s = elastic.ElasticSettings()
         t_tet, mesh = _median_time(lambda: elastic.tetrahedralize(v, f, s), a.runs)
-        nodes, tets = mesh.nodes, mesh.tets  # a v2r.volume.VolumeMesh
+        nodes, tets = mesh.nodes, mesh.tets  # a v2r.geometry.volume.VolumeMesh
         t_asm, (k, _) = _median_time(lambda: elastic.assemble_stiffness(nodes, tets, s.young_kpa, s.poisson), a.runs)
         t_link, _ = _median_time(lambda: elastic.surface_link(v, nodes, tets), a.runs)
 

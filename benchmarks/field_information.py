@@ -41,7 +41,7 @@ def main():
     from v2r.amortized.objective import field_loss
     from v2r.amortized.training import TrainSettings, stage2_objectives
     from v2r.amortized.dataset import DataSettings
-    from v2r.transform import umeyama
+    from v2r.geometry.transform import umeyama
 
     torch.set_num_threads(1)
     net = load_network(a.checkpoint)

@@ -31,8 +31,8 @@ def main():
     a = ap.parse_args()
 
     from v2r.amortized.training import load_train_config
-    from v2r.case import save_case
-    from v2r.synth import SynthSettings, synthesize
+    from v2r.io.case import save_case
+    from v2r.synth.cases import SynthSettings, synthesize
 
     test = [lv for lv in load_train_config(a.config, a.data_dir).livers if lv.role == "test"]
     out = Path(a.out)

@@ -18,7 +18,7 @@ class Liver:
     scale: float  # multiply the file's coordinates by this to get mm
 
     def load(self):
-        from v2r.case import load_mesh
+        from v2r.io.case import load_mesh
 
         return load_mesh(self.path, self.scale)
 

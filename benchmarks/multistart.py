@@ -26,7 +26,7 @@ from .elastic_pose import _typed
 def main(argv=None) -> None:
     import torch
 
-    from v2r.case import load_case
+    from v2r.io.case import load_case
     from v2r.pipeline import load_pipeline
     from v2r.rigid import rigid_seed
     from v2r.rigid.prosac import rotation_angle_deg

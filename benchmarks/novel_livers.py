@@ -23,8 +23,8 @@ from .livers import shared_livers
 
 def write_cases(out: Path, n: int, seed: int) -> list[Path]:
     from v2r.amortized.shapes import ShapeSettings, generate_patients
-    from v2r.case import save_case
-    from v2r.synth import SynthSettings, synthesize
+    from v2r.io.case import save_case
+    from v2r.synth.cases import SynthSettings, synthesize
 
     livers = [(lv.name, lv.load()) for lv in shared_livers()]
     patients = [p for p in generate_patients(livers, 3, ShapeSettings(interpolations=1), np.random.default_rng(seed))

@@ -1,5 +1,5 @@
 """The TTO's pose ranking (``v2r.tto.start.choose_start``) one warm-up after the other and
-side by side (``v2r.threads.spread``), interleaved, on one case.
+side by side (``v2r.runtime.threads.spread``), interleaved, on one case.
 
     python benchmarks/ranking.py CASE_DIR [--runs 3]
 
@@ -32,10 +32,10 @@ def main(argv=None) -> None:
 
     import numpy as np
 
-    from v2r.case import load_case
+    from v2r.io.case import load_case
     from v2r.pipeline import load_pipeline
     from v2r.rigid import rigid_seed
-    from v2r.threads import torch_threads
+    from v2r.runtime.threads import torch_threads
     from v2r.tto.start import choose_start
 
     case = load_case(args.case)

@@ -7,11 +7,11 @@ case made from the shipped P2ILF liver, square pixels) at 160 x 128 and 320 x 25
 K = 16 and the default splat radius, forward + backward (soft silhouette and front-most
 depth) through ``render_points`` (the TTO's path: ``v2r.tto.problem.view_terms``), with
 torch on each of ``--threads``. ``--base REV`` times instead, at 160 x 128, the
-rasterizer of git revision REV (its ``v2r/render.py``, from ``git show``) against this
+rasterizer of git revision REV (its ``v2r/render/points.py``, from ``git show``) against this
 tree's, interleaved run by run, and checks that both give the same images and gradients
 bit for bit. Then times the Chamfer one-way term (an
 observed cloud of 8000 points to the 6000-point model, forward + backward) with the
-KD-tree of ``v2r.losses`` against a brute-force ``torch.cdist``, interleaved in one run.
+KD-tree of ``v2r.nonrigid.losses`` against a brute-force ``torch.cdist``, interleaved in one run.
 Prints medians (and minima) in ms: the machine may be shared, so compare ratios taken
 within one run rather than figures across runs.
 """
@@ -33,12 +33,12 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from v2r.camera import Camera  # noqa: E402
-from v2r.case import load_mesh  # noqa: E402
-from v2r.losses import chamfer_one_way  # noqa: E402
-import v2r.render  # noqa: E402
-from v2r.render import point_spacing, splat_radius  # noqa: E402
-from v2r.synth import P2ILF_CAMERA, SynthSettings, synthesize  # noqa: E402
+from v2r.geometry.camera import Camera  # noqa: E402
+from v2r.io.case import load_mesh  # noqa: E402
+from v2r.nonrigid.losses import chamfer_one_way  # noqa: E402
+import v2r.render.points.points  # noqa: E402
+from v2r.render.points import point_spacing, splat_radius  # noqa: E402
+from v2r.synth.cases import P2ILF_CAMERA, SynthSettings, synthesize  # noqa: E402
 
 N_POINTS = 6000
 SIZES = ((160, 128), (320, 256))
@@ -72,7 +72,7 @@ def fmt(ts: list[float]) -> str:
     return f"median {1e3 * statistics.median(ts):6.1f} ms  (min {1e3 * min(ts):6.1f})"
 
 
-def render_step(points, cameras, spacing, module=v2r.render, out=None):
+def render_step(points, cameras, spacing, module=v2r.render.points, out=None):
     """One forward + backward of every view through ``module.render_points``; ``out``: a
     list that gets (silhouettes, depths, gradient) of each step."""
     rot = torch.tensor(np.stack([c.camera_from_world[:3, :3] for c in cameras]), dtype=points.dtype)
@@ -96,9 +96,9 @@ def render_step(points, cameras, spacing, module=v2r.render, out=None):
 
 
 def base_module(rev: str):
-    """``v2r/render.py`` of git revision ``rev``, imported as ``v2r._render_base`` (its
+    """``v2r/render/points.py`` of git revision ``rev``, imported as ``v2r._render_base`` (its
     relative imports resolve to this tree's v2r)."""
-    text = subprocess.run(["git", "show", f"{rev}:v2r/render.py"], cwd=ROOT, check=True,
+    text = subprocess.run(["git", "show", f"{rev}:v2r/render/points.py"], cwd=ROOT, check=True,
                           capture_output=True, text=True).stdout
     path = Path(tempfile.mkdtemp(prefix="v2r-render-base-")) / "render_base.py"
     path.write_text(text)
@@ -114,7 +114,7 @@ def compare(rev: str, case, points, spacing, runs: int, threads: int) -> None:
     cams = [v.camera.resized(*SIZES[0]) for v in case.views]
     base = base_module(rev)
     got = {"base": [], "new": []}
-    for name, mod in (("base", base), ("new", v2r.render)):
+    for name, mod in (("base", base), ("new", v2r.render.points)):
         render_step(points, cams, spacing, mod, got[name])()
     (bi, bg), (ni, ng) = got["base"][0], got["new"][0]
     same = all(torch.equal(a, b) for a, b in zip(bi + [bg], ni + [ng]))

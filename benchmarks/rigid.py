@@ -2,7 +2,7 @@
 
     python benchmarks/rigid.py [--cases DIR] [--n 48] [--out benchmarks/results]
 
-Generates (once, cached in --cases) rigid-only synthetic cases with ``v2r.synth`` over the
+Generates (once, cached in --cases) rigid-only synthetic cases with ``v2r.synth.cases`` over the
 four real livers of ``benchmarks/livers.py`` — visible fractions 10-40 %, depth noise on
 and off, 0-2 instruments — then runs, on the same cases, v2r's ``rigid_seed`` and Open3D's
 stock pipeline (FPFH + ``registration_ransac_based_on_feature_matching`` with
@@ -11,7 +11,7 @@ stock pipeline (FPFH + ``registration_ransac_based_on_feature_matching`` with
 (median), split by visible fraction (< 15 % vs ≥ 15 %) and noise. The table is also
 written as Markdown, CSV (per case) and JSON.
 
-RTE is ``v2r.metrics.rte_mm``: the error of the translation, i.e. at the origin of the
+RTE is ``v2r.evaluation.metrics.rte_mm``: the error of the translation, i.e. at the origin of the
 preop mesh's own frame. That origin can lie far from the liver (sofa-liver2's is ~1.4 m
 away), where a rotation error of 0.1° alone moves it 2.5 mm, so the table also gives
 the error at the liver's centre (``RTE@c``, the vertex mean) and the success rate with it.
@@ -51,8 +51,8 @@ def open3d_stock(case, seed: int = 0, voxel_fraction: float = 0.02):
     """
     import open3d as o3d
 
-    from v2r.mesh import outward_vertex_normals
-    from v2r.transform import Similarity
+    from v2r.geometry.mesh import outward_vertex_normals
+    from v2r.geometry.transform import Similarity
 
     reg = o3d.pipelines.registration
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
@@ -98,7 +98,7 @@ METHODS = {
 
 
 def evaluate_case(case, tf) -> dict:
-    from v2r.metrics import rigid_errors
+    from v2r.evaluation.metrics import rigid_errors
 
     e = rigid_errors(tf, case.gt.transform)
     c = np.asarray(case.preop.vertices).mean(0)[None]
@@ -163,7 +163,7 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="v2r,open3d", help=f"comma-separated, from {', '.join(METHODS)}")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
-    from v2r.case import load_case
+    from v2r.io.case import load_case
 
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     bad = [m for m in methods if m not in METHODS]

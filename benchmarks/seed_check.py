@@ -31,9 +31,9 @@ def main():
 
     from v2r.amortized.checkpoint import load_network
     from v2r.amortized.register import check_against_fpfh, network_seed
-    from v2r.bench import find_cases
-    from v2r.case import load_case
-    from v2r.metrics import rre_deg
+    from v2r.evaluation.bench import find_cases
+    from v2r.io.case import load_case
+    from v2r.evaluation.metrics import rre_deg
     from v2r.pipeline import load_pipeline
     from v2r.rigid import rigid_seed
     from v2r.rigid.prosac import rotation_angle_deg

@@ -13,7 +13,7 @@ figure is the median of ``--runs`` (wall-clock seconds unless said otherwise):
   cold figure is the reference);
 - the stages from ``result.json`` (rigid seed, TTO, outputs) and the rest of the process
   (start, imports, load): where the seed runs ahead in a forked child beside the imports
-  (``extra.rigid_seed.ran_ahead``, :mod:`v2r.ahead`) the rest is what the seed did not hide;
+  (``extra.rigid_seed.ran_ahead``, :mod:`v2r.runtime.ahead`) the rest is what the seed did not hide;
 - a batch of ``--batch`` cases of one patient (``v2r synth`` of the shipped liver, one per
   seed): base runs one process per case, new one process for all; seconds per case;
 - the rasterizer (``benchmarks/render.py``'s scene: 3 views x 6000 points, 160 x 128,
@@ -52,7 +52,7 @@ RASTER_SNIPPET = r"""
 import json, sys, time, torch
 sys.path.insert(0, sys.argv[1])
 from benchmarks.render import K, render_step, scene
-from v2r.render import point_spacing
+from v2r.render.points import point_spacing
 case, points = scene()
 spacing = point_spacing(points)
 cams = [v.camera.resized(160, 128) for v in case.views]

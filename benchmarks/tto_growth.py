@@ -45,7 +45,7 @@ def make_cases(folder: Path) -> list[Path]:
 def measure(cases: list[Path]) -> dict:
     import torch
 
-    from v2r.case import load_case
+    from v2r.io.case import load_case
     from v2r.pipeline import load_pipeline
     from v2r.rigid import rigid_seed
     from v2r.tto import fit_tto

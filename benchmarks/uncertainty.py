@@ -1,4 +1,4 @@
-"""Calibrate the uncertainty band of the distance-to-data map (v2r.confidence) on synthetic
+"""Calibrate the uncertainty band of the distance-to-data map (v2r.geometry.confidence) on synthetic
 cases with ground truth: per-vertex (and subsurface-target) error of a pipeline against the
 distance to the data the fit used.
 
@@ -6,7 +6,7 @@ distance to the data the fit used.
 
 Registers every case (``v2r.pipeline.register``, seed 0), maps its vertices and its
 ``gt/targets.ply`` through the volume deformation, takes each one's distance to data
-(:func:`v2r.confidence.confidence_at`, world frame) and error (mm, against ``gt/``), then
+(:func:`v2r.geometry.confidence.confidence_at`, world frame) and error (mm, against ``gt/``), then
 fits the band ``floor + slope · d`` as the 90th percentile of the error (quantile regression,
 pinball loss) on all but the last ``--held-out`` cases, and reports per distance bin the
 counts, median and p90 error, and how often the band covers the error, on the fitted and on
@@ -32,9 +32,9 @@ def measure(case_dir: Path, pipeline: str) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from v2r.case import load_case
-    from v2r.confidence import registration_confidence
-    from v2r.deformation import VolumeDeformation
+    from v2r.io.case import load_case
+    from v2r.geometry.confidence import registration_confidence
+    from v2r.nonrigid.deformation import VolumeDeformation
     from v2r.pipeline import load_pipeline, register
 
     case = load_case(case_dir)

@@ -1,5 +1,5 @@
 """The elastic model's two volume meshes side by side: TetGen on the decimated preop (the
-default where TetGen takes it) against the lattice fallback (v2r.volume), on the same cases.
+default where TetGen takes it) against the lattice fallback (v2r.geometry.volume), on the same cases.
 
     python -m benchmarks.volume_models CASES OUT --model lattice [--init truth] [--workers 2]
 
@@ -18,11 +18,11 @@ import tempfile
 
 
 def force_lattice(nodes_per_vertex: float | None = None) -> None:
-    """Make :func:`v2r.volume.coarse_mesh` skip TetGen (the bench's forked workers inherit
+    """Make :func:`v2r.geometry.volume.coarse_mesh` skip TetGen (the bench's forked workers inherit
     it), its lattice of ``nodes_per_vertex`` times the target's surface vertices (None: the
     shipped ratio)."""
-    from v2r import volume
-    from v2r.contained import NativeFailure
+    from v2r.geometry import volume
+    from v2r.runtime.contained import NativeFailure
 
     if nodes_per_vertex is not None:
         volume._lattice_nodes = lambda n: max(40, int(round(nodes_per_vertex * n)))
@@ -49,7 +49,7 @@ def main(argv=None) -> int:
     os.environ["V2R_CACHE"] = tempfile.mkdtemp(prefix=f"v2r-cache-{a.model}-")
     if a.model == "lattice":
         force_lattice(a.nodes_per_vertex)
-    from v2r.cli import app
+    from v2r.cli.app import app
 
     args = ["bench", a.cases, "--pipeline", "rigid", "--pipeline", "tto", "--seed", "0", "--workers",
             str(a.workers), "--threads", "1", "--no-reports", "--out", a.out]

@@ -58,7 +58,7 @@ print(f"cases: {shown(CASES)}\nmethods: {METHODS}\noutputs: {shown(OUT)}")
 # %% [markdown]
 # ## The comparison
 # `v2r compare CASES_DIR`, as a user types it: every method on every case, each run in a fresh
-# process (its own seconds and peak memory). A command of its own, not `v2r.compare.compare`
+# process (its own seconds and peak memory). A command of its own, not `v2r.evaluation.compare.compare`
 # called here: its fresh processes are spawned, and a spawned process imports the script that
 # started it, which here would be this notebook, run again in every one of them.
 
@@ -91,11 +91,11 @@ for name in ("boxplots.png", "time_vs_accuracy.png"):
 # contour in orange; Dice and TRE in the title.
 
 # %%
-from v2r.case import load_case
-from v2r.bench import find_cases
-from v2r.metrics import evaluate
+from v2r.io.case import load_case
+from v2r.evaluation.bench import find_cases
+from v2r.evaluation.metrics import evaluate
 from v2r.pipeline import load_pipeline, pipeline_for_mode, register
-from v2r.report import overlay, png_bytes
+from v2r.outputs.report import overlay, png_bytes
 
 case_dir = find_cases(CASES)[0]
 case = load_case(case_dir)

@@ -18,7 +18,7 @@ def cli_one_line_error(args) -> str:
     traceback; return that line."""
     from typer.testing import CliRunner
 
-    from v2r.cli import app
+    from v2r.cli.app import app
 
     res = CliRunner().invoke(app, args)
     lines = [ln for ln in res.output.strip().splitlines() if ln.strip()]
@@ -61,14 +61,14 @@ def data_file(rel: str) -> Path:
 
 @pytest.fixture(scope="session")
 def liver_mesh():
-    from v2r.case import load_mesh
+    from v2r.io.case import load_mesh
 
     return load_mesh(LIVER)
 
 
 @pytest.fixture(scope="session")
 def small_settings():
-    from v2r.synth import SynthSettings
+    from v2r.synth.cases import SynthSettings
 
     return SynthSettings(width=320, height=180, occluders=(1, 1), max_points=3000)
 
@@ -76,8 +76,8 @@ def small_settings():
 @pytest.fixture(scope="session")
 def small_case_dir(tmp_path_factory, liver_mesh, small_settings):
     """A deformed 320 x 180 synthetic case on disk (do not modify; copy it first)."""
-    from v2r.case import save_case
-    from v2r.synth import synthesize
+    from v2r.io.case import save_case
+    from v2r.synth.cases import synthesize
 
     out = tmp_path_factory.mktemp("cases") / "small"
     save_case(synthesize(liver_mesh, 11, small_settings, source="p2ilf"), out)
@@ -86,7 +86,7 @@ def small_case_dir(tmp_path_factory, liver_mesh, small_settings):
 
 @pytest.fixture(scope="session")
 def small_case(small_case_dir):
-    from v2r.case import load_case
+    from v2r.io.case import load_case
 
     return load_case(small_case_dir)
 
@@ -115,7 +115,7 @@ def tto_result_dir(small_case_dir, tmp_path_factory):
     """``v2r register`` with the tiny pipeline on the small case: its output folder (do not modify)."""
     from typer.testing import CliRunner
 
-    from v2r.cli import app
+    from v2r.cli.app import app
 
     root = tmp_path_factory.mktemp("tto-result")
     toml = tiny_pipeline(root)

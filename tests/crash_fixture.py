@@ -1,4 +1,4 @@
-"""Jobs whose worker process dies natively, for the tests of v2r.executors.run_local and of
+"""Jobs whose worker process dies natively, for the tests of v2r.runtime.executors.run_local and of
 bench's and compare's worker processes. Light on purpose: a spawned worker imports it."""
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ def square_unless_doomed(job: int) -> int:
 
 
 def compare_job(job):
-    """v2r.compare._run_job, except that the doomed case's worker dies."""
-    from v2r import compare
+    """v2r.evaluation.compare._run_job, except that the doomed case's worker dies."""
+    from v2r.evaluation import compare
 
     if Path(job.case_dir).name == DOOMED:
         die()
@@ -37,8 +37,8 @@ def compare_job(job):
 
 
 def bench_case(job):
-    """v2r.bench.bench_case, except that the doomed case's worker dies."""
-    from v2r import bench
+    """v2r.evaluation.bench.bench_case, except that the doomed case's worker dies."""
+    from v2r.evaluation import bench
 
     if Path(job.case_dir).name == DOOMED:
         die()

@@ -53,8 +53,8 @@ def tiny_case(folder: Path) -> Path:
     """A small valid case (a 100 mm sphere as the preop, two 64 x 48 views) to mutate."""
     import trimesh
 
-    from v2r.camera import Camera
-    from v2r.case import Case, View, save_case
+    from v2r.geometry.camera import Camera
+    from v2r.io.case import Case, View, save_case
 
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=50.0)
     cam = Camera(64, 48, 60.0, 60.0, 31.5, 23.5)
@@ -78,7 +78,7 @@ def targets(work: Path) -> list[Target]:
     import trimesh
 
     from v2r.amortized.training import DEFAULT_CONFIG, load_train_config
-    from v2r.case import load_case, load_mesh, load_view, read_camera, read_mask, read_points
+    from v2r.io.case import load_case, load_mesh, load_view, read_camera, read_mask, read_points
     from v2r.importers.intrinsics import read_intrinsics
     from v2r.importers.labels import liver_mask
     from v2r.importers.p2ilreg import read_cam_k, read_cam_poses
@@ -248,7 +248,7 @@ def run_one(target: Target, data: bytes, work: Path) -> bool:
     """Write ``data`` where ``target`` reads it (in a fresh copy of the seed case when the
     target lives there) and load it; anything but InputError or a valid result raises.
     Returns whether the data was refused (InputError)."""
-    from v2r.cli_support import quiet_libraries
+    from v2r.cli.support import quiet_libraries
     from v2r.errors import InputError
 
     path = work / target.filename

@@ -21,10 +21,10 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from v2r.camera import Camera, backproject_depth, look_at
-from v2r.raycast import raycast_mesh
-from v2r.synth import P2ILF_CAMERA
-from v2r.transform import rigid_inverse
+from v2r.geometry.camera import Camera, backproject_depth, look_at
+from v2r.render.raycast import raycast_mesh
+from v2r.synth.cases import P2ILF_CAMERA
+from v2r.geometry.transform import rigid_inverse
 
 BLENDER_FROM_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])  # its own inverse
 LABELME_PALETTE = [0, 0, 0, 128, 0, 0] + [0] * (3 * 254)

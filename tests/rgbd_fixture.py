@@ -17,10 +17,10 @@ import cv2
 import numpy as np
 import trimesh
 
-from v2r.camera import Camera, look_at
+from v2r.geometry.camera import Camera, look_at
 from v2r.importers.undistort import fold_radius
-from v2r.synth import P2ILF_CAMERA
-from v2r.transform import transform_points
+from v2r.synth.cases import P2ILF_CAMERA
+from v2r.geometry.transform import transform_points
 
 # The P2ILF laparoscope (tests/data/p2ilf-patient2/camera.json): k1, k2, p1, p2, k3.
 P2ILF_DISTORTION = np.array([-2.3184898303739043e-01, 3.4051349187505525e-01, 0.0, 0.0, -2.3860036358921605e-01])

@@ -1,4 +1,4 @@
-"""v2r.ahead: a function run in a forked child gives the parent what running it here would
+"""v2r.runtime.ahead: a function run in a forked child gives the parent what running it here would
 (its value, its patient-cache statuses and memory items, its errors); the rigid seed run
 ahead is the seed run inline; a serving child answers requests as the parent would, and the
 parent answers them when the child is gone; ``v2r register`` in a fresh process (where the
@@ -16,17 +16,18 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from v2r import ahead, cache
-from v2r.cli import app
+from v2r.runtime import ahead
+from v2r.io import cache
+from v2r.cli.app import app
 from v2r.errors import InputError
 
 from conftest import tiny_pipeline
 
 KIND = cache.Kind("test-ahead", 1, lambda x: {"x": x}, lambda d: d["x"])
 # `v2r register` in a fresh process that sees two free cores whatever the machine's load: the seed
-# then runs ahead wherever fork exists (cli._load_ahead asks v2r.threads at call time).
-TWO_FREE_CORES = ("import v2r.threads as t\nt.free_cores = t.usable_cores = lambda: 2\n"
-                  "from v2r.cli import main\nmain()")
+# then runs ahead wherever fork exists (cli._load_ahead asks v2r.runtime.threads at call time).
+TWO_FREE_CORES = ("import v2r.runtime.threads as t\nt.free_cores = t.usable_cores = lambda: 2\n"
+                  "from v2r.cli.app import main\nmain()")
 fork_only = pytest.mark.skipif(not ahead.can_fork(), reason="os.fork is not available on this platform")
 
 
@@ -90,7 +91,7 @@ def test_leaving_early_kills_the_child():
 @pytest.mark.slow
 @fork_only
 def test_the_seed_run_ahead_is_the_seed_run_here(small_case):
-    from v2r.metrics import seed_metrics, vertices_digest
+    from v2r.evaluation.metrics import seed_metrics, vertices_digest
     from v2r.pipeline import load_pipeline, seed_stage
 
     settings = load_pipeline("tto")
@@ -143,10 +144,10 @@ def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own
                                                                                         monkeypatch):
     import shutil
 
-    import v2r.threads
+    import v2r.runtime.threads
 
     for name in ("free_cores", "usable_cores"):  # a second core free whatever the machine's load
-        monkeypatch.setattr(v2r.threads, name, lambda: 2)
+        monkeypatch.setattr(v2r.runtime.threads, name, lambda: 2)
 
     for name in ("a", "b"):
         shutil.copytree(small_case_dir, tmp_path / name)
@@ -171,7 +172,7 @@ def test_a_batch_whose_next_seed_runs_beside_the_outputs_gives_each_case_its_own
 @pytest.mark.slow
 @fork_only
 def test_the_volume_mesh_built_in_a_child_is_the_one_built_here_and_then_held(small_case, tmp_path):
-    from v2r.deformation import MAX_VOLUME, MIN_RATIO, VOLUME_MESH, _volume_key, volume_mesh
+    from v2r.nonrigid.deformation import MAX_VOLUME, MIN_RATIO, VOLUME_MESH, _volume_key, volume_mesh
 
     v, f, key = _volume_key(small_case.preop.vertices, small_case.preop.faces, MIN_RATIO, MAX_VOLUME)
     cache.clear_memory()

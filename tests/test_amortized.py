@@ -17,10 +17,10 @@ from v2r.amortized.inputs import InputSettings, prepare_inputs
 from v2r.amortized.network import NetworkSettings, Vis2RegNet, as_tensors
 from v2r.amortized.sinkhorn import log_optimal_transport, log_sinkhorn
 from v2r.amortized.supervision import assignment_loss, gt_correspondences
-from v2r.cli import app
+from v2r.cli.app import app
 from v2r.errors import InputError
-from v2r.field import FieldSettings
-from v2r.transform import rotation_from_axis_angle
+from v2r.nonrigid.field import FieldSettings
+from v2r.geometry.transform import rotation_from_axis_angle
 
 from conftest import cli_one_line_error
 
@@ -155,7 +155,7 @@ def test_inputs_are_even_and_deterministic(small_case, small_inputs):
 
 
 def test_network_shapes_and_checkpoint_round_trip(small_inputs, tmp_path):
-    from v2r.transform import Similarity
+    from v2r.geometry.transform import Similarity
 
     net = Vis2RegNet(tiny_settings(), seed=3).eval()
     t = as_tensors(small_inputs, net.settings.k)
@@ -236,7 +236,7 @@ def test_self_supervised_objective_trains_only_the_field_side(small_case, small_
 
     # The rigid warm-up: with a non-zero Δ, rigid_only replaces it by its best-fitting rigid motion.
     from v2r.amortized.objective import rigid_displacement
-    from v2r.field import remove_rigid_part, rigid_part
+    from v2r.nonrigid.field import remove_rigid_part, rigid_part
 
     g = torch.Generator().manual_seed(1)
     with torch.no_grad():
@@ -257,7 +257,8 @@ def test_supervised_field_term_is_the_surface_error_and_trains_the_field(small_c
     """truth_mm is the mean distance of the warped samples to their true positions, it is
     the only term when the six are off, and a few steps on it lower it."""
     from v2r.amortized.objective import field_loss, prepare_objective
-    from v2r.tto import TTOSettings, surface_samples
+    from v2r.geometry.sampling import surface_samples
+    from v2r.tto import TTOSettings
 
     net = Vis2RegNet(tiny_settings(), seed=0)
     tto = TTOSettings(resolution=96, max_points=1500, obs_points=800)
@@ -430,7 +431,7 @@ def _flipped_seed(case, rigid):
     from dataclasses import replace as dc_replace
 
     from v2r.rigid.seed import seed_from
-    from v2r.transform import turned_about
+    from v2r.geometry.transform import turned_about
 
     flipped = turned_about(case.gt.transform, np.pi * np.array([0.0, 1.0, 0.0]), case.preop.vertices.mean(0))
     return dc_replace(seed_from(case, flipped, rigid, refine=False), low_confidence=False, reasons=())

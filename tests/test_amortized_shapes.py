@@ -14,7 +14,7 @@ from v2r.amortized.dataset import DataSettings, make_patients
 from v2r.amortized.shapes import (ShapeSettings, _chamfer, align_similarity, anisotropic_scaling,
                                   check_source_split, generate_patients, interpolate_livers, morph_liver)
 from v2r.amortized.training import load_train_config
-from v2r.case import load_mesh
+from v2r.io.case import load_mesh
 from v2r.errors import InputError
 
 from conftest import LIVER, ROOT, data_file

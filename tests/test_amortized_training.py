@@ -217,7 +217,7 @@ def test_settings_added_later_keep_old_caches_and_checkpoints_valid():
 def test_training_progress_prints_lines_where_stderr_is_not_a_terminal(capsys):
     """Under nohup or into a log file a progress bar shows nothing until its stage ends:
     plain lines at each stage's first and last step and at each validation instead."""
-    from v2r.cli import _StageBars
+    from v2r.cli.app import _StageBars
 
     bars = _StageBars(quiet=False, lines=True)
     for k in range(1, 4):

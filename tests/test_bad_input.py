@@ -18,8 +18,8 @@ import trimesh
 from typer.testing import CliRunner
 
 from conftest import CASES, LIVER, cli_one_line_error
-from v2r.cli import app
-from v2r.decoding import MAX_PIXELS
+from v2r.cli.app import app
+from v2r.io.decoding import MAX_PIXELS
 
 CASE = CASES / "p2ilf-rigid"
 
@@ -283,8 +283,8 @@ def test_init_is_a_bounded_regular_file_with_a_plausible_pose(tmp_path):
 @pytest.fixture(scope="module")
 def small_camera_cases(tmp_path_factory, liver_mesh):
     """128 x 72 and 64 x 36 synthetic cases, and a 1 x 1 one made from the second."""
-    from v2r.case import save_case
-    from v2r.synth import SynthSettings, synthesize
+    from v2r.io.case import save_case
+    from v2r.synth.cases import SynthSettings, synthesize
 
     root = tmp_path_factory.mktemp("small-cameras")
     for w, h in ((128, 72), (64, 36)):
@@ -404,7 +404,7 @@ def test_every_numeric_option_has_a_range_and_a_row():
     ``RANGES`` by ``setting_range``), or without a row in BAD_OPTIONS, fails here."""
     import typer
 
-    from v2r.cli_support import in_range
+    from v2r.cli.support import in_range
 
     numeric = {(c, max(p.opts, key=len)): p for c, cmd in _commands(typer.main.get_command(app)) for p in cmd.params
                if p.param_type_name == "option" and _numeric(p)}

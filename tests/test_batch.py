@@ -9,7 +9,7 @@ import shutil
 import pytest
 from typer.testing import CliRunner
 
-from v2r.cli import app
+from v2r.cli.app import app
 
 
 def _cases(small_case_dir, root):
@@ -57,7 +57,7 @@ def test_batch_default_outputs_and_exit_codes(small_case_dir, tmp_path):
 def test_threads_come_from_the_free_cores(monkeypatch):
     import torch
 
-    from v2r import threads
+    from v2r.runtime import threads
 
     assert 1 <= threads.free_cores() <= threads.usable_cores() and threads.busy_cores() >= 0
     monkeypatch.setattr(threads, "usable_cores", lambda: 4)
@@ -80,7 +80,8 @@ def test_spread_runs_each_call_on_one_thread_in_the_callers_context(tmp_path):
 
     import torch
 
-    from v2r import cache, threads
+    from v2r.io import cache
+    from v2r.runtime import threads
 
     def probe(x):
         if x == "boom":

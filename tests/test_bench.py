@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from v2r.bench import find_cases, markdown, run_bench, summarize, write_tables
-from v2r.bounds import information_bounds
-from v2r.cli import app
-from v2r.metrics import evaluate
-from v2r.peers import CPDSettings, fit_cpd
+from v2r.evaluation.bench import find_cases, markdown, run_bench, summarize, write_tables
+from v2r.evaluation.bounds import information_bounds
+from v2r.cli.app import app
+from v2r.evaluation.metrics import evaluate
+from v2r.evaluation.peers import CPDSettings, fit_cpd
 from v2r.pipeline import load_pipeline
 
 from conftest import cli_one_line_error, tiny_pipeline
@@ -81,7 +81,7 @@ def test_a_bench_row_scores_the_registration_register_gives(small_case_dir, smal
     torch thread: the bench's shared seed is computed as ``register``'s first stage computes
     it (under the same one-BLAS-thread rule)."""
     from v2r.pipeline import register
-    from v2r.threads import torch_threads
+    from v2r.runtime.threads import torch_threads
 
     cases = tmp_path / "cases"
     shutil.copytree(small_case_dir, cases / "a")

@@ -1,13 +1,13 @@
-"""The information bounds (v2r.bounds): the pose-free fit and the elastic soft solver it uses."""
+"""The information bounds (v2r.evaluation.bounds): the pose-free fit and the elastic soft solver it uses."""
 
 import numpy as np
 import pytest
 
-from v2r import elastic as el
-from v2r.bounds import information_bounds, pose_free_fit
-from v2r.mesh import outward_vertex_normals
-from v2r.metrics import rre_deg
-from v2r.transform import Similarity, rotation_from_axis_angle, umeyama
+from v2r.nonrigid import elastic as el
+from v2r.evaluation.bounds import information_bounds, pose_free_fit
+from v2r.geometry.mesh import outward_vertex_normals
+from v2r.evaluation.metrics import rre_deg
+from v2r.geometry.transform import Similarity, rotation_from_axis_angle, umeyama
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +56,7 @@ def test_the_pose_free_bounds_fit_better_than_the_true_pose_and_are_reported(sma
     x = np.asarray(small_case.preop.vertices, dtype=np.float64)
     faces = np.asarray(small_case.preop.faces)
     y = np.asarray(small_case.gt.deformed, dtype=np.float64)
-    from v2r.metrics import seen_vertices
+    from v2r.evaluation.metrics import seen_vertices
 
     ids = np.nonzero(seen_vertices(y, faces, small_case.views))[0]
     m = el.elastic_model(x, faces)

@@ -1,4 +1,4 @@
-"""v2r.cache: the patient cache (reuse, stale and corrupt entries rebuilt), v2r prepare."""
+"""v2r.io.cache: the patient cache (reuse, stale and corrupt entries rebuilt), v2r prepare."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ import pytest
 from typer.testing import CliRunner
 
 from conftest import CASES
-from v2r import cache
-from v2r.cli import app
+from v2r.io import cache
+from v2r.cli.app import app
 
 from conftest import tiny_pipeline
 

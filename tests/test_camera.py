@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from v2r.camera import Camera, backproject_depth, look_at, pixel_grid, project, unproject
-from v2r.raycast import raycast_mesh
+from v2r.geometry.camera import Camera, backproject_depth, look_at, pixel_grid, project, unproject
+from v2r.render.raycast import raycast_mesh
 
 CAM = Camera(64, 48, 50.0, 55.0, 31.2, 22.7)
 

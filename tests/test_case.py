@@ -11,8 +11,8 @@ import pytest
 import trimesh
 from typer.testing import CliRunner
 
-from v2r.case import load_case, save_case, write_points
-from v2r.cli import app
+from v2r.io.case import load_case, save_case, write_points
+from v2r.cli.app import app
 from v2r.errors import InputError
 
 
@@ -99,7 +99,7 @@ def test_cli_error_has_no_traceback_in_a_real_process(tmp_path):
 
 @pytest.mark.slow
 def test_console_script_flushes_everything_before_its_fast_exit():
-    # v2r.cli.main ends with os._exit: what sits in a pipe's buffer must still come out
+    # v2r.cli.app.main ends with os._exit: what sits in a pipe's buffer must still come out
     from conftest import CASES
 
     p = subprocess.run([sys.executable, "-m", "v2r", "check", str(CASES / "p2ilf-deformed")], capture_output=True,

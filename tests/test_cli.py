@@ -1,4 +1,4 @@
-"""The CLI's vocabulary (v2r/cli.py, v2r/cli_support.py): the same names and defaults in every
+"""The CLI's vocabulary (v2r/cli/app.py, v2r/cli/support.py): the same names and defaults in every
 command, `v2r --version`, readable help."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from v2r.cli import app
+from v2r.cli.app import app
 
 from conftest import CASES, cli_one_line_error
 
@@ -44,7 +44,7 @@ def test_threads_default_to_auto_and_quiet_exists_wherever_progress_is_printed()
 
 
 def test_thread_count_is_the_request_or_the_free_cores_shared():
-    from v2r.threads import free_cores, thread_count
+    from v2r.runtime.threads import free_cores, thread_count
 
     assert thread_count(1) == 1 and thread_count(1, share=8) == 1 and thread_count(3) == 3
     assert thread_count(0, share=10_000) == 1

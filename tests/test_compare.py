@@ -10,9 +10,9 @@ import sys
 import pytest
 from typer.testing import CliRunner
 
-from v2r.bench import find_cases
-from v2r.cli import app
-from v2r.compare import CompareSettings, compare, seed_source, summarise
+from v2r.evaluation.bench import find_cases
+from v2r.cli.app import app
+from v2r.evaluation.compare import CompareSettings, compare, seed_source, summarise
 
 from conftest import ROOT
 

@@ -1,13 +1,13 @@
-"""v2r.deformation: the volume deformation that v2r warp, the exports and target evaluation share."""
+"""v2r.nonrigid.deformation: the volume deformation that v2r warp, the exports and target evaluation share."""
 
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from v2r.deformation import OUTSIDE_WARN_MM, VolumeDeformation, volume_mesh
+from v2r.nonrigid.deformation import OUTSIDE_WARN_MM, VolumeDeformation, volume_mesh
 from v2r.errors import InputError
-from v2r.transform import Similarity, rotation_from_axis_angle
+from v2r.geometry.transform import Similarity, rotation_from_axis_angle
 
 TF = Similarity(1.05, rotation_from_axis_angle(np.array([0.3, -0.2, 0.5])), np.array([10.0, -20.0, 150.0]))
 
@@ -54,7 +54,7 @@ def test_p1_reproduces_an_affine_field_inside_and_on_the_surface(affine, liver_m
 def test_outside_points_follow_the_nearest_surface_point_and_warn(affine, liver_mesh):
     vd, field = affine
     v = np.asarray(liver_mesh.vertices)
-    from v2r.mesh import outward_vertex_normals
+    from v2r.geometry.mesh import outward_vertex_normals
 
     n = outward_vertex_normals(v, np.asarray(liver_mesh.faces))
     idx = np.arange(0, len(v), 400)
@@ -114,7 +114,7 @@ def test_tto_field_is_carried_inside(small_case, kind):
 
 @pytest.mark.slow
 def test_cpd_field_reproduces_its_vertices(small_case):
-    from v2r.peers import CPDSettings, fit_cpd_field
+    from v2r.evaluation.peers import CPDSettings, fit_cpd_field
 
     r = fit_cpd_field(small_case, small_case.gt.transform, CPDSettings(max_points=300, max_iterations=10))
     v = np.asarray(small_case.preop.vertices)
@@ -122,7 +122,7 @@ def test_cpd_field_reproduces_its_vertices(small_case):
 
 
 def test_target_tre_through_the_volume_deformation(affine):
-    from v2r.metrics import target_tre
+    from v2r.evaluation.metrics import target_tre
 
     vd, field = affine
     targets = _interior_points(vd, 50, seed=3)
@@ -138,8 +138,8 @@ def test_target_tre_through_the_volume_deformation(affine):
 def test_lattice_fallback_keeps_the_surface_exact(liver_mesh, monkeypatch, affine):
     """A surface TetGen refuses gets a lattice of tets after the vertices: the vertices still
     map exactly (through the triangles) and the lattice's nodes inside carry their own values."""
-    import v2r.volume as vol
-    from v2r import cache
+    import v2r.geometry.volume as vol
+    from v2r.io import cache
 
     _, field = affine
 

@@ -1,11 +1,11 @@
-"""v2r.device: --device auto|cpu|cuda (the CPU path is the one these tests check)."""
+"""v2r.runtime.device: --device auto|cpu|cuda (the CPU path is the one these tests check)."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from v2r.device import current, resolve_device, use
+from v2r.runtime.device import current, resolve_device, use
 from v2r.errors import InputError
 
 from conftest import cli_one_line_error

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from v2r import elastic as el
-from v2r.field import rigid_part
-from v2r.mesh import outward_vertex_normals
+from v2r.nonrigid import elastic as el
+from v2r.nonrigid.field import rigid_part
+from v2r.geometry.mesh import outward_vertex_normals
 
 from conftest import data_file
 
@@ -144,7 +144,7 @@ def test_extrapolate_beats_the_rigid_and_zero_guesses_on_unseen_vertices(model, 
     """On three fields (seeds 3-5), every extrapolation beats the better of the zero and the
     rigid guess on the unseen vertices, and on average by more than 20 % (measured: unseen
     error / best guess 0.55-0.84 full or soft, 0.55-0.90 normal-only)."""
-    from v2r.transform import umeyama
+    from v2r.geometry.transform import umeyama
 
     x = liver_mesh.vertices
     normals = outward_vertex_normals(x, liver_mesh.faces)
@@ -242,7 +242,7 @@ def test_remove_rigid_modes_removes_exactly_a_translation_and_small_rotation(mod
 
 
 def test_cache_returns_the_same_model(liver_mesh, model, tmp_path, monkeypatch):
-    from v2r import cache
+    from v2r.io import cache
 
     assert el.elastic_model(liver_mesh.vertices, liver_mesh.faces) is model
     s = el.ElasticSettings(young_kpa=2.0)
@@ -301,7 +301,7 @@ def test_a_decimated_model_links_vertices_barycentrically(coarse, liver_mesh):
 
 def test_a_self_intersecting_surface_falls_back_to_decimation(tmp_path, monkeypatch):
     """The SOFA liver has self-intersections TetGen refuses; the decimated surface is accepted."""
-    from v2r.case import load_mesh
+    from v2r.io.case import load_mesh
 
     mesh = load_mesh(data_file("sofa-liver/liver-smooth.obj"), 200.0 / 6.39)
     monkeypatch.chdir(tmp_path)

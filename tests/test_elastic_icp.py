@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from v2r.elastic_icp import ElasticICPSettings, elastic_icp
-from v2r.metrics import target_tre, visible_points
+from v2r.nonrigid.elastic_icp import ElasticICPSettings, elastic_icp
+from v2r.evaluation.metrics import target_tre, visible_points
 
 from conftest import CASES
 
 
 @pytest.fixture(scope="module")
 def fem_case(liver_mesh, small_settings):
-    from v2r.synth import synthesize
+    from v2r.synth.cases import synthesize
 
     return synthesize(liver_mesh, 5, replace(small_settings, deform="fem", amplitude_mm=(12.0, 12.0)), source="p2ilf")
 
@@ -39,7 +39,7 @@ def test_from_the_true_pose_and_exact_clouds_it_reaches_the_information_bound(fe
     """With noise-free clouds at the true pose, the fit is what the normal-only information
     bound assumes (the seen surface's normal displacement carried by the elastic prior): it
     ends within 10 % of that bound, far below the rigid pose's TRE, inside the liver too."""
-    from v2r.bounds import information_bounds
+    from v2r.evaluation.bounds import information_bounds
 
     case, gt = clean_views(fem_case), fem_case.gt
     r = elastic_icp(case, gt.transform, ElasticICPSettings(iters=6))
@@ -73,7 +73,7 @@ def test_the_fits_depth_corrections_are_applied_and_reported(fem_case):
 def test_the_displacement_has_no_rigid_part_and_the_pose_is_kept(fem_case):
     """Rigid motion stays with the pose: the fitted Δ at the preop vertices has no best-fit
     translation or rotation (the ground truth's convention), and the pose is returned unchanged."""
-    from v2r.field import rigid_part
+    from v2r.nonrigid.field import rigid_part
 
     gt = fem_case.gt
     r = elastic_icp(fem_case, gt.transform, ElasticICPSettings(iters=3))
@@ -89,7 +89,7 @@ def test_a_rigid_case_at_its_true_pose_is_barely_deformed():
     """On the shipped rigid case (no deformation in the ground truth, but the synthetic depth
     errors: a bias of up to 3 % and noise of 0.5-1.5 mm), the fit at the true pose takes up
     part of the depth error as deformation, and no more than 1 mm on average (measured: 0.66)."""
-    from v2r.case import load_case
+    from v2r.io.case import load_case
 
     case = load_case(CASES / "p2ilf-rigid")
     r = elastic_icp(case, case.gt.transform, ElasticICPSettings(iters=4))
@@ -106,7 +106,7 @@ def test_the_same_case_gives_the_same_fit(fem_case):
 
 def _turned(tf, centre, degrees: float):
     """``tf`` turned by ``degrees`` about the x axis through the posed liver's centre."""
-    from v2r.transform import turned_about
+    from v2r.geometry.transform import turned_about
 
     return turned_about(tf, np.radians(degrees) * np.array([1.0, 0.0, 0.0]), centre)
 
@@ -117,7 +117,7 @@ def test_a_moving_pose_takes_out_a_rotated_start_that_a_held_pose_keeps(fem_case
     (centred on that start, but weak: 1e-3 of the data's weight) turns the pose back and ends
     closer to the truth than the held pose, whose Δ cannot rotate the liver; Δ itself keeps no
     rigid part."""
-    from v2r.field import rigid_part
+    from v2r.nonrigid.field import rigid_part
     from v2r.rigid.prosac import rotation_angle_deg
 
     case, gt = clean_views(fem_case), fem_case.gt
@@ -150,8 +150,8 @@ def test_the_pose_prior_splits_about_the_views_line_of_sight():
     """pose_prior_matrix: a turn about the views' mean line of sight costs (angle / σ_roll)², a
     tilt across it (angle / σ)², a shift across it (mm / σ_mm)², and a shift along it nothing
     (σ = 0: free) — each measured in the world, the matrix being in the preop frame."""
-    from v2r.case import load_case
-    from v2r.elastic_icp import pose_prior_matrix
+    from v2r.io.case import load_case
+    from v2r.nonrigid.elastic_icp import pose_prior_matrix
 
     case = load_case(CASES / "p2ilf-rigid")
     pose = case.gt.transform
@@ -183,8 +183,8 @@ def test_the_pose_prior_of_views_from_opposite_sides_is_finite():
     prior then splits about the first view's and stays finite (no 0 / 0)."""
     from types import SimpleNamespace
 
-    from v2r.elastic_icp import pose_prior_matrix
-    from v2r.transform import Similarity
+    from v2r.nonrigid.elastic_icp import pose_prior_matrix
+    from v2r.geometry.transform import Similarity
 
     def view(eye):
         pose = np.eye(4)
@@ -204,7 +204,7 @@ def test_pose_information_says_a_deformation_can_imitate_a_turn_of_the_seen_patc
     """At the end of the fit, the clouds pin the rotation to a few degrees per mm² of mean
     squared residual with the liver held; once it may deform, far less (marginalising the
     deformation can only remove information), and the tolerances grow with less information."""
-    from v2r.elastic_icp import PoseInformation, pose_information
+    from v2r.nonrigid.elastic_icp import PoseInformation, pose_information
 
     s = ElasticICPSettings(iters=6)
     case = clean_views(fem_case)
@@ -242,7 +242,7 @@ def test_a_denser_cloud_of_the_same_surface_weighs_the_same(fem_case):
 def test_the_depth_design_moves_a_point_as_its_depth_model_says():
     """A camera-frame point (x, y, z) under θ = (scale, tilt_x, tilt_y, shift) lands where
     z' = scale z + tilt_x x + tilt_y y + shift puts it on its own ray (issue 34's depth model)."""
-    from v2r.elastic_icp import depth_design
+    from v2r.nonrigid.elastic_icp import depth_design
 
     rng = np.random.default_rng(0)
     q = np.column_stack([rng.uniform(-30, 30, (50, 2)), rng.uniform(60, 140, 50)])  # camera frame, mm
@@ -291,7 +291,7 @@ def test_each_views_robust_scale_follows_its_own_spread_within_its_bounds():
     """``robust_scale = "view"``: a tight view gets a tight kernel (its spread times the factor),
     a loose one is capped at ``robust_mm``, and a view of identical residuals stays at the floor;
     the spread is about the view's median, so a biased but tight view is still tight."""
-    from v2r.elastic_icp import view_scales
+    from v2r.nonrigid.elastic_icp import view_scales
 
     rng = np.random.default_rng(0)
     e = np.concatenate([rng.normal(0.0, 0.5, 2000), rng.normal(0.0, 5.0, 2000), np.full(10, 0.2),
@@ -307,7 +307,7 @@ def test_a_depth_held_by_a_stiff_prior_gives_the_held_depths_fit_with_a_moving_p
     """The joint step of nodes, pose and depth (``_depth_step``) reduces to the pose-only step
     when the depth prior holds it: the same warped liver and pose within a few hundredths of a mm,
     from a turned start so that the pose has to move."""
-    from v2r.transform import Similarity, rotation_from_axis_angle
+    from v2r.geometry.transform import Similarity, rotation_from_axis_angle
 
     gt = fem_case.gt
     turned = gt.transform.compose(Similarity(1.0, rotation_from_axis_angle(np.radians([2.0, 0.0, 1.0])), np.zeros(3)))

@@ -1,4 +1,4 @@
-"""v2r.executors: v2r bench / compare on a local Ray instance give the local pool's rows."""
+"""v2r.runtime.executors: v2r bench / compare on a local Ray instance give the local pool's rows."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import shutil
 
 import pytest
 
-from v2r.bench import find_cases, run_bench
-from v2r.executors import ExecutorSettings
+from v2r.evaluation.bench import find_cases, run_bench
+from v2r.runtime.executors import ExecutorSettings
 from v2r.pipeline import load_pipeline
 
 # Timings and memory are the machine's, not the registration's.
@@ -56,7 +56,7 @@ def test_a_task_asking_for_more_cpus_than_a_node_has_still_runs(local_ray):
     --workers 1 has one: Ray would wait for ever on the task. It asks for what a node has."""
     import signal
 
-    from v2r.executors import _largest_node_cpus, run_jobs
+    from v2r.runtime.executors import _largest_node_cpus, run_jobs
 
     assert _largest_node_cpus(local_ray) == 2
 
@@ -75,7 +75,7 @@ def test_a_task_asking_for_more_cpus_than_a_node_has_still_runs(local_ray):
 
 @pytest.mark.slow  # a local Ray instance: ~5 s to start, ~25 s in all
 def test_compare_on_ray_gives_the_local_rows(two_cases, local_ray, tmp_path):
-    from v2r.compare import CompareSettings, compare
+    from v2r.evaluation.compare import CompareSettings, compare
 
     s = CompareSettings(("amortized",), isolate=False)
     local = compare(two_cases[0].parent, tmp_path / "local", s)
@@ -141,7 +141,7 @@ def test_a_worker_that_dies_natively_fails_its_own_job_only(monkeypatch, workers
 
     from crash_fixture import SIGNAL, square_unless_doomed
 
-    from v2r.executors import run_local
+    from v2r.runtime.executors import run_local
 
     for sig in ("SIGKILL", "SIGABRT"):
         monkeypatch.setenv(SIGNAL, sig)
@@ -170,7 +170,7 @@ def _invoke_with_alarm(args):
 
     from typer.testing import CliRunner
 
-    from v2r.cli import app
+    from v2r.cli.app import app
 
     signal.alarm(300)  # a lost worker would hang the suite instead of failing it
     try:
@@ -187,7 +187,7 @@ def test_compare_isolated_survives_a_worker_killed_by_sigabrt(three_cases, tmp_p
 
     import crash_fixture
 
-    from v2r import compare
+    from v2r.evaluation import compare
 
     monkeypatch.setenv(crash_fixture.SIGNAL, "SIGABRT")
     monkeypatch.setattr(compare, "_run_job", crash_fixture.compare_job)  # pickled by name: the spawned worker's
@@ -208,7 +208,7 @@ def test_bench_workers_survives_a_worker_killed_by_sigkill(three_cases, tmp_path
 
     import crash_fixture
 
-    from v2r import bench
+    from v2r.evaluation import bench
 
     monkeypatch.setenv(crash_fixture.SIGNAL, "SIGKILL")
     monkeypatch.setattr(bench, "bench_case", crash_fixture.bench_case)

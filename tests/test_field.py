@@ -1,7 +1,7 @@
 import numpy as np
 import torch
 
-from v2r.field import DisplacementField, FieldSettings, positional_encoding, remove_rigid_part, rigid_part, warp
+from v2r.nonrigid.field import DisplacementField, FieldSettings, positional_encoding, remove_rigid_part, rigid_part, warp
 
 
 def _points(n=500, seed=0):

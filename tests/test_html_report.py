@@ -75,7 +75,7 @@ def test_report_html_loads_offline_and_draws_webgl(tto_result_dir):
     assert facts["webgl"] and facts["width"] > 300 and facts["height"] > 300 and facts["tre"]
     assert facts["metrics"] > 10 and "TRE mean" in facts["metricsText"] and "Dice" in facts["metricsText"]
     assert facts["overlays"] == 3
-    from v2r.plot import loss_series
+    from v2r.outputs.plot import loss_series
 
     curve = json.loads((tto_result_dir / "result.json").read_text())["extra"]["tto"]["loss_curve"]
     assert facts["loss"] == len(loss_series(curve).series) >= 2  # the loss terms, one line each
@@ -95,7 +95,7 @@ def test_report_is_self_contained(tto_result_dir):
 
 
 def test_loss_plot_leaves_out_zero_terms_and_the_floor(tmp_path):
-    from v2r.report import plot_loss
+    from v2r.outputs.report import plot_loss
 
     curve = [{"iteration": i, "phase": "rigid" if i < 5 else "joint", "total": 2.0 - 0.01 * i, "l3d": 1.0,
               "sil": 0.5, "def": 0.0 if i < 5 else 1e-14 if i == 5 else 1e-3 * i, "vis": 0.0, "topo": 4e-14}
@@ -108,7 +108,7 @@ def test_loss_plot_leaves_out_zero_terms_and_the_floor(tmp_path):
 def test_log_chart_draws_the_positive_values_and_omits_empty_series():
     import cv2
 
-    from v2r.plot import Series, log_chart
+    from v2r.outputs.plot import Series, log_chart
 
     x = np.arange(10)
     y = np.where(x == 4, np.nan, 10.0 ** -x)  # a gap, and eleven decades down to 1e-9
@@ -123,7 +123,7 @@ def test_log_chart_draws_the_positive_values_and_omits_empty_series():
 
 @pytest.mark.slow
 def test_compare_boxes_only_the_metrics_some_case_has(tmp_path):
-    from v2r.compare import plot_boxes
+    from v2r.evaluation.compare import plot_boxes
 
     rows = [{"method": m, "dice": d, "chamfer_sym_visible_mm": 1.0 + d, "seconds": 2.0, "peak_rss_mb": 500.0}
             for m, d in (("tto", 0.98), ("amortized", 0.95))]
@@ -137,7 +137,7 @@ def test_compare_boxes_only_the_metrics_some_case_has(tmp_path):
 def test_bench_index_links_reports_and_draws_tre_against_seen(small_case_dir, tmp_path):
     from typer.testing import CliRunner
 
-    from v2r.cli import app
+    from v2r.cli.app import app
 
     out = tmp_path / "b"
     res = CliRunner().invoke(app, ["bench", str(small_case_dir), "--pipeline", "rigid", "--out", str(out)])

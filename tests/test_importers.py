@@ -16,15 +16,15 @@ import trimesh
 from PIL import Image
 from typer.testing import CliRunner
 
-from v2r.case import load_case, write_points
-from v2r.cli import app
+from v2r.io.case import load_case, write_points
+from v2r.cli.app import app
 from v2r.errors import InputError
 from v2r.importers.caseset import natural_key, windows
 from v2r.importers.labels import liver_mask
 from v2r.importers.p2ilreg import OPENCV_FROM_BLENDER, P2ILRegSettings, import_p2ilreg, opencv_camera_from_world
 from v2r.importers.units import read_mesh_mm
-from v2r.metrics import dice, silhouette, surface_distances
-from v2r.transform import rigid_inverse, transform_points
+from v2r.evaluation.metrics import dice, silhouette, surface_distances
+from v2r.geometry.transform import rigid_inverse, transform_points
 
 from p2ilreg_fixture import Spec, make_patient
 

@@ -9,13 +9,13 @@ import pytest
 import trimesh
 from typer.testing import CliRunner
 
-from v2r.case import load_case
-from v2r.cli import app
+from v2r.io.case import load_case
+from v2r.cli.app import app
 from v2r.errors import InputError
 from v2r.importers.intrinsics import read_intrinsics
 from v2r.importers.rgbd import RGBDSettings, import_rgbd
 from v2r.importers.undistort import fold_radius
-from v2r.metrics import dice, silhouette, surface_distances
+from v2r.evaluation.metrics import dice, silhouette, surface_distances
 
 from conftest import LIVER, data_file
 from rgbd_fixture import P2ILF_DISTORTION, make_capture

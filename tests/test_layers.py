@@ -77,4 +77,4 @@ def test_the_check_sees_a_violation(tmp_path):
     bad.write_text("def f():\n    from .pipeline import register\n")
     layers = _layers()
     assert _violations(layers, {"errors": bad}) == ["errors.py:2 (errors, layer 1) imports pipeline (layer 6)"]
-    assert any("imports transform" in v for v in _violations({**layers, "rigid.seed": 1}, _modules()))
+    assert any("imports geometry.transform" in v for v in _violations({**layers, "rigid.seed": 1}, _modules()))

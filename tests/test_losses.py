@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from v2r.losses import (
+from v2r.nonrigid.losses import (
     TERMS, LossWeights, ViewTerms, chamfer_one_way, chamfer_symmetric, deformation_loss,
     distance_preservation_loss, knn_graph, nearest_neighbors, registration_loss, silhouette_loss,
     smoothness_loss,

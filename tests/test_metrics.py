@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from v2r.metrics import chamfer, dice, evaluate, rre_deg, rte_mm, surface_distances, tre
-from v2r.transform import Similarity, rotation_from_axis_angle
+from v2r.evaluation.metrics import chamfer, dice, evaluate, rre_deg, rte_mm, surface_distances, tre
+from v2r.geometry.transform import Similarity, rotation_from_axis_angle
 
 
 def test_dice_known_values():
@@ -44,7 +44,7 @@ def test_rre_rte():
 
 
 def test_rte_at_the_centre_differs_from_the_origin():
-    from v2r.metrics import rigid_errors
+    from v2r.evaluation.metrics import rigid_errors
 
     gt = Similarity(1.0, np.eye(3), [0, 0, 0.0])
     est = Similarity(1.0, rotation_from_axis_angle([0, 0, np.radians(1.0)]), [0, 0, 0.0])

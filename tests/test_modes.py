@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from v2r import modes, pipeline
-from v2r.cli import app
+from v2r.cli.app import app
 from v2r.pipeline import Fit, load_pipeline, research_pipelines, shipped_pipelines
 
 from conftest import cli_one_line_error

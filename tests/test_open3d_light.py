@@ -1,4 +1,4 @@
-"""open3d imported without dash's server (v2r.open3d_light): open3d works, dash is not
+"""open3d imported without dash's server (v2r.runtime.open3d_light): open3d works, dash is not
 imported with it, and a later ``import dash`` still gets the real package."""
 
 import subprocess
@@ -6,7 +6,7 @@ import sys
 
 SCRIPT = r"""
 import sys
-from v2r.open3d_light import open3d_module
+from v2r.runtime.open3d_light import open3d_module
 import numpy as np
 o3d = open3d_module()
 assert "dash" not in sys.modules and "flask" not in sys.modules, sorted(m for m in sys.modules if "dash" in m)

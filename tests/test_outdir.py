@@ -1,4 +1,4 @@
-"""v2r.outdir and v2r.atomic: where outputs may go, checked before the work; one run per
+"""v2r.io.outdir and v2r.io.atomic: where outputs may go, checked before the work; one run per
 output folder; nothing half-written or left behind (SIGTERM, SIGKILL); the umask honoured."""
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 
 from conftest import CASES, LIVER, ROOT, cli_one_line_error
-from v2r.atomic import atomic_dir
+from v2r.io.atomic import atomic_dir
 from v2r.errors import InputError
-from v2r.outdir import claim_output, sibling_prefix, sweep_stale
+from v2r.io.outdir import claim_output, sibling_prefix, sweep_stale
 
 CASE = CASES / "p2ilf-rigid"
 
@@ -68,7 +68,7 @@ def test_an_output_inside_the_case_is_refused(tmp_path):
 def test_a_second_run_into_a_held_folder_stops_at_once(tmp_path):
     out = tmp_path / "out"
     holder = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from v2r.outdir import claim; claim(sys.argv[1]); print('held', flush=True);"
+        [sys.executable, "-c", "import sys; from v2r.io.outdir import claim; claim(sys.argv[1]); print('held', flush=True);"
                                " sys.stdin.read()", str(out)],
         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
     try:
@@ -89,14 +89,14 @@ def test_sigterm_while_writing_leaves_nothing(tmp_path):
     out = tmp_path / "synth"
     script = (
         "import os, signal, sys\n"
-        "import v2r.case as case\n"
+        "import v2r.io.case as case\n"
         "real = case.write_case_to\n"
         "def write(folder, c, *a):\n"
         "    (folder / 'partial.txt').write_text('x')\n"
         "    os.kill(os.getpid(), signal.SIGTERM)\n"
         "    real(folder, c, *a)\n"
         "case.write_case_to = write\n"
-        "from v2r.cli import app\n"
+        "from v2r.cli.app import app\n"
         "app(sys.argv[1:], prog_name='v2r')\n")
     r = subprocess.run([sys.executable, "-c", script, "synth", str(out), "--mesh", str(LIVER), "--width", "64",
                         "--height", "36", "--views", "1", "--deform", "none"],
@@ -168,7 +168,7 @@ def test_register_keeps_what_warp_added_to_its_result_folder(tmp_path):
     args = ["register", str(CASE), "--pipeline", "rigid", "--out", str(out), "--quiet", "--no-cache"]
     from typer.testing import CliRunner
 
-    from v2r.cli import app
+    from v2r.cli.app import app
 
     assert CliRunner().invoke(app, args).exit_code == 0
     assert CliRunner().invoke(app, args).exit_code == 0  # its own result: replaced
@@ -193,7 +193,7 @@ _SIGNAL_DURING_IMPORT = (
     "            sys.meta_path.remove(self)\n"
     "            os.kill(os.getpid(), sig)\n"
     "sys.meta_path.insert(0, Hook())\n"
-    "from v2r.cli import main\n"
+    "from v2r.cli.app import main\n"
     "sys.argv = ['v2r'] + sys.argv[3:]\n"
     "main()\n")
 
@@ -251,6 +251,6 @@ def test_a_signal_while_the_cli_is_imported_is_one_line(tmp_path, sig, code, lin
     imported = [ln.split("|")[-1].strip() for ln in stderr.splitlines() if ln.startswith("import time:")]
     said = [ln for ln in (stdout + stderr).splitlines() if ln.strip() and not ln.startswith("import time:")]
     assert p.returncode == code and said == [line], (p.returncode, "\n".join(said))
-    # it came before the app's own handlers could be there (typer and v2r.cli_support imported)
-    assert "v2r.console" in imported and "v2r.cli_support" not in imported, [m for m in imported if "v2r" in m]
+    # it came before the app's own handlers could be there (typer and v2r.cli.support imported)
+    assert "v2r.cli.console" in imported and "v2r.cli.support" not in imported, [m for m in imported if "v2r" in m]
     assert list(tmp_path.iterdir()) == []

@@ -32,7 +32,7 @@ def test_every_subpackage_and_shipped_folder_goes_into_the_wheel():
 def test_shipped_folders_are_found_in_a_checkout():
     from v2r.amortized.training import DEFAULT_CONFIG
     from v2r.pipeline import PIPELINES_DIR, shipped_pipelines
-    from v2r.resources import shipped_dir
+    from v2r.runtime.resources import shipped_dir
 
     assert PIPELINES_DIR == ROOT / "pipelines" and DEFAULT_CONFIG == ROOT / "training" / "vis2reg-cpu.toml"
     assert {"tto", "rigid", "amortized", "amortized-tto"} <= set(shipped_pipelines())

@@ -2,14 +2,14 @@ import numpy as np
 import pytest
 import torch
 
-from v2r.camera import Camera, project
-from v2r.metrics import surface_distances
-from v2r.raycast import raycast_mesh
-from v2r.render import (
+from v2r.geometry.camera import Camera, project
+from v2r.evaluation.metrics import surface_distances
+from v2r.render.raycast import raycast_mesh
+from v2r.render.points import (
     PointFragments, alpha_depth, downsample_mask, front_depth, point_spacing, rasterize_points,
     render_points, soft_silhouette, splat_alpha, splat_radius, visible_domain,
 )
-from v2r.transform import transform_points
+from v2r.geometry.transform import transform_points
 
 CAM = Camera(12, 9, 10.0, 11.0, 5.3, 4.1)
 

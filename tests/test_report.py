@@ -8,8 +8,8 @@ import pytest
 import trimesh
 from typer.testing import CliRunner
 
-from v2r.cli import app
-from v2r.transform import Similarity
+from v2r.cli.app import app
+from v2r.geometry.transform import Similarity
 
 FILES = {"result.json", "warped.ply", "rigid.ply", "overlay_view0.png", "overlay_view1.png", "overlay_view2.png",
          "warped.vtp", "deformation.npz", "deformation.vtu", "transform.txt", "transform.tfm", "report.html"}
@@ -81,7 +81,7 @@ def test_overlays_have_the_view_size(registered):
 def test_overlay_without_image_uses_the_mask(small_case):
     from dataclasses import replace
 
-    from v2r.report import MASK_RGB, overlay
+    from v2r.outputs.report import MASK_RGB, overlay
 
     v = replace(small_case.views[0], image=None)
     img = overlay(v, small_case.gt.deformed, small_case.preop.faces, 0.9)
@@ -114,7 +114,7 @@ def test_low_confidence_still_writes_outputs_and_strict_exits_3(small_case, tmp_
     """Clouds thinned to a few dozen points: outputs are written, with a warning; --strict fails."""
     from dataclasses import replace
 
-    from v2r.case import save_case
+    from v2r.io.case import save_case
 
     sparse = replace(small_case, views=tuple(replace(v, points=v.points[::150]) for v in small_case.views))
     case = save_case(sparse, tmp_path / "sparse")
@@ -129,7 +129,7 @@ def test_low_confidence_still_writes_outputs_and_strict_exits_3(small_case, tmp_
     assert res.exit_code == 3 and "warning:" in res.output
 
 
-# ---------------------------------------------------------------- distance to data (v2r.confidence)
+# ---------------------------------------------------------------- distance to data (v2r.geometry.confidence)
 
 def _ply_properties(path):
     """A PLY's vertex records (x, y, z and the extra properties), as trimesh reads them."""
@@ -137,7 +137,7 @@ def _ply_properties(path):
 
 
 def test_distance_to_data_is_zero_on_the_data_and_grows_away_from_it():
-    from v2r.confidence import CALIBRATION, confidence_at
+    from v2r.geometry.confidence import CALIBRATION, confidence_at
 
     rng = np.random.default_rng(0)
     data = np.c_[rng.uniform(0, 50, (4000, 2)), np.zeros(4000)]  # a seen patch, z = 0
@@ -151,7 +151,7 @@ def test_distance_to_data_is_zero_on_the_data_and_grows_away_from_it():
 
 
 def test_data_points_follow_the_fits_depth_corrections(small_case):
-    from v2r.confidence import data_points
+    from v2r.geometry.confidence import data_points
 
     plain = data_points(small_case)
     assert len(plain) == sum(len(v.points) for v in small_case.views)
@@ -167,8 +167,8 @@ def test_data_points_follow_the_fits_depth_corrections(small_case):
 def test_register_writes_the_distance_to_data_map(registered, small_case):
     import meshio
 
-    from v2r.confidence import CALIBRATION
-    from v2r.deformation import VolumeDeformation
+    from v2r.geometry.confidence import CALIBRATION
+    from v2r.nonrigid.deformation import VolumeDeformation
 
     case, out, _ = registered
     r = json.loads((out / "result.json").read_text())
@@ -198,9 +198,9 @@ def test_register_writes_the_distance_to_data_map(registered, small_case):
 
 
 def test_the_maps_add_fields_and_leave_the_geometry_bit_for_bit(tmp_path, small_case):
-    from v2r.case import write_mesh
-    from v2r.confidence import confidence_at
-    from v2r.deformation import VolumeDeformation
+    from v2r.io.case import write_mesh
+    from v2r.geometry.confidence import confidence_at
+    from v2r.nonrigid.deformation import VolumeDeformation
 
     v, f = np.asarray(small_case.preop.vertices), np.asarray(small_case.preop.faces)
     vd = VolumeDeformation.build(v, f, Similarity(1.0, np.eye(3), np.array([1.0, 2.0, 3.0])),
@@ -266,7 +266,7 @@ def test_confidence_is_the_results_and_the_seeds_has_its_own_name(registered_tto
 
 
 def test_an_older_result_json_still_reads_its_seed_confidence():
-    from v2r.report import seed_confidence
+    from v2r.outputs.report import seed_confidence
 
     old = {"confidence": {"inlier_ratio": 0.5, "rms_mm": 1.0, "silhouette_dice": 0.9, "low_confidence": False}}
     assert seed_confidence(old)["inlier_ratio"] == 0.5
@@ -281,8 +281,8 @@ def test_the_deformation_names_the_stage_whose_field_it_is(registered_tto, regis
 
 
 def test_loss_png_shades_the_pose_warm_up_and_plots_elastic_icp_as_its_own_segment(tmp_path, registered_tto):
-    from v2r.plot import ELASTIC_ICP_SERIES, loss_series
-    from v2r.report import plot_loss
+    from v2r.outputs.plot import ELASTIC_ICP_SERIES, loss_series
+    from v2r.outputs.report import plot_loss
 
     warm = [{"iteration": i, "phase": "rigid", "total": 2.0 - 0.1 * i, "l3d": 1.0, "sil": 0.5} for i in range(5)]
     rms = [2.0, 1.5, 1.4]

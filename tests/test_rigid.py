@@ -5,14 +5,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from v2r.metrics import rigid_errors
+from v2r.evaluation.metrics import rigid_errors
 from v2r.rigid import RigidSettings, rigid_seed
 from v2r.rigid.features import mls_project, voxel_downsample
 from v2r.rigid.icp import ModelSurface, residuals, trimmed_icp_point_to_plane, trimmed_icp_point_to_point, trimmed_rms
 from v2r.rigid.matches import mutual_matches
 from v2r.rigid.prosac import precheck, prosac, prosac_pool_sizes, prosac_samples, umeyama_batch
-from v2r.synth import synthesize
-from v2r.transform import Similarity, rotation_from_axis_angle, umeyama
+from v2r.synth.cases import synthesize
+from v2r.geometry.transform import Similarity, rotation_from_axis_angle, umeyama
 
 
 @pytest.fixture(scope="module")
@@ -234,7 +234,7 @@ def test_rigid_seed_registers_a_clean_case_and_is_reproducible(clean_case):
 def test_rigid_seed_takes_external_matches_with_confidence(clean_case):
     """Matches from elsewhere (a learned matcher) replace FPFH's: 60 % wrong ones, ranked
     behind the right ones by confidence, still give the true pose through PROSAC + ICP."""
-    from v2r.mesh import outward_vertex_normals
+    from v2r.geometry.mesh import outward_vertex_normals
     from v2r.rigid import ExternalMatches
 
     rng = np.random.default_rng(0)
@@ -304,7 +304,7 @@ def test_a_doubtful_seed_is_searched_again(clean_case):
 
 
 def test_metric_pose_drops_the_scale_keeping_the_seen_part_on_the_data(small_case):
-    from v2r.metrics import seen_vertices
+    from v2r.evaluation.metrics import seen_vertices
     from v2r.rigid.seed import metric_pose
 
     x = np.asarray(small_case.preop.vertices, dtype=np.float64)

@@ -1,4 +1,4 @@
-"""v2r.settings_check: every settings dataclass states each numeric field's range, and the
+"""v2r.io.settings_check: every settings dataclass states each numeric field's range, and the
 loaders and the CLI refuse what lies outside, naming the key."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import pytest
 
 from conftest import ROOT, cli_one_line_error
 from v2r.errors import InputError
-from v2r.settings_check import interval, range_errors, range_problem, section_from_dict, unranged_fields
+from v2r.io.settings_check import interval, range_errors, range_problem, section_from_dict, unranged_fields
 
 
 def settings_classes():
@@ -20,16 +20,16 @@ def settings_classes():
     from v2r.amortized.network import NetworkSettings
     from v2r.amortized.settings import AmortizedSettings
     from v2r.amortized.training import TrainSettings
-    from v2r.compare import CompareSettings
-    from v2r.elastic import ElasticSettings
-    from v2r.field import FieldSettings
+    from v2r.evaluation.compare import CompareSettings
+    from v2r.nonrigid.elastic import ElasticSettings
+    from v2r.nonrigid.field import FieldSettings
     from v2r.importers.p2ilreg import P2ILRegSettings
     from v2r.importers.rgbd import RGBDSettings
-    from v2r.losses import LossWeights
-    from v2r.peers import CPDSettings
+    from v2r.nonrigid.losses import LossWeights
+    from v2r.evaluation.peers import CPDSettings
     from v2r.rigid import RigidSettings
-    from v2r.synth import SynthSettings
-    from v2r.synth_fem import FemSettings
+    from v2r.synth.cases import SynthSettings
+    from v2r.synth.fem import FemSettings
     from v2r.tto import TTOSettings
 
     return [RigidSettings, TTOSettings, LossWeights, FieldSettings, CPDSettings, AmortizedSettings, InputSettings,

@@ -10,11 +10,11 @@ import json
 import numpy as np
 import pytest
 
-from v2r.metrics import evaluate, rigid_errors
+from v2r.evaluation.metrics import evaluate, rigid_errors
 from v2r.pipeline import choose_start, load_pipeline, register
 from v2r.rigid.prosac import rotation_angle_deg
 from v2r.rigid.seed import seed_from
-from v2r.transform import Similarity, read_transform, rotation_from_axis_angle, turned_about
+from v2r.geometry.transform import Similarity, read_transform, rotation_from_axis_angle, turned_about
 from v2r.tto import fit_tto
 
 from conftest import CASES, cli_one_line_error, small_tto
@@ -31,7 +31,7 @@ def perturbed(tf: Similarity, deg: float, mm: float, axis=(0.3, -0.8, 0.5)) -> S
 def test_init_reproduces_a_given_pose_on_a_rigid_case(deg, mm):
     """Started near the true pose of the shipped rigid case, --init and the rigid pipeline end
     at it: the local refinement stays on and the global search is skipped."""
-    from v2r.case import load_case
+    from v2r.io.case import load_case
 
     case = load_case(CASES / "p2ilf-rigid")
     start = perturbed(case.gt.transform, deg, mm)
@@ -45,7 +45,7 @@ def test_init_reproduces_a_given_pose_on_a_rigid_case(deg, mm):
 def test_init_cli_reads_a_result_or_gt_transform_and_refuses_bad_files(tmp_path):
     from typer.testing import CliRunner
 
-    from v2r.cli import app
+    from v2r.cli.app import app
 
     gt = CASES / "p2ilf-rigid" / "gt" / "transform.json"
     out = tmp_path / "out"
@@ -67,7 +67,7 @@ def test_init_cli_reads_a_result_or_gt_transform_and_refuses_bad_files(tmp_path)
 
 @pytest.fixture(scope="module")
 def fem_case(liver_mesh, small_settings):
-    from v2r.synth import synthesize
+    from v2r.synth.cases import synthesize
 
     return synthesize(liver_mesh, 5, replace(small_settings, deform="fem", amplitude_mm=(12.0, 12.0)), source="p2ilf")
 
@@ -80,8 +80,8 @@ def test_from_the_true_pose_a_small_fem_case_gets_no_more_than_a_little_worse(fe
     default before, `tto-joint`, ended 0.50 mm worse, at 2.63: its pose drifted and the case's
     depth bias of 1.6-2.8 % went into the deformation). The subsurface targets are mapped through the volume deformation and bounded
     loosely."""
-    from v2r.deformation import VolumeDeformation
-    from v2r.metrics import target_tre
+    from v2r.nonrigid.deformation import VolumeDeformation
+    from v2r.evaluation.metrics import target_tre
 
     s = load_pipeline("tto")
     truth = seed_from(fem_case, fem_case.gt.transform, s.rigid, refine=False)
@@ -124,7 +124,7 @@ def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(sm
 
 @pytest.mark.slow
 def test_the_ranking_is_the_same_whether_its_warm_ups_run_side_by_side_or_in_turn(small_case):
-    from v2r.threads import torch_threads
+    from v2r.runtime.threads import torch_threads
 
     tto, seed = _flipped_seed_with_the_right_pose_second(small_case)
     runs = []

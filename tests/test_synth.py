@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from v2r.cli import app
-from v2r.metrics import dice, silhouette, surface_distances
-from v2r.synth import smooth_deformation, synthesize
-from v2r.transform import umeyama
+from v2r.cli.app import app
+from v2r.evaluation.metrics import dice, silhouette, surface_distances
+from v2r.synth.cases import smooth_deformation, synthesize
+from v2r.geometry.transform import umeyama
 
 from conftest import LIVER
 

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from v2r.cli import app
-from v2r.mesh import outward_vertex_normals
-from v2r.metrics import dice, silhouette
-from v2r.synth import SynthSettings, synthesize
-from v2r.synth_fem import FemSettings, fem_deformation, volume_mesh
-from v2r.transform import umeyama
+from v2r.cli.app import app
+from v2r.geometry.mesh import outward_vertex_normals
+from v2r.evaluation.metrics import dice, silhouette
+from v2r.synth.cases import SynthSettings, synthesize
+from v2r.synth.fem import FemSettings, fem_deformation, volume_mesh
+from v2r.geometry.transform import umeyama
 
 from conftest import LIVER, data_file
 
@@ -104,7 +104,7 @@ def test_pressure_alone_pushes_the_anterior_surface_in(liver_mesh):
 
 def test_the_volume_mesh_keeps_every_vertex_even_when_self_intersecting():
     """Delaunay + inside tests: no TetGen, so the SOFA liver's self-intersections are fine."""
-    from v2r.case import load_mesh
+    from v2r.io.case import load_mesh
 
     mesh = load_mesh(data_file("sofa-liver/liver-smooth.obj"), 200.0 / 6.39)
     nodes, tets, vertex_node = volume_mesh(mesh.vertices, mesh.faces)

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from v2r.metrics import evaluate
+from v2r.evaluation.metrics import evaluate
 from v2r.pipeline import load_pipeline, settings_to_dict
-from v2r.synth import synthesize
+from v2r.synth.cases import synthesize
 from v2r.tto import TTOSettings, fit_tto, robust_valid
 
 from conftest import SIREN_PHASE, small_tto, tiny_pipeline
@@ -176,7 +176,7 @@ def test_tto_lowers_unseen_tre_on_a_fem_case(liver_mesh, small_settings, tto, on
     off by 5° and 7 mm on average) on a biomechanically deformed case."""
     from scipy.spatial.transform import Rotation
 
-    from v2r.transform import Similarity
+    from v2r.geometry.transform import Similarity
 
     case = synthesize(liver_mesh, 7, replace(small_settings, deform="fem", amplitude_mm=(15.0, 15.0)))
     gt = case.gt.transform
@@ -197,7 +197,7 @@ def test_register_cli_writes_the_tto_outputs_and_reports_divergence(small_case_d
 
     from typer.testing import CliRunner
 
-    from v2r.cli import app
+    from v2r.cli.app import app
 
     # the SIREN phase, whose divergence this is about (25 iterations in all)
     toml = tiny_pipeline(tmp_path, warmup_iters=5, iters=20, elastic_vertices=600, max_displacement_mm=0.05)

@@ -1,4 +1,4 @@
-"""v2r.volume and v2r.contained: volume meshes that build on every surface, native aborts contained.
+"""v2r.geometry.volume and v2r.runtime.contained: volume meshes that build on every surface, native aborts contained.
 
 The corpus is real-segmentation-like output (tests/data/awkward-livers, made by
 benchmarks/awkward_livers.py: marching cubes of a CT-like label volume with thin lobes,
@@ -19,9 +19,10 @@ import trimesh
 
 from benchmarks.awkward_livers import defects, genus
 from conftest import CASES, data_file
-from v2r import elastic, volume
-from v2r.contained import NativeFailure, run_contained
-from v2r.plausibility import check_mesh
+from v2r.nonrigid import elastic
+from v2r.geometry import volume
+from v2r.runtime.contained import NativeFailure, run_contained
+from v2r.io.plausibility import check_mesh
 
 CORPUS = ("segmented-02.ply", "segmented-03.ply", "segmented-06.ply")
 
@@ -143,9 +144,9 @@ def test_every_shipped_pipeline_registers_a_segmented_liver(tmp_path):
 
     from typer.testing import CliRunner
 
-    from v2r.case import save_case
-    from v2r.cli import app
-    from v2r.synth import SynthSettings, synthesize
+    from v2r.io.case import save_case
+    from v2r.cli.app import app
+    from v2r.synth.cases import SynthSettings, synthesize
 
     v, f = _mesh("segmented-06.ply")
     assert genus(v, f)[2] >= 6
@@ -165,7 +166,7 @@ def test_every_shipped_pipeline_registers_a_segmented_liver(tmp_path):
 def test_far_unreferenced_vertices_do_not_widen_what_synth_draws(defect_meshes):
     """`v2r synth` on a preop with vertices 5 m away drew its subsurface targets in their box
     and found none inside ("found only 0 points"): the box is the surface's."""
-    from v2r.synth import interior_targets
+    from v2r.synth.cases import interior_targets
 
     v, f = defect_meshes["far-unreferenced"]
     t = interior_targets(v, f, np.random.default_rng(0))

@@ -7,9 +7,9 @@ import pytest
 import trimesh
 from typer.testing import CliRunner
 
-from v2r.cli import app
-from v2r.deformation import VolumeDeformation
-from v2r.transform import Similarity
+from v2r.cli.app import app
+from v2r.nonrigid.deformation import VolumeDeformation
+from v2r.geometry.transform import Similarity
 
 from conftest import cli_one_line_error
 
@@ -40,7 +40,7 @@ def test_warping_preop_reproduces_warped_ply(tto_result_dir, small_case_dir, tmp
 
 def test_landmarks_csv_inside_and_outside(tto_result_dir, small_case_dir, tmp_path):
     vd, inner = _interior(tto_result_dir, 5)
-    from v2r.mesh import outward_vertex_normals
+    from v2r.geometry.mesh import outward_vertex_normals
 
     v = np.asarray(trimesh.load(small_case_dir / "preop.ply", process=False).vertices)
     n = outward_vertex_normals(v, vd.faces)
@@ -74,14 +74,14 @@ def test_mesh_and_cloud_formats_keep_their_format(tto_result_dir, small_case_dir
     elif suffix == ".xyz":
         np.savetxt(src, np.c_[preop.vertices, np.arange(len(preop.vertices))])
     elif suffix == ".vtp":
-        from v2r.exports import write_vtp
+        from v2r.outputs.exports import write_vtp
 
         write_vtp(src, preop.vertices, preop.faces, {"label": np.arange(len(preop.vertices), dtype=float)})
     else:
         meshio.write(src, meshio.Mesh(preop.vertices, [("triangle", preop.faces)]))
     out = tmp_path / f"out{suffix}"
     _warp(tto_result_dir, src, "--out", out)
-    from v2r.warp import read_geometry
+    from v2r.outputs.warp import read_geometry
 
     before, after = read_geometry(src).points, read_geometry(out).points
     vd = VolumeDeformation.load(tto_result_dir / "deformation.npz")
@@ -148,7 +148,7 @@ def test_result_json_names_every_file(tto_result_dir):
 def test_transform_txt_and_itk_files_read_back(tto_result_dir):
     import SimpleITK as sitk
 
-    from v2r.exports import read_transform_txt
+    from v2r.outputs.exports import read_transform_txt
 
     r = json.loads((tto_result_dir / "result.json").read_text())
     tf = Similarity.from_json(r["transform"])
@@ -164,7 +164,7 @@ def test_transform_txt_and_itk_files_read_back(tto_result_dir):
 def test_itk_text_matches_simpleitk_writer(tmp_path):
     import SimpleITK as sitk
 
-    from v2r.exports import write_itk_transform
+    from v2r.outputs.exports import write_itk_transform
 
     tf = Similarity(0.97, np.linalg.qr(np.random.default_rng(0).normal(size=(3, 3)))[0] * [1, 1, 1], [5, 6, 7])
     if np.linalg.det(tf.rotation) < 0:
@@ -314,7 +314,7 @@ def test_vtp_input_gets_the_maps_as_point_data(tto_result_dir, small_case_dir, t
     from vtkmodules.util.numpy_support import vtk_to_numpy
     from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
 
-    from v2r.exports import write_vtp
+    from v2r.outputs.exports import write_vtp
 
     vd = VolumeDeformation.load(tto_result_dir / "deformation.npz")
     preop = trimesh.load(small_case_dir / "preop.ply", process=False)
@@ -332,7 +332,7 @@ def test_vtp_input_gets_the_maps_as_point_data(tto_result_dir, small_case_dir, t
 def test_a_deformation_without_the_maps_still_warps(tto_result_dir, small_case_dir, tmp_path):
     import shutil
 
-    from v2r.confidence import NAMES
+    from v2r.geometry.confidence import NAMES
 
     old = tmp_path / "old"
     shutil.copytree(tto_result_dir, old)

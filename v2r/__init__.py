@@ -6,19 +6,19 @@ open3d or scipy until a name that needs them is used).
 
 from __future__ import annotations
 
-from .lazy import lazy_attributes
+from .runtime.lazy import lazy_attributes
 
 _LAZY = {
-    # v2r.render: differentiable point rasterizer, compositing, visible domain
-    "PointFragments": "render", "rasterize_points": "render", "render_points": "render",
-    "soft_silhouette": "render", "front_depth": "render", "alpha_depth": "render",
-    "splat_alpha": "render", "splat_radius": "render", "point_spacing": "render",
-    "downsample_mask": "render", "visible_domain": "render",
-    # v2r.losses: the six Vis2Reg losses
-    "LossWeights": "losses", "ViewTerms": "losses", "registration_loss": "losses",
-    "chamfer_one_way": "losses", "chamfer_symmetric": "losses", "nearest_neighbors": "losses",
-    "silhouette_loss": "losses", "deformation_loss": "losses", "smoothness_loss": "losses",
-    "distance_preservation_loss": "losses", "knn_graph": "losses",
+    # v2r.render.points: differentiable point rasterizer, compositing, visible domain
+    "PointFragments": "render.points", "rasterize_points": "render.points", "render_points": "render.points",
+    "soft_silhouette": "render.points", "front_depth": "render.points", "alpha_depth": "render.points",
+    "splat_alpha": "render.points", "splat_radius": "render.points", "point_spacing": "render.points",
+    "downsample_mask": "render.points", "visible_domain": "render.points",
+    # v2r.nonrigid.losses: the six Vis2Reg losses
+    "LossWeights": "nonrigid.losses", "ViewTerms": "nonrigid.losses", "registration_loss": "nonrigid.losses",
+    "chamfer_one_way": "nonrigid.losses", "chamfer_symmetric": "nonrigid.losses", "nearest_neighbors": "nonrigid.losses",
+    "silhouette_loss": "nonrigid.losses", "deformation_loss": "nonrigid.losses", "smoothness_loss": "nonrigid.losses",
+    "distance_preservation_loss": "nonrigid.losses", "knn_graph": "nonrigid.losses",
 }
 
 __all__ = sorted(_LAZY)

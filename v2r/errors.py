@@ -16,13 +16,13 @@ class InputError(Exception):
         self.problem = problem
         super().__init__(problem if path is None else f"{path}: {problem}")
 
-    def __reduce__(self):  # pickled with its own arguments (a forked child's error, v2r.ahead)
+    def __reduce__(self):  # pickled with its own arguments (a forked child's error, v2r.runtime.ahead)
         return type(self), (self.path, self.problem)
 
 
 class NativeFailure(RuntimeError):
     """Native code that failed in a forked child (raised, aborted, or ran out of time): one line,
-    and this process goes on (:mod:`v2r.contained`, :mod:`v2r.ahead`). The CLI prints it as
+    and this process goes on (:mod:`v2r.runtime.contained`, :mod:`v2r.runtime.ahead`). The CLI prints it as
     ``error: <what>: <how>``, exit 1."""
 
 

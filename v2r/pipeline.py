@@ -28,18 +28,18 @@ from . import modes
 from .errors import InputError
 from .modes import Mode
 from .amortized.settings import AmortizedSettings
-from .elastic_icp import ElasticICPSettings
+from .nonrigid.elastic_icp import ElasticICPSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
 from .rigid.seed import seed_from
-from .transform import Similarity
-from .peers import CPDSettings
-from .resources import shipped_dir
-from .settings_check import read_toml, section_from_dict
+from .geometry.transform import Similarity
+from .evaluation.peers import CPDSettings
+from .runtime.resources import shipped_dir
+from .io.settings_check import read_toml, section_from_dict
 from .tto import TTOSettings
 from .tto.start import choose_start  # noqa: F401  (the TTO start; also v2r.pipeline.choose_start)
 
 if TYPE_CHECKING:
-    from .metrics import SeedMetrics
+    from .evaluation.metrics import SeedMetrics
 
 PIPELINES_DIR = shipped_dir("pipelines")
 
@@ -85,7 +85,7 @@ class Registration:
     warnings: what the user must know (low confidence, sparse clouds). extra: mode-specific
     JSON-ready details. rigid_seed: the full rigid-seed result (candidates, counts).
     displacement_at: the mode's Δ anywhere, (N, 3) preop points mm -> (N, 3) Δ mm, so that
-    ``transform(x + Δ(x))`` maps preop geometry (:class:`v2r.deformation.VolumeDeformation`);
+    ``transform(x + Δ(x))`` maps preop geometry (:class:`v2r.nonrigid.deformation.VolumeDeformation`);
     None when there is no deformation (the rigid pipeline). deformation_source: which stage's
     field ``displacement_at`` is, in words (:attr:`Fit.source`).
     """
@@ -178,12 +178,12 @@ def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra
 
 def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, start: Similarity, seed: int) -> Fit:
     """With ``[elastic_icp] iters > 0``: the fit's deformation replaced by elastic ICP's from
-    the fit's pose and depth scales (:mod:`v2r.elastic_icp`; with ``pose = "prior"`` the pose
+    the fit's pose and depth scales (:mod:`v2r.nonrigid.elastic_icp`; with ``pose = "prior"`` the pose
     moves too, under a prior centred on ``start``); otherwise ``fit`` unchanged."""
     if s.iters == 0:
         return fit
-    from .elastic_icp import elastic_icp
-    from .volume import VolumeError
+    from .nonrigid.elastic_icp import elastic_icp
+    from .geometry.volume import VolumeError
 
     try:
         e = elastic_icp(case, fit.transform, s, depth_corrections, seed, anchor=start)
@@ -234,8 +234,8 @@ def _tto_line(t: dict) -> str:
 
 
 def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed, progress) -> Fit:
-    """Non-rigid Coherent Point Drift from the rigid seed (v2r.peers, the benchmark's peer)."""
-    from .peers import fit_cpd_field
+    """Non-rigid Coherent Point Drift from the rigid seed (v2r.evaluation.peers, the benchmark's peer)."""
+    from .evaluation.peers import fit_cpd_field
 
     r = fit_cpd_field(case, seed_result.transform, settings.cpd, seed)
     return Fit(r.warped, displacement_at=r.displacement_at, source="CPD's displacement field (Gaussian kernel)")
@@ -243,7 +243,7 @@ def _fit_cpd(case, settings: PipelineSettings, seed: int, seed_result: RigidSeed
 
 def _amortized_network(settings: PipelineSettings):
     from .amortized.checkpoint import load_network
-    from .device import current
+    from .runtime.device import current
 
     return load_network(settings.amortized.checkpoint or None).to(current())
 
@@ -303,16 +303,17 @@ def _prepare_rigid(vertices, faces, settings: PipelineSettings, seed: int) -> No
 
 
 def _prepare_tto(vertices, faces, settings: PipelineSettings, seed: int) -> None:
-    from .tto import elastic_settings, surface_samples
+    from .geometry.sampling import surface_samples
+    from .tto import elastic_settings
 
     s = settings.tto
     surface_samples(vertices, faces, s.max_points, seed)
     if s.deformation == "nodes" or s.elastic_weight > 0:
-        from .elastic import elastic_model
+        from .nonrigid.elastic import elastic_model
 
         elastic_model(vertices, faces, elastic_settings(s))
     if settings.elastic_icp.iters:
-        from .elastic_icp import preop_items
+        from .nonrigid.elastic_icp import preop_items
 
         preop_items(vertices, faces, settings.elastic_icp, seed)
 
@@ -324,7 +325,7 @@ def _load_network(settings: PipelineSettings) -> None:
 # The shipped modes. Every one prepares the FPFH rigid seed (the amortized ones fall back to
 # it); the tto fits' modules (torch among them) are imported while the seed runs in a child
 # (the rigid and cpd fits need no torch; the amortized modes import it to load their network first).
-_TTO_MODULES = ("v2r.tto.fit", "v2r.tto.start", "v2r.elastic_icp")
+_TTO_MODULES = ("v2r.tto.fit", "v2r.tto.start", "v2r.nonrigid.elastic_icp")
 for _mode in (
         Mode("rigid", _fit_rigid, ("rigid",), prepare=(_prepare_rigid,), deforms=False, compared="asked"),
         Mode("tto", _fit_tto, ("rigid", "tto", "elastic_icp"), prepare=(_prepare_rigid, _prepare_tto),
@@ -342,10 +343,10 @@ for _mode in (
 def prepare(vertices: np.ndarray, faces: np.ndarray, settings: PipelineSettings, seed: int = 0) -> dict[str, str]:
     """Build every preop-only item that ``register`` with these settings and seed uses into
     the active patient cache (``v2r prepare``). vertices: (V, 3) preop mm; faces: (F, 3).
-    Returns {item: status} (see :func:`v2r.cache.recording`)."""
-    from . import cache
+    Returns {item: status} (see :func:`v2r.io.cache.recording`)."""
+    from .io import cache
 
-    from .deformation import volume_mesh
+    from .nonrigid.deformation import volume_mesh
 
     with cache.recording() as record:
         for step in modes.get(settings.mode).prepare:
@@ -366,7 +367,7 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
              rigid: tuple[RigidSeed, float] | None = None, init: Similarity | None = None) -> Registration:
     """Register a case: the rigid seed, then the fit of ``settings.mode``.
 
-    case: a loaded :class:`v2r.case.Case`; seed: the only source of randomness.
+    case: a loaded :class:`v2r.io.case.Case`; seed: the only source of randomness.
     progress(stage, seconds) is called as each stage ends. rigid: a rigid seed already
     computed for this case, seed and ``settings.rigid``, with the seconds it took (the
     benchmark shares one between pipelines; its time is still counted), a :class:`Seeded`, or
@@ -377,8 +378,8 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     (trimmed ICP) still polishes it.
     """
     modes.get(settings.mode)  # an unknown mode: its one line before any work
-    from . import cache
-    from .threads import one_blas_thread
+    from .io import cache
+    from .runtime.threads import one_blas_thread
 
     with cache.recording() as record, one_blas_thread():
         reg = _register(case, settings, seed, progress, rigid, init)
@@ -398,7 +399,7 @@ def check_init(settings: PipelineSettings, init: Similarity | None) -> None:
 class Seeded(NamedTuple):
     """:func:`seed_stage`'s answer: the rigid seed, the seconds it took, and, when it was
     scored in a child beside this process (:func:`seed_ahead`), the metrics of its pose
-    (:class:`v2r.metrics.SeedMetrics`, for the outputs; None otherwise)."""
+    (:class:`v2r.evaluation.metrics.SeedMetrics`, for the outputs; None otherwise)."""
 
     seed: RigidSeed
     seconds: float
@@ -421,14 +422,14 @@ def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     seconds = time.perf_counter() - t
     if not score:
         return Seeded(rs, seconds)
-    from .metrics import seed_metrics
+    from .evaluation.metrics import seed_metrics
 
     return Seeded(rs, seconds, seed_metrics(case, rs.transform))
 
 
 def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity | None = None,
                cores: int = 1, beside: bool = False, serve=None):
-    """:func:`seed_stage` started in a forked child (:mod:`v2r.ahead`) when it can overlap
+    """:func:`seed_stage` started in a forked child (:mod:`v2r.runtime.ahead`) when it can overlap
     with what this process still has to do on a second free core (``cores``: how many are
     free), for a mode that seeds without the network: importing torch (when not imported
     yet), or, with ``beside``, other work the caller does meanwhile (the previous case's
@@ -436,10 +437,10 @@ def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     :func:`register`'s ``rigid``: the registration is the same either way. A child also
     scores the seed's pose for the outputs (``Seeded.metrics``) once the seed is in: the
     parent's imports or the other case's work take longer than the seed. serve: what the
-    child then goes on serving (:meth:`v2r.ahead.Ahead.ask`; ``serve(the Seeded, *args)``)."""
+    child then goes on serving (:meth:`v2r.runtime.ahead.Ahead.ask`; ``serve(the Seeded, *args)``)."""
     import sys
 
-    from . import ahead
+    from .runtime import ahead
 
     mode = modes.get(settings.mode)
     imports_ahead = bool(mode.modules) and "torch" not in sys.modules
@@ -539,7 +540,7 @@ def load_pipeline(name_or_path: str | Path, _chain: tuple = (), _folder: Path | 
     file that names it), else from the working directory.
     Raises InputError (one line) for an unknown name, an unreadable file, an unknown
     key or section (listing the valid ones), or a value of the wrong type or outside its
-    range (``RANGES`` of each settings dataclass, :mod:`v2r.settings_check`).
+    range (``RANGES`` of each settings dataclass, :mod:`v2r.io.settings_check`).
     """
     text = str(name_or_path)
     shipped = _shipped_files()

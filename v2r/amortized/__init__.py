@@ -19,7 +19,7 @@ Public names are imported lazily, so ``import v2r.amortized`` does not import to
 
 from __future__ import annotations
 
-from ..lazy import lazy_attributes
+from ..runtime.lazy import lazy_attributes
 
 _LAZY = {
     "AmortizedSettings": "settings",

@@ -42,10 +42,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ..case import Case, GroundTruth, load_mesh, save_case
+from ..io.case import Case, GroundTruth, load_mesh, save_case
 from ..errors import InputError
-from ..synth import SynthSettings, smooth_deformation, synthesize
-from ..transform import rotation_from_axis_angle
+from ..synth.cases import SynthSettings, smooth_deformation, synthesize
+from ..geometry.transform import rotation_from_axis_angle
 from .inputs import InputSettings, prepare_inputs
 from .shapes import ShapeSettings, check_source_split, generate_patients
 from .supervision import gt_correspondences
@@ -61,7 +61,7 @@ class LiverSource:
     scale: float = 1.0
     role: str = "train"
 
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "scale": "(0, inf)"
     }
@@ -110,7 +110,7 @@ class DataSettings:
     height: int = 270
     seed: int = 0
     shapes: ShapeSettings = field(default_factory=ShapeSettings)
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "patients_per_liver": "[1, inf)", "val_patients_per_liver": "[0, inf)", "anisotropy": "[0, 1)",
         "shape_mm": "[0, inf)", "stage1_cases": "[0, inf)", "stage2_cases": "[0, inf)",
@@ -146,7 +146,7 @@ def mesh_hash(mesh: trimesh.Trimesh) -> str:
 def augment_liver(mesh: trimesh.Trimesh, rng: np.random.Generator, anisotropy: float,
                   shape_mm: tuple[float, float]) -> trimesh.Trimesh:
     """A new liver from ``mesh``: scaled by factors in [1 − a, 1 + a] along random orthogonal
-    axes about its centre, then a smooth shape change (:func:`v2r.synth.smooth_deformation`)
+    axes about its centre, then a smooth shape change (:func:`v2r.synth.cases.smooth_deformation`)
     of ``shape_mm`` maximum displacement. Same faces and vertex order."""
     v = np.asarray(mesh.vertices, dtype=np.float64)
     c = v.mean(0)
@@ -316,7 +316,7 @@ def load_stage2_case(path: Path, supervised: bool = False) -> tuple[Case, Ground
     """A cached stage-2 case without its ground truth, and the ground truth apart (None
     unless ``supervised``). Raises if the cache disagrees: gt/ in a self-supervised run's
     case (it must not see any), or none in a supervised one's."""
-    from ..case import load_case
+    from ..io.case import load_case
 
     case = load_case(path)
     if case.gt is not None and not supervised:

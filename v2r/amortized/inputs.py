@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..mesh import outward_vertex_normals
+from ..geometry.mesh import outward_vertex_normals
 from ..rigid.features import (estimate_normals, fpfh, merge_views, mls_project, orient_along, orient_towards,
                               sample_surface, statistical_inliers, voxel_downsample)
 
@@ -46,7 +46,7 @@ class InputSettings:
     outlier_std_ratio: float = 2.0
     node_voxels: float = 3.0
     fpfh_radius_voxels: float = 4.0
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "voxel_fraction": "(0, 0.5]", "model_density": "(0, 100]", "max_model_points": "[16, inf)",
         "max_observed_points": "[16, inf)", "normal_radius_voxels": "(0, inf)",
@@ -67,7 +67,7 @@ class NetworkInputs:
     model_points, model_normals: (N_P, 3) P in the preop frame, mm, outward unit normals.
     obs_points, obs_normals: (N_Q, 3) Q in the world frame, mm, normals towards the cameras.
     centre: (3,) preop bounding-box centre, mm; half_extent: half its longest side, mm
-    (the normalisation of :class:`v2r.field.DisplacementField`). voxel_mm: the sampling voxel.
+    (the normalisation of :class:`v2r.nonrigid.field.DisplacementField`). voxel_mm: the sampling voxel.
     model_nodes, obs_nodes: (M_P,), (M_Q,) int64 indices of the coarse nodes;
     model_to_node, obs_to_node: (N_P,), (N_Q,) int64 the node (position in *_nodes) of
     each point. model_features, obs_features: (N, F) float32 input features (FPFH, each
@@ -155,7 +155,7 @@ def observed_cloud(views, voxel: float, s: InputSettings, rng: np.random.Generat
 
 
 def prepare_inputs(case, settings: InputSettings = InputSettings(), seed: int = 0) -> NetworkInputs:
-    """P and Q of ``case`` (a :class:`v2r.case.Case`); the same case and seed give the same inputs."""
+    """P and Q of ``case`` (a :class:`v2r.io.case.Case`); the same case and seed give the same inputs."""
     rng = np.random.default_rng(seed)
     verts = np.asarray(case.preop.vertices, dtype=np.float64)
     faces = np.asarray(case.preop.faces, dtype=np.int64)

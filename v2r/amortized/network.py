@@ -11,7 +11,7 @@
   frame beside Q; a DGCNN on coordinates and normals of each cloud, then cross-attention
   from P to Q that returns attended features and offsets, then one EdgeConv on P: f(x) at
   the points of P, carried to any query point by inverse-distance weights.
-- The field: :class:`v2r.field.DisplacementField` with ``feature_dim`` = E_r's width, on
+- The field: :class:`v2r.nonrigid.field.DisplacementField` with ``feature_dim`` = E_r's width, on
   coordinates already normalised per case (centre 0, half-extent 1), so one set of
   weights serves every liver; its output, times the case's half-extent, is the world
   displacement, rotated back into the preop frame.
@@ -29,8 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..field import DisplacementField, FieldSettings
-from ..transform import Similarity
+from ..nonrigid.field import DisplacementField, FieldSettings
+from ..geometry.transform import Similarity
 from .attention import GeometricStructureEmbedding, GeometricTransformer, PositionalCrossAttention
 from .edgeconv import DGCNN, EdgeConv, ppf_attributes
 from .inputs import InputSettings, NetworkInputs
@@ -75,7 +75,7 @@ class NetworkSettings:
     reg_widths: tuple[int, ...] = (32, 32, 64)
     reg_dim: int = 64
     field: FieldSettings = field(default_factory=_default_field)
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "k": "[1, 128]", "match_widths": "[1, 4096]", "dim": "[1, 4096]", "heads": "[1, 64]",
         "transformer_layers": "[0, 32]", "geo_dim": "[1, 4096]", "angle_k": "[1, 64]",
@@ -143,7 +143,7 @@ def spatial_knn(points: np.ndarray, k: int) -> torch.Tensor:
     """(N, k) int64 kNN graph of points (N, 3) mm, self excluded, nearest first: a k-d tree,
     ~10x faster than :func:`v2r.amortized.edgeconv.knn_indices` and the same neighbours
     (ties aside)."""
-    from ..losses import knn_graph
+    from ..nonrigid.losses import knn_graph
 
     return knn_graph(points, k)
 

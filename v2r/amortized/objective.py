@@ -3,7 +3,7 @@ the training cases keep their ground truth, a supervised term on the field.
 
 For one case and its rigid seed, the network's Δ warps the preop surface samples; each view
 is rendered by the differentiable rasterizer, its visible domain back-projected, and the
-terms combined by :func:`v2r.losses.registration_loss`, with the same functions and the
+terms combined by :func:`v2r.nonrigid.losses.registration_loss`, with the same functions and the
 same settings (:class:`v2r.tto.TTOSettings`: samples, resolution, splats, gate, data term,
 robust scale, weights, kNN) as :func:`v2r.tto.fit_tto`'s loop (:func:`v2r.tto.view_terms`).
 TTO's per-case extras (per-view depth calibration, the elastic prior, the rigid anchoring
@@ -24,11 +24,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..field import remove_rigid_part, rigid_part, warp
-from ..losses import knn_graph, registration_loss
-from ..render import point_spacing
-from ..transform import Similarity, turned_about
-from ..tto import TTOSettings, ViewTarget, prepare_views, sample_normals, surface_samples, view_terms
+from ..nonrigid.field import remove_rigid_part, rigid_part, warp
+from ..nonrigid.losses import knn_graph, registration_loss
+from ..render.points import point_spacing
+from ..geometry.transform import Similarity, turned_about
+from ..geometry.sampling import surface_samples
+from ..tto import TTOSettings, ViewTarget, prepare_views, sample_normals, view_terms
 from .inputs import NetworkInputs, interpolation_weights
 from .network import TensorInputs, Vis2RegNet, as_tensors
 
@@ -63,7 +64,7 @@ def prepare_objective(case, inputs: NetworkInputs, pose: Similarity, k: int, tto
                       seed: int = 0, gt=None) -> CaseObjective:
     """The objective of ``case`` at the seed ``pose``; ``seed`` draws the surface samples and
     the observed points kept per view exactly as :func:`v2r.tto.fit_tto` does. gt: the
-    case's :class:`v2r.case.GroundTruth`, for the supervised term (None: none)."""
+    case's :class:`v2r.io.case.GroundTruth`, for the supervised term (None: none)."""
     rng = np.random.default_rng(seed)
     verts, faces = np.asarray(case.preop.vertices, dtype=np.float64), np.asarray(case.preop.faces)
     x_np, bary = surface_samples(verts, faces, tto.max_points, seed)
@@ -99,7 +100,7 @@ def jittered(obj: CaseObjective, rng: np.random.Generator, max_deg: float, max_m
 
 def rigid_displacement(delta: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """The best-fitting small rigid motion of a displacement field, as a field: (N, 3) mm
-    ``t + ω × (x − c)`` (see :func:`v2r.field.rigid_part`)."""
+    ``t + ω × (x − c)`` (see :func:`v2r.nonrigid.field.rigid_part`)."""
     return delta - remove_rigid_part(delta, x, *rigid_part(delta, x))
 
 

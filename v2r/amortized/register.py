@@ -21,9 +21,9 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import torch
 
-from ..field import warp
+from ..nonrigid.field import warp
 from ..rigid import ExternalMatches, RigidSeed, RigidSettings, rigid_seed
-from ..transform import Similarity
+from ..geometry.transform import Similarity
 from ..tto.settings import TTOSettings
 from .correspondences import mutual_matches
 from .inputs import NetworkInputs, interpolation_weights, prepare_inputs
@@ -52,7 +52,7 @@ class NetworkSeed(RigidSeed):
 
 
 def _device(net: Vis2RegNet):
-    """The device the network's weights are on (``net.to(device)``; v2r.device)."""
+    """The device the network's weights are on (``net.to(device)``; v2r.runtime.device)."""
     return next(net.parameters()).device
 
 

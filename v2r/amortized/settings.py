@@ -39,7 +39,7 @@ class AmortizedSettings:
     check_seed: bool = True
     agree_deg: float = 5.0
 
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "min_confidence": "[0, 1]", "max_matches": "[3, inf)", "agree_deg": "[0, 180]"
     }

@@ -5,8 +5,8 @@ starts from, in mm:
 
 - a *morph* (:func:`morph_liver`): anisotropic scaling by factors in ``scale`` (0.85–1.2)
   along three random orthogonal axes about the centre, then a large deformation, either
-  smooth (:func:`v2r.synth.smooth_deformation`, ``smooth_mm``) or biomechanical
-  (:func:`v2r.synth_fem.fem_deformation`, ``fem_mm``: a linear-elastic response to
+  smooth (:func:`v2r.synth.cases.smooth_deformation`, ``smooth_mm``) or biomechanical
+  (:func:`v2r.synth.fem.fem_deformation`, ``fem_mm``: a linear-elastic response to
   instrument tractions and pressure with the posterior side held);
 - an *interpolation* between two livers (:func:`interpolate_livers`): liver A moved a
   fraction t of the way towards liver B's shape. The correspondence is deliberately
@@ -32,7 +32,7 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
-from ..transform import rotation_from_axis_angle
+from ..geometry.transform import rotation_from_axis_angle
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ class ShapeSettings:
     interpolations: int = 4
     interpolation_t: tuple[float, float] = (0.25, 0.75)
     morph_smoothing: float = 0.04
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "scale": "(0, inf)", "fem_fraction": "[0, 1]", "smooth_mm": "[0, inf)", "fem_mm": "[0, inf)",
         "interpolations": "[0, inf)", "interpolation_t": "[0, 1]", "morph_smoothing": "(0, 1)"
@@ -81,8 +81,8 @@ def anisotropic_scaling(vertices: np.ndarray, rng: np.random.Generator, scale: t
 def morph_liver(mesh: trimesh.Trimesh, rng: np.random.Generator, s: ShapeSettings) -> tuple[trimesh.Trimesh, str]:
     """A new liver: ``mesh`` anisotropically scaled, then deformed smoothly or
     biomechanically (see the module doc). Returns (mesh, "smooth" | "fem")."""
-    from ..synth import smooth_deformation
-    from ..synth_fem import fem_deformation
+    from ..synth.cases import smooth_deformation
+    from ..synth.fem import fem_deformation
 
     faces = np.asarray(mesh.faces)
     v = anisotropic_scaling(mesh.vertices, rng, s.scale)
@@ -95,7 +95,7 @@ def morph_liver(mesh: trimesh.Trimesh, rng: np.random.Generator, s: ShapeSetting
 
 
 def _closest_on_surface(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
-    from ..open3d_light import open3d_module
+    from ..runtime.open3d_light import open3d_module
     o3d = open3d_module()
 
     scene = o3d.t.geometry.RaycastingScene()
@@ -116,7 +116,7 @@ def align_similarity(moving: trimesh.Trimesh, fixed: trimesh.Trimesh, samples: i
     """4 × 4 similarity taking ``moving`` onto ``fixed``: principal axes (the four proper
     sign choices, the one with the lowest Chamfer distance kept), then scaled
     point-to-point ICP (Open3D) on surface samples. Both meshes in mm."""
-    from ..open3d_light import open3d_module
+    from ..runtime.open3d_light import open3d_module
     o3d = open3d_module()
 
     pm = np.asarray(trimesh.sample.sample_surface_even(moving, samples, seed=seed)[0], np.float64)

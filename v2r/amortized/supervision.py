@@ -33,7 +33,7 @@ class Correspondences:
 
 
 def model_points_world(x: NetworkInputs, preop_vertices: np.ndarray, gt) -> np.ndarray:
-    """(N_P, 3) P under the true similarity and deformation, world mm. gt: :class:`v2r.case.GroundTruth`."""
+    """(N_P, 3) P under the true similarity and deformation, world mm. gt: :class:`v2r.io.case.GroundTruth`."""
     tf = gt.transform
     verts = np.asarray(preop_vertices, dtype=np.float64)
     # The deformation in the preop frame at the vertices, carried to P by inverse distances.

@@ -40,8 +40,8 @@ import numpy as np
 import torch
 
 from ..errors import InputError
-from ..resources import shipped_dir
-from ..settings_check import read_toml, section_from_dict
+from ..runtime.resources import shipped_dir
+from ..io.settings_check import read_toml, section_from_dict
 from ..tto import TTOSettings
 from .checkpoint import read_checkpoint, save_checkpoint
 from .correspondences import mutual_matches
@@ -108,7 +108,7 @@ class TrainSettings:
     grad_clip: float = 1.0
     val_every: int = 250
     checkpoint_every: int = 250
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "seed": "[0, 4294967295]", "stage1_steps": "[0, inf)", "stage1_lr": "[0, inf)",
         "lr_warmup": "[0, inf)", "pos_radius_voxels": "(0, inf)", "neg_radius_voxels": "(0, inf)",
@@ -292,7 +292,7 @@ def validate_stage1(net: Vis2RegNet, samples: list, radius_voxels: float = 1.5) 
 
 def _val_samples_stage1(paths: list, s: TrainSettings) -> list:
     """Validation cases of stage 1 as samples (their inputs and gt correspondences)."""
-    from ..case import load_case
+    from ..io.case import load_case
     from .inputs import prepare_inputs
     from .supervision import gt_correspondences
 

@@ -2,7 +2,7 @@
 
 An import writes OUT_DIR/<case>/ for every case plus ``OUT_DIR/import.json`` (what was
 imported from where, and which frames each case holds). The whole OUT_DIR is one
-:func:`v2r.atomic.atomic_dir`: cases are built one at a time (memory stays at one case),
+:func:`v2r.io.atomic.atomic_dir`: cases are built one at a time (memory stays at one case),
 and if any of them fails nothing of OUT_DIR is left.
 """
 
@@ -15,9 +15,9 @@ from typing import Iterable, Sequence, TypeVar
 
 import numpy as np
 
-from ..atomic import atomic_dir
-from ..case import Case, write_case_to
-from ..jsonio import write_json
+from ..io.atomic import atomic_dir
+from ..io.case import Case, write_case_to
+from ..io.jsonio import write_json
 from ..errors import InputError
 
 T = TypeVar("T")

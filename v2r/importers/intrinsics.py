@@ -1,6 +1,6 @@
 """Camera intrinsics and lens distortion from the files captures come with.
 
-Accepted files (pixels, OpenCV pinhole convention of :mod:`v2r.camera`):
+Accepted files (pixels, OpenCV pinhole convention of :mod:`v2r.geometry.camera`):
 
 - JSON (``intrinsics.json``): ``width``, ``height`` and either ``fx fy cx cy`` or a 3 x 3
   ``K``; numbers may be strings (the P2ILF ``camera.json``). Distortion, optional: a list
@@ -22,10 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera
-from ..decoding import check_pixels
+from ..geometry.camera import Camera
+from ..io.decoding import check_pixels
 from ..errors import InputError, first_line
-from ..jsonio import read_json
+from ..io.jsonio import read_json
 
 K_KEYS = ("K", "camera_matrix", "cameraMatrix", "cam_K")
 DIST_KEYS = ("dist", "distortion", "dist_coeffs", "distortion_coefficients", "distCoeffs", "D")

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..decoding import check_image
+from ..io.decoding import check_image
 from ..errors import InputError
 
 ENCODINGS = ("nonzero", "zero")

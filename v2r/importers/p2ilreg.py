@@ -39,10 +39,10 @@ from typing import Iterator
 import numpy as np
 import trimesh
 
-from ..camera import Camera, project
-from ..case import Case, GroundTruth, View, read_image
+from ..geometry.camera import Camera, project
+from ..io.case import Case, GroundTruth, View, read_image
 from ..errors import InputError
-from ..transform import Similarity, is_rotation, rigid_inverse, transform_points
+from ..geometry.transform import Similarity, is_rotation, rigid_inverse, transform_points
 from .caseset import ImportedCase, ImportReport, natural_key, subsample, windows, write_case_set
 from .intrinsics import camera_from_k, read_yaml
 from .labels import liver_mask, read_label_names
@@ -83,7 +83,7 @@ class P2ILRegSettings:
     pose_tolerance_mm: float = 5.0
     seed: int = 0
 
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "views": "[1, inf)", "max_points": "[1, inf)", "min_cloud_in_mask": "[0, 1]",
         "pose_tolerance_mm": "(0, inf)", "seed": "[0, 4294967295]"
@@ -311,7 +311,7 @@ def fraction_in_mask(points: np.ndarray, camera: Camera, mask: np.ndarray, margi
 
 def median_distance_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> float:
     """Median distance (mm) from (N, 3) points to a mesh surface (same frame)."""
-    from ..metrics import surface_distances
+    from ..evaluation.metrics import surface_distances
 
     return float(np.median(surface_distances(_every(points, 2000), vertices, faces)))
 

@@ -26,9 +26,9 @@ from typing import Iterator
 
 import numpy as np
 
-from ..camera import backproject_depth
-from ..case import Case, View, read_image
-from ..decoding import check_image, decode_image, load_npy
+from ..geometry.camera import backproject_depth
+from ..io.case import Case, View, read_image
+from ..io.decoding import check_image, decode_image, load_npy
 from ..errors import InputError
 from .caseset import ImportedCase, ImportReport, natural_key, subsample, windows, write_case_set
 from .intrinsics import Intrinsics, read_intrinsics
@@ -57,7 +57,7 @@ class RGBDSettings:
     write_depth: bool = False
     seed: int = 0
 
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "views": "[1, inf)", "depth_scale": "(0, inf)", "max_points": "[1, inf)", "seed": "[0, 4294967295]"
     }

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import Camera
+from ..geometry.camera import Camera
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,7 +63,7 @@ def undistort_map(camera: Camera, distortion: np.ndarray) -> UndistortMap:
     """
     import cv2
 
-    from ..camera import pixel_grid
+    from ..geometry.camera import pixel_grid
 
     k = camera.K
     mu, mv = cv2.initUndistortRectifyMap(k, np.asarray(distortion, dtype=np.float64), None, k,

@@ -4,7 +4,7 @@ A file carries no unit, so the importer knows it from the layout (P2I-LReg meshe
 metres, its clouds millimetres) or from the user (``--mesh-units``, ``--depth-scale``).
 A wrong unit is off by 10x or 1000x, far outside what a liver can measure, so a
 plausible range of sizes in mm is enough to catch it and to name the likely unit (the
-ranges and units themselves: :mod:`v2r.units`).
+ranges and units themselves: :mod:`v2r.io.units`).
 """
 
 from __future__ import annotations
@@ -14,14 +14,13 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ..case import check_points, load_mesh, read_vertices
+from ..io.case import check_points, load_mesh, read_vertices
 from ..errors import InputError
-from ..units import (CLOUD_EXTENT_MM, DEPTH_MM, LIVER_EXTENT_MM, UNIT_MM, UNIT_NAME, check_size,  # noqa: F401
-                     likely_unit, unit_scale)
+from ..io.units import CLOUD_EXTENT_MM, DEPTH_MM, LIVER_EXTENT_MM, UNIT_MM, UNIT_NAME, check_size, likely_unit, unit_scale
 
 
 def read_mesh_mm(path: str | Path, unit: str, hint: str = "") -> trimesh.Trimesh:
-    """A triangle mesh whose file is in ``unit``, returned in mm (:func:`v2r.case.load_mesh`).
+    """A triangle mesh whose file is in ``unit``, returned in mm (:func:`v2r.io.case.load_mesh`).
 
     Raises InputError when the file's extent does not look like a liver in ``unit``.
     """

@@ -30,7 +30,7 @@ class FeatureCloud:
 
 
 def _o3d_cloud(points: np.ndarray, normals: np.ndarray | None = None):
-    from ..open3d_light import open3d_module
+    from ..runtime.open3d_light import open3d_module
     o3d = open3d_module()
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
@@ -85,7 +85,7 @@ def voxel_downsample(points: np.ndarray, voxel: float, origins: np.ndarray | Non
 
 def estimate_normals(points: np.ndarray, radius: float, max_nn: int = 30) -> np.ndarray:
     """(N, 3) unit PCA normals over a ``radius`` mm ball (sign arbitrary)."""
-    from ..open3d_light import open3d_module
+    from ..runtime.open3d_light import open3d_module
     o3d = open3d_module()
 
     pcd = _o3d_cloud(points)
@@ -107,7 +107,7 @@ def orient_along(normals: np.ndarray, reference: np.ndarray) -> np.ndarray:
 
 def fpfh(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int = 100) -> np.ndarray:
     """(N, 33) Open3D FPFH descriptors over a ``radius`` mm ball."""
-    from ..open3d_light import open3d_module
+    from ..runtime.open3d_light import open3d_module
     o3d = open3d_module()
 
     f = o3d.pipelines.registration.compute_fpfh_feature(
@@ -182,7 +182,7 @@ def model_features(vertices: np.ndarray, faces: np.ndarray, vertex_normals: np.n
     """P: the model surface sampled ``density`` times finer than ``voxel``, downsampled to
     ``voxel`` mm like Q, PCA normals turned outwards, FPFH.
 
-    vertices: (V, 3) mm; vertex_normals: (V, 3) outward (``v2r.mesh.outward_vertex_normals``).
+    vertices: (V, 3) mm; vertex_normals: (V, 3) outward (``v2r.geometry.mesh.outward_vertex_normals``).
     """
     dense, dense_n = sample_surface(vertices, faces, vertex_normals, voxel / density, rng)
     p, _ = voxel_downsample(dense, voxel)

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..threads import workers
-from ..transform import Similarity, rotation_from_axis_angle, umeyama
+from ..runtime.threads import workers
+from ..geometry.transform import Similarity, rotation_from_axis_angle, umeyama
 
 
 class ModelSurface:
@@ -71,7 +71,7 @@ class ModelSurface:
 
     def exact_distance(self, points: np.ndarray) -> np.ndarray:
         """(N,) exact unsigned distance (mm) to the triangles (Open3D ``RaycastingScene``)."""
-        from ..open3d_light import open3d_module
+        from ..runtime.open3d_light import open3d_module
         o3d = open3d_module()
 
         if self._scene is None:

@@ -160,7 +160,7 @@ def umeyama_batch(src: np.ndarray, dst: np.ndarray, scale_bounds: tuple[float, f
     """Least-squares similarities ``dst ≈ s R src + t`` for a batch, s clamped to the bounds.
 
     src, dst: (B, K, 3) mm. Returns (s (B,), R (B, 3, 3), t (B, 3) mm). Same estimator as
-    :func:`v2r.transform.umeyama` (unit weights); when s is clamped, t is re-centred.
+    :func:`v2r.geometry.transform.umeyama` (unit weights); when s is clamped, t is re-centred.
     """
     mu_s = src.mean(1)
     mu_d = dst.mean(1)

@@ -13,11 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..cache import Kind, fetch_random
-from ..mesh import outward_vertex_normals, vertex_areas
-from ..metrics import mean_known
-from ..threads import on_one_blas_thread
-from ..transform import Similarity
+from ..io.cache import Kind, fetch_random
+from ..geometry.mesh import outward_vertex_normals, vertex_areas
+from ..evaluation.metrics import mean_known
+from ..runtime.threads import on_one_blas_thread
+from ..geometry.transform import Similarity
 from .features import (FeatureCloud, merge_views, model_features, observation_features, statistical_inliers,
                        voxel_downsample)
 from .icp import ModelSurface, plane_samples, residuals, trimmed_icp_point_to_plane, trimmed_icp_point_to_point, trimmed_rms
@@ -120,7 +120,7 @@ class RigidSettings:
     ambiguous_inliers: float = 0.03
     retry_budget: float = 4.0
 
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "scale_bounds": "(0, inf)", "outlier_neighbours": "[1, 1000]", "outlier_std_ratio": "(0, inf)",
         "voxel_fraction": "(0, 0.5]", "normal_radius_voxels": "(0, inf)",
@@ -236,7 +236,7 @@ class _Model:
         return pose.compose(Similarity(1.0, np.eye(3), -self.centre))
 
 
-# Preop-only items of the patient cache (v2r.cache): drawn from the seed's generator, so
+# Preop-only items of the patient cache (v2r.io.cache): drawn from the seed's generator, so
 # each carries the generator's state after it and PROSAC's draws stay the same on a hit.
 RIGID_SURFACE = Kind("rigid-surface", 1,
                      lambda it: {"samples": it[0][0], "normals": it[0][1], "rng_after": np.array(it[1])},
@@ -463,7 +463,7 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
     FPFH's; everything after the matching (PROSAC, ICP, the choice, the confidence and
     its retry) is the same. ``settings.method`` must then be "prosac".
 
-    case: a :class:`v2r.case.Case`; seed: drives the only randomness (model sampling and
+    case: a :class:`v2r.io.case.Case`; seed: drives the only randomness (model sampling and
     PROSAC), so the same case, settings and seed give the same transform.
     Every hypothesis is refined coarsely (``icp_points`` observations, few steps) and
     judged; the winner is polished on up to ``polish_points`` observations. When the
@@ -532,7 +532,7 @@ def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(
     may still be found from a few tens of degrees away; docs/tto.md, multi-start).
     """
     from .prosac import rotation_angle_deg
-    from ..transform import turned_about
+    from ..geometry.transform import turned_about
 
     model, _, _, judge = _setup(case, settings, np.random.default_rng(seed))
     centre = np.asarray(case.preop.vertices, dtype=np.float64).mean(0)

@@ -10,8 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import Camera
-from ..metrics import dice, silhouette
+from ..geometry.camera import Camera
+from ..evaluation.metrics import dice, silhouette
 
 
 @dataclass(frozen=True, eq=False)

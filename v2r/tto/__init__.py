@@ -17,7 +17,7 @@ The paper's configuration is one point of :class:`TTOSettings` (``pipelines/rese
 Beyond it, measured on realistic partial views (``docs/tto.md``):
 
 - ``deformation = "nodes"``: Δ is the displacement of the nodes of a coarse linear-elastic
-  model of the preop liver (:mod:`v2r.elastic`), interpolated to the surface, penalised
+  model of the preop liver (:mod:`v2r.nonrigid.elastic`), interpolated to the surface, penalised
   by its elastic energy, so the unseen liver follows the seen part physically;
 - ``data_term = "plane"``: observation → model distances along the model's normals with
   a robust kernel (``robust_mm``), free of the point-to-point Chamfer's floor at the
@@ -33,15 +33,15 @@ and says so. Everything is seeded: the same case, settings and seed give the sam
 (bit-identical with ``torch.set_num_threads(1)``). Lengths in mm.
 """
 
-from ..lazy import lazy_attributes
+from ..runtime.lazy import lazy_attributes
 from .settings import (DATA_TERMS, DEFORMATIONS, DEPTH_SCALES, POSE_FROM, POSE_PRIOR_FROM, SILHOUETTES,
                        TTOSettings)
 
 __getattr__, __dir__ = lazy_attributes(__name__, {
     "fit_tto": "fit", "TTOResult": "fit",
     "Problem": "problem", "ViewTarget": "problem", "prepare_views": "problem", "view_terms": "problem",
-    "surface_samples": "problem", "even_surface_samples": "problem", "elastic_settings": "problem",
-    "SURFACE_SAMPLES": "problem", "sample_normals": "problem", "robust_valid": "problem",
+    "elastic_settings": "problem",
+    "sample_normals": "problem", "robust_valid": "problem",
     "dilate_mask": "problem",
     "rank_poses": "start", "PoseRanking": "start", "choose_start": "start",
     "RigidRefinement": "parts", "DepthCalibration": "parts", "Deformation": "parts",
@@ -50,5 +50,5 @@ __getattr__, __dir__ = lazy_attributes(__name__, {
 
 __all__ = ["TTOSettings", "DEFORMATIONS", "DATA_TERMS", "DEPTH_SCALES", "SILHOUETTES", "POSE_FROM",
            "POSE_PRIOR_FROM", "fit_tto", "TTOResult", "Problem", "ViewTarget", "prepare_views", "view_terms",
-           "surface_samples", "even_surface_samples", "elastic_settings", "SURFACE_SAMPLES", "sample_normals", "robust_valid", "dilate_mask", "rank_poses", "PoseRanking", "choose_start", "RigidRefinement",
+           "elastic_settings", "sample_normals", "robust_valid", "dilate_mask", "rank_poses", "PoseRanking", "choose_start", "RigidRefinement",
            "DepthCalibration", "Deformation", "axis_angle_to_matrix", "to_camera", "sparse_torch"]

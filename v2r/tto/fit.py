@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..transform import Similarity
+from ..geometry.transform import Similarity
 from .problem import Problem
 from .settings import TTOSettings
 
@@ -127,7 +127,7 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
         _restore(problem.modules, best[1])
 
     with torch.no_grad():
-        from ..metrics import dice
+        from ..evaluation.metrics import dice
 
         _, _, _, views = problem.loss(True)
         splat_dice = [dice(v.silhouette.numpy() >= 0.5, v.mask.numpy() >= 0.5,

@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..field import DisplacementField, remove_rigid_part, rigid_part
-from ..transform import Similarity
+from ..nonrigid.field import DisplacementField, remove_rigid_part, rigid_part
+from ..geometry.transform import Similarity
 from .settings import TTOSettings
 
 

@@ -14,13 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..camera import Camera
-from ..field import warp
-from ..losses import ViewTerms, knn_graph, registration_loss
-from ..render import downsample_mask, point_spacing, render_points, splat_radius, visible_domain
-from ..transform import Similarity
+from ..geometry.camera import Camera
+from ..nonrigid.field import warp
+from ..nonrigid.losses import ViewTerms, knn_graph, registration_loss
+from ..render.points import downsample_mask, point_spacing, render_points, splat_radius, visible_domain
+from ..geometry.transform import Similarity
 from .parts import Deformation, DepthCalibration, RigidRefinement, plus, sparse_torch, to_camera
 from .settings import TTOSettings
+from ..geometry.sampling import surface_samples
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,51 +105,9 @@ def prepare_views(case, settings: TTOSettings, rng: np.random.Generator,
     return out
 
 
-def surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int):
-    """:func:`even_surface_samples` through the patient cache (:mod:`v2r.cache`)."""
-    from ..cache import fetch
-
-    v, f = np.asarray(vertices), np.asarray(faces)
-    return fetch(SURFACE_SAMPLES, (v, f, int(count), int(seed)), lambda: even_surface_samples(v, f, count, seed))
-
-
-def even_surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int):
-    """An even sampling of the preop surface, the points the losses see.
-
-    Returns (points (N, 3) mm, B): B is the (N, V) sparse barycentric matrix with
-    ``points = B @ vertices``, so a displacement known at the vertices is known at the
-    samples. Even (Poisson-disk-like) samples rather than the vertices: the splat radius
-    follows the mean spacing, so a clumpy or coarse vertex set renders a silhouette too
-    large (28 % too large for a 1170-vertex liver) and the silhouette term then shrinks
-    and shifts the liver.
-    """
-    import scipy.sparse as sp
-    import trimesh
-
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    pts, fidx = trimesh.sample.sample_surface_even(mesh, count, seed=seed)
-    tri = np.asarray(faces)[fidx]
-    bary = trimesh.triangles.points_to_barycentric(np.asarray(vertices)[tri], pts)
-    bary = np.clip(bary, 0.0, 1.0)
-    bary /= bary.sum(1, keepdims=True)
-    n = len(pts)
-    b = sp.csr_matrix((bary.ravel(), (np.repeat(np.arange(n), 3), tri.ravel())), shape=(n, len(vertices)))
-    return np.asarray(b @ vertices), b
-
-
-def _samples_kind():
-    from ..cache import Kind, sparse_from_arrays, sparse_to_arrays
-
-    return Kind("surface-samples", 1, lambda it: {"points": it[0], **sparse_to_arrays("bary", it[1])},
-                lambda d: (d["points"], sparse_from_arrays("bary", d)))
-
-
-SURFACE_SAMPLES = _samples_kind()
-
-
 def elastic_settings(s: TTOSettings):
-    """The :class:`v2r.elastic.ElasticSettings` of the TTO's elastic model."""
-    from ..elastic import ElasticSettings
+    """The :class:`v2r.nonrigid.elastic.ElasticSettings` of the TTO's elastic model."""
+    from ..nonrigid.elastic import ElasticSettings
 
     return ElasticSettings(young_kpa=s.young_kpa, poisson=s.poisson, max_surface_vertices=s.elastic_vertices,
                            coarse_vertices=s.elastic_vertices)
@@ -157,7 +116,7 @@ def elastic_settings(s: TTOSettings):
 def sample_normals(vertices: np.ndarray, faces: np.ndarray, bary) -> torch.Tensor:
     """(N, 3) float32 unit outward normals at the samples of :func:`surface_samples`
     (``bary`` its (N, V) barycentric matrix), preop frame."""
-    from ..mesh import outward_vertex_normals
+    from ..geometry.mesh import outward_vertex_normals
 
     n = np.asarray(bary @ outward_vertex_normals(vertices, faces))
     return torch.as_tensor(n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12), dtype=torch.float32)
@@ -217,7 +176,7 @@ class Problem:
 
         self.elastic = None
         if s.deformation == "nodes" or s.elastic_weight > 0:
-            from ..elastic import elastic_model
+            from ..nonrigid.elastic import elastic_model
 
             self.elastic = elastic_model(verts_np, faces_np, elastic_settings(s))
             self.energy_norm = float(self.elastic.settings.young_kpa * self.elastic.node_volumes.sum())
@@ -275,7 +234,7 @@ class Problem:
         """The objective at the current parameters.
 
         Returns (total (), {term: float}, Δ (N, 3) at the samples mm, the per-view
-        :class:`v2r.losses.ViewTerms`). Without the deformation (the rigid warm-up) Δ is
+        :class:`v2r.nonrigid.losses.ViewTerms`). Without the deformation (the rigid warm-up) Δ is
         the initial displacement alone, and the pose prior is off when it is centred on the
         warm-up's end.
         """
@@ -338,12 +297,12 @@ class Problem:
         "siren": the field at the points, with the module's own rigid-part removal (its
         rigid part comes from the nodes or anchor points, not from the query points).
         "nodes": the node displacements interpolated in the elastic model's tet mesh
-        (:func:`v2r.elastic.surface_link`, which extrapolates linearly a little outside it).
+        (:func:`v2r.nonrigid.elastic.surface_link`, which extrapolates linearly a little outside it).
         The initial displacement Δ₀ is added as in the loss."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         interp = None
         if self.deform.kind == "nodes":
-            from ..elastic import surface_link
+            from ..nonrigid.elastic import surface_link
 
             interp = sparse_torch(surface_link(p, self.elastic.nodes, self.elastic.tets)[0])
         with torch.no_grad():

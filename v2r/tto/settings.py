@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ..field_settings import FieldSettings
-from ..loss_weights import LossWeights
+from ..nonrigid.field_settings import FieldSettings
+from ..nonrigid.loss_weights import LossWeights
 
 DEFORMATIONS = ("siren", "nodes")
 DATA_TERMS = ("point", "plane")
@@ -132,7 +132,7 @@ class TTOSettings:
     weights: LossWeights = field(default_factory=LossWeights)
     field: FieldSettings = field(default_factory=FieldSettings)
 
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "elastic_weight": "[0, inf)", "elastic_vertices": "[10, inf)", "young_kpa": "(0, inf)",
         "poisson": "[0, 0.5)", "pose_prior_weight": "[0, inf)", "pose_prior_deg": "(0, 180]",

@@ -17,8 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..threads import spread
-from ..transform import Similarity
+from ..runtime.threads import spread
+from ..geometry.transform import Similarity
 from .settings import TTOSettings
 
 

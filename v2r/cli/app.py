@@ -1,0 +1,934 @@
+"""The ``v2r`` command line: parse, call the library, print. Bad input exits 2 with one line."""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+from pathlib import Path
+from typing import NamedTuple, Optional
+
+import typer
+
+from .support import SEED_RANGE, OneLineErrors, in_range, one_of, parse_list, parse_range, setting_range
+from ..errors import InputError
+from ..io.outdir import claim
+
+# Options are range-checked as they are parsed: a setting's range is its dataclass's
+# (``RANGES``); a usage error is one line, exit 2 (OneLineErrors).
+app = typer.Typer(cls=OneLineErrors, add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="v2r: visibility-aware 3D-2D registration of a preoperative liver to laparoscopic views (mm).")
+
+# --threads means the same in every command that has it (v2r.runtime.threads.thread_count)
+AUTO_THREADS = "0 = the cores no other process keeps busy"
+
+
+def _version(value: bool):
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"v2r {version('v2r')}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _app(version: bool = typer.Option(False, "--version", is_eager=True, callback=_version,
+                                      help="print v2r's version and exit")):
+    pass  # the app's own options; its help is the Typer's
+
+
+def main() -> None:
+    """The app, then a fast exit (the console script's, after :mod:`v2r.cli.console` has set up the signals).
+
+    Everything the command writes is complete when the app returns (outputs are moved into
+    place atomically, the summary is printed), so the interpreter's teardown is skipped:
+    unloading torch, open3d and trimesh took ~1.3 s of every ``v2r register``. The atexit
+    handlers still run (Ray's shutdown, multiprocessing's joins, logging's flush).
+    """
+    import atexit
+
+    try:
+        app(prog_name="v2r")
+        code = 0
+    except SystemExit as e:
+        if isinstance(e.code, int) or e.code is None:
+            code = e.code or 0
+        else:  # what the interpreter would do with a message
+            print(e.code, file=sys.stderr)
+            code = 1
+    atexit._run_exitfuncs()  # noqa: SLF001 - the handlers os._exit would skip
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
+def _fail(msg: str, code: int = 2):
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code)
+
+
+def cli_errors(fn):
+    """Turn InputError into a one-line message and exit code 2 (no traceback)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except InputError as e:
+            _fail(str(e))
+
+    return wrapper
+
+
+@app.command()
+@cli_errors
+def check(case_dir: Path = typer.Argument(..., help="case folder (docs/case-format.md)")):
+    """Validate a case and print a short summary."""
+    from ..io.case import load_case
+    from ..outputs.summary import describe_case
+
+    case = load_case(case_dir)
+    for line in describe_case(case):
+        typer.echo(line)
+    for w in case.warnings:
+        typer.echo(f"warning: {w}", err=True)
+    typer.echo("ok")
+
+
+@app.command()
+@cli_errors
+def synth(
+    out_dir: Path = typer.Argument(..., help="folder to write the case to"),
+    mesh: Path = typer.Option(..., help="preop liver mesh (PLY/OBJ/STL/OFF, mm)"),
+    mesh_scale: float = typer.Option(1.0, callback=in_range("(0, inf)"),
+                                     help="multiply the mesh's coordinates first (for meshes in other units)"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE), help="random seed: same seed, same case"),
+    views: int = typer.Option(3, callback=setting_range("synth.cases:SynthSettings", "views"), help="number of views F"),
+    deform: str = typer.Option("smooth", help="deformation: none | smooth (RBF pushes and a bending) | "
+                                              "fem (linear elasticity: instruments pressing or lifting, "
+                                              "pneumoperitoneum pressure, posterior side held)",
+                                              callback=one_of("synth.cases:DEFORMATIONS")),
+    # LOW-HIGH options arrive parsed, as (low, high) tuples
+    amplitude: Optional[str] = typer.Option(None, callback=setting_range("synth.cases:SynthSettings", "amplitude_mm",
+                                                                         parse_range),
+                                            help="maximum displacement, mm (value or LOW-HIGH; "
+                                                 "default 5-20 for smooth, 5-30 for fem)"),
+    visible_fraction: str = typer.Option("0.1-0.4", callback=setting_range("synth.cases:SynthSettings", "visible_fraction",
+                                                                           parse_range),
+                                         help="fraction of the surface seen (value or LOW-HIGH)"),
+    width: int = typer.Option(960, callback=setting_range("synth.cases:SynthSettings", "width"),
+                              help="image width, px (intrinsics scaled from the camera)"),
+    height: int = typer.Option(540, callback=setting_range("synth.cases:SynthSettings", "height"), help="image height, px"),
+    camera: Optional[Path] = typer.Option(None, help="camera.json with the intrinsics to use "
+                                                     "(default: the P2ILF laparoscope, 1920 x 1080)"),
+    occluders: str = typer.Option("0-2", callback=setting_range("synth.cases:SynthSettings", "occluders",
+                                                                lambda t: parse_range(t, int)),
+                                  help="number of instruments (value or LOW-HIGH)"),
+    noise: bool = typer.Option(True, help="monocular-style depth noise, bias and outliers"),
+    scale: float = typer.Option(1.0, callback=setting_range("synth.cases:SynthSettings", "scale"),
+                                help="true scale of the similarity transform"),
+    max_points: int = typer.Option(8000, callback=setting_range("synth.cases:SynthSettings", "max_points"),
+                                   help="points kept per view"),
+    depth: bool = typer.Option(False, help="also write depth.npy"),
+    image: bool = typer.Option(True, help="write a shaded image.png"),
+    ignore: bool = typer.Option(True, help="write ignore.png where instruments hide the liver"),
+    overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
+):
+    """Write a synthetic case with ground truth (gt/) from a real liver mesh."""
+    from ..io.case import load_mesh, read_camera, save_case
+    from ..synth.cases import SynthSettings, synthesize
+
+    claim(out_dir, inputs=(mesh, camera), overwrite=overwrite)
+    m = load_mesh(mesh, mesh_scale)
+    kw = {}
+    if camera is not None:
+        kw["camera"] = read_camera(camera)
+    s = SynthSettings(views=views, deform=deform, amplitude_mm=amplitude, visible_fraction=visible_fraction,
+                      width=width, height=height, occluders=occluders, noise=noise, scale=scale, max_points=max_points,
+                      write_depth=depth, write_image=image, write_ignore=ignore, **kw)
+    case = synthesize(m, seed, s, source=mesh.name)
+    save_case(case, out_dir, overwrite=overwrite)
+    for w in (*m.metadata.get("warnings", ()), *case.warnings):
+        typer.echo(f"warning: {w}", err=True)
+    typer.echo(f"wrote {out_dir}: {case.notes}")
+
+
+@app.command("convert-units")
+@cli_errors
+def convert_units(
+    case_dir: Path = typer.Argument(..., help="case whose lengths are not in mm"),
+    out_dir: Path = typer.Argument(..., help="where to write the case in mm"),
+    from_units: str = typer.Option(..., "--from", callback=one_of("io.units:UNIT_MM"), help="the case's unit: m or cm"),
+    overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
+):
+    """Rewrite a case given in metres (or cm) in millimetres."""
+    from ..io.case import UNIT_SCALE, load_case, save_case
+
+    claim(out_dir, inputs=(case_dir,), overwrite=overwrite)
+    case = load_case(case_dir, from_units=from_units)
+    save_case(case, out_dir, overwrite=overwrite)
+    typer.echo(f"wrote {out_dir} in mm (lengths x {UNIT_SCALE[from_units]:g})")
+
+
+class StageProgress:
+    """Progress on stderr: one line per finished stage ``(stage, seconds)``, and a bar that
+    redraws in place for a long stage reporting ``(stage, loss, fraction=...)``.
+    buffer: a list that keeps the lines instead, as (line, to stderr), for a batch's case to
+    print as one block when it is done (no bars then)."""
+
+    def __init__(self, quiet: bool, buffer: list | None = None):
+        self.quiet, self.buffer, self.live, self.last = quiet, buffer, False, -1
+
+    def echo(self, line: str, summary: bool = False):
+        """A line of the case's report: a summary line to stdout, anything else to stderr."""
+        if self.buffer is not None:
+            self.buffer.append((line, not summary))
+        else:
+            typer.echo(line, err=not summary)
+
+    def __call__(self, stage: str, value: float, fraction: float | None = None):
+        from ..runtime.interrupt import check_interrupted
+
+        check_interrupted()  # between stages: an interruption a library swallowed stops the run here
+        if self.quiet:
+            return
+        if fraction is None:
+            self.close()
+            self.echo(f"v2r register: {stage:<12s} {value:6.2f} s")
+            return
+        if self.buffer is not None:
+            return
+        n = int(round(24 * min(max(fraction, 0.0), 1.0)))
+        line = f"v2r register: [{'#' * n}{'.' * (24 - n)}] {stage:<14s} loss {value:9.4f}"
+        if sys.stderr.isatty():
+            sys.stderr.write("\r" + line)
+            sys.stderr.flush()
+            self.live = True
+        elif n != self.last:
+            # A log file gets one line per 1/24 of the stage, not one per iteration.
+            typer.echo(line, err=True)
+        self.last = n
+
+    def close(self):
+        if self.live:
+            sys.stderr.write("\n")
+            self.live = False
+
+
+@app.command()
+@cli_errors
+def register(
+    case_dirs: list[Path] = typer.Argument(..., help="case folder(s) (docs/case-format.md); several (or a shell "
+                                                     "glob) run in this one process, each to its own output folder"),
+    pipeline: Optional[str] = typer.Option(None, help="a shipped pipeline (tto, rigid, amortized, amortized-tto; "
+                                                      "research/NAME) or a path to a .toml (default: the shipped "
+                                                      "pipeline of --mode, else tto)"),
+    mode: Optional[str] = typer.Option(None, help="a mode (v2r.modes; a wrong one lists them): the shipped "
+                                                  "pipeline of that mode (with --pipeline: must be that "
+                                                  "pipeline's mode)", callback=one_of("modes:names", alias="pipeline:mode_named")),
+    checkpoint: Optional[Path] = typer.Option(None, help="amortized modes: the network checkpoint (default: the "
+                                                         "pipeline's, else the shipped one)"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE),
+                             help="random seed: same case, pipeline and seed, same result"),
+    out: Optional[Path] = typer.Option(None, help="output folder (default CASE_DIR/v2r-out; with several cases, "
+                                                  "OUT/<case folder name>)"),
+    quiet: bool = typer.Option(False, help="no progress lines and no summary (warnings still go to stderr)"),
+    strict: bool = typer.Option(False, help="exit with code 3 when a registration has low confidence"),
+    scale: Optional[str] = typer.Option(None, help="bounded | fixed: override the pipeline's scale mode",
+                                        callback=one_of("rigid.seed:SCALES")),
+    overwrite: bool = typer.Option(False, help="replace OUT_DIR even if it holds something other than a "
+                                                "previous result"),
+    threads: int = typer.Option(0, callback=in_range("[0, 256]"),
+                                help=f"torch threads ({AUTO_THREADS}, chosen as each "
+                                     "case starts; in a batch, less the children of ours beside each fit); with 1 the "
+                                     "result is bit-identical run to run"),
+    init: Optional[Path] = typer.Option(None, help="start from this pose instead of the global rigid search: a "
+                                                   "JSON similarity preop -> world in gt/transform.json's schema, "
+                                                   "or a result.json (e.g. the previous frame's); ICP still "
+                                                   "refines it"),
+    cache: Optional[Path] = typer.Option(None, help="patient cache folder (default $V2R_CACHE, else "
+                                                    "~/.cache/v2r; see `v2r prepare`)"),
+    no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the patient cache"),
+    device: str = typer.Option("cpu", help="auto | cpu | cuda: where the amortized network runs (the TTO runs "
+                                           "on the CPU for now; see v2r/runtime/device.py)", callback=one_of("runtime.device:DEVICES")),
+):
+    """Register the preop liver to each case's views and write result.json, meshes and overlays.
+
+    Exit status: 0 every case registered; 1 a case failed with an unexpected error; 2 bad
+    input (an option, or a case's files: its `error:` line names the file); 3 with
+    --strict, every case registered but some with low confidence.
+    """
+    import time
+
+    from .. import modes
+    from ..runtime.device import resolve_device
+    from ..pipeline import load_pipeline, pipeline_for_mode, preflight, with_overrides
+
+    t0 = time.perf_counter()
+    settings = load_pipeline(pipeline if pipeline is not None else pipeline_for_mode(mode) if mode else "tto")
+    if mode is not None and settings.mode != mode:
+        raise InputError(None, f"pipeline {settings.name!r} has mode {settings.mode!r}, not --mode {mode!r}")
+    settings = with_overrides(settings, scale=scale, checkpoint=checkpoint)
+    # CPU needs no torch to name it: left as None, torch is imported while the seed runs
+    dev = None if device == "cpu" else resolve_device(device)
+    preflight(settings)
+    start = None
+    if init is not None:
+        from ..geometry.transform import read_transform
+
+        start = read_transform(init)
+    if dev is not None and dev.type != "cpu" and "tto" in modes.get(settings.mode).sections:
+        typer.echo(f"warning: --device {device}: the TTO still runs on the CPU (only the network moves)", err=True)
+    outs = _out_dirs(case_dirs, out)
+    from ..outputs.report import check_out_dir
+
+    for case_dir, out_dir in zip(case_dirs, outs):  # every output location, before any work
+        check_out_dir(out_dir, case_dir, overwrite)
+    from ..io.cache import open_store
+
+    store, cache_warning = open_store(cache, no_cache)  # unusable: a warning, and memory only
+    job = dict(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store, threads=threads,
+               device=dev, init=start, notes=(cache_warning,) if cache_warning else ())
+    if len(case_dirs) == 1:
+        result, low = _register_case(case_dirs[0], outs[0], t0=t0, **job)
+        if strict and low:
+            raise typer.Exit(3)
+        return
+    rows = []
+    following = {}  # the next case, loaded and its seed started while this one is fitted
+    behind = None  # the case before, its outputs written in a forked child beside this fit
+
+    def settle():
+        """Take in the case whose outputs are being written behind: its lines and its row."""
+        nonlocal behind
+        if behind is not None:
+            (k, case_dir, out_dir, t, lines), done = behind
+            behind = None
+            rows.append(_batch_case(case_dir, out_dir, t, lines, k, len(case_dirs), quiet, done))
+
+    try:
+        for i, (case_dir, out_dir) in enumerate(zip(case_dirs, outs)):
+            t = time.perf_counter()
+            mine = following.pop(i, None)
+            lines: list[tuple[str, bool]] = []
+
+            def start_next(i=i) -> int:
+                """The next case loaded and its seed started: 1 if that runs in a child beside."""
+                if i + 1 == len(case_dirs):
+                    return 0
+                following[i + 1] = nxt = _load_ahead(case_dirs[i + 1], settings, seed, start, beside=True,
+                                                     ours=int(behind is not None))
+                return int(not isinstance(nxt, Exception) and nxt[2].forked)
+            try:
+                done = _register_case(case_dir, out_dir, t0=t, loaded=mine, after_seed=start_next, lines=lines,
+                                      behind=behind is not None, **job)
+            except Exception as e:  # noqa: BLE001 - the case's own row comes after the case before's
+                done = e
+            settle()
+            if isinstance(done, Exception):
+                rows.append(_batch_case(case_dir, out_dir, t, lines, i, len(case_dirs), quiet, done))
+            else:
+                behind = ((i, case_dir, out_dir, t, lines), done)
+        settle()
+    finally:  # a batch left early leaves no seed behind, and lets the outputs under way finish
+        for pending in following.values():
+            if not isinstance(pending, Exception):
+                pending[2].cancel()
+        if behind is not None:
+            behind[1].wait()
+    for line in _batch_summary(rows, time.perf_counter() - t0):
+        typer.echo(line)
+    code = _batch_code([r["status"] for r in rows], strict)
+    if code:
+        raise typer.Exit(code)
+
+
+def _batch_code(statuses, strict: bool = False) -> int:
+    """The exit status of a command over many cases (register, bench, compare): 2 some case
+    had bad input, 1 some case failed otherwise, 3 with --strict some result has low
+    confidence, 0 every case ran. The tables and the other cases' outputs are written."""
+    statuses = list(statuses)
+    return 2 if "bad input" in statuses else 1 if "failed" in statuses else \
+        3 if strict and "low confidence" in statuses else 0
+
+
+def _batch_case(case_dir: Path, out_dir: Path, t: float, lines: list[tuple[str, bool]], i: int, n: int, quiet: bool,
+                done) -> dict:
+    """A batch's case, finished: its outputs taken in (``done``: the :class:`v2r.runtime.ahead.Ahead`
+    writing them, or the exception that stopped the case), its lines printed as one block, its
+    summary row returned."""
+    import time
+
+    end = time.perf_counter()
+    try:
+        if isinstance(done, Exception):
+            raise done
+        written = done.result()
+        lines += written.lines
+        result, status, end = written.result, "low confidence" if written.low else "ok", written.finished
+    except InputError as e:
+        result, status = None, "bad input"
+        lines.append((f"error: {e}", True))
+    except Exception as e:  # noqa: BLE001 - one failing case must not stop the others
+        result, status = None, "failed"
+        lines.append((f"error: {case_dir}: {type(e).__name__}: {e}", True))
+    if not quiet:
+        typer.echo(f"v2r register: [{i + 1}/{n}] {case_dir}", err=True)
+    for line, err in lines:  # progress and warnings to stderr, the summary to stdout, as for one case
+        typer.echo(line, err=err)
+    return _batch_row(case_dir, out_dir, status, end - t, result)
+
+
+def _out_dirs(case_dirs: list[Path], out: Path | None) -> list[Path]:
+    """Each case's output folder: CASE/v2r-out, or --out for one case, or OUT/<case name> for several."""
+    from ..outputs.report import default_out_dir
+
+    if len(case_dirs) == 1:
+        return [out if out is not None else default_out_dir(case_dirs[0])]
+    if out is None:
+        return [default_out_dir(c) for c in case_dirs]
+    names = [Path(c).resolve().name for c in case_dirs]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise InputError(out, f"several cases are named {twice[0]!r}: their outputs would share "
+                              f"{out / twice[0]} (give each its default CASE/v2r-out by leaving out --out)")
+    return [out / n for n in names]
+
+
+def _load_ahead(case_dir: Path, settings, seed: int, init, beside: bool = False, ours: int = 0,
+                serve: bool = False):
+    """A case loaded and its rigid seed started (:func:`v2r.pipeline.seed_ahead`; ``beside``:
+    a batch's next case, beside the fit of the case before; ``ours``: children of this process
+    running now, e.g. the outputs of the case before that, which the free cores count as busy;
+    ``serve``: the seed's child then serves the outputs' ray casts, :func:`v2r.outputs.report.figures`):
+    (seconds, case, the seed's Ahead), or the load's error, kept for the case's own turn."""
+    import time
+
+    from ..io.case import load_case
+    from ..pipeline import seed_ahead
+    from ..runtime.threads import free_cores, usable_cores
+
+    t = time.perf_counter()
+    try:
+        case = load_case(case_dir)
+    except Exception as e:  # noqa: BLE001 - the error belongs to that case, not to this one
+        return e
+    cores = min(free_cores() + ours, usable_cores())
+    return time.perf_counter() - t, case, seed_ahead(case, settings, seed, init, cores=cores, beside=beside,
+                                                     serve=_figures_of(case) if serve else None)
+
+
+def _figures_of(case):
+    """What a seed's child serves: :func:`v2r.outputs.report.figures` of ``case`` at a pose, reusing
+    the reference figures the child scored with the seed."""
+    def serve(seeded, warped, transform):
+        from ..outputs.report import figures
+
+        return figures(case, warped, transform, seeded.metrics)
+    return serve
+
+
+def _register_case(case_dir: Path, out_dir: Path, settings, seed: int, overwrite: bool, quiet: bool, store,
+                   threads: int, device, t0: float, init=None, loaded=None, after_seed=None, lines=None,
+                   behind: bool = False, notes: tuple = ()):
+    """Load, register and write one case; prints its progress, warnings and summary, and
+    returns (result dict, low confidence).
+
+    In a batch (``lines`` given) the case's lines go there instead of the terminal, and its
+    outputs are written in a forked child (:mod:`v2r.runtime.ahead`) while the next case is fitted:
+    it returns the child's :class:`v2r.runtime.ahead.Ahead`, whose result is a :class:`_Written`
+    (its memory items of the patient cache taken in by ``result()``). loaded: :func:`_load_ahead`'s answer for this case;
+    after_seed: called once this case's seed is in, before its fit (the batch starts the
+    next case's seed there); behind: the case before still writes its outputs beside this one.
+    notes: warnings of the run's own (an unusable patient cache), the case's too.
+    """
+    import dataclasses
+    import time
+
+    from ..runtime import ahead
+    from ..io import cache as patient_cache
+    from ..runtime.device import use as on_device
+    from ..pipeline import import_fit, register as run
+    from ..outputs.report import claim_out_dir
+    from ..runtime.threads import torch_threads
+
+    claim_out_dir(out_dir, case_dir, overwrite)  # held for the whole run
+
+    progress = StageProgress(quiet, lines)
+    with patient_cache.use(store):
+        if loaded is None:  # the seed runs in a forked child while torch is imported here
+            loaded = _load_ahead(case_dir, settings, seed, init, serve=lines is None)
+        if isinstance(loaded, Exception):
+            raise loaded
+        seconds, case, early = loaded
+        # before the case's load: the settings, the network's preflight, the output checks
+        setup = time.perf_counter() - t0 - seconds if lines is None else None
+        progress("load", seconds)
+        with early:  # a single case's seed child lives on to serve the outputs' ray casts
+            t = time.perf_counter()
+            import_fit(settings)
+            early.wait()  # before the free cores are counted: the child would be one
+            waited = time.perf_counter() - t
+            beside = int(behind) + (after_seed() if after_seed is not None else 0)
+            # what runs beside in our own children holds a core each: a pool wider than what is
+            # left waits at every parallel op (README, Threads)
+            fit_threads = max(threads - beside, 1) if threads else 0
+            with torch_threads(fit_threads) as n_threads, on_device(device):
+                reg = run(case, settings, seed, progress, rigid=early.result, init=init)
+            reg = dataclasses.replace(reg, timings=_run_timings(reg.timings, setup, seconds, waited, early.forked))
+            stored = patient_cache.not_stored(reg.extra.get("cache", {}).get("items", {}))
+            if notes or stored:
+                reg = dataclasses.replace(reg, warnings=(*reg.warnings, *notes, *stored))
+            reg.extra["device"] = str(device or "cpu")
+            if "rigid_seed" in reg.extra:
+                reg.extra["rigid_seed"]["ran_ahead"] = early.forked
+            reg.extra["torch_threads"] = {"threads": n_threads, "chosen": "--threads" if threads else "free cores",
+                                          "children_beside": beside}
+            # the seed's child scored its pose for the outputs (an amortized mode never asked for it)
+            scored = early.result().metrics if early.done else None
+            if lines is None:
+                serving = early if early.done and early.serve is not None else None
+                written = _write_case(case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0, progress,
+                                      True, scored, serving)
+                return written.result, written.low
+    # the child writes what a single case would; its statuses of the patient cache come back
+    return ahead.start(_write_case, case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0,
+                       StageProgress(quiet, []), False, scored, fork=True)
+
+
+def _run_timings(stages: dict, setup: float | None, load: float, waited: float, forked: bool) -> dict:
+    """result.json's ``timings_s``: the registration's stages with the run's own parts around
+    them, so that they add up to the total ``v2r register`` prints. setup: the start before
+    the load (None in a batch, whose cases share it); waited: the fit's imports and the wait for
+    the seed. A seed forked beside the imports ran inside that wait: only the part of it beyond
+    the seed's own seconds is counted, as ``imports``."""
+    imports = max(waited - stages.get("rigid_seed", 0.0), 0.0) if forked else waited
+    head = ({} if setup is None else {"start": max(setup, 0.0)}) | {"load": load}
+    rigid = {k: v for k, v in stages.items() if k == "rigid_seed"}
+    return {**head, **rigid, "imports": imports, **{k: v for k, v in stages.items() if k != "rigid_seed"}}
+
+
+class _Written(NamedTuple):
+    """A case's outputs written: result.json's dict, its low confidence, the lines its progress
+    buffered (a batch's), and when it finished (``time.perf_counter``, the same clock in a
+    forked child)."""
+
+    result: dict
+    low: bool
+    lines: list
+    finished: float
+
+
+def _write_case(case_dir, out_dir, case, reg, settings, seed, overwrite, store, t0, progress, fork,
+                seed_metrics=None, figures_from=None) -> _Written:
+    """The outputs of a registered case and the lines that end its report (seed_metrics: the
+    seed's pose scored in its child; figures_from: that child, serving the ray casts;
+    :func:`v2r.outputs.report.write_outputs`)."""
+    import time
+
+    from ..io import cache as patient_cache
+    from ..outputs.report import summary_lines, write_outputs
+
+    with patient_cache.use(store):
+        result = write_outputs(out_dir, case, reg, settings, seed, overwrite=overwrite, progress=progress, fork=fork,
+                               seed_metrics=seed_metrics, figures_from=figures_from)
+    progress.close()
+    for w in reg.warnings:
+        progress.echo(f"warning: {w}")
+    if not progress.quiet:
+        for line in summary_lines(result, out_dir, time.perf_counter() - t0):
+            progress.echo(line, summary=True)
+    return _Written(result, reg.low_confidence, progress.buffer or [], time.perf_counter())
+
+
+def _batch_row(case_dir: Path, out_dir: Path, status: str, seconds: float, result: dict | None = None) -> dict:
+    gt = (result or {}).get("gt") or {}
+    return {"case": str(case_dir), "status": status, "seconds": seconds,
+            "dice": (result or {}).get("dice"), "tre_mean_mm": gt.get("tre_mean_mm"),
+            "out": str(out_dir) if result is not None else ""}
+
+
+def _batch_summary(rows: list[dict], seconds: float) -> list[str]:
+    """The table printed after several cases: one row per case, failures included."""
+
+    def f(x, nd=3):
+        return "" if x is None else f"{x:.{nd}f}"
+
+    ok = sum(r["status"] in ("ok", "low confidence") for r in rows)
+    lines = [f"registered {ok} of {len(rows)} cases in {seconds:.1f} s "
+             f"({seconds / max(len(rows), 1):.1f} s per case)",
+             "| case | status | s | Dice | TRE mm | output |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['case']} | {r['status']} | {r['seconds']:.1f} | {f(r['dice'])} | "
+                     f"{f(r['tre_mean_mm'], 2)} | {r['out']} |")
+    return lines
+
+
+
+
+@app.command()
+@cli_errors
+def prepare(
+    preop: Path = typer.Argument(..., help="preop liver mesh (PLY/OBJ/STL/OFF, mm), e.g. CASE_DIR/preop.ply"),
+    cache: Optional[Path] = typer.Option(None, help="patient cache folder (default $V2R_CACHE, else ~/.cache/v2r), "
+                                                    "as `v2r register --cache`"),
+    out: Optional[Path] = typer.Option(None, hidden=True, help="deprecated: --cache"),
+    pipeline: Optional[str] = typer.Option(None, help="the pipeline that will register against it (default tto)"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE),
+                             help="the seed the registrations will use (the samples depend on it)"),
+):
+    """Prepare a patient once: everything that depends only on the preop mesh, into the cache."""
+    import time
+
+    import numpy as np
+
+    from ..io import cache as patient_cache
+    from ..io.case import load_mesh
+    from ..pipeline import load_pipeline, prepare as run
+
+    if out is not None:
+        typer.echo("warning: prepare --out is deprecated; it is --cache, as in register", err=True)
+    folder = cache if cache is not None else out
+    root = folder if folder is not None else patient_cache.default_root()
+    why = patient_cache.unusable(root)  # filling the cache is this command's whole work
+    if why:
+        raise InputError(root, why)
+    settings = load_pipeline(pipeline or "tto")
+    mesh = load_mesh(preop)
+    store = patient_cache.Cache(root)
+    t = time.perf_counter()
+    with patient_cache.use(store):
+        items = run(np.asarray(mesh.vertices), np.asarray(mesh.faces), settings, seed)
+    for w in patient_cache.not_stored(items):
+        typer.echo(f"warning: {w}", err=True)
+    typer.echo(f"prepared {preop} for pipeline {settings.name}, seed {seed}, in {time.perf_counter() - t:.1f} s "
+               f"-> {store.root}")
+    for name, status in items.items():
+        typer.echo(f"  {name}: {status}")
+
+
+@app.command()
+@cli_errors
+def warp(
+    result_dir: Path = typer.Argument(..., help="a v2r register output folder (holds deformation.npz)"),
+    input_path: Path = typer.Argument(..., metavar="INPUT", help="geometry in the preop frame, mm: mesh or cloud "
+                                      "(.ply .obj .stl .off .vtk .vtu .vtp .xyz), landmarks .csv (x,y,z[,label]) "
+                                      "or .json"),
+    out: Optional[Path] = typer.Option(None, help="output file, same format (default "
+                                                  "RESULT_DIR/<stem>_warped<suffix>)"),
+    overwrite: bool = typer.Option(False, help="replace OUT if it exists"),
+):
+    """Map preop geometry (tumour, vessels, landmarks) through the registration: rigid part and deformation."""
+    from ..outputs.warp import warp_file
+
+    r = warp_file(result_dir, input_path, out, overwrite)
+    if r.warning:
+        typer.echo(f"warning: {r.warning}", err=True)
+    typer.echo(f"warped {r.n_points} points of {input_path} -> {r.out} (world frame, mm)")
+    if r.confidence_line():
+        typer.echo(f"  {r.confidence_line()}")
+
+
+class _StageBars:
+    """One progress bar per training stage, its label showing the running loss. Where
+    stderr is not a terminal (a run under nohup, a log file) a bar prints nothing until its
+    stage ends, so a plain line is printed instead: at the first and last step of a stage, at
+    each validation, and at most every ``LINE_EVERY_S`` seconds otherwise."""
+
+    SHOWN = ("loss", "phase", "val_loss", "val_precision", "val_truth_mm", "kept", "case")
+    LINE_EVERY_S = 30.0
+
+    def __init__(self, quiet: bool, lines: bool | None = None):
+        self.quiet, self.stage, self.bar, self.done = quiet, None, None, 0
+        self.lines = (not sys.stderr.isatty()) if lines is None else lines
+        self.last_line = float("-inf")
+
+    def __call__(self, stage: str, step: int, total: int, info: dict):
+        import time
+
+        if self.quiet:
+            return
+        parts = "  ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in info.items()
+                          if k in self.SHOWN)
+        if self.lines:
+            now = time.monotonic()
+            if (stage != self.stage or step == total or any(k.startswith("val_") for k in info)
+                    or now - self.last_line >= self.LINE_EVERY_S):
+                self.stage, self.last_line = stage, now
+                typer.echo(f"{stage:<11s} {step}/{total}  {parts}".rstrip(), err=True)
+            return
+        if stage != self.stage:
+            self.close()
+            self.stage, self.done = stage, step - 1
+            self.bar = typer.progressbar(length=total, label=f"{stage:<11s}", file=sys.stderr,
+                                         show_pos=True, item_show_func=lambda s: s)
+            self.bar.__enter__()
+        self.bar.current_item = parts  # what item_show_func prints beside the bar
+        self.bar.update(step - self.done)
+        self.done = step
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.__exit__(None, None, None)
+            self.bar = None
+
+
+@app.command()
+@cli_errors
+def train(
+    out_dir: Path = typer.Argument(Path("runs/vis2reg-cpu"), help="run folder: checkpoint.pt, model.pt, "
+                                                                  "curves.png, curves.csv, train.json"),
+    config: Optional[Path] = typer.Option(None, help="training config TOML (default: training/vis2reg-cpu.toml, "
+                                                     "the shipped checkpoint's)"),
+    data_dir: Optional[Path] = typer.Option(None, help="folder the config's relative liver paths are read from "
+                                                       "(the shipped config's: ../shared/data of the repository); "
+                                                       "default: the config's folder"),
+    cache: Optional[Path] = typer.Option(None, help="where the synthetic training cases are cached "
+                                                    "(default OUT_DIR/cache)"),
+    resume: bool = typer.Option(False, help="continue the run in OUT_DIR from its checkpoint.pt"),
+    threads: int = typer.Option(0, callback=in_range("[0, 256]"), help=f"torch threads ({AUTO_THREADS}; 1: "
+                                                                      "bit-reproducible)"),
+    quiet: bool = typer.Option(False, help="no progress bars"),
+):
+    """Train the amortized network: stage 1 (matcher, supervised), stage 2 (field, self-supervised)."""
+    import time
+
+    import torch
+
+    from ..amortized.training import DEFAULT_CONFIG, load_train_config, train as run
+    from ..runtime.threads import thread_count
+
+    torch.set_num_threads(thread_count(threads))
+    settings = load_train_config(config or DEFAULT_CONFIG, data_dir)
+    claim(out_dir, overwrite=True)  # the location, and one run at a time (train() has its own resume rules)
+    bars = _StageBars(quiet)
+    t0 = time.perf_counter()
+    try:
+        model = run(settings, out_dir, cache, resume, bars)
+    finally:
+        bars.close()
+    typer.echo(f"trained {model} in {(time.perf_counter() - t0) / 60:.1f} min (curves: {out_dir / 'curves.png'})")
+
+
+@app.command()
+@cli_errors
+def compare(
+    cases_dir: Path = typer.Argument(..., help="a folder of cases (sub-folders with case.json), or one case"),
+    out: Optional[Path] = typer.Option(None, help="output folder (default CASES_DIR/v2r-compare)"),
+    # arrives parsed, as a tuple of modes (a mode may be named by its pipeline: amortized-tto)
+    methods: Optional[str] = typer.Option(None, help="comma-separated modes, each run with its shipped pipeline "
+                                                     "(or named by it: amortized-tto); default: the modes compared "
+                                                     "by default (a wrong one lists those it can run)",
+                                          callback=one_of("modes:compared", parse_list, alias="pipeline:mode_named")),
+    checkpoint: Optional[Path] = typer.Option(None, help="the amortized network (default: the shipped one)"),
+    seed: int = typer.Option(0, callback=setting_range("evaluation.compare:CompareSettings", "seed"), help="the registrations' seed"),
+    threads: int = typer.Option(0, callback=in_range("[0, 256]"), help=f"torch threads per run ({AUTO_THREADS})"),
+    isolate: bool = typer.Option(True, help="one fresh process per case and method (its own seconds and peak "
+                                            "memory); --no-isolate runs all in this process"),
+    overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
+                                               "comparison"),
+    executor: str = typer.Option("local", help="local (fresh processes here) | ray (one Ray task per run)",
+                                 callback=one_of("runtime.executors:EXECUTORS")),
+    address: Optional[str] = typer.Option(None, help="--executor ray: the cluster (auto, HOST:6379, "
+                                                     "ray://HOST:10001); default a local instance"),
+    workers: int = typer.Option(1, help="--executor ray without --address: CPUs of the local instance",
+                                callback=in_range("[1, 256]")),
+    ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
+                                                "(no shared folder needed)"),
+    quiet: bool = typer.Option(False, help="no progress lines"),
+):
+    """Run TTO, amortized and amortized+tto on the same cases: table (Markdown, CSV, JSON) and plots.
+
+    Cases without gt/ get Dice, Chamfer, time and confidence (TRE, RRE and gross errors n/a).
+    A run that fails is a row with its error, and the others go on. Exit status as `v2r
+    bench`'s: 0 all ran; 1 some run failed; 2 some case had bad input (or an option did:
+    then nothing ran).
+    """
+    from ..evaluation.bench import find_cases
+    from ..evaluation.compare import CompareSettings, compare as run, default_methods, default_out, out_rules
+    from ..runtime.threads import thread_count
+
+    try:
+        s = CompareSettings(methods or default_methods(), seed, str(checkpoint) if checkpoint else "", thread_count(threads), isolate)
+    except ValueError as e:
+        raise InputError(None, str(e)) from None
+    ex = _executor(executor, address, workers, ship_cases)
+    out_dir = out if out is not None else default_out(cases_dir)
+    claim(out_dir, **out_rules(cases_dir, find_cases(cases_dir), overwrite))  # before any work; held meanwhile
+    def progress(done, total, row):
+        if not quiet or "error" in row:  # --quiet keeps a failed run's line
+            typer.echo(f"v2r compare: [{done}/{total}] {row['case']} {row['method']}"
+                       + (f" error: {row['error']}" if "error" in row else ""), err=True)
+
+    result = run(cases_dir, out_dir, s, progress, overwrite, ex)
+    typer.echo((out_dir / "table.md").read_text())
+    typer.echo(f"wrote {out_dir}: table.md, results.csv, results.json, boxplots.png, time_vs_accuracy.png, "
+               "index.html, cases/")
+    code = _batch_code(r.get("status", "ok") for r in result["rows"])
+    if code:
+        raise typer.Exit(code)
+
+
+@app.command()
+@cli_errors
+def bench(
+    cases_dir: Path = typer.Argument(..., help="a folder of cases (or one case)"),
+    pipeline: list[str] = typer.Option(["tto", "rigid"], help="pipelines to run (repeat the option); a shipped "
+                                                              "name (research/NAME too) or a .toml path"),
+    out: Path = typer.Option(Path("bench-out"), help="folder for bench.md, bench.csv, bench.json"),
+    seed: int = typer.Option(0, callback=in_range(SEED_RANGE), help="random seed of every registration"),
+    workers: int = typer.Option(1, callback=in_range("[1, 256]"), help="cases run in parallel processes"),
+    threads: int = typer.Option(0, callback=in_range("[0, 256]"), help=f"torch threads per process ({AUTO_THREADS}, "
+                                                                       "shared among --workers)"),
+    bounds: bool = typer.Option(False, help="add the information bounds of cases with ground truth"),
+    limit: int = typer.Option(0, callback=in_range("[0, inf)"), help="only the first N cases (0 = all)"),
+    init: str = typer.Option("seed", help="seed | truth: start every pipeline from its rigid seed, or exactly "
+                                          "at gt/transform.json (the error of the fit alone; the 'rigid' row is "
+                                          "then the true pose)", callback=one_of(("seed", "truth"))),
+    reports: bool = typer.Option(True, help="also write every run's outputs (report.html, ...) under "
+                                            "OUT/cases/ and an index.html linking them"),
+    executor: str = typer.Option("local", help="local (a process pool of --workers) | ray (one Ray task per case, "
+                                               "--threads CPUs each)", callback=one_of("runtime.executors:EXECUTORS")),
+    address: Optional[str] = typer.Option(None, help="--executor ray: the cluster (auto, HOST:6379, "
+                                                     "ray://HOST:10001); default a local instance of --workers CPUs"),
+    ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
+                                                "(no shared folder needed)"),
+    overwrite: bool = typer.Option(False, help="replace OUT even if it holds something other than a previous "
+                                               "bench"),
+    strict: bool = typer.Option(False, help="exit with code 3 when a registration has low confidence"),
+    quiet: bool = typer.Option(False, help="no progress lines"),
+):
+    """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory.
+
+    Cases without gt/ get Dice, Chamfer, time and confidence (the gt columns n/a). A case
+    that fails is a row with its error, and the others go on. Exit status as `v2r register`'s
+    for several cases: 0 all ran; 1 some case failed; 2 some case had bad input (or an
+    option did: then nothing ran); 3 with --strict, some result has low confidence.
+    """
+    from ..evaluation.bench import find_cases, markdown, out_rules, report_staging, run_bench, summarize, write_tables
+    from ..pipeline import load_pipeline
+    from ..runtime.threads import thread_count
+
+    threads = thread_count(threads, workers)
+
+    ex = _executor(executor, address, workers, ship_cases)
+    settings = [load_pipeline(p) for p in pipeline]
+    if init == "truth":
+        from .. import modes
+
+        own = [st.name for st in settings if modes.get(st.mode).seed is not None]
+        if own:
+            raise InputError(None, f"--init truth: pipeline {own[0]!r} seeds itself from its network; "
+                                   "bench it from its own seed")
+    cases = find_cases(cases_dir)[: limit or None]
+    claim(out, **out_rules(cases_dir, cases, overwrite))  # before any work; held while it runs
+
+    def progress(done, total, rows):
+        last = [r for r in rows if r["pipeline"] != "bound"][-len(settings):]
+        if quiet and not any("error" in r for r in last):  # --quiet keeps a failed case's line
+            return
+        typer.echo(f"v2r bench: {done}/{total} {last[0]['case']}: " + ", ".join(_bench_progress(r) for r in last),
+                   err=True)
+
+    with report_staging(out if reports else None) as staging:
+        rows = run_bench(cases, settings, seed, workers, threads, bounds, progress, init=init, reports_dir=staging,
+                         executor=ex)
+        summary = summarize(rows, "rigid" if "rigid" in [s.name for s in settings] else None)
+        header = (f"# v2r bench\n\n`v2r bench {cases_dir} " + " ".join(f"--pipeline {p}" for p in pipeline)
+                  + f" --seed {seed} --workers {workers} --threads {threads}" + (" --bounds" if bounds else "")
+                  + (f" --limit {limit}" if limit else "") + (f" --init {init}" if init != "seed" else "")
+                  + (f" --executor {executor}" if executor != "local" else "")
+                  + f"`: {len(cases)} cases. Lengths in mm.")
+        write_tables(out, rows, summary, header, reports=staging)
+    typer.echo(markdown(summary, [])[: markdown(summary, []).find("\n\n| case")])
+    typer.echo(f"wrote {out}/bench.md, bench.csv, bench.json" + (", index.html, cases/" if reports else ""))
+    code = _batch_code((r.get("status", "ok") for r in rows if r["pipeline"] != "bound"), strict)
+    if code:
+        raise typer.Exit(code)
+
+
+def _bench_progress(r: dict) -> str:
+    if "error" in r:
+        return f"{r['pipeline']} error: {r['error']}"
+    tre = r.get("tre_mean_mm")
+    return (f"{r['pipeline']} " + (f"TRE {tre:.2f} mm " if tre is not None else f"Dice {r.get('dice', float('nan')):.3f} ")
+            + f"{r['seconds']:.1f} s")
+
+
+def _executor(kind: str, address: str | None, workers: int, ship_cases: bool):
+    """--executor / --address / --ship-cases as ExecutorSettings, checked before any work."""
+    from ..runtime.executors import ExecutorSettings, check_available
+
+    try:
+        ex = ExecutorSettings(kind, address, workers, ship_cases)
+    except ValueError as e:
+        raise InputError(None, str(e)) from None
+    check_available(ex)
+    return ex
+
+
+# `import` is a Python keyword, so the group is a sub-app registered under that name.
+import_app = typer.Typer(no_args_is_help=True, help="Import real data as v2r cases: OUT_DIR/<case>/ per group of "
+                                                    "views, plus OUT_DIR/import.json (docs/importers.md).")
+app.add_typer(import_app, name="import")
+
+
+@import_app.command("p2ilreg")
+@cli_errors
+def import_p2ilreg(
+    src: Path = typer.Argument(..., help="P2I-LReg root (folders 01 ... 21) or one patient folder"),
+    out_dir: Path = typer.Argument(..., help="folder to write the cases to"),
+    part: str = typer.Option("real", help="real | syn (synthetic frames, with ground truth)",
+                             callback=one_of("importers.p2ilreg:PARTS")),
+    split: str = typer.Option("test", help="train | test | all (frames of test_<part>.txt, ...)",
+                              callback=one_of("importers.p2ilreg:SPLITS")),
+    views: int = typer.Option(3, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "views"),
+                              help="consecutive frames per case (F); 1 = one view per case"),
+    patients: str = typer.Option("", help="comma-separated patient folders, e.g. 01,05 (default: all)"),
+    syn_axes: str = typer.Option("auto", help="camera axes of syn/camPose.yml and syn clouds: auto | blender | opencv",
+                                 callback=one_of("importers.p2ilreg:AXES")),
+    max_points: Optional[int] = typer.Option(None, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "max_points"),
+                                             help="keep at most this many points per view (default: all)"),
+    min_cloud_in_mask: float = typer.Option(0.5, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "min_cloud_in_mask"),
+                                            help="least fraction of a cloud that must project onto its mask "
+                                                 "(0 = no check)"),
+    overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
+):
+    """Import the P2I-LReg dataset (Self-P2IR): real keyframes, or synthetic frames with ground truth."""
+    from ..importers.p2ilreg import P2ILRegSettings, import_p2ilreg as run
+
+    s = P2ILRegSettings(part=part, split=split, views=views, syn_axes=syn_axes, max_points=max_points,
+                        min_cloud_in_mask=min_cloud_in_mask,
+                        patients=tuple(p for p in patients.split(",") if p.strip()))
+    claim(out_dir, inputs=(src,), overwrite=overwrite)
+    typer.echo(run(src, out_dir, s, overwrite).summary())
+
+
+@import_app.command("rgbd")
+@cli_errors
+def import_rgbd(
+    src: Path = typer.Argument(..., help="folder of <stem>_depth.png|.npy|.exr, <stem>_mask.png, <stem>_rgb.png "
+                                         "and intrinsics.json|.yml"),
+    out_dir: Path = typer.Argument(..., help="folder to write the cases to"),
+    mesh: Path = typer.Option(..., help="preop liver mesh (PLY/OBJ/STL/OFF)"),
+    mesh_units: str = typer.Option("mm", callback=one_of("io.units:UNIT_MM"), help="unit of the mesh file: mm | cm | m"),
+    depth_scale: float = typer.Option(1.0, callback=setting_range("importers.rgbd:RGBDSettings", "depth_scale"),
+                                      help="mm per unit of the depth files (1000 for metres, 0.1 for 0.1 mm)"),
+    views: int = typer.Option(3, callback=setting_range("importers.rgbd:RGBDSettings", "views"),
+                              help="consecutive frames per case (F); 1 = one view per case"),
+    intrinsics: Optional[Path] = typer.Option(None, help="intrinsics file (default: SRC/intrinsics.json|.yml|.yaml)"),
+    undistort: bool = typer.Option(True, help="undistort to the ideal pinhole camera when the intrinsics have "
+                                              "distortion coefficients"),
+    max_points: Optional[int] = typer.Option(None, callback=setting_range("importers.rgbd:RGBDSettings", "max_points"),
+                                             help="keep at most this many points per view (default: all)"),
+    depth: bool = typer.Option(False, help="also write depth.npy (mm) per view"),
+    overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
+):
+    """Import a plain RGB-D capture: depth back-projected inside each mask, grouped into F-view cases."""
+    from ..importers.rgbd import RGBDSettings, import_rgbd as run
+
+    s = RGBDSettings(views=views, depth_scale=depth_scale, mesh_units=mesh_units, undistort=undistort,
+                     max_points=max_points, write_depth=depth)
+    claim(out_dir, inputs=(src, mesh, intrinsics), overwrite=overwrite)
+    typer.echo(run(src, out_dir, mesh, s, intrinsics, overwrite).summary())
+

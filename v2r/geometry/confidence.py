@@ -1,0 +1,157 @@
+"""Distance to data: how far each point of the registered liver lies from the observations the
+fit used, and the error band that distance implies (issue 34, item 3).
+
+Where the views see the liver, the registration is pinned by data; elsewhere its shape is the
+elastic model's extrapolation (or the rigid pose's), and its error grows with the distance
+from what was seen. A result says so with two per-point maps:
+
+- ``distance_to_data_mm``: the Euclidean distance, **world frame** (view0's camera, mm), from
+  the point's registered position ``s R (x + Δ(x)) + t`` to the nearest observed point the
+  fit used (:func:`data_points`: every view's cloud, which is mask-gated, at the depth the fit
+  corrected it to, less the points farther than ``gate_mm`` from the registered surface, which
+  elastic ICP leaves out too). Interior points count their depth below the seen surface.
+- ``uncertainty_mm``: :data:`CALIBRATION`'s band at that distance, ``floor + slope · d``
+  capped at ``cap``: the 90th percentile of the per-vertex error of the default pipeline at
+  that distance on synthetic cases with ground truth (``benchmarks/uncertainty.py``,
+  ``benchmarks/results/uncertainty.md``). A proxy: it knows the distance only, not the case.
+
+numpy and scipy only (no torch, no Open3D): ``report`` and ``deformation`` import it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+# The summary's thresholds (mm): "the surface within 5 / 10 / 20 mm of data".
+WITHIN_MM = (5.0, 10.0, 20.0)
+# Observed points farther than this from the registered surface were not used by the fit
+# (elastic ICP's default max_distance_mm); the outputs pass the pipeline's own value.
+GATE_MM = 20.0
+NAMES = ("distance_to_data_mm", "uncertainty_mm")
+
+
+class Calibration(NamedTuple):
+    """The uncertainty band ``min(floor_mm + slope · d, cap_mm)`` of a distance d (mm): the
+    90th percentile of the per-vertex error at that distance, measured as ``source`` says."""
+
+    floor_mm: float
+    slope: float
+    cap_mm: float
+    source: str
+
+    def band(self, distance_mm: np.ndarray) -> np.ndarray:
+        """(N,) distances to data, mm -> (N,) the error band, mm."""
+        return np.minimum(self.floor_mm + self.slope * np.asarray(distance_mm, dtype=np.float64), self.cap_mm)
+
+    def to_json(self) -> dict:
+        return {"model": "min(floor_mm + slope * distance_to_data_mm, cap_mm): the 90th percentile of the "
+                         "per-vertex error at that distance", **self._asdict()}
+
+
+# Measured by benchmarks/uncertainty.py (benchmarks/results/uncertainty.md holds the table,
+# the date, the commit and the command): see that file before trusting it on other livers.
+# Weak where it matters: on held-out cases it covered 81 % of the vertices, not 90 %, and on
+# the FEM cases the error hardly grows with distance (Spearman 0.25-0.5).
+CALIBRATION = Calibration(floor_mm=4.98, slope=0.212, cap_mm=31.5,
+                          source="benchmarks/results/uncertainty.md: default pipeline, 7 synthetic cases of the "
+                                 "shipped liver (smooth and fem), 90th percentile of the per-vertex error")
+
+
+class Confidence(NamedTuple):
+    """Per point: distance_mm (N,) to the nearest observed point the fit used, world frame,
+    mm; uncertainty_mm (N,) the calibrated error band there, mm."""
+
+    distance_mm: np.ndarray
+    uncertainty_mm: np.ndarray
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """{name: (N,) float64} under the files' names (:data:`NAMES`)."""
+        return dict(zip(NAMES, (np.asarray(self.distance_mm, np.float64), np.asarray(self.uncertainty_mm, np.float64))))
+
+    def take(self, index) -> "Confidence":
+        return Confidence(self.distance_mm[index], self.uncertainty_mm[index])
+
+
+def data_points(case, depth_corrections=None, surface: np.ndarray | None = None,
+                gate_mm: float = GATE_MM) -> np.ndarray:
+    """(M, 3) world mm: every view's observed cloud as the fit used it.
+
+    depth_corrections: per view {scale, tilt_x, tilt_y[, shift_mm]} the fit applied to its
+    depth (the TTO's / elastic ICP's record; None: as given); a point at camera-frame q then
+    lies at ``(scale + tilt · (q_x, q_y) / q_z + shift_mm / q_z) q`` (elastic ICP's rule,
+    :func:`v2r.nonrigid.elastic_icp.depth_design`). surface: (V, 3) world mm,
+    the registered vertices; points farther than ``gate_mm`` from every vertex are left out
+    (None: all kept)."""
+    from scipy.spatial import cKDTree
+
+    out = []
+    for i, v in enumerate(case.views):
+        q = np.asarray(v.points, dtype=np.float64).reshape(-1, 3)
+        d = (depth_corrections or ())[i] if i < len(depth_corrections or ()) else {}
+        z = np.where(q[:, 2:3] != 0, q[:, 2:3], 1.0)
+        f = d.get("scale", 1.0) + (q[:, :2] / z) @ np.array([d.get("tilt_x", 0.0), d.get("tilt_y", 0.0)])
+        if "shift_mm" in d:  # elastic ICP's solved depth (depth_model = "solve")
+            f = f + d["shift_mm"] / z[:, 0]
+        w = v.camera.world_from_camera
+        out.append((f[:, None] * q) @ w[:3, :3].T + w[:3, 3])
+    pts = np.concatenate(out) if out else np.zeros((0, 3))
+    if surface is not None and len(pts):
+        near, _ = cKDTree(np.asarray(surface, np.float64)).query(pts)
+        pts = pts[near <= gate_mm]
+    return pts
+
+
+def fit_depth_corrections(extra: dict):
+    """The per-view depth corrections a registration's fit ended with (elastic ICP's when it
+    ran, else the TTO's), from ``Registration.extra``; None for the modes without any."""
+    for stage in ("elastic_icp", "tto"):
+        d = (extra or {}).get(stage, {}).get("depth_corrections")
+        if d:
+            return d
+    return None
+
+
+def registration_confidence(case, registration, points_world: np.ndarray, gate_mm: float = GATE_MM,
+                            calibration: Calibration = CALIBRATION) -> Confidence:
+    """The maps at points_world (N, 3) mm, registered positions (e.g.
+    :meth:`v2r.nonrigid.deformation.VolumeDeformation.world_nodes`): distance to the data of
+    ``registration`` (a :class:`v2r.pipeline.Registration`: its warped vertices gate the clouds,
+    its fit's depth corrections place them) and the band there. The one place the outputs and
+    the calibration compute them."""
+    data = data_points(case, fit_depth_corrections(registration.extra), registration.warped_vertices, gate_mm)
+    return confidence_at(points_world, data, calibration)
+
+
+def confidence_at(points_world: np.ndarray, data: np.ndarray,
+                  calibration: Calibration = CALIBRATION) -> Confidence:
+    """points_world (N, 3) mm, data (M, 3) mm (:func:`data_points`) -> :class:`Confidence`.
+    No data at all: every distance is inf and the band its cap."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    if len(data) == 0:
+        d = np.full(len(p), np.inf)
+    else:
+        d, _ = cKDTree(data).query(p)
+    return Confidence(d, calibration.band(d))
+
+
+def summary(surface: Confidence, calibration: Calibration = CALIBRATION) -> dict:
+    """result.json's ``distance_to_data``: of the preop surface's vertices (``surface``: their
+    :class:`Confidence`), the fraction within each of :data:`WITHIN_MM` of data, the median
+    and largest distance, the largest band (mm), and the calibration used."""
+    d = np.asarray(surface.distance_mm, np.float64)
+    return {"frame": "world (registered positions), Euclidean, mm",
+            "fraction_within_mm": {f"{w:g}": float(np.mean(d <= w)) for w in WITHIN_MM},
+            "median_mm": float(np.median(d)), "max_mm": float(d.max()),
+            "uncertainty_max_mm": float(np.max(surface.uncertainty_mm)),
+            "uncertainty": calibration.to_json()}
+
+
+def summary_line(s: dict) -> str:
+    """One line of :func:`summary`'s dict, for the CLI and report.html."""
+    f = s["fraction_within_mm"]
+    return (f"distance to data: {', '.join(f'{v:.0%} within {k} mm' for k, v in f.items())} of the surface, "
+            f"max {s['max_mm']:.1f} mm (uncertainty up to {s['uncertainty_max_mm']:.1f} mm)")

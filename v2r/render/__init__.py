@@ -1,0 +1,2 @@
+"""Rendering: the differentiable point rasterizer (``points``) and exact ray casting of meshes
+(``raycast``). Camera frame, mm."""

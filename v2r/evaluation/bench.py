@@ -123,7 +123,7 @@ def write_run_outputs(reports_dir: str, case, reg, settings, seed: int) -> str:
 
     rel = report_path(case.name, settings.name)
     write_outputs(Path(reports_dir) / rel, case, reg, settings, seed, overwrite=True,
-                  plotlyjs="../" * (rel.count("/") + 1) + "plotly.min.js", staged=True)
+                  plotlyjs="../" * (rel.count("/") + 1) + "plotly.min.js", checked=True)
     return f"{rel}/report.html"
 
 

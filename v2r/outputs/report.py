@@ -185,7 +185,7 @@ OUTPUT_FILES = {
 
 def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, overwrite: bool = False,
                   progress=None, plotlyjs: str = "inline", fork: bool = False,
-                  seed_metrics: SeedMetrics | None = None, figures_from=None, staged: bool = False) -> dict:
+                  seed_metrics: SeedMetrics | None = None, figures_from=None, checked: bool = False) -> dict:
     """Write every output (``OUTPUT_FILES``) to ``out_dir`` atomically.
 
     Returns the result dictionary. See :func:`check_out_dir` for when a folder is replaced.
@@ -195,9 +195,10 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     of a benchmark's pool or Ray, whose processes are not ours to fork). seed_metrics: the
     rigid seed's pose scored ahead (:func:`result_dict`). figures_from: the seed's
     :class:`v2r.runtime.ahead.Ahead`, serving :func:`figures` (its ray casts and overlays) while the
-    volume files are written here; None: they are computed here. staged: ``out_dir`` lies in
-    the temporary folder of an output already claimed and checked (a benchmark's runs),
-    which may sit inside the case (``v2r compare CASE``'s default ``CASE/v2r-compare``).
+    volume files are written here; None: they are computed here. checked: the caller has
+    checked and claimed ``out_dir`` (:func:`claim_out_dir`, ``v2r register``'s runner) or the
+    output that holds it (a benchmark's runs, in its temporary folder, which may sit inside the
+    case: ``v2r compare CASE``'s default ``CASE/v2r-compare``), so it is not checked again.
     """
     import time
 
@@ -207,7 +208,7 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     from .html_report import write_report
 
     out_dir = Path(out_dir)
-    if not staged:
+    if not checked:
         check_out_dir(out_dir, case.path, overwrite)
     t = time.perf_counter()
     r = registration

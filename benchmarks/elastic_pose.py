@@ -48,6 +48,14 @@ from .accuracy import GROSS_DEG, TOLERANCE_MM
 REFERENCE = "rigid0"
 
 
+def _metric_anchor(case, pose, anchor):
+    """The prior's centre as the pipeline gives it: for a metric fit (``pose`` at scale 1),
+    the similarity ``anchor`` made metric (v2r.rigid.seed.metric_pose), as the TTO's start is."""
+    from v2r.rigid.seed import metric_pose
+
+    return metric_pose(case, anchor) if pose.scale == 1.0 else anchor
+
+
 def _typed(settings, text: str) -> dict:
     """``key=value,...`` -> fields of the dataclass ``settings``, typed as its own."""
     kw = dict(kv.split("=", 1) for kv in text.split(",") if kv)
@@ -104,7 +112,7 @@ def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> No
             if s.iters == 0:
                 pose, warped, targets = pose0, pose0.apply(x), pose0.apply(gt.targets)
             else:
-                e = elastic_icp(case, pose0, s, depth, 0, anchor=anchor)
+                e = elastic_icp(case, pose0, s, depth, 0, anchor=_metric_anchor(case, pose0, anchor))
                 pose, warped = e.transform, e.warped
                 targets = pose.apply(gt.targets + e.displacement_at(gt.targets))
             c = x.mean(0)
@@ -132,7 +140,7 @@ def information(cache: Path, cases_dir: Path, start: str) -> None:
     for f in sorted(cache.glob(f"*-{start}.pkl")):
         rec = pickle.loads(f.read_bytes())
         case = load_case(cases_dir / rec["case"])
-        e = elastic_icp(case, rec["tto"], s, rec["depth"], 0, anchor=rec["start"])
+        e = elastic_icp(case, rec["tto"], s, rec["depth"], 0, anchor=_metric_anchor(case, rec["tto"], rec["start"]))
         info = pose_information(case, e, s, rec["depth"], 0)
         tre = float(np.linalg.norm(e.warped - case.gt.deformed, axis=1).mean())
         rre = float(rotation_angle_deg(e.transform.rotation, case.gt.transform.rotation))
@@ -186,7 +194,8 @@ def search(cache: Path, cases_dir: Path, out: Path, degs: list[float], rounds: i
             """The warm-up from ``pose``, then elastic ICP from its pose and depth (the prior
             centred on ``anchor``): (the warm-up's lowest loss, the elastic ICP result)."""
             w = fit_tto(case, pose, probe, 0, initial_displacement=initial_displacement)
-            e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0, anchor=anchor)
+            e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0,
+                            anchor=_metric_anchor(case, w.transform, anchor))
             return min(c["total"] for c in w.curve), e
 
         loss, e = fit(rec["start"], rec["start"])  # the cached warm-up again, for its loss

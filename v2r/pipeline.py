@@ -168,7 +168,7 @@ def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra
     fit = _tto_fit(r, extra, settings.tto)
     fit.extra["tto"]["start"] = start.record
     t = time.perf_counter()
-    fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, start.pose, seed)
+    fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, r.start, seed)
     stages = {} if started is None else {_tto_stage(settings.tto): t - started}
     if "elastic_icp" in fit.extra:
         stages["elastic_icp"] = time.perf_counter() - t
@@ -179,7 +179,8 @@ def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra
 def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, start: Similarity, seed: int) -> Fit:
     """With ``[elastic_icp] iters > 0``: the fit's deformation replaced by elastic ICP's from
     the fit's pose and depth scales (:mod:`v2r.nonrigid.elastic_icp`; with ``pose = "prior"`` the pose
-    moves too, under a prior centred on ``start``); otherwise ``fit`` unchanged."""
+    moves too, under a prior centred on ``start``, the TTO's own start: metric where the TTO's
+    is); otherwise ``fit`` unchanged."""
     if s.iters == 0:
         return fit
     from .nonrigid.elastic_icp import elastic_icp

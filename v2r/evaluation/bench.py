@@ -116,14 +116,15 @@ def report_path(case: str, pipeline: str) -> str:
     return f"cases/{case}/{pipeline}"
 
 
-def write_run_outputs(reports_dir: str, case, reg, settings, seed: int) -> str:
+def write_run_outputs(reports_dir: str, case, reg, settings, seed: int, volume=None) -> str:
     """The full ``v2r register`` outputs of one run under ``reports_dir`` (its report.html
-    sharing the folder's plotly.min.js); returns the report's path relative to the folder."""
+    sharing the folder's plotly.min.js; volume: its volume deformation, if built already);
+    returns the report's path relative to the folder."""
     from ..outputs.report import write_outputs
 
     rel = report_path(case.name, settings.name)
     write_outputs(Path(reports_dir) / rel, case, reg, settings, seed, overwrite=True,
-                  plotlyjs="../" * (rel.count("/") + 1) + "plotly.min.js", checked=True)
+                  plotlyjs="../" * (rel.count("/") + 1) + "plotly.min.js", checked=True, volume=volume)
     return f"{rel}/report.html"
 
 
@@ -202,8 +203,10 @@ def _bench_case(job: BenchJob) -> list[dict]:
                 continue
             seconds = time.perf_counter() - t + (shared[1] if shared else 0.0)
         m = evaluate(case, reg.warped_vertices, reg.transform, reference)
+        vd = None
         if case.gt is not None and case.gt.targets is not None:
-            # the targets go through the volume deformation that ``v2r warp`` uses
+            # the targets go through the volume deformation that ``v2r warp`` uses (built once:
+            # the run's outputs below are written from it too)
             from ..nonrigid.deformation import VolumeDeformation
 
             vd = VolumeDeformation.build(case.preop.vertices, case.preop.faces, reg.transform, reg.displacement_at)
@@ -214,7 +217,7 @@ def _bench_case(job: BenchJob) -> list[dict]:
         if reg.low_confidence:
             row["status"] = "low confidence"
         if job.reports_dir:
-            row["report"] = write_run_outputs(job.reports_dir, case, reg, settings, job.seed)
+            row["report"] = write_run_outputs(job.reports_dir, case, reg, settings, job.seed, vd)
         rows.append(row)
     if job.bounds and case.gt is not None:
         from .bounds import information_bounds

@@ -141,6 +141,14 @@ class VolumeDeformation:
             conf = Confidence(c[:, 0], c[:, 1])
         return Warped(self.transform.apply(p + d), d, where.outside_mm, conf)
 
+    def at_nodes(self, index) -> Warped:
+        """:meth:`warp` of nodes themselves, read off the nodes' values without locating them:
+        ``index`` (an int array or slice) into ``nodes``; ``slice(0, V)`` is the preop surface's
+        vertices. Outside distances are 0 (a node lies in the volume or on its surface)."""
+        p, d = self.nodes[index], self.displacement[index]
+        conf = self.confidence.take(index) if self.confidence is not None else None
+        return Warped(self.transform.apply(p + d), d, np.zeros(len(p)), conf)
+
     def _where(self, p: np.ndarray) -> "_Where":
         """Where each preop point (N, 3) mm takes its values from (the module doc's rules)."""
         surf = self._surface()

@@ -450,8 +450,8 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     {scale, tilt_x, tilt_y} of the observed depth (the TTO's ``depth_corrections``), applied
     with ``depth_from = "fit"``; None = (1, 0, 0).
     With ``pose = "prior"`` the pose moves too, under a prior centred on ``anchor`` (None:
-    ``transform``; when ``transform`` is metric, a similarity anchor is taken at scale 1 with
-    the part the views see kept in place, :func:`v2r.rigid.seed.metric_pose`): each step solves for the rigid-free node displacements and a small rigid
+    ``transform``; for a metric fit, a metric pose: the TTO's ``start``, or
+    :func:`v2r.rigid.seed.metric_pose` of a similarity): each step solves for the rigid-free node displacements and a small rigid
     motion together (:func:`pose_prior_matrix`, weighted by ``pose_prior_weight`` times the
     matched points' total data weight).
     Deterministic: no randomness beyond ``seed``'s subsampling.
@@ -470,10 +470,6 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         basis = elastic.rigid_basis(model)
         centre = elastic.rigid_centre(model)
         anchor = transform if anchor is None else anchor
-        if transform.scale == 1.0:  # a metric fit: the anchor made metric as the TTO made its start
-            from ..rigid.seed import metric_pose
-
-            anchor = metric_pose(case, anchor)
         prior = pose_prior_matrix(case, anchor, centre, s)
     def prior_scaled(lin):
         return s.pose_prior_weight * s.data_stiffness * k0 * lin.matched * prior

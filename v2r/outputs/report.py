@@ -185,7 +185,8 @@ OUTPUT_FILES = {
 
 def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, overwrite: bool = False,
                   progress=None, plotlyjs: str = "inline", fork: bool = False,
-                  seed_metrics: SeedMetrics | None = None, figures_from=None, checked: bool = False) -> dict:
+                  seed_metrics: SeedMetrics | None = None, figures_from=None, checked: bool = False,
+                  volume=None) -> dict:
     """Write every output (``OUTPUT_FILES``) to ``out_dir`` atomically.
 
     Returns the result dictionary. See :func:`check_out_dir` for when a folder is replaced.
@@ -199,6 +200,8 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     checked and claimed ``out_dir`` (:func:`claim_out_dir`, ``v2r register``'s runner) or the
     output that holds it (a benchmark's runs, in its temporary folder, which may sit inside the
     case: ``v2r compare CASE``'s default ``CASE/v2r-compare``), so it is not checked again.
+    volume: the registration's :class:`v2r.nonrigid.deformation.VolumeDeformation`, where the
+    caller has built it already (a benchmark, for its subsurface targets); None: built here.
     """
     import time
 
@@ -215,7 +218,8 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     asked = figures_from.ask(r.warped_vertices, r.transform) if figures_from is not None else None
     faces = np.asarray(case.preop.faces)
     vertices = np.asarray(case.preop.vertices, dtype=np.float64)
-    tetgen = volume_mesh_ahead(vertices, faces) if fork else None  # a cold patient's TetGen beside the metrics
+    # a cold patient's TetGen beside the metrics
+    tetgen = volume_mesh_ahead(vertices, faces) if fork and volume is None else None
     from ..io import cache
 
     with tetgen or contextlib.nullcontext():
@@ -226,13 +230,14 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
         with cache.recording() as record:  # its tet mesh comes from the patient cache too
             if tetgen is not None:
                 tetgen.result()
-            volume = VolumeDeformation.build(vertices, faces, r.transform, r.displacement_at)
+            if volume is None:
+                volume = VolumeDeformation.build(vertices, faces, r.transform, r.displacement_at)
     # at the nodes' registered positions: the first V are the preop vertices, so the surface's
     # maps are the volume's own, in every file
     volume = volume.with_confidence(registration_confidence(case, r, volume.world_nodes(), _gate_mm(settings)))
-    surface = volume.warp(vertices)
+    surface = volume.at_nodes(slice(0, len(vertices)))  # Δ once: the nodes' own values, no point location
     norm = np.linalg.norm(surface.displacement, axis=1)
-    conf = volume.confidence.take(slice(0, len(vertices)))
+    conf = surface.confidence
     with atomic_dir(out_dir, overwrite=True) as tmp:
         write_mesh(tmp / "warped.ply", r.warped_vertices, faces, conf.arrays())
         write_mesh(tmp / "rigid.ply", r.rigid_vertices, faces)

@@ -31,7 +31,9 @@ class TTOResult:
     resolution. depth_corrections: per view {scale, tilt_x, tilt_y}. stopped: why the
     loop ended. diverged: True when a NaN or an exploding Δ stopped it.
     displacement_at: a function (N, 3) preop points, mm -> (N, 3) Δ there, mm, defined inside
-    the volume too (:meth:`v2r.tto.problem.Problem.displacement_at`)."""
+    the volume too (:meth:`v2r.tto.problem.Problem.displacement_at`). start: the pose the fit
+    started from, preop -> world: the seed's, made metric where the depth is absolute
+    (:func:`v2r.rigid.seed.metric_pose`), which elastic ICP's pose prior is centred on."""
 
     transform: Similarity
     warped: np.ndarray
@@ -44,10 +46,11 @@ class TTOResult:
     depth_corrections: list
     seconds: float
     displacement_at: object = None
+    start: Similarity | None = None
 
 
 def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSettings(), seed: int = 0,
-            progress=None, initial_displacement=None) -> TTOResult:
+            progress=None, initial_displacement=None, parts=None) -> TTOResult:
     """Fit the rigid refinement, depth corrections and Δ to ``case`` from ``seed_transform``.
 
     seed_transform: preop -> world similarity (the rigid seed). progress(iteration,
@@ -56,12 +59,14 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
     (e.g. the amortized network's field): the fit starts from Δ = Δ₀ (the rigid warm-up
     included) and its deformation learns Δ − Δ₀; the losses and the elastic energy see
     the whole Δ, the rigid anchoring only the learned part.
+    parts: the case's pose-independent :class:`v2r.tto.problem.ProblemParts` for ``settings`` and
+    ``seed``, where several poses are fitted (None: built here).
     Everything is seeded: the same case, settings and seed give the same result
     (bit-identical with ``torch.set_num_threads(1)``).
     """
     t_start = time.perf_counter()
     s = settings
-    problem = Problem(case, seed_transform, s, seed, initial_displacement)
+    problem = Problem(case, seed_transform, s, seed, initial_displacement, parts)
     curve: list[dict] = []
     stopped, diverged = "finished", False
     n_total = s.warmup_iters + s.iters
@@ -136,7 +141,7 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
         warped = problem.warped()
     return TTOResult(problem.transform(), warped, displacement, curve, len(curve), stopped, diverged,
                      splat_dice, problem.depth.to_json(), time.perf_counter() - t_start,
-                     problem.displacement_at)
+                     problem.displacement_at, problem.seed_transform)
 
 
 class RigidAdam:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -68,22 +69,23 @@ def dilate_mask(mask: np.ndarray, radius_px: float) -> np.ndarray:
     return outside <= radius_px
 
 
-def prepare_views(case, settings: TTOSettings, rng: np.random.Generator,
-                  splat_radius_mm: float = 0.0, seed_points_world: np.ndarray | None = None) -> list[ViewTarget]:
-    """The case's views at the working resolution, clouds denoised and subsampled.
+class ViewData(NamedTuple):
+    """What a view contributes that does not depend on the pose: the working-resolution camera,
+    its camera_from_world (4, 4) float32 tensor, the trusted pixels (h, w) float32 or None, and
+    the observed cloud (M, 3) float32 camera mm, denoised and subsampled, with its rays (M, 2)."""
 
-    splat_radius_mm, seed_points_world: with ``silhouette_dilation``, the expected splat
-    radius (mm) and the seed-posed model points (N, 3) world, which give its size in pixels.
-    """
+    camera: Camera
+    camera_from_world: torch.Tensor
+    valid: torch.Tensor | None
+    points: torch.Tensor
+    rays: torch.Tensor
+
+
+def view_data(case, settings: TTOSettings, rng: np.random.Generator) -> list[ViewData]:
+    """Each view's pose-independent part (:class:`ViewData`); ``rng`` subsamples the clouds."""
     out = []
     for v in case.views:
         cam = v.camera.scaled_to(settings.resolution)
-        full_mask = v.mask
-        if settings.silhouette_dilation > 0 and seed_points_world is not None:
-            z = np.median((seed_points_world @ v.camera.camera_from_world[:3, :3].T + v.camera.camera_from_world[:3, 3])[:, 2])
-            r_full = splat_radius_mm * max(v.camera.fx, v.camera.fy) / max(z, 1e-6)
-            full_mask = dilate_mask(v.mask, settings.silhouette_dilation * r_full)
-        mask = torch.from_numpy(downsample_mask(full_mask, cam.size))
         if v.ignore is not None:
             valid_full = ~v.ignore
         elif settings.silhouette == "robust":
@@ -100,9 +102,68 @@ def prepare_views(case, settings: TTOSettings, rng: np.random.Generator,
         if len(q) > settings.obs_points:
             q = q[np.sort(rng.choice(len(q), settings.obs_points, replace=False))]
         qt = torch.as_tensor(q, dtype=torch.float32)
-        out.append(ViewTarget(cam, torch.as_tensor(cam.camera_from_world, dtype=torch.float32), mask, valid,
-                              qt, qt[:, :2] / qt[:, 2:3]))
+        out.append(ViewData(cam, torch.as_tensor(cam.camera_from_world, dtype=torch.float32), valid,
+                            qt, qt[:, :2] / qt[:, 2:3]))
     return out
+
+
+def prepare_views(case, settings: TTOSettings, rng: np.random.Generator | None,
+                  splat_radius_mm: float = 0.0, seed_points_world: np.ndarray | None = None,
+                  data: list[ViewData] | None = None) -> list[ViewTarget]:
+    """The case's views at the working resolution, clouds denoised and subsampled.
+
+    splat_radius_mm, seed_points_world: with ``silhouette_dilation``, the expected splat
+    radius (mm) and the seed-posed model points (N, 3) world, which give its size in pixels:
+    the one part that depends on the pose. data: the views' :func:`view_data`, where it was
+    made already (then ``rng`` is not used).
+    """
+    data = view_data(case, settings, rng) if data is None else data
+    out = []
+    for v, d in zip(case.views, data):
+        full_mask = v.mask
+        if settings.silhouette_dilation > 0 and seed_points_world is not None:
+            z = np.median((seed_points_world @ v.camera.camera_from_world[:3, :3].T + v.camera.camera_from_world[:3, 3])[:, 2])
+            r_full = splat_radius_mm * max(v.camera.fx, v.camera.fy) / max(z, 1e-6)
+            full_mask = dilate_mask(v.mask, settings.silhouette_dilation * r_full)
+        mask = torch.from_numpy(downsample_mask(full_mask, d.camera.size))
+        out.append(ViewTarget(d.camera, d.camera_from_world, mask, d.valid, d.points, d.rays))
+    return out
+
+
+class ProblemParts(NamedTuple):
+    """What :class:`Problem` needs that depends on the case, the settings and the seed but not
+    on the pose, built once for the many poses a ranking tries (:meth:`build`).
+
+    vertices: (V, 3) float64 preop mm; faces: (F, 3); samples: (N, 3) float64 preop mm, even on
+    the surface; bary: their (N, V) barycentric matrix; spacing: the samples' mean spacing in
+    preop mm; knn: their kNN graph; normals: (N, 3) float32 outward unit normals; elastic: the
+    elastic model or None; views: each view's :class:`ViewData`.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    samples: np.ndarray
+    bary: object
+    spacing: float
+    knn: object
+    normals: torch.Tensor
+    elastic: object
+    views: list
+
+    @classmethod
+    def build(cls, case, settings: TTOSettings, seed: int = 0) -> "ProblemParts":
+        s = settings
+        rng = np.random.default_rng(seed)
+        verts_np = np.asarray(case.preop.vertices, dtype=np.float64)
+        faces_np = np.asarray(case.preop.faces)
+        x_np, bary = surface_samples(verts_np, faces_np, s.max_points, seed)
+        elastic = None
+        if s.deformation == "nodes" or s.elastic_weight > 0:
+            from ..nonrigid.elastic import elastic_model
+
+            elastic = elastic_model(verts_np, faces_np, elastic_settings(s))
+        return cls(verts_np, faces_np, x_np, bary, point_spacing(x_np), knn_graph(x_np, s.knn),
+                   sample_normals(verts_np, faces_np, bary), elastic, view_data(case, s, rng))
 
 
 def elastic_settings(s: TTOSettings):
@@ -150,9 +211,10 @@ def view_terms(world: torch.Tensor, targets: list[ViewTarget], s: TTOSettings, s
 class Problem:
     """One case's fit objective and what it optimises, from a seed pose.
 
-    Built once per fit: the even surface samples x (N, 3) preop mm with their barycentric
-    link to the vertices, the views at the working resolution, the elastic model (when
-    the settings use it) and the three modules that are optimised — :class:`RigidRefinement`
+    Built once per fit from the pose-independent :class:`ProblemParts` (the even surface samples
+    x (N, 3) preop mm with their barycentric link to the vertices, the views at the working
+    resolution, the elastic model when the settings use it; ``parts``, shared by the poses a
+    ranking tries, or built here), the views' masks at this pose, and the three modules that are optimised — :class:`RigidRefinement`
     (``refine``), :class:`DepthCalibration` (``depth``) and :class:`Deformation` (``deform``).
     :meth:`loss` is the objective; :meth:`warped` and :meth:`displacement_at` read the
     result out. ``seed_transform`` is the pose the refinement is relative to (with
@@ -162,23 +224,19 @@ class Problem:
     """
 
     def __init__(self, case, seed_transform: Similarity, settings: TTOSettings, seed: int = 0,
-                 initial_displacement=None):
+                 initial_displacement=None, parts: ProblemParts | None = None):
         s = self.settings = settings
-        rng = np.random.default_rng(seed)
-        verts_np = np.asarray(case.preop.vertices, dtype=np.float64)
-        faces_np = np.asarray(case.preop.faces)
-        x_np, bary = surface_samples(verts_np, faces_np, s.max_points, seed)
+        parts = ProblemParts.build(case, s, seed) if parts is None else parts
+        verts_np, x_np, bary = parts.vertices, parts.samples, parts.bary
         self.x = torch.as_tensor(x_np, dtype=torch.float32)
         self.vertices = torch.as_tensor(verts_np, dtype=torch.float32)
-        self.spacing = point_spacing(x_np) * seed_transform.scale
-        self.targets = prepare_views(case, s, rng, self.spacing * s.splat_scale, seed_transform.apply(x_np))
-        self.knn = knn_graph(x_np, s.knn)
+        self.spacing = parts.spacing * seed_transform.scale
+        self.targets = prepare_views(case, s, None, self.spacing * s.splat_scale, seed_transform.apply(x_np),
+                                     data=parts.views)
+        self.knn = parts.knn
 
-        self.elastic = None
-        if s.deformation == "nodes" or s.elastic_weight > 0:
-            from ..nonrigid.elastic import elastic_model
-
-            self.elastic = elastic_model(verts_np, faces_np, elastic_settings(s))
+        self.elastic = parts.elastic
+        if self.elastic is not None:
             self.energy_norm = float(self.elastic.settings.young_kpa * self.elastic.node_volumes.sum())
         self.deform = Deformation(s.deformation, verts_np, s, self.elastic, seed, anchor_points=self.x)
         self.initial_displacement = initial_displacement
@@ -194,7 +252,7 @@ class Problem:
             self.interp_v = sparse_torch(self.elastic.interp)
         # Model normals for the point-to-plane term: the preop's outward normals, carried by the
         # current rotation (the deformation's effect on normals is second order).
-        self.normals0 = sample_normals(verts_np, faces_np, bary)
+        self.normals0 = parts.normals
 
         if s.depth_scale == "absolute":
             # The preop liver is metric: the seed's scale is dropped, the seen part kept in place

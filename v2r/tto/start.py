@@ -53,11 +53,13 @@ class Start(NamedTuple):
 def rank_poses(case, poses: list[Similarity], s: TTOSettings, seed: int = 0) -> PoseRanking:
     """Rank two or more poses preop → world by the rigid warm-up of ``s`` (see the module doc)."""
     from .fit import fit_tto
+    from .problem import ProblemParts
 
     if len(poses) < 2:
         raise ValueError("rank_poses needs at least two poses")
     probe = dataclasses.replace(s, iters=0)
-    fits = spread(lambda pose: fit_tto(case, pose, probe, seed), poses)
+    parts = ProblemParts.build(case, probe, seed)  # once: only the masks' dilation depends on the pose
+    fits = spread(lambda pose: fit_tto(case, pose, probe, seed, parts=parts), poses)
     losses = [min(p["total"] for p in r.curve) if r.curve else float("inf") for r in fits]
     order = np.argsort(losses, kind="stable")
     best, second = int(order[0]), int(order[1])

@@ -17,7 +17,7 @@ default start) and ``depth=fit|ones|relative|half|oracle`` (:func:`depth_variant
 fit); ``iters=0`` scores the pose it would start from, undeformed. The variant
 ``rigid0:iters=0,from=seed`` is the reference the summary needs (the seed, or the true pose).
 information: how well the clouds pin the pose where the default's elastic ICP ends
-(:func:`v2r.elastic_icp.pose_information`), per case: the rotations that raise the mean
+(:func:`v2r.nonrigid.elastic_icp.pose_information`), per case: the rotations that raise the mean
 squared residual by 1 mm², the liver held and re-deformed, beside the pose's true error.
 search: whether more of the data than the default uses would move the pose nearer the truth,
 from the seed's start: (a) turned starts (±deg about view0's axes through the posed centroid,
@@ -48,6 +48,14 @@ from .accuracy import GROSS_DEG, TOLERANCE_MM
 REFERENCE = "rigid0"
 
 
+def _metric_anchor(case, pose, anchor):
+    """The prior's centre as the pipeline gives it: for a metric fit (``pose`` at scale 1),
+    the similarity ``anchor`` made metric (v2r.rigid.seed.metric_pose), as the TTO's start is."""
+    from v2r.rigid.seed import metric_pose
+
+    return metric_pose(case, anchor) if pose.scale == 1.0 else anchor
+
+
 def _typed(settings, text: str) -> dict:
     """``key=value,...`` -> fields of the dataclass ``settings``, typed as its own."""
     kw = dict(kv.split("=", 1) for kv in text.split(",") if kv)
@@ -57,7 +65,7 @@ def _typed(settings, text: str) -> dict:
 def stage(cases: list[Path], out: Path, tto_changes: str) -> None:
     import torch
 
-    from v2r.case import load_case
+    from v2r.io.case import load_case
     from v2r.pipeline import load_pipeline
     from v2r.rigid import rigid_seed
     from v2r.rigid.seed import seed_from
@@ -84,8 +92,8 @@ def stage(cases: list[Path], out: Path, tto_changes: str) -> None:
 
 
 def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> None:
-    from v2r.case import load_case
-    from v2r.elastic_icp import elastic_icp
+    from v2r.io.case import load_case
+    from v2r.nonrigid.elastic_icp import elastic_icp
     from v2r.pipeline import load_pipeline
     from v2r.rigid.prosac import rotation_angle_deg
 
@@ -104,7 +112,7 @@ def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> No
             if s.iters == 0:
                 pose, warped, targets = pose0, pose0.apply(x), pose0.apply(gt.targets)
             else:
-                e = elastic_icp(case, pose0, s, depth, 0, anchor=anchor)
+                e = elastic_icp(case, pose0, s, depth, 0, anchor=_metric_anchor(case, pose0, anchor))
                 pose, warped = e.transform, e.warped
                 targets = pose.apply(gt.targets + e.displacement_at(gt.targets))
             c = x.mean(0)
@@ -121,8 +129,8 @@ def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> No
 
 
 def information(cache: Path, cases_dir: Path, start: str) -> None:
-    from v2r.case import load_case
-    from v2r.elastic_icp import elastic_icp, pose_information
+    from v2r.io.case import load_case
+    from v2r.nonrigid.elastic_icp import elastic_icp, pose_information
     from v2r.pipeline import load_pipeline
     from v2r.rigid.prosac import rotation_angle_deg
 
@@ -132,7 +140,7 @@ def information(cache: Path, cases_dir: Path, start: str) -> None:
     for f in sorted(cache.glob(f"*-{start}.pkl")):
         rec = pickle.loads(f.read_bytes())
         case = load_case(cases_dir / rec["case"])
-        e = elastic_icp(case, rec["tto"], s, rec["depth"], 0, anchor=rec["start"])
+        e = elastic_icp(case, rec["tto"], s, rec["depth"], 0, anchor=_metric_anchor(case, rec["tto"], rec["start"]))
         info = pose_information(case, e, s, rec["depth"], 0)
         tre = float(np.linalg.norm(e.warped - case.gt.deformed, axis=1).mean())
         rre = float(rotation_angle_deg(e.transform.rotation, case.gt.transform.rotation))
@@ -144,7 +152,7 @@ def information(cache: Path, cases_dir: Path, start: str) -> None:
 def _mismatch(case, warped: np.ndarray) -> float:
     """Silhouette mismatch of a world-frame mesh: mask pixels it misses plus pixels it covers
     outside the mask, over the mask's pixels, ignored pixels skipped, all views."""
-    from v2r.metrics import silhouette
+    from v2r.evaluation.metrics import silhouette
 
     f = np.asarray(case.preop.faces)
     bad = total = 0
@@ -159,11 +167,11 @@ def _mismatch(case, warped: np.ndarray) -> float:
 def search(cache: Path, cases_dir: Path, out: Path, degs: list[float], rounds: int) -> str:
     import torch
 
-    from v2r.case import load_case
-    from v2r.elastic_icp import elastic_icp
+    from v2r.io.case import load_case
+    from v2r.nonrigid.elastic_icp import elastic_icp
     from v2r.pipeline import load_pipeline
     from v2r.rigid.prosac import rotation_angle_deg
-    from v2r.transform import turned_about
+    from v2r.geometry.transform import turned_about
     from v2r.tto.fit import fit_tto
 
     torch.set_num_threads(1)
@@ -186,7 +194,8 @@ def search(cache: Path, cases_dir: Path, out: Path, degs: list[float], rounds: i
             """The warm-up from ``pose``, then elastic ICP from its pose and depth (the prior
             centred on ``anchor``): (the warm-up's lowest loss, the elastic ICP result)."""
             w = fit_tto(case, pose, probe, 0, initial_displacement=initial_displacement)
-            e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0, anchor=anchor)
+            e = elastic_icp(case, w.transform, s.elastic_icp, w.depth_corrections, 0,
+                            anchor=_metric_anchor(case, w.transform, anchor))
             return min(c["total"] for c in w.curve), e
 
         loss, e = fit(rec["start"], rec["start"])  # the cached warm-up again, for its loss

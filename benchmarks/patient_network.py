@@ -46,7 +46,7 @@ RUNS = (("tto", "tto", "default"), ("amortized", "amortized", "patient"), ("amor
 
 def livers(names: list[str]):
     """[(name, trimesh)]: ``shipped`` the cases/ liver, else a ``benchmarks.livers`` name."""
-    from v2r.case import load_mesh
+    from v2r.io.case import load_mesh
 
     from .livers import shared_livers
 
@@ -59,9 +59,9 @@ def livers(names: list[str]):
 
 def make_cases(name: str, mesh, out: Path, count: int) -> list[Path]:
     """``count`` test cases of this liver (kept across runs), alternating TEST_DEFORMATIONS."""
-    from v2r.case import save_case
-    from v2r.synth import SynthSettings, synthesize
-    from v2r.synth_fem import FemSettings
+    from v2r.io.case import save_case
+    from v2r.synth.cases import SynthSettings, synthesize
+    from v2r.synth.fem import FemSettings
 
     folders = []
     for i in range(count):
@@ -96,9 +96,9 @@ def train(preop: Path, cache: Path, minutes: float, log: Path) -> dict:
 
 def register(case: Path, pipeline: str, cache: Path, out: Path) -> dict:
     """One whole ``v2r register`` command: its wall seconds and result.json's figures."""
-    from v2r.case import load_case
-    from v2r.metrics import tre
-    from v2r.transform import Similarity
+    from v2r.io.case import load_case
+    from v2r.evaluation.metrics import tre
+    from v2r.geometry.transform import Similarity
 
     t = time.perf_counter()
     r = subprocess.run(_python() + ["register", str(case), "--pipeline", pipeline, "--cache", str(cache),

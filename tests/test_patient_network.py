@@ -19,11 +19,11 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from v2r import cache
+from v2r.io import cache
 from v2r.amortized.patient import PatientNetSettings, elastic_modes, farthest_samples
 from v2r.amortized.patient_store import patient_network, train_into_cache
 from v2r.amortized.patient_training import PatientTrainSettings, train_patient
-from v2r.cli import app
+from v2r.cli.app import app
 
 TINY = PatientTrainSettings(net=PatientNetSettings(samples=32, modes=4, point_hidden=8, point_out=4, hidden=16),
                             cases=2, val_cases=1, steps=4, batch=4, val_every=2, checkpoint_every=1,
@@ -47,7 +47,7 @@ def tiny_run(liver_mesh, tmp_path_factory):
 
 
 def test_modes_and_samples_are_the_elastic_models(liver_mesh):
-    from v2r.elastic_icp import ElasticICPSettings, preop_items
+    from v2r.nonrigid.elastic_icp import ElasticICPSettings, preop_items
 
     model = preop_items(np.asarray(liver_mesh.vertices), np.asarray(liver_mesh.faces), ElasticICPSettings())[0]
     modes = elastic_modes(model, 5)
@@ -104,7 +104,7 @@ def test_a_gross_seed_is_flagged_not_returned_silently(tiny_run, small_case):
     """A seed 30 deg off the truth: the patient fit says so (low-confidence doubts)."""
     from v2r.amortized.patient_register import patient_fit
     from v2r.rigid.seed import seed_from
-    from v2r.transform import turned_about
+    from v2r.geometry.transform import turned_about
 
     net, _, _ = tiny_run
     truth = small_case.gt.transform

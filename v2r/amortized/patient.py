@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..transform import Similarity, rotation_from_axis_angle
+from ..geometry.transform import Similarity, rotation_from_axis_angle
 
 # Offsets beyond this are clipped: a point that far is not this sample's data, mm.
 CLIP_MM = 30.0
@@ -217,7 +217,7 @@ class ModalPrior:
 def modal_prior(x: np.ndarray, targets: list[np.ndarray], modes_vertices: np.ndarray, ridge: float = 1e-2) -> ModalPrior:
     """The coefficients' statistics over simulated cases: each case's deformation (its targets
     (V, 3) world mm less their best rigid fit) projected on the modes (K, V, 3) by least squares."""
-    from ..transform import umeyama
+    from ..geometry.transform import umeyama
 
     a = modes_vertices.reshape(len(modes_vertices), -1).T  # (3V, K)
     coeffs = []

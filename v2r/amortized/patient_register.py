@@ -17,7 +17,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..transform import Similarity
+from ..geometry.transform import Similarity
 from .patient import PatientNetwork
 
 # The data's trimmed mean distance (mm) beyond which the result is doubtful: a 10-degree
@@ -118,7 +118,8 @@ def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: in
     model = pn.model
 
     def displacement_at(points: np.ndarray) -> np.ndarray:
-        from .. import cache, elastic
+        from ..io import cache
+        from ..nonrigid import elastic
 
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         link = cache.remember("surface-link", (p, model.nodes, model.tets),

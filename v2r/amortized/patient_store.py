@@ -17,7 +17,7 @@ from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 
-from .. import cache
+from ..io import cache
 from .patient import PatientNetSettings, PatientNetwork
 from .patient_training import (PatientTrainSettings, TrainRecord, network_arrays, network_from_arrays,
                                train_patient)
@@ -76,7 +76,7 @@ def train_into_cache(vertices, faces, s: PatientTrainSettings, workers: int = 1,
 def patient_network(vertices, faces) -> Optional[PatientNetwork]:
     """The network the cache holds for this preop (the latest trained), or None. Its elastic
     model is the one elastic ICP uses (from the cache too)."""
-    from ..elastic_icp import ElasticICPSettings, preop_items
+    from ..nonrigid.elastic_icp import ElasticICPSettings, preop_items
 
     pre = _preop_parts(vertices, faces)
     if not cache.held(INDEX, pre):

@@ -30,7 +30,7 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
-from ..transform import Similarity, rotation_from_axis_angle
+from ..geometry.transform import Similarity, rotation_from_axis_angle
 from .patient import (ModalPrior, PatientNet, PatientNetSettings, PatientNetwork, Preop, corrected_pose,
                       elastic_modes, farthest_samples, modal_prior, patient_features, predicted_offsets,
                       split_outputs)
@@ -96,7 +96,7 @@ def simulate_case(vertices: np.ndarray, faces: np.ndarray, seed, deform: str, vi
     from, target (V, 3) float32 the deformed preop vertices, world mm. seed: an int or a sequence (numpy SeedSequence entropy)."""
     import trimesh
 
-    from ..synth import SynthSettings, synthesize
+    from ..synth.cases import SynthSettings, synthesize
 
     mesh = trimesh.Trimesh(np.asarray(vertices, np.float64), np.asarray(faces), process=False)
     entropy = int(np.random.SeedSequence(seed).generate_state(1)[0])
@@ -186,7 +186,7 @@ def seed_pose(truth: Similarity, centre: np.ndarray, rng: np.random.Generator, m
 def truth_pose(x: np.ndarray, target: np.ndarray) -> Similarity:
     """The metric rigid pose preop -> world that best fits the deformed vertices (the pose
     that the deformation's own rigid part is measured from)."""
-    from ..transform import umeyama
+    from ..geometry.transform import umeyama
 
     return umeyama(x, target, with_scale=False)
 
@@ -195,8 +195,8 @@ class _Setup:
     """The preop's fixed parts of a run: elastic model and modes, samples, loss vertices."""
 
     def __init__(self, vertices, faces, s: PatientTrainSettings):
-        from ..elastic_icp import ElasticICPSettings, preop_items
-        from ..mesh import outward_vertex_normals
+        from ..nonrigid.elastic_icp import ElasticICPSettings, preop_items
+        from ..geometry.mesh import outward_vertex_normals
 
         self.x = np.asarray(vertices, dtype=np.float64)
         self.model = preop_items(self.x, np.asarray(faces), ElasticICPSettings(elastic_vertices=s.elastic_vertices),
@@ -309,7 +309,7 @@ def _atomic_torch_save(obj, path: Path) -> None:
 
 def write_curve(folder: Path, curve: list) -> tuple[Path, Path]:
     """``curve.csv`` and ``curve.png`` (the validation error against steps, log y) in ``folder``."""
-    from ..plot import Series, log_chart
+    from ..outputs.plot import Series, log_chart
 
     csv = folder / "curve.csv"
     lines = ["step,train_loss_mm2,val_vertex_error_mm,val_seed_error_mm,seconds"]

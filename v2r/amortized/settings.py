@@ -55,7 +55,7 @@ class AmortizedSettings:
     patient_modal_iters: int = 4
     patient_refine_iters: int = 3
 
-    # valid ranges of the fields (v2r.settings_check: [ closed, ( open)
+    # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "min_confidence": "[0, 1]", "max_matches": "[3, inf)", "agree_deg": "[0, 180]",
         "patient_passes": "[1, 10]", "patient_modal_iters": "[0, 100]", "patient_refine_iters": "[0, 100]"

@@ -31,11 +31,11 @@ TINY = PatientTrainSettings(net=PatientNetSettings(samples=32, modes=4, point_hi
 
 
 def _weights(net) -> dict:
-    return {k: v.detach().clone() for k, v in net.net.state_dict().items()}
+    return net.weights
 
 
 def _same(a: dict, b: dict) -> bool:
-    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
 @pytest.fixture(scope="module")
@@ -97,6 +97,24 @@ def test_same_seed_same_network_and_resume_is_exact(tiny_run, liver_mesh, tmp_pa
     # another seed: another network
     seeded, _ = train_patient(liver_mesh.vertices, liver_mesh.faces, dataclasses.replace(TINY, seed=1), None)
     assert not _same(_weights(net), _weights(seeded))
+
+
+def test_inference_in_numpy_is_the_modules_forward():
+    """The registration runs the trained weights in numpy (no torch import): the same outputs
+    as the torch module's, to float32 rounding."""
+    from v2r.amortized.patient import FEATURES, forward
+    from v2r.amortized.patient_net import PatientNet
+
+    s = PatientNetSettings(samples=16, modes=3, point_hidden=8, point_out=4, hidden=16)
+    torch.manual_seed(0)
+    net = PatientNet(s).eval()
+    for p in net.parameters():
+        torch.nn.init.normal_(p)
+    f = np.random.default_rng(0).normal(size=(s.samples, FEATURES)).astype(np.float32)
+    with torch.no_grad():
+        want = net(torch.from_numpy(f)[None])[0].numpy()
+    got = forward({k: v.numpy() for k, v in net.state_dict().items()}, f)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-3 * np.abs(want).max())
 
 
 @pytest.mark.slow

@@ -255,10 +255,10 @@ def _amortized_seed(ranking: str) -> Callable:
     of section ``ranking`` (the mode names which one it reads)."""
 
     def seed_amortized(case, settings: PipelineSettings, seed: int) -> RigidSeed:
-        from .amortized.register import network_seed
-
         if _patient_network(case, settings) is not None:  # its own candidates are ranked by its fit
             return rigid_seed(case, settings.rigid, seed)
+        from .amortized.register import network_seed
+
         return network_seed(case, _amortized_network(settings), settings.amortized, settings.rigid, seed,
                             getattr(settings, ranking))
     return seed_amortized
@@ -391,7 +391,12 @@ def _prepare_tto(vertices, faces, settings: PipelineSettings, seed: int) -> None
 
 
 def _load_network(settings: PipelineSettings) -> None:
-    _amortized_network(settings)
+    """The shipped (or a named) network, loaded before any work where it will serve: not
+    where the patient's own may (``network = "auto"`` with the shipped checkpoint: that one
+    loads when a case has none; the patient path needs no torch)."""
+    a = settings.amortized
+    if a.network == "shipped" or a.checkpoint:
+        _amortized_network(settings)
 
 
 # The shipped modes. Every one prepares the FPFH rigid seed (the amortized ones fall back to

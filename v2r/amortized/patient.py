@@ -16,11 +16,8 @@ inference: the same case, network and seed give the same result.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
-import torch
-from torch import nn
 
 from ..geometry.transform import Similarity, rotation_from_axis_angle
 
@@ -52,48 +49,22 @@ class PatientNetSettings:
               "point_out": "[1, 256]", "hidden": "[1, 4096]", "dropout": "[0, 1)"}
 
 
-class PatientNet(nn.Module):
-    """A shared per-sample encoder (features -> point_out) then an MLP over the N samples in
-    their fixed order (the preop is this patient's) -> (6 + K): rotation ω (3), translation
-    τ (3), mode coefficients α (K), each scaled to order one."""
-
-    def __init__(self, s: PatientNetSettings):
-        super().__init__()
-        self.s = s
-        self.point = nn.Sequential(nn.Linear(FEATURES, s.point_hidden), nn.ReLU(),
-                                   nn.Linear(s.point_hidden, s.point_out), nn.ReLU())
-        self.head = nn.Sequential(nn.Dropout(s.dropout), nn.Linear(s.samples * s.point_out, s.hidden), nn.ReLU(),
-                                  nn.Linear(s.hidden, s.hidden), nn.ReLU(),
-                                  nn.Linear(s.hidden, 6 + s.modes))
-        nn.init.zeros_(self.head[-1].weight)  # starts at "no correction": the seed itself
-        nn.init.zeros_(self.head[-1].bias)
-
-    def forward(self, features: torch.Tensor) -> torch.Tensor:
-        """features: (B, N, FEATURES) float32 -> (B, 6 + K) raw outputs."""
-        b = features.shape[0]
-        return self.head(self.point(features).reshape(b, -1))
+def forward(weights: dict[str, np.ndarray], features: np.ndarray) -> np.ndarray:
+    """:class:`v2r.amortized.patient_net.PatientNet`'s forward pass in numpy (inference needs
+    no torch): weights, its state dict as arrays; features (N, FEATURES) -> (6 + K,) raw."""
+    relu = lambda a: np.maximum(a, 0.0)  # noqa: E731
+    w = weights
+    h = relu(features @ w["point.0.weight"].T + w["point.0.bias"])
+    h = relu(h @ w["point.2.weight"].T + w["point.2.bias"]).reshape(-1)
+    z = relu(h @ w["head.1.weight"].T + w["head.1.bias"])
+    z = relu(z @ w["head.3.weight"].T + w["head.3.bias"])
+    return z @ w["head.5.weight"].T + w["head.5.bias"]
 
 
-class Outputs(NamedTuple):
-    """The network's answer in physical units. omega: (B, 3) rad, tau: (B, 3) mm, alpha: (B, K) mm."""
-
-    omega: torch.Tensor
-    tau: torch.Tensor
-    alpha: torch.Tensor
-
-
-def split_outputs(raw: torch.Tensor) -> Outputs:
-    """(B, 6 + K) raw -> :class:`Outputs`."""
-    return Outputs(raw[:, :3] * ROTATION_SCALE, raw[:, 3:6] * TRANSLATION_SCALE, raw[:, 6:] * MODE_SCALE)
-
-
-def predicted_offsets(out: Outputs, points: torch.Tensor, centre: torch.Tensor, modes: torch.Tensor) -> torch.Tensor:
-    """The linearised displacement the outputs give at preop points, seed frame:
-    ω × (x - c) + τ + Σ α_k φ_k(x). points: (P, 3); centre: (3,); modes: (K, P, 3) mm per unit
-    α -> (B, P, 3) mm."""
-    rel = (points - centre)[None].expand(out.omega.shape[0], -1, -1)
-    rot = torch.cross(out.omega[:, None, :].expand_as(rel), rel, dim=2)
-    return rot + out.tau[:, None, :] + torch.einsum("bk,kpd->bpd", out.alpha, modes)
+def physical(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(6 + K,) raw outputs -> (ω (3,) rad, τ (3,) mm, α (K,) mm)."""
+    raw = np.asarray(raw, dtype=np.float64)
+    return raw[:3] * ROTATION_SCALE, raw[3:6] * TRANSLATION_SCALE, raw[6:] * MODE_SCALE
 
 
 # ---------------------------------------------------------------- the preop's fixed parts
@@ -277,13 +248,13 @@ def modal_refine(x: np.ndarray, normals: np.ndarray, modes_vertices: np.ndarray,
 
 @dataclass(frozen=True, eq=False)
 class PatientNetwork:
-    """A trained patient network with the preop parts it was trained on. net: the module
-    (eval mode). modes_nodes: (K, n, 3) node modes of ``model``; modes_vertices: (K, V, 3) at
+    """A trained patient network with the preop parts it was trained on. weights: the
+    network's state dict as arrays (:func:`forward`). modes_nodes: (K, n, 3) node modes of ``model``; modes_vertices: (K, V, 3) at
     the preop vertices; centre: (3,) the rotation centre (the vertices' mean); preop: the
     inputs' fixed parts; model: the elastic model (:mod:`v2r.elastic`); key: the cache key;
     meta: JSON-ready training record (settings, steps, validation)."""
 
-    net: PatientNet
+    weights: dict
     modes_nodes: np.ndarray
     modes_vertices: np.ndarray
     centre: np.ndarray
@@ -297,10 +268,7 @@ class PatientNetwork:
     def predict(self, case_obs: np.ndarray, obs_tree, pose: Similarity) -> tuple[Similarity, np.ndarray]:
         """One forward pass at ``pose`` (metric). case_obs: (M, 3) world mm. Returns (the
         corrected pose, the modes' coefficients (K,) mm)."""
-        f = patient_features(self.preop, case_obs, obs_tree, pose)
-        with torch.no_grad():
-            o = split_outputs(self.net(torch.from_numpy(f)[None]))
-        omega, tau, alpha = (o.omega[0].double().numpy(), o.tau[0].double().numpy(), o.alpha[0].double().numpy())
+        omega, tau, alpha = physical(forward(self.weights, patient_features(self.preop, case_obs, obs_tree, pose)))
         return corrected_pose(pose, omega, tau, self.centre), alpha
 
     def refine(self, case_obs: np.ndarray, pose: Similarity, alpha: np.ndarray, iters: int) -> tuple[Similarity, np.ndarray]:

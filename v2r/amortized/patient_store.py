@@ -91,6 +91,8 @@ def patient_network(vertices, faces) -> Optional[PatientNetwork]:
     except _Missing:
         return None
     model = preop_items(pre[0], pre[1], ElasticICPSettings(elastic_vertices=s.elastic_vertices), s.seed)[0]
+    if model.n_nodes != net.modes_nodes.shape[1]:  # an elastic model built otherwise since: not this network's
+        return None
     return dataclasses.replace(net, model=model, key=index["key"])
 
 

@@ -31,9 +31,9 @@ import numpy as np
 import torch
 
 from ..geometry.transform import Similarity, rotation_from_axis_angle
-from .patient import (ModalPrior, PatientNet, PatientNetSettings, PatientNetwork, Preop, corrected_pose,
-                      elastic_modes, farthest_samples, modal_prior, patient_features, predicted_offsets,
-                      split_outputs)
+from .patient import (ModalPrior, PatientNetSettings, PatientNetwork, Preop, corrected_pose, elastic_modes,
+                      farthest_samples, modal_prior, patient_features)
+from .patient_net import PatientNet, predicted_offsets, split_outputs
 
 # Measured on this project's 2-core machine (benchmarks/results/patient-network.md): a
 # simulated case at 480 x 270 ~0.35 s (smooth) / ~1.2 s (FEM) of one core when idle, about
@@ -430,13 +430,14 @@ def _train(vertices, faces, s, folder, deadline_s, progress, setup, train, val, 
     meta = {"settings": dataclasses.asdict(s), "steps_done": rec.steps_done, "stopped_by_clock": rec.stopped_by_clock,
             "best_val_mm": rec.best_val_mm, "best_step": rec.best_step, "seed_val_mm": rec.curve[0][3],
             "simulate_s": rec.simulate_s, "train_s": rec.train_s, "resumed_from": rec.resumed_from}
-    return PatientNetwork(net, setup.modes_nodes, setup.modes_vertices, setup.centre, setup.preop, setup.model,
+    weights = {k: v.detach().numpy().copy() for k, v in net.state_dict().items()}
+    return PatientNetwork(weights, setup.modes_nodes, setup.modes_vertices, setup.centre, setup.preop, setup.model,
                           "", meta, setup.normals, setup.prior), rec
 
 
 def network_arrays(p: PatientNetwork) -> dict[str, np.ndarray]:
     """A patient network as arrays (the patient cache's entry): weights, modes, samples, meta."""
-    arrays = {f"w/{k}": v.detach().cpu().numpy() for k, v in p.net.state_dict().items()}
+    arrays = {f"w/{k}": v for k, v in p.weights.items()}
     arrays.update(modes_nodes=p.modes_nodes, modes_vertices=p.modes_vertices, centre=p.centre,
                   samples=p.preop.samples, vertices=p.preop.vertices, normals=p.normals,
                   prior_mean=p.prior.mean, prior_precision=p.prior.precision,
@@ -447,10 +448,7 @@ def network_arrays(p: PatientNetwork) -> dict[str, np.ndarray]:
 def network_from_arrays(d: dict[str, np.ndarray], model=None) -> PatientNetwork:
     """The inverse of :func:`network_arrays` (``model``: the elastic model, for ``displacement_at``)."""
     meta = json.loads(str(d["meta"]))
-    ns = PatientNetSettings(**meta["settings"]["net"])
-    net = PatientNet(ns)
-    net.load_state_dict({k[2:]: torch.from_numpy(np.array(v)) for k, v in d.items() if k.startswith("w/")})
-    net.eval()
-    return PatientNetwork(net, np.array(d["modes_nodes"]), np.array(d["modes_vertices"]), np.array(d["centre"]),
+    weights = {k[2:]: np.array(v) for k, v in d.items() if k.startswith("w/")}
+    return PatientNetwork(weights, np.array(d["modes_nodes"]), np.array(d["modes_vertices"]), np.array(d["centre"]),
                           Preop.of(np.array(d["vertices"]), np.array(d["samples"])), model, "", meta,
                           np.array(d["normals"]), ModalPrior(np.array(d["prior_mean"]), np.array(d["prior_precision"])))

@@ -10,7 +10,7 @@ start, then elastic ICP variants on that cache (about 1 s each instead of a whol
 
 stage: per case and start ("truth": exactly gt/transform.json; "seed": the default pipeline's
 rigid seed), the start the default's candidate ranking chooses and the TTO from it (the
-default's [tto] with ``--tto key=value,...`` changed), pickled. eval: a variant is
+default's TTO settings (v2r.tto.TTOSettings) with ``--tto key=value,...`` changed), pickled. eval: a variant is
 ``NAME:key=value,...`` of ``[elastic_icp]`` settings over the default's, plus ``from=tto|start|seed``
 (the pose elastic ICP starts from; default tto), ``anchor=start|tto`` (the prior's centre;
 default start) and ``depth=fit|ones|relative|half|oracle`` (:func:`depth_variant`; default
@@ -314,7 +314,7 @@ def main(argv=None) -> None:
     a = sub.add_parser("stage")
     a.add_argument("cases")
     a.add_argument("--out", required=True)
-    a.add_argument("--tto", default="", help="changes to the default's [tto], key=value,...")
+    a.add_argument("--tto", default="", help="changes to the default's TTO settings (v2r.tto.TTOSettings fields), key=value,...")
     a.add_argument("--limit", type=int, default=20)
     b = sub.add_parser("eval")
     b.add_argument("cache")

@@ -37,7 +37,7 @@ def main(argv=None) -> None:
     ap.add_argument("cases")
     ap.add_argument("names", nargs="+")
     ap.add_argument("--deg", default="10,20,30", help="turns of each candidate, degrees")
-    ap.add_argument("--tto", default="", help="changes to the default's [tto], key=value,...")
+    ap.add_argument("--tto", default="", help="changes to the default's TTO settings (v2r.tto.TTOSettings fields), key=value,...")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     s = load_pipeline("tto")

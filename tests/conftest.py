@@ -30,10 +30,11 @@ def cli_one_line_error(args) -> str:
 # The tests' one tiny pipeline: the default's stages (start, the rigid warm-up, elastic ICP; its
 # `iters = 0` kept, so no SIREN phase), shrunk so that a fit takes a second or two: few samples,
 # a coarse working resolution, a short warm-up.
-TINY_TTO = dict(max_points=800, obs_points=300, resolution=64, warmup_iters=5, patience=1000)
+TINY_TTO = dict(max_points=800, obs_points=300, resolution=64, warmup_iters=5)
 # The TTO's joint SIREN phase on top, for the tests of that phase alone (the default never runs it;
 # `research/tto-joint` and the fit's own tests do), at the finer sampling its assertions were set on.
-SIREN_PHASE = dict(max_points=1500, obs_points=800, resolution=96, warmup_iters=10, iters=40, elastic_vertices=600)
+SIREN_PHASE = dict(max_points=1500, obs_points=800, resolution=96, warmup_iters=10, iters=40, elastic_vertices=600,
+                   patience=1000)
 
 
 def small_tto(settings, **kw):
@@ -44,10 +45,19 @@ def small_tto(settings, **kw):
 
 
 def tiny_pipeline(folder: Path, **tto_keys) -> Path:
-    """``folder/tiny.toml``: the default pipeline (``base = "tto"``) with TINY_TTO, then ``tto_keys``."""
+    """``folder/tiny.toml``: the default pipeline (``base = "tto"``) with TINY_TTO, then
+    ``tto_keys``, each key in its stage's section (v2r.tto.settings.STAGES; ``iters`` makes a
+    ``[siren]``)."""
+    from v2r.tto.settings import STAGES
+
     keys = TINY_TTO | tto_keys
+    text = 'name = "tiny"\nbase = "tto"\n'
+    for stage, names in STAGES.items():
+        mine = {k: v for k, v in keys.items() if k in names}
+        if mine:
+            text += f"\n[{stage}]\n" + "".join(f"{k} = {v!r}\n" for k, v in mine.items())
     path = Path(folder) / "tiny.toml"
-    path.write_text('name = "tiny"\nbase = "tto"\n\n[tto]\n' + "".join(f"{k} = {v!r}\n" for k, v in keys.items()))
+    path.write_text(text)
     return path
 
 

@@ -81,15 +81,15 @@ def test_toy_mode_is_not_there_unless_recorded(tmp_path):
 
 def test_a_section_the_mode_does_not_read_is_refused(small_case_dir, tmp_path):
     toml = tmp_path / "inert.toml"
-    toml.write_text('mode = "rigid"\n[tto]\nwarmup_iters = 3\n')
+    toml.write_text('mode = "rigid"\n[pose_warmup]\nwarmup_iters = 3\n')
     line = cli_one_line_error(["register", str(small_case_dir), "--pipeline", str(toml), "--out", str(tmp_path / "o")])
-    assert "section [tto] is not read by mode 'rigid'" in line and str(toml) in line
+    assert "section [pose_warmup] is not read by mode 'rigid'" in line and str(toml) in line
 
 
 def test_every_shipped_pipeline_loads_and_round_trips():
     for name in shipped_pipelines() + research_pipelines():
         s = load_pipeline(name)
-        assert set(modes.get(s.mode).sections) <= set(pipeline.SECTIONS)
+        assert set(modes.get(s.mode).sections) <= set(pipeline.ALL_SECTIONS)
         assert pipeline.settings_from_dict(pipeline.settings_to_dict(s)) == s, name
 
 

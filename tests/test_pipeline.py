@@ -115,3 +115,61 @@ def test_cli_unknown_pipeline_and_key_exit_2(small_case_dir, tmp_path):
     line = cli_one_line_error(["register", str(small_case_dir), "--scale", "loose", "--out", str(tmp_path / "o")])
     assert "bounded" in line
     assert not (tmp_path / "o").exists()
+
+
+# ---------------------------------------------------------------- stage sections (issue 32)
+
+@pytest.mark.parametrize("text, says", [
+    ('[tto]\nwarmup_iters = 3\n', "unknown key 'tto' ([tto] is now one section per stage: [start], [pose_warmup]"),
+    ('[pose_warmup]\nlr_field = 1e-4\n', "unknown key 'lr_field' in [pose_warmup]; it belongs in [siren]"),
+    ('[start]\nwarmup_iters = 3\n', "unknown key 'warmup_iters' in [start]; it belongs in [pose_warmup]"),
+    ('[pose_warmup.weights]\nsmooth = 0.1\n', "unknown key 'smooth' in [pose_warmup.weights]; it belongs in [siren.weights]"),
+    ('[siren]\nlr_field = 1e-4\n', "[siren] iters = 0: the SIREN phase would not run"),
+    ('[elastic_icp]\niters = 0\nobs_points = 100\n', "[elastic_icp] iters = 0 turns elastic ICP off"),
+])
+def test_a_key_of_a_stage_that_does_not_run_or_of_another_stage_is_one_line(tmp_path, text, says):
+    p = tmp_path / "p.toml"
+    p.write_text('base = "tto"\n' + text)
+    with pytest.raises(InputError) as e:
+        load_pipeline(p)
+    assert says in str(e.value) and str(e.value).startswith(f"{p}: ") and "\n" not in str(e.value), str(e.value)
+
+
+def test_the_amortized_pose_ranking_is_a_warm_up_and_takes_only_its_keys(tmp_path):
+    p = tmp_path / "p.toml"
+    p.write_text('base = "amortized"\n[pose_ranking]\niters = 5\n')
+    with pytest.raises(InputError, match=r"unknown key 'iters' in \[pose_ranking\] \(a rigid warm-up"):
+        load_pipeline(p)
+    s = load_pipeline("amortized").pose_ranking
+    assert s.iters == 0 and (s.weights.deform, s.weights.smooth, s.weights.topo) == (0.0, 0.0, 0.0)
+
+
+def test_the_siren_phase_runs_exactly_when_a_pipeline_has_its_section(tmp_path):
+    assert load_pipeline("tto").tto.iters == 0 and "siren" not in settings_to_dict(load_pipeline("tto"))
+    joint = load_pipeline("research/tto-joint")
+    assert joint.tto.iters == 110 and settings_to_dict(joint)["siren"]["iters"] == 110
+    p = tmp_path / "p.toml"
+    p.write_text('base = "tto"\n[siren]\niters = 7\n[siren.weights]\nsmooth = 0.2\n')
+    s = load_pipeline(p).tto
+    assert s.iters == 7 and s.weights.smooth == 0.2
+    # without it, no deformation prior weighs an initial displacement in the warm-up
+    w = load_pipeline("tto").tto.weights
+    assert (w.deform, w.smooth, w.topo) == (0.0, 0.0, 0.0)
+
+
+def test_no_shipped_pipeline_has_an_inert_key():
+    """Every section a shipped pipeline file gives is read by its mode and belongs to a stage
+    that runs: the loader refuses the others, so each loads; result.json's settings name only
+    the stages that run."""
+    from v2r import modes
+    from v2r.io.settings_check import read_toml
+    from v2r.pipeline import _shipped_files
+
+    for name, path in _shipped_files().items():
+        s = load_pipeline(name)
+        data = read_toml(path, "pipeline")
+        read = modes.get(s.mode).sections
+        assert all(k in read for k in data if isinstance(data[k], dict)), name
+        assert "siren" not in data or s.tto.iters > 0, name
+        assert "elastic_icp" not in data or s.elastic_icp.iters > 0, name
+        assert set(settings_to_dict(s)) - {"name", "mode", "description"} <= set(read), name

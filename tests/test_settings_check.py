@@ -68,9 +68,10 @@ def test_intervals():
     ("rigid", "outlier_neighbours", 0, "[1, 1000]"),
     ("rigid", "silhouette_px", 0, "[16, 4096]"),
     ("rigid", "max_samples", -5, "[1, inf)"),
-    ("tto", "iters", -3, "[0, inf)"),
-    ("tto", "lr_field", math.nan, "nan is outside"),
-    ("tto", "max_points", 0, "[16, inf)"),
+    ("siren", "iters", -3, "[0, inf)"),
+    ("siren", "lr_field", math.nan, "nan is outside"),
+    ("pose_warmup", "max_points", 0, "[16, inf)"),
+    ("start", "candidates", 0, "[1, 16]"),
     ("elastic_icp", "data_stiffness", 0.0, "(0, inf)"),
     ("elastic_icp", "iters", -1, "[0, 1000]"),
 ])
@@ -79,7 +80,7 @@ def test_pipeline_values_out_of_range_name_the_key(tmp_path, section, key, value
 
     p = tmp_path / "bad.toml"
     text = "nan" if isinstance(value, float) and math.isnan(value) else repr(value)
-    p.write_text(f'mode = "tto"\n[{section}]\n{key} = {text}\n')  # a mode that reads all three
+    p.write_text(f'mode = "tto"\n[{section}]\n{key} = {text}\n')  # a mode that reads every one of them
     with pytest.raises(InputError) as e:
         load_pipeline(p)
     assert str(e.value).startswith(f"{p}: [{section}] {key}: ") and where in str(e.value), str(e.value)
@@ -94,8 +95,8 @@ def test_nested_tables_and_training_configs_are_range_checked(tmp_path):
     from v2r.pipeline import load_pipeline
 
     p = tmp_path / "w.toml"
-    p.write_text('mode = "tto"\n[tto.weights]\nsil = -1\n')
-    with pytest.raises(InputError, match=r"\[tto.weights\] sil: -1.0 is outside \[0, inf\)"):
+    p.write_text('mode = "tto"\n[pose_warmup.weights]\nsil = -1\n')
+    with pytest.raises(InputError, match=r"\[pose_warmup.weights\] sil: -1.0 is outside \[0, inf\)"):
         load_pipeline(p)
     t = tmp_path / "t.toml"
     t.write_text("[network.field]\nhidden = 0\n")

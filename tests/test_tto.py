@@ -94,8 +94,8 @@ def _differences(a, b, prefix=""):
 
 def test_ablation_pipelines_change_exactly_their_switch():
     paper = settings_to_dict(load_pipeline("vis2reg-paper"))
-    expect = {"no-vis": {"tto.weights.vis": 0.0}, "no-gate": {"tto.gate": False},
-              "sym-3d": {"tto.symmetric_l3d": True}, "weak-init": {"rigid.method": "weak"}}
+    expect = {"no-vis": {"pose_warmup.weights.vis": 0.0}, "no-gate": {"pose_warmup.gate": False},
+              "sym-3d": {"pose_warmup.symmetric_l3d": True}, "weak-init": {"rigid.method": "weak"}}
     for name, switch in expect.items():
         diff = _differences(paper, settings_to_dict(load_pipeline(name)))
         diff = {k: v for k, v in diff.items() if k not in ("name", "description")}

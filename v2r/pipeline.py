@@ -36,6 +36,8 @@ from .evaluation.peers import CPDSettings
 from .runtime.resources import shipped_dir
 from .io.settings_check import read_toml, section_from_dict
 from .tto import TTOSettings
+from .tto.settings import (STAGES as TTO_STAGES, STAGE_WEIGHTS, WARMUP_ONLY, tto_from_sections, tto_to_sections,
+                           without_priors)
 from .tto.start import choose_start  # noqa: F401  (the TTO start; also v2r.pipeline.choose_start)
 
 if TYPE_CHECKING:
@@ -56,19 +58,22 @@ class PipelineSettings:
     mode: str = "rigid"
     description: str = ""
     rigid: RigidSettings = field(default_factory=RigidSettings)
-    tto: TTOSettings = field(default_factory=TTOSettings)
+    # the per-case fit: the TOML's [start], [pose_warmup] and [siren] (v2r.tto.settings.STAGES)
+    tto: TTOSettings = WARMUP_ONLY
     cpd: CPDSettings = field(default_factory=CPDSettings)
     amortized: AmortizedSettings = field(default_factory=AmortizedSettings)
     elastic_icp: ElasticICPSettings = field(default_factory=ElasticICPSettings)
-    # the rigid warm-up that ranks the amortized seed against the FPFH one (amortized mode)
-    pose_ranking: TTOSettings = field(default_factory=TTOSettings)
+    # the rigid warm-up that ranks the amortized seed against the FPFH one (amortized mode):
+    # [pose_warmup]'s keys
+    pose_ranking: TTOSettings = WARMUP_ONLY
 
 
-# TOML section -> settings dataclass. Keys outside these are errors, and so is a section the
-# pipeline's mode does not read (Mode.sections).
-SECTIONS: dict[str, type] = {"rigid": RigidSettings, "tto": TTOSettings, "cpd": CPDSettings,
-                             "amortized": AmortizedSettings, "elastic_icp": ElasticICPSettings,
-                             "pose_ranking": TTOSettings}
+# TOML section -> settings dataclass (a PipelineSettings field of that name), and the TTO's
+# stage sections, which together make PipelineSettings.tto. Keys outside these are errors, and
+# so is a section the pipeline's mode does not read (Mode.sections).
+SECTIONS: dict[str, type] = {"rigid": RigidSettings, "cpd": CPDSettings, "amortized": AmortizedSettings,
+                             "elastic_icp": ElasticICPSettings, "pose_ranking": TTOSettings}
+ALL_SECTIONS = (*SECTIONS, *TTO_STAGES)
 TOP_LEVEL = ("name", "mode", "description", "base")
 
 
@@ -329,13 +334,13 @@ def _load_network(settings: PipelineSettings) -> None:
 _TTO_MODULES = ("v2r.tto.fit", "v2r.tto.start", "v2r.nonrigid.elastic_icp")
 for _mode in (
         Mode("rigid", _fit_rigid, ("rigid",), prepare=(_prepare_rigid,), deforms=False, compared="asked"),
-        Mode("tto", _fit_tto, ("rigid", "tto", "elastic_icp"), prepare=(_prepare_rigid, _prepare_tto),
+        Mode("tto", _fit_tto, ("rigid", "start", "pose_warmup", "siren", "elastic_icp"), prepare=(_prepare_rigid, _prepare_tto),
              modules=_TTO_MODULES, summary="tto", summary_line=_tto_line, compared="default"),
         Mode("cpd", _fit_cpd, ("rigid", "cpd"), prepare=(_prepare_rigid,)),
         Mode("amortized", _fit_amortized, ("rigid", "amortized", "pose_ranking"), seed=_amortized_seed("pose_ranking"),
              load=_load_network, prepare=(_prepare_rigid,), compared="default"),
-        # its own [tto] ranks the seeds too: the warm-up it runs after them
-        Mode("amortized+tto", _fit_amortized_tto, ("rigid", "amortized", "tto", "elastic_icp"),
+        # its own [pose_warmup] ranks the seeds too: the warm-up it runs after them
+        Mode("amortized+tto", _fit_amortized_tto, ("rigid", "amortized", "start", "pose_warmup", "siren", "elastic_icp"),
              seed=_amortized_seed("tto"), load=_load_network, prepare=(_prepare_rigid, _prepare_tto),
              modules=_TTO_MODULES, summary="tto", summary_line=_tto_line, compared="default")):
     modes.add(_mode)
@@ -566,10 +571,12 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
     ``base = "NAME"`` starts from another shipped pipeline (or a .toml path, relative to this
     file's folder) and changes only the keys given, so an ablation states just what it ablates.
     """
-    unknown = [k for k in data if k not in TOP_LEVEL and k not in SECTIONS]
+    unknown = [k for k in data if k not in TOP_LEVEL and k not in ALL_SECTIONS]
     if unknown:
-        raise InputError(path, f"unknown key {unknown[0]!r}; valid keys: {', '.join(TOP_LEVEL)}, "
-                               f"and sections [{'], ['.join(SECTIONS)}]")
+        was = (" ([tto] is now one section per stage: [start], [pose_warmup] and, for the joint phase, "
+               "[siren]; docs/tto.md)") if unknown[0] == "tto" else ""
+        raise InputError(path, f"unknown key {unknown[0]!r}{was}; valid keys: {', '.join(TOP_LEVEL)}, "
+                               f"and sections [{'], ['.join(ALL_SECTIONS)}]")
     top = {}
     for k in TOP_LEVEL:
         if k in data:
@@ -587,7 +594,7 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
     mode = top.get("mode", base.mode if base is not None else "rigid")
     if modes.find(mode) is None:
         raise InputError(path, f"unknown mode {mode!r}; valid modes: {', '.join(modes.names())}")
-    ignored = [k for k in data if k in SECTIONS and k not in modes.get(mode).sections]
+    ignored = [k for k in data if k in ALL_SECTIONS and k not in modes.get(mode).sections]
     if ignored:  # it would be silently inert
         raise InputError(path, f"section [{ignored[0]}] is not read by mode {mode!r} (it reads "
                                f"[{'], ['.join(modes.get(mode).sections)}])")
@@ -596,7 +603,17 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
         table = data.get(name, {})
         if not isinstance(table, dict):
             raise InputError(path, f"'{name}' must be a table [{name}]")
-        sections[name] = section_from_dict(cls, table, path, name, getattr(base, name, None))
+        start = getattr(base, name, None)
+        if name == "pose_ranking":  # a rigid warm-up: [pose_warmup]'s keys, never a joint phase
+            _warmup_keys_only(table, path, name)
+            start = WARMUP_ONLY if start is None else start
+        sections[name] = section_from_dict(cls, table, path, name, start)
+        if name == "pose_ranking":
+            sections[name] = without_priors(sections[name])
+    sections["tto"] = tto_from_sections({k: data[k] for k in TTO_STAGES if k in data}, path,
+                                        getattr(base, "tto", None))
+    if sections["elastic_icp"].iters == 0 and set(data.get("elastic_icp", {})) - {"iters"}:
+        raise InputError(path, "[elastic_icp] iters = 0 turns elastic ICP off: its other keys would have no effect")
     if base is not None:
         top = {"description": base.description, **top}
     top["mode"] = mode
@@ -639,11 +656,31 @@ def pipeline_for_mode(mode: str) -> str:
     raise InputError(None, f"no shipped pipeline has mode {mode!r} (pass --pipeline PATH.toml)")
 
 
+def _warmup_keys_only(table: dict, path, section: str) -> None:
+    """A section that is a rigid warm-up (``[pose_ranking]``) holds [pose_warmup]'s keys only."""
+    for key, value in table.items():
+        if key not in TTO_STAGES["pose_warmup"]:
+            raise InputError(path, f"unknown key {key!r} in [{section}] (a rigid warm-up: it takes [pose_warmup]'s "
+                                   f"keys); valid keys: {', '.join(TTO_STAGES['pose_warmup'])}")
+        if key == "weights" and isinstance(value, dict):
+            wrong = [w for w in value if w not in STAGE_WEIGHTS["pose_warmup"]]
+            if wrong:
+                raise InputError(path, f"unknown key {wrong[0]!r} in [{section}.weights]; valid keys: "
+                                       f"{', '.join(STAGE_WEIGHTS['pose_warmup'])}")
+
+
 def settings_to_dict(settings: PipelineSettings) -> dict:
-    """JSON-ready settings (tuples as lists) of the sections the mode reads, the inverse of
-    :func:`settings_from_dict`."""
+    """JSON-ready settings (tuples as lists) of the sections the mode reads, as the pipeline
+    TOML names them (the TTO's stages apart, ``[siren]`` only when it runs; ``pose_ranking``
+    with its warm-up's keys), the inverse of :func:`settings_from_dict`."""
     read = modes.get(settings.mode).sections
-    d = {k: v for k, v in dataclasses.asdict(settings).items() if k not in SECTIONS or k in read}
+    d = {k: v for k, v in dataclasses.asdict(settings).items() if k not in SECTIONS and k != "tto" or k in read}
+    d.pop("tto", None)
+    if "pose_ranking" in d:
+        d["pose_ranking"] = tto_to_sections(settings.pose_ranking, ("pose_warmup",))["pose_warmup"]
+    d |= tto_to_sections(settings.tto, tuple(k for k in TTO_STAGES if k in read))
+    if "elastic_icp" in d and settings.elastic_icp.iters == 0:
+        d["elastic_icp"] = {"iters": 0}  # the stage does not run: none of its other keys acts
     return _lists(d)
 
 

@@ -233,7 +233,7 @@ def register(
         from ..geometry.transform import read_transform
 
         start = read_transform(init)
-    if dev is not None and dev.type != "cpu" and "tto" in modes.get(settings.mode).sections:
+    if dev is not None and dev.type != "cpu" and "pose_warmup" in modes.get(settings.mode).sections:
         typer.echo(f"warning: --device {device}: the TTO still runs on the CPU (only the network moves)", err=True)
     from ..io.cache import open_store
     from ..runner import RunContext, out_dirs, register_batch, register_one

@@ -1,5 +1,13 @@
-"""Settings of the per-case fit (pipeline section ``[tto]``), free of torch so that a
-pipeline loads without it. Lengths in mm, angles in degrees unless a name says rad."""
+"""Settings of the per-case fit, free of torch so that a pipeline loads without it. Lengths in
+mm, angles in degrees unless a name says rad.
+
+:class:`TTOSettings` is what the fit reads, one object. A pipeline TOML gives it as one section
+per stage that runs (:data:`STAGES`): ``[start]`` (which of the seed's candidate poses start
+the fit), ``[pose_warmup]`` (the rigid warm-up on silhouettes and clouds: the data terms, the
+views, the pose and depth) and ``[siren]`` (the joint phase that fits the SIREN field, or the
+elastic model's nodes; left out, it does not run). Each key belongs to one stage, so that a
+pipeline states only what runs (:func:`tto_from_sections`).
+"""
 
 from __future__ import annotations
 
@@ -18,7 +26,8 @@ POSE_PRIOR_FROM = ("start", "warmup")
 
 @dataclass(frozen=True)
 class TTOSettings:
-    """The per-case optimisation (pipeline section ``[tto]``).
+    """The per-case optimisation (pipeline sections ``[start]``, ``[pose_warmup]``, ``[siren]``;
+    :data:`STAGES` says which field is whose).
 
     Deformation. deformation: "siren" (the paper's field Δ(x) = SIREN(PE(x))) or "nodes"
     (free displacements of the elastic model's nodes). elastic_weight: λ of the elastic
@@ -164,3 +173,90 @@ class TTOSettings:
     def calibrates_depth(self) -> bool:
         """Whether the views' depth gets a correction."""
         return self.depth_scale != "none" or self.depth_tilt
+
+
+# Each TTOSettings field's stage: its pipeline section. weights: the data terms' λ are the
+# warm-up's (the joint phase uses them too), the priors' the joint phase's.
+STAGES: dict[str, tuple[str, ...]] = {
+    "start": ("candidates", "candidate_deg", "candidate_margin", "rescue", "rescue_turns_deg"),
+    "pose_warmup": ("pose_prior_weight", "pose_prior_deg", "pose_prior_mm", "pose_prior_from", "data_term",
+                    "robust_mm", "depth_scale", "depth_tilt", "depth_scale_bound", "depth_tilt_bound",
+                    "depth_prior_weight", "depth_prior_sigma", "outlier_removal", "silhouette", "closing_fraction",
+                    "silhouette_dilation", "max_points", "resolution", "points_per_pixel", "splat_scale", "obs_points",
+                    "gate", "symmetric_l3d", "warmup_iters", "lr_rotation", "lr_translation", "lr_scale", "lr_depth",
+                    "max_scale_change", "weights"),
+    "siren": ("iters", "deformation", "elastic_weight", "elastic_vertices", "young_kpa", "poisson", "anchor_rigid",
+              "pose_from", "lr_field", "lr_nodes", "weight_decay", "grad_clip", "patience", "min_improvement",
+              "max_displacement_mm", "knn", "field", "weights"),
+}
+STAGE_WEIGHTS = {"pose_warmup": ("l3d", "vis", "sil"), "siren": ("deform", "smooth", "topo")}
+# the fit with its SIREN phase off: what a pipeline without [siren] runs
+
+
+def tto_from_sections(tables: dict[str, dict], path, start: TTOSettings | None = None,
+                      stages: tuple[str, ...] = tuple(STAGES)) -> TTOSettings:
+    """The fit's settings from a pipeline's stage sections (``tables``: section -> TOML table;
+    those of ``stages`` only), over ``start`` (a base pipeline's; None: :data:`WARMUP_ONLY`).
+    A key in another stage's section, or a ``[siren]`` that leaves ``iters`` at 0 (a phase that
+    would not run), is an InputError of one line."""
+    from ..errors import InputError
+    from ..io.settings_check import section_from_dict
+
+    s = WARMUP_ONLY if start is None else start
+    for stage in stages:
+        table = tables.get(stage)
+        if table is None:
+            continue
+        if not isinstance(table, dict):
+            raise InputError(path, f"'{stage}' must be a table [{stage}]")
+        for key, value in table.items():
+            if key not in STAGES[stage]:
+                owner = next((o for o, keys in STAGES.items() if key in keys and o != stage), None)
+                where = f"; it belongs in [{owner}]" if owner and owner in stages else ""
+                raise InputError(path, f"unknown key {key!r} in [{stage}]{where}; valid keys: "
+                                       f"{', '.join(STAGES[stage])}")
+            if key == "weights" and isinstance(value, dict):
+                wrong = [w for w in value if w not in STAGE_WEIGHTS[stage]]
+                if wrong:
+                    owner = next((o for o, ws in STAGE_WEIGHTS.items() if wrong[0] in ws), None)
+                    where = f"; it belongs in [{owner}.weights]" if owner and owner in stages else ""
+                    raise InputError(path, f"unknown key {wrong[0]!r} in [{stage}.weights]{where}; valid keys: "
+                                           f"{', '.join(STAGE_WEIGHTS[stage])}")
+        s = section_from_dict(TTOSettings, table, path, stage, s)
+    if "siren" in tables and "siren" in stages and s.iters == 0:
+        raise InputError(path, "[siren] iters = 0: the SIREN phase would not run; give iters >= 1, or leave out [siren]")
+    return without_priors(s) if s.iters == 0 else s
+
+
+def without_priors(s: TTOSettings) -> TTOSettings:
+    """``s`` with the deformation priors' λ at 0 when no joint phase runs: the warm-up fits no
+    deformation (an initial one, the network's, is given), so nothing may weigh its shape."""
+    import dataclasses
+
+    if s.iters:
+        return s
+    return dataclasses.replace(s, weights=dataclasses.replace(s.weights, deform=0.0, smooth=0.0, topo=0.0))
+
+
+WARMUP_ONLY = without_priors(TTOSettings(iters=0))
+
+
+def tto_to_sections(s: TTOSettings, stages: tuple[str, ...] = tuple(STAGES)) -> dict[str, dict]:
+    """The inverse of :func:`tto_from_sections`, JSON-ready: the stage sections of ``stages``
+    that run (no ``[siren]`` when ``iters = 0``), each with all its keys."""
+    import dataclasses
+
+    out = {}
+    for stage in stages:
+        if stage == "siren" and s.iters == 0:
+            continue
+        d = {}
+        for key in STAGES[stage]:
+            value = getattr(s, key)
+            if key == "weights":
+                value = {w: getattr(value, w) for w in STAGE_WEIGHTS[stage]}
+            elif dataclasses.is_dataclass(value):
+                value = dataclasses.asdict(value)
+            d[key] = list(value) if isinstance(value, tuple) else value
+        out[stage] = d
+    return out

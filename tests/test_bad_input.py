@@ -301,6 +301,7 @@ def small_camera_cases(tmp_path_factory, liver_mesh):
     return root
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size", ["128x72", "64x36", "1x1"])
 def test_cameras_smaller_than_the_render_size_register(small_camera_cases, tmp_path, size):
     """The TTO's working resolution follows an image smaller than it (no "downsample_mask

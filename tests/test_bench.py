@@ -105,6 +105,7 @@ def _mixed_cases(small_case_dir, root, broken=True):
     return root
 
 
+@pytest.mark.slow
 def test_bench_without_gt_and_past_a_broken_case(small_case_dir, tmp_path):
     """Cases without gt/ get Dice, Chamfer, time and confidence (gt columns n/a, no KeyError
     in summarize); a broken case is a row with its one-line error, the cases after it run,
@@ -139,6 +140,7 @@ def test_bench_with_no_gt_anywhere_leaves_the_gt_columns_out(small_case_dir, tmp
     assert "| rigid | 1 |" in res.output
 
 
+@pytest.mark.slow
 def test_bench_holds_the_output_contract(small_case_dir, tmp_path):
     """bench refuses, before any work and in one line, to write into or over an input or a
     folder of someone else's files; its own earlier folder is replaced."""

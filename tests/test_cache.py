@@ -147,23 +147,30 @@ def _register_rigid(out, *args, env=None):
                           env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}, timeout=300)
 
 
+@pytest.mark.slow
 def test_an_unusable_cache_location_is_a_warning_and_the_run_goes_on(tmp_path):
     """The cache only saves time: a read-only HOME (no --cache), --cache under a file or on
-    /proc or /sys give one warning (stderr and result.json) and a complete result."""
+    /proc or /sys give one warning (stderr and result.json) and a complete result. The run
+    goes through ``v2r register`` once (the HOME case); the other locations give the same
+    warning from the one place the command asks (``open_store``)."""
+    from v2r.io.cache import open_store
+
     (tmp_path / "file").write_text("x")
-    env_home = {"HOME": "/proc/self", "V2R_CACHE": ""}  # a HOME nothing can be created in
-    for k, (args, env) in enumerate(((["--cache", tmp_path / "file" / "c"], None), (["--cache", "/proc/v2r"], None),
-                                     (["--cache", "/sys/v2r"], None), ([], env_home))):
-        out = tmp_path / f"out{k}"
-        r = _register_rigid(out, *args, env=env)
-        assert r.returncode == 0, r.stderr
-        lines = r.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("warning: patient cache ") \
-            and lines[0].endswith("this run goes on without the disk cache"), r.stderr
-        result = json.loads((out / "result.json").read_text())
-        assert lines[0].removeprefix("warning: ") in result["warnings"]
+    for where in (tmp_path / "file" / "c", Path("/proc/v2r"), Path("/sys/v2r")):
+        store, warning = open_store(where)
+        assert store is None and warning.startswith(f"patient cache {where}: ") \
+            and warning.endswith("this run goes on without the disk cache"), warning
+    out = tmp_path / "out"
+    r = _register_rigid(out, env={"HOME": "/proc/self", "V2R_CACHE": ""})  # a HOME nothing can be created in
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warning: patient cache /proc/self") \
+        and lines[0].endswith("this run goes on without the disk cache"), r.stderr
+    result = json.loads((out / "result.json").read_text())
+    assert lines[0].removeprefix("warning: ") in result["warnings"]
 
 
+@pytest.mark.slow
 def test_a_cache_entry_path_taken_by_a_folder_is_a_warning(tmp_path):
     store = tmp_path / "store"
     assert _register_rigid(tmp_path / "a", "--cache", store).returncode == 0

@@ -139,6 +139,7 @@ def test_the_shipped_ipynb_is_the_jupytext_source_executed():
     assert _figures(shipped) >= 3 and all(c.outputs for c in shipped.cells if c.cell_type == "code")
 
 
+@pytest.mark.slow
 def test_compare_one_case_into_its_default_folder(small_case_dir, tmp_path):
     """``v2r compare CASE`` writes the documented CASE/v2r-compare (its runs staged inside
     the case are not refused as "inside the input"), and replaces it the next time."""

@@ -261,6 +261,7 @@ def test_an_unknown_depth_model_is_refused(bad):
         ElasticICPSettings(**bad)
 
 
+@pytest.mark.slow
 def test_a_solved_depth_takes_up_a_tilted_and_scaled_view_that_the_held_one_bends_to(fem_case):
     """Exact clouds at the true pose with each view's depth tilted 3 % across the image and
     scaled 2 %: held at no correction, the nodes bend the seen surface to follow the bias; with
@@ -303,6 +304,7 @@ def test_each_views_robust_scale_follows_its_own_spread_within_its_bounds():
     assert abs(got[0] - 1.25) < 0.1 and got[1] == 3.0 and got[2] == 1.0 and abs(got[3] - 1.25) < 0.1, got
 
 
+@pytest.mark.slow
 def test_a_depth_held_by_a_stiff_prior_gives_the_held_depths_fit_with_a_moving_pose(fem_case):
     """The joint step of nodes, pose and depth (``_depth_step``) reduces to the pose-only step
     when the depth prior holds it: the same warped liver and pose within a few hundredths of a mm,

@@ -25,8 +25,9 @@ def _browser():
     return sync_playwright, exe
 
 
-def _open(page_url: str, screenshot: Path):
-    """Load a page offline; returns (console errors, requests leaving the machine, facts)."""
+def _open(page_url: str, screenshot: Path, then=None):
+    """Load a page offline; returns (console errors, requests leaving the machine, facts, what
+    ``then(page)`` returned, in the same browser session)."""
     sync_playwright, exe = _browser()
     errors, remote = [], []
     with sync_playwright() as p:
@@ -60,17 +61,30 @@ def _open(page_url: str, screenshot: Path):
             page.screenshot(path=str(screenshot))
             page.locator("div#v2r-scene.plotly-graph-div").screenshot(path=str(screenshot.with_name(
                 screenshot.stem + "-scene.png")))
+            more = then(page) if then is not None else None
         finally:
             browser.close()
-    return errors, remote, facts
+    return errors, remote, facts, more
 
 
-@pytest.mark.slow  # headless Chromium: ~18 s on 2 cores
-def test_report_html_loads_offline_and_draws_webgl(tto_result_dir):
+def _colourings(page) -> dict:
+    """The scene's colourings switched in turn: what each shows, and a screenshot of one."""
+    out = {"first": show_colouring(page, "|Δ|"), "uncertainty": show_colouring(page, "uncertainty")}
+    shot = artifact_dir() / "report-uncertainty.png"
+    page.locator("div#v2r-scene.plotly-graph-div").screenshot(path=str(shot))
+    out["distance"] = show_colouring(page, "distance to data")
+    out["shot"] = shot
+    return out
+
+
+@pytest.mark.slow  # headless Chromium: ~18 s on 2 cores; one session for both checks
+def test_report_html_loads_offline_draws_webgl_and_colours_by_distance_and_uncertainty(tto_result_dir):
     import cv2
 
+    text = (tto_result_dir / "report.html").read_text()
+    assert 'id="distance-to-data"' in text and "within 5 mm" in text
     shot = artifact_dir() / "report.png"
-    errors, remote, facts = _open((tto_result_dir / "report.html").resolve().as_uri(), shot)
+    errors, remote, facts, colours = _open((tto_result_dir / "report.html").resolve().as_uri(), shot, _colourings)
     assert errors == [] and remote == []
     assert facts["webgl"] and facts["width"] > 300 and facts["height"] > 300 and facts["tre"]
     assert facts["metrics"] > 10 and "TRE mean" in facts["metricsText"] and "Dice" in facts["metricsText"]
@@ -81,6 +95,13 @@ def test_report_html_loads_offline_and_draws_webgl(tto_result_dir):
     assert facts["loss"] == len(loss_series(curve).series) >= 2  # the loss terms, one line each
     # The scene is drawn: the liver's many shades, not a blank canvas.
     scene = cv2.imread(str(shot.with_name("report-scene.png")))
+    assert scene is not None and len(np.unique(scene.reshape(-1, 3) // 8, axis=0)) > 200
+    # the colourings: |Δ|, then the uncertainty and the distance to data, each with its mm colour bar
+    first, shown, distance = colours["first"], colours["uncertainty"], colours["distance"]
+    assert first["visible"] == ["registered liver (warped.ply), |Δ|"] and first["bars"] == ["|Δ| (mm)"]
+    assert shown["visible"] == ["registered liver (warped.ply), uncertainty"] and shown["bars"] == ["uncertainty (mm)"]
+    assert distance["bars"] == ["distance to data (mm)"]
+    scene = cv2.imread(str(colours["shot"]))
     assert scene is not None and len(np.unique(scene.reshape(-1, 3) // 8, axis=0)) > 200
 
 
@@ -162,34 +183,3 @@ def show_colouring(page, label: str) -> dict:
                                .map(t => t.name),
                 bars: Array.from(g.querySelectorAll('.colorbar .cbtitle')).map(e => e.textContent)};
     }""")
-
-
-def test_report_colours_the_liver_by_distance_to_data_and_uncertainty(tto_result_dir):
-    import cv2
-
-    text = (tto_result_dir / "report.html").read_text()
-    assert 'id="distance-to-data"' in text and "within 5 mm" in text
-    sync_playwright, exe = _browser()
-    errors = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=exe, args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                                                               "--no-sandbox"])
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
-            page.goto((tto_result_dir / "report.html").resolve().as_uri(), wait_until="load", timeout=120_000)
-            page.wait_for_selector("#v2r-scene canvas", timeout=120_000)
-            first = show_colouring(page, "|Δ|")
-            shown = show_colouring(page, "uncertainty")
-            shot = artifact_dir() / "report-uncertainty.png"
-            page.locator("div#v2r-scene.plotly-graph-div").screenshot(path=str(shot))
-            distance = show_colouring(page, "distance to data")
-        finally:
-            browser.close()
-    assert errors == []
-    assert first["visible"] == ["registered liver (warped.ply), |Δ|"] and first["bars"] == ["|Δ| (mm)"]
-    assert shown["visible"] == ["registered liver (warped.ply), uncertainty"] and shown["bars"] == ["uncertainty (mm)"]
-    assert distance["bars"] == ["distance to data (mm)"]
-    scene = cv2.imread(str(shot))
-    assert scene is not None and len(np.unique(scene.reshape(-1, 3) // 8, axis=0)) > 200

@@ -43,6 +43,7 @@ def toy(tmp_path, monkeypatch):
     modes.remove("toy")
 
 
+@pytest.mark.slow
 def test_toy_mode_through_register_bench_and_compare(toy, small_case_dir, tmp_path):
     runner = CliRunner()
     out = tmp_path / "reg"

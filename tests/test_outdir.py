@@ -161,6 +161,7 @@ def test_a_claimed_folder_created_for_a_failed_run_is_removed(tmp_path):
     assert (out / "r.json").read_text() == r and sorted(p.name for p in out.parent.iterdir()) == ["out"]
 
 
+@pytest.mark.slow
 def test_register_keeps_what_warp_added_to_its_result_folder(tmp_path):
     """`v2r warp RESULT tumour.ply` writes RESULT/tumour_warped.ply; the next register into
     RESULT refuses in one line instead of deleting it, and replaces it with --overwrite."""
@@ -198,6 +199,7 @@ _SIGNAL_DURING_IMPORT = (
     "main()\n")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("module, sig, code, line", [
     # trimesh imports scipy.spatial under `except BaseException`: the handler's exception is
     # swallowed there (a SIGTERM 0.6-1 s after the start was ignored and the run completed)

@@ -333,8 +333,10 @@ def _train_patient_network(mesh, store, minutes: float, steps: int | None, worke
         finally:
             bars.close()
     m = r.network.meta
-    typer.echo(f"patient network ({r.status}): {m['steps_done']} steps on {s.cases} simulated cases in "
-               f"{time.perf_counter() - t:.1f} s; validation on {s.val_cases} fresh cases of this liver: "
+    took = (f"in {time.perf_counter() - t:.1f} s" if r.record is not None
+            else f"trained earlier ({m['simulate_s'] + m['train_s']:.0f} s)")
+    typer.echo(f"patient network ({r.status}): {m['steps_done']} steps on {s.cases} simulated cases {took}; "
+               f"validation on {s.val_cases} fresh cases of this liver: "
                f"mean vertex error {m['best_val_mm']:.2f} mm (step {m['best_step']}; "
                f"{m['seed_val_mm']:.2f} mm at the seed)")
     if m["stopped_by_clock"]:

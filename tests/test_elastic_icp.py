@@ -317,3 +317,51 @@ def test_a_depth_held_by_a_stiff_prior_gives_the_held_depths_fit_with_a_moving_p
     assert np.abs(solved.warped - held.warped).max() < 0.05
     assert abs(solved.moved_deg - held.moved_deg) < 0.01 and held.moved_deg > 0.1
     assert max(abs(d["scale"] - 1.0) + abs(d["tilt_x"]) for d in solved.depth_corrections) < 1e-6
+
+
+@pytest.mark.parametrize("bad", [{"silhouette_sides": "inside"}])
+def test_an_unknown_silhouette_side_is_refused(bad):
+    with pytest.raises(ValueError, match="silhouette_sides"):
+        ElasticICPSettings(**bad)
+
+
+def test_the_silhouettes_pull_back_a_rim_that_spills_over_the_mask(fem_case):
+    """From the true pose, the undeformed rim spills over the deformed liver's masks in places;
+    with the silhouettes in the stage (``silhouette_sides = "outside"``) less of the final rim
+    lies outside the masks than without them, and the seen surface is still fitted."""
+    from v2r.contour import contour_term, mask_field
+    from v2r.elastic_icp import _problem
+
+    gt = fem_case.gt
+    s = ElasticICPSettings(iters=4)
+    sil = replace(s, silhouette_weight=1.0, silhouette_sides="outside")
+    pb = _problem(fem_case, sil, None, 0)
+
+    def spill(r):
+        y = r.transform.apply(pb.xs + np.asarray(pb.link @ r.u))
+        n = pb.ns @ r.transform.rotation.T
+        e = np.concatenate([contour_term(y, n, v.camera, mask_field(v.mask, ~v.ignore if v.ignore is not None
+                                                                   else None), pb.spacing_mm).residual
+                            for v in fem_case.views])
+        return float(np.clip(e, 0, None).mean())
+
+    without, with_ = elastic_icp(fem_case, gt.transform, s), elastic_icp(fem_case, gt.transform, sil)
+    assert spill(with_) < 0.8 * spill(without), (spill(without), spill(with_))
+    assert with_.rms_mm[-1] < 1.2 * without.rms_mm[-1]
+
+
+def test_the_unseen_prior_holds_the_nodes_far_from_the_data(fem_case):
+    """``unseen_prior_weight``: ρ is 0 at the nodes near the observed points and 1 far from
+    them; a strong prior shrinks the far nodes' displacement and leaves the near ones' close."""
+    from v2r.elastic_icp import preop_items, unseen_weights
+
+    gt = fem_case.gt
+    s = ElasticICPSettings(iters=4)
+    model = preop_items(fem_case.preop.vertices, fem_case.preop.faces, s)[0]
+    rho = unseen_weights(fem_case, model, gt.transform, None, s)
+    assert rho.min() == 0.0 and rho.max() == 1.0
+    free, held = elastic_icp(fem_case, gt.transform, s), elastic_icp(fem_case, gt.transform,
+                                                                     replace(s, unseen_prior_weight=10.0))
+    far = np.linalg.norm(held.u[rho == 1.0], axis=1).mean() / np.linalg.norm(free.u[rho == 1.0], axis=1).mean()
+    near = np.linalg.norm(held.u[rho == 0.0] - free.u[rho == 0.0], axis=1).mean()
+    assert far < 0.5 and near < np.linalg.norm(free.u[rho == 0.0], axis=1).mean(), (far, near)

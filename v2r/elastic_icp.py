@@ -45,6 +45,7 @@ DEPTH_FROM = ("fit", "none")
 POSES = ("held", "prior")
 DEPTH_MODELS = ("held", "solve")
 ROBUST_SCALES = ("fixed", "view")
+SILHOUETTE_SIDES = ("both", "outside")
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,22 @@ class ElasticICPSettings:
     view's is ``robust_view_factor`` × its residuals' robust spread, 1.4826 × their median
     absolute deviation, re-estimated every step and kept within [``robust_floor_mm``,
     ``robust_mm``]: a patch far off a view that otherwise fits well is trusted less).
+    silhouette_weight: the silhouettes inside the stage (issue 34, item 2; 0 = off): in every
+    step the model's outer occluding contour in each view is pulled toward the mask's
+    boundary (:mod:`v2r.contour`: its signed distance, mm at the point's depth, where the
+    boundary is the liver's rim and not an instrument's or the image's edge), the view's
+    contour points together weighing as this fraction of its cloud (``data_points``), each
+    under a Geman-McClure kernel of scale ``silhouette_robust_mm``. Without an ignore mask
+    the trusted boundary is the warm-up's robust one (``silhouette_closing_fraction``, as
+    ``[tto] closing_fraction``). silhouette_sides: "both" (the rim pulled onto the boundary
+    from either side) or "outside" (only a rim point outside the mask is pulled back: the
+    surface samples' contour lies a little inside the true outline, and a rim inside the mask
+    is the clouds' to place).
+    unseen_prior_weight: a prior that shrinks the displacement where the data are absent
+    (0 = off): each node's displacement costs ``unseen_prior_weight`` × k0 × ρ |u_n|², ρ
+    rising from 0 at ``unseen_near_mm`` from the nearest observed point (at the start pose,
+    :func:`v2r.confidence.data_points`) to 1 at ``unseen_ramp_mm`` beyond it: the unseen part
+    is pulled toward the pose's solution instead of the elastic model's extrapolation.
     """
 
     iters: int = 0
@@ -116,6 +133,13 @@ class ElasticICPSettings:
     robust_scale: str = "fixed"
     robust_view_factor: float = 2.5
     robust_floor_mm: float = 1.0
+    silhouette_weight: float = 0.0
+    silhouette_robust_mm: float = 3.0
+    silhouette_closing_fraction: float = 0.1
+    silhouette_sides: str = "both"
+    unseen_prior_weight: float = 0.0
+    unseen_near_mm: float = 5.0
+    unseen_ramp_mm: float = 20.0
 
     RANGES = {
         "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
@@ -125,6 +149,8 @@ class ElasticICPSettings:
         "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)",
         "depth_prior_weight": "(0, inf)", "depth_scale_sigma": "[0, 1)", "depth_tilt_sigma": "[0, 1)",
         "depth_shift_mm": "[0, inf)", "robust_view_factor": "(0, inf)", "robust_floor_mm": "(0, inf)",
+        "silhouette_weight": "[0, inf)", "silhouette_robust_mm": "(0, inf)", "silhouette_closing_fraction": "[0, 1]",
+        "unseen_prior_weight": "[0, inf)", "unseen_near_mm": "[0, inf)", "unseen_ramp_mm": "(0, inf)",
     }
 
     def __post_init__(self):
@@ -134,6 +160,8 @@ class ElasticICPSettings:
             raise ValueError(f"pose {self.pose!r} is not one of {', '.join(POSES)}")
         if self.depth_model not in DEPTH_MODELS:
             raise ValueError(f"depth_model {self.depth_model!r} is not one of {', '.join(DEPTH_MODELS)}")
+        if self.silhouette_sides not in SILHOUETTE_SIDES:
+            raise ValueError(f"silhouette_sides {self.silhouette_sides!r} is not one of {', '.join(SILHOUETTE_SIDES)}")
         if self.robust_scale not in ROBUST_SCALES:
             raise ValueError(f"robust_scale {self.robust_scale!r} is not one of {', '.join(ROBUST_SCALES)}")
 
@@ -353,7 +381,9 @@ class _Problem:
     """What every step of the stage reuses: the elastic model, its even surface samples xs
     (N, 3) preop mm with their node link (N, 3n) and preop normals ns (N, 3), the observed
     rays (:func:`observed_rays`), the views' depth factors (F, 3), k0 (a typical node's
-    stiffness), the regularised stiffness (3n, 3n) and the rigid rows G (6, 3n)."""
+    stiffness), the regularised stiffness (3n, 3n) and the rigid rows G (6, 3n); with the
+    silhouettes on, per view (camera, :class:`v2r.contour.MaskField`, the contour's weight
+    in points) and the samples' spacing, mm."""
 
     model: object
     xs: np.ndarray
@@ -364,6 +394,8 @@ class _Problem:
     k0: float
     stiffness: object
     rigid_rows: object
+    contours: tuple = ()
+    spacing_mm: float = 0.0
 
     def linearise(self, pose: Similarity, u: np.ndarray, s: ElasticICPSettings) -> "DataTerm | None":
         """The data term at (pose, u), every observed point matched to its nearest
@@ -396,8 +428,12 @@ class _Problem:
         lj = self.link[rows]
         n = self.model.n_nodes
         jac = elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ lj for c in range(3)], format="csr"), n)
+        hess, grad = jac.T @ sp.diags(wsum) @ jac, jac.T @ wesum
+        if self.contours:
+            ch, cg = self.contour_pieces(y, normals_w, sr, s)
+            hess, grad = hess + ch, grad + cg
         if not solve_depth:
-            return DataTerm(e, (jac.T @ sp.diags(wsum) @ jac).tocsr(), jac.T @ wesum, float(share.sum()))
+            return DataTerm(e, hess.tocsr(), grad, float(share.sum()))
         view, ray, g = found[3:]
         views = len(self.rays)
         # d e / d θ_v = −(n · ray) g: the observed point moves along its ray
@@ -412,9 +448,66 @@ class _Problem:
         np.add.at(dg, view, wd * e[:, None])
         import scipy.linalg
 
-        return DataTerm(e, (jac.T @ sp.diags(wsum) @ jac).tocsr(), jac.T @ wesum, float(share.sum()),
+        return DataTerm(e, hess.tocsr(), grad, float(share.sum()),
                         np.asarray(jac.T @ per_sample), scipy.linalg.block_diag(*dh), dg.reshape(-1),
                         np.bincount(view, weights=share, minlength=views))
+
+
+    def contour_pieces(self, y: np.ndarray, normals_w: np.ndarray, sr: np.ndarray, s: ElasticICPSettings):
+        """The silhouettes' (3n, 3n) sparse JᵀWJ and (3n,) JᵀWe at the posed samples y
+        (N, 3) world mm with normals (N, 3), sr the pose's s·R (``silhouette_weight``)."""
+        import scipy.sparse as sp
+
+        from . import elastic
+        from .contour import contour_term
+
+        n = self.model.n_nodes
+        rows, res, wts, mats = [], [], [], []
+        for camera, field_, points in self.contours:
+            t = contour_term(y, normals_w, camera, field_, self.spacing_mm)
+            if len(t.index) == 0:
+                continue
+            # the view's contour weighs as silhouette_weight of its cloud, however many points it has
+            share = s.silhouette_weight * points / len(t.index)
+            if s.silhouette_sides == "outside":  # only a rim that spills over the mask is wrong for sure
+                share = share * (t.residual > 0)
+            rows.append(t.index)
+            res.append(t.residual)
+            wts.append(share * s.data_stiffness * self.k0 / (1.0 + (t.residual / s.silhouette_robust_mm) ** 2) ** 2)
+            mats.append(t.jacobian @ sr)
+        if not rows:
+            return sp.csr_matrix((3 * n, 3 * n)), np.zeros(3 * n)
+        j, e, w, m = (np.concatenate(a) for a in (rows, res, wts, mats))
+        lj = self.link[j]
+        jac = elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ lj for c in range(3)], format="csr"), n)
+        return jac.T @ sp.diags(w) @ jac, jac.T @ (w * e)
+
+
+def _contours(case, s: ElasticICPSettings, rays) -> tuple:
+    """Per view (camera, mask field, its cloud's weight in points) for ``silhouette_weight``:
+    the trusted boundary is ``~ignore`` or, without one, the warm-up's robust rule."""
+    from .contour import mask_field
+    from .tto.problem import robust_valid
+
+    out = []
+    for v, (ray, _, _, weight) in zip(case.views, rays):
+        valid = ~v.ignore if v.ignore is not None else robust_valid(v.mask, s.silhouette_closing_fraction)
+        out.append((v.camera, mask_field(v.mask, valid), weight * len(ray)))
+    return tuple(out)
+
+
+def unseen_weights(case, model, transform: Similarity, depth_corrections, s: ElasticICPSettings) -> np.ndarray:
+    """(n,) ρ of ``unseen_prior_weight`` per node: 0 within ``unseen_near_mm`` of the
+    observed points (placed by the fit's depth corrections, those within ``max_distance_mm``
+    of the posed preop), rising linearly to 1 at ``unseen_ramp_mm`` beyond it; distances at
+    ``transform``, world mm."""
+    from .confidence import confidence_at, data_points
+
+    x = np.asarray(case.preop.vertices, dtype=np.float64)
+    data = data_points(case, depth_corrections if s.depth_from == "fit" else None, transform.apply(x),
+                       s.max_distance_mm)
+    d = confidence_at(transform.apply(model.nodes), data).distance_mm
+    return np.clip((d - s.unseen_near_mm) / s.unseen_ramp_mm, 0.0, 1.0)
 
 
 def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Problem:
@@ -439,7 +532,13 @@ def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Prob
                 factors[i, 3] = d.get("shift_mm", 0.0)
     # the small ridge gives modes nothing observes their least-norm value (elastic.RIDGE)
     a_const, k0 = elastic.regularised_stiffness(model)
-    return _Problem(model, xs, link, ns, rays, factors, k0, a_const, elastic.rigid_rows(model))
+    contours, spacing = (), 0.0
+    if s.silhouette_weight > 0:
+        contours = _contours(case, s, rays)
+        tri = x[faces]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+        spacing = float(np.sqrt(area / len(xs)))
+    return _Problem(model, xs, link, ns, rays, factors, k0, a_const, elastic.rigid_rows(model), contours, spacing)
 
 
 def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth_corrections=None,
@@ -465,6 +564,11 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     pb = _problem(case, s, depth_corrections, seed)
     model, k0, a_const = pb.model, pb.k0, pb.stiffness
     n = model.n_nodes
+    if s.unseen_prior_weight > 0:
+        import scipy.sparse as sp
+
+        rho = unseen_weights(case, model, transform, depth_corrections, s)
+        a_const = (a_const + sp.diags(np.repeat(s.unseen_prior_weight * k0 * rho, 3))).tocsr()
     free_pose = s.pose == "prior"
     if free_pose:
         basis = elastic.rigid_basis(model)

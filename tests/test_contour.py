@@ -5,8 +5,8 @@ camera whose mask is a disc."""
 import numpy as np
 import pytest
 
-from v2r.camera import Camera
-from v2r.contour import contour_term, mask_field, outer_contour
+from v2r.geometry.camera import Camera
+from v2r.render.contour import contour_term, mask_field, outer_contour
 
 F, W, H = 400.0, 321, 241
 
@@ -92,8 +92,8 @@ def test_the_residual_shrinks_when_the_contour_moves_toward_the_mask_as_its_grad
     step = -0.2 * t.jacobian / np.linalg.norm(t.jacobian, axis=1, keepdims=True)
     moved = pts.copy()
     moved[t.index] += step
-    from v2r.contour import _bilinear
-    from v2r.camera import project
+    from v2r.render.contour import _bilinear
+    from v2r.geometry.camera import project
 
     def residual_of(p):
         uv, z = project(p, cam)

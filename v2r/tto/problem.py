@@ -10,17 +10,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from ..camera import Camera
-from ..field import warp
-from ..losses import ViewTerms, knn_graph, registration_loss
-from ..render import downsample_mask, point_spacing, render_points, splat_radius, visible_domain
-from ..transform import Similarity
+from ..geometry.camera import Camera
+from ..nonrigid.field import warp
+from ..nonrigid.losses import ViewTerms, knn_graph, registration_loss
+from ..render.points import downsample_mask, point_spacing, render_points, splat_radius, visible_domain
+from ..geometry.transform import Similarity
 from .parts import Deformation, DepthCalibration, RigidRefinement, plus, sparse_torch, to_camera
 from .settings import TTOSettings
+from ..geometry.sampling import surface_samples
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,22 +69,23 @@ def dilate_mask(mask: np.ndarray, radius_px: float) -> np.ndarray:
     return outside <= radius_px
 
 
-def prepare_views(case, settings: TTOSettings, rng: np.random.Generator,
-                  splat_radius_mm: float = 0.0, seed_points_world: np.ndarray | None = None) -> list[ViewTarget]:
-    """The case's views at the working resolution, clouds denoised and subsampled.
+class ViewData(NamedTuple):
+    """What a view contributes that does not depend on the pose: the working-resolution camera,
+    its camera_from_world (4, 4) float32 tensor, the trusted pixels (h, w) float32 or None, and
+    the observed cloud (M, 3) float32 camera mm, denoised and subsampled, with its rays (M, 2)."""
 
-    splat_radius_mm, seed_points_world: with ``silhouette_dilation``, the expected splat
-    radius (mm) and the seed-posed model points (N, 3) world, which give its size in pixels.
-    """
+    camera: Camera
+    camera_from_world: torch.Tensor
+    valid: torch.Tensor | None
+    points: torch.Tensor
+    rays: torch.Tensor
+
+
+def view_data(case, settings: TTOSettings, rng: np.random.Generator) -> list[ViewData]:
+    """Each view's pose-independent part (:class:`ViewData`); ``rng`` subsamples the clouds."""
     out = []
     for v in case.views:
         cam = v.camera.scaled_to(settings.resolution)
-        full_mask = v.mask
-        if settings.silhouette_dilation > 0 and seed_points_world is not None:
-            z = np.median((seed_points_world @ v.camera.camera_from_world[:3, :3].T + v.camera.camera_from_world[:3, 3])[:, 2])
-            r_full = splat_radius_mm * max(v.camera.fx, v.camera.fy) / max(z, 1e-6)
-            full_mask = dilate_mask(v.mask, settings.silhouette_dilation * r_full)
-        mask = torch.from_numpy(downsample_mask(full_mask, cam.size))
         if v.ignore is not None:
             valid_full = ~v.ignore
         elif settings.silhouette == "robust":
@@ -99,56 +102,73 @@ def prepare_views(case, settings: TTOSettings, rng: np.random.Generator,
         if len(q) > settings.obs_points:
             q = q[np.sort(rng.choice(len(q), settings.obs_points, replace=False))]
         qt = torch.as_tensor(q, dtype=torch.float32)
-        out.append(ViewTarget(cam, torch.as_tensor(cam.camera_from_world, dtype=torch.float32), mask, valid,
-                              qt, qt[:, :2] / qt[:, 2:3]))
+        out.append(ViewData(cam, torch.as_tensor(cam.camera_from_world, dtype=torch.float32), valid,
+                            qt, qt[:, :2] / qt[:, 2:3]))
     return out
 
 
-def surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int):
-    """:func:`even_surface_samples` through the patient cache (:mod:`v2r.cache`)."""
-    from ..cache import fetch
+def prepare_views(case, settings: TTOSettings, rng: np.random.Generator | None,
+                  splat_radius_mm: float = 0.0, seed_points_world: np.ndarray | None = None,
+                  data: list[ViewData] | None = None) -> list[ViewTarget]:
+    """The case's views at the working resolution, clouds denoised and subsampled.
 
-    v, f = np.asarray(vertices), np.asarray(faces)
-    return fetch(SURFACE_SAMPLES, (v, f, int(count), int(seed)), lambda: even_surface_samples(v, f, count, seed))
-
-
-def even_surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int):
-    """An even sampling of the preop surface, the points the losses see.
-
-    Returns (points (N, 3) mm, B): B is the (N, V) sparse barycentric matrix with
-    ``points = B @ vertices``, so a displacement known at the vertices is known at the
-    samples. Even (Poisson-disk-like) samples rather than the vertices: the splat radius
-    follows the mean spacing, so a clumpy or coarse vertex set renders a silhouette too
-    large (28 % too large for a 1170-vertex liver) and the silhouette term then shrinks
-    and shifts the liver.
+    splat_radius_mm, seed_points_world: with ``silhouette_dilation``, the expected splat
+    radius (mm) and the seed-posed model points (N, 3) world, which give its size in pixels:
+    the one part that depends on the pose. data: the views' :func:`view_data`, where it was
+    made already (then ``rng`` is not used).
     """
-    import scipy.sparse as sp
-    import trimesh
-
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    pts, fidx = trimesh.sample.sample_surface_even(mesh, count, seed=seed)
-    tri = np.asarray(faces)[fidx]
-    bary = trimesh.triangles.points_to_barycentric(np.asarray(vertices)[tri], pts)
-    bary = np.clip(bary, 0.0, 1.0)
-    bary /= bary.sum(1, keepdims=True)
-    n = len(pts)
-    b = sp.csr_matrix((bary.ravel(), (np.repeat(np.arange(n), 3), tri.ravel())), shape=(n, len(vertices)))
-    return np.asarray(b @ vertices), b
-
-
-def _samples_kind():
-    from ..cache import Kind, sparse_from_arrays, sparse_to_arrays
-
-    return Kind("surface-samples", 1, lambda it: {"points": it[0], **sparse_to_arrays("bary", it[1])},
-                lambda d: (d["points"], sparse_from_arrays("bary", d)))
+    data = view_data(case, settings, rng) if data is None else data
+    out = []
+    for v, d in zip(case.views, data):
+        full_mask = v.mask
+        if settings.silhouette_dilation > 0 and seed_points_world is not None:
+            z = np.median((seed_points_world @ v.camera.camera_from_world[:3, :3].T + v.camera.camera_from_world[:3, 3])[:, 2])
+            r_full = splat_radius_mm * max(v.camera.fx, v.camera.fy) / max(z, 1e-6)
+            full_mask = dilate_mask(v.mask, settings.silhouette_dilation * r_full)
+        mask = torch.from_numpy(downsample_mask(full_mask, d.camera.size))
+        out.append(ViewTarget(d.camera, d.camera_from_world, mask, d.valid, d.points, d.rays))
+    return out
 
 
-SURFACE_SAMPLES = _samples_kind()
+class ProblemParts(NamedTuple):
+    """What :class:`Problem` needs that depends on the case, the settings and the seed but not
+    on the pose, built once for the many poses a ranking tries (:meth:`build`).
+
+    vertices: (V, 3) float64 preop mm; faces: (F, 3); samples: (N, 3) float64 preop mm, even on
+    the surface; bary: their (N, V) barycentric matrix; spacing: the samples' mean spacing in
+    preop mm; knn: their kNN graph; normals: (N, 3) float32 outward unit normals; elastic: the
+    elastic model or None; views: each view's :class:`ViewData`.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    samples: np.ndarray
+    bary: object
+    spacing: float
+    knn: object
+    normals: torch.Tensor
+    elastic: object
+    views: list
+
+    @classmethod
+    def build(cls, case, settings: TTOSettings, seed: int = 0) -> "ProblemParts":
+        s = settings
+        rng = np.random.default_rng(seed)
+        verts_np = np.asarray(case.preop.vertices, dtype=np.float64)
+        faces_np = np.asarray(case.preop.faces)
+        x_np, bary = surface_samples(verts_np, faces_np, s.max_points, seed)
+        elastic = None
+        if s.deformation == "nodes" or s.elastic_weight > 0:
+            from ..nonrigid.elastic import elastic_model
+
+            elastic = elastic_model(verts_np, faces_np, elastic_settings(s))
+        return cls(verts_np, faces_np, x_np, bary, point_spacing(x_np), knn_graph(x_np, s.knn),
+                   sample_normals(verts_np, faces_np, bary), elastic, view_data(case, s, rng))
 
 
 def elastic_settings(s: TTOSettings):
-    """The :class:`v2r.elastic.ElasticSettings` of the TTO's elastic model."""
-    from ..elastic import ElasticSettings
+    """The :class:`v2r.nonrigid.elastic.ElasticSettings` of the TTO's elastic model."""
+    from ..nonrigid.elastic import ElasticSettings
 
     return ElasticSettings(young_kpa=s.young_kpa, poisson=s.poisson, max_surface_vertices=s.elastic_vertices,
                            coarse_vertices=s.elastic_vertices)
@@ -157,7 +177,7 @@ def elastic_settings(s: TTOSettings):
 def sample_normals(vertices: np.ndarray, faces: np.ndarray, bary) -> torch.Tensor:
     """(N, 3) float32 unit outward normals at the samples of :func:`surface_samples`
     (``bary`` its (N, V) barycentric matrix), preop frame."""
-    from ..mesh import outward_vertex_normals
+    from ..geometry.mesh import outward_vertex_normals
 
     n = np.asarray(bary @ outward_vertex_normals(vertices, faces))
     return torch.as_tensor(n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12), dtype=torch.float32)
@@ -191,9 +211,10 @@ def view_terms(world: torch.Tensor, targets: list[ViewTarget], s: TTOSettings, s
 class Problem:
     """One case's fit objective and what it optimises, from a seed pose.
 
-    Built once per fit: the even surface samples x (N, 3) preop mm with their barycentric
-    link to the vertices, the views at the working resolution, the elastic model (when
-    the settings use it) and the three modules that are optimised — :class:`RigidRefinement`
+    Built once per fit from the pose-independent :class:`ProblemParts` (the even surface samples
+    x (N, 3) preop mm with their barycentric link to the vertices, the views at the working
+    resolution, the elastic model when the settings use it; ``parts``, shared by the poses a
+    ranking tries, or built here), the views' masks at this pose, and the three modules that are optimised — :class:`RigidRefinement`
     (``refine``), :class:`DepthCalibration` (``depth``) and :class:`Deformation` (``deform``).
     :meth:`loss` is the objective; :meth:`warped` and :meth:`displacement_at` read the
     result out. ``seed_transform`` is the pose the refinement is relative to (with
@@ -203,23 +224,19 @@ class Problem:
     """
 
     def __init__(self, case, seed_transform: Similarity, settings: TTOSettings, seed: int = 0,
-                 initial_displacement=None):
+                 initial_displacement=None, parts: ProblemParts | None = None):
         s = self.settings = settings
-        rng = np.random.default_rng(seed)
-        verts_np = np.asarray(case.preop.vertices, dtype=np.float64)
-        faces_np = np.asarray(case.preop.faces)
-        x_np, bary = surface_samples(verts_np, faces_np, s.max_points, seed)
+        parts = ProblemParts.build(case, s, seed) if parts is None else parts
+        verts_np, x_np, bary = parts.vertices, parts.samples, parts.bary
         self.x = torch.as_tensor(x_np, dtype=torch.float32)
         self.vertices = torch.as_tensor(verts_np, dtype=torch.float32)
-        self.spacing = point_spacing(x_np) * seed_transform.scale
-        self.targets = prepare_views(case, s, rng, self.spacing * s.splat_scale, seed_transform.apply(x_np))
-        self.knn = knn_graph(x_np, s.knn)
+        self.spacing = parts.spacing * seed_transform.scale
+        self.targets = prepare_views(case, s, None, self.spacing * s.splat_scale, seed_transform.apply(x_np),
+                                     data=parts.views)
+        self.knn = parts.knn
 
-        self.elastic = None
-        if s.deformation == "nodes" or s.elastic_weight > 0:
-            from ..elastic import elastic_model
-
-            self.elastic = elastic_model(verts_np, faces_np, elastic_settings(s))
+        self.elastic = parts.elastic
+        if self.elastic is not None:
             self.energy_norm = float(self.elastic.settings.young_kpa * self.elastic.node_volumes.sum())
         self.deform = Deformation(s.deformation, verts_np, s, self.elastic, seed, anchor_points=self.x)
         self.initial_displacement = initial_displacement
@@ -235,7 +252,7 @@ class Problem:
             self.interp_v = sparse_torch(self.elastic.interp)
         # Model normals for the point-to-plane term: the preop's outward normals, carried by the
         # current rotation (the deformation's effect on normals is second order).
-        self.normals0 = sample_normals(verts_np, faces_np, bary)
+        self.normals0 = parts.normals
 
         if s.depth_scale == "absolute":
             # The preop liver is metric: the seed's scale is dropped, the seen part kept in place
@@ -275,7 +292,7 @@ class Problem:
         """The objective at the current parameters.
 
         Returns (total (), {term: float}, Δ (N, 3) at the samples mm, the per-view
-        :class:`v2r.losses.ViewTerms`). Without the deformation (the rigid warm-up) Δ is
+        :class:`v2r.nonrigid.losses.ViewTerms`). Without the deformation (the rigid warm-up) Δ is
         the initial displacement alone, and the pose prior is off when it is centred on the
         warm-up's end.
         """
@@ -338,12 +355,12 @@ class Problem:
         "siren": the field at the points, with the module's own rigid-part removal (its
         rigid part comes from the nodes or anchor points, not from the query points).
         "nodes": the node displacements interpolated in the elastic model's tet mesh
-        (:func:`v2r.elastic.surface_link`, which extrapolates linearly a little outside it).
+        (:func:`v2r.nonrigid.elastic.surface_link`, which extrapolates linearly a little outside it).
         The initial displacement Δ₀ is added as in the loss."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         interp = None
         if self.deform.kind == "nodes":
-            from ..elastic import surface_link
+            from ..nonrigid.elastic import surface_link
 
             interp = sparse_torch(surface_link(p, self.elastic.nodes, self.elastic.tets)[0])
         with torch.no_grad():

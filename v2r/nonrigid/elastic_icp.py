@@ -97,10 +97,10 @@ class ElasticICPSettings:
     contour points together weighing as this fraction of its cloud (``data_points``), each
     under a Geman-McClure kernel of scale ``silhouette_robust_mm``. Without an ignore mask
     the trusted boundary is the warm-up's robust one (``silhouette_closing_fraction``, as
-    ``[tto] closing_fraction``). silhouette_sides: "both" (the rim pulled onto the boundary
-    from either side) or "outside" (only a rim point outside the mask is pulled back: the
-    surface samples' contour lies a little inside the true outline, and a rim inside the mask
-    is the clouds' to place).
+    ``[tto] closing_fraction``). silhouette_sides: "outside" (only a rim point outside the
+    mask is pulled back: the surface samples' contour lies a little inside the true outline,
+    and a rim inside the mask is the clouds' to place) or "both" (the rim pulled onto the
+    boundary from either side; measured worse, benchmarks/results/accuracy-issue34.md).
     unseen_prior_weight: a prior that shrinks the displacement where the data are absent
     (0 = off): each node's displacement costs ``unseen_prior_weight`` × k0 × ρ |u_n|², ρ
     rising from 0 at ``unseen_near_mm`` from the nearest observed point (at the start pose,
@@ -136,7 +136,7 @@ class ElasticICPSettings:
     silhouette_weight: float = 0.0
     silhouette_robust_mm: float = 3.0
     silhouette_closing_fraction: float = 0.1
-    silhouette_sides: str = "both"
+    silhouette_sides: str = "outside"
     unseen_prior_weight: float = 0.0
     unseen_near_mm: float = 5.0
     unseen_ramp_mm: float = 20.0
@@ -402,8 +402,6 @@ class _Problem:
         front-facing model point (:class:`DataTerm`), or None when none matches."""
         import scipy.sparse as sp
 
-        from . import elastic
-
         sr = pose.scale * pose.rotation
         normals_w = self.ns @ pose.rotation.T
         y = pose.apply(self.xs + np.asarray(self.link @ u))
@@ -427,7 +425,7 @@ class _Problem:
         m = normals_w[rows] @ sr
         lj = self.link[rows]
         n = self.model.n_nodes
-        jac = elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ lj for c in range(3)], format="csr"), n)
+        jac = sample_jacobian(m, lj, n)
         hess, grad = jac.T @ sp.diags(wsum) @ jac, jac.T @ wesum
         if self.contours:
             ch, cg = self.contour_pieces(y, normals_w, sr, s)
@@ -458,7 +456,6 @@ class _Problem:
         (N, 3) world mm with normals (N, 3), sr the pose's s·R (``silhouette_weight``)."""
         import scipy.sparse as sp
 
-        from . import elastic
         from ..render.contour import contour_term
 
         n = self.model.n_nodes
@@ -479,8 +476,19 @@ class _Problem:
             return sp.csr_matrix((3 * n, 3 * n)), np.zeros(3 * n)
         j, e, w, m = (np.concatenate(a) for a in (rows, res, wts, mats))
         lj = self.link[j]
-        jac = elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ lj for c in range(3)], format="csr"), n)
+        jac = sample_jacobian(m, lj, n)
         return jac.T @ sp.diags(w) @ jac, jac.T @ (w * e)
+
+
+def sample_jacobian(m: np.ndarray, link_rows, n: int):
+    """(k, 3n) sparse d e / d u, node-major, of k residuals of model samples: m (k, 3) each
+    residual's gradient with respect to its sample, preop frame; link_rows (k, n) the
+    samples' rows of the node link."""
+    import scipy.sparse as sp
+
+    from . import elastic
+
+    return elastic.node_major_columns(sp.hstack([sp.diags(m[:, c]) @ link_rows for c in range(3)], format="csr"), n)
 
 
 def _contours(case, s: ElasticICPSettings, rays) -> tuple:

@@ -1,41 +1,46 @@
-"""docs/uncertainty.png: a report.html's 3-D view coloured by uncertainty, in headless Chromium.
+"""A picture of a result's uncertainty map (issue 34): warped.ply's ``uncertainty_mm`` (the
+calibrated error band, mm, :mod:`v2r.geometry.confidence`) on the registered liver, seen
+from view0's camera and from behind.
 
-    v2r register cases/p2ilf-deformed --out /tmp/reg
-    python benchmarks/uncertainty_picture.py /tmp/reg/report.html docs/uncertainty.png
-
-The clouds, frusta and the rigid seed are hidden and the liver is turned to show the seen side
-(left, towards view0) and the unseen one (right) together.
+    python -m v2r register cases/p2ilf-deformed --threads 1 --quiet --out OUT
+    python -m benchmarks.uncertainty_picture OUT picture.png
 """
 
-import shutil
+from __future__ import annotations
+
 import sys
-from pathlib import Path
 
-from playwright.sync_api import sync_playwright
+import numpy as np
 
 
-def main():
-    report, out = Path(sys.argv[1]), Path(sys.argv[2])
-    exe = shutil.which("chromium") or shutil.which("chromium-browser")
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=exe, args=["--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                                                         "--no-sandbox"])
-        try:
-            page = b.new_page(viewport={"width": 1100, "height": 800})
-            page.goto(report.resolve().as_uri(), wait_until="load", timeout=120_000)
-            page.wait_for_selector("#v2r-scene canvas", timeout=120_000)
-            page.locator("#v2r-scene g.updatemenu-button", has_text="colour by uncertainty").click()
-            page.evaluate("""() => {
-                const g = document.getElementById('v2r-scene');
-                const idx = g.data.map((t, i) => (t.type === 'scatter3d' || i === 0) ? i : -1).filter(i => i >= 0);
-                Plotly.restyle(g, {visible: 'legendonly'}, idx);
-                Plotly.relayout(g, {'scene.camera.eye': {x: 1.9, y: -0.4, z: 0.3}, height: 560});
-            }""")
-            page.wait_for_timeout(1500)
-            page.locator("div#v2r-scene.plotly-graph-div").screenshot(path=str(out))
-        finally:
-            b.close()
+def picture(result_dir: str, out_png: str) -> None:
+    import trimesh
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    mesh = trimesh.load(f"{result_dir}/warped.ply", process=False)
+    xyz, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    band = np.asarray(mesh.metadata["_ply_raw"]["vertex"]["data"]["uncertainty_mm"], dtype=np.float64)
+    fig = Figure(figsize=(10, 4.6))
+    FigureCanvasAgg(fig)
+    lo, hi = xyz.min(0), xyz.max(0)
+    # view0's camera frame: z forward, y down; elevation -90 looks along +z as the camera does
+    for k, (elev, title) in enumerate([(-90, "from view0's camera"), (90, "from behind")]):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        faces_3d = Poly3DCollection(xyz[faces], array=band[faces].mean(1), cmap="viridis", edgecolor="none")
+        faces_3d.set_clim(band.min(), band.max())
+        ax.add_collection3d(faces_3d)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(hi - lo)
+        ax.view_init(elev=elev, azim=-90)
+        ax.set_axis_off()
+        ax.set_title(title)
+    fig.colorbar(faces_3d, ax=fig.axes, shrink=0.7, label="uncertainty_mm (90th-percentile error band)")
+    fig.savefig(out_png, dpi=90)
 
 
 if __name__ == "__main__":
-    main()
+    picture(sys.argv[1], sys.argv[2])

@@ -142,6 +142,12 @@ def test_the_amortized_pose_ranking_is_a_warm_up_and_takes_only_its_keys(tmp_pat
         load_pipeline(p)
     s = load_pipeline("amortized").pose_ranking
     assert s.iters == 0 and (s.weights.deform, s.weights.smooth, s.weights.topo) == (0.0, 0.0, 0.0)
+    # its data terms come from one place, the default's [pose_warmup]; amortized.toml shortens it
+    from v2r.tto.settings import STAGES
+
+    warmup = load_pipeline("tto").tto
+    assert s.warmup_iters == 10 != warmup.warmup_iters
+    assert all(getattr(s, k) == getattr(warmup, k) for k in STAGES["pose_warmup"] if k != "warmup_iters")
 
 
 def test_the_siren_phase_runs_exactly_when_a_pipeline_has_its_section(tmp_path):

@@ -682,7 +682,8 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
         start = getattr(base, name, None)
         if name == "pose_ranking":  # a rigid warm-up: [pose_warmup]'s keys, never a joint phase
             _warmup_keys_only(table, path, name)
-            start = WARMUP_ONLY if start is None else start
+            if start is None:  # the default pipeline's warm-up, the one place its data terms are set
+                start = _default_warmup() if name in modes.get(mode).sections else WARMUP_ONLY
         sections[name] = section_from_dict(cls, table, path, name, start)
         if name == "pose_ranking":
             sections[name] = without_priors(sections[name])
@@ -730,6 +731,13 @@ def pipeline_for_mode(mode: str) -> str:
         if load_pipeline(n).mode == mode:
             return n
     raise InputError(None, f"no shipped pipeline has mode {mode!r} (pass --pipeline PATH.toml)")
+
+
+def _default_warmup() -> TTOSettings:
+    """The shipped default's ``[pose_warmup]`` (pipelines/tto.toml) alone, over :data:`WARMUP_ONLY`:
+    where a ``[pose_ranking]`` starts, so that it names only what differs."""
+    tto = load_pipeline("tto").tto
+    return dataclasses.replace(WARMUP_ONLY, **{k: getattr(tto, k) for k in TTO_STAGES["pose_warmup"]})
 
 
 def _warmup_keys_only(table: dict, path, section: str) -> None:

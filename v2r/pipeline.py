@@ -36,7 +36,7 @@ from .evaluation.peers import CPDSettings
 from .runtime.resources import shipped_dir
 from .io.settings_check import read_toml, section_from_dict
 from .tto import TTOSettings
-from .tto.settings import (STAGES as TTO_STAGES, STAGE_WEIGHTS, WARMUP_ONLY, tto_from_sections, tto_to_sections,
+from .tto.settings import (STAGES as TTO_STAGES, WARMUP_ONLY, check_stage_keys, tto_from_sections, tto_to_sections,
                            without_priors)
 from .tto.start import choose_start  # noqa: F401  (the TTO start; also v2r.pipeline.choose_start)
 
@@ -681,7 +681,8 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
             raise InputError(path, f"'{name}' must be a table [{name}]")
         start = getattr(base, name, None)
         if name == "pose_ranking":  # a rigid warm-up: [pose_warmup]'s keys, never a joint phase
-            _warmup_keys_only(table, path, name)
+            check_stage_keys(table, "pose_warmup", path, name, ("pose_warmup",),
+                             " (a rigid warm-up: it takes [pose_warmup]'s keys)")
             if start is None:  # the default pipeline's warm-up, the one place its data terms are set
                 start = _default_warmup() if name in modes.get(mode).sections else WARMUP_ONLY
         sections[name] = section_from_dict(cls, table, path, name, start)
@@ -738,19 +739,6 @@ def _default_warmup() -> TTOSettings:
     where a ``[pose_ranking]`` starts, so that it names only what differs."""
     tto = load_pipeline("tto").tto
     return dataclasses.replace(WARMUP_ONLY, **{k: getattr(tto, k) for k in TTO_STAGES["pose_warmup"]})
-
-
-def _warmup_keys_only(table: dict, path, section: str) -> None:
-    """A section that is a rigid warm-up (``[pose_ranking]``) holds [pose_warmup]'s keys only."""
-    for key, value in table.items():
-        if key not in TTO_STAGES["pose_warmup"]:
-            raise InputError(path, f"unknown key {key!r} in [{section}] (a rigid warm-up: it takes [pose_warmup]'s "
-                                   f"keys); valid keys: {', '.join(TTO_STAGES['pose_warmup'])}")
-        if key == "weights" and isinstance(value, dict):
-            wrong = [w for w in value if w not in STAGE_WEIGHTS["pose_warmup"]]
-            if wrong:
-                raise InputError(path, f"unknown key {wrong[0]!r} in [{section}.weights]; valid keys: "
-                                       f"{', '.join(STAGE_WEIGHTS['pose_warmup'])}")
 
 
 def settings_to_dict(settings: PipelineSettings) -> dict:

@@ -193,6 +193,30 @@ STAGE_WEIGHTS = {"pose_warmup": ("l3d", "vis", "sil"), "siren": ("deform", "smoo
 # the fit with its SIREN phase off: what a pipeline without [siren] runs
 
 
+def check_stage_keys(table: dict, stage: str, path, section: str | None = None,
+                     stages: tuple[str, ...] = tuple(STAGES), note: str = "") -> None:
+    """An InputError (one line) for a key of ``table`` (a TOML table named ``section``, default
+    ``stage``) that is not stage ``stage``'s, or a weight that is not its: the message names
+    the stage the key belongs to where ``stages`` has it, and ``note`` after the section."""
+    from ..errors import InputError
+
+    def belongs(key, owners, suffix=""):
+        owner = next((o for o, keys in owners.items() if key in keys and o != stage), None)
+        return f"; it belongs in [{owner}{suffix}]" if owner and owner in stages else ""
+
+    section = section or stage
+    for key, value in table.items():
+        if key not in STAGES[stage]:
+            raise InputError(path, f"unknown key {key!r} in [{section}]{note}{belongs(key, STAGES)}; valid keys: "
+                                   f"{', '.join(STAGES[stage])}")
+        if key == "weights" and isinstance(value, dict):
+            wrong = [w for w in value if w not in STAGE_WEIGHTS[stage]]
+            if wrong:
+                raise InputError(path, f"unknown key {wrong[0]!r} in [{section}.weights]"
+                                       f"{belongs(wrong[0], STAGE_WEIGHTS, '.weights')}; valid keys: "
+                                       f"{', '.join(STAGE_WEIGHTS[stage])}")
+
+
 def tto_from_sections(tables: dict[str, dict], path, start: TTOSettings | None = None,
                       stages: tuple[str, ...] = tuple(STAGES)) -> TTOSettings:
     """The fit's settings from a pipeline's stage sections (``tables``: section -> TOML table;
@@ -209,19 +233,7 @@ def tto_from_sections(tables: dict[str, dict], path, start: TTOSettings | None =
             continue
         if not isinstance(table, dict):
             raise InputError(path, f"'{stage}' must be a table [{stage}]")
-        for key, value in table.items():
-            if key not in STAGES[stage]:
-                owner = next((o for o, keys in STAGES.items() if key in keys and o != stage), None)
-                where = f"; it belongs in [{owner}]" if owner and owner in stages else ""
-                raise InputError(path, f"unknown key {key!r} in [{stage}]{where}; valid keys: "
-                                       f"{', '.join(STAGES[stage])}")
-            if key == "weights" and isinstance(value, dict):
-                wrong = [w for w in value if w not in STAGE_WEIGHTS[stage]]
-                if wrong:
-                    owner = next((o for o, ws in STAGE_WEIGHTS.items() if wrong[0] in ws), None)
-                    where = f"; it belongs in [{owner}.weights]" if owner and owner in stages else ""
-                    raise InputError(path, f"unknown key {wrong[0]!r} in [{stage}.weights]{where}; valid keys: "
-                                           f"{', '.join(STAGE_WEIGHTS[stage])}")
+        check_stage_keys(table, stage, path, stages=stages)
         s = section_from_dict(TTOSettings, table, path, stage, s)
     if "siren" in tables and "siren" in stages and s.iters == 0:
         raise InputError(path, "[siren] iters = 0: the SIREN phase would not run; give iters >= 1, or leave out [siren]")

@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +24,8 @@ from typer.testing import CliRunner
 from v2r.io import cache
 from v2r.amortized.patient import PatientNetSettings, elastic_modes, farthest_samples
 from v2r.amortized.patient_store import patient_network, train_into_cache
-from v2r.amortized.patient_training import PatientTrainSettings, train_patient
+from v2r.amortized.patient_settings import PatientTrainSettings
+from v2r.amortized.patient_training import train_patient
 from v2r.cli.app import app
 
 TINY = PatientTrainSettings(net=PatientNetSettings(samples=32, modes=4, point_hidden=8, point_out=4, hidden=16),
@@ -197,6 +200,20 @@ def test_prepare_train_network_then_register_names_it(tmp_path):
     assert r["extra"]["amortized"]["network"]["which"] == "patient"
     assert r["transform"]["scale"] == 1.0
     cache.clear_memory()
+    # the patient path runs in numpy: neither patient mode imports torch (1.5-2 s of a command)
+    for pipeline in ("amortized", "amortized-tto"):
+        out = tmp_path / f"no-torch-{pipeline}"
+        probe = ("import atexit, sys\n"
+                 "atexit.register(lambda: print('torch imported:', 'torch' in sys.modules))\n"
+                 f"sys.argv = ['v2r', 'register', {str(case)!r}, '--pipeline', {pipeline!r}, '--cache', {str(root)!r},"
+                 f" '--out', {str(out)!r}, '--threads', '1', '--quiet']\n"
+                 "from v2r.cli.console import main\nmain()\n")
+        done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert "torch imported: False" in done.stdout, (pipeline, done.stdout)
+        r = json.loads((out / "result.json").read_text())
+        assert r["extra"]["amortized"]["network"]["which"] == "patient"
+        assert r["extra"]["rigid_seed"]["method"] != "network"
 
 
 @pytest.mark.slow

@@ -14,7 +14,8 @@ import torch
 from v2r.evaluation.metrics import evaluate
 from v2r.pipeline import load_pipeline, settings_to_dict
 from v2r.synth.cases import synthesize
-from v2r.tto import TTOSettings, fit_tto, robust_valid
+from v2r.render.masks import robust_valid
+from v2r.tto import TTOSettings, fit_tto
 
 from conftest import SIREN_PHASE, small_tto, tiny_pipeline
 

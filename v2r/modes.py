@@ -27,7 +27,10 @@ class Mode:
     """name: as pipelines say ``mode = "..."``. fit(case, settings, seed, rigid seed,
     progress) -> :class:`v2r.pipeline.Fit`. sections: the pipeline sections it reads
     (loading refuses any other). seed(case, settings, seed) -> RigidSeed: its own rigid
-    search in place of FPFH's (None: the FPFH seed, which ``--init`` may replace). load(settings):
+    search in place of FPFH's (None: the FPFH seed, which ``--init`` may replace). per_case(case,
+    settings) -> Mode: the record that runs this case where that depends on what the patient
+    cache holds (the amortized modes with a patient network: the FPFH seed, which may then run
+    ahead in a child like any mode's; None: this record; :func:`for_case`). load(settings):
     what it needs beyond the case, loaded before any work so that a bad file stops first.
     prepare: steps (vertices, faces, settings, seed) building its preop-only items (``v2r
     prepare``). modules: what its fit imports, imported while the seed runs in a child.
@@ -39,6 +42,7 @@ class Mode:
     fit: Callable
     sections: tuple[str, ...] = ("rigid",)
     seed: Optional[Callable] = None
+    per_case: Optional[Callable] = None
     load: Optional[Callable] = None
     prepare: tuple[Callable, ...] = ()
     modules: tuple[str, ...] = ()
@@ -50,6 +54,11 @@ class Mode:
     def __post_init__(self):
         if self.compared not in COMPARED:
             raise ValueError(f"mode {self.name!r}: compared must be one of {COMPARED}, not {self.compared!r}")
+
+
+def for_case(mode: Mode, case, settings) -> Mode:
+    """The record of ``mode`` that runs ``case`` with ``settings`` (:attr:`Mode.per_case`)."""
+    return mode if mode.per_case is None else mode.per_case(case, settings)
 
 
 _REGISTRY: dict[str, Mode] = {}

@@ -260,13 +260,24 @@ def _amortized_seed(ranking: str) -> Callable:
     of section ``ranking`` (the mode names which one it reads)."""
 
     def seed_amortized(case, settings: PipelineSettings, seed: int) -> RigidSeed:
-        if _patient_network(case, settings) is not None:  # its own candidates are ranked by its fit
-            return rigid_seed(case, settings.rigid, seed)
         from .amortized.register import network_seed
 
         return network_seed(case, _amortized_network(settings), settings.amortized, settings.rigid, seed,
                             getattr(settings, ranking))
     return seed_amortized
+
+
+def _with_patient_network(fit: Callable) -> Callable:
+    """An amortized mode's ``per_case``: with a patient network for the case's preop, the
+    record whose ``fit`` runs it, seeded by FPFH (the network's own fit ranks the seed's
+    candidates) and importing no torch; otherwise the record itself."""
+
+    def per_case(case, settings: PipelineSettings) -> Mode:
+        mode = modes.get(settings.mode)
+        if _patient_network(case, settings) is None:
+            return mode
+        return dataclasses.replace(mode, fit=fit, seed=None, modules=_PATIENT_MODULES, per_case=None)
+    return per_case
 
 
 # The shipped network crosses livers: on a liver it never saw it adds little to its pose (issue 33).
@@ -300,13 +311,20 @@ def _patient_extra(pn, pf) -> dict:
             "seed": {"source": "fpfh"}, "patient": pf.record, "timings_s": {"network": pf.seconds}}
 
 
-def _patient_fit(case, settings: PipelineSettings, seed: int, seed_result, pn) -> Fit:
+def _patient_fit(case, settings: PipelineSettings, seed: int, seed_result):
+    """The patient network's fit from the FPFH seed: (Fit, :class:`v2r.amortized.patient_register.PatientFit`, the network)."""
     from .amortized.patient_register import patient_fit
 
+    pn = _patient_network(case, settings)
     pf = patient_fit(case, pn, seed_result, seed, settings.amortized.patient_passes,
                      settings.amortized.patient_modal_iters)
     return Fit(pf.warped, pf.transform, {"amortized": _patient_extra(pn, pf)}, pf.doubts, pf.displacement_at,
-               pf.doubts, PATIENT_SOURCE, {"patient_network": pf.seconds}), pf
+               pf.doubts, PATIENT_SOURCE, {"patient_network": pf.seconds}), pf, pn
+
+
+def _fit_patient(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
+    """``amortized`` with the patient network: its passes from the seed's candidates (no torch)."""
+    return _patient_fit(case, settings, seed, seed_result)[0]
 
 
 def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float) -> dict:
@@ -324,12 +342,9 @@ def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float
 
 
 def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
-    """One forward pass of the network's field at the seed."""
+    """One forward pass of the shipped network's field at the seed."""
     from .amortized.register import amortized_fit
 
-    pn = _patient_network(case, settings)
-    if pn is not None:
-        return _patient_fit(case, settings, seed, seed_result, pn)[0]
     fit = amortized_fit(case, _amortized_network(settings), seed_result)
     return Fit(fit.warped, extra={"amortized": _amortized_extra(settings, seed_result, fit.seconds)},
                warnings=(NOT_TRAINED,), displacement_at=fit.displacement_at, source="the network's field")
@@ -338,12 +353,9 @@ def _fit_amortized(case, settings: PipelineSettings, seed: int, seed_result, pro
 def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
     """The network's output (pose and field) as the start of the TTO (``settings.tto``): the
     start chosen among the seed's candidates as in ``tto`` (:func:`choose_start`), the
-    network's Δ at that pose, then the TTO and elastic ICP from there."""
+    network's Δ at that pose, then the TTO and elastic ICP from there (the shipped network)."""
     from .amortized.register import refine_with_tto
 
-    pn = _patient_network(case, settings)
-    if pn is not None:
-        return _patient_refined(case, settings, seed, seed_result, pn)
     t = time.perf_counter()
     start = choose_start(case, seed_result, settings.tto, seed, rigid=settings.rigid)
     r = refine_with_tto(case, _amortized_network(settings), seed_result, settings.tto, seed,
@@ -353,11 +365,11 @@ def _fit_amortized_tto(case, settings: PipelineSettings, seed: int, seed_result,
     return dataclasses.replace(fit, warnings=fit.warnings + (NOT_TRAINED,))
 
 
-def _patient_refined(case, settings: PipelineSettings, seed: int, seed_result, pn) -> Fit:
+def _fit_patient_tto(case, settings: PipelineSettings, seed: int, seed_result, progress) -> Fit:
     """amortized+tto with the patient network: elastic ICP from the network's pose and node
     displacements (its prior centred on that pose), ``[amortized] patient_refine_iters``
-    steps; no warm-up (the network's fit ranked the seed's candidates)."""
-    fit, pf = _patient_fit(case, settings, seed, seed_result, pn)
+    steps; no warm-up (the network's fit ranked the seed's candidates), no torch."""
+    fit, pf, pn = _patient_fit(case, settings, seed, seed_result)
     s = dataclasses.replace(settings.elastic_icp, iters=settings.amortized.patient_refine_iters)
     if s.iters == 0:
         return fit
@@ -406,18 +418,20 @@ def _load_network(settings: PipelineSettings) -> None:
 
 # The shipped modes. Every one prepares the FPFH rigid seed (the amortized ones fall back to
 # it); the tto fits' modules (torch among them) are imported while the seed runs in a child
-# (the rigid and cpd fits need no torch; the amortized modes import it to load their network first).
+# (the rigid and cpd fits need no torch; the amortized modes import it to load the shipped
+# network first, and not at all with a patient network).
 _TTO_MODULES = ("v2r.tto.fit", "v2r.tto.start", "v2r.nonrigid.elastic_icp")
+_PATIENT_MODULES = ("v2r.amortized.patient_register", "v2r.nonrigid.elastic_icp")
 for _mode in (
         Mode("rigid", _fit_rigid, ("rigid",), prepare=(_prepare_rigid,), deforms=False, compared="asked"),
         Mode("tto", _fit_tto, ("rigid", "start", "pose_warmup", "siren", "elastic_icp"), prepare=(_prepare_rigid, _prepare_tto),
              modules=_TTO_MODULES, summary="tto", summary_line=_tto_line, compared="default"),
         Mode("cpd", _fit_cpd, ("rigid", "cpd"), prepare=(_prepare_rigid,)),
         Mode("amortized", _fit_amortized, ("rigid", "amortized", "pose_ranking"), seed=_amortized_seed("pose_ranking"),
-             load=_load_network, prepare=(_prepare_rigid,), compared="default"),
+             per_case=_with_patient_network(_fit_patient), load=_load_network, prepare=(_prepare_rigid,), compared="default"),
         # its own [pose_warmup] ranks the seeds too: the warm-up it runs after them
         Mode("amortized+tto", _fit_amortized_tto, ("rigid", "amortized", "start", "pose_warmup", "siren", "elastic_icp"),
-             seed=_amortized_seed("tto"), load=_load_network, prepare=(_prepare_rigid, _prepare_tto),
+             seed=_amortized_seed("tto"), per_case=_with_patient_network(_fit_patient_tto), load=_load_network, prepare=(_prepare_rigid, _prepare_tto),
              modules=_TTO_MODULES, summary="tto", summary_line=_tto_line, compared="default")):
     modes.add(_mode)
 
@@ -497,8 +511,8 @@ def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     t = time.perf_counter()
     if init is not None:
         rs = seed_from(case, init, settings.rigid, refine=True, seed=seed, method="init")
-    elif modes.get(settings.mode).seed is not None:
-        rs = modes.get(settings.mode).seed(case, settings, seed)
+    elif (mode := modes.for_case(modes.get(settings.mode), case, settings)).seed is not None:
+        rs = mode.seed(case, settings, seed)
     else:
         rs = rigid_seed(case, settings.rigid, seed)
     seconds = time.perf_counter() - t
@@ -510,7 +524,7 @@ def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity
 
 
 def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity | None = None,
-               cores: int = 1, beside: bool = False, serve=None):
+               cores: int = 1, beside: bool = False, serve=None, imports: tuple[str, ...] = ()):
     """:func:`seed_stage` started in a forked child (:mod:`v2r.runtime.ahead`) when it can overlap
     with what this process still has to do on a second free core (``cores``: how many are
     free), for a mode that seeds without the network: importing torch (when not imported
@@ -519,29 +533,33 @@ def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     :func:`register`'s ``rigid``: the registration is the same either way. A child also
     scores the seed's pose for the outputs (``Seeded.metrics``) once the seed is in: the
     parent's imports or the other case's work take longer than the seed. serve: what the
-    child then goes on serving (:meth:`v2r.runtime.ahead.Ahead.ask`; ``serve(the Seeded, *args)``)."""
+    child then goes on serving (:meth:`v2r.runtime.ahead.Ahead.ask`; ``serve(the Seeded, *args)``).
+    imports: what the caller will import meanwhile besides the fit's modules (the outputs'),
+    which is work to overlap while any of it is still to be imported."""
     import sys
 
     from .runtime import ahead
 
-    mode = modes.get(settings.mode)
-    imports_ahead = bool(mode.modules) and "torch" not in sys.modules
+    mode = modes.for_case(modes.get(settings.mode), case, settings)
+    imports_ahead = any(name not in sys.modules for name in (*mode.modules, *imports))
     fork = cores >= 2 and mode.seed is None and (beside or imports_ahead)
     score = fork and mode.deforms
     return ahead.start(seed_stage, case, settings, seed, init, score, fork=fork, serve=serve if score else None)
 
 
-def import_fit(settings: PipelineSettings) -> None:
-    """Import what the mode's fit needs now (while :func:`seed_ahead`'s child runs the seed)."""
+def import_fit(settings: PipelineSettings, case=None, imports: tuple[str, ...] = ()) -> None:
+    """Import what the mode's fit needs for ``case`` (:func:`v2r.modes.for_case`), and
+    ``imports``, now (while :func:`seed_ahead`'s child runs the seed)."""
     import importlib
 
-    for name in modes.get(settings.mode).modules:
+    mode = modes.get(settings.mode)
+    for name in (*(mode.modules if case is None else modes.for_case(mode, case, settings).modules), *imports):
         importlib.import_module(name)
 
 
 def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init) -> Registration:
     timings: dict[str, float] = {}
-    mode = modes.get(settings.mode)
+    mode = modes.for_case(modes.get(settings.mode), case, settings)
     if rigid is None or mode.seed is not None:
         rs, timings["rigid_seed"] = seed_stage(case, settings, seed, init)[:2]
     else:

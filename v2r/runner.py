@@ -246,7 +246,14 @@ def _load_ahead(case_dir: Path, settings, seed: int, init, beside: bool = False,
         return e
     cores = min(free_cores() + ours, usable_cores())
     return time.perf_counter() - t, case, seed_ahead(case, settings, seed, init, cores=cores, beside=beside,
-                                                     serve=_figures_of(case) if serve else None)
+                                                     serve=_figures_of(case) if serve else None,
+                                                     imports=_output_modules())
+
+
+def _output_modules() -> tuple[str, ...]:
+    from .outputs.report import MODULES
+
+    return MODULES
 
 
 def _figures_of(case):
@@ -293,7 +300,7 @@ def _register_case(case_dir: Path, out_dir: Path, ctx: RunContext, t0: float, lo
         progress("load", seconds)
         with early:  # a single case's seed child lives on to serve the outputs' ray casts
             t = time.perf_counter()
-            import_fit(settings)
+            import_fit(settings, case, _output_modules())
             early.wait()  # before the free cores are counted: the child would be one
             waited = time.perf_counter() - t
             beside = int(behind) + (after_seed() if after_seed is not None else 0)

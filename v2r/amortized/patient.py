@@ -15,6 +15,7 @@ inference: the same case, network and seed give the same result.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -281,3 +282,22 @@ class PatientNetwork:
     def deformation(self, alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(node displacements (n, 3), vertex displacements (V, 3)), mm, of coefficients (K,)."""
         return np.tensordot(alpha, self.modes_nodes, axes=1), np.tensordot(alpha, self.modes_vertices, axes=1)
+
+
+def network_arrays(p: PatientNetwork) -> dict[str, np.ndarray]:
+    """A patient network as arrays (the patient cache's entry): weights, modes, samples, meta."""
+    arrays = {f"w/{k}": v for k, v in p.weights.items()}
+    arrays.update(modes_nodes=p.modes_nodes, modes_vertices=p.modes_vertices, centre=p.centre,
+                  samples=p.preop.samples, vertices=p.preop.vertices, normals=p.normals,
+                  prior_mean=p.prior.mean, prior_precision=p.prior.precision,
+                  meta=np.array(json.dumps(p.meta)))
+    return arrays
+
+
+def network_from_arrays(d: dict[str, np.ndarray], model=None) -> PatientNetwork:
+    """The inverse of :func:`network_arrays` (``model``: the elastic model, for ``displacement_at``)."""
+    meta = json.loads(str(d["meta"]))
+    weights = {k[2:]: np.array(v) for k, v in d.items() if k.startswith("w/")}
+    return PatientNetwork(weights, np.array(d["modes_nodes"]), np.array(d["modes_vertices"]), np.array(d["centre"]),
+                          Preop.of(np.array(d["vertices"]), np.array(d["samples"])), model, "", meta,
+                          np.array(d["normals"]), ModalPrior(np.array(d["prior_mean"]), np.array(d["prior_precision"])))

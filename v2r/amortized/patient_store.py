@@ -13,14 +13,16 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
-from typing import Callable, NamedTuple, Optional
+from typing import TYPE_CHECKING, Callable, NamedTuple, Optional
 
 import numpy as np
 
 from ..io import cache
-from .patient import PatientNetSettings, PatientNetwork
-from .patient_training import (PatientTrainSettings, TrainRecord, network_arrays, network_from_arrays,
-                               train_patient)
+from .patient import PatientNetSettings, PatientNetwork, network_arrays, network_from_arrays
+from .patient_settings import PatientTrainSettings
+
+if TYPE_CHECKING:
+    from .patient_training import TrainRecord
 
 NETWORK = cache.Kind("patient-network", 1, network_arrays, network_from_arrays)
 INDEX = cache.Kind("patient-network-index", 1, lambda d: {"record": np.array(json.dumps(d))},
@@ -61,6 +63,8 @@ def train_into_cache(vertices, faces, s: PatientTrainSettings, workers: int = 1,
     made: list[TrainRecord] = []
 
     def build():
+        from .patient_training import train_patient  # torch: only when training
+
         net, rec = train_patient(vertices, faces, s, folder, workers, deadline_s, progress)
         made.append(rec)
         return net

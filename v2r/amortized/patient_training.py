@@ -19,7 +19,6 @@ there. Lengths in mm.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import tempfile
 import time
@@ -34,54 +33,7 @@ from ..geometry.transform import Similarity, rotation_from_axis_angle
 from .patient import (ModalPrior, PatientNetSettings, PatientNetwork, Preop, corrected_pose, elastic_modes,
                       farthest_samples, modal_prior, patient_features)
 from .patient_net import PatientNet, predicted_offsets, split_outputs
-
-# Measured on this project's 2-core machine (benchmarks/results/patient-network.md): a
-# simulated case at 480 x 270 ~0.35 s (smooth) / ~1.2 s (FEM) of one core when idle, about
-# three times that with the other engineers' jobs beside it; a step of 32 samples ~0.15 s.
-CASES_PER_MINUTE = 20
-STEPS_PER_MINUTE = 250
-
-
-@dataclass(frozen=True)
-class PatientTrainSettings:
-    """One training run. cases / val_cases: simulated cases to train / validate on. steps:
-    optimiser steps of ``batch`` samples. max_deg / max_mm: the largest seed error drawn about
-    the truth. loss_vertices: fixed preop vertices the loss reads. views: per case.
-    val_every / checkpoint_every: steps. elastic_vertices: the elastic model's surface size
-    (elastic ICP's, so that ``amortized+tto`` starts on the same nodes)."""
-
-    net: PatientNetSettings = field(default_factory=PatientNetSettings)
-    cases: int = 420
-    val_cases: int = 24
-    steps: int = 9000
-    batch: int = 32
-    lr: float = 1e-3
-    weight_decay: float = 1e-2
-    max_deg: float = 12.0
-    max_mm: float = 15.0
-    loss_vertices: int = 1024
-    views: int = 3
-    obs_points: int = 2500
-    sim_width: int = 480
-    sim_height: int = 270
-    val_every: int = 250
-    checkpoint_every: int = 250
-    elastic_vertices: int = 300
-    seed: int = 0
-
-    RANGES = {"cases": "[1, 100000]", "val_cases": "[1, 10000]", "steps": "[0, 10000000]", "batch": "[1, 4096]",
-              "lr": "(0, 1)", "weight_decay": "[0, 1)", "max_deg": "[0, 90]", "max_mm": "[0, 200]", "loss_vertices": "[8, 100000]",
-              "views": "[1, 20]", "obs_points": "[16, 1000000]", "sim_width": "[16, 8192]", "sim_height": "[16, 8192]", "val_every": "[1, inf)",
-              "checkpoint_every": "[1, inf)", "elastic_vertices": "[20, 100000]"}
-
-
-def budget_for_minutes(minutes: float, settings: PatientTrainSettings = PatientTrainSettings()) -> PatientTrainSettings:
-    """``settings`` with its cases and steps for a run of about ``minutes`` on 2 cores (the
-    rates above): a step count, not a clock, so the same seed gives the same network."""
-    cases = max(4, int(round(CASES_PER_MINUTE * minutes)))
-    return dataclasses.replace(settings, cases=cases, val_cases=max(2, min(24, cases // 15)),
-                               steps=max(1, int(round(STEPS_PER_MINUTE * minutes))))
-
+from .patient_settings import PatientTrainSettings
 
 # ---------------------------------------------------------------- simulated cases
 
@@ -433,22 +385,3 @@ def _train(vertices, faces, s, folder, deadline_s, progress, setup, train, val, 
     weights = {k: v.detach().numpy().copy() for k, v in net.state_dict().items()}
     return PatientNetwork(weights, setup.modes_nodes, setup.modes_vertices, setup.centre, setup.preop, setup.model,
                           "", meta, setup.normals, setup.prior), rec
-
-
-def network_arrays(p: PatientNetwork) -> dict[str, np.ndarray]:
-    """A patient network as arrays (the patient cache's entry): weights, modes, samples, meta."""
-    arrays = {f"w/{k}": v for k, v in p.weights.items()}
-    arrays.update(modes_nodes=p.modes_nodes, modes_vertices=p.modes_vertices, centre=p.centre,
-                  samples=p.preop.samples, vertices=p.preop.vertices, normals=p.normals,
-                  prior_mean=p.prior.mean, prior_precision=p.prior.precision,
-                  meta=np.array(json.dumps(p.meta)))
-    return arrays
-
-
-def network_from_arrays(d: dict[str, np.ndarray], model=None) -> PatientNetwork:
-    """The inverse of :func:`network_arrays` (``model``: the elastic model, for ``displacement_at``)."""
-    meta = json.loads(str(d["meta"]))
-    weights = {k[2:]: np.array(v) for k, v in d.items() if k.startswith("w/")}
-    return PatientNetwork(weights, np.array(d["modes_nodes"]), np.array(d["modes_vertices"]), np.array(d["centre"]),
-                          Preop.of(np.array(d["vertices"]), np.array(d["samples"])), model, "", meta,
-                          np.array(d["normals"]), ModalPrior(np.array(d["prior_mean"]), np.array(d["prior_precision"])))

@@ -319,7 +319,7 @@ def _train_patient_network(mesh, store, minutes: float, steps: int | None, worke
 
     from ..io import cache as patient_cache
     from ..amortized.patient_store import train_into_cache
-    from ..amortized.patient_training import PatientTrainSettings, budget_for_minutes
+    from ..amortized.patient_settings import PatientTrainSettings, budget_for_minutes
 
     s = budget_for_minutes(minutes, PatientTrainSettings(seed=seed))
     if steps is not None:

@@ -183,7 +183,7 @@ def _bench_case(job: BenchJob) -> list[dict]:
     for settings in job.pipelines:
         with PeakMemory() as mem:
             # the amortized modes seed from the network's matches (``v2r bench`` refuses them --init truth)
-            own_seed = modes.get(settings.mode).seed is not None
+            own_seed = modes.for_case(modes.get(settings.mode), case, settings).seed is not None
             if not own_seed and settings.rigid not in seeds:
                 t = time.perf_counter()
                 if job.init == "truth":

@@ -21,17 +21,21 @@ displacements through :func:`remove_rigid_modes` before (or while) penalising th
 
 from __future__ import annotations
 
+import functools
+import sys
 from dataclasses import dataclass, field
-from typing import Callable, NamedTuple
+from typing import TYPE_CHECKING, Callable, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
-import torch
 import trimesh
 from scipy.spatial import cKDTree
 
 from ..io.cache import Kind, clear_memory, content_key, fetch, sparse_from_arrays, sparse_to_arrays
 from ..geometry.volume import VolumeMesh, coarse_mesh
+
+if TYPE_CHECKING:
+    import torch
 
 YOUNG_KPA = 4.0
 POISSON = 0.45
@@ -108,15 +112,18 @@ class ElasticModel:
     def n_vertices(self) -> int:
         return self.interp.shape[0]
 
-    def stiffness_torch(self, dtype: torch.dtype = torch.float64, device="cpu") -> torch.Tensor:
+    def stiffness_torch(self, dtype: torch.dtype | None = None, device="cpu") -> torch.Tensor:
         """(3n, 3n) ``K`` as a coalesced torch sparse COO tensor (converted once per dtype/device)."""
         return self._cached("K", self.stiffness, dtype, device)
 
-    def interp_torch(self, dtype: torch.dtype = torch.float64, device="cpu") -> torch.Tensor:
+    def interp_torch(self, dtype: torch.dtype | None = None, device="cpu") -> torch.Tensor:
         """(V, n) ``P`` as a coalesced torch sparse COO tensor."""
         return self._cached("P", self.interp, dtype, device)
 
     def _cached(self, name, mat, dtype, device):
+        import torch
+
+        dtype = torch.float64 if dtype is None else dtype
         k = (name, dtype, str(device))
         if k not in self._torch:
             self._torch[k] = _to_torch_sparse(mat, dtype, device)
@@ -130,10 +137,12 @@ class ElasticModel:
         K u runs in scipy (CSR, float64) and is reused as the gradient (K is symmetric):
         about 40x faster on CPU than torch's sparse mm forward and backward.
         """
+        import torch
+
         u = torch.as_tensor(u_nodes)
         batched = u.dim() == 3
         flat = u.reshape(-1, 3 * self.n_nodes).T if batched else u.reshape(-1, 1)  # (3n, B)
-        e = _QuadraticForm.apply(flat, self._csr())
+        e = _quadratic_form().apply(flat, self._csr())
         return e if batched else e[0]
 
     def _csr(self) -> sp.csr_matrix:
@@ -144,7 +153,9 @@ class ElasticModel:
     def surface_displacement(self, u_nodes):
         """Displacement of every preop vertex, (V, 3) or (B, V, 3) mm, from node displacements
         (n, 3) or (B, n, 3) mm. numpy in, numpy out; torch in, torch out (differentiable)."""
-        if isinstance(u_nodes, torch.Tensor):
+        if is_tensor(u_nodes):
+            import torch
+
             p = self.interp_torch(u_nodes.dtype, u_nodes.device)
             if u_nodes.dim() == 2:
                 return torch.sparse.mm(p, u_nodes)
@@ -155,23 +166,38 @@ class ElasticModel:
         return np.asarray(self.interp @ u) if u.ndim == 2 else np.stack([self.interp @ ui for ui in u])
 
 
-class _QuadraticForm(torch.autograd.Function):
-    """e_b = ½ u_bᵀ K u_b for the columns of u (3n, B), K symmetric scipy CSR; grad = K u."""
+def is_tensor(x) -> bool:
+    """Whether ``x`` is a torch tensor, without importing torch (a process that never did has none)."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.Tensor)
 
-    @staticmethod
-    def forward(ctx, u: torch.Tensor, k: sp.csr_matrix) -> torch.Tensor:
-        un = u.detach().cpu().numpy().astype(np.float64)
-        ku = k @ un
-        ctx.save_for_backward(torch.from_numpy(ku).to(u.dtype).to(u.device))
-        return torch.from_numpy(0.5 * (un * ku).sum(0)).to(u.dtype).to(u.device)
 
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        (ku,) = ctx.saved_tensors
-        return ku * grad[None, :], None
+@functools.cache
+def _quadratic_form():
+    """The autograd function e_b = ½ u_bᵀ K u_b for the columns of u (3n, B), K symmetric
+    scipy CSR; grad = K u. Made on first use: the model's numpy users (elastic ICP, the
+    patient network) never import torch."""
+    import torch
+
+    class QuadraticForm(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, u, k):
+            un = u.detach().cpu().numpy().astype(np.float64)
+            ku = k @ un
+            ctx.save_for_backward(torch.from_numpy(ku).to(u.dtype).to(u.device))
+            return torch.from_numpy(0.5 * (un * ku).sum(0)).to(u.dtype).to(u.device)
+
+        @staticmethod
+        def backward(ctx, grad):
+            (ku,) = ctx.saved_tensors
+            return ku * grad[None, :], None
+
+    return QuadraticForm
 
 
 def _to_torch_sparse(mat: sp.spmatrix, dtype, device) -> torch.Tensor:
+    import torch
+
     c = mat.tocoo()
     idx = torch.from_numpy(np.vstack([c.row, c.col]).astype(np.int64))
     t = torch.sparse_coo_tensor(idx, torch.from_numpy(c.data), c.shape, check_invariants=True)
@@ -328,9 +354,11 @@ def remove_rigid_modes(u_nodes, nodes, weights=None):
     or inside ``ElasticModel.energy``. The energy cannot see rigid drift, so nothing else
     holds it; a SIREN with free output biases drifts rigidly under an elastic loss alone.
     """
+    import torch
+
     from .field import remove_rigid_part, rigid_part
 
-    as_numpy = not isinstance(u_nodes, torch.Tensor)
+    as_numpy = not is_tensor(u_nodes)
     u = torch.from_numpy(np.asarray(u_nodes, dtype=np.float64)) if as_numpy else u_nodes
     x = torch.as_tensor(np.asarray(nodes), dtype=u.dtype, device=u.device)
     w = None if weights is None else torch.as_tensor(np.asarray(weights), dtype=u.dtype, device=u.device)

@@ -495,7 +495,7 @@ def _contours(case, s: ElasticICPSettings, rays) -> tuple:
     """Per view (camera, mask field, its cloud's weight in points) for ``silhouette_weight``:
     the trusted boundary is ``~ignore`` or, without one, the warm-up's robust rule."""
     from ..render.contour import mask_field
-    from ..tto.problem import robust_valid
+    from ..render.masks import robust_valid
 
     out = []
     for v, (ray, _, _, weight) in zip(case.views, rays):

@@ -32,6 +32,10 @@ MESH_RGB = (0, 170, 255)
 MASK_RGB = (255, 150, 0)
 IGNORE_RGB = (90, 90, 90)
 
+# What write_outputs imports when it runs: imported ahead while a case's seed runs in a
+# child (v2r.runner), where they would otherwise wait for the fit.
+MODULES = ("v2r.nonrigid.deformation", "v2r.outputs.exports", "v2r.outputs.html_report", "plotly.io", "meshio")
+
 
 def default_out_dir(case_dir: Path) -> Path:
     return Path(case_dir) / "v2r-out"

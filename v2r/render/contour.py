@@ -10,7 +10,7 @@ depth, with the residual's gradient with respect to the point (world frame), so 
 Gauss-Newton can move the rim toward the boundary.
 
 Trust follows the rigid warm-up's silhouette (:mod:`v2r.tto.problem`, the same
-``ignore`` / ``robust_valid`` rule): a contour point projecting where the liver may be
+``ignore`` / :func:`v2r.render.masks.robust_valid` rule): a contour point projecting where the liver may be
 hidden (an instrument, a notch of the mask), out of the image, or inside the mask with a
 hidden stretch of boundary nearest to it is left out, since the boundary there is not the
 liver's rim. Beyond the image's edge the mask is taken to go on as it meets the edge.
@@ -43,7 +43,7 @@ class MaskField(NamedTuple):
 
 def mask_field(mask: np.ndarray, valid: np.ndarray | None = None) -> MaskField:
     """mask (H, W) bool, the liver; valid (H, W) bool, where its silhouette is known
-    (``~ignore``, or :func:`v2r.tto.problem.robust_valid`; None: everywhere) -> :class:`MaskField`.
+    (``~ignore``, or :func:`v2r.render.masks.robust_valid`; None: everywhere) -> :class:`MaskField`.
 
     Inside the mask the distance is to the nearest known background pixel; where a hidden
     one is nearer by more than a pixel the nearest boundary may be an instrument's, and the

@@ -41,8 +41,7 @@ __getattr__, __dir__ = lazy_attributes(__name__, {
     "fit_tto": "fit", "TTOResult": "fit",
     "Problem": "problem", "ViewTarget": "problem", "prepare_views": "problem", "view_terms": "problem",
     "elastic_settings": "problem",
-    "sample_normals": "problem", "robust_valid": "problem",
-    "dilate_mask": "problem",
+    "sample_normals": "problem",
     "rank_poses": "start", "PoseRanking": "start", "choose_start": "start",
     "RigidRefinement": "parts", "DepthCalibration": "parts", "Deformation": "parts",
     "axis_angle_to_matrix": "parts", "to_camera": "parts", "sparse_torch": "parts",
@@ -50,5 +49,5 @@ __getattr__, __dir__ = lazy_attributes(__name__, {
 
 __all__ = ["TTOSettings", "DEFORMATIONS", "DATA_TERMS", "DEPTH_SCALES", "SILHOUETTES", "POSE_FROM",
            "POSE_PRIOR_FROM", "fit_tto", "TTOResult", "Problem", "ViewTarget", "prepare_views", "view_terms",
-           "elastic_settings", "sample_normals", "robust_valid", "dilate_mask", "rank_poses", "PoseRanking", "choose_start", "RigidRefinement",
+           "elastic_settings", "sample_normals", "rank_poses", "PoseRanking", "choose_start", "RigidRefinement",
            "DepthCalibration", "Deformation", "axis_angle_to_matrix", "to_camera", "sparse_torch"]

@@ -23,6 +23,7 @@ from ..geometry.transform import Similarity
 from .parts import Deformation, DepthCalibration, RigidRefinement, plus, sparse_torch, to_camera
 from .settings import TTOSettings
 from ..geometry.sampling import surface_samples
+from ..render.masks import dilate_mask, robust_valid
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,32 +42,6 @@ class ViewTarget:
     valid: torch.Tensor | None
     points: torch.Tensor
     rays: torch.Tensor
-
-
-def robust_valid(mask: np.ndarray, closing_fraction: float) -> np.ndarray:
-    """(H, W) bool: pixels whose silhouette is trusted when no ignore mask is given.
-
-    Outside the mask, the pixels that a closing with a disk of ``closing_fraction`` of the
-    image width adds (holes and narrow notches, where an instrument may hide the liver)
-    are not trusted; everything else is. The mask's own pixels always count, so missing
-    coverage inside the mask is penalised fully.
-    """
-    import cv2
-
-    m = np.asarray(mask, np.uint8)
-    d = max(3, int(round(closing_fraction * m.shape[1])) | 1)
-    closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d)))
-    return ~((closed > 0) & (m == 0))
-
-
-def dilate_mask(mask: np.ndarray, radius_px: float) -> np.ndarray:
-    """(H, W) bool: ``mask`` grown by ``radius_px`` pixels (Euclidean distance transform)."""
-    import cv2
-
-    if radius_px <= 0:
-        return np.asarray(mask, bool)
-    outside = cv2.distanceTransform((~np.asarray(mask, bool)).astype(np.uint8), cv2.DIST_L2, 5)
-    return outside <= radius_px
 
 
 class ViewData(NamedTuple):

@@ -81,38 +81,3 @@ def test_pixel_grid_and_look_at():
     m = look_at(np.array([1.0, 2, 3]), np.array([11.0, 2, 3]))
     np.testing.assert_allclose(m[:3, 2], [1, 0, 0], atol=1e-12)
     np.testing.assert_allclose(np.linalg.det(m[:3, :3]), 1.0)
-
-
-def _full_cast(verts, faces, cam):
-    """Every pixel's ray cast, as raycast_mesh did before it cast only the window."""
-    from v2r.render.raycast import _pinhole_rays, _scene
-    from v2r.runtime.open3d_light import open3d_module
-
-    o3d = open3d_module()
-    ans = _scene(verts, faces).cast_rays(o3d.core.Tensor(np.ascontiguousarray(_pinhole_rays(cam.K.tobytes(), cam.width,
-                                                                                               cam.height))))
-    t = ans["t_hit"].numpy()
-    return np.where(np.isfinite(t), t, 0.0), ans["primitive_ids"].numpy().astype(np.int64), ans["primitive_normals"].numpy()
-
-
-@pytest.mark.parametrize("where", ["inside", "edge", "behind", "outside"])
-def test_raycast_window_gives_the_full_image(where):
-    """Only the rays about the mesh's projection are cast: the image is the full cast's, bit
-    for bit, for a mesh inside the image, across its edge, reaching behind the camera (the
-    whole image is cast) and outside it."""
-    import trimesh
-
-    sphere = trimesh.creation.icosphere(subdivisions=3, radius=15.0)
-    centre = {"inside": [3.0, -2.0, 90.0], "edge": [40.0, 10.0, 70.0], "behind": [0.0, 0.0, 5.0],
-              "outside": [400.0, 0.0, 60.0]}[where]
-    verts = sphere.vertices + centre
-    ray = raycast_mesh(verts, sphere.faces, CAM)
-    depth, tri, normals = _full_cast(verts, sphere.faces, CAM)
-    hit = depth > 0
-    np.testing.assert_array_equal(ray.hit, hit)
-    np.testing.assert_array_equal(ray.depth, depth)
-    np.testing.assert_array_equal(ray.triangle[hit], tri[hit])
-    np.testing.assert_array_equal(ray.normal[hit], normals[hit].astype(np.float64))
-    assert (ray.triangle[~hit] == -1).all()
-    if where == "inside":
-        assert 0 < hit.mean() < 0.5

@@ -96,65 +96,32 @@ def raycast_mesh(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> Ray
 
 
 @functools.lru_cache(maxsize=6)
-def _pinhole_rays(k_bytes: bytes, width: int, height: int) -> np.ndarray:
-    """(H, W, 6) float32: one ray per pixel centre of a camera (K as float64 bytes) in its own
-    frame, unit z: the same for every cast into it (a 960 x 540 set costs ~20 ms, and a
-    registration casts ~9 times into the same few cameras; 12 MB each at 960 x 540).
-    Read-only."""
+def _pinhole_rays(k_bytes: bytes, width: int, height: int):
+    """One ray per pixel centre of a camera (K as float64 bytes) in its own frame: the same
+    for every cast into it (a 960 x 540 set costs ~20 ms, and a registration casts ~9 times
+    into the same few cameras; 12 MB each at 960 x 540). Open3D reads the tensor, never
+    writes it."""
     from ..runtime.open3d_light import open3d_module
     o3d = open3d_module()
 
     k = np.frombuffer(k_bytes, dtype=np.float64).reshape(3, 3).copy()
     k[0, 2] += 0.5
     k[1, 2] += 0.5
-    rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor(k), o3d.core.Tensor(np.eye(4)), width, height).numpy()
-    rays.flags.writeable = False
-    return rays
-
-
-def _window(vertices_cam: np.ndarray, camera: Camera) -> tuple[slice, slice]:
-    """The pixels a ray can hit the mesh through: the box about its vertices' projections
-    (plus a pixel), when every vertex is in front of the camera (then the mesh's image lies
-    inside their convex hull); the whole image otherwise. Casting only these gives the same
-    image: every other ray misses."""
-    z = vertices_cam[:, 2]
-    full = (slice(0, camera.height), slice(0, camera.width))
-    if len(z) == 0 or not np.all(z > 1e-6):
-        return full
-    uv, _ = project(vertices_cam, camera)
-    lo = np.floor(uv.min(0)).astype(np.int64) - 1
-    hi = np.ceil(uv.max(0)).astype(np.int64) + 2
-    u0, v0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
-    u1, v1 = min(int(hi[0]), camera.width), min(int(hi[1]), camera.height)
-    if u1 <= u0 or v1 <= v0:
-        return slice(0, 0), slice(0, 0)
-    return slice(v0, v1), slice(u0, u1)
+    return o3d.t.geometry.RaycastingScene.create_rays_pinhole(
+        o3d.core.Tensor(k), o3d.core.Tensor(np.eye(4)), width, height)
 
 
 def _cast(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> RaycastImage:
-    from ..runtime.open3d_light import open3d_module
-    o3d = open3d_module()
-
     vc = transform_points(camera.camera_from_world, vertices)
-    rows, cols = _window(vc, camera)
-    h, w = camera.height, camera.width
-    t = np.full((h, w), np.inf)
-    tri = np.full((h, w), -1, np.int64)
-    normals = np.zeros((h, w, 3), np.float32)
-    uvs = np.zeros((h, w, 2), np.float32)
-    rays = _pinhole_rays(camera.K.tobytes(), w, h)[rows, cols]
-    if rays.size:
-        ans = _scene(vc, faces).cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays)))
-        t[rows, cols] = ans["t_hit"].numpy()
-        tri[rows, cols] = ans["primitive_ids"].numpy()
-        normals[rows, cols] = ans["primitive_normals"].numpy()
-        uvs[rows, cols] = ans["primitive_uvs"].numpy()
+    scene = _scene(vc, faces)
+    ans = scene.cast_rays(_pinhole_rays(camera.K.tobytes(), camera.width, camera.height))
+    t = ans["t_hit"].numpy().astype(np.float64)
     hit = np.isfinite(t)
     # Rays have unit z, so t is depth along z.
     depth = np.where(hit, t, 0.0)
+    tri = ans["primitive_ids"].numpy().astype(np.int64)
     tri[~hit] = -1
-    return RaycastImage(depth, hit, tri, normals, uvs)
+    return RaycastImage(depth, hit, tri, ans["primitive_normals"].numpy(), ans["primitive_uvs"].numpy())
 
 
 def visible_vertices(vertices: np.ndarray, faces: np.ndarray, camera: Camera,

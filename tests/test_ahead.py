@@ -285,3 +285,17 @@ def test_a_child_that_crashes_in_native_code_is_one_failure_not_a_rerun_here():
     b = ahead.start(_slow_in_the_child, os.getpid())
     os.kill(b.pid, signal.SIGKILL)
     assert b.result() == "here"
+
+
+@fork_only
+def test_a_serving_child_computes_then_after_its_answer_and_serves_from_it():
+    """``then`` runs in the child once the answer is sent: the answer is fn's value, the
+    requests are served from then(value); a request served here gets the value itself."""
+    with ahead.start(int, 40, serve=_offset, then=lambda v: v + 100) as early:
+        assert early.result() == 40
+        assert early.ask(1).result()[1] == 141
+        os.kill(early.pid, 9)
+        assert early.ask(2).result() == (os.getpid(), 42)
+    # a then that fails leaves the child serving from the value
+    with ahead.start(int, 40, serve=_offset, then=lambda v: 1 / 0) as early:
+        assert early.ask(3).result()[1] == 43

@@ -17,6 +17,7 @@ of that name to PipelineSettings. Lengths in mm.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -531,9 +532,10 @@ def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     yet), or, with ``beside``, other work the caller does meanwhile (the previous case's
     outputs in a batch). Otherwise it runs here when asked for. Pass its ``result`` as
     :func:`register`'s ``rigid``: the registration is the same either way. A child also
-    scores the seed's pose for the outputs (``Seeded.metrics``) once the seed is in: the
-    parent's imports or the other case's work take longer than the seed. serve: what the
-    child then goes on serving (:meth:`v2r.runtime.ahead.Ahead.ask`; ``serve(the Seeded, *args)``).
+    scores the seed's pose for the outputs (``Seeded.metrics``) once the seed is in: before
+    it answers without ``serve``, after it with (then only what it serves carries the metrics).
+    serve: what the child then goes on serving (:meth:`v2r.runtime.ahead.Ahead.ask`;
+    ``serve(the Seeded, *args)``, the Seeded with or without its metrics).
     imports: what the caller will import meanwhile besides the fit's modules (the outputs'),
     which is work to overlap while any of it is still to be imported."""
     import sys
@@ -544,7 +546,19 @@ def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     imports_ahead = any(name not in sys.modules for name in (*mode.modules, *imports))
     fork = cores >= 2 and mode.seed is None and (beside or imports_ahead)
     score = fork and mode.deforms
-    return ahead.start(seed_stage, case, settings, seed, init, score, fork=fork, serve=serve if score else None)
+    if serve is None or not score:  # scored before the answer: nothing else would come back
+        return ahead.start(seed_stage, case, settings, seed, init, score, fork=fork)
+    # scored once the seed is sent, beside this process's fit (the patient network's takes
+    # less than the scoring): the seed's Seeded comes without metrics, the served ones with
+    return ahead.start(seed_stage, case, settings, seed, init, False, fork=fork, serve=serve,
+                       then=functools.partial(_scored, case))
+
+
+def _scored(case, seeded: Seeded) -> Seeded:
+    """``seeded`` with the metrics of its pose (:func:`v2r.evaluation.metrics.seed_metrics`)."""
+    from .evaluation.metrics import seed_metrics
+
+    return seeded._replace(metrics=seed_metrics(case, seeded.seed.transform))
 
 
 def import_fit(settings: PipelineSettings, case=None, imports: tuple[str, ...] = ()) -> None:

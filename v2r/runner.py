@@ -258,11 +258,12 @@ def _output_modules() -> tuple[str, ...]:
 
 def _figures_of(case):
     """What a seed's child serves: :func:`v2r.outputs.report.figures` of ``case`` at a pose, reusing
-    the reference figures the child scored with the seed."""
+    the reference figures the child scored with the seed, and those seed metrics (None when
+    the seed was not scored: served here, or a mode that does not deform)."""
     def serve(seeded, warped, transform):
         from .outputs.report import figures
 
-        return figures(case, warped, transform, seeded.metrics)
+        return (*figures(case, warped, transform, seeded.metrics), seeded.metrics)
     return serve
 
 

@@ -199,8 +199,9 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     be built in a forked child beside the metrics (``v2r register``; not inside the workers
     of a benchmark's pool or Ray, whose processes are not ours to fork). seed_metrics: the
     rigid seed's pose scored ahead (:func:`result_dict`). figures_from: the seed's
-    :class:`v2r.runtime.ahead.Ahead`, serving :func:`figures` (its ray casts and overlays) while the
-    volume files are written here; None: they are computed here. checked: the caller has
+    :class:`v2r.runtime.ahead.Ahead`, serving :func:`figures` (its ray casts and overlays) and the
+    seed's metrics it scored after the seed while the volume files are written here; None:
+    they are computed here. checked: the caller has
     checked and claimed ``out_dir`` (:func:`claim_out_dir`, ``v2r register``'s runner) or the
     output that holds it (a benchmark's runs, in its temporary folder, which may sit inside the
     case: ``v2r compare CASE``'s default ``CASE/v2r-compare``), so it is not checked again.
@@ -252,7 +253,10 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
         write_transform_txt(tmp / "transform.txt", r.transform)
         write_itk_transform(tmp / "transform.tfm", r.transform)
         if asked is not None:
-            metrics, overlays = asked.result()
+            metrics, overlays, served = asked.result()
+            seed_metrics = seed_metrics or served
+            if seed_metrics is None and get_mode(r.mode).deforms and r.seed_transform is not None:
+                seed_metrics = score_seed(case, r.seed_transform)  # the child was gone before scoring it
         result = result_dict(case, r, settings, seed, seed_metrics, metrics)
         if asked is not None:
             result["extra"]["outputs_ray_casts"] = "the seed's child" if asked.served == "child" else \

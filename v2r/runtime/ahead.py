@@ -45,8 +45,9 @@ def can_fork() -> bool:
 class Ahead:
     """A function running in a forked child (``forked``), or waiting to run here."""
 
-    def __init__(self, fn: Callable[..., Any], args: tuple, fork: bool, serve: Callable[..., Any] | None = None):
-        self.fn, self.args, self.serve = fn, args, serve
+    def __init__(self, fn: Callable[..., Any], args: tuple, fork: bool, serve: Callable[..., Any] | None = None,
+                 then: Callable[[Any], Any] | None = None):
+        self.fn, self.args, self.serve, self.then = fn, args, serve, then
         self.pid = None
         self.done = False
         self.answer = None
@@ -94,7 +95,7 @@ class Ahead:
                 with os.fdopen(w, "wb") as f:
                     _send(f, payload)
                     if qr is not None and code == 0:
-                        _serve(self.serve, value, qr, f)
+                        _serve(self.serve, _then(self.then, value), qr, f)
             finally:
                 os._exit(code)
         os.close(w)
@@ -268,11 +269,26 @@ def _receive(f) -> Any:
     return pickle.loads(data)
 
 
-def start(fn: Callable[..., Any], *args, fork: bool = True, serve: Callable[..., Any] | None = None) -> Ahead:
+def start(fn: Callable[..., Any], *args, fork: bool = True, serve: Callable[..., Any] | None = None,
+          then: Callable[[Any], Any] | None = None) -> Ahead:
     """``fn(*args)`` started in a forked child (``fork`` and ``os.fork`` permitting); its
     return value and arguments must pickle. serve: what the child goes on computing for
-    :meth:`Ahead.ask` (``serve(fn's value, *args)``; its arguments and values must pickle)."""
-    return Ahead(fn, args, fork, serve)
+    :meth:`Ahead.ask` (``serve(fn's value, *args)``; its arguments and values must pickle).
+    then: what a serving child computes from fn's value once it has sent it, before its first
+    request, while this process goes on: it serves ``serve(then(value), *args)`` (a request
+    served here gets the value itself, so ``serve`` must accept either)."""
+    return Ahead(fn, args, fork, serve, then)
+
+
+def _then(then: Callable[[Any], Any] | None, value: Any) -> Any:
+    """``then(value)`` in a serving child; ``value`` itself when there is none or it fails
+    (the requests then do what it would have)."""
+    if then is None:
+        return value
+    try:
+        return then(value)
+    except Exception:  # noqa: BLE001 - serve() copes with the value as sent
+        return value
 
 
 def _portable(e: BaseException, trace: str) -> BaseException:

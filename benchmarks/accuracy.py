@@ -102,7 +102,29 @@ def report(truth_dir: Path, seed_dir: Path) -> str:
         out.append(f"| {p} | {tt:.2f} | {ratio_t:.3f} | {tgt_t:.3f} | {worse_t}/{len(ct)} | {ts:.2f} | {ratio_s:.3f} | "
                    f"{tgt_s:.3f} | {worse_s}/{len(cs)} | {len(repaired)}/{len(gross)} | {flagged}/{len(unrepaired)} | "
                    f"{ta:.2f} | {tga:.2f} | {ta - aim:+.2f} | {ts - b_free_sound:+.2f} | {ta - b_free:+.2f} | {seen_t}/{len(ct)} | {seen_s}/{len(cs)} |")
+    out += ["", *by_class(tr, truth_pose, pipelines)]
     return "\n".join(out) + "\n"
+
+
+def by_class(tr: list[dict], truth_pose: dict, pipelines: list[str]) -> list[str]:
+    """From the truth, per deformation class (the case's ``deform``): the seen and unseen
+    surface TRE of the true pose and of each fit, and the cases whose unseen part ends more
+    than 0.5 mm worse than the true pose leaves it: where the elastic extrapolation does harm."""
+    out = ["From the truth, by deformation class (seen / unseen surface TRE, mm; unseen worse: "
+           "cases whose unseen part ends > 0.5 mm above the true pose's):", "",
+           "| pipeline | class | n | true pose: seen | unseen | fit: seen | unseen | unseen worse |",
+           "|---|---|---|---|---|---|---|---|"]
+    for p in pipelines:
+        ft = by(tr, p)
+        for klass in sorted({truth_pose[c].get("deform") or "?" for c in ft if c in truth_pose}):
+            cs = [c for c in ft if c in truth_pose and (truth_pose[c].get("deform") or "?") == klass]
+            worse = [c for c in cs if (ft[c].get("tre_unseen_mean_mm") or 0.0)
+                     > (truth_pose[c].get("tre_unseen_mean_mm") or 0.0) + TOLERANCE_MM]
+            out.append(f"| {p} | {klass} | {len(cs)} | {mean(truth_pose[c].get('tre_seen_mean_mm') for c in cs):.2f} | "
+                       f"{mean(truth_pose[c].get('tre_unseen_mean_mm') for c in cs):.2f} | "
+                       f"{mean(ft[c].get('tre_seen_mean_mm') for c in cs):.2f} | "
+                       f"{mean(ft[c].get('tre_unseen_mean_mm') for c in cs):.2f} | {len(worse)}/{len(cs)} |")
+    return out
 
 
 if __name__ == "__main__":

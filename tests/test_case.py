@@ -178,3 +178,38 @@ def test_convert_units_from_metres(small_case, tmp_path):
     np.testing.assert_allclose(c.views[1].points, small_case.views[1].points, atol=1e-2)
     np.testing.assert_allclose(c.views[1].camera.world_from_camera, small_case.views[1].camera.world_from_camera, atol=1e-4)
     np.testing.assert_allclose(c.gt.transform.translation, small_case.gt.transform.translation, atol=1e-3)
+
+
+def test_preop_frame_posterior_is_read_normalised_and_written_back(small_case, tmp_path):
+    """case.json ``preop_frame.posterior``: any non-zero length, read as a unit vector; written
+    back by save_case; absent, None."""
+    import dataclasses
+    import json
+
+    from v2r.io.case import load_case, save_case
+
+    assert small_case.posterior is None or abs(np.linalg.norm(small_case.posterior) - 1.0) < 1e-12
+    case = dataclasses.replace(small_case, posterior=np.array([0.0, 2.0, 0.0]))
+    save_case(case, tmp_path / "c")
+    assert json.loads((tmp_path / "c" / "case.json").read_text())["preop_frame"] == {"posterior": [0.0, 2.0, 0.0]}
+    back = load_case(tmp_path / "c")
+    np.testing.assert_array_equal(back.posterior, [0.0, 1.0, 0.0])
+    assert "preop_frame" not in back.extra
+
+
+@pytest.mark.parametrize("frame, why", [([0, 1, 0], "must be"), ({"posterior": [0, 0]}, "three numbers"),
+                                        ({"posterior": [0, 0, 0]}, "non-zero"), ({"posterior": [1, "a", 0]}, "three numbers"),
+                                        ({"posterior": [1, 0, 0], "anterior": [0, 1, 0]}, "must be")])
+def test_a_bad_preop_frame_is_one_line(small_case, tmp_path, frame, why):
+    import json
+
+    from v2r.errors import InputError
+    from v2r.io.case import load_case, save_case
+
+    save_case(small_case, tmp_path / "c")
+    meta = json.loads((tmp_path / "c" / "case.json").read_text())
+    meta["preop_frame"] = frame
+    (tmp_path / "c" / "case.json").write_text(json.dumps(meta))
+    with pytest.raises(InputError, match=why) as e:
+        load_case(tmp_path / "c")
+    assert "case.json" in str(e.value) and "\n" not in str(e.value)

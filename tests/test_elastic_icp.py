@@ -367,3 +367,25 @@ def test_the_unseen_prior_holds_the_nodes_far_from_the_data(fem_case):
     far = np.linalg.norm(held.u[rho == 1.0], axis=1).mean() / np.linalg.norm(free.u[rho == 1.0], axis=1).mean()
     near = np.linalg.norm(held.u[rho == 0.0] - free.u[rho == 0.0], axis=1).mean()
     assert far < 0.5 and near < np.linalg.norm(free.u[rho == 0.0], axis=1).mean(), (far, near)
+
+
+def test_a_posterior_support_holds_the_most_posterior_nodes_and_needs_the_cases_frame(fem_case):
+    """``support_fraction`` with the case's posterior (synth records the FEM's): the nodes
+    beyond the plane leaving that fraction of the vertices behind it do not move; the rest
+    deform. Without a posterior the setting changes nothing, bit for bit."""
+    from v2r.nonrigid.elastic_icp import preop_items, support_nodes
+
+    assert fem_case.posterior is not None and abs(np.linalg.norm(fem_case.posterior) - 1.0) < 1e-12
+    gt = fem_case.gt
+    s = ElasticICPSettings(iters=3, support_fraction=0.1)
+    model = preop_items(fem_case.preop.vertices, fem_case.preop.faces, s)[0]
+    held = support_nodes(model, fem_case.preop.vertices, fem_case.posterior, 0.1)
+    h = model.nodes @ fem_case.posterior
+    assert 3 <= len(held) < 0.5 * model.n_nodes and h[held].min() > np.median(h)
+    r = elastic_icp(fem_case, gt.transform, s)
+    assert r.support_nodes == len(held) and r.to_json()["support_nodes"] == len(held)
+    assert np.abs(r.u[held]).max() < 1e-9 and np.abs(r.u).max() > 0.5  # held to round-off by the Schur solve
+    # the same fit on the case without its frame: the rigid-part gauge, as with the setting off
+    no_frame = dataclasses.replace(fem_case, posterior=None)
+    a, b = elastic_icp(no_frame, gt.transform, s), elastic_icp(no_frame, gt.transform, replace(s, support_fraction=0.0))
+    assert a.support_nodes == 0 and np.array_equal(a.u, b.u)

@@ -84,7 +84,9 @@ class GroundTruth:
 class Case:
     """preop: the preoperative surface (vertices in mm, its own frame).
     views: the F views. gt: ground truth or None. path: the folder it came from.
-    warnings: what :mod:`v2r.io.plausibility` found doubtful when it was loaded."""
+    warnings: what :mod:`v2r.io.plausibility` found doubtful when it was loaded.
+    posterior: (3,) unit vector in the preop frame pointing to the patient's posterior
+    (case.json ``preop_frame.posterior``: a CT-space mesh knows it), or None: unknown."""
 
     preop: trimesh.Trimesh
     views: tuple[View, ...]
@@ -93,6 +95,7 @@ class Case:
     path: Path | None = None
     extra: dict = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    posterior: np.ndarray | None = None
 
     @property
     def name(self) -> str:
@@ -115,6 +118,24 @@ def _finite_number(path: Path, d: dict, key: str, positive: bool = False) -> flo
     if positive and x <= 0:
         raise InputError(path, f"'{key}' must be > 0, got {x:g}")
     return x
+
+
+def read_posterior(path: Path, frame) -> np.ndarray | None:
+    """case.json's ``preop_frame`` ({"posterior": [x, y, z]}, the preop frame's posterior
+    direction, any length > 0) as a (3,) unit vector; None when it is absent."""
+    if frame is None:
+        return None
+    if not isinstance(frame, dict) or set(frame) - {"posterior"}:
+        raise InputError(path, "'preop_frame' must be {\"posterior\": [x, y, z]} (the preop frame's posterior direction)")
+    v = frame.get("posterior")
+    if not isinstance(v, list) or len(v) != 3 or not all(isinstance(c, (int, float)) and not isinstance(c, bool)
+                                                          for c in v):
+        raise InputError(path, f"'preop_frame.posterior' must be three numbers, got {json.dumps(v)}")
+    a = np.asarray(v, dtype=np.float64)
+    norm = float(np.linalg.norm(a))
+    if not np.isfinite(a).all() or norm < 1e-9:
+        raise InputError(path, f"'preop_frame.posterior' must be a finite, non-zero direction, got {json.dumps(v)}")
+    return a / norm
 
 
 def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
@@ -349,8 +370,9 @@ def load_case(path: str | Path, from_units: str | None = None) -> Case:
             if len(targets) != len(targets_deformed):
                 raise InputError(tdp, f"has {len(targets_deformed)} points, targets.ply has {len(targets)}")
         gt = GroundTruth(tf, deformed, targets, targets_deformed)
-    extra = {k: v for k, v in meta.items() if k not in ("format", "units", "preop", "views", "notes")}
-    case = Case(preop, views, gt, str(meta.get("notes", "")), path, extra)
+    extra = {k: v for k, v in meta.items() if k not in ("format", "units", "preop", "views", "notes", "preop_frame")}
+    case = Case(preop, views, gt, str(meta.get("notes", "")), path, extra,
+                posterior=read_posterior(meta_path, meta.get("preop_frame")))
     warnings = [*preop.metadata.get("warnings", []), *check_case(case, k)]
     return replace(case, warnings=tuple(warnings)) if warnings else case
 
@@ -392,6 +414,8 @@ def write_case_to(folder: Path, case: Case, preop_name: str = "preop.ply") -> No
     write_mesh(folder / preop_name, case.preop.vertices, case.preop.faces)
     meta = {"format": FORMAT, "units": "mm", "preop": preop_name,
             "views": [v.name for v in case.views], "notes": case.notes, **case.extra}
+    if case.posterior is not None:
+        meta["preop_frame"] = {"posterior": [float(c) for c in case.posterior]}
     write_json(folder / "case.json", meta)
     for v in case.views:
         d = folder / v.name

@@ -106,6 +106,12 @@ class ElasticICPSettings:
     rising from 0 at ``unseen_near_mm`` from the nearest observed point (at the start pose,
     :func:`v2r.geometry.confidence.data_points`) to 1 at ``unseen_ramp_mm`` beyond it: the unseen part
     is pulled toward the pose's solution instead of the elastic model's extrapolation.
+    support_fraction: where the case says which way is posterior (case.json ``preop_frame``,
+    :attr:`v2r.io.case.Case.posterior`), the liver is held there, as the posterior supports
+    of BCF-FEM and LIBR (issue 34, item 2): the nodes beyond the plane that leaves this
+    fraction of the preop vertices on its posterior side do not move with respect to the
+    pose (u = 0 there, which replaces the zero rigid part as what fixes u's rigid motion;
+    :func:`support_nodes`). 0, or a case without a posterior: off.
     """
 
     iters: int = 0
@@ -140,6 +146,7 @@ class ElasticICPSettings:
     unseen_prior_weight: float = 0.0
     unseen_near_mm: float = 5.0
     unseen_ramp_mm: float = 20.0
+    support_fraction: float = 0.0
 
     RANGES = {
         "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
@@ -151,6 +158,7 @@ class ElasticICPSettings:
         "depth_shift_mm": "[0, inf)", "robust_view_factor": "(0, inf)", "robust_floor_mm": "(0, inf)",
         "silhouette_weight": "[0, inf)", "silhouette_robust_mm": "(0, inf)", "silhouette_closing_fraction": "[0, 1]",
         "unseen_prior_weight": "[0, inf)", "unseen_near_mm": "[0, inf)", "unseen_ramp_mm": "(0, inf)",
+        "support_fraction": "[0, 0.5)",
     }
 
     def __post_init__(self):
@@ -182,7 +190,8 @@ class ElasticICPResult:
     rms_mm: the point-to-plane RMS of the matched points before each step. iterations, seconds. displacement_at: a function
     (N, 3) preop points mm -> (N, 3) Δ mm, inside the volume too (P1 in the tet mesh).
     volume_model: how the elastic model's mesh was made ({method, nodes, tets, notes},
-    :class:`v2r.geometry.volume.VolumeMesh`)."""
+    :class:`v2r.geometry.volume.VolumeMesh`). support_nodes: the nodes a posterior support
+    held (``support_fraction``; 0: none)."""
 
     transform: Similarity
     u: np.ndarray
@@ -196,10 +205,11 @@ class ElasticICPResult:
     moved_deg: float = 0.0
     moved_mm: float = 0.0
     volume_model: dict = field(default_factory=dict)
+    support_nodes: int = 0
 
     def to_json(self) -> dict:
         return {"iterations": self.iterations, "seconds": self.seconds, "depth_corrections": self.depth_corrections,
-                "volume_model": self.volume_model,
+                "volume_model": self.volume_model, "support_nodes": self.support_nodes,
                 "pose_moved_deg": self.moved_deg, "pose_moved_mm": self.moved_mm,
                 "rms_mm": [float(r) for r in self.rms_mm],
                 "max_displacement_mm": float(np.linalg.norm(self.displacement, axis=1).max()),
@@ -381,9 +391,11 @@ class _Problem:
     """What every step of the stage reuses: the elastic model, its even surface samples xs
     (N, 3) preop mm with their node link (N, 3n) and preop normals ns (N, 3), the observed
     rays (:func:`observed_rays`), the views' depth factors (F, 3), k0 (a typical node's
-    stiffness), the regularised stiffness (3n, 3n) and the rigid rows G (6, 3n); with the
-    silhouettes on, per view (camera, :class:`v2r.render.contour.MaskField`, the contour's weight
-    in points) and the samples' spacing, mm."""
+    stiffness), the regularised stiffness (3n, 3n) and the gauge G, the rows with G u = 0 that
+    fix u's rigid motion (the rigid rows (6, 3n), or a posterior support's (3m, 3n),
+    :func:`support_rows`, with its m ``held`` nodes); with the silhouettes on, per view
+    (camera, :class:`v2r.render.contour.MaskField`, the contour's weight in points) and the
+    samples' spacing, mm."""
 
     model: object
     xs: np.ndarray
@@ -393,9 +405,10 @@ class _Problem:
     factors: np.ndarray
     k0: float
     stiffness: object
-    rigid_rows: object
+    gauge: object
     contours: tuple = ()
     spacing_mm: float = 0.0
+    held: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def linearise(self, pose: Similarity, u: np.ndarray, s: ElasticICPSettings) -> "DataTerm | None":
         """The data term at (pose, u), every observed point matched to its nearest
@@ -546,7 +559,31 @@ def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Prob
         tri = x[faces]
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
         spacing = float(np.sqrt(area / len(xs)))
-    return _Problem(model, xs, link, ns, rays, factors, k0, a_const, elastic.rigid_rows(model), contours, spacing)
+    held = support_nodes(model, x, case.posterior, s.support_fraction)
+    gauge = elastic.rigid_rows(model) if len(held) == 0 else support_rows(model, held)
+    return _Problem(model, xs, link, ns, rays, factors, k0, a_const, gauge, contours, spacing, held)
+
+
+def support_nodes(model, vertices: np.ndarray, posterior: np.ndarray | None, fraction: float) -> np.ndarray:
+    """(m,) the nodes a posterior support holds: those at least as far along ``posterior``
+    (a (3,) unit vector, preop frame; None: no support) as the plane that leaves ``fraction``
+    of the preop ``vertices`` (V, 3) mm beyond it. Empty when there is no support, or fewer
+    than three nodes that span a plane (they would not fix a rotation)."""
+    if posterior is None or fraction <= 0:
+        return np.zeros(0, np.int64)
+    nodes = np.asarray(model.nodes)
+    held = np.nonzero(nodes @ posterior >= np.quantile(np.asarray(vertices) @ posterior, 1.0 - fraction))[0]
+    if len(held) < 3 or np.linalg.matrix_rank(nodes[held] - nodes[held].mean(0), tol=1e-6) < 2:
+        return np.zeros(0, np.int64)
+    return held
+
+
+def support_rows(model, held: np.ndarray):
+    """(3m, 3n) sparse rows selecting the held nodes' displacement components: G u = 0 holds them."""
+    import scipy.sparse as sp
+
+    cols = (3 * np.asarray(held)[:, None] + np.arange(3)).ravel()
+    return sp.csr_matrix((np.ones(len(cols)), (np.arange(len(cols)), cols)), shape=(len(cols), 3 * model.n_nodes))
 
 
 def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth_corrections=None,
@@ -601,7 +638,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
         rms.append(float(np.sqrt(np.mean(lin.residuals ** 2))))
         h = (a_const + lin.hessian).tocsr()
         grad = a_const @ u.reshape(-1) + lin.gradient
-        solve = elastic.spd_solver(h, pb.rigid_rows)
+        solve = elastic.spd_solver(h, pb.gauge)
         if solve_depth:
             du, dp, dth = _depth_step(lin, h, grad, solve, basis if free_pose else None,
                                       prior_scaled(lin) if free_pose else None,
@@ -611,7 +648,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
             if free_pose:
                 pose = pose.compose(small_motion(dp, centre))
         elif not free_pose:
-            du = solve(-grad, np.zeros(6)).reshape(-1, 3)
+            du = solve(-grad).reshape(-1, 3)
             dp = np.zeros(6)
         else:
             # the step is d = du + B dp with G du = 0: du eliminated for each dp, then the
@@ -646,7 +683,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     volume_model = {"method": model.method, "nodes": model.n_nodes, "tets": int(len(model.tets)),
                     "notes": list(model.notes), "why_lattice": model.why or None}
     return ElasticICPResult(pose, u, disp, pose.apply(x + disp), corrections, rms, it,
-                            time.perf_counter() - t0, displacement_at, turned, shifted, volume_model)
+                            time.perf_counter() - t0, displacement_at, turned, shifted, volume_model, len(pb.held))
 
 
 def _depth_step(lin: DataTerm, h, grad: np.ndarray, solve, basis, pose_prior, pose_offset, depth_offset: np.ndarray,
@@ -729,7 +766,7 @@ def pose_information(case, result: ElasticICPResult, settings: ElasticICPSetting
     data = lin.hessian
     h = (pb.stiffness + data).tocsr()
     hb = h @ basis
-    zb = elastic.spd_solver(h, pb.rigid_rows)(hb)
+    zb = elastic.spd_solver(h, pb.gauge)(hb)
     norm = settings.data_stiffness * pb.k0 * lin.matched
     return PoseInformation(basis.T @ (data @ basis) / norm, (basis.T @ hb - hb.T @ zb) / norm,
                            int(len(lin.residuals)))

@@ -310,7 +310,7 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
     areas = vertex_areas(mesh)
     amplitude = 0.0
     disp = np.zeros_like(x)
-    fem_meta = None
+    fem_meta = posterior = None
     # Subsurface targets from their own generator, so the rest of the case does not depend on them.
     targets = interior_targets(x, faces, np.random.default_rng([seed, 7]), s.targets) if s.targets else None
     target_disp = np.zeros_like(targets) if targets is not None else None
@@ -323,7 +323,7 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
     elif s.deform == "fem":
         amplitude = float(rng.uniform(*s.amplitude_range))
         fem = fem_deformation(x, faces, rng, amplitude, s.fem, targets)
-        disp, fem_meta = fem.displacement, fem.meta
+        disp, fem_meta, posterior = fem.displacement, fem.meta, fem.posterior
         if targets is not None:
             target_disp = fem.target_displacement
     deformed_local = s.scale * (x + disp)  # the deformed, scaled liver, still in the preop frame
@@ -417,5 +417,7 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
         warnings = (f"{frac:.0%} of the surface is seen, not the {target:.0%} asked for (--visible-fraction "
                     f"{s.visible_fraction[0]:g}-{s.visible_fraction[1]:g}): cameras {s.distance_mm[0]:g}-"
                     f"{s.distance_mm[1]:g} mm off the surface cannot see more or less",)
+    # an FEM case's liver is held at its posterior: its preop frame says which way that is
     return Case(trimesh.Trimesh(x, faces, process=False), tuple(views),
-                GroundTruth(gt_tf, deformed_world, targets, targets_world), notes, None, {"synth": synth_meta}, warnings)
+                GroundTruth(gt_tf, deformed_world, targets, targets_world), notes, None, {"synth": synth_meta}, warnings,
+                posterior)

@@ -75,6 +75,8 @@ class FemDeformation:
     meta: what was drawn (JSON-ready): the material, the fixed fraction, per patch its kind,
       radius, equivalent force (N) and largest displacement before rigid-part removal (mm),
       the equivalent pressure (kPa, 0 = none) and the volume mesh's size.
+    posterior: (3,) unit vector, preop frame: the direction along which the held vertices are
+      the most posterior (a case records it as its preop frame, as a CT-space mesh would).
     """
 
     displacement: np.ndarray
@@ -83,6 +85,7 @@ class FemDeformation:
     patch: np.ndarray
     meta: dict
     target_displacement: np.ndarray | None = None
+    posterior: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------- the volume mesh
@@ -389,7 +392,7 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
             "pressure_kpa": scale * coef[len(patches)] if len(coef) > len(patches) else 0.0,
             "volume_nodes": int(len(vol.nodes)), "volume_tets": int(len(vol.tets))}
     return FemDeformation(disp * scale, raw * scale, fixed, patch, meta,
-                          None if disp_t is None else disp_t * scale)
+                          None if disp_t is None else disp_t * scale, -anterior)
 
 
 def _at_points(vol: _Volume, u_nodes: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -14,7 +14,8 @@ on a case (the order rotated case by case, so the machine's load falls on all al
 Printed: per mode and network, the mean TRE, its ratio to the mode's own rigid pose (the
 result's transform without its deformation) and to the default's, the median ratio of the
 whole command's seconds to the default's on the same case, the network stage's median
-seconds, and the results more than 10 deg off (RRE) that are not flagged low-confidence.
+seconds, and the results more than 10 deg off (RRE) that are not flagged low-confidence;
+then the seconds per case when each mode registers all of a liver's cases in one command.
 Lengths in mm.
 
     python -m benchmarks.patient_network --out /tmp/pn --minutes 8 --cases 4
@@ -118,6 +119,33 @@ def register(case: Path, pipeline: str, cache: Path, out: Path) -> dict:
             "warnings": res["warnings"]}
 
 
+def register_batch(cases: list[Path], pipeline: str, cache: Path, out: Path) -> float:
+    """One ``v2r register`` command over all ``cases`` (a batch: torch, Open3D and the patient's
+    items loaded once, the next case's seed and this case's outputs in children): its wall
+    seconds per case."""
+    t = time.perf_counter()
+    r = subprocess.run(_python() + ["register", *map(str, cases), "--pipeline", pipeline, "--cache", str(cache),
+                                    "--threads", "1", "--quiet", "--out", str(out), "--overwrite"],
+                       capture_output=True, text=True, cwd=REPO)
+    if r.returncode not in (0, 3):
+        raise SystemExit(f"batch register failed:\n{r.stdout}{r.stderr}")
+    return (time.perf_counter() - t) / len(cases)
+
+
+BATCH_RUNS = ("tto", "amortized", "amortized-tto")
+
+
+def batch_table(batch: dict) -> list[str]:
+    """Seconds per case within one command, each liver's median over the repeats, and its ratio to the default's."""
+    lines = ["| liver | " + " | ".join(f"{r} s/case" for r in BATCH_RUNS) + " | "
+             + " | ".join(f"{r} / tto" for r in BATCH_RUNS[1:]) + " |", "|---" * (2 * len(BATCH_RUNS)) + "|"]
+    for name, runs in batch.items():
+        med = {r: float(np.median(runs[r])) for r in BATCH_RUNS}
+        lines.append(f"| {name} | " + " | ".join(f"{med[r]:.2f}" for r in BATCH_RUNS) + " | "
+                     + " | ".join(f"{med[r] / med['tto']:.3f}" for r in BATCH_RUNS[1:]) + " |")
+    return lines
+
+
 def shipped_pipelines(folder: Path) -> dict[str, str]:
     """The amortized pipelines with ``[amortized] network = "shipped"``, as TOML files."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -158,10 +186,12 @@ def main(argv=None) -> None:
     ap.add_argument("--minutes", type=float, default=8.0)
     ap.add_argument("--cases", type=int, default=4, help="test cases per liver")
     ap.add_argument("--livers", default="shipped,sofa-liver-smooth,sofa-liver2")
+    ap.add_argument("--batch-repeats", type=int, default=2,
+                    help="then each liver's cases in one command per mode, this many times (0: not)")
     a = ap.parse_args(argv)
     out = a.out.resolve()
     pipelines = shipped_pipelines(out / "pipelines")
-    rows, trained = [], {}
+    rows, trained, batch = [], {}, {}
     for name, mesh in livers(a.livers.split(",")):
         cache = out / "cache" / name
         preop = out / "livers" / name / "preop.ply"
@@ -176,8 +206,16 @@ def main(argv=None) -> None:
                 r = register(case, pipelines[run], cache, out / "runs" / name / case.name / run)
                 rows.append({"liver": name, "case": case.name, "run": run, **r})
                 print(json.dumps({k2: v for k2, v in rows[-1].items() if k2 != "warnings"}), flush=True)
-    (out / "rows.json").write_text(json.dumps({"rows": rows, "trained": trained}, indent=1))
+        batch[name] = {r: [] for r in BATCH_RUNS}
+        for k in range(a.batch_repeats):
+            for run in BATCH_RUNS[k % len(BATCH_RUNS):] + BATCH_RUNS[:k % len(BATCH_RUNS)]:
+                batch[name][run].append(register_batch(cases, pipelines[run], cache, out / "batch" / name / run))
+        print(json.dumps({"liver": name, "batch_s_per_case": batch[name]}), flush=True)
+    (out / "rows.json").write_text(json.dumps({"rows": rows, "trained": trained, "batch": batch}, indent=1))
     print("\n".join(table(rows)))
+    if a.batch_repeats:
+        print("\nPer case within one command (all of a liver's cases):")
+        print("\n".join(batch_table(batch)))
     for name in trained:
         print(f"\n{name}:")
         print("\n".join(table([r for r in rows if r["liver"] == name])))

@@ -2,6 +2,7 @@
 runs through ``v2r register``, ``v2r bench`` and ``v2r compare``; a section a mode does not
 read is refused."""
 
+import dataclasses
 import json
 import shutil
 
@@ -98,3 +99,29 @@ def test_compare_and_init_ask_the_registry():
     assert modes.compared("default") == ("tto", "amortized", "amortized+tto")
     assert modes.compared() == ("tto", "amortized", "amortized+tto", "rigid")
     assert [n for n in modes.names() if modes.get(n).seed is not None] == ["amortized", "amortized+tto"]
+
+
+def test_a_per_case_record_decides_the_seed_and_the_fit(small_case):
+    """``Mode.per_case``: the record that runs a case. Here a mode with its own seed whose
+    per-case record drops it: that case takes the FPFH seed (the same as a mode without one)
+    and the per-case fit."""
+    from v2r.pipeline import register, seed_stage
+
+    def own_seed(case, settings, seed):
+        raise AssertionError("the per-case record has no seed of its own")
+
+    def per_case(case, settings):
+        return modes.Mode("toy2", _toy_fit, ("rigid",), summary="toy")
+
+    modes.add(modes.Mode("toy2", lambda *a: (_ for _ in ()).throw(AssertionError("not this fit")), ("rigid",),
+                         seed=own_seed, per_case=per_case, summary="toy"))
+    try:
+        settings = dataclasses.replace(load_pipeline("rigid"), mode="toy2", name="toy2")
+        assert modes.for_case(modes.get("toy2"), small_case, settings).seed is None
+        s = seed_stage(small_case, settings, 0)
+        reference = seed_stage(small_case, load_pipeline("rigid"), 0)
+        assert np.array_equal(s.seed.transform.matrix(), reference.seed.transform.matrix())
+        reg = register(small_case, settings, 0)
+        assert reg.extra["toy"]["delta_mm"] == 0.5
+    finally:
+        modes.remove("toy2")

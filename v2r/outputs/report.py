@@ -229,8 +229,7 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
 
     with tetgen or contextlib.nullcontext():
         if asked is None:
-            if seed_metrics is None and get_mode(r.mode).deforms and r.seed_transform is not None:
-                seed_metrics = score_seed(case, r.seed_transform)  # its reference serves both poses
+            seed_metrics = _seed_scores(case, r, seed_metrics)  # its reference serves both poses
             metrics, overlays = figures(case, r.warped_vertices, r.transform, seed_metrics)
         with cache.recording() as record:  # its tet mesh comes from the patient cache too
             if tetgen is not None:
@@ -254,9 +253,7 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
         write_itk_transform(tmp / "transform.tfm", r.transform)
         if asked is not None:
             metrics, overlays, served = asked.result()
-            seed_metrics = seed_metrics or served
-            if seed_metrics is None and get_mode(r.mode).deforms and r.seed_transform is not None:
-                seed_metrics = score_seed(case, r.seed_transform)  # the child was gone before scoring it
+            seed_metrics = _seed_scores(case, r, seed_metrics or served)  # here if the child was gone first
         result = result_dict(case, r, settings, seed, seed_metrics, metrics)
         if asked is not None:
             result["extra"]["outputs_ray_casts"] = "the seed's child" if asked.served == "child" else \
@@ -283,6 +280,15 @@ def write_outputs(out_dir: str | Path, case, registration, settings, seed: int, 
     if progress:
         progress("outputs", result["timings_s"]["outputs"])
     return result
+
+
+def _seed_scores(case, registration, scored: SeedMetrics | None) -> SeedMetrics | None:
+    """The rigid seed's pose scored (``scored`` when it was already) for a mode that deforms;
+    None for one that does not (its result is the seed's pose)."""
+    r = registration
+    if scored is None and get_mode(r.mode).deforms and r.seed_transform is not None:
+        return score_seed(case, r.seed_transform)
+    return scored
 
 
 def _gate_mm(settings) -> float:

@@ -182,7 +182,8 @@ def _bench_case(job: BenchJob) -> list[dict]:
     reference = reference_metrics(case) if case.gt is not None else None
     for settings in job.pipelines:
         with PeakMemory() as mem:
-            # the amortized modes seed from the network's matches (``v2r bench`` refuses them --init truth)
+            # the amortized modes seed from the shipped network's matches (``v2r bench`` refuses them --init
+            # truth); with a patient network they share the FPFH seed
             own_seed = modes.for_case(modes.get(settings.mode), case, settings).seed is not None
             if not own_seed and settings.rigid not in seeds:
                 t = time.perf_counter()

@@ -214,6 +214,20 @@ def test_prepare_train_network_then_register_names_it(tmp_path):
         r = json.loads((out / "result.json").read_text())
         assert r["extra"]["amortized"]["network"]["which"] == "patient"
         assert r["extra"]["rigid_seed"]["method"] != "network"
+    # with a patient network the FPFH seed can be replaced: the previous result as the start
+    prev = tmp_path / "patient" / "result.json"
+    res = runner.invoke(app, ["register", str(case), "--mode", "amortized", "--cache", str(root), "--init", str(prev),
+                              "--out", str(tmp_path / "from-prev"), "--threads", "1", "--quiet"])
+    assert res.exit_code == 0, res.output
+    r = json.loads((tmp_path / "from-prev" / "result.json").read_text())
+    assert r["extra"]["rigid_seed"]["method"] == "init" and r["extra"]["amortized"]["network"]["which"] == "patient"
+    # the shipped network's matches are the search itself: --init is refused in one line, before any output
+    cache.clear_memory()
+    res = runner.invoke(app, ["register", str(case), "--mode", "amortized", "--no-cache", "--init", str(prev),
+                              "--out", str(tmp_path / "refused"), "--threads", "1", "--quiet"])
+    assert res.exit_code == 2 and "--init replaces the rigid search" in res.stderr, res.output
+    assert len(res.stderr.strip().splitlines()) == 1 and not (tmp_path / "refused" / "result.json").exists()
+    cache.clear_memory()
 
 
 @pytest.mark.slow

@@ -485,12 +485,15 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     return reg
 
 
-def check_init(settings: PipelineSettings, init: Similarity | None) -> None:
-    """InputError when ``init`` (``--init``) cannot replace this mode's rigid search."""
-    if init is not None and modes.get(settings.mode).seed is not None:
+def check_init(settings: PipelineSettings, init: Similarity | None, case=None) -> None:
+    """InputError when ``init`` (``--init``) cannot replace this mode's rigid search (for
+    ``case``: an amortized mode with a patient network seeds by FPFH, which it can)."""
+    mode = modes.get(settings.mode)
+    if init is not None and (mode if case is None else modes.for_case(mode, case, settings)).seed is not None:
         others = ", ".join(n for n in modes.names() if modes.get(n).seed is None)
         raise InputError(None, f"--init replaces the rigid search, which mode {settings.mode!r} does with its "
-                               f"network; use it with the {others} modes")
+                               f"network here (no patient network for this preop); use it with the {others} "
+                               "modes, or train one (`v2r prepare PREOP --train-network`)")
 
 
 class Seeded(NamedTuple):
@@ -508,7 +511,7 @@ def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     """The first stage of :func:`register`: the rigid seed (from ``init`` when given, else the
     mode's own search) and the seconds it took; with ``score``, then the metrics of its pose
     (not counted in the seconds)."""
-    check_init(settings, init)
+    check_init(settings, init, case)
     t = time.perf_counter()
     if init is not None:
         rs = seed_from(case, init, settings.rigid, refine=True, seed=seed, method="init")

@@ -251,3 +251,35 @@ def test_compare_shows_both_networks(small_case_dir, small_case, tmp_path, monke
     table = (tmp_path / "cmp" / "table.md").read_text()
     assert "| amortized (patient network) |" in table
     cache.clear_memory()
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_draw_the_simulation_cannot_realise_is_redrawn_and_never_a_traceback(liver_mesh, monkeypatch, workers):
+    """A simulated case whose draw fails is drawn again from a seed of its own (the others
+    keep theirs); one that fails every time is one InputError line, in a pool too."""
+    from v2r.amortized import patient_training as pt
+    from v2r.errors import InputError
+
+    real = pt.simulate_case
+
+    def flaky(vertices, faces, seed, *rest):
+        if list(seed)[-1] == 1 and len(seed) == 3:  # case 1's first draw
+            raise ValueError("no surface left to load")
+        return real(vertices, faces, seed, *rest)
+
+    monkeypatch.setattr(pt, "simulate_case", flaky)
+    s = dataclasses.replace(TINY, cases=2)
+    cases = pt.simulated_cases(liver_mesh.vertices, liver_mesh.faces, s, "train", 2, None, workers)
+    again = real(liver_mesh.vertices, liver_mesh.faces, [s.seed, 1, 1, 1], "fem", s.views, s.obs_points,
+                 (s.sim_width, s.sim_height))
+    assert np.array_equal(cases[1]["target"], again["target"])  # the redraw, from its own seed
+    assert np.array_equal(cases[0]["target"], real(liver_mesh.vertices, liver_mesh.faces, [s.seed, 1, 0], "smooth",
+                                                   s.views, s.obs_points, (s.sim_width, s.sim_height))["target"])
+
+    def broken(*a, **k):
+        raise ValueError("no surface left to load")
+
+    monkeypatch.setattr(pt, "simulate_case", broken)
+    with pytest.raises(InputError, match="could not be simulated for training") as e:
+        pt.simulated_cases(liver_mesh.vertices, liver_mesh.faces, s, "train", 2, None, workers)
+    assert "\n" not in str(e.value)

@@ -74,8 +74,23 @@ def _save_npz(path: Path, **arrays) -> None:
             os.unlink(tmp)
 
 
+# A draw that the simulation cannot realise (none was seen on 29 awkward and segmented livers,
+# benchmarks/results/awkward-livers.md' corpus) is redrawn from a seed of its own, so one bad
+# draw among hundreds does not end a training run; the case's index keeps its place.
+REDRAWS = 3
+
+
 def _one_case(args) -> dict:
-    return simulate_case(*args)
+    vertices, faces, seed, *rest = args
+    for attempt in range(REDRAWS + 1):
+        try:
+            return simulate_case(vertices, faces, seed if attempt == 0 else [*seed, attempt], *rest)
+        except (ValueError, RuntimeError, np.linalg.LinAlgError) as e:
+            if attempt == REDRAWS:
+                from ..errors import InputError
+
+                raise InputError(None, f"the preop could not be simulated for training ({REDRAWS + 1} draws "
+                                       f"failed; the last: {e})") from None
 
 
 def simulated_cases(vertices, faces, s: PatientTrainSettings, split: str, count: int, folder: Path | None,

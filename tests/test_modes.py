@@ -113,8 +113,10 @@ def test_a_per_case_record_decides_the_seed_and_the_fit(small_case):
     def per_case(case, settings):
         return modes.Mode("toy2", _toy_fit, ("rigid",), summary="toy")
 
-    modes.add(modes.Mode("toy2", lambda *a: (_ for _ in ()).throw(AssertionError("not this fit")), ("rigid",),
-                         seed=own_seed, per_case=per_case, summary="toy"))
+    def own_fit(*args):
+        raise AssertionError("the per-case record has a fit of its own")
+
+    modes.add(modes.Mode("toy2", own_fit, ("rigid",), seed=own_seed, per_case=per_case, summary="toy"))
     try:
         settings = dataclasses.replace(load_pipeline("rigid"), mode="toy2", name="toy2")
         assert modes.for_case(modes.get("toy2"), small_case, settings).seed is None

@@ -15,14 +15,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-import sys
-
-
-def _is_torch(x) -> bool:
-    # A tensor can only exist once torch is imported: check without importing it, so that
-    # numpy-only users (the CLI's check, the metrics) do not pay torch's import time.
-    torch = sys.modules.get("torch")
-    return torch is not None and isinstance(x, torch.Tensor)
+from ..runtime.lazy import is_tensor
 
 
 @dataclass(frozen=True)
@@ -98,7 +91,7 @@ def project(points, camera: Camera):
     Points with z <= 0 get meaningless uv; callers mask them with ``z > 0``.
     """
     x, y, z = points[..., 0], points[..., 1], points[..., 2]
-    if _is_torch(points):
+    if is_tensor(points):
         import torch
 
         zs = torch.where(z.abs() > 1e-9, z, torch.full_like(z, 1e-9))
@@ -113,7 +106,7 @@ def unproject(uv, z, camera: Camera):
     """Inverse of :func:`project`: uv (..., 2) pixels, z (...,) mm -> (..., 3) camera frame, mm."""
     x = (uv[..., 0] - camera.cx) * z / camera.fx
     y = (uv[..., 1] - camera.cy) * z / camera.fy
-    if _is_torch(z):
+    if is_tensor(z):
         import torch
 
         return torch.stack([x, y, z], -1)
@@ -122,7 +115,7 @@ def unproject(uv, z, camera: Camera):
 
 def pixel_grid(camera: Camera, like=None):
     """(H, W, 2) pixel-centre coordinates (u, v); numpy, or torch if ``like`` is a tensor."""
-    if _is_torch(like):
+    if is_tensor(like):
         import torch
 
         v, u = torch.meshgrid(torch.arange(camera.height, dtype=like.dtype),

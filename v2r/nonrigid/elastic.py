@@ -22,7 +22,6 @@ displacements through :func:`remove_rigid_modes` before (or while) penalising th
 from __future__ import annotations
 
 import functools
-import sys
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Callable, NamedTuple
 
@@ -31,6 +30,7 @@ import scipy.sparse as sp
 import trimesh
 from scipy.spatial import cKDTree
 
+from ..runtime.lazy import is_tensor
 from ..io.cache import Kind, clear_memory, content_key, fetch, sparse_from_arrays, sparse_to_arrays
 from ..geometry.volume import VolumeMesh, coarse_mesh
 
@@ -164,12 +164,6 @@ class ElasticModel:
             return out.reshape(-1, b, 3).permute(1, 0, 2)
         u = np.asarray(u_nodes, dtype=np.float64)
         return np.asarray(self.interp @ u) if u.ndim == 2 else np.stack([self.interp @ ui for ui in u])
-
-
-def is_tensor(x) -> bool:
-    """Whether ``x`` is a torch tensor, without importing torch (a process that never did has none)."""
-    torch = sys.modules.get("torch")
-    return torch is not None and isinstance(x, torch.Tensor)
 
 
 @functools.cache

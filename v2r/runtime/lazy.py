@@ -1,4 +1,5 @@
-"""Lazily imported public names of a package (so importing it stays light)."""
+"""Lazily imported public names of a package (so importing it stays light), and a torch
+tensor check that imports nothing."""
 
 from __future__ import annotations
 
@@ -22,3 +23,11 @@ def lazy_attributes(package: str, table: dict[str, str]):
         return sorted(set(vars(sys.modules[package])) | set(table))
 
     return __getattr__, __dir__
+
+
+def is_tensor(x) -> bool:
+    """Whether ``x`` is a torch tensor, without importing torch: a tensor can only exist once
+    torch is imported, so numpy-only users (the CLI's checks, the metrics, elastic ICP, the
+    patient network) never pay its import."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.Tensor)

@@ -283,3 +283,38 @@ def test_a_draw_the_simulation_cannot_realise_is_redrawn_and_never_a_traceback(l
     with pytest.raises(InputError, match="could not be simulated for training") as e:
         pt.simulated_cases(liver_mesh.vertices, liver_mesh.faces, s, "train", 2, None, workers)
     assert "\n" not in str(e.value)
+
+
+def test_a_large_preop_is_simulated_on_a_linked_copy(liver_mesh, monkeypatch):
+    """Above ``SIMULATION_MAX_VERTICES`` the simulations run on a decimated copy, and each case's
+    target is carried back to every preop vertex in the preop frame (a rigid case lands on the
+    true pose of the preop's own vertices); the network's cache key says so, a smaller preop's
+    key is as before."""
+    from v2r.amortized import patient_settings, patient_store
+    from v2r.amortized import patient_training as pt
+    from v2r.geometry.decimation import coarse_copy
+
+    v, f = np.asarray(liver_mesh.vertices), np.asarray(liver_mesh.faces)
+    key_before = cache.content_key(*patient_store._parts(v, f, TINY))
+    monkeypatch.setattr(patient_settings, "SIMULATION_MAX_VERTICES", 1500)
+    assert cache.content_key(*patient_store._parts(v, f, TINY)) != key_before
+    copy = coarse_copy(v, f, 1500)
+    assert 1000 < len(copy.vertices) < 2000 and copy.gap_mm < 2.0
+    np.testing.assert_allclose(copy.link @ copy.vertices, v, atol=copy.gap_mm + 1e-9)
+
+    import trimesh
+    from scipy.spatial import cKDTree
+    from v2r.synth.cases import SynthSettings, synthesize
+
+    rigid = pt.simulate_case(copy.vertices, copy.faces, [0, 1, 0], "none", 1, 500, (160, 90), (v, copy.link))
+    case = synthesize(trimesh.Trimesh(copy.vertices, copy.faces, process=False),
+                      int(np.random.SeedSequence([0, 1, 0]).generate_state(1)[0]),
+                      SynthSettings(views=1, deform="none", write_image=False, targets=0, width=160, height=90))
+    assert rigid["target"].shape == v.shape
+    np.testing.assert_allclose(rigid["target"], case.gt.transform.apply(v), atol=1e-3)
+
+    cases = pt.simulated_cases(v, f, dataclasses.replace(TINY, cases=2), "train", 2, None)
+    for c in cases:
+        assert c["target"].shape == v.shape and np.isfinite(c["target"]).all()
+        # the clouds are of the copy's deformed surface, which the lifted preop follows
+        assert np.median(cKDTree(c["target"]).query(c["obs"])[0]) < 3.0

@@ -88,6 +88,36 @@ def test_segmented_livers_get_both_volume_meshes(name):
     assert np.array_equal(exact.nodes[: len(v)], v) and len(exact.tets) > len(v)
 
 
+def test_a_full_resolution_surface_is_filled_from_a_coarse_mesh(liver_mesh, monkeypatch):
+    """Above EXACT_MAX_VERTICES the outputs' mesh keeps every preop vertex as its first nodes
+    and fills the volume from the coarse mesh (TetGen -Y on the surface itself makes ~6 tets a
+    face); Δ inside is still P1 (a linear field is reproduced) and the vertices keep their own."""
+    from v2r.nonrigid import deformation
+    from v2r.geometry.transform import Similarity
+
+    v, f = np.asarray(liver_mesh.vertices), np.asarray(liver_mesh.faces)
+    exact = volume.exact_mesh(v, f)
+    assert exact.method == "tetgen"
+    monkeypatch.setattr(volume, "EXACT_MAX_VERTICES", 2000)
+    monkeypatch.setattr(volume, "INSIDE_VERTICES", 800)
+    filled = volume.exact_mesh(v, f)
+    assert filled.method == "coarse-inside"
+    assert np.array_equal(filled.nodes[: len(v)], v) and filled.tets.min() >= len(v)
+    assert len(filled.tets) < 0.5 * len(exact.tets)
+    assert len(deformation._volume_key(v, f, 1.5, 1.0)[2]) == 5  # its own cache entry
+
+    def linear(p):
+        return p @ np.array([[0.02, 0.0, 0.01], [0.0, -0.03, 0.0], [0.01, 0.0, 0.02]]) + [1.0, 2.0, 3.0]
+
+    monkeypatch.setattr(deformation, "volume_mesh", lambda *a: (filled.nodes, filled.tets))
+    d = deformation.VolumeDeformation.build(v, f, Similarity(1.0, np.eye(3), np.zeros(3)), linear)
+    inner = filled.nodes[len(v):][::7]
+    inside = deformation._Surface(v, f).query(inner)[3]
+    got, outside = d.displacement_at(inner[inside])
+    np.testing.assert_allclose(got, linear(inner[inside]), atol=1e-6)
+    np.testing.assert_allclose(d.at_nodes(slice(0, len(v))).displacement, linear(v), atol=1e-12)
+
+
 def test_the_lattice_fills_the_liver(liver_mesh):
     v, f = np.asarray(liver_mesh.vertices), np.asarray(liver_mesh.faces)
     nodes, tets, notes = volume.lattice_mesh(v, f, spacing=8.0)

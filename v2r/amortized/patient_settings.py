@@ -18,6 +18,16 @@ from .patient import PatientNetSettings
 # three times that with the other engineers' jobs beside it; a step of 32 samples ~0.15 s.
 CASES_PER_MINUTE = 20
 STEPS_PER_MINUTE = 250
+# A simulated case costs about its preop's size (FEM ~2 s at 4k vertices, ~18 s at 64k, one
+# core): a larger preop is simulated on a copy of this size (decimated, its vertices linked
+# back), so the budget holds for a segmentation exported at full resolution.
+SIMULATION_MAX_VERTICES = 5000
+
+
+def simulated_on_copy(n_vertices: int) -> bool:
+    """Whether a preop of ``n_vertices`` is simulated on a decimated copy (and its network's
+    cache key says so, :mod:`v2r.amortized.patient_store`)."""
+    return n_vertices > SIMULATION_MAX_VERTICES
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ import numpy as np
 
 from ..io import cache
 from .patient import PatientNetSettings, PatientNetwork, network_arrays, network_from_arrays
+from . import patient_settings
 from .patient_settings import PatientTrainSettings
 
 if TYPE_CHECKING:
@@ -30,7 +31,11 @@ INDEX = cache.Kind("patient-network-index", 1, lambda d: {"record": np.array(jso
 
 
 def _parts(vertices, faces, s: PatientTrainSettings) -> tuple:
-    return (np.asarray(vertices, np.float64), np.asarray(faces, np.int64), repr(s))
+    parts = (np.asarray(vertices, np.float64), np.asarray(faces, np.int64), repr(s))
+    # the simulations' copy only where there is one: a network trained before it keeps its key
+    if not patient_settings.simulated_on_copy(len(vertices)):
+        return parts
+    return (*parts, f"simulated on a copy of {patient_settings.SIMULATION_MAX_VERTICES} vertices")
 
 
 def _preop_parts(vertices, faces) -> tuple:

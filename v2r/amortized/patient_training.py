@@ -33,6 +33,7 @@ from ..geometry.transform import Similarity, rotation_from_axis_angle
 from .patient import (ModalPrior, PatientNetSettings, PatientNetwork, Preop, corrected_pose, elastic_modes,
                       farthest_samples, modal_prior, patient_features)
 from .patient_net import PatientNet, predicted_offsets, split_outputs
+from . import patient_settings
 from .patient_settings import PatientTrainSettings
 
 # ---------------------------------------------------------------- simulated cases
@@ -42,10 +43,13 @@ def _deform(index: int) -> str:
 
 
 def simulate_case(vertices: np.ndarray, faces: np.ndarray, seed, deform: str, views: int, obs_points: int,
-                  size: tuple[int, int] = (480, 270)) -> dict:
+                  size: tuple[int, int] = (480, 270), lift: tuple | None = None) -> dict:
     """One synthetic case of this preop (:func:`v2r.synth.synthesize`) as what training reads:
     obs (M, 3) float32 world mm (all views, subsampled), view (M,) int8 which view each is
-    from, target (V, 3) float32 the deformed preop vertices, world mm. seed: an int or a sequence (numpy SeedSequence entropy)."""
+    from, target (V, 3) float32 the deformed preop vertices, world mm. seed: an int or a sequence (numpy SeedSequence entropy).
+    lift: (the preop's vertices (V, 3) mm, the (V, C) link) when ``vertices`` / ``faces`` are
+    its decimated copy (:func:`v2r.geometry.decimation.coarse_copy`): the copy is simulated
+    and its displacement, in the preop frame, carried to the preop's own vertices."""
     import trimesh
 
     from ..synth.cases import SynthSettings, synthesize
@@ -60,7 +64,12 @@ def simulate_case(vertices: np.ndarray, faces: np.ndarray, seed, deform: str, vi
     if len(obs) > obs_points:
         keep = np.sort(np.random.default_rng(entropy).choice(len(obs), obs_points, replace=False))
         obs, view = obs[keep], view[keep]
-    return {"obs": obs.astype(np.float32), "view": view, "target": np.asarray(case.gt.deformed, np.float32)}
+    target = case.gt.deformed
+    if lift is not None:
+        x, link = lift
+        pose = case.gt.transform
+        target = pose.apply(x + link @ (pose.inverse().apply(target) - mesh.vertices))
+    return {"obs": obs.astype(np.float32), "view": view, "target": np.asarray(target, np.float32)}
 
 
 def _save_npz(path: Path, **arrays) -> None:
@@ -93,6 +102,20 @@ def _one_case(args) -> dict:
                                        f"failed; the last: {e})") from None
 
 
+def _simulated_mesh(vertices, faces) -> tuple:
+    """(vertices, faces, lift) the simulations run on: the preop itself (lift None), or for a
+    preop above ``SIMULATION_MAX_VERTICES`` its decimated copy and the link back (one copy
+    per preop, made once)."""
+    if not patient_settings.simulated_on_copy(len(vertices)):
+        return vertices, faces, None
+    from ..geometry.decimation import coarse_copy
+    from ..io import cache
+
+    copy = cache.remember("simulation-copy", (np.asarray(vertices, np.float64), np.asarray(faces, np.int64)),
+                          lambda: coarse_copy(vertices, faces, patient_settings.SIMULATION_MAX_VERTICES))
+    return copy.vertices, copy.faces, (np.asarray(vertices, np.float64), copy.link)
+
+
 def simulated_cases(vertices, faces, s: PatientTrainSettings, split: str, count: int, folder: Path | None,
                     workers: int = 1, progress: Callable | None = None) -> list[dict]:
     """``count`` cases of ``split`` ("train" | "val": other seeds), each kept in
@@ -100,7 +123,8 @@ def simulated_cases(vertices, faces, s: PatientTrainSettings, split: str, count:
     processes simulate side by side (each case from its own seed: the same cases whatever
     the count)."""
     tag = {"train": 1, "val": 2}[split]
-    jobs = [(i, (vertices, faces, [s.seed, tag, i], _deform(i), s.views, s.obs_points, (s.sim_width, s.sim_height)))
+    sim_v, sim_f, lift = _simulated_mesh(vertices, faces)
+    jobs = [(i, (sim_v, sim_f, [s.seed, tag, i], _deform(i), s.views, s.obs_points, (s.sim_width, s.sim_height), lift))
             for i in range(count)]
     out: dict[int, dict] = {}
     todo = []

@@ -5,7 +5,8 @@ Two meshes of the preop volume are made, one construction serving both:
 - :func:`coarse_mesh`, the elastic model's (:mod:`v2r.nonrigid.elastic`): about ``n_vertices``
   surface nodes, the preop vertices linked barycentrically;
 - :func:`exact_mesh`, the outputs' (:mod:`v2r.nonrigid.deformation`): nodes starting with the preop
-  vertices themselves, interior nodes about two edges apart.
+  vertices themselves, interior nodes about two edges apart (a surface of more than
+  ``EXACT_MAX_VERTICES``: the coarse mesh's tets after its vertices, as the lattice's are).
 
 Each first asks TetGen (the surface decimated for the coarse one), inside a forked child
 (:mod:`v2r.runtime.contained`), so that a surface on which TetGen corrupts the heap costs a
@@ -32,11 +33,18 @@ from typing import NamedTuple
 import numpy as np
 
 from ..runtime.contained import NativeFailure, run_contained
+from .decimation import decimate
 from .sampling import dense_surface_points
 
 # How long TetGen may take before it counts as hung (it hangs on some folded surfaces): a
 # 4000-vertex liver meshes in ~1 s, and time grows about linearly with the faces.
 TETGEN_TIMEOUT_S = 20.0
+# Above this many surface vertices the outputs' mesh fills the volume from a coarse mesh of
+# about INSIDE_VERTICES surface vertices instead of TetGen -Y on the surface itself, which
+# makes ~6 tets a face (64 k vertices: 820 k tets, 25 s, and ~10 s of every command's
+# outputs), while Δ comes from the elastic model's few hundred nodes.
+EXACT_MAX_VERTICES = 12000
+INSIDE_VERTICES = 4000
 TETGEN_TIMEOUT_S_PER_FACE = 2e-4
 
 # The six tetrahedra of a unit cube along its main diagonal (Kuhn): corner offsets (0/1 per axis)
@@ -99,8 +107,14 @@ def exact_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = 1.5, 
     cannot keep the vertices as they are, the lattice's nodes follow the V vertices, which
     its tets do not use: Δ at a vertex is then its own value, and inside it is the
     lattice's P1 interpolation (:class:`v2r.nonrigid.deformation.VolumeDeformation`).
+    A surface of more than ``EXACT_MAX_VERTICES`` (a segmentation exported at full
+    resolution) is filled the same way from :func:`coarse_mesh` of it (method "coarse-inside").
     """
     v, f = _clean_arrays(vertices, faces)
+    if len(v) > EXACT_MAX_VERTICES:
+        inner = coarse_mesh(v, f, INSIDE_VERTICES)
+        return VolumeMesh(np.concatenate([v, inner.nodes]), inner.tets + len(v), "coarse-inside", inner.notes,
+                          inner.why)
     edge = _mean_edge(v, f)
     try:
         nodes, tets = run_contained(_tetgen_exact, v, f, min_ratio, max_volume * edge**3, what="TetGen",
@@ -134,7 +148,7 @@ def _tetgen_coarse(v: np.ndarray, f: np.ndarray, sizes: list[int], ratio: float)
     trimesh.repair.fix_winding(m)  # TetGen needs consistent winding; a copy is repaired
     errors = []
     for n in sizes:
-        surf = m if n == len(v) else _decimate(m, n)
+        surf = m if n == len(v) else decimate(m, n)
         which = "the surface" if n == len(v) else f"decimated to {n} vertices"
         try:
             nodes, tets, *_ = tetgen.TetGen(surf.vertices, surf.faces).tetrahedralize(
@@ -157,23 +171,6 @@ def _tetgen_exact(v: np.ndarray, f: np.ndarray, min_ratio: float, max_volume_mm3
     nodes, tets, *_ = tetgen.TetGen(m.vertices, m.faces).tetrahedralize(
         quality=True, nobisect=True, minratio=min_ratio, fixedvolume=True, maxvolume=max_volume_mm3)
     return np.asarray(nodes, np.float64), np.asarray(tets, np.int64)
-
-
-def _decimate(m, n_vertices: int):
-    """Quadric decimation to about ``n_vertices`` (open3d), merged and cleaned."""
-    import trimesh
-
-    from ..runtime.open3d_light import open3d_module
-    o3d = open3d_module()
-
-    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(m.vertices), o3d.utility.Vector3iVector(m.faces))
-    om = om.simplify_quadric_decimation(int(2 * n_vertices))  # closed genus-0: F ≈ 2 V
-    om.remove_degenerate_triangles()
-    om.remove_duplicated_triangles()
-    om.remove_unreferenced_vertices()
-    out = trimesh.Trimesh(np.asarray(om.vertices), np.asarray(om.triangles), process=True)
-    trimesh.repair.fix_winding(out)
-    return out
 
 
 # ---------------------------------------------------------------- checks

@@ -137,8 +137,9 @@ def fit_tto(case, seed_transform: Similarity, settings: TTOSettings = TTOSetting
         _, _, _, views = problem.loss(True)
         splat_dice = [dice(v.silhouette.numpy() >= 0.5, v.mask.numpy() >= 0.5,
                            None if v.valid is None else v.valid.numpy() >= 0.5) for v in views]
-        displacement = problem.vertex_displacement().double().numpy()
-        warped = problem.warped()
+        delta = problem.vertex_displacement()
+        displacement = delta.double().numpy()
+        warped = problem.warped(delta)
     return TTOResult(problem.transform(), warped, displacement, curve, len(curve), stopped, diverged,
                      splat_dice, problem.depth.to_json(), time.perf_counter() - t_start,
                      problem.displacement_at, problem.seed_transform)

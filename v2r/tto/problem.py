@@ -319,9 +319,11 @@ class Problem:
         return plus(d, self.base_v)
 
     @torch.no_grad()
-    def warped(self) -> np.ndarray:
-        """(V, 3) the registered vertices, world mm."""
-        d = self.vertex_displacement()
+    def warped(self, displacement: torch.Tensor | None = None) -> np.ndarray:
+        """(V, 3) the registered vertices, world mm; displacement: :meth:`vertex_displacement`
+        when the caller has it already (a field at every vertex of a full-resolution preop
+        costs ~0.4 s)."""
+        d = self.vertex_displacement() if displacement is None else displacement
         return self.refine(warp(self.vertices, d, self.s0, self.r0, self.t0)).double().numpy()
 
     def displacement_at(self, points: np.ndarray) -> np.ndarray:

@@ -332,9 +332,9 @@ def _amortized_extra(settings: PipelineSettings, seed_result, fit_seconds: float
     from .amortized.checkpoint import default_checkpoint
 
     conf = seed_result.match_confidence
-    return {"network": {"which": "shipped", "checkpoint": settings.amortized.checkpoint or str(default_checkpoint()),
-                        "trained_for_this_liver": False},
-            "checkpoint": settings.amortized.checkpoint or str(default_checkpoint()),
+    checkpoint = settings.amortized.checkpoint or str(default_checkpoint())
+    return {"network": {"which": "shipped", "checkpoint": checkpoint, "trained_for_this_liver": False},
+            "checkpoint": checkpoint,
             "network_matches": int(len(conf)),
             "match_confidence_median": float(np.median(conf)) if len(conf) else None,
             "fallback": bool(getattr(seed_result, "fallback", False)),

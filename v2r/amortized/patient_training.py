@@ -111,9 +111,9 @@ def _simulated_mesh(vertices, faces) -> tuple:
     from ..geometry.decimation import coarse_copy
     from ..io import cache
 
-    copy = cache.remember("simulation-copy", (np.asarray(vertices, np.float64), np.asarray(faces, np.int64)),
-                          lambda: coarse_copy(vertices, faces, patient_settings.SIMULATION_MAX_VERTICES))
-    return copy.vertices, copy.faces, (np.asarray(vertices, np.float64), copy.link)
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    copy = cache.remember("simulation-copy", (v, f), lambda: coarse_copy(v, f, patient_settings.SIMULATION_MAX_VERTICES))
+    return copy.vertices, copy.faces, (v, copy.link)
 
 
 def simulated_cases(vertices, faces, s: PatientTrainSettings, split: str, count: int, folder: Path | None,

@@ -51,15 +51,14 @@ def coarse_copy(vertices: np.ndarray, faces: np.ndarray, n_vertices: int) -> Coa
     import scipy.sparse as sp
     import trimesh
 
+    from ..render.raycast import triangle_scene
     from ..runtime.open3d_light import open3d_module
     o3d = open3d_module()
 
     v = np.asarray(vertices, dtype=np.float64)
     c = decimate(trimesh.Trimesh(v, np.asarray(faces), process=False), n_vertices)
     cv, cf = np.asarray(c.vertices, dtype=np.float64), np.asarray(c.faces, dtype=np.int64)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(cv.astype(np.float32)), o3d.core.Tensor(cf.astype(np.uint32)))
-    hit = scene.compute_closest_points(o3d.core.Tensor(v.astype(np.float32)))
+    hit = triangle_scene(cv, cf).compute_closest_points(o3d.core.Tensor(v.astype(np.float32)))
     tri = cf[hit["primitive_ids"].numpy().astype(np.int64)]
     foot = hit["points"].numpy().astype(np.float64)
     bary = np.clip(trimesh.triangles.points_to_barycentric(cv[tri], foot), 0.0, None)

@@ -111,7 +111,7 @@ def exact_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = 1.5, 
     resolution) is filled the same way from :func:`coarse_mesh` of it (method "coarse-inside").
     """
     v, f = _clean_arrays(vertices, faces)
-    if len(v) > EXACT_MAX_VERTICES:
+    if filled_from_coarse(len(v)):
         inner = coarse_mesh(v, f, INSIDE_VERTICES)
         return VolumeMesh(np.concatenate([v, inner.nodes]), inner.tets + len(v), "coarse-inside", inner.notes,
                           inner.why)
@@ -127,6 +127,12 @@ def exact_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = 1.5, 
         reason = str(e)
     corners, tets, notes = lattice_mesh(v, f, spacing=2.0 * edge)
     return VolumeMesh(np.concatenate([v, corners]), tets + len(v), "lattice", notes, reason)
+
+
+def filled_from_coarse(n_vertices: int) -> bool:
+    """Whether :func:`exact_mesh` fills a surface of ``n_vertices`` from :func:`coarse_mesh`
+    (method "coarse-inside"; its patient-cache entry says so, :mod:`v2r.nonrigid.deformation`)."""
+    return n_vertices > EXACT_MAX_VERTICES
 
 
 def _timeout(faces: np.ndarray) -> float:

@@ -385,11 +385,11 @@ def volume_mesh(vertices: np.ndarray, faces: np.ndarray, min_ratio: float = MIN_
 
 def _volume_key(vertices, faces, min_ratio: float, max_volume: float):
     """(vertices float64, faces int64, the patient-cache key parts of their volume mesh)."""
-    from ..geometry.volume import EXACT_MAX_VERTICES, INSIDE_VERTICES
+    from ..geometry.volume import INSIDE_VERTICES, filled_from_coarse
 
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    if len(v) > EXACT_MAX_VERTICES:  # filled from a coarse mesh (exact_mesh): its own entry
+    if filled_from_coarse(len(v)):  # its own entry
         return v, f, (v, f, float(min_ratio), float(max_volume), f"coarse inside, {INSIDE_VERTICES}")
     return v, f, (v, f, float(min_ratio), float(max_volume))
 

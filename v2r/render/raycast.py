@@ -52,12 +52,13 @@ def _masked(values: np.ndarray, hit: np.ndarray) -> np.ndarray:
     return out
 
 
-def _scene(vertices_cam: np.ndarray, faces: np.ndarray):
+def triangle_scene(vertices: np.ndarray, faces: np.ndarray):
+    """An Open3D ``RaycastingScene`` of the triangles (vertices (V, 3) mm, any frame; faces (F, 3)), float32."""
     from ..runtime.open3d_light import open3d_module
     o3d = open3d_module()
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices_cam, dtype=np.float32)),
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
                         o3d.core.Tensor(np.ascontiguousarray(faces, dtype=np.uint32)))
     return scene
 
@@ -113,7 +114,7 @@ def _pinhole_rays(k_bytes: bytes, width: int, height: int):
 
 def _cast(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> RaycastImage:
     vc = transform_points(camera.camera_from_world, vertices)
-    scene = _scene(vc, faces)
+    scene = triangle_scene(vc, faces)
     ans = scene.cast_rays(_pinhole_rays(camera.K.tobytes(), camera.width, camera.height))
     t = ans["t_hit"].numpy().astype(np.float64)
     hit = np.isfinite(t)
@@ -146,7 +147,7 @@ def visible_vertices(vertices: np.ndarray, faces: np.ndarray, camera: Camera,
     from ..runtime.open3d_light import open3d_module
     o3d = open3d_module()
 
-    scene = _scene(vc, faces)
+    scene = triangle_scene(vc, faces)
     rng = np.linalg.norm(vc[idx], axis=1)
     d = vc[idx] / rng[:, None]
     rays = np.concatenate([np.zeros_like(d), d], 1).astype(np.float32)

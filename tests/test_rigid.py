@@ -255,6 +255,43 @@ def test_rigid_seed_takes_external_matches_with_confidence(clean_case):
         rigid_seed(clean_case, RigidSettings(method="weak"), seed=0, matches=m)
 
 
+def test_a_patch_matched_the_wrong_way_round_is_flipped_back_and_placed_by_the_votes():
+    """patch_flipped: half a turn about the observed patch's normal, then the translation most
+    matches agree on. A pose flipped about that normal (and placed elsewhere) comes back to
+    the truth, within the curved patch's normal (its least principal axis); a third of the
+    matches wrong do not move it."""
+    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.rigid.seed import _Putative, patch_flipped
+
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-30, 30, size=(300, 2))
+    src = np.column_stack([xy, 0.004 * (xy ** 2).sum(1)])  # a gently curved patch, normal z
+    truth = Similarity(1.0, rotation_from_axis_angle(np.array([0.3, -0.5, 0.2])), np.array([5.0, -8.0, 120.0]))
+    dst = truth.apply(src)
+    wrong_dst = dst.copy()
+    wrong = rng.choice(len(src), 100, replace=False)
+    wrong_dst[wrong] = rng.uniform(-60, 60, size=(100, 3)) + dst.mean(0)
+    matches = _Putative(src, wrong_dst, np.zeros_like(src), np.zeros_like(src), dst)
+    normal = truth.rotation @ np.array([0.0, 0.0, 1.0])
+    flipped = Similarity(1.1, rotation_from_axis_angle(normal * np.pi) @ truth.rotation, np.array([40.0, 0.0, 90.0]))
+    back = patch_flipped(flipped, dst, matches, tol_mm=2.0)
+    assert back.scale == 1.0
+    assert rotation_angle_deg(back.rotation, truth.rotation) < 2.0
+    assert rotation_angle_deg(flipped.rotation, truth.rotation) > 179.0
+    assert np.abs(back.apply(src) - dst).max() < 2.0
+
+
+def test_the_patch_flip_does_not_move_a_sound_seed(clean_case):
+    """The flipped lead competes and loses where the seed is right; a flip that lost on
+    residual is left out of the candidates, so the TTO's start does not rank it again."""
+    on = rigid_seed(clean_case, RigidSettings(), seed=3)
+    off = rigid_seed(clean_case, RigidSettings(patch_flip=False), seed=3)
+    assert len(on.candidates) == len(off.candidates)
+    for a, b in zip(on.candidates, off.candidates):
+        np.testing.assert_array_equal(a.transform.rotation, b.transform.rotation)
+    assert not on.low_confidence
+
+
 @pytest.mark.slow
 def test_true_scale_1_1_is_recovered(liver_mesh, rigid_settings):
     case = synthesize(liver_mesh, 22, replace(rigid_settings, scale=1.1))

@@ -67,6 +67,10 @@ class RigidSettings:
       ``ambiguous_inliers`` of its inlier ratio (Dice barely moves under a gross error:
       a pose 45° off can lose only 0.035 of it). A low-confidence seed is
       searched again with ``retry_budget`` × the samples (0 = never).
+    patch_flip: the refined hypothesis that leads is also tried turned half a turn about the
+      observed patch's normal and placed by the matches' votes (:func:`patch_flipped`),
+      refined the same way, and competes: a smooth patch matched the wrong way round fits
+      its features almost as well, and PROSAC may never draw the right way round.
     """
 
     method: str = "prosac"
@@ -119,6 +123,7 @@ class RigidSettings:
     ambiguous_dice: float = 0.02
     ambiguous_inliers: float = 0.03
     retry_budget: float = 4.0
+    patch_flip: bool = True
 
     # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
@@ -446,6 +451,30 @@ def _doubts(best: Candidate, rival: float | None, n_obs: int, n_matches: int | N
     return reasons
 
 
+def patch_flipped(pose: Similarity, observed: np.ndarray, matches: _Putative, tol_mm: float) -> Similarity:
+    """The pose the features confuse ``pose`` with: its rotation followed by half a turn about
+    the observed patch's normal, at scale 1, placed where the most matches agree.
+
+    pose: centred model → world; observed: (N, 3) world mm; matches: the putative matches
+    (centred model frame → world); tol_mm: how near two matches' translations agree. The
+    normal is the patch's least principal axis. A patch that covers a tenth of a smooth liver
+    is nearly flat, and its features match it almost as well the wrong way round, often to
+    another part of the liver: so the flip keeps only the rotation, and the translation is the
+    one most matches vote for under it (each match's ``dst - R src``, the largest cluster's
+    mean). On a test case of ``../shared``'s sofa-liver2 (17 % seen) the seed was 177° off
+    about that axis, PROSAC had drawn no hypothesis within 130° of the truth, and the flip,
+    refined, came within 7° of it and fitted better on every score.
+    """
+    from ..geometry.transform import rotation_from_axis_angle
+
+    q = np.asarray(observed, dtype=np.float64)
+    _, axes = np.linalg.eigh(np.cov((q - q.mean(0)).T))
+    rotation = rotation_from_axis_angle(axes[:, 0] * np.pi) @ pose.rotation
+    votes = matches.dst - matches.src @ rotation.T
+    near = np.linalg.norm(votes[:, None] - votes[None], axis=2) < tol_mm
+    return Similarity(1.0, rotation, votes[near[np.argmax(near.sum(1))]].mean(0))
+
+
 def _setup(case, s: RigidSettings, rng: np.random.Generator):
     """What every seed works on: the centred model, the voxel (mm), the merged filtered
     observations (points, origins, view index) and the judge of poses."""
@@ -496,6 +525,13 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         timings["prosac"] = time.perf_counter() - t
         t = time.perf_counter()
     refined = judge.coarse(hyps if putative is not None and hyps else weak)
+    flip = None
+    if s.patch_flip and putative is not None and hyps:
+        lead = choose([c for _, c in refined], s.tie_ratio)
+        pose = next(p for p, c in refined if c is lead)
+        # votes within twice PROSAC's tolerance: a vote carries both points' errors
+        flipped = judge.coarse([(patch_flipped(pose, q, putative, 2.0 * s.inlier_tol_voxels * voxel), 0.0)])
+        refined, flip = refined + flipped, flipped[0][1]
     timings["refine"] = time.perf_counter() - t
 
     def settle(refined):
@@ -503,7 +539,9 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         winner = choose(cands, s.tie_ratio)
         k = next(i for i, c in enumerate(cands) if c is winner)
         best = judge.polish(refined[k][0], winner.prosac_score)
-        others = [c for i, c in enumerate(cands) if i != k]
+        # a flip that lost on residual is no candidate for the later stages to rank again
+        others = [c for i, c in enumerate(cands)
+                  if i != k and (c is not flip or c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio))]
         rival = _rival(best, others, s)
         return best, others, rival, _doubts(best, rival, len(q), n_matches, s)
 

@@ -120,6 +120,16 @@ def test_inference_in_numpy_is_the_modules_forward():
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-3 * np.abs(want).max())
 
 
+def test_a_candidate_the_network_corrected_beyond_its_training_comes_last():
+    """The data pick among the candidates the network turned within its training range; the
+    others only when none is (each group by its fit)."""
+    from v2r.amortized.patient_register import candidate_order
+
+    assert candidate_order([3.1, 2.4], [10.2, 17.4], 12.0) == [0, 1]
+    assert candidate_order([3.1, 2.4, 2.9], [10.2, 17.4, 3.0], 12.0) == [2, 0, 1]
+    assert candidate_order([3.1, 2.4], [20.0, 17.4], 12.0) == [1, 0]
+
+
 @pytest.mark.slow
 def test_a_gross_seed_is_flagged_not_returned_silently(tiny_run, small_case):
     """A seed 30 deg off the truth: the patient fit says so (low-confidence doubts)."""

@@ -3,7 +3,8 @@
 From the FPFH seed's distinct candidate poses, each made metric about the part the views see
 (:func:`v2r.rigid.seed.metric_pose`, as the default does), the network corrects the pose and
 deforms the liver in one forward pass; the data pick the candidate (the observed points'
-trimmed mean distance to the deformed liver). A result the data do not back is flagged, not
+trimmed mean distance to the deformed liver) among those the network corrected within its
+training range (:func:`candidate_order`). A result the data do not back is flagged, not
 returned silently: a candidate that fits about as well tens of degrees away, a correction
 beyond what the network was trained on, or a fit that leaves the views far from the surface.
 Lengths in mm; deterministic (no randomness beyond ``seed``'s subsampling of the clouds).
@@ -75,6 +76,17 @@ def distinct_poses(seed_result, limit: int = 3) -> list[Similarity]:
     return poses
 
 
+def candidate_order(fits_mm: list[float], turned_deg: list[float], max_deg: float) -> list[int]:
+    """The candidates best first: those the network turned by at most ``max_deg`` (the seed
+    error it was trained to correct) before the others, then by the data's fit (mm).
+
+    Beyond its training range the network extrapolates, and its deformation can take up a
+    wrong pose: from an FPFH candidate flipped 176° on a sofa-liver2 test case it turned 17°
+    and deformed the liver by 26 mm to fit the views better (2.4 mm) than from the sound seed,
+    which it turned 10° (3.1 mm), ending 173° off."""
+    return sorted(range(len(fits_mm)), key=lambda i: (turned_deg[i] > max_deg, fits_mm[i]))
+
+
 def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: int = 2,
                 refine_iters: int = 4) -> PatientFit:
     """The network's pose and deformation of ``case`` from the seed's candidates (see the
@@ -98,10 +110,10 @@ def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: in
         pose, alpha = pn.refine(obs, pose, alpha, refine_iters)
         u, disp = pn.deformation(alpha)
         warped = pose.apply(x + disp)
-        tried.append((_fit_score(warped, obs), pose, u, disp, warped, start))
-    order = sorted(range(len(tried)), key=lambda i: tried[i][0])
-    score, pose, u, disp, warped, start = tried[order[0]]
-    turned = float(rotation_angle_deg(pose.rotation, start.rotation))
+        tried.append((_fit_score(warped, obs), pose, u, disp, warped, start,
+                      float(rotation_angle_deg(pose.rotation, start.rotation))))
+    order = candidate_order([t[0] for t in tried], [t[6] for t in tried], float(pn.meta["settings"]["max_deg"]))
+    score, pose, u, disp, warped, start, turned = tried[order[0]]
     doubts = []
     if turned > float(pn.meta["settings"]["max_deg"]):
         doubts.append(f"the patient network turned the seed by {turned:.0f} deg, beyond the "
@@ -126,8 +138,7 @@ def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: in
                               lambda: elastic.surface_link(p, model.nodes, model.tets)[0])
         return np.asarray(link @ u)
 
-    record = {"candidates": [{"fit_mm": t[0], "turned_deg": float(rotation_angle_deg(t[1].rotation, t[5].rotation))}
-                             for t in tried],
+    record = {"candidates": [{"fit_mm": t[0], "turned_deg": t[6]} for t in tried],
               "chosen": int(order[0]), "fit_mm": score, "turned_deg": turned,
               "max_displacement_mm": float(np.linalg.norm(disp, axis=1).max()), "passes": passes,
               "refine_iters": refine_iters}

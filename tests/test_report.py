@@ -90,6 +90,18 @@ def test_overlay_without_image_uses_the_mask(small_case):
     assert (np.abs(img.astype(int) - np.array(MASK_RGB)).sum(-1) < 30).sum() > 50
 
 
+def test_the_figures_cast_each_view_once_for_the_metrics_and_the_overlay(small_case):
+    """figures() hands its ray casts to evaluate() and overlay(): the same metrics and pixels
+    as each casting its own."""
+    from v2r.evaluation.metrics import evaluate
+    from v2r.outputs.report import figures, overlay, png_bytes
+
+    warped, faces = small_case.gt.deformed, np.asarray(small_case.preop.faces)
+    metrics, pngs = figures(small_case, warped, small_case.gt.transform)
+    assert metrics == evaluate(small_case, warped, small_case.gt.transform)
+    assert pngs == [png_bytes(overlay(v, warped, faces, d)) for v, d in zip(small_case.views, metrics["dice_per_view"])]
+
+
 @pytest.mark.slow
 def test_rerun_replaces_a_previous_result_but_not_other_folders(registered, tmp_path):
     case, out, _ = registered

@@ -203,7 +203,8 @@ def target_tre(predicted: np.ndarray, true: np.ndarray) -> dict[str, float]:
     return out
 
 
-def evaluate(case, warped: np.ndarray, transform: Similarity | None = None, reference: dict | None = None) -> dict:
+def evaluate(case, warped: np.ndarray, transform: Similarity | None = None, reference: dict | None = None,
+             rays=None) -> dict:
     """All metrics of a registered preop mesh (warped: (V, 3) world frame, mm) on ``case``.
 
     Always: per-view Dice (ray-cast) and Chamfer against the merged observations.
@@ -211,10 +212,13 @@ def evaluate(case, warped: np.ndarray, transform: Similarity | None = None, refe
     Dice of the true deformed mesh (a fit that beats it overfits the masks).
     reference: :func:`reference_metrics` of the case, when already computed (it depends on
     the ground truth only; computing it once saves ray casts when several meshes are scored).
+    rays: the mesh's :func:`raycast_mesh` in each view, when the caller cast them already
+    (the outputs' overlays draw the same casts).
     """
     faces = np.asarray(case.preop.faces)
     # One ray cast per view serves the Dice and the visible domain.
-    rays = [raycast_mesh(warped, faces, v.camera) for v in case.views]
+    if rays is None:
+        rays = [raycast_mesh(warped, faces, v.camera) for v in case.views]
     out: dict = {"dice_per_view": [dice(r.hit, v.mask, v.valid) for r, v in zip(rays, case.views)]}
     out["dice"] = mean_known(out["dice_per_view"])  # views with no known pixel are left out
     out |= data_fit(case, warped, rays)

@@ -154,9 +154,11 @@ def figures(case, warped: np.ndarray, transform, seed_metrics: SeedMetrics | Non
     and the reference already, and this process writes the volume files meanwhile."""
     reference = seed_metrics.reference if seed_metrics is not None else \
         reference_metrics(case) if case.gt is not None else None
-    metrics = evaluate(case, warped, transform, reference)
     faces = np.asarray(case.preop.faces)
-    return metrics, [png_bytes(overlay(view, warped, faces, d)) for view, d in zip(case.views, metrics["dice_per_view"])]
+    rays = [raycast_mesh(warped, faces, view.camera) for view in case.views]  # the metrics' and the overlays'
+    metrics = evaluate(case, warped, transform, reference, rays)
+    return metrics, [png_bytes(overlay(view, warped, faces, d, ray))
+                     for view, d, ray in zip(case.views, metrics["dice_per_view"], rays)]
 
 
 # Every file of a result folder: frame, units, content (result.json's "files", the README).
@@ -367,8 +369,9 @@ def png_bytes(rgb: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def overlay(view, vertices: np.ndarray, faces: np.ndarray, dice: float | None = None) -> np.ndarray:
-    """(H, W, 3) uint8 RGB: the posed mesh (vertices (V, 3) world mm) over the view.
+def overlay(view, vertices: np.ndarray, faces: np.ndarray, dice: float | None = None, ray=None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB: the posed mesh (vertices (V, 3) world mm) over the view. ray: the
+    mesh's :func:`v2r.render.raycast.raycast_mesh` in this view, when already cast.
 
     Background: the view's image, else its mask in grey. The mesh's ray-cast silhouette
     is filled semi-transparently with its visible triangle edges and outline; ignored
@@ -381,7 +384,7 @@ def overlay(view, vertices: np.ndarray, faces: np.ndarray, dice: float | None = 
         base = view.image.astype(np.float32)
     else:
         base = np.where(view.mask[..., None], 150.0, 40.0) * np.ones(3, np.float32)
-    ray = raycast_mesh(vertices, faces, view.camera)
+    ray = raycast_mesh(vertices, faces, view.camera) if ray is None else ray
     hit = ray.hit
     img = base.copy()
     mesh_c = np.array(MESH_RGB, np.float32)

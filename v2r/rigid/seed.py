@@ -465,14 +465,17 @@ def patch_flipped(pose: Similarity, observed: np.ndarray, matches: _Putative, to
     about that axis, PROSAC had drawn no hypothesis within 130° of the truth, and the flip,
     refined, came within 7° of it and fitted better on every score.
     """
+    from scipy.spatial import cKDTree
+
     from ..geometry.transform import rotation_from_axis_angle
 
     q = np.asarray(observed, dtype=np.float64)
     _, axes = np.linalg.eigh(np.cov((q - q.mean(0)).T))
     rotation = rotation_from_axis_angle(axes[:, 0] * np.pi) @ pose.rotation
     votes = matches.dst - matches.src @ rotation.T
-    near = np.linalg.norm(votes[:, None] - votes[None], axis=2) < tol_mm
-    return Similarity(1.0, rotation, votes[near[np.argmax(near.sum(1))]].mean(0))
+    tree = cKDTree(votes)  # not the (M, M) distances: a large cloud has thousands of matches
+    densest = int(np.argmax(tree.query_ball_point(votes, tol_mm, return_length=True)))
+    return Similarity(1.0, rotation, votes[tree.query_ball_point(votes[densest], tol_mm)].mean(0))
 
 
 def _setup(case, s: RigidSettings, rng: np.random.Generator):

@@ -112,12 +112,13 @@ def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: in
         warped = pose.apply(x + disp)
         tried.append((_fit_score(warped, obs), pose, u, disp, warped, start,
                       float(rotation_angle_deg(pose.rotation, start.rotation))))
-    order = candidate_order([t[0] for t in tried], [t[6] for t in tried], float(pn.meta["settings"]["max_deg"]))
+    max_deg = float(pn.meta["settings"]["max_deg"])  # the seed error it was trained to correct
+    order = candidate_order([t[0] for t in tried], [t[6] for t in tried], max_deg)
     score, pose, u, disp, warped, start, turned = tried[order[0]]
     doubts = []
-    if turned > float(pn.meta["settings"]["max_deg"]):
+    if turned > max_deg:
         doubts.append(f"the patient network turned the seed by {turned:.0f} deg, beyond the "
-                      f"{pn.meta['settings']['max_deg']:g} deg it was trained to correct")
+                      f"{max_deg:g} deg it was trained to correct")
     if score > DOUBTFUL_FIT_MM:
         doubts.append(f"the views lie {score:.1f} mm (trimmed mean) from the liver the patient network "
                       f"registered (doubtful beyond {DOUBTFUL_FIT_MM:g} mm)")

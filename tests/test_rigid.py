@@ -255,26 +255,28 @@ def test_rigid_seed_takes_external_matches_with_confidence(clean_case):
         rigid_seed(clean_case, RigidSettings(method="weak"), seed=0, matches=m)
 
 
-def test_a_patch_matched_the_wrong_way_round_is_flipped_back_and_placed_by_the_votes():
-    """patch_flipped: half a turn about the observed patch's normal, then the translation most
-    matches agree on. A pose flipped about that normal (and placed elsewhere) comes back to
-    the truth, within the curved patch's normal (its least principal axis); a third of the
-    matches wrong do not move it."""
+@pytest.mark.parametrize("axis, local", [(0, [0.0, 0.0, 1.0]), (1, [0.0, 1.0, 0.0]), (2, [1.0, 0.0, 0.0])])
+def test_a_patch_matched_the_wrong_way_round_is_flipped_back_and_placed_by_the_votes(axis, local):
+    """patch_flipped: half a turn about one of the observed patch's principal axes (0 its
+    normal, 1 and 2 in its plane, shorter first), then the translation most matches agree on.
+    A pose flipped about that axis (and placed elsewhere) comes back to the truth; a third of
+    the matches wrong do not move it."""
     from v2r.rigid.prosac import rotation_angle_deg
     from v2r.rigid.seed import _Putative, patch_flipped
 
     rng = np.random.default_rng(4)
-    xy = rng.uniform(-30, 30, size=(300, 2))
-    src = np.column_stack([xy, 0.004 * (xy ** 2).sum(1)])  # a gently curved patch, normal z
+    # a gently curved patch, symmetric on a grid (its principal axes exact): normal z, long axis x
+    xy = np.stack(np.meshgrid(np.linspace(-40, 40, 20), np.linspace(-20, 20, 15)), -1).reshape(-1, 2)
+    src = np.column_stack([xy, 0.004 * (xy ** 2).sum(1)])
     truth = Similarity(1.0, rotation_from_axis_angle(np.array([0.3, -0.5, 0.2])), np.array([5.0, -8.0, 120.0]))
     dst = truth.apply(src)
     wrong_dst = dst.copy()
     wrong = rng.choice(len(src), 100, replace=False)
     wrong_dst[wrong] = rng.uniform(-60, 60, size=(100, 3)) + dst.mean(0)
     matches = _Putative(src, wrong_dst, np.zeros_like(src), np.zeros_like(src), dst)
-    normal = truth.rotation @ np.array([0.0, 0.0, 1.0])
-    flipped = Similarity(1.1, rotation_from_axis_angle(normal * np.pi) @ truth.rotation, np.array([40.0, 0.0, 90.0]))
-    back = patch_flipped(flipped, dst, matches, tol_mm=2.0)
+    turn = truth.rotation @ np.array(local)
+    flipped = Similarity(1.1, rotation_from_axis_angle(turn * np.pi) @ truth.rotation, np.array([40.0, 0.0, 90.0]))
+    back = patch_flipped(flipped, dst, matches, tol_mm=2.0, axis=axis)
     assert back.scale == 1.0
     assert rotation_angle_deg(back.rotation, truth.rotation) < 2.0
     assert rotation_angle_deg(flipped.rotation, truth.rotation) > 179.0

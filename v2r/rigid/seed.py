@@ -67,10 +67,11 @@ class RigidSettings:
       ``ambiguous_inliers`` of its inlier ratio (Dice barely moves under a gross error:
       a pose 45° off can lose only 0.035 of it). A low-confidence seed is
       searched again with ``retry_budget`` × the samples (0 = never).
-    patch_flip: the refined hypothesis that leads is also tried turned half a turn about the
-      observed patch's normal and placed by the matches' votes (:func:`patch_flipped`),
-      refined the same way, and competes: a smooth patch matched the wrong way round fits
-      its features almost as well, and PROSAC may never draw the right way round.
+    patch_flip: the refined hypothesis that leads is also tried turned half a turn about each
+      of the observed patch's principal axes and placed by the matches' votes
+      (:func:`patch_flipped`), each refined the same way, and they compete: a smooth patch
+      matched the wrong way round (about its normal) or upside down (about an axis in its
+      plane) fits its features almost as well, and PROSAC may never draw the right way round.
     """
 
     method: str = "prosac"
@@ -451,19 +452,23 @@ def _doubts(best: Candidate, rival: float | None, n_obs: int, n_matches: int | N
     return reasons
 
 
-def patch_flipped(pose: Similarity, observed: np.ndarray, matches: _Putative, tol_mm: float) -> Similarity:
-    """The pose the features confuse ``pose`` with: its rotation followed by half a turn about
-    the observed patch's normal, at scale 1, placed where the most matches agree.
+def patch_flipped(pose: Similarity, observed: np.ndarray, matches: _Putative, tol_mm: float,
+                  axis: int = 0) -> Similarity:
+    """A pose the features confuse ``pose`` with: its rotation followed by half a turn about
+    one of the observed patch's principal axes, at scale 1, placed where the most matches agree.
 
     pose: centred model → world; observed: (N, 3) world mm; matches: the putative matches
-    (centred model frame → world); tol_mm: how near two matches' translations agree. The
-    normal is the patch's least principal axis. A patch that covers a tenth of a smooth liver
-    is nearly flat, and its features match it almost as well the wrong way round, often to
+    (centred model frame → world); tol_mm: how near two matches' translations agree; axis:
+    0 the patch's normal (its least principal axis), 1 and 2 the axes in its plane, shorter
+    first. A patch that covers a tenth of a smooth liver is nearly flat and nearly symmetric
+    about these axes, and its features match it almost as well turned half a turn, often to
     another part of the liver: so the flip keeps only the rotation, and the translation is the
     one most matches vote for under it (each match's ``dst - R src``, the largest cluster's
     mean). On a test case of ``../shared``'s sofa-liver2 (17 % seen) the seed was 177° off
-    about that axis, PROSAC had drawn no hypothesis within 130° of the truth, and the flip,
-    refined, came within 7° of it and fitted better on every score.
+    about the normal, PROSAC had drawn no hypothesis within 130° of the truth, and the flip,
+    refined, came within 7° of it and fitted better on every score; on a liver like
+    segmentation output (14 % seen) the seed was 177° off about the patch's long axis, and
+    that flip, refined, came within 10° of the truth and tied it.
     """
     from scipy.spatial import cKDTree
 
@@ -471,7 +476,7 @@ def patch_flipped(pose: Similarity, observed: np.ndarray, matches: _Putative, to
 
     q = np.asarray(observed, dtype=np.float64)
     _, axes = np.linalg.eigh(np.cov((q - q.mean(0)).T))
-    rotation = rotation_from_axis_angle(axes[:, 0] * np.pi) @ pose.rotation
+    rotation = rotation_from_axis_angle(axes[:, axis] * np.pi) @ pose.rotation
     votes = matches.dst - matches.src @ rotation.T
     tree = cKDTree(votes)  # not the (M, M) distances: a large cloud has thousands of matches
     densest = int(np.argmax(tree.query_ball_point(votes, tol_mm, return_length=True)))
@@ -528,13 +533,14 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         timings["prosac"] = time.perf_counter() - t
         t = time.perf_counter()
     refined = judge.coarse(hyps if putative is not None and hyps else weak)
-    flip = None
+    flips: list[Candidate] = []
     if s.patch_flip and putative is not None and hyps:
         lead = choose([c for _, c in refined], s.tie_ratio)
         pose = next(p for p, c in refined if c is lead)
         # votes within twice PROSAC's tolerance: a vote carries both points' errors
-        flipped = judge.coarse([(patch_flipped(pose, q, putative, 2.0 * s.inlier_tol_voxels * voxel), 0.0)])
-        refined, flip = refined + flipped, flipped[0][1]
+        flipped = judge.coarse([(patch_flipped(pose, q, putative, 2.0 * s.inlier_tol_voxels * voxel, axis), 0.0)
+                                for axis in range(3)])
+        refined, flips = refined + flipped, [c for _, c in flipped]
     timings["refine"] = time.perf_counter() - t
 
     def settle(refined):
@@ -544,7 +550,7 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         best = judge.polish(refined[k][0], winner.prosac_score)
         # a flip that lost on residual is no candidate for the later stages to rank again
         others = [c for i, c in enumerate(cands)
-                  if i != k and (c is not flip or c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio))]
+                  if i != k and (not any(c is f for f in flips) or c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio))]
         rival = _rival(best, others, s)
         return best, others, rival, _doubts(best, rival, len(q), n_matches, s)
 
@@ -628,8 +634,9 @@ def seed_from(case, transform: Similarity, settings: RigidSettings = RigidSettin
 
     transform: preop → world similarity to start from (e.g. the previous frame's result or
     a manual alignment). refine: polish it with the seed's trimmed point-to-plane ICP (the
-    local refinement stays on); False keeps it exactly. The confidence figure is computed
-    as for a searched seed, without the ambiguity test (there are no rivals).
+    rigid mode's ``--init``); False keeps it exactly (the fitting modes' ``--init``, which
+    refine it themselves, and ``--init truth``). The confidence figure is computed as for a
+    searched seed, without the ambiguity test (there are no rivals).
     """
     s = settings
     rng = np.random.default_rng(seed)

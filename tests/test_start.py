@@ -41,6 +41,23 @@ def test_init_reproduces_a_given_pose_on_a_rigid_case(deg, mm):
     assert err["rre_deg"] < 0.6 and err["rte_centre_mm"] < 2.0, err
 
 
+def test_init_is_the_fits_start_as_given_and_the_rigid_pipelines_refined():
+    """A fit starts from --init's pose as it is (it refines the pose itself: the seed's rigid
+    ICP would first pull it towards the rigid fit of the deformed patch); the rigid pipeline,
+    whose result is the seed, refines it by ICP."""
+    from v2r.io.case import load_case
+    from v2r.pipeline import seed_stage
+
+    case = load_case(CASES / "p2ilf-deformed")
+    start = perturbed(case.gt.transform, 3.0, 4.0)
+    fit = seed_stage(case, load_pipeline("tto"), 0, init=start).seed.transform
+    assert fit.scale == start.scale
+    np.testing.assert_allclose(fit.rotation, start.rotation, atol=1e-12)
+    np.testing.assert_allclose(fit.translation, start.translation, atol=1e-9)
+    rigid = seed_stage(case, load_pipeline("rigid"), 0, init=start).seed.transform
+    assert rotation_angle_deg(rigid.rotation, start.rotation) > 0.1
+
+
 @pytest.mark.slow
 def test_init_cli_reads_a_result_or_gt_transform_and_refuses_bad_files(tmp_path):
     from typer.testing import CliRunner

@@ -471,8 +471,8 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     a function returning one of them (:func:`seed_ahead`'s ``result``, called inside the
     cache's record);
     the amortized modes ignore it and seed from the network's matches. init: a starting pose preop → world
-    (``v2r register --init``) that replaces the global search; the seed's local refinement
-    (trimmed ICP) still polishes it.
+    (``v2r register --init``) that replaces the global search: a fit starts from it as given
+    (:func:`seed_stage`), the rigid mode polishes it by the seed's trimmed ICP.
     """
     modes.get(settings.mode)  # an unknown mode: its one line before any work
     from .io import cache
@@ -514,7 +514,12 @@ def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     check_init(settings, init, case)
     t = time.perf_counter()
     if init is not None:
-        rs = seed_from(case, init, settings.rigid, refine=True, seed=seed, method="init")
+        # A fit refines the given pose itself (its warm-up, and elastic ICP's pose prior centred
+        # on its start); the seed's rigid ICP would move it first towards the rigid fit of a
+        # deformed patch: from the true pose, 6° and 12.7 mm off on the bench
+        # (benchmarks/results/init-pose.md). The rigid mode's result is that ICP's.
+        rs = seed_from(case, init, settings.rigid, refine=not modes.get(settings.mode).deforms, seed=seed,
+                       method="init")
     elif (mode := modes.for_case(modes.get(settings.mode), case, settings)).seed is not None:
         rs = mode.seed(case, settings, seed)
     else:

@@ -200,8 +200,9 @@ def register(
                                      "result is bit-identical run to run"),
     init: Optional[Path] = typer.Option(None, help="start from this pose instead of the global rigid search: a "
                                                    "JSON similarity preop -> world in gt/transform.json's schema, "
-                                                   "or a result.json (e.g. the previous frame's); ICP still "
-                                                   "refines it"),
+                                                   "or a result.json (e.g. the previous frame's); the fit "
+                                                   "starts from it as given, the rigid pipeline refines it "
+                                                   "by ICP"),
     cache: Optional[Path] = typer.Option(None, help="patient cache folder (default $V2R_CACHE, else "
                                                     "~/.cache/v2r; see `v2r prepare`)"),
     no_cache: bool = typer.Option(False, "--no-cache", help="neither read nor write the patient cache"),

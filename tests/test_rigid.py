@@ -257,10 +257,10 @@ def test_rigid_seed_takes_external_matches_with_confidence(clean_case):
 
 @pytest.mark.parametrize("axis, local", [(0, [0.0, 0.0, 1.0]), (1, [0.0, 1.0, 0.0]), (2, [1.0, 0.0, 0.0])])
 def test_a_patch_matched_the_wrong_way_round_is_flipped_back_and_placed_by_the_votes(axis, local):
-    """patch_flipped: half a turn about one of the observed patch's principal axes (0 its
+    """patch_flipped: half a turn about each of the observed patch's principal axes (0 its
     normal, 1 and 2 in its plane, shorter first), then the translation most matches agree on.
-    A pose flipped about that axis (and placed elsewhere) comes back to the truth; a third of
-    the matches wrong do not move it."""
+    A pose flipped about one of them (and placed elsewhere) comes back to the truth in that
+    axis's flip; a third of the matches wrong do not move it."""
     from v2r.rigid.prosac import rotation_angle_deg
     from v2r.rigid.seed import _Putative, patch_flipped
 
@@ -276,7 +276,7 @@ def test_a_patch_matched_the_wrong_way_round_is_flipped_back_and_placed_by_the_v
     matches = _Putative(src, wrong_dst, np.zeros_like(src), np.zeros_like(src), dst)
     turn = truth.rotation @ np.array(local)
     flipped = Similarity(1.1, rotation_from_axis_angle(turn * np.pi) @ truth.rotation, np.array([40.0, 0.0, 90.0]))
-    back = patch_flipped(flipped, dst, matches, tol_mm=2.0, axis=axis)
+    back = patch_flipped(flipped, dst, matches, tol_mm=2.0)[axis]
     assert back.scale == 1.0
     assert rotation_angle_deg(back.rotation, truth.rotation) < 2.0
     assert rotation_angle_deg(flipped.rotation, truth.rotation) > 179.0

@@ -452,19 +452,19 @@ def _doubts(best: Candidate, rival: float | None, n_obs: int, n_matches: int | N
     return reasons
 
 
-def patch_flipped(pose: Similarity, observed: np.ndarray, matches: _Putative, tol_mm: float,
-                  axis: int = 0) -> Similarity:
-    """A pose the features confuse ``pose`` with: its rotation followed by half a turn about
-    one of the observed patch's principal axes, at scale 1, placed where the most matches agree.
+def patch_flipped(pose: Similarity, observed: np.ndarray, matches: _Putative, tol_mm: float) -> list[Similarity]:
+    """The poses the features confuse ``pose`` with: its rotation followed by half a turn about
+    each of the observed patch's principal axes, at scale 1, each placed where the most
+    matches agree.
 
     pose: centred model → world; observed: (N, 3) world mm; matches: the putative matches
-    (centred model frame → world); tol_mm: how near two matches' translations agree; axis:
-    0 the patch's normal (its least principal axis), 1 and 2 the axes in its plane, shorter
-    first. A patch that covers a tenth of a smooth liver is nearly flat and nearly symmetric
-    about these axes, and its features match it almost as well turned half a turn, often to
-    another part of the liver: so the flip keeps only the rotation, and the translation is the
-    one most matches vote for under it (each match's ``dst - R src``, the largest cluster's
-    mean). On a test case of ``../shared``'s sofa-liver2 (17 % seen) the seed was 177° off
+    (centred model frame → world); tol_mm: how near two matches' translations agree. Returns
+    three poses: the turn about the patch's normal (its least principal axis), then about the
+    axes in its plane, shorter first. A patch that covers a tenth of a smooth liver is nearly
+    flat and nearly symmetric about these axes, and its features match it almost as well
+    turned half a turn, often to another part of the liver: so a flip keeps only the rotation,
+    and the translation is the one most matches vote for under it (each match's
+    ``dst - R src``, the largest cluster's mean). On a test case of ``../shared``'s sofa-liver2 (17 % seen) the seed was 177° off
     about the normal, PROSAC had drawn no hypothesis within 130° of the truth, and the flip,
     refined, came within 7° of it and fitted better on every score; on a liver like
     segmentation output (14 % seen) the seed was 177° off about the patch's long axis, and
@@ -476,11 +476,14 @@ def patch_flipped(pose: Similarity, observed: np.ndarray, matches: _Putative, to
 
     q = np.asarray(observed, dtype=np.float64)
     _, axes = np.linalg.eigh(np.cov((q - q.mean(0)).T))
-    rotation = rotation_from_axis_angle(axes[:, axis] * np.pi) @ pose.rotation
-    votes = matches.dst - matches.src @ rotation.T
-    tree = cKDTree(votes)  # not the (M, M) distances: a large cloud has thousands of matches
-    densest = int(np.argmax(tree.query_ball_point(votes, tol_mm, return_length=True)))
-    return Similarity(1.0, rotation, votes[tree.query_ball_point(votes[densest], tol_mm)].mean(0))
+    flips = []
+    for axis in axes.T:
+        rotation = rotation_from_axis_angle(axis * np.pi) @ pose.rotation
+        votes = matches.dst - matches.src @ rotation.T
+        tree = cKDTree(votes)  # not the (M, M) distances: a large cloud has thousands of matches
+        densest = int(np.argmax(tree.query_ball_point(votes, tol_mm, return_length=True)))
+        flips.append(Similarity(1.0, rotation, votes[tree.query_ball_point(votes[densest], tol_mm)].mean(0)))
+    return flips
 
 
 def _setup(case, s: RigidSettings, rng: np.random.Generator):
@@ -538,8 +541,8 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         lead = choose([c for _, c in refined], s.tie_ratio)
         pose = next(p for p, c in refined if c is lead)
         # votes within twice PROSAC's tolerance: a vote carries both points' errors
-        flipped = judge.coarse([(patch_flipped(pose, q, putative, 2.0 * s.inlier_tol_voxels * voxel, axis), 0.0)
-                                for axis in range(3)])
+        flipped = judge.coarse([(p, 0.0) for p in
+                                patch_flipped(pose, q, putative, 2.0 * s.inlier_tol_voxels * voxel)])
         refined, flips = refined + flipped, [c for _, c in flipped]
     timings["refine"] = time.perf_counter() - t
 

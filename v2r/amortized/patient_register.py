@@ -128,20 +128,13 @@ def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: in
         if apart >= DISTINCT_DEG and other[0] <= AMBIGUOUS_RATIO * score:
             doubts.append(f"another seed candidate {apart:.0f} deg away fits the views about as well "
                           f"({other[0]:.2f} mm against {score:.2f} mm)")
-    model = pn.model
-
-    def displacement_at(points: np.ndarray) -> np.ndarray:
-        from ..io import cache
-        from ..nonrigid import elastic
-
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        link = cache.remember("surface-link", (p, model.nodes, model.tets),
-                              lambda: elastic.surface_link(p, model.nodes, model.tets)[0])
-        return np.asarray(link @ u)
-
     record = {"candidates": [{"fit_mm": t[0], "turned_deg": t[6]} for t in tried],
               "chosen": int(order[0]), "fit_mm": score, "turned_deg": turned,
               "max_displacement_mm": float(np.linalg.norm(disp, axis=1).max()), "passes": passes,
               "refine_iters": refine_iters}
-    return PatientFit(pose, u, disp, warped, time.perf_counter() - t0, record, tuple(doubts),
-                      displacement_at if model is not None else None)
+    field_at = None
+    if pn.model is not None:
+        from ..nonrigid.elastic import node_field
+
+        field_at = node_field(pn.model, u)
+    return PatientFit(pose, u, disp, warped, time.perf_counter() - t0, record, tuple(doubts), field_at)

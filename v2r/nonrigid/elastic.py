@@ -31,7 +31,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from ..runtime.lazy import is_tensor
-from ..io.cache import Kind, clear_memory, content_key, fetch, sparse_from_arrays, sparse_to_arrays
+from ..io.cache import Kind, clear_memory, content_key, fetch, remember, sparse_from_arrays, sparse_to_arrays
 from ..geometry.volume import VolumeMesh, coarse_mesh
 
 if TYPE_CHECKING:
@@ -286,6 +286,20 @@ def assemble_stiffness(nodes: np.ndarray, tets: np.ndarray, young_kpa: float = Y
     nv = np.zeros(len(nodes))
     np.add.at(nv, tets.ravel(), np.repeat(vol / 4.0, 4))
     return k.tocsr(), nv
+
+
+def node_field(model, u: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """Δ anywhere in the preop volume from the model's node displacements: a function of
+    points (N, 3) preop mm -> (N, 3) mm, P1 in the model's tets (:func:`surface_link`).
+    model: an :class:`ElasticModel` (its ``nodes`` and ``tets``); u: (n, 3) mm. The link of a
+    set of points is kept in this process's memory: the outputs ask at the patient's
+    volume-mesh nodes, case after case of a batch."""
+    def displacement_at(points: np.ndarray) -> np.ndarray:
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        link = remember("surface-link", (p, model.nodes, model.tets),
+                        lambda: surface_link(p, model.nodes, model.tets)[0])
+        return np.asarray(link @ u)
+    return displacement_at
 
 
 def surface_link(vertices: np.ndarray, nodes: np.ndarray, tets: np.ndarray,

@@ -666,15 +666,6 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
             break
     disp = model.surface_displacement(u)
 
-    def displacement_at(points: np.ndarray) -> np.ndarray:
-        from ..io import cache
-
-        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        # the outputs ask at the patient's volume-mesh nodes, case after case
-        link = cache.remember("surface-link", (p, model.nodes, model.tets),
-                              lambda: elastic.surface_link(p, model.nodes, model.tets)[0])
-        return np.asarray(link @ u)
-
     corrections = [{"scale": float(f[0]), "tilt_x": float(f[1]), "tilt_y": float(f[2]),
                     **({"shift_mm": float(f[3])} if solve_depth else {})} for f in factors]
     c = x.mean(0)[None]
@@ -683,7 +674,8 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     volume_model = {"method": model.method, "nodes": model.n_nodes, "tets": int(len(model.tets)),
                     "notes": list(model.notes), "why_lattice": model.why or None}
     return ElasticICPResult(pose, u, disp, pose.apply(x + disp), corrections, rms, it,
-                            time.perf_counter() - t0, displacement_at, turned, shifted, volume_model, len(pb.held))
+                            time.perf_counter() - t0, elastic.node_field(model, u), turned, shifted, volume_model,
+                            len(pb.held))
 
 
 def _depth_step(lin: DataTerm, h, grad: np.ndarray, solve, basis, pose_prior, pose_offset, depth_offset: np.ndarray,

@@ -324,7 +324,7 @@ BAD_OPTIONS = [
     ("synth", "--mesh-scale", "0", "0.0 is outside (0, inf)"),
     ("synth", "--seed", "-1", "-1 is outside [0, 4294967295]"),
     ("synth", "--views", "0", "0 is outside [1, 100]"),
-    ("synth", "--deform", "bogus", "'bogus' is not one of none, smooth, fem"),
+    ("synth", "--deform", "bogus", "'bogus' is not one of none, smooth, fem, neohookean"),
     ("synth", "--amplitude", "9-3", "range '9-3' has low > high"),
     ("synth", "--visible-fraction", "1.5", "1.5 is outside (0, 1]"),
     ("synth", "--width", "8", "8 is outside [16, 8192]"),

@@ -30,11 +30,12 @@ def settings_classes():
     from v2r.rigid import RigidSettings
     from v2r.synth.cases import SynthSettings
     from v2r.synth.fem import FemSettings
+    from v2r.synth.hyperelastic import NeoHookeanSettings
     from v2r.tto import TTOSettings
 
     return [RigidSettings, TTOSettings, LossWeights, FieldSettings, CPDSettings, AmortizedSettings, InputSettings,
             NetworkSettings, TrainSettings, DataSettings, LiverSource, SynthSettings, FemSettings, RGBDSettings,
-            P2ILRegSettings, CompareSettings, ElasticSettings]
+            P2ILRegSettings, CompareSettings, ElasticSettings, NeoHookeanSettings]
 
 
 @pytest.mark.parametrize("cls", settings_classes(), ids=lambda c: c.__name__)

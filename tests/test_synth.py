@@ -88,4 +88,4 @@ def test_cli_synth_then_check(tmp_path):
     r = CliRunner().invoke(app, ["synth", str(out), "--mesh", str(LIVER)])
     assert r.exit_code == 2 and "already exists" in r.stderr
     r = CliRunner().invoke(app, ["synth", str(tmp_path / "x"), "--mesh", str(LIVER), "--deform", "wobbly"])
-    assert r.exit_code == 2 and "--deform: 'wobbly' is not one of none, smooth, fem" in r.stderr
+    assert r.exit_code == 2 and "--deform: 'wobbly' is not one of none, smooth, fem, neohookean" in r.stderr

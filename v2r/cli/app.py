@@ -107,13 +107,16 @@ def synth(
     views: int = typer.Option(3, callback=setting_range("synth.cases:SynthSettings", "views"), help="number of views F"),
     deform: str = typer.Option("smooth", help="deformation: none | smooth (RBF pushes and a bending) | "
                                               "fem (linear elasticity: instruments pressing or lifting, "
-                                              "pneumoperitoneum pressure, posterior side held)",
+                                              "pneumoperitoneum pressure, posterior side held) | "
+                                              "neohookean (finite strain: indenters pressed in or lifted out, "
+                                              "posterior side held)",
                                               callback=one_of("synth.cases:DEFORMATIONS")),
     # LOW-HIGH options arrive parsed, as (low, high) tuples
     amplitude: Optional[str] = typer.Option(None, callback=setting_range("synth.cases:SynthSettings", "amplitude_mm",
                                                                          parse_range),
                                             help="maximum displacement, mm (value or LOW-HIGH; "
-                                                 "default 5-20 for smooth, 5-30 for fem)"),
+                                                 "default 5-20 for smooth, 5-30 for fem); for neohookean "
+                                                 "the deepest indentation (default 10-40)"),
     visible_fraction: str = typer.Option("0.1-0.4", callback=setting_range("synth.cases:SynthSettings", "visible_fraction",
                                                                            parse_range),
                                          help="fraction of the surface seen (value or LOW-HIGH)"),

@@ -16,6 +16,7 @@ from ..io.case import Case, GroundTruth, View
 from ..geometry.mesh import outward_vertex_normals, vertex_areas
 from ..render.raycast import raycast_mesh, visible_vertices
 from .fem import FemSettings, fem_deformation
+from .hyperelastic import NeoHookeanSettings, neo_hookean_deformation
 from ..geometry.transform import Similarity, rigid_inverse, rotation_from_axis_angle, transform_points, without_rigid_motion
 
 # The real laparoscope of the P2ILF challenge (patient 2, MIT licence; see
@@ -24,9 +25,10 @@ from ..geometry.transform import Similarity, rigid_inverse, rotation_from_axis_a
 P2ILF_CAMERA = Camera(1920, 1080, 952.06967601396957, 952.06967601396957,
                       884.47392341747241, 553.68748726315528)
 
-DEFORMATIONS = ("none", "smooth", "fem")
-# Default maximum displacement per deformation, mm (SynthSettings.amplitude_mm = None).
-DEFAULT_AMPLITUDE_MM = {"none": (0.0, 0.0), "smooth": (5.0, 20.0), "fem": (5.0, 30.0)}
+DEFORMATIONS = ("none", "smooth", "fem", "neohookean")
+# Default maximum displacement per deformation, mm (SynthSettings.amplitude_mm = None); for
+# neohookean, the instruments' deepest indentation (the field is not rescaled to it).
+DEFAULT_AMPLITUDE_MM = {"none": (0.0, 0.0), "smooth": (5.0, 20.0), "fem": (5.0, 30.0), "neohookean": (10.0, 40.0)}
 # How far the seen fraction may fall from the drawn target before the case says so.
 VISIBLE_TOLERANCE = 0.1
 
@@ -35,10 +37,13 @@ VISIBLE_TOLERANCE = 0.1
 class SynthSettings:
     """How :func:`synthesize` draws a case. Ranges are (low, high), drawn uniformly.
 
-    deform: ``none``, ``smooth`` (RBF pushes and a bending) or ``fem`` (linear elasticity
-    under instrument and pressure loads, :mod:`v2r.synth.fem`; its loads in ``fem``).
-    amplitude_mm: the maximum displacement, mm; None = the deformation's default
-    (``DEFAULT_AMPLITUDE_MM``: 5-20 smooth, 5-30 fem). targets: subsurface targets drawn
+    deform: ``none``, ``smooth`` (RBF pushes and a bending), ``fem`` (linear elasticity
+    under instrument and pressure loads, :mod:`v2r.synth.fem`; its loads in ``fem``) or
+    ``neohookean`` (finite-strain neo-Hookean under displacement-driven indenters,
+    :mod:`v2r.synth.hyperelastic`; its supports in ``neohookean.supports``).
+    amplitude_mm: the maximum displacement, mm; for ``neohookean`` the deepest indentation;
+    None = the deformation's default (``DEFAULT_AMPLITUDE_MM``: 5-20 smooth, 5-30 fem,
+    10-40 neohookean). targets: subsurface targets drawn
     inside the volume and written to ``gt/targets.ply`` / ``gt/targets_deformed.ply``
     (0 = none).
     """
@@ -47,6 +52,7 @@ class SynthSettings:
     deform: str = "smooth"
     amplitude_mm: tuple[float, float] | None = None
     fem: FemSettings = FemSettings()
+    neohookean: NeoHookeanSettings = NeoHookeanSettings()
     visible_fraction: tuple[float, float] = (0.10, 0.40)
     distance_mm: tuple[float, float] = (80.0, 200.0)
     camera: Camera = P2ILF_CAMERA
@@ -320,9 +326,10 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
             disp = smooth_deformation(x, rng, amplitude)
         else:
             disp, target_disp = smooth_deformation(x, rng, amplitude, targets)
-    elif s.deform == "fem":
+    elif s.deform in ("fem", "neohookean"):
         amplitude = float(rng.uniform(*s.amplitude_range))
-        fem = fem_deformation(x, faces, rng, amplitude, s.fem, targets)
+        fem = (fem_deformation(x, faces, rng, amplitude, s.fem, targets) if s.deform == "fem" else
+               neo_hookean_deformation(x, faces, rng, amplitude, s.neohookean, targets))
         disp, fem_meta, posterior = fem.displacement, fem.meta, fem.posterior
         if targets is not None:
             target_disp = fem.target_displacement

@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -282,6 +283,58 @@ def _pressure_load(vol: _Volume, facets: np.ndarray) -> np.ndarray:
     return press.assemble(fb)
 
 
+class Patch(NamedTuple):
+    """One instrument patch: centre (3,) mm on the surface, radius mm, the patch's outward
+    unit normal (3,), the load's unit direction (3,), its share of the response in [0.5, 1]
+    and its kind, ``push`` or ``pull``."""
+
+    centre: np.ndarray
+    radius: float
+    normal: np.ndarray
+    direction: np.ndarray
+    share: float
+    kind: str
+
+
+def draw_supports(x: np.ndarray, normals: np.ndarray, diag: float, rng: np.random.Generator,
+                  s: FemSettings) -> tuple[float, float, np.ndarray, float, np.ndarray, np.ndarray, list[Patch]]:
+    """Draw the material, the held posterior side and the instrument patches.
+
+    x: (V, 3) preop vertices, mm; normals: (V, 3) outward unit normals; diag: the liver's
+    bounding-box diagonal, mm. Returns (young kPa, Poisson ratio, anterior (3,) unit, the
+    held fraction, fixed (V,) bool, patch (V,) int with 0 = free and k = on patch k, the
+    patches). The linear and the neo-Hookean deformations draw them alike.
+    """
+    young = float(rng.uniform(*s.young_kpa))
+    nu = float(rng.uniform(*s.poisson))
+    anterior = _unit(rng.normal(size=3))
+    height = (x - x.mean(0)) @ anterior
+    q_fix = float(rng.uniform(*s.fixed_fraction))
+    fixed = height <= np.quantile(height, q_fix)
+    to_fixed = cKDTree(x[fixed]).query(x)[0]
+
+    patch = np.zeros(len(x), np.int64)
+    patches: list[Patch] = []
+    candidates = (normals @ anterior > 0.3) & (height > 0)
+    for k in range(int(rng.integers(s.patches[0], s.patches[1] + 1))):
+        r_p = diag * float(rng.uniform(*s.patch_radius))
+        clear = candidates & (to_fixed > r_p + 0.05 * diag)
+        for c, r_c, *_ in patches:
+            clear &= np.linalg.norm(x - c, axis=1) > r_p + r_c
+        if not clear.any():
+            break
+        i = np.nonzero(clear)[0][rng.integers(clear.sum())]
+        centre = x[i]
+        # The same side of the surface only: a ball across a thin lobe reaches its far face.
+        on = (np.linalg.norm(x - centre, axis=1) < r_p) & (normals @ normals[i] > 0) & (patch == 0)
+        pull = bool(rng.random() < s.pull_probability)
+        n_patch = _unit(normals[on].mean(0))
+        direction = _tilted(rng, n_patch if pull else -n_patch, s.tilt_deg)
+        patch[on] = k + 1
+        patches.append(Patch(centre, r_p, n_patch, direction, float(rng.uniform(0.5, 1.0)), "pull" if pull else "push"))
+    return young, nu, anterior, q_fix, fixed, patch, patches
+
+
 def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, amplitude_mm: float,
                     settings: FemSettings = FemSettings(), targets: np.ndarray | None = None) -> FemDeformation:
     """Draw loads and a material, solve linear elasticity, and return the vertex displacement.
@@ -307,33 +360,7 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
     normals = outward_vertex_normals(x, f)
     nodal = np.asarray(vol.basis.nodal_dofs)  # (3, n) skfem DOF of (component, node)
 
-    young = float(rng.uniform(*s.young_kpa))
-    nu = float(rng.uniform(*s.poisson))
-    anterior = _unit(rng.normal(size=3))
-    height = (x - x.mean(0)) @ anterior
-    q_fix = float(rng.uniform(*s.fixed_fraction))
-    fixed = height <= np.quantile(height, q_fix)
-    to_fixed = cKDTree(x[fixed]).query(x)[0]
-
-    patch = np.zeros(len(x), np.int64)
-    patches = []  # (centre, radius, normal, direction, share, kind)
-    candidates = (normals @ anterior > 0.3) & (height > 0)
-    for k in range(int(rng.integers(s.patches[0], s.patches[1] + 1))):
-        r_p = diag * float(rng.uniform(*s.patch_radius))
-        clear = candidates & (to_fixed > r_p + 0.05 * diag)
-        for c, r_c, *_ in patches:
-            clear &= np.linalg.norm(x - c, axis=1) > r_p + r_c
-        if not clear.any():
-            break
-        i = np.nonzero(clear)[0][rng.integers(clear.sum())]
-        centre = x[i]
-        # The same side of the surface only: a ball across a thin lobe reaches its far face.
-        on = (np.linalg.norm(x - centre, axis=1) < r_p) & (normals @ normals[i] > 0) & (patch == 0)
-        pull = bool(rng.random() < s.pull_probability)
-        n_patch = _unit(normals[on].mean(0))
-        direction = _tilted(rng, n_patch if pull else -n_patch, s.tilt_deg)
-        patch[on] = k + 1
-        patches.append((centre, r_p, n_patch, direction, float(rng.uniform(0.5, 1.0)), "pull" if pull else "push"))
+    young, nu, anterior, q_fix, fixed, patch, patches = draw_supports(x, normals, diag, rng, s)
     pressure_share = float(rng.uniform(*s.pressure_share)) if rng.random() < s.pressure_probability else 0.0
 
     # Loads, one response each: instruments as 1 N tractions, the pneumoperitoneum as 1 kPa.

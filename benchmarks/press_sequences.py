@@ -1,6 +1,6 @@
 """Neo-Hookean press sequences: large, finite-strain indentations, frame by frame.
 
-    python -m benchmarks.press_sequences --out bench-out/press [--novel] [--depths 10,20,30,40]
+    python -m benchmarks.press_sequences --out bench-out/press [--novel] [--depths 10,20,30,40] [--no-noise]
 
 Per liver, one sequence: the same seed, so the same supports (the posterior side held, one
 or two instruments pressing in or lifting out) and the same draw of the views, at each
@@ -36,7 +36,7 @@ def sequence_livers(novel: bool, seed: int = 4242) -> list[tuple[str, object]]:
     return [(p.name.replace("+", "_"), p.mesh) for p in patients[0:8:2]]
 
 
-def write_sequences(out: Path, depths: list[float], novel: bool, base_seed: int) -> list[Path]:
+def write_sequences(out: Path, depths: list[float], novel: bool, base_seed: int, noise: bool = True) -> list[Path]:
     from v2r.io.case import save_case
     from v2r.synth.cases import SynthSettings, synthesize
 
@@ -45,7 +45,7 @@ def write_sequences(out: Path, depths: list[float], novel: bool, base_seed: int)
         for k, depth in enumerate(depths):
             folder = out / f"{i:02d}{k}-{name}-neohookean-{depth:g}mm"
             if not (folder / "case.json").is_file():
-                s = SynthSettings(deform="neohookean", amplitude_mm=(depth, depth))
+                s = SynthSettings(deform="neohookean", amplitude_mm=(depth, depth), noise=noise)
                 save_case(synthesize(mesh, base_seed + i, s, source=name), folder, overwrite=True)
             folders.append(folder)
     return folders
@@ -56,9 +56,12 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="bench-out/press")
     ap.add_argument("--novel", action="store_true", help="shape-augmented livers in place of the real four")
     ap.add_argument("--depths", default="10,20,30,40", help="indentation depths of the frames, mm")
-    ap.add_argument("--seed", type=int, default=7700, help="the first sequence's seed (one per liver)")
+    ap.add_argument("--seed", type=int, default=None,
+                    help="the first sequence's seed, one per liver (default 7700; with --novel 7800: other supports)")
+    ap.add_argument("--no-noise", action="store_true", help="exact depth (no bias, tilt, waves, noise or outliers)")
     a = ap.parse_args(argv)
-    for folder in write_sequences(Path(a.out), [float(d) for d in a.depths.split(",")], a.novel, a.seed):
+    for folder in write_sequences(Path(a.out), [float(d) for d in a.depths.split(",")], a.novel,
+                                  (7800 if a.novel else 7700) if a.seed is None else a.seed, not a.no_noise):
         print(folder)
 
 

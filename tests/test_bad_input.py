@@ -153,6 +153,16 @@ def test_surfaces_no_liver_can_be(case, liver_mesh):
     assert r.exit_code == 0 and "warning:" in r.stderr and "1 vertices on no face lie up to" in r.stderr, r.output
 
 
+@pytest.mark.parametrize("deform", ["smooth", "neohookean"])
+def test_synth_refuses_a_slab_too_thin_for_its_targets(tmp_path, deform):
+    # 100 x 100 x 12 mm: not flat, but no point lies the targets' 7 mm inside it
+    trimesh.creation.box((100.0, 100.0, 12.0)).export(tmp_path / "slab.ply")
+    line = cli_one_line_error(["synth", str(tmp_path / "o"), "--mesh", str(tmp_path / "slab.ply"),
+                               "--deform", deform])
+    assert "slab.ply: cannot synthesize a case from this mesh" in line and "inside the surface" in line, line
+    assert not (tmp_path / "o").exists()
+
+
 # ---------------------------------------------------------------- plausibility
 
 def test_unit_mixups_are_refused(case, tmp_path):

@@ -11,7 +11,7 @@ from typing import Optional
 import typer
 
 from .support import SEED_RANGE, OneLineErrors, in_range, one_of, parse_list, parse_range, setting_range
-from ..errors import InputError
+from ..errors import InputError, first_line
 from ..io.outdir import claim
 from ..runner import batch_code
 
@@ -150,7 +150,10 @@ def synth(
     s = SynthSettings(views=views, deform=deform, amplitude_mm=amplitude, visible_fraction=visible_fraction,
                       width=width, height=height, occluders=occluders, noise=noise, scale=scale, max_points=max_points,
                       write_depth=depth, write_image=image, write_ignore=ignore, **kw)
-    case = synthesize(m, seed, s, source=mesh.name)
+    try:
+        case = synthesize(m, seed, s, source=mesh.name)
+    except ValueError as e:  # the mesh cannot carry the drawn deformation, targets or views
+        raise InputError(mesh, f"cannot synthesize a case from this mesh: {first_line(e)}") from None
     save_case(case, out_dir, overwrite=overwrite)
     for w in (*m.metadata.get("warnings", ()), *case.warnings):
         typer.echo(f"warning: {w}", err=True)

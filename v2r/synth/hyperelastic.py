@@ -36,13 +36,15 @@ from .fem import FemDeformation, FemSettings, _at_points, _at_vertices, _volume,
 class NeoHookeanSettings:
     """How :func:`neo_hookean_deformation` loads and solves.
 
-    supports: the material, held fraction and patches, drawn as the linear FEM draws them.
+    supports: the material, held fraction and patches, drawn as the linear FEM draws them
+      (its pressure fields are not used: the loads are the indenters alone).
     load_steps: increments of the indentation depth, each solved from the last.
     iterations: L-BFGS iterations per step at most; tolerance: the stop, the free nodes'
-    largest residual force below tolerance × μ h² (h the mesh's lattice step), a strain.
+    largest residual force below tolerance × μ h² (h the mesh's lattice step), a strain;
+    history: the L-BFGS memory, in (step, gradient change) pairs.
     """
 
-    supports: FemSettings = FemSettings(pressure_probability=0.0)
+    supports: FemSettings = FemSettings()
     load_steps: int = 6
     iterations: int = 300
     tolerance: float = 1e-4

@@ -115,3 +115,34 @@ def test_a_point_behind_the_body_on_a_fold_is_not_on_the_outer_contour():
     small, ns = sphere(8.0, (0.0, 0.0, 150.0), 1000)
     idx = outer_contour(np.vstack([big, small]), np.vstack([nb, ns]), camera(), spacing(30.0))
     assert len(idx) > 40 and (idx < len(big)).all()
+
+
+def test_the_models_own_outline_takes_the_samples_inward_offset_off_their_residuals():
+    """The samples near a rim lie up to a few pixels inside the outline they stand for, so a
+    rim exactly on the mask reads as inside it. With the posed mesh's own outline
+    (``outline_sdf``), the samples off it are left out and the kept ones read zero there: a
+    sphere's mesh whose mask is its own outline, and the same sphere 1 mm nearer the camera."""
+    import trimesh
+
+    from v2r.render.contour import OUTLINE_PX, outline_sdf
+
+    cam = camera()
+    ball = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
+    verts, faces = np.asarray(ball.vertices) + [0.0, 0.0, 200.0], np.asarray(ball.faces)
+    own = outline_sdf(verts, faces, cam)
+    mask = own <= 0
+    assert abs(np.sqrt(mask.sum() / np.pi) - F * 20.0 / np.sqrt(200.0 ** 2 - 20.0 ** 2)) < 1.0
+    field = mask_field(mask)
+    pts, nrm = sphere(20.0, (0.0, 0.0, 200.0))
+    plain = contour_term(pts, nrm, cam, field, spacing(20.0))
+    exact = contour_term(pts, nrm, cam, field, spacing(20.0), own)
+    px_per_mm = F / 200.0
+    assert np.median(plain.residual) * px_per_mm < -0.2  # read as inside the mask
+    assert 0.8 * len(plain.index) <= len(exact.index) <= len(plain.index)  # a sphere has no folds
+    assert abs(np.median(exact.residual)) * px_per_mm < 0.15
+    assert (np.abs(exact.residual) * px_per_mm <= 2 * OUTLINE_PX).all()
+    # 10 mm nearer the camera the outline grows by ~2 px: it spills over the mask by that much
+    nearer = verts - [0.0, 0.0, 10.0]
+    grown = contour_term(pts - [0.0, 0.0, 10.0], nrm, cam, field, spacing(20.0), outline_sdf(nearer, faces, cam))
+    growth_px = F * 20.0 / np.sqrt(190.0 ** 2 - 20.0 ** 2) - F * 20.0 / np.sqrt(200.0 ** 2 - 20.0 ** 2)
+    assert np.mean(grown.residual) * F / 190.0 == pytest.approx(growth_px, abs=0.3)

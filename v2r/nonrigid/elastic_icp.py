@@ -46,6 +46,7 @@ POSES = ("held", "prior")
 DEPTH_MODELS = ("held", "solve")
 ROBUST_SCALES = ("fixed", "view")
 SILHOUETTE_SIDES = ("both", "outside")
+SILHOUETTE_RIMS = ("samples", "outline")
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,10 @@ class ElasticICPSettings:
     mask is pulled back: the surface samples' contour lies a little inside the true outline,
     and a rim inside the mask is the clouds' to place) or "both" (the rim pulled onto the
     boundary from either side; measured worse, benchmarks/results/accuracy-issue34.md).
+    silhouette_rim: "samples" (a contour sample's residual is the mask's distance where it
+    projects) or "outline" (the posed model's own outline is filled in each view at every
+    step; a sample off it by more than 1.5 px is left out, and a kept one's distance to it
+    is taken off its residual: :func:`v2r.render.contour.contour_term`'s ``outline``).
     unseen_prior_weight: a prior that shrinks the displacement where the data are absent
     (0 = off): each node's displacement costs ``unseen_prior_weight`` × k0 × ρ |u_n|², ρ
     rising from 0 at ``unseen_near_mm`` from the nearest observed point (at the start pose,
@@ -143,6 +148,7 @@ class ElasticICPSettings:
     silhouette_robust_mm: float = 3.0
     silhouette_closing_fraction: float = 0.1
     silhouette_sides: str = "outside"
+    silhouette_rim: str = "samples"
     unseen_prior_weight: float = 0.0
     unseen_near_mm: float = 5.0
     unseen_ramp_mm: float = 20.0
@@ -170,6 +176,8 @@ class ElasticICPSettings:
             raise ValueError(f"depth_model {self.depth_model!r} is not one of {', '.join(DEPTH_MODELS)}")
         if self.silhouette_sides not in SILHOUETTE_SIDES:
             raise ValueError(f"silhouette_sides {self.silhouette_sides!r} is not one of {', '.join(SILHOUETTE_SIDES)}")
+        if self.silhouette_rim not in SILHOUETTE_RIMS:
+            raise ValueError(f"silhouette_rim {self.silhouette_rim!r} is not one of {', '.join(SILHOUETTE_RIMS)}")
         if self.robust_scale not in ROBUST_SCALES:
             raise ValueError(f"robust_scale {self.robust_scale!r} is not one of {', '.join(ROBUST_SCALES)}")
 
@@ -409,6 +417,7 @@ class _Problem:
     contours: tuple = ()
     spacing_mm: float = 0.0
     held: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    surface: tuple = ()
 
     def linearise(self, pose: Similarity, u: np.ndarray, s: ElasticICPSettings) -> "DataTerm | None":
         """The data term at (pose, u), every observed point matched to its nearest
@@ -441,7 +450,7 @@ class _Problem:
         jac = sample_jacobian(m, lj, n)
         hess, grad = jac.T @ sp.diags(wsum) @ jac, jac.T @ wesum
         if self.contours:
-            ch, cg = self.contour_pieces(y, normals_w, sr, s)
+            ch, cg = self.contour_pieces(y, normals_w, sr, s, pose, u)
             hess, grad = hess + ch, grad + cg
         if not solve_depth:
             return DataTerm(e, hess.tocsr(), grad, float(share.sum()))
@@ -464,17 +473,25 @@ class _Problem:
                         np.bincount(view, weights=share, minlength=views))
 
 
-    def contour_pieces(self, y: np.ndarray, normals_w: np.ndarray, sr: np.ndarray, s: ElasticICPSettings):
+    def contour_pieces(self, y: np.ndarray, normals_w: np.ndarray, sr: np.ndarray, s: ElasticICPSettings,
+                       pose: Similarity, u: np.ndarray):
         """The silhouettes' (3n, 3n) sparse JᵀWJ and (3n,) JᵀWe at the posed samples y
-        (N, 3) world mm with normals (N, 3), sr the pose's s·R (``silhouette_weight``)."""
+        (N, 3) world mm with normals (N, 3), sr the pose's s·R (``silhouette_weight``); with
+        ``silhouette_rim = "outline"`` the preop surface posed at (pose, u) gives each view's
+        outline."""
         import scipy.sparse as sp
 
-        from ..render.contour import contour_term
+        from ..render.contour import contour_term, outline_sdf
 
         n = self.model.n_nodes
+        posed = None
+        if self.surface:
+            x, faces = self.surface
+            posed = pose.apply(x + self.model.surface_displacement(u))
         rows, res, wts, mats = [], [], [], []
         for camera, field_, points in self.contours:
-            t = contour_term(y, normals_w, camera, field_, self.spacing_mm)
+            outline = None if posed is None else outline_sdf(posed, faces, camera)
+            t = contour_term(y, normals_w, camera, field_, self.spacing_mm, outline)
             if len(t.index) == 0:
                 continue
             # the view's contour weighs as silhouette_weight of its cloud, however many points it has
@@ -561,7 +578,8 @@ def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Prob
         spacing = float(np.sqrt(area / len(xs)))
     held = support_nodes(model, x, case.posterior, s.support_fraction)
     gauge = elastic.rigid_rows(model) if len(held) == 0 else support_rows(model, held)
-    return _Problem(model, xs, link, ns, rays, factors, k0, a_const, gauge, contours, spacing, held)
+    surface = (x, faces) if s.silhouette_weight > 0 and s.silhouette_rim == "outline" else ()
+    return _Problem(model, xs, link, ns, rays, factors, k0, a_const, gauge, contours, spacing, held, surface)
 
 
 def support_nodes(model, vertices: np.ndarray, posterior: np.ndarray | None, fraction: float) -> np.ndarray:

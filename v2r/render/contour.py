@@ -29,6 +29,9 @@ import numpy as np
 GRAZING_COS = 0.15
 # the mask's distances are computed beyond the image by this many pixels (the mask continued)
 PAD_PX = 64
+# with the model's own outline (contour_term's outline): a contour sample farther than this
+# from it, pixels, is not on it (a grazing fold inside the liver's outline)
+OUTLINE_PX = 1.5
 
 
 class MaskField(NamedTuple):
@@ -66,6 +69,37 @@ def mask_field(mask: np.ndarray, valid: np.ndarray | None = None) -> MaskField:
     to_hidden = cv2.distanceTransform(pok.astype(np.uint8), cv2.DIST_L2, 5)
     trusted = np.where(m, inside_known[sl] <= inside_any[sl] + 1.0, ok & (outside[sl] <= to_hidden[sl]))
     return MaskField(sdf[sl].astype(np.float32), np.stack([gu[sl], gv[sl]], -1).astype(np.float32), trusted)
+
+
+def outline_sdf(vertices_world: np.ndarray, faces: np.ndarray, camera) -> np.ndarray:
+    """The posed model's own outline as a field: (H, W) float32 signed distance to the
+    boundary of its projected triangles, pixels, positive outside (as :func:`mask_field`'s).
+
+    vertices_world: (V, 3) the posed preop surface, world mm; faces: (F, 3). The triangles are
+    filled one by one (OpenCV, 1/16 px vertices) on a canvas :data:`PAD_PX` wider than the
+    image on each side, so the outline is known a little beyond the image too. A contour
+    sample lies near, not on, this outline; its distance to it is what :func:`contour_term`
+    takes off its residual."""
+    import cv2
+
+    from ..geometry.camera import project
+
+    cw = camera.camera_from_world
+    pc = vertices_world @ cw[:3, :3].T + cw[:3, 3]
+    uv, z = project(pc, camera)
+    h, w = camera.height, camera.width
+    canvas = np.zeros((h + 2 * PAD_PX, w + 2 * PAD_PX), np.uint8)
+    ahead = (z[faces] > 1e-6).all(1)
+    tri = (uv[faces[ahead]] + PAD_PX) * 16.0
+    # far off the canvas a triangle's fixed-point corners would overflow; such ones are not needed
+    tri = tri[(np.abs(tri) < 2**26).all((1, 2))].astype(np.int32)
+    for t in tri:  # one by one: fillPoly's even-odd rule would hollow out overlapping triangles
+        cv2.fillConvexPoly(canvas, t, 1, lineType=cv2.LINE_8, shift=4)
+    m = canvas.astype(bool)
+    outside = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, 5)
+    inside = cv2.distanceTransform(canvas, cv2.DIST_L2, 5)
+    sdf = np.where(m, 0.5 - inside, outside - 0.5)
+    return sdf[PAD_PX:PAD_PX + h, PAD_PX:PAD_PX + w].astype(np.float32)
 
 
 def _bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -134,14 +168,20 @@ class ContourTerm(NamedTuple):
 
 
 def contour_term(points_world: np.ndarray, normals_world: np.ndarray, camera, field: MaskField,
-                 spacing_mm: float) -> ContourTerm:
+                 spacing_mm: float, outline: np.ndarray | None = None) -> ContourTerm:
     """The residuals of the outer-contour points (:func:`outer_contour`) of one view.
 
     points_world, normals_world: (N, 3) the posed model's samples and outward unit normals,
     world mm; camera: the view's :class:`v2r.geometry.camera.Camera` (the field's size); field: its
     :func:`mask_field`. A residual e = sdf(π(y)) · z / f mm; its gradient, the image-plane
     direction of the field's gradient carried back through the projection, ignores how z
-    changes (the contour moves across the line of sight)."""
+    changes (the contour moves across the line of sight).
+
+    outline: the posed model's own :func:`outline_sdf` (H, W), or None. The samples near the
+    rim lie up to a few pixels inside the outline they stand for, so with it a sample more
+    than :data:`OUTLINE_PX` from the outline is left out, and a kept one's residual is the
+    mask's distance less its own, e = (sdf(π(y)) − outline(π(y))) · z / f: the outline's
+    distance to the mask's boundary, measured where the sample is."""
     from ..geometry.camera import project
 
     cw = camera.camera_from_world
@@ -155,8 +195,12 @@ def contour_term(points_world: np.ndarray, normals_world: np.ndarray, camera, fi
     px = np.clip(np.rint(uv).astype(np.int64), 0, [w - 1, h - 1])
     keep = field.trusted[px[:, 1], px[:, 0]]
     idx, uv, z, pcs = idx[keep], uv[keep], z[keep], pcs[keep]
+    if outline is not None:
+        own = _bilinear(outline, uv)
+        near = np.abs(own) <= OUTLINE_PX
+        idx, uv, z, pcs, own = idx[near], uv[near], z[near], pcs[near], own[near]
     g = _bilinear(field.grad, uv)
-    e = _bilinear(field.sdf, uv) * z / camera.fx
+    e = (_bilinear(field.sdf, uv) - (0.0 if outline is None else own)) * z / camera.fx
     # d(sdf · z / f)/d y with z held: (z / f) ∇sdf · dπ/dy, dπ/dy = f/z [[1, 0, −x/z], [0, 1, −y/z]]
     gv = g[:, 1] * camera.fy / camera.fx
     jc = np.column_stack([g[:, 0], gv, -(g[:, 0] * pcs[:, 0] + gv * pcs[:, 1]) / z])

@@ -403,7 +403,8 @@ class _Problem:
     fix u's rigid motion (the rigid rows (6, 3n), or a posterior support's (3m, 3n),
     :func:`support_rows`, with its m ``held`` nodes); with the silhouettes on, per view
     (camera, :class:`v2r.render.contour.MaskField`, the contour's weight in points) and the
-    samples' spacing, mm."""
+    samples' spacing, mm; with ``silhouette_rim = "outline"``, surface: the preop (vertices
+    (V, 3) mm, faces (F, 3)) whose posed outline corrects the rim."""
 
     model: object
     xs: np.ndarray

@@ -89,3 +89,28 @@ def test_cli_synth_then_check(tmp_path):
     assert r.exit_code == 2 and "already exists" in r.stderr
     r = CliRunner().invoke(app, ["synth", str(tmp_path / "x"), "--mesh", str(LIVER), "--deform", "wobbly"])
     assert r.exit_code == 2 and "--deform: 'wobbly' is not one of none, smooth, fem, neohookean" in r.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("deform", ["smooth", "fem", "neohookean"])
+def test_vertices_on_no_face_do_not_size_the_drawn_deformation(liver_mesh, small_settings, deform):
+    """100 vertices 5 m away on no face had sized the deformation by their box: the smooth
+    pushes' widths, the instruments' radii (the neo-Hookean press found no room for one and
+    the FEM fell back to a pressure) and the rigid part removed. The surface's own
+    deformation is drawn as without them."""
+    from dataclasses import replace
+
+    import trimesh
+
+    v, f = np.asarray(liver_mesh.vertices), np.asarray(liver_mesh.faces)
+    far = trimesh.Trimesh(np.concatenate([v, v[:100] + [5000.0, 0.0, 0.0]]), f, process=False)
+    s = replace(small_settings, deform=deform, targets=0)
+
+    def deformation(case):
+        return case.gt.transform.inverse().apply(case.gt.deformed)[: len(v)] - v
+
+    clean, doubtful = synthesize(liver_mesh, 5, s), synthesize(far, 5, s)
+    np.testing.assert_allclose(deformation(doubtful), deformation(clean), atol=1e-6)
+    assert doubtful.extra["synth"]["amplitude_mm"] == pytest.approx(clean.extra["synth"]["amplitude_mm"])
+    if deform != "smooth":
+        assert doubtful.extra["synth"]["fem"]["patches"] == clean.extra["synth"]["fem"]["patches"]

@@ -6,6 +6,14 @@ import numpy as np
 import trimesh
 
 
+def referenced_vertices(faces: np.ndarray, count: int) -> np.ndarray | None:
+    """Indices of the ``count`` vertices that some face of ``faces`` (F, 3) uses, or None
+    when every vertex is (the common case, so callers keep their whole-array arithmetic).
+    A vertex on no face is not part of the surface: it must not size or centre anything."""
+    used = np.unique(np.asarray(faces))
+    return None if len(used) == count else used
+
+
 def vertex_areas(mesh: trimesh.Trimesh) -> np.ndarray:
     """(V,) a third of the area of the faces around each vertex, mm²."""
     a = np.zeros(len(mesh.vertices))

@@ -190,14 +190,16 @@ def read_transform(path) -> Similarity:
 
 
 def without_rigid_motion(x: np.ndarray, disp: np.ndarray, inside: np.ndarray | None = None,
-                         inside_disp: np.ndarray | None = None):
+                         inside_disp: np.ndarray | None = None, fit_on: np.ndarray | None = None):
     """(V, 3) mm: the displacement ``disp`` of points ``x`` (V, 3) left after removing its best
     rigid fit (x + disp ≈ R x + t).
 
     inside, inside_disp: (T, 3) further points (e.g. subsurface targets) and their
     displacement: the same rigid motion (fitted on ``x`` alone) is removed from them too,
-    and (disp', inside_disp') is returned."""
-    fit = umeyama(x, x + disp, with_scale=False)
+    and (disp', inside_disp') is returned. fit_on: indices of the points of ``x`` the fit
+    uses (None: all), e.g. a mesh's vertices that some face uses."""
+    on = slice(None) if fit_on is None else fit_on
+    fit = umeyama(x[on], (x + disp)[on], with_scale=False)
     # x + d' = fit^-1 (x + disp): what remains when the rigid motion is undone.
     out = fit.inverse().apply(x + disp) - x
     if inside is None:

@@ -13,7 +13,7 @@ import trimesh
 
 from ..geometry.camera import Camera, backproject_depth, look_at, pixel_grid
 from ..io.case import Case, GroundTruth, View
-from ..geometry.mesh import outward_vertex_normals, vertex_areas
+from ..geometry.mesh import outward_vertex_normals, referenced_vertices, vertex_areas
 from ..render.raycast import raycast_mesh, visible_vertices
 from .fem import FemSettings, fem_deformation
 from .hyperelastic import NeoHookeanSettings, neo_hookean_deformation
@@ -118,22 +118,24 @@ def interior_targets(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gen
 
 
 def smooth_deformation(vertices: np.ndarray, rng: np.random.Generator, amplitude_mm: float,
-                       inside: np.ndarray | None = None):
+                       inside: np.ndarray | None = None, used: np.ndarray | None = None):
     """A smooth, organ-scale displacement field at the vertices, (V, 3) mm.
 
     Gaussian RBF pushes and pulls (σ ≈ 15-30 % of the liver's diagonal) plus a
     low-order bending (a quadratic sag along a random axis). The rigid part is
     removed, so the ground-truth pose is the best rigid fit, and the maximum
     displacement is scaled to ``amplitude_mm``. inside: (T, 3) further points (subsurface
-    targets): the same field is evaluated there, and (disp, inside_disp) is returned.
+    targets): the same field is evaluated there, and (disp, inside_disp) is returned. used:
+    the vertices on some face (None: all), the only ones that size, centre or anchor it.
     """
     x = np.asarray(vertices, dtype=np.float64)
+    surface = x if used is None else x[used]
     pts = x if inside is None else np.concatenate([x, np.asarray(inside, dtype=np.float64)])
-    c = x.mean(0)
-    diag = float(np.linalg.norm(np.ptp(x, 0)))
+    c = surface.mean(0)
+    diag = float(np.linalg.norm(np.ptp(surface, 0)))
     disp = np.zeros_like(pts)
     for _ in range(int(rng.integers(2, 5))):
-        centre = x[rng.integers(len(x))]
+        centre = surface[rng.integers(len(surface))]
         sigma = diag * rng.uniform(0.15, 0.30)
         a = rng.normal(size=3)
         a *= rng.uniform(0.5, 1.0) / np.linalg.norm(a)
@@ -146,8 +148,8 @@ def smooth_deformation(vertices: np.ndarray, rng: np.random.Generator, amplitude
     s = (pts - c) @ e / (0.5 * diag)
     disp += rng.uniform(0.3, 0.8) * (s**2)[:, None] * b
     n = len(x)
-    d, d_in = without_rigid_motion(x, disp[:n], pts[n:], disp[n:])
-    k = amplitude_mm / max(np.linalg.norm(d, axis=1).max(), 1e-9)
+    d, d_in = without_rigid_motion(x, disp[:n], pts[n:], disp[n:], used)
+    k = amplitude_mm / max(np.linalg.norm(d if used is None else d[used], axis=1).max(), 1e-9)
     return d * k if inside is None else (d * k, d_in * k)
 
 
@@ -322,10 +324,11 @@ def synthesize(mesh: trimesh.Trimesh, seed: int = 0, settings: SynthSettings = S
     target_disp = np.zeros_like(targets) if targets is not None else None
     if s.deform == "smooth":
         amplitude = float(rng.uniform(*s.amplitude_range))
+        used = referenced_vertices(faces, len(x))
         if targets is None:
-            disp = smooth_deformation(x, rng, amplitude)
+            disp = smooth_deformation(x, rng, amplitude, used=used)
         else:
-            disp, target_disp = smooth_deformation(x, rng, amplitude, targets)
+            disp, target_disp = smooth_deformation(x, rng, amplitude, targets, used)
     elif s.deform in ("fem", "neohookean"):
         amplitude = float(rng.uniform(*s.amplitude_range))
         fem = (fem_deformation(x, faces, rng, amplitude, s.fem, targets) if s.deform == "fem" else

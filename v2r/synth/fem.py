@@ -27,7 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import Delaunay, cKDTree
 
-from ..geometry.mesh import outward_vertex_normals
+from ..geometry.mesh import outward_vertex_normals, referenced_vertices
 from ..geometry.transform import without_rigid_motion
 
 
@@ -297,20 +297,25 @@ class Patch(NamedTuple):
 
 
 def draw_supports(x: np.ndarray, normals: np.ndarray, diag: float, rng: np.random.Generator,
-                  s: FemSettings) -> tuple[float, float, np.ndarray, float, np.ndarray, np.ndarray, list[Patch]]:
+                  s: FemSettings, used: np.ndarray | None = None
+                  ) -> tuple[float, float, np.ndarray, float, np.ndarray, np.ndarray, list[Patch]]:
     """Draw the material, the held posterior side and the instrument patches.
 
     x: (V, 3) preop vertices, mm; normals: (V, 3) outward unit normals; diag: the liver's
-    bounding-box diagonal, mm. Returns (young kPa, Poisson ratio, anterior (3,) unit, the
-    held fraction, fixed (V,) bool, patch (V,) int with 0 = free and k = on patch k, the
-    patches). The linear and the neo-Hookean deformations draw them alike.
+    bounding-box diagonal, mm; used: the vertices on some face (``referenced_vertices``; None:
+    all), the only ones that centre the liver or are held. Returns (young kPa, Poisson ratio,
+    anterior (3,) unit, the held fraction, fixed (V,) bool, patch (V,) int with 0 = free and
+    k = on patch k, the patches). The linear and the neo-Hookean deformations draw them alike.
     """
+    on = slice(None) if used is None else used
     young = float(rng.uniform(*s.young_kpa))
     nu = float(rng.uniform(*s.poisson))
     anterior = _unit(rng.normal(size=3))
-    height = (x - x.mean(0)) @ anterior
+    height = (x - x[on].mean(0)) @ anterior
     q_fix = float(rng.uniform(*s.fixed_fraction))
-    fixed = height <= np.quantile(height, q_fix)
+    fixed = height <= np.quantile(height[on], q_fix)
+    if used is not None:
+        fixed &= np.isin(np.arange(len(x)), used)
     to_fixed = cKDTree(x[fixed]).query(x)[0]
 
     patch = np.zeros(len(x), np.int64)
@@ -356,11 +361,13 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
     f = np.asarray(faces, dtype=np.int64)
     vol = _volume(x, f, s.spacing)
     fb, fmid, fnormal = _boundary_facets(vol)
-    diag = float(np.linalg.norm(np.ptp(x, 0)))
+    used = referenced_vertices(f, len(x))
+    on = slice(None) if used is None else used
+    diag = float(np.linalg.norm(np.ptp(x[on], 0)))
     normals = outward_vertex_normals(x, f)
     nodal = np.asarray(vol.basis.nodal_dofs)  # (3, n) skfem DOF of (component, node)
 
-    young, nu, anterior, q_fix, fixed, patch, patches = draw_supports(x, normals, diag, rng, s)
+    young, nu, anterior, q_fix, fixed, patch, patches = draw_supports(x, normals, diag, rng, s, used)
     pressure_share = float(rng.uniform(*s.pressure_share)) if rng.random() < s.pressure_probability else 0.0
 
     # Loads, one response each: instruments as 1 N tractions, the pneumoperitoneum as 1 kPa.
@@ -369,7 +376,7 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
         near = (np.linalg.norm(fmid - centre, axis=1) < r_p) & (fnormal @ n_patch > 0)
         loads.append(_traction_load(vol, fb[near], centre, r_p, direction))
         shares.append(share)
-    front = (fnormal @ anterior > 0.5) & ((fmid - x.mean(0)) @ anterior > 0)
+    front = (fnormal @ anterior > 0.5) & ((fmid - x[on].mean(0)) @ anterior > 0)
     if not loads:  # no room for an instrument: the pressure alone deforms the liver
         pressure_share = max(pressure_share, 1.0)
     if pressure_share > 0 and front.any():
@@ -406,10 +413,10 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
             raw_t += c * at_targets[j]
         coef.append(c)
     if targets is None:
-        disp, disp_t = without_rigid_motion(x, raw), None
+        disp, disp_t = without_rigid_motion(x, raw, fit_on=used), None
     else:
-        disp, disp_t = without_rigid_motion(x, raw, np.asarray(targets, dtype=np.float64), raw_t)
-    scale = amplitude_mm / max(float(np.linalg.norm(disp, axis=1).max()), 1e-12)
+        disp, disp_t = without_rigid_motion(x, raw, np.asarray(targets, dtype=np.float64), raw_t, used)
+    scale = amplitude_mm / max(float(np.linalg.norm(disp[on], axis=1).max()), 1e-12)
     # The equivalent physical loads: linear elasticity scales its displacement with them.
     patch_meta = [{"kind": kind, "radius_mm": r_p, "force_n": scale * c,
                    "displacement_mm": float(np.linalg.norm(raw[patch == j + 1], axis=1).max() * scale)}

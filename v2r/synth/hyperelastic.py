@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry.mesh import outward_vertex_normals
+from ..geometry.mesh import outward_vertex_normals, referenced_vertices
 from ..geometry.transform import without_rigid_motion
 from .fem import FemDeformation, FemSettings, _at_points, _at_vertices, _volume, draw_supports
 
@@ -163,9 +163,11 @@ def neo_hookean_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.ran
     x = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     vol = _volume(x, f, s.spacing)
-    diag = float(np.linalg.norm(np.ptp(x, 0)))
+    used = referenced_vertices(f, len(x))
+    on = slice(None) if used is None else used
+    diag = float(np.linalg.norm(np.ptp(x[on], 0)))
     normals = outward_vertex_normals(x, f)
-    young, nu, anterior, q_fix, fixed, patch, patches = draw_supports(x, normals, diag, rng, s)
+    young, nu, anterior, q_fix, fixed, patch, patches = draw_supports(x, normals, diag, rng, s, used)
     if not patches:
         raise ValueError("no room for an instrument clear of the held posterior side")
     mu = young / (2 * (1 + nu))
@@ -175,10 +177,10 @@ def neo_hookean_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.ran
     target_u = np.zeros((n, 3))  # the prescribed displacement at full depth
     prescribed = np.zeros(n, bool)
     for k, p in enumerate(patches):
-        on = np.nonzero((patch == k + 1) & (vol.vertex_node >= 0))[0]
-        r2 = ((x[on] - p.centre) ** 2).sum(1) / p.radius**2
-        target_u[vol.vertex_node[on]] = (depth_mm * p.share * np.clip(1 - r2, 0, None) ** 2)[:, None] * p.direction
-        prescribed[vol.vertex_node[on]] = True
+        tip = np.nonzero((patch == k + 1) & (vol.vertex_node >= 0))[0]
+        r2 = ((x[tip] - p.centre) ** 2).sum(1) / p.radius**2
+        target_u[vol.vertex_node[tip]] = (depth_mm * p.share * np.clip(1 - r2, 0, None) ** 2)[:, None] * p.direction
+        prescribed[vol.vertex_node[tip]] = True
     held = np.zeros(n, bool)
     held_nodes = vol.vertex_node[fixed]
     held[held_nodes[held_nodes >= 0]] = True
@@ -229,14 +231,14 @@ def neo_hookean_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.ran
     raw = _at_vertices(vol, u_nodes)
     raw_t = None if targets is None else _at_points(vol, u_nodes, targets)
     if targets is None:
-        disp, disp_t = without_rigid_motion(x, raw), None
+        disp, disp_t = without_rigid_motion(x, raw, fit_on=used), None
     else:
-        disp, disp_t = without_rigid_motion(x, raw, np.asarray(targets, dtype=np.float64), raw_t)
+        disp, disp_t = without_rigid_motion(x, raw, np.asarray(targets, dtype=np.float64), raw_t, used)
     patch_meta = [{"kind": p.kind, "radius_mm": p.radius, "depth_mm": depth_mm * p.share,
                    "displacement_mm": float(np.linalg.norm(raw[patch == k + 1], axis=1).max())}
                   for k, p in enumerate(patches)]
     meta = {"material": "neo-Hookean", "young_kpa": young, "poisson": nu, "fixed_fraction": q_fix,
             "fixed_vertices": int(fixed.sum()), "patches": patch_meta,
-            "max_displacement_mm": float(np.linalg.norm(disp, axis=1).max()),
+            "max_displacement_mm": float(np.linalg.norm(disp[on], axis=1).max()),
             "volume_nodes": int(n), "volume_tets": int(len(tets.tets)), "load_steps": solved}
     return FemDeformation(disp, raw, fixed, patch, meta, disp_t, -anterior)

@@ -196,8 +196,8 @@ def without_rigid_motion(x: np.ndarray, disp: np.ndarray, inside: np.ndarray | N
 
     inside, inside_disp: (T, 3) further points (e.g. subsurface targets) and their
     displacement: the same rigid motion (fitted on ``x`` alone) is removed from them too,
-    and (disp', inside_disp') is returned. fit_on: indices of the points of ``x`` the fit
-    uses (None: all), e.g. a mesh's vertices that some face uses."""
+    and (disp', inside_disp') is returned. fit_on: indices (or a slice) of the points of
+    ``x`` the fit uses (None: all), e.g. a mesh's vertices that some face uses."""
     on = slice(None) if fit_on is None else fit_on
     fit = umeyama(x[on], (x + disp)[on], with_scale=False)
     # x + d' = fit^-1 (x + disp): what remains when the rigid motion is undone.

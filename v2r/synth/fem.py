@@ -296,18 +296,32 @@ class Patch(NamedTuple):
     kind: str
 
 
-def draw_supports(x: np.ndarray, normals: np.ndarray, diag: float, rng: np.random.Generator,
-                  s: FemSettings, used: np.ndarray | None = None
-                  ) -> tuple[float, float, np.ndarray, float, np.ndarray, np.ndarray, list[Patch]]:
-    """Draw the material, the held posterior side and the instrument patches.
+class Supports(NamedTuple):
+    """What :func:`draw_supports` draws. young_kpa, poisson: the material; anterior: (3,) unit;
+    held_fraction: the posterior fraction held; fixed: (V,) bool, the held vertices; patch:
+    (V,) int, 0 = free, k = on patch k; patches: the instruments. surface: the vertices some
+    face uses (an index array, or ``slice(None)`` when every one is), the only ones that size,
+    centre or anchor a deformation; diag: their bounding-box diagonal, mm."""
 
-    x: (V, 3) preop vertices, mm; normals: (V, 3) outward unit normals; diag: the liver's
-    bounding-box diagonal, mm; used: the vertices on some face (``referenced_vertices``; None:
-    all), the only ones that centre the liver or are held. Returns (young kPa, Poisson ratio,
-    anterior (3,) unit, the held fraction, fixed (V,) bool, patch (V,) int with 0 = free and
-    k = on patch k, the patches). The linear and the neo-Hookean deformations draw them alike.
-    """
+    young_kpa: float
+    poisson: float
+    anterior: np.ndarray
+    held_fraction: float
+    fixed: np.ndarray
+    patch: np.ndarray
+    patches: list[Patch]
+    surface: object
+    diag: float
+
+
+def draw_supports(x: np.ndarray, faces: np.ndarray, rng: np.random.Generator, s: FemSettings) -> Supports:
+    """Draw the material, the held posterior side and the instrument patches of the preop
+    x (V, 3) mm, faces (F, 3): :class:`Supports`. The linear and the neo-Hookean deformations
+    draw them alike; vertices on no face are neither held nor let size the liver."""
+    used = referenced_vertices(faces, len(x))
     on = slice(None) if used is None else used
+    diag = float(np.linalg.norm(np.ptp(x[on], 0)))
+    normals = outward_vertex_normals(x, faces)
     young = float(rng.uniform(*s.young_kpa))
     nu = float(rng.uniform(*s.poisson))
     anterior = _unit(rng.normal(size=3))
@@ -331,13 +345,13 @@ def draw_supports(x: np.ndarray, normals: np.ndarray, diag: float, rng: np.rando
         i = np.nonzero(clear)[0][rng.integers(clear.sum())]
         centre = x[i]
         # The same side of the surface only: a ball across a thin lobe reaches its far face.
-        on = (np.linalg.norm(x - centre, axis=1) < r_p) & (normals @ normals[i] > 0) & (patch == 0)
+        tip = (np.linalg.norm(x - centre, axis=1) < r_p) & (normals @ normals[i] > 0) & (patch == 0)
         pull = bool(rng.random() < s.pull_probability)
-        n_patch = _unit(normals[on].mean(0))
+        n_patch = _unit(normals[tip].mean(0))
         direction = _tilted(rng, n_patch if pull else -n_patch, s.tilt_deg)
-        patch[on] = k + 1
+        patch[tip] = k + 1
         patches.append(Patch(centre, r_p, n_patch, direction, float(rng.uniform(0.5, 1.0)), "pull" if pull else "push"))
-    return young, nu, anterior, q_fix, fixed, patch, patches
+    return Supports(young, nu, anterior, q_fix, fixed, patch, patches, on, diag)
 
 
 def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Generator, amplitude_mm: float,
@@ -361,13 +375,9 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
     f = np.asarray(faces, dtype=np.int64)
     vol = _volume(x, f, s.spacing)
     fb, fmid, fnormal = _boundary_facets(vol)
-    used = referenced_vertices(f, len(x))
-    on = slice(None) if used is None else used
-    diag = float(np.linalg.norm(np.ptp(x[on], 0)))
-    normals = outward_vertex_normals(x, f)
     nodal = np.asarray(vol.basis.nodal_dofs)  # (3, n) skfem DOF of (component, node)
 
-    young, nu, anterior, q_fix, fixed, patch, patches = draw_supports(x, normals, diag, rng, s, used)
+    young, nu, anterior, q_fix, fixed, patch, patches, on, _ = draw_supports(x, f, rng, s)
     pressure_share = float(rng.uniform(*s.pressure_share)) if rng.random() < s.pressure_probability else 0.0
 
     # Loads, one response each: instruments as 1 N tractions, the pneumoperitoneum as 1 kPa.
@@ -413,9 +423,9 @@ def fem_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.random.Gene
             raw_t += c * at_targets[j]
         coef.append(c)
     if targets is None:
-        disp, disp_t = without_rigid_motion(x, raw, fit_on=used), None
+        disp, disp_t = without_rigid_motion(x, raw, fit_on=on), None
     else:
-        disp, disp_t = without_rigid_motion(x, raw, np.asarray(targets, dtype=np.float64), raw_t, used)
+        disp, disp_t = without_rigid_motion(x, raw, np.asarray(targets, dtype=np.float64), raw_t, on)
     scale = amplitude_mm / max(float(np.linalg.norm(disp[on], axis=1).max()), 1e-12)
     # The equivalent physical loads: linear elasticity scales its displacement with them.
     patch_meta = [{"kind": kind, "radius_mm": r_p, "force_n": scale * c,

@@ -27,7 +27,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry.mesh import outward_vertex_normals, referenced_vertices
 from ..geometry.transform import without_rigid_motion
 from .fem import FemDeformation, FemSettings, _at_points, _at_vertices, _volume, draw_supports
 
@@ -163,11 +162,7 @@ def neo_hookean_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.ran
     x = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     vol = _volume(x, f, s.spacing)
-    used = referenced_vertices(f, len(x))
-    on = slice(None) if used is None else used
-    diag = float(np.linalg.norm(np.ptp(x[on], 0)))
-    normals = outward_vertex_normals(x, f)
-    young, nu, anterior, q_fix, fixed, patch, patches = draw_supports(x, normals, diag, rng, s, used)
+    young, nu, anterior, q_fix, fixed, patch, patches, on, diag = draw_supports(x, f, rng, s)
     if not patches:
         raise ValueError("no room for an instrument clear of the held posterior side")
     mu = young / (2 * (1 + nu))
@@ -231,9 +226,9 @@ def neo_hookean_deformation(vertices: np.ndarray, faces: np.ndarray, rng: np.ran
     raw = _at_vertices(vol, u_nodes)
     raw_t = None if targets is None else _at_points(vol, u_nodes, targets)
     if targets is None:
-        disp, disp_t = without_rigid_motion(x, raw, fit_on=used), None
+        disp, disp_t = without_rigid_motion(x, raw, fit_on=on), None
     else:
-        disp, disp_t = without_rigid_motion(x, raw, np.asarray(targets, dtype=np.float64), raw_t, used)
+        disp, disp_t = without_rigid_motion(x, raw, np.asarray(targets, dtype=np.float64), raw_t, on)
     patch_meta = [{"kind": p.kind, "radius_mm": p.radius, "depth_mm": depth_mm * p.share,
                    "displacement_mm": float(np.linalg.norm(raw[patch == k + 1], axis=1).max())}
                   for k, p in enumerate(patches)]

@@ -428,3 +428,127 @@ def test_every_numeric_option_has_a_range_and_a_row():
     assert unranged == [], f"numeric options without a range callback: {unranged}"
     missing = sorted(set(numeric) - {(c, o) for c, o, _, _ in BAD_OPTIONS})
     assert missing == [], f"numeric options without a row in BAD_OPTIONS: {missing}"
+
+
+# ---------------------------------------------------------------- the CLI audit (warp, synth, train, folders)
+
+@pytest.fixture(scope="module")
+def warp_result(tmp_path_factory, liver_mesh) -> Path:
+    """A result folder with only a rigid deformation.npz of the liver: what ``v2r warp`` reads."""
+    from v2r.geometry.transform import Similarity
+    from v2r.nonrigid.deformation import VolumeDeformation
+
+    root = tmp_path_factory.mktemp("warp-result")
+    VolumeDeformation.build(liver_mesh.vertices, liver_mesh.faces, Similarity(1.0, np.eye(3), np.zeros(3))).save(
+        root / "deformation.npz")
+    return root
+
+
+def test_warp_refuses_unreadable_geometry_in_one_line(warp_result, tmp_path):
+    """meshio ended the process (its own coloured line, exit 1) on a .vtk or .vtu it could
+    not parse; trimesh's empty scene for a PNG named .obj read as "several meshes"."""
+    import meshio
+
+    png = (CASE / "view0" / "mask.png").read_bytes()
+    for name, data, problem in (("a.vtk", b"hello", "unreadable (ReadError"), ("a.vtu", b"hello", "unreadable (ReadError"),
+                                ("a.obj", png, "holds no mesh or points: not a .obj file?"),
+                                ("a.stl", b"hello", "holds no mesh or points: not a .stl file?")):
+        (tmp_path / name).write_bytes(data)
+        line = cli_one_line_error(["warp", str(warp_result), str(tmp_path / name), "--out", str(tmp_path / f"w{name}")])
+        assert line.startswith(f"error: {tmp_path / name}: ") and problem in line, line
+    (tmp_path / "d.ply").mkdir()
+    assert "d.ply: is a folder, not a file" in cli_one_line_error(["warp", str(warp_result), str(tmp_path / "d.ply")])
+    assert not any(p.name.startswith("w") for p in tmp_path.iterdir())
+    pts = np.asarray(trimesh.load(str(LIVER), process=False).vertices)[:20]
+    for suffix in (".vtk", ".vtu"):  # readable ones still warp, through the format's own reader
+        meshio.write(str(tmp_path / f"ok{suffix}"), meshio.Mesh(pts, [("vertex", np.arange(20)[:, None])]))
+        r = CliRunner().invoke(app, ["warp", str(warp_result), str(tmp_path / f"ok{suffix}"),
+                                     "--out", str(tmp_path / f"okw{suffix}")])
+        assert r.exit_code == 0 and "warped 20 points" in r.output, r.output
+        np.testing.assert_allclose(meshio.read(str(tmp_path / f"okw{suffix}")).points, pts, atol=1e-6)
+
+
+def test_a_damaged_deformation_npz_is_one_line(warp_result, tmp_path):
+    """Empty, mis-shaped or mistyped arrays raised numpy's and Open3D's tracebacks; a negative
+    face index wrapped to another node and float tetrahedra were truncated, both silently."""
+    good = dict(np.load(warp_result / "deformation.npz"))
+    faces = good["faces"].copy()
+    faces[3, 1] = -1
+    (tmp_path / "pts.csv").write_text("x,y,z\n" + ",".join(f"{c:.3f}" for c in good["nodes"][0]) + "\n")
+    for change, problem in (({"tets": good["tets"][:0]}, "tets must be a non-empty (N, 4) array, got shape (0, 4)"),
+                            ({"faces": good["faces"][:0]}, "faces must be a non-empty (N, 3) array"),
+                            ({"faces": good["faces"][:, :2]}, "faces must be a non-empty (N, 3) array"),
+                            ({"nodes": good["nodes"].astype(str)}, "nodes must be real numbers"),
+                            ({"nodes": good["nodes"].astype(complex)}, "nodes must be real numbers"),
+                            ({"tets": good["tets"] + 0.5}, "tets must be integer indices"),
+                            ({"faces": faces}, "faces refer to node -1"),
+                            ({"displacement": good["displacement"][:-1]}, "displacement must have the nodes' shape")):
+        res = tmp_path / "res"
+        res.mkdir(exist_ok=True)
+        np.savez(res / "deformation.npz", **{**good, **change})
+        line = cli_one_line_error(["warp", str(res), str(tmp_path / "pts.csv"), "--out", str(tmp_path / "w.csv")])
+        assert line.startswith(f"error: {res / 'deformation.npz'}: ") and problem in line, line
+    assert not (tmp_path / "w.csv").exists()
+
+
+def test_synth_refuses_a_mesh_scale_that_makes_no_liver(tmp_path):
+    """--mesh-scale 1000 on a liver in mm wrote a 215 m liver that `v2r check` refuses."""
+    line = cli_one_line_error(["synth", str(tmp_path / "o"), "--mesh", str(LIVER), "--mesh-scale", "1000"])
+    assert line.startswith(f"error: {LIVER}: at --mesh-scale 1000 the mesh is 2.148e+05 mm across"), line
+    assert "not a liver's size" in line and "looks like millimetres: --mesh-scale 1" in line, line
+    assert not (tmp_path / "o").exists()
+
+
+def test_train_refuses_bad_livers_before_making_its_folder(tmp_path):
+    """A config without a training liver, or with an unreadable one, left an empty OUT_DIR."""
+    (tmp_path / "none.toml").write_text("[train]\nseed = 0\n")
+    (tmp_path / "bad.ply").write_text("hello")
+    (tmp_path / "bad.toml").write_text(f'[[livers]]\nname = "x"\npath = "{tmp_path / "bad.ply"}"\nrole = "train"\n')
+    for cfg, problem in (("none.toml", "lists no training liver"), ("bad.toml", "bad.ply: unreadable mesh")):
+        line = cli_one_line_error(["train", str(tmp_path / "run"), "--config", str(tmp_path / cfg)])
+        assert problem in line, line
+        assert not (tmp_path / "run").exists()
+
+
+def test_a_folder_or_file_in_the_wrong_place_is_named(case, tmp_path):
+    """A folder where a file belongs read as "missing" (or "Is a directory", or "not a valid
+    .npy file"); a file where a folder belongs as "folder missing"."""
+    for rel in ("preop.ply", "view0/mask.png", "view0/depth.npy", "view0/image.png"):
+        saved = tmp_path / "saved"
+        p = case / rel
+        if p.exists():
+            shutil.move(p, saved)
+        p.mkdir()
+        line = cli_one_line_error(["check", str(case)])
+        assert line == f"error: {p}: is a folder, not a file", line
+        p.rmdir()
+        if saved.exists():
+            shutil.move(saved, p)
+    (tmp_path / "p.toml").mkdir()
+    assert cli_one_line_error(["register", str(case), "--pipeline", str(tmp_path / "p.toml"), "--out",
+                               str(tmp_path / "o")]).endswith("p.toml: is a folder, not a pipeline file")
+    f = case / "preop.ply"
+    assert cli_one_line_error(["bench", str(f), "--out", str(tmp_path / "b")]) == \
+        f"error: {f}: is a file, not a cases folder"
+    assert cli_one_line_error(["import", "p2ilreg", str(f), str(tmp_path / "p")]) == \
+        f"error: {f}: is a file, not a folder"
+    assert not any((tmp_path / n).exists() for n in ("o", "b", "p"))
+
+
+def test_a_pipeline_base_error_names_the_file(tmp_path):
+    (tmp_path / "p.toml").write_text('base = "no-such-pipeline"\n')
+    line = cli_one_line_error(["register", str(CASE), "--pipeline", str(tmp_path / "p.toml"), "--out",
+                               str(tmp_path / "o")])
+    assert line.startswith(f"error: {tmp_path / 'p.toml'}: base: unknown pipeline 'no-such-pipeline'"), line
+
+
+def test_intrinsics_no_laparoscope_has_are_warned(case):
+    r = CliRunner().invoke(app, ["check", str(case)])
+    assert r.exit_code == 0 and "warning" not in r.stderr, r.output
+    cam = json.loads((case / "view0" / "camera.json").read_text())
+    (case / "view0" / "camera.json").write_text(json.dumps({**cam, "cx": -1e6}))
+    (case / "view1" / "camera.json").write_text(json.dumps({**cam, "fx": cam["fx"] * 1e-3}))
+    r = CliRunner().invoke(app, ["check", str(case)])
+    assert r.exit_code == 0 and r.output.strip().endswith("ok"), r.output
+    assert "view0/camera.json: the principal point (-1e+06, " in r.stderr, r.stderr
+    assert "view1/camera.json: fx / fy is 0.001" in r.stderr and "a field of view of 180 degrees" in r.stderr, r.stderr

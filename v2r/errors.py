@@ -26,6 +26,21 @@ class NativeFailure(RuntimeError):
     ``error: <what>: <how>``, exit 1."""
 
 
+def missing(path: str | Path, what: str = "") -> InputError:
+    """The error for a file (``what``, e.g. "checkpoint") that is not there: a folder in its
+    place is named as such, since the path is wrong rather than the file absent."""
+    if Path(path).is_dir():
+        return InputError(path, f"is a folder, not a {what or 'file'}")
+    return InputError(path, f"{what} missing" if what else "missing")
+
+
+def missing_folder(path: str | Path, what: str = "folder") -> InputError:
+    """:func:`missing` for a folder: a file in its place is named as such."""
+    if Path(path).exists():
+        return InputError(path, f"is a file, not a {what}")
+    return InputError(path, f"{what} missing")
+
+
 def first_line(e: BaseException, typed: bool = False) -> str:
     """The first line of an exception's message for a one-line error, or its type's name
     when it has none (an empty file gives torch an ``EOFError()``); ``typed``: after its type's name."""

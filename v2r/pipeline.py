@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Callable, NamedTuple, Optional
 import numpy as np
 
 from . import modes
-from .errors import InputError
+from .errors import InputError, missing
 from .modes import Mode
 from .amortized.settings import AmortizedSettings
 from .nonrigid.elastic_icp import ElasticICPSettings
@@ -673,7 +673,7 @@ def load_pipeline(name_or_path: str | Path, _chain: tuple = (), _folder: Path | 
         if _folder is not None and not path.is_absolute():
             path = _folder / path
         if not path.is_file():
-            raise InputError(path, "pipeline file missing")
+            raise missing(path, "pipeline file")
     else:
         valid = shipped_pipelines() + research_pipelines()
         raise InputError(None, f"unknown pipeline {text!r}; valid pipelines: {', '.join(valid) or '(none)'}"
@@ -704,7 +704,12 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
         ref = top.pop("base")
         if ref in _chain:
             raise InputError(path, f"pipeline base {ref!r} includes itself")
-        base = load_pipeline(ref, _chain + (ref,), Path(path).parent if path is not None else None)
+        try:
+            base = load_pipeline(ref, _chain + (ref,), Path(path).parent if path is not None else None)
+        except InputError as e:
+            if e.path is not None or path is None:
+                raise
+            raise InputError(path, f"base: {e.problem}") from None  # the file that names it
     if "name" not in top and path is not None:
         top["name"] = Path(path).stem
     mode = top.get("mode", base.mode if base is not None else "rigid")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from ..errors import InputError, first_line
+from ..errors import InputError, first_line, missing
 from .network import NetworkSettings, Vis2RegNet
 
 FORMAT = "v2r-checkpoint/1"
@@ -62,7 +62,7 @@ def read_checkpoint(path: str | Path) -> dict:
     """The checkpoint dict, validated: InputError when missing, unreadable or of another format."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "checkpoint missing")
+        raise missing(path, "checkpoint")
     try:
         d = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several kinds for corrupt or foreign files
@@ -99,6 +99,8 @@ def load_network(path: str | Path | None = None) -> Vis2RegNet:
     Cached per file (path, size, modification time): registering many cases loads it once.
     """
     path = Path(path) if path else default_checkpoint()
+    if path.is_dir():
+        raise missing(path, "checkpoint")
     if not path.is_file():
         hint = " (the shipped checkpoint: reinstall v2r or train one with `v2r train`)" if path == SHIPPED else ""
         raise InputError(path, "checkpoint missing" + hint)

@@ -196,14 +196,22 @@ class TrainingData:
     cache: Path
 
 
-def prepare_data(s: TrainSettings, cache_root: Path, progress: Progress | None = None) -> TrainingData:
-    """Load the training livers, check the split, build (or reuse) the case cache."""
+def load_livers(s: TrainSettings) -> tuple[list, list, list]:
+    """The (name, mesh) pairs of the train, val and test livers, read and their split checked:
+    InputError for an unreadable liver, none to train on, or a leak between the roles."""
     train, val, test = ([(lv.name, lv.load()) for lv in s.livers if lv.role == role]
                         for role in ("train", "val", "test"))
     if not train:
         raise InputError(None, "the training config lists no training liver (role = \"train\")")
     check_split(train, test + val)
     check_split(val, test)
+    return train, val, test
+
+
+def prepare_data(s: TrainSettings, cache_root: Path, progress: Progress | None = None,
+                 livers: tuple[list, list, list] | None = None) -> TrainingData:
+    """Check the livers (or take those :func:`load_livers` gave), build (or reuse) the case cache."""
+    train, val, test = livers if livers is not None else load_livers(s)
     patients = make_patients(train, s.data, val)
     key = cache_key([(n, mesh_hash(m)) for n, m in train + val], s.data, s.network.inputs,
                     (s.pos_radius_voxels, s.neg_radius_voxels))
@@ -396,9 +404,10 @@ def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = 
         state = RunState(saved["stage"], saved["step"], list(saved["history"]), dict(saved["seconds"]))
     elif s.init:
         net.load_state_dict(_initial_weights(s))
-    out.mkdir(parents=True, exist_ok=True)
     t_data = time.perf_counter()
-    data = prepare_data(s, Path(cache_dir) if cache_dir else out / "cache", progress)
+    livers = load_livers(s)  # bad livers are refused before OUT_DIR exists
+    out.mkdir(parents=True, exist_ok=True)
+    data = prepare_data(s, Path(cache_dir) if cache_dir else out / "cache", progress, livers)
     state.seconds["cache"] = state.seconds.get("cache", 0.0) + time.perf_counter() - t_data
     load_start = os.getloadavg()
 

@@ -140,13 +140,16 @@ def synth(
 ):
     """Write a synthetic case with ground truth (gt/) from a real liver mesh."""
     from ..io.case import load_mesh, read_camera, save_case
+    from ..io.plausibility import camera_warnings, check_synth_mesh_size
     from ..synth.cases import SynthSettings, synthesize
 
     claim(out_dir, inputs=(mesh, camera), overwrite=overwrite)
     m = load_mesh(mesh, mesh_scale)
-    kw = {}
+    check_synth_mesh_size(mesh, m, mesh_scale)
+    kw, notes = {}, []
     if camera is not None:
         kw["camera"] = read_camera(camera)
+        notes = camera_warnings(camera, kw["camera"])
     s = SynthSettings(views=views, deform=deform, amplitude_mm=amplitude, visible_fraction=visible_fraction,
                       width=width, height=height, occluders=occluders, noise=noise, scale=scale, max_points=max_points,
                       write_depth=depth, write_image=image, write_ignore=ignore, **kw)
@@ -155,7 +158,7 @@ def synth(
     except ValueError as e:  # the mesh cannot carry the drawn deformation, targets or views
         raise InputError(mesh, f"cannot synthesize a case from this mesh: {first_line(e)}") from None
     save_case(case, out_dir, overwrite=overwrite)
-    for w in (*m.metadata.get("warnings", ()), *case.warnings):
+    for w in (*m.metadata.get("warnings", ()), *notes, *case.warnings):
         typer.echo(f"warning: {w}", err=True)
     typer.echo(f"wrote {out_dir}: {case.notes}")
 

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io.atomic import atomic_dir
-from ..errors import InputError
+from ..errors import InputError, missing_folder
 
 COLUMNS = ("dice", "gt_dice", "chamfer_obs_to_surface_mm", "chamfer_sym_visible_mm", "tre_mean_mm", "tre_p95_mm",
            "tre_seen_mean_mm", "tre_seen_p95_mm", "tre_unseen_mean_mm", "tre_unseen_p95_mm", "rre_deg", "rte_mm",
@@ -60,7 +60,7 @@ def find_cases(root: str | Path) -> list[Path]:
     if (root / "case.json").is_file():
         return [root]
     if not root.is_dir():
-        raise InputError(root, "cases folder missing")
+        raise missing_folder(root, "cases folder")
     cases = sorted(p for p in root.iterdir() if (p / "case.json").is_file())
     if not cases:
         raise InputError(root, "holds no case (no sub-folder with a case.json)")

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..geometry.camera import Camera
 from ..io.decoding import check_pixels
-from ..errors import InputError, first_line
+from ..errors import InputError, first_line, missing
 from ..io.jsonio import read_json
 
 K_KEYS = ("K", "camera_matrix", "cameraMatrix", "cam_K")
@@ -62,7 +62,7 @@ def read_yaml(path: str | Path, strings: bool = False):
 
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "missing")
+        raise missing(path)
     if path.stat().st_size > MAX_YAML_BYTES:
         raise InputError(path, f"is larger than a YAML calibration or pose file may be ({MAX_YAML_BYTES // 2**20} MB)")
 
@@ -217,7 +217,7 @@ def read_intrinsics(path: str | Path) -> Intrinsics:
     """Read intrinsics (and distortion) from JSON, OpenCV YAML or plain YAML (see the module doc)."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "missing")
+        raise missing(path)
     if path.suffix.lower() == ".json":
         return intrinsics_from_dict(path, read_json(path))
     if path.suffix.lower() in (".yml", ".yaml"):

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io.decoding import check_image
-from ..errors import InputError
+from ..errors import InputError, missing
 
 ENCODINGS = ("nonzero", "zero")
 
@@ -33,7 +33,7 @@ def read_label(path: str | Path) -> np.ndarray:
 
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "missing")
+        raise missing(path)
     check_image(path, what="label", png=True)  # from the header: PNG, within the pixel budget
     try:
         with Image.open(path) as im:

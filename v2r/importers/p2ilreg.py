@@ -41,7 +41,7 @@ import trimesh
 
 from ..geometry.camera import Camera, project
 from ..io.case import Case, GroundTruth, View, read_image
-from ..errors import InputError
+from ..errors import InputError, missing_folder
 from ..geometry.transform import Similarity, is_rotation, rigid_inverse, transform_points
 from .caseset import ImportedCase, ImportReport, natural_key, subsample, windows, write_case_set
 from .intrinsics import camera_from_k, read_yaml
@@ -134,7 +134,7 @@ def patient_dirs(src: Path, patients: tuple[str, ...] = ()) -> list[Path]:
     sub-folders that do (all, or those named in ``patients``)."""
     src = Path(src)
     if not src.is_dir():
-        raise InputError(src, "folder missing")
+        raise missing_folder(src)
     if (src / "model").is_dir():
         if patients and src.name not in patients:
             raise InputError(src, f"is patient {src.name}, not {', '.join(patients)}")

@@ -29,7 +29,7 @@ import numpy as np
 from ..geometry.camera import backproject_depth
 from ..io.case import Case, View, read_image
 from ..io.decoding import check_image, decode_image, load_npy
-from ..errors import InputError
+from ..errors import InputError, missing_folder
 from .caseset import ImportedCase, ImportReport, natural_key, subsample, windows, write_case_set
 from .intrinsics import Intrinsics, read_intrinsics
 from .labels import liver_mask
@@ -99,7 +99,7 @@ def list_frames(src: Path) -> list[RGBDFrame]:
     """Every frame of SRC in natural stem order; each needs one depth file and a mask."""
     src = Path(src)
     if not src.is_dir():
-        raise InputError(src, "folder missing")
+        raise missing_folder(src)
     kinds: dict[str, dict[str, list[Path]]] = {}
     for p in src.iterdir():
         for kind in ("depth", "mask", "rgb"):

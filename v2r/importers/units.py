@@ -15,7 +15,7 @@ import numpy as np
 import trimesh
 
 from ..io.case import check_points, load_mesh, read_vertices
-from ..errors import InputError
+from ..errors import InputError, missing
 from ..io.units import CLOUD_EXTENT_MM, DEPTH_MM, LIVER_EXTENT_MM, UNIT_MM, UNIT_NAME, check_size, likely_unit, unit_scale
 
 
@@ -26,7 +26,7 @@ def read_mesh_mm(path: str | Path, unit: str, hint: str = "") -> trimesh.Trimesh
     """
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "missing")
+        raise missing(path)
     raw = _raw_vertices(path)
     check_size(path, float(np.ptp(raw, axis=0).max()), unit, LIVER_EXTENT_MM, "mesh extent", hint)
     return load_mesh(path, unit_scale(unit))

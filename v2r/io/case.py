@@ -18,7 +18,7 @@ import trimesh
 from .atomic import atomic_dir
 from ..geometry.camera import Camera, backproject_depth
 from .decoding import check_pixels, decode_image, load_npy
-from ..errors import InputError
+from ..errors import InputError, missing
 from .jsonio import read_json, write_json
 from .plausibility import check_case, check_mesh
 from ..geometry.transform import Similarity, is_rotation, transform_points
@@ -165,7 +165,7 @@ def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
 def read_mask(path: Path, size: tuple[int, int], what: str = "mask") -> np.ndarray:
     """Read an 8-bit single-channel PNG; non-zero = True. size: (H, W) expected."""
     if not path.is_file():
-        raise InputError(path, "missing")
+        raise missing(path)
     img = decode_image(path, what, size, png=True)
     if img.ndim != 2:
         raise InputError(path, f"{what} must be a single-channel 8-bit image, got {img.shape[2]} channels")
@@ -207,7 +207,7 @@ def read_vertices(path: str | Path) -> np.ndarray:
     (N, 3) float64 in the file's own unit, unchecked; InputError when missing or unreadable."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "missing")
+        raise missing(path)
     try:
         geom = trimesh.load(str(path), process=False)
         if isinstance(geom, trimesh.Scene):  # what trimesh returns for a file with no vertices
@@ -237,7 +237,7 @@ def load_mesh(path: str | Path, length_scale: float = 1.0) -> trimesh.Trimesh:
     """
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, "missing")
+        raise missing(path)
     if path.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(path, f"unsupported mesh type '{path.suffix}' (use {', '.join(MESH_SUFFIXES)})")
     try:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError, first_line
+from ..errors import InputError, first_line, missing
 
 # 40 million pixels: more than an 8K frame (33 MP); a mask of it is 40 MB, decoded.
 MAX_PIXELS = 40_000_000
@@ -49,8 +49,8 @@ def image_header(path: str | Path, what: str = "image") -> tuple[str, int, int]:
     try:
         with open(path, "rb") as f:
             head = f.read(33)
-    except FileNotFoundError:
-        raise InputError(path, "missing") from None
+    except (FileNotFoundError, IsADirectoryError):
+        raise missing(path) from None
     except OSError as e:
         raise InputError(path, f"unreadable ({e.strerror})") from None
     fmt = sniff(head)
@@ -149,8 +149,8 @@ def load_npy(path: str | Path, shape: tuple[int, ...] | None = None, what: str =
                 hdr_shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
             else:
                 raise ValueError(f"unknown .npy version {version}")
-    except FileNotFoundError:
-        raise InputError(path, "missing") from None
+    except (FileNotFoundError, IsADirectoryError):
+        raise missing(path) from None
     except Exception:  # numpy's header parser raises many kinds (ValueError, SyntaxError, TokenError, ...)
         raise InputError(path, f"unreadable {what} (not a valid .npy file)") from None
     if dtype.hasobject:

@@ -13,8 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .units import CLOUD_EXTENT_MM, DEPTH_MM, LIVER_EXTENT_MM, UNIT_NAME, likely_unit
+from .units import CLOUD_EXTENT_MM, DEPTH_MM, LIVER_EXTENT_MM, UNIT_MM, UNIT_NAME, likely_unit
 
+# Square pixels give fx = fy; a ratio past this is a swapped or mis-scaled calibration.
+PIXEL_ASPECT = 2.0
+# A laparoscope sees 60-120 degrees across; past this the focal length is in other units.
+MAX_FOV_DEG = 170.0
 # A liver is a closed surface: its thinnest principal extent is far above 2 % of its largest.
 FLAT_RATIO = 0.02
 # Vertices on no face farther than this fraction of the surface's diagonal outside its box.
@@ -142,6 +146,41 @@ def _require(where: Path, size_mm: float, plausible: tuple[float, float], text: 
                          + _unit_hint(size_mm, k, plausible))
 
 
+def surface_extent(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """The largest side (mm) of the bounding box of the vertices some face uses."""
+    v = np.asarray(vertices)[np.unique(np.asarray(faces))]
+    return float(np.ptp(v, axis=0).max())
+
+
+def check_synth_mesh_size(path: Path, mesh, mesh_scale: float) -> None:
+    """InputError unless ``mesh`` (read from ``path``, times ``mesh_scale``) is a liver's size:
+    ``v2r synth`` would otherwise write a case that ``v2r check`` refuses."""
+    extent = surface_extent(mesh.vertices, mesh.faces)
+    if not LIVER_EXTENT_MM[0] <= extent <= LIVER_EXTENT_MM[1]:
+        guess = likely_unit(extent / mesh_scale, LIVER_EXTENT_MM)
+        hint = f"; the file looks like {UNIT_NAME[guess]}: --mesh-scale {UNIT_MM[guess]:g}" if guess else ""
+        raise InputError(path, f"at --mesh-scale {mesh_scale:g} the mesh is {extent:.4g} mm across, not a liver's "
+                               f"size (plausible: {LIVER_EXTENT_MM[0]:g}-{LIVER_EXTENT_MM[1]:g} mm){hint}")
+
+
+def camera_warnings(path: Path, camera) -> list[str]:
+    """Warnings for intrinsics no laparoscope has: a principal point off the image, pixels
+    far from square, a field of view near 180 degrees. Any of them still projects, but
+    every silhouette and depth term then rests on a calibration that is likely wrong."""
+    c, out = camera, []
+    if not (0.0 <= c.cx <= c.width and 0.0 <= c.cy <= c.height):
+        out.append(f"{path}: the principal point ({c.cx:g}, {c.cy:g}) lies outside the {c.width} x {c.height} px "
+                   "image: are the intrinsics for this image size?")
+    if not 1.0 / PIXEL_ASPECT <= c.fx / c.fy <= PIXEL_ASPECT:
+        out.append(f"{path}: fx / fy is {c.fx / c.fy:.3g}; pixels this far from square suggest swapped or "
+                   "mis-scaled intrinsics")
+    fov = np.degrees(2.0 * np.arctan(0.5 * max(c.width / c.fx, c.height / c.fy)))
+    if fov > MAX_FOV_DEG:
+        out.append(f"{path}: a field of view of {fov:.0f} degrees (fx {c.fx:g}, fy {c.fy:g} px for "
+                   f"{c.width} x {c.height} px): is the focal length in pixels?")
+    return out
+
+
 def check_case(case, length_scale: float = 1.0) -> list[str]:
     """InputError for what no registration can use; returns warnings for doubtful input.
 
@@ -150,8 +189,7 @@ def check_case(case, length_scale: float = 1.0) -> list[str]:
     """
     path = case.path or Path("case")
     meta = path / "case.json"
-    preop = np.asarray(case.preop.vertices)[np.unique(np.asarray(case.preop.faces))]  # the surface's vertices
-    extent = float(np.ptp(preop, axis=0).max())
+    extent = surface_extent(case.preop.vertices, case.preop.faces)
     _require(meta, extent, LIVER_EXTENT_MM, "the preop is {} mm across, not a liver's size", length_scale)
     warnings = []
     seen = {}
@@ -166,6 +204,7 @@ def check_case(case, length_scale: float = 1.0) -> list[str]:
                                     f"{extent:.4g} mm: cloud and preop are in different units")
         _require(where, float(np.median(v.points[:, 2])), DEPTH_MM,
                  "the cloud's median depth is {} mm, not a laparoscopic distance", length_scale)
+        warnings += camera_warnings(where / "camera.json", v.camera)
         if min(v.camera.size) < MIN_IMAGE_SIDE:
             warnings.append(f"{where / 'camera.json'}: a {v.camera.width} x {v.camera.height} px image: its mask "
                             "tells little of the liver's silhouette, so the result leans on the cloud alone")

@@ -23,7 +23,7 @@ import typing
 from pathlib import Path
 from typing import NamedTuple
 
-from ..errors import InputError, first_line
+from ..errors import InputError, first_line, missing
 
 try:
     import tomllib
@@ -122,7 +122,7 @@ def read_toml(path: str | Path, what: str = "TOML file") -> dict:
     """A parsed TOML file; InputError when missing or invalid."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(path, f"{what} missing")
+        raise missing(path, what)
     try:
         with open(path, "rb") as f:
             return tomllib.load(f)

@@ -212,11 +212,8 @@ class VolumeDeformation:
             raise
         except Exception as e:  # noqa: BLE001 - zip, key and value errors alike
             raise InputError(path, f"not a v2r deformation file ({type(e).__name__}: {e})") from None
+        _check_arrays(path, a)
         n = len(a["nodes"])
-        if (a["nodes"].shape != (n, 3) or a["displacement"].shape != (n, 3) or a["tets"].ndim != 2
-                or a["tets"].shape[1] != 4 or a["tets"].min() < 0 or a["tets"].max() >= n
-                or a["faces"].max() >= n):
-            raise InputError(path, "inconsistent arrays (nodes, displacement, tets, faces)")
         for k in ("nodes", "displacement"):
             if not np.isfinite(a[k]).all():
                 raise InputError(path, f"{k} holds NaN or inf ({int((~np.isfinite(a[k]).all(1)).sum())} rows)")
@@ -235,6 +232,27 @@ class VolumeDeformation:
             "displacement_mm": self.displacement,
             "displacement_magnitude_mm": np.linalg.norm(self.displacement, axis=1),
             **({} if self.confidence is None else self.confidence.arrays())}), file_format="vtu")
+
+
+def _check_arrays(path: Path, a: dict) -> None:
+    """InputError unless the arrays of a ``deformation.npz`` make a volume mesh: real numbers
+    for nodes (n, 3) and displacement (n, 3), integer tets (T, 4) and faces (F, 3) that index
+    the nodes, none of them empty (a hand-edited or truncated file: no reduction on an empty
+    array, no negative index wrapping to another node, no cast dropping a fraction)."""
+    nodes = np.asarray(a["nodes"])
+    n = len(nodes) if nodes.ndim else 0
+    for k, cols, kinds in (("nodes", 3, "iuf"), ("displacement", 3, "iuf"), ("tets", 4, "iu"), ("faces", 3, "iu")):
+        arr = np.asarray(a[k])
+        if arr.dtype.kind not in kinds:
+            raise InputError(path, f"{k} must be {'integer indices' if kinds == 'iu' else 'real numbers'}, "
+                                   f"got {arr.dtype}")
+        if k == "displacement" and arr.shape != nodes.shape:
+            raise InputError(path, f"displacement must have the nodes' shape {nodes.shape}, got {arr.shape}")
+        if arr.ndim != 2 or arr.shape[1] != cols or len(arr) == 0:
+            raise InputError(path, f"{k} must be a non-empty (N, {cols}) array, got shape {arr.shape}")
+        if kinds == "iu" and (arr.min() < 0 or arr.max() >= n):
+            raise InputError(path, f"{k} refer to node {int(arr.min() if arr.min() < 0 else arr.max())}, but there "
+                                   f"are {n} nodes (indices 0-{n - 1})")
 
 
 def _checked_confidence(path: Path, a: dict, n: int) -> Confidence | None:

@@ -33,7 +33,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import InputError, first_line, missing, missing_folder
 from ..io.outdir import check_file_location, hold, sibling_prefix
 
 TRIMESH = (".ply", ".obj", ".stl", ".off")
@@ -91,9 +91,9 @@ def warp_file(result_dir: str | Path, input_path: str | Path, out: str | Path | 
     if out.suffix.lower() != suffix:
         raise InputError(out, f"the output keeps the input's format: use a {suffix} name")
     if not result_dir.is_dir():
-        raise InputError(result_dir, "result folder missing")
+        raise missing_folder(result_dir, "result folder")
     if not input_path.is_file():
-        raise InputError(input_path, "missing")
+        raise missing(input_path)
     if out.resolve() == input_path.resolve():
         raise InputError(out, "would replace the input; choose another --out")
     if out.is_dir():
@@ -140,7 +140,7 @@ def read_geometry(path: Path) -> Geometry:
     except InputError:
         raise
     except Exception as e:  # noqa: BLE001 - each reader raises its own kinds on a corrupt file
-        raise InputError(path, f"unreadable ({type(e).__name__}: {e})") from None
+        raise InputError(path, f"unreadable ({first_line(e, typed=True)})") from None
     pts = np.asarray(geom.points, dtype=np.float64).reshape(-1, 3)
     if len(pts) == 0:
         raise InputError(path, "holds no points")
@@ -153,6 +153,8 @@ def _trimesh(path: Path) -> Geometry:
     import trimesh
 
     g = trimesh.load(str(path), process=False)
+    if isinstance(g, trimesh.Scene) and not g.geometry:  # what trimesh makes of a file it finds nothing in
+        raise InputError(path, f"holds no mesh or points: not a {path.suffix.lower()} file?")
     if isinstance(g, trimesh.Scene):
         raise InputError(path, "holds a scene of several meshes; warp one mesh per file")
 
@@ -170,7 +172,10 @@ def _trimesh(path: Path) -> Geometry:
 def _meshio(path: Path) -> Geometry:
     import meshio
 
-    m = meshio.read(str(path))
+    # meshio.read prints its own lines and ends the process (sys.exit) on a file it cannot
+    # parse; the format's own reader raises instead
+    reader = {".vtk": meshio.vtk, ".vtu": meshio.vtu}[path.suffix.lower()]
+    m = reader.read(str(path))
 
     def save(points, out, point_data=None):
         m.points = np.asarray(points, dtype=np.float64)

@@ -552,3 +552,30 @@ def test_intrinsics_no_laparoscope_has_are_warned(case):
     assert r.exit_code == 0 and r.output.strip().endswith("ok"), r.output
     assert "view0/camera.json: the principal point (-1e+06, " in r.stderr, r.stderr
     assert "view1/camera.json: fx / fy is 0.001" in r.stderr and "a field of view of 180 degrees" in r.stderr, r.stderr
+
+
+def test_coincident_points_are_not_called_metres(case):
+    """A cloud (or mesh) of one repeated point read as "extent 0 looks like metres"."""
+    p = np.asarray(trimesh.load(str(case / "view0" / "points.ply")).vertices)
+    trimesh.PointCloud(np.repeat(p[:1], 50, 0)).export(str(case / "view0" / "points.ply"))
+    line = cli_one_line_error(["check", str(case)])
+    assert line == f"error: {case / 'view0' / 'points.ply'}: point cloud's 50 points all lie at one position: " \
+                   "nothing of the surface to fit", line
+    _ply(case / "preop.ply", np.zeros((6, 3)), [[0, 1, 2], [1, 2, 3], [2, 3, 4], [3, 4, 5]])
+    assert cli_one_line_error(["check", str(case)]).endswith("preop.ply: the mesh's 6 vertices all lie at one position")
+
+
+@pytest.mark.slow
+def test_clouds_too_sparse_for_any_distance_to_data_still_register(case, tmp_path):
+    """Five points per view: no cloud point is left near the surface, every distance is inf
+    (null in result.json), and the summary line and report.html formatted None: a traceback
+    after the fit, exit 1."""
+    for v in ("view0", "view1", "view2"):
+        p = np.asarray(trimesh.load(str(case / v / "points.ply")).vertices)
+        trimesh.PointCloud(p[:5]).export(str(case / v / "points.ply"))
+    r = CliRunner().invoke(app, ["register", str(case), "--pipeline", "rigid", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 0 and "Traceback" not in r.output, r.output
+    assert "distance to data: no cloud point is left to measure it from" in r.output and "clouds too sparse" in r.stderr
+    res = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert res["distance_to_data"]["max_mm"] is None and res["low_confidence"]
+    assert "Distance to data: no cloud point is left to measure it from" in (tmp_path / "o" / "report.html").read_text()

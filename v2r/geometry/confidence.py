@@ -153,5 +153,8 @@ def summary(surface: Confidence, calibration: Calibration = CALIBRATION) -> dict
 def summary_line(s: dict) -> str:
     """One line of :func:`summary`'s dict, for the CLI and report.html."""
     f = s["fraction_within_mm"]
+    if s["max_mm"] is None or not np.isfinite(s["max_mm"]):  # no data at all (inf, null in result.json)
+        return (f"distance to data: no cloud point is left to measure it from (uncertainty up to "
+                f"{s['uncertainty_max_mm']:.1f} mm everywhere)")
     return (f"distance to data: {', '.join(f'{v:.0%} within {k} mm' for k, v in f.items())} of the surface, "
             f"max {s['max_mm']:.1f} mm (uncertainty up to {s['uncertainty_max_mm']:.1f} mm)")

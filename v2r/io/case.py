@@ -197,6 +197,8 @@ def check_points(path: Path, pts: np.ndarray, what: str = "cloud") -> np.ndarray
     bad = ~np.isfinite(pts).all(1)
     if bad.any():
         raise InputError(path, f"{what} has {int(bad.sum())} point(s) with NaN or inf coordinates")
+    if len(pts) > 1 and np.ptp(pts, axis=0).max() == 0.0:  # no unit makes one point a surface
+        raise InputError(path, f"{what}'s {len(pts)} points all lie at one position: nothing of the surface to fit")
     if len(pts) > 1 and np.ptp(pts, axis=0).max() < METRES_EXTENT:
         raise InputError(path, metres_hint(f"{what} extent {np.ptp(pts, axis=0).max():.3g}"))
     return pts
@@ -256,6 +258,8 @@ def load_mesh(path: str | Path, length_scale: float = 1.0) -> trimesh.Trimesh:
     v = np.asarray(mesh.vertices) * length_scale
     if not np.isfinite(v).all():
         raise InputError(path, "mesh has NaN or inf vertex coordinates")
+    if np.ptp(v, axis=0).max() == 0.0:  # no unit makes one point a surface
+        raise InputError(path, f"the mesh's {len(v)} vertices all lie at one position")
     if np.ptp(v, axis=0).max() < METRES_EXTENT:
         raise InputError(path, metres_hint(f"mesh extent {np.ptp(v, axis=0).max():.3g}"))
     faces = np.asarray(mesh.faces, dtype=np.int64)

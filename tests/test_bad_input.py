@@ -579,3 +579,15 @@ def test_clouds_too_sparse_for_any_distance_to_data_still_register(case, tmp_pat
     res = json.loads((tmp_path / "o" / "result.json").read_text())
     assert res["distance_to_data"]["max_mm"] is None and res["low_confidence"]
     assert "Distance to data: no cloud point is left to measure it from" in (tmp_path / "o" / "report.html").read_text()
+
+
+def test_the_amortized_network_refuses_clouds_smaller_than_its_graph(case, tmp_path):
+    """One point per view: the matcher's kNN graph raised "knn_graph needs more than k = 16
+    points" as a traceback; now one line that names the modes that register it."""
+    for v in ("view0", "view1", "view2"):
+        p = np.asarray(trimesh.load(str(case / v / "points.ply")).vertices)
+        trimesh.PointCloud(p[:1]).export(str(case / v / "points.ply"))
+    line = cli_one_line_error(["register", str(case), "--mode", "amortized", "--out", str(tmp_path / "o"),
+                               "--no-cache", "--threads", "1", "--quiet"])
+    assert line.startswith(f"error: {case}: the amortized network needs more than 16 observed points"), line
+    assert "--mode tto or rigid" in line and not (tmp_path / "o").exists()

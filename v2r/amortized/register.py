@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 import torch
 
+from ..errors import InputError
 from ..nonrigid.field import warp
 from ..rigid import ExternalMatches, RigidSeed, RigidSettings, rigid_seed
 from ..geometry.transform import Similarity
@@ -74,6 +75,10 @@ def network_seed(case, net: Vis2RegNet, settings: AmortizedSettings = AmortizedS
     settles a disagreement."""
     t0 = time.perf_counter()
     x = prepare_inputs(case, net.settings.inputs, seed)
+    if len(x.obs_points) <= net.settings.k:  # the matcher's kNN graph over Q needs k neighbours per point
+        raise InputError(case.path, f"the amortized network needs more than {net.settings.k} observed points; "
+                                    f"this case's clouds give {len(x.obs_points)}: register it with --mode tto "
+                                    "or rigid")
     t1 = time.perf_counter()
     matches = network_matches(net, x, settings)
     t2 = time.perf_counter()

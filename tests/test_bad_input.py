@@ -591,3 +591,21 @@ def test_the_amortized_network_refuses_clouds_smaller_than_its_graph(case, tmp_p
                                "--no-cache", "--threads", "1", "--quiet"])
     assert line.startswith(f"error: {case}: the amortized network needs more than 16 observed points"), line
     assert "--mode tto or rigid" in line and not (tmp_path / "o").exists()
+
+
+def test_rigid_settings_that_sample_the_preop_past_any_memory_are_refused(tmp_path):
+    """voxel_fraction = 1e-6 is inside its range (0, 0.5] but asked numpy for 111 TiB of
+    surface samples (a MemoryError traceback); so did a tiny voxel with a large spacing, by
+    the FPFH samples of voxel_fraction / model_density."""
+    for name, keys, problem in (("vox", "voxel_fraction = 1e-6", "voxel_fraction x surface_spacing_voxels = 2.5e-07"),
+                                ("fpfh", "voxel_fraction = 1e-6\nsurface_spacing_voxels = 1000.0",
+                                 "voxel_fraction / model_density = 3.33e-07"),
+                                ("dense", "voxel_fraction = 0.05\nmodel_density = 100.0",
+                                 "voxel_fraction / model_density = 0.0005")):
+        toml = tmp_path / f"{name}.toml"
+        toml.write_text(f'name = "{name}"\nmode = "rigid"\n[rigid]\n{keys}\n')
+        for args in (["register", str(CASE), "--out", str(tmp_path / "o")], ["prepare", str(LIVER), "--cache",
+                                                                           str(tmp_path / "c")]):
+            line = cli_one_line_error(args + ["--pipeline", str(toml)])
+            assert line.startswith(f"error: {toml}: [rigid]: {problem}") and "keep it >= 0.001" in line, line
+    assert not (tmp_path / "o").exists() and not (tmp_path / "c").exists()

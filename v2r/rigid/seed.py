@@ -27,6 +27,10 @@ from .silhouette import low_res_views, silhouette_agreement
 
 METHODS = ("prosac", "weak")
 SCALES = ("bounded", "fixed")
+# The preop surface is sampled every voxel_fraction x surface_spacing_voxels (and, for FPFH,
+# voxel_fraction / model_density) of its bounding box's diagonal, about 1 / step² points:
+# this floor keeps them near a million.
+MIN_SURFACE_STEP = 1e-3
 
 
 @dataclass(frozen=True)
@@ -152,6 +156,16 @@ class RigidSettings:
         lo, hi = (float(x) for x in self.scale_bounds)
         if not 0 < lo <= 1.0 <= hi:
             raise ValueError(f"scale_bounds must satisfy 0 < low <= 1 <= high, got {self.scale_bounds}")
+        # each in range, together they can still ask for 1e13 samples of the preop surface
+        for what, step, default in (("voxel_fraction x surface_spacing_voxels",
+                                     self.voxel_fraction * self.surface_spacing_voxels, 0.02 * 0.25),
+                                    ("voxel_fraction / model_density",
+                                     self.voxel_fraction / self.model_density if self.model_density > 0 else 1.0,
+                                     0.02 / 3.0)):
+            if step < MIN_SURFACE_STEP:
+                raise ValueError(f"{what} = {step:.3g} would sample the preop every {step:.3g} of its diagonal, "
+                                 f"about {1.0 / step**2:.2g} points; keep it >= {MIN_SURFACE_STEP:g} (the "
+                                 f"defaults give {default:.3g})")
         object.__setattr__(self, "scale_bounds", (lo, hi))
 
     @property

@@ -75,6 +75,7 @@ def test_intervals():
     ("start", "candidates", 0, "[1, 16]"),
     ("elastic_icp", "data_stiffness", 0.0, "(0, inf)"),
     ("elastic_icp", "iters", -1, "[0, 1000]"),
+    ("elastic_icp", "samples", 10**11, "[16, 1000000]"),  # was unbounded: numpy was asked for 2 TiB
 ])
 def test_pipeline_values_out_of_range_name_the_key(tmp_path, section, key, value, where):
     from v2r.pipeline import load_pipeline

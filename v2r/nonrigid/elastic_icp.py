@@ -156,7 +156,7 @@ class ElasticICPSettings:
 
     RANGES = {
         "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
-        "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)", "poisson": "[0, 0.5)", "samples": "[16, inf)",
+        "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)", "poisson": "[0, 0.5)", "samples": "[16, 1000000]",
         "obs_points": "[1, inf)", "data_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
         "pose_prior_roll_deg": "[0, 180]",
         "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)",

@@ -157,11 +157,13 @@ class RigidSettings:
         if not 0 < lo <= 1.0 <= hi:
             raise ValueError(f"scale_bounds must satisfy 0 < low <= 1 <= high, got {self.scale_bounds}")
         # each in range, together they can still ask for 1e13 samples of the preop surface
+        d = RigidSettings  # the class's fields hold the defaults
         for what, step, default in (("voxel_fraction x surface_spacing_voxels",
-                                     self.voxel_fraction * self.surface_spacing_voxels, 0.02 * 0.25),
+                                     self.voxel_fraction * self.surface_spacing_voxels,
+                                     d.voxel_fraction * d.surface_spacing_voxels),
                                     ("voxel_fraction / model_density",
                                      self.voxel_fraction / self.model_density if self.model_density > 0 else 1.0,
-                                     0.02 / 3.0)):
+                                     d.voxel_fraction / d.model_density)):
             if step < MIN_SURFACE_STEP:
                 raise ValueError(f"{what} = {step:.3g} would sample the preop every {step:.3g} of its diagonal, "
                                  f"about {1.0 / step**2:.2g} points; keep it >= {MIN_SURFACE_STEP:g} (the "

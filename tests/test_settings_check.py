@@ -68,14 +68,23 @@ def test_intervals():
     ("rigid", "icp_trim", 1.5, "(0, 1]"),
     ("rigid", "outlier_neighbours", 0, "[1, 1000]"),
     ("rigid", "silhouette_px", 0, "[16, 4096]"),
-    ("rigid", "max_samples", -5, "[1, inf)"),
-    ("siren", "iters", -3, "[0, inf)"),
+    ("rigid", "max_samples", -5, "[1, 10000000]"),
+    ("siren", "iters", -3, "[0, 100000]"),
     ("siren", "lr_field", math.nan, "nan is outside"),
-    ("pose_warmup", "max_points", 0, "[16, inf)"),
+    ("pose_warmup", "max_points", 0, "[16, 1000000]"),
     ("start", "candidates", 0, "[1, 16]"),
     ("elastic_icp", "data_stiffness", 0.0, "(0, inf)"),
     ("elastic_icp", "iters", -1, "[0, 1000]"),
     ("elastic_icp", "samples", 10**11, "[16, 1000000]"),  # was unbounded: numpy was asked for 2 TiB
+    # in range, and each was a traceback or a run without end (the second CLI audit)
+    ("pose_warmup", "max_points", 10**9, "[16, 1000000]"),  # trimesh was asked for 22 GiB
+    ("rigid", "max_samples", 10**12, "[1, 10000000]"),  # PROSAC's indices: 7 TiB
+    ("rigid", "icp_iterations", 10**9, "[0, 1000]"),  # ICP has no early stop: hours
+    ("rigid", "polish_iterations", 10**9, "[0, 1000]"),
+    ("pose_warmup", "warmup_iters", 10**9, "[0, 100000]"),
+    ("siren", "iters", 10**9, "[0, 100000]"),
+    ("siren.field", "hidden", 4096, "[1, 1024]"),  # with 32 layers: 6 GB and minutes a step
+    ("siren.field", "layers", 32, "[1, 16]"),
 ])
 def test_pipeline_values_out_of_range_name_the_key(tmp_path, section, key, value, where):
     from v2r.pipeline import load_pipeline
@@ -90,6 +99,32 @@ def test_pipeline_values_out_of_range_name_the_key(tmp_path, section, key, value
     line = cli_one_line_error(["register", "cases/p2ilf-rigid", "--pipeline", str(p), "--out", str(tmp_path / "o")])
     assert line == f"error: {e.value}"
     assert not (tmp_path / "o").exists()
+
+
+def test_settings_in_range_that_no_memory_holds_together_are_refused(tmp_path):
+    """Each in range, a PROSAC retry of max_samples x retry_budget samples, or CPD's N x M
+    matrices at its old bound of 100000 points (over 4 GB and 90 s at 24000 x 4000 already)."""
+    from v2r.pipeline import load_pipeline
+
+    p = tmp_path / "p.toml"
+    for text, problem in (('base = "rigid"\n[rigid]\nmax_samples = 5000000\nretry_budget = 4.0\n',
+                           "[rigid]: max_samples x retry_budget = 2e+07 PROSAC samples on a retry; keep it <= 1e+07"),
+                          ('base = "research/cpd"\n[cpd]\nmax_points = 100000\n',
+                           "[cpd] max_points: 100000 is outside [3, 10000]"),
+                          ('base = "research/cpd"\n[cpd]\nmax_iterations = 1000000000\n',
+                           "[cpd] max_iterations: 1000000000 is outside [1, 10000]"),
+                          # two tracebacks: a kNN graph of more neighbours than points, and
+                          # features the fit never gives its field
+                          ('base = "research/tto-joint"\n[pose_warmup]\nmax_points = 16\n[siren]\nknn = 64\n',
+                           "[siren]: knn = 64 needs max_points > 64, got 16"),
+                          ('base = "research/tto-joint"\n[siren.field]\nfeature_dim = 8\n',
+                           "[siren.field] feature_dim = 8: the per-case fit gives its field no per-point features")):
+        p.write_text(text)
+        with pytest.raises(InputError) as e:
+            load_pipeline(p)
+        assert str(e.value).startswith(f"{p}: {problem}"), str(e.value)
+    p.write_text('base = "rigid"\n[rigid]\nmax_samples = 2500000\nretry_budget = 4.0\n')
+    assert load_pipeline(p).rigid.max_samples == 2500000
 
 
 def test_nested_tables_and_training_configs_are_range_checked(tmp_path):

@@ -34,8 +34,11 @@ class CPDSettings:
     tolerance: float = 1e-4
     # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
-        "alpha": "(0, inf)", "beta_mm": "(0, inf)", "w": "[0, 1)", "max_points": "[3, 100000]",
-        "max_iterations": "[1, inf)", "tolerance": "(0, inf)"
+        # pycpd holds several N x M float64 matrices: 24000 x 4000 points took over 4 GB and 90 s
+        # (the old bound, 100000, would be ~100 GB); 10000 is 8 x the default. A tolerance
+        # never met runs max_iterations to the end: 1e9 would run for days, 10000 is 160 x the default
+        "alpha": "(0, inf)", "beta_mm": "(0, inf)", "w": "[0, 1)", "max_points": "[3, 10000]",
+        "max_iterations": "[1, 10000]", "tolerance": "(0, inf)"
     }
 
 

@@ -31,6 +31,9 @@ SCALES = ("bounded", "fixed")
 # voxel_fraction / model_density) of its bounding box's diagonal, about 1 / step² points:
 # this floor keeps them near a million.
 MIN_SURFACE_STEP = 1e-3
+# PROSAC draws all its samples' indices up front, ~100 bytes each (max_samples, and retry_budget
+# times as many on a retry): 1e12 asked numpy for 7 TiB. Ten million is ~1 GB, 40 x the defaults.
+MAX_PROSAC_SAMPLES = 10_000_000
 
 
 @dataclass(frozen=True)
@@ -136,12 +139,13 @@ class RigidSettings:
         "voxel_fraction": "(0, 0.5]", "normal_radius_voxels": "(0, inf)",
         "feature_radius_voxels": "(0, inf)", "smooth_radius_voxels": "[0, inf)", "model_density": "(0, 100]",
         "min_matches": "[3, inf)", "min_points": "[0, inf)", "inlier_tol_voxels": "(0, inf)",
-        "min_edge_voxels": "[0, inf)", "normal_tol_deg": "(0, 180]", "max_samples": "[1, inf)",
+        "min_edge_voxels": "[0, inf)", "normal_tol_deg": "(0, 180]", "max_samples": "[1, 10000000]",
         "min_samples": "[1, inf)", "ramp_samples": "[1, inf)", "confidence": "(0, 1)",
         "hypotheses": "[1, inf)", "distinct_deg": "[0, 180]", "distinct_voxels": "[0, inf)",
         "refine": "[1, inf)", "surface_spacing_voxels": "(0, inf)", "icp_voxels": "(0, inf)",
         "icp_points": "[3, inf)", "icp_trim": "(0, 1]", "icp_max_dist_voxels": "(0, inf)",
-        "icp_iterations": "[0, inf)", "plane_iterations": "[0, inf)", "polish_iterations": "[0, inf)",
+        # ICP has no early stop, so a count is its time: 1e9 ran for hours; 1000 is 30-100 x the defaults
+        "icp_iterations": "[0, 1000]", "plane_iterations": "[0, 1000]", "polish_iterations": "[0, 1000]",
         "polish_points": "[3, inf)", "kernel_voxels": "(0, inf)", "silhouette_px": "[16, 4096]",
         "tie_ratio": "[0, inf)", "inlier_mm": "(0, inf)", "min_inlier_ratio": "[0, 1]", "min_dice": "[0, 1]",
         "max_rms_mm": "(0, inf)", "ambiguous_deg": "[0, 180]", "ambiguous_dice": "[0, 1]", "ambiguous_inliers": "[0, 1]",
@@ -168,6 +172,10 @@ class RigidSettings:
                 raise ValueError(f"{what} = {step:.3g} would sample the preop every {step:.3g} of its diagonal, "
                                  f"about {1.0 / step**2:.2g} points; keep it >= {MIN_SURFACE_STEP:g} (the "
                                  f"defaults give {default:.3g})")
+        retry = self.max_samples * max(1.0, self.retry_budget)
+        if retry > MAX_PROSAC_SAMPLES:
+            raise ValueError(f"max_samples x retry_budget = {retry:.3g} PROSAC samples on a retry; keep it <= "
+                             f"{MAX_PROSAC_SAMPLES:.0e} (the defaults give {d.max_samples * d.retry_budget:.3g})")
         object.__setattr__(self, "scale_bounds", (lo, hi))
 
     @property

@@ -149,8 +149,12 @@ class TTOSettings:
         "candidate_margin": "[0, 1]", "rescue_turns_deg": "(0, 180]", "robust_mm": "[0, inf)", "depth_scale_bound": "[0, 1)",
         "depth_tilt_bound": "[0, 1)", "depth_prior_weight": "[0, inf)", "depth_prior_sigma": "(0, 1)",
         "closing_fraction": "[0, 1]", "silhouette_dilation": "[0, 10]",
-        "max_points": "[16, inf)", "resolution": "[16, 4096]", "points_per_pixel": "[1, 128]",
-        "splat_scale": "(0, 10]", "obs_points": "[1, inf)", "warmup_iters": "[0, inf)", "iters": "[0, inf)",
+        # max_points: trimesh draws 3 x this many surface samples at once (1e9 asked for 22 GiB); a
+        # million took 2 min on the demo case, 170 x the default
+        "max_points": "[16, 1000000]", "resolution": "[16, 4096]", "points_per_pixel": "[1, 128]",
+        "splat_scale": "(0, 10]", "obs_points": "[1, inf)",
+        # a step takes 0.05-0.5 s: 1e5 of them is hours already, 600 x the defaults
+        "warmup_iters": "[0, 100000]", "iters": "[0, 100000]",
         "lr_field": "[0, inf)", "lr_nodes": "[0, inf)", "lr_rotation": "[0, inf)",
         "lr_translation": "[0, inf)", "lr_scale": "[0, inf)", "lr_depth": "[0, inf)",
         "weight_decay": "[0, inf)", "max_scale_change": "[0, 1]", "grad_clip": "(0, inf)",
@@ -168,6 +172,8 @@ class TTOSettings:
                                    ("pose_prior_from", self.pose_prior_from, POSE_PRIOR_FROM)):
             if value not in valid:
                 raise ValueError(f"{name} {value!r} is not one of {', '.join(valid)}")
+        if self.knn >= self.max_points:  # the kNN graph is of the max_points surface samples
+            raise ValueError(f"knn = {self.knn} needs max_points > {self.knn}, got {self.max_points}")
 
     @property
     def calibrates_depth(self) -> bool:
@@ -235,6 +241,9 @@ def tto_from_sections(tables: dict[str, dict], path, start: TTOSettings | None =
             raise InputError(path, f"'{stage}' must be a table [{stage}]")
         check_stage_keys(table, stage, path, stages=stages)
         s = section_from_dict(TTOSettings, table, path, stage, s)
+    if s.field.feature_dim:  # per-point features are the amortized network's; the fit has none to give
+        raise InputError(path, f"[siren.field] feature_dim = {s.field.feature_dim}: the per-case fit gives its field "
+                               "no per-point features; leave it at 0")
     if "siren" in tables and "siren" in stages and s.iters == 0:
         raise InputError(path, "[siren] iters = 0: the SIREN phase would not run; give iters >= 1, or leave out [siren]")
     return without_priors(s) if s.iters == 0 else s

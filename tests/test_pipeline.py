@@ -179,3 +179,38 @@ def test_no_shipped_pipeline_has_an_inert_key():
         assert "siren" not in data or s.tto.iters > 0, name
         assert "elastic_icp" not in data or s.elastic_icp.iters > 0, name
         assert set(settings_to_dict(s)) - {"name", "mode", "description"} <= set(read), name
+
+
+def test_a_pipeline_that_states_no_mode_runs_rigid_and_says_so(tmp_path):
+    """An empty pipeline file (or one with a name alone) ran the rigid seed in silence, while
+    `v2r register` without --pipeline runs tto."""
+    for text in ("", 'name = "mine"\n'):
+        p = tmp_path / "p.toml"
+        p.write_text(text)
+        s = load_pipeline(p)
+        assert s.mode == "rigid" and s.description == "the rigid seed alone (no mode given)"
+        assert s.notes == (f'{p} states no mode (nor a base): it runs mode "rigid", the rigid seed alone; '
+                           'write mode = "rigid" (or another) to say so',)
+        assert "notes" not in settings_to_dict(s)
+        (tmp_path / "q.toml").write_text('base = "p.toml"\n[rigid]\nrefine = 2\n')  # inherited with the mode
+        assert load_pipeline(tmp_path / "q.toml").notes == s.notes
+    for text in ('mode = "rigid"\n', 'base = "rigid"\n', 'base = "p.toml"\nmode = "tto"\n'):
+        (tmp_path / "q.toml").write_text(text)
+        assert load_pipeline(tmp_path / "q.toml").notes == ()
+    assert all(load_pipeline(n).notes == () for n in shipped_pipelines() + research_pipelines())
+
+
+@pytest.mark.slow
+def test_register_warns_of_a_pipeline_without_a_mode(small_case_dir, tmp_path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from v2r.cli.app import app
+
+    p = tmp_path / "p.toml"
+    p.write_text("")
+    r = CliRunner().invoke(app, ["register", str(small_case_dir), "--pipeline", str(p), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 0, r.output
+    assert f"warning: {p} states no mode" in r.stderr, r.stderr
+    assert any("states no mode" in w for w in json.loads((tmp_path / "o" / "result.json").read_text())["warnings"])

@@ -67,6 +67,9 @@ class PipelineSettings:
     # the rigid warm-up that ranks the amortized seed against the FPFH one (amortized mode):
     # [pose_warmup]'s keys
     pose_ranking: TTOSettings = WARMUP_ONLY
+    # what the user must know of the file itself (a mode left unstated), for the run's warnings;
+    # not a setting
+    notes: tuple[str, ...] = field(default=(), compare=False)
 
 
 # TOML section -> settings dataclass (a PipelineSettings field of that name), and the TTO's
@@ -713,6 +716,11 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
     if "name" not in top and path is not None:
         top["name"] = Path(path).stem
     mode = top.get("mode", base.mode if base is not None else "rigid")
+    notes = base.notes if base is not None and "mode" not in top else ()
+    if "mode" not in top and base is None:  # `v2r register` alone runs tto: say which this one runs
+        notes = (f"{path if path is not None else 'the pipeline'} states no mode (nor a base): it runs mode "
+                 f"\"rigid\", the rigid seed alone; write mode = \"rigid\" (or another) to say so",)
+        top.setdefault("description", "the rigid seed alone (no mode given)")
     if modes.find(mode) is None:
         raise InputError(path, f"unknown mode {mode!r}; valid modes: {', '.join(modes.names())}")
     ignored = [k for k in data if k in ALL_SECTIONS and k not in modes.get(mode).sections]
@@ -740,7 +748,7 @@ def settings_from_dict(data: dict, path: Path | None = None, _chain: tuple = ())
     if base is not None:
         top = {"description": base.description, **top}
     top["mode"] = mode
-    return PipelineSettings(**top, **sections)
+    return PipelineSettings(**top, **sections, notes=notes)
 
 
 def with_overrides(settings: PipelineSettings, *, scale: str | None = None,
@@ -793,6 +801,7 @@ def settings_to_dict(settings: PipelineSettings) -> dict:
     read = modes.get(settings.mode).sections
     d = {k: v for k, v in dataclasses.asdict(settings).items() if k not in SECTIONS and k != "tto" or k in read}
     d.pop("tto", None)
+    d.pop("notes", None)
     if "pose_ranking" in d:
         d["pose_ranking"] = tto_to_sections(settings.pose_ranking, ("pose_warmup",))["pose_warmup"]
     d |= tto_to_sections(settings.tto, tuple(k for k in TTO_STAGES if k in read))

@@ -251,7 +251,7 @@ def register(
     outs = out_dirs(case_dirs, out)
     store, cache_warning = open_store(cache, no_cache)  # unusable: a warning, and memory only
     ctx = RunContext(settings=settings, seed=seed, overwrite=overwrite, quiet=quiet, store=store, threads=threads,
-                     device=dev, init=start, notes=(cache_warning,) if cache_warning else ())
+                     device=dev, init=start, notes=(*settings.notes, *((cache_warning,) if cache_warning else ())))
     if len(case_dirs) == 1:
         result, low = register_one(case_dirs[0], outs[0], ctx, t0)
         code = 3 if strict and low else 0
@@ -303,6 +303,8 @@ def prepare(
     if why:
         raise InputError(root, why)
     settings = load_pipeline(pipeline or "tto")
+    for note in settings.notes:
+        typer.echo(f"warning: {note}", err=True)
     mesh = load_mesh(preop)
     store = patient_cache.Cache(root)
     t = time.perf_counter()
@@ -562,6 +564,8 @@ def bench(
 
     ex = _executor(executor, address, workers, ship_cases)
     settings = [load_pipeline(p) for p in pipeline]
+    for note in dict.fromkeys(n for st in settings for n in st.notes):
+        typer.echo(f"warning: {note}", err=True)
     if init == "truth":
         from .. import modes
 

@@ -504,10 +504,46 @@ def test_train_refuses_bad_livers_before_making_its_folder(tmp_path):
     (tmp_path / "none.toml").write_text("[train]\nseed = 0\n")
     (tmp_path / "bad.ply").write_text("hello")
     (tmp_path / "bad.toml").write_text(f'[[livers]]\nname = "x"\npath = "{tmp_path / "bad.ply"}"\nrole = "train"\n')
-    for cfg, problem in (("none.toml", "lists no training liver"), ("bad.toml", "bad.ply: unreadable mesh")):
+    for cfg, problem in (("none.toml", f"{tmp_path / 'none.toml'}: the training config lists no training liver"),
+                         ("bad.toml", "bad.ply: unreadable mesh")):
         line = cli_one_line_error(["train", str(tmp_path / "run"), "--config", str(tmp_path / cfg)])
-        assert problem in line, line
+        assert problem in line, line  # the first named no file
         assert not (tmp_path / "run").exists()
+
+
+def test_train_resume_refuses_a_damaged_or_foreign_checkpoint_in_one_line(tmp_path):
+    """A checkpoint of the run's own config but without its run state (a model.pt copied in, or
+    one damaged) was a KeyError, a size mismatch, or a ValueError after the cases were built."""
+    import torch
+
+    from v2r.amortized.checkpoint import save_checkpoint
+    from v2r.amortized.training import Vis2RegNet, load_train_config
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[[livers]]\nname = "x"\npath = "{LIVER}"\nrole = "train"\n')
+    s = load_train_config(cfg)
+    net = Vis2RegNet(s.network, s.seed)
+    state = dict(config=s.to_dict(), split={}, stage=1, step=3, history=[], seconds={})
+    weights = net.state_dict()
+    first = next(iter(weights))
+    run = tmp_path / "run"
+    for extra, model, problem in (
+            ({k: v for k, v in state.items() if k != "stage"}, None, "stage None is not 1, 2 or 3"),
+            ({**state, "step": -1}, None, "step -1 is not a count"),
+            ({**state, "history": {}}, None, "'history' is not a list"),
+            (state, {**weights, first: torch.zeros(7)}, "RuntimeError: Error(s) in loading state_dict"),
+            ({**state, "optimizer": {"state": {}, "param_groups": []}}, None, "ValueError: loaded state dict has")):
+        ckpt = save_checkpoint(run / "checkpoint.pt", net, **extra)
+        if model is not None:
+            d = torch.load(ckpt, weights_only=True)
+            torch.save({**d, "model": model}, ckpt)
+        line = cli_one_line_error(["train", str(run), "--config", str(cfg), "--resume", "--quiet"])
+        assert line.startswith(f"error: {ckpt}: not a resumable training checkpoint: {problem}"), line
+        assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt"]  # no cache built first
+    ckpt.unlink()
+    ckpt.mkdir()
+    assert cli_one_line_error(["train", str(run), "--config", str(cfg), "--resume"]) == \
+        f"error: {ckpt}: is a folder, not a checkpoint"
 
 
 def test_a_folder_or_file_in_the_wrong_place_is_named(case, tmp_path):

@@ -39,7 +39,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from ..errors import InputError
+from ..errors import InputError, first_line
 from ..runtime.resources import shipped_dir
 from ..io.settings_check import read_toml, section_from_dict
 from ..tto import TTOSettings
@@ -196,13 +196,20 @@ class TrainingData:
     cache: Path
 
 
+def check_training_liver(s: TrainSettings, config: str | Path | None = None) -> None:
+    """InputError (naming ``config``, the file ``s`` came from, when known) if ``s`` lists no
+    liver to train on. Not part of :func:`load_train_config`: a config without livers is a
+    fine start for a caller that adds its own."""
+    if not any(lv.role == "train" for lv in s.livers):
+        raise InputError(config, "the training config lists no training liver (role = \"train\")")
+
+
 def load_livers(s: TrainSettings) -> tuple[list, list, list]:
     """The (name, mesh) pairs of the train, val and test livers, read and their split checked:
     InputError for an unreadable liver, none to train on, or a leak between the roles."""
+    check_training_liver(s)
     train, val, test = ([(lv.name, lv.load()) for lv in s.livers if lv.role == role]
                         for role in ("train", "val", "test"))
-    if not train:
-        raise InputError(None, "the training config lists no training liver (role = \"train\")")
     check_split(train, test + val)
     check_split(val, test)
     return train, val, test
@@ -400,8 +407,7 @@ def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = 
         saved = read_checkpoint(ckpt_path)
         if _with_defaults(saved.get("config"), TrainSettings().to_dict()) != s.to_dict():
             raise InputError(ckpt_path, "was written with other training settings; resume with the same config")
-        net.load_state_dict(saved["model"])
-        state = RunState(saved["stage"], saved["step"], list(saved["history"]), dict(saved["seconds"]))
+        state = _resumed(saved, ckpt_path, net, s)
     elif s.init:
         net.load_state_dict(_initial_weights(s))
     t_data = time.perf_counter()
@@ -431,6 +437,33 @@ def train(s: TrainSettings, out_dir: str | Path, cache_dir: str | Path | None = 
         json.dump(summary, f, indent=2, default=float)
         f.write("\n")
     return model
+
+
+def _resumed(saved: dict, path: Path, net: Vis2RegNet, s: TrainSettings) -> RunState:
+    """The run state of a checkpoint read for ``--resume``, its weights (and optimizer's)
+    loaded: an InputError now for one damaged, or written by something else than a run (a
+    model.pt), where it would be a traceback later, after the cases were built."""
+    def bad(problem):
+        return InputError(path, f"not a resumable training checkpoint: {problem}")
+
+    stage, step = saved.get("stage"), saved.get("step")
+    if stage not in (1, 2, 3) or isinstance(stage, bool):
+        raise bad(f"stage {stage!r} is not 1, 2 or 3")
+    if not isinstance(step, int) or isinstance(step, bool) or step < 0:
+        raise bad(f"step {step!r} is not a count")
+    for key, kind in (("history", list), ("seconds", dict)):
+        if not isinstance(saved.get(key), kind):
+            raise bad(f"{key!r} is not a {kind.__name__}")
+    try:
+        net.load_state_dict(saved["model"])
+        if "optimizer" in saved and stage in (1, 2):  # tried on a spare optimizer: the stage makes its own
+            opt, sched, _ = _optimizer(net, stage, s, s.stage1_steps if stage == 1
+                                       else s.stage2_rigid_steps + s.stage2_steps)
+            opt.load_state_dict(saved["optimizer"])
+            sched.load_state_dict(saved["scheduler"])
+    except (RuntimeError, ValueError, KeyError, TypeError, AttributeError) as e:
+        raise bad(first_line(e, typed=True)[:160]) from None
+    return RunState(stage, step, list(saved["history"]), dict(saved["seconds"]))
 
 
 def _with_defaults(saved, defaults):

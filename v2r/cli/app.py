@@ -446,11 +446,12 @@ def train(
 
     import torch
 
-    from ..amortized.training import DEFAULT_CONFIG, load_train_config, train as run
+    from ..amortized.training import DEFAULT_CONFIG, check_training_liver, load_train_config, train as run
     from ..runtime.threads import thread_count
 
     torch.set_num_threads(thread_count(threads))
     settings = load_train_config(config or DEFAULT_CONFIG, data_dir)
+    check_training_liver(settings, config or DEFAULT_CONFIG)  # here, where the file is still known
     claim(out_dir, overwrite=True)  # the location, and one run at a time (train() has its own resume rules)
     bars = _StageBars(quiet)
     t0 = time.perf_counter()

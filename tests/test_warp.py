@@ -367,3 +367,28 @@ def test_the_volume_files_carry_the_maps_for_paraview(tto_result_dir):
     np.testing.assert_allclose(d, vd.confidence.distance_mm[: vd.n_surface])
     r = json.loads((tto_result_dir / "result.json").read_text())["distance_to_data"]
     assert abs(r["max_mm"] - d.max()) < 1e-9 and 0.0 < r["fraction_within_mm"]["5"] <= r["fraction_within_mm"]["20"]
+
+
+def test_a_file_of_more_points_than_warp_takes_is_refused_before_it_is_read(tto_result_dir, tmp_path, monkeypatch):
+    """50 million rows of .xyz or .csv were read whole (hundreds of bytes a point) before any check."""
+    from v2r.outputs import warp
+
+    monkeypatch.setattr(warp, "MAX_POINTS", 20)
+    _, inner = _interior(tto_result_dir, 20)
+    pts = np.concatenate([inner] * 2)[:21]
+    for suffix, sep, header in ((".xyz", " ", ""), (".csv", ",", "x,y,z\n")):
+        f = tmp_path / f"big{suffix}"
+        f.write_text(header + "".join(sep.join(f"{c:.3f}" for c in p) + "\n" for p in pts))
+        monkeypatch.setattr(warp, f"_{suffix[1:]}", lambda path: pytest.fail("read before it was counted"))
+        line = cli_one_line_error(["warp", str(tto_result_dir), str(f), "--out", str(tmp_path / f"w{suffix}")])
+        assert line == f"error: {f}: has more than 20 rows, more points than v2r warp takes at once; split the file"
+    trimesh.PointCloud(pts).export(str(tmp_path / "big.ply"))
+    line = cli_one_line_error(["warp", str(tto_result_dir), str(tmp_path / "big.ply"), "--out", str(tmp_path / "w.ply")])
+    assert line.endswith("big.ply: holds 21 points, more than v2r warp takes at once (20); split the file"), line
+    assert not any(tmp_path.glob("w*"))
+    monkeypatch.undo()
+    monkeypatch.setattr(warp, "MAX_POINTS", 21)  # as many as it takes, a header and no final newline
+    f = tmp_path / "ok.csv"
+    f.write_text("x,y,z\n" + "\n".join(",".join(f"{c:.3f}" for c in p) for p in pts))
+    _warp(tto_result_dir, f, "--out", tmp_path / "w.csv")
+    assert len((tmp_path / "w.csv").read_text().splitlines()) == 22

@@ -42,6 +42,11 @@ SUFFIXES = TRIMESH + MESHIO + (".vtp", ".xyz", ".csv", ".json")
 # Slicer's RAS scene differs from LPS (what the preop file coordinates are read as) in the
 # signs of x and y.
 LPS_FROM_RAS = np.array([-1.0, -1.0, 1.0])
+# A million points warp in 10-20 s and under 1 GB (.xyz, .csv); reading ten million rows of .csv
+# took 3.7 GB, so 50 million would not fit a workstation. Text files are counted before they are
+# read; others are refused once read, before the warp.
+MAX_POINTS = 10_000_000
+TEXT_ROWS = (".xyz", ".csv")
 
 
 class Geometry(NamedTuple):
@@ -134,6 +139,8 @@ def check_units(path: Path, points: np.ndarray, liver: np.ndarray) -> None:
 def read_geometry(path: Path) -> Geometry:
     """The points of a file and how to write it back with other coordinates (module doc)."""
     suffix = path.suffix.lower()
+    if suffix in TEXT_ROWS:
+        _check_rows(path, header=suffix == ".csv")
     try:
         reader = {".vtp": _vtp, ".xyz": _xyz, ".csv": _csv, ".json": _json}.get(suffix)
         geom = reader(path) if reader else (_meshio(path) if suffix in MESHIO else _trimesh(path))
@@ -144,9 +151,32 @@ def read_geometry(path: Path) -> Geometry:
     pts = np.asarray(geom.points, dtype=np.float64).reshape(-1, 3)
     if len(pts) == 0:
         raise InputError(path, "holds no points")
+    if len(pts) > MAX_POINTS:
+        raise InputError(path, f"holds {len(pts)} points, more than v2r warp takes at once ({MAX_POINTS}); "
+                               "split the file")
     if not np.isfinite(pts).all():
         raise InputError(path, f"{int((~np.isfinite(pts).all(1)).sum())} point(s) with NaN or inf coordinates")
     return Geometry(pts, geom.save)
+
+
+def _check_rows(path: Path, header: bool) -> None:
+    """InputError when a text file (a point a line, after a ``header`` row) has more lines than
+    :data:`MAX_POINTS` allows, counted a chunk at a time, before it is read whole."""
+    limit = MAX_POINTS + header
+    lines, last = 0, b"\n"
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(1 << 20):
+                lines += chunk.count(b"\n")
+                last = chunk[-1:]
+                if lines > limit + 1:  # no need to read on
+                    break
+    except OSError:
+        return  # the reader says what is wrong with it
+    lines += last != b"\n"  # a last line without its newline
+    if lines > limit:
+        raise InputError(path, f"has more than {MAX_POINTS} rows, more points than v2r warp takes at once; "
+                               "split the file")
 
 
 def _trimesh(path: Path) -> Geometry:

@@ -101,9 +101,11 @@ def test_pipeline_values_out_of_range_name_the_key(tmp_path, section, key, value
     assert not (tmp_path / "o").exists()
 
 
-def test_settings_in_range_that_no_memory_holds_together_are_refused(tmp_path):
-    """Each in range, a PROSAC retry of max_samples x retry_budget samples, or CPD's N x M
-    matrices at its old bound of 100000 points (over 4 GB and 90 s at 24000 x 4000 already)."""
+def test_settings_that_exhaust_memory_or_time_or_crash_are_refused(tmp_path):
+    """Each in range (or of a range since tightened): a PROSAC retry of max_samples x
+    retry_budget samples, CPD's N x M matrices at its old bound of 100000 points (over 4 GB and
+    90 s at 24000 x 4000 already) or its iterations, a kNN graph of more neighbours than points,
+    field features the fit never gives, rescue turns each worth 6 warm-ups a candidate."""
     from v2r.pipeline import load_pipeline
 
     p = tmp_path / "p.toml"
@@ -117,6 +119,8 @@ def test_settings_in_range_that_no_memory_holds_together_are_refused(tmp_path):
                           # features the fit never gives its field
                           ('base = "research/tto-joint"\n[pose_warmup]\nmax_points = 16\n[siren]\nknn = 64\n',
                            "[siren]: knn = 64 needs max_points > 64, got 16"),
+                          ('base = "tto"\n[start]\nrescue_turns_deg = [%s]\n' % ", ".join(["5.0"] * 17),
+                           "[start]: rescue_turns_deg lists 17 turns; at most 16"),
                           ('base = "research/tto-joint"\n[siren.field]\nfeature_dim = 8\n',
                            "[siren.field] feature_dim = 8: the per-case fit gives its field no per-point features")):
         p.write_text(text)

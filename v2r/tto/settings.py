@@ -22,6 +22,7 @@ DEPTH_SCALES = ("none", "relative", "absolute")
 SILHOUETTES = ("full", "robust")
 POSE_FROM = ("all", "silhouette")
 POSE_PRIOR_FROM = ("start", "warmup")
+MAX_RESCUE_TURNS = 16
 
 
 @dataclass(frozen=True)
@@ -172,6 +173,10 @@ class TTOSettings:
                                    ("pose_prior_from", self.pose_prior_from, POSE_PRIOR_FROM)):
             if value not in valid:
                 raise ValueError(f"{name} {value!r} is not one of {', '.join(valid)}")
+        # each turn adds up to 6 starts per kept candidate, each one a warm-up of a second or more
+        if len(self.rescue_turns_deg) > MAX_RESCUE_TURNS:
+            raise ValueError(f"rescue_turns_deg lists {len(self.rescue_turns_deg)} turns; at most {MAX_RESCUE_TURNS} "
+                             f"(each is 6 more starts to warm up for every candidate)")
         if self.knn >= self.max_points:  # the kNN graph is of the max_points surface samples
             raise ValueError(f"knn = {self.knn} needs max_points > {self.knn}, got {self.max_points}")
 

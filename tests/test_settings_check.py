@@ -83,7 +83,7 @@ def test_intervals():
     ("rigid", "polish_iterations", 10**9, "[0, 1000]"),
     ("pose_warmup", "warmup_iters", 10**9, "[0, 100000]"),
     ("siren", "iters", 10**9, "[0, 100000]"),
-    ("siren.field", "hidden", 4096, "[1, 1024]"),  # with 32 layers: 6 GB and minutes a step
+    ("siren.field", "hidden", 4096, "[1, 1024]"),  # with 32 layers: 5e8 parameters
     ("siren.field", "layers", 32, "[1, 16]"),
 ])
 def test_pipeline_values_out_of_range_name_the_key(tmp_path, section, key, value, where):

@@ -26,8 +26,8 @@ class FieldSettings:
     feature_dim: int = 0
     out_scale: float = 0.0
     # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
-    # hidden 4096 x 32 layers is 5e8 parameters (6 GB with Adam's state) and minutes a step of
-    # the fit; 1024 x 16 is still 8 x 5 the defaults
+    # hidden 4096 x 32 layers is 5e8 parameters (~9 GB with their gradients and Adam's state; a
+    # registration with it had not ended after 40 s); 1024 x 16 is still 8 x 5 the defaults
     RANGES = {
         "hidden": "[1, 1024]", "layers": "[1, 16]", "omega0": "(0, 1000]", "first_omega0": "(0, 1000]",
         "pe_frequencies": "[0, 16]", "feature_dim": "[0, 4096]", "out_scale": "[0, inf)"

@@ -79,7 +79,7 @@ def test_intervals():
     # in range, and each was a traceback or a run without end (the second CLI audit)
     ("pose_warmup", "max_points", 10**9, "[16, 1000000]"),  # trimesh was asked for 22 GiB
     ("rigid", "max_samples", 10**12, "[1, 10000000]"),  # PROSAC's indices: 7 TiB
-    ("rigid", "icp_iterations", 10**9, "[0, 1000]"),  # ICP has no early stop: hours
+    ("rigid", "icp_iterations", 10**9, "[0, 1000]"),  # no end in 60 s: ICP need not converge
     ("rigid", "polish_iterations", 10**9, "[0, 1000]"),
     ("pose_warmup", "warmup_iters", 10**9, "[0, 100000]"),
     ("siren", "iters", 10**9, "[0, 100000]"),

@@ -144,7 +144,9 @@ class RigidSettings:
         "hypotheses": "[1, inf)", "distinct_deg": "[0, 180]", "distinct_voxels": "[0, inf)",
         "refine": "[1, inf)", "surface_spacing_voxels": "(0, inf)", "icp_voxels": "(0, inf)",
         "icp_points": "[3, inf)", "icp_trim": "(0, 1]", "icp_max_dist_voxels": "(0, inf)",
-        # ICP has no early stop, so a count is its time: 1e9 ran for hours; 1000 is 30-100 x the defaults
+        # ICP stops early only once a step moves the pose by under its tolerance, which need not come:
+        # 1e9 had not ended after 60 s on the demo case; 1000 is 33-100 x
+        # the defaults
         "icp_iterations": "[0, 1000]", "plane_iterations": "[0, 1000]", "polish_iterations": "[0, 1000]",
         "polish_points": "[3, inf)", "kernel_voxels": "(0, inf)", "silhouette_px": "[16, 4096]",
         "tie_ratio": "[0, inf)", "inlier_mm": "(0, inf)", "min_inlier_ratio": "[0, 1]", "min_dice": "[0, 1]",

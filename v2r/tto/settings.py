@@ -154,7 +154,7 @@ class TTOSettings:
         # million took 2 min on the demo case, 170 x the default
         "max_points": "[16, 1000000]", "resolution": "[16, 4096]", "points_per_pixel": "[1, 128]",
         "splat_scale": "(0, 10]", "obs_points": "[1, inf)",
-        # a step takes 0.05-0.5 s: 1e5 of them is hours already, 600 x the defaults
+        # a warm-up step took 0.05 s on the demo case: 1e5 of them is over an hour, 600 x the defaults
         "warmup_iters": "[0, 100000]", "iters": "[0, 100000]",
         "lr_field": "[0, inf)", "lr_nodes": "[0, inf)", "lr_rotation": "[0, inf)",
         "lr_translation": "[0, inf)", "lr_scale": "[0, inf)", "lr_depth": "[0, inf)",

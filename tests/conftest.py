@@ -142,3 +142,18 @@ def artifact_dir() -> Path:
     d = Path(os.environ.get("V2R_TEST_ARTIFACTS") or ROOT / "tmp" / "test-artifacts")
     d.mkdir(parents=True, exist_ok=True)
     return d
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Free what v2r keeps of Open3D's memory (the recent ray casts and their rays) before the
+    interpreter's teardown. Open3D counts a tensor still alive when it unloads as a leak and
+    then sets the process's exit status to 1 (isl-org/Open3D#3666), whatever the tests did;
+    a one-process run (``-n 0``) ended so, every test passed."""
+    import gc
+    import sys
+
+    raycast = sys.modules.get("v2r.render.raycast")
+    if raycast is not None:
+        raycast._RECENT.clear()
+        raycast._pinhole_rays.cache_clear()
+    gc.collect()

@@ -145,15 +145,13 @@ def artifact_dir() -> Path:
 
 
 def pytest_sessionfinish(session, exitstatus):
-    """Free what v2r keeps of Open3D's memory (the recent ray casts and their rays) before the
-    interpreter's teardown. Open3D counts a tensor still alive when it unloads as a leak and
-    then sets the process's exit status to 1 (isl-org/Open3D#3666), whatever the tests did;
-    a one-process run (``-n 0``) ended so, every test passed."""
+    """Free what v2r keeps of Open3D's memory before the interpreter's teardown
+    (:func:`v2r.render.raycast.release_memo`): a one-process run (``-n 0``) otherwise ended
+    with exit status 1, every test passed."""
     import gc
     import sys
 
     raycast = sys.modules.get("v2r.render.raycast")
     if raycast is not None:
-        raycast._RECENT.clear()
-        raycast._pinhole_rays.cache_clear()
+        raycast.release_memo()
     gc.collect()

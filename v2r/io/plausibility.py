@@ -139,11 +139,13 @@ def _unit_hint(size_mm: float, k: float, plausible: tuple[float, float]) -> str:
             f"convert the case with `v2r convert-units CASE_DIR OUT_DIR --from {guess}`" if guess != "mm" else "")
 
 
-def _require(where: Path, size_mm: float, plausible: tuple[float, float], text: str, k: float) -> None:
-    """InputError unless ``size_mm`` is in ``plausible``; ``text`` states it ({} = the size)."""
+def _require(where: Path, size_mm: float, plausible: tuple[float, float], text: str, k: float,
+             hint=_unit_hint) -> None:
+    """InputError unless ``size_mm`` is in ``plausible``; ``text`` states it ({} = the size),
+    ``hint(size_mm, k, plausible)`` what to do about it."""
     if not plausible[0] <= size_mm <= plausible[1]:
         raise InputError(where, text.format(f"{size_mm:.4g}") + f" (plausible: {plausible[0]:g}-{plausible[1]:g} mm)"
-                         + _unit_hint(size_mm, k, plausible))
+                         + hint(size_mm, k, plausible))
 
 
 def surface_extent(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -155,12 +157,12 @@ def surface_extent(vertices: np.ndarray, faces: np.ndarray) -> float:
 def check_synth_mesh_size(path: Path, mesh, mesh_scale: float) -> None:
     """InputError unless ``mesh`` (read from ``path``, times ``mesh_scale``) is a liver's size:
     ``v2r synth`` would otherwise write a case that ``v2r check`` refuses."""
-    extent = surface_extent(mesh.vertices, mesh.faces)
-    if not LIVER_EXTENT_MM[0] <= extent <= LIVER_EXTENT_MM[1]:
-        guess = likely_unit(extent / mesh_scale, LIVER_EXTENT_MM)
-        hint = f"; the file looks like {UNIT_NAME[guess]}: --mesh-scale {UNIT_MM[guess]:g}" if guess else ""
-        raise InputError(path, f"at --mesh-scale {mesh_scale:g} the mesh is {extent:.4g} mm across, not a liver's "
-                               f"size (plausible: {LIVER_EXTENT_MM[0]:g}-{LIVER_EXTENT_MM[1]:g} mm){hint}")
+    def scale_hint(size_mm, k, plausible):
+        guess = likely_unit(size_mm / k, plausible)
+        return f"; the file looks like {UNIT_NAME[guess]}: --mesh-scale {UNIT_MM[guess]:g}" if guess else ""
+
+    _require(path, surface_extent(mesh.vertices, mesh.faces), LIVER_EXTENT_MM,
+             f"at --mesh-scale {mesh_scale:g} the mesh is {{}} mm across, not a liver's size", mesh_scale, scale_hint)
 
 
 def camera_warnings(path: Path, camera) -> list[str]:

@@ -69,6 +69,14 @@ _RECENT: OrderedDict[str, RaycastImage] = OrderedDict()
 _RECENT_SIZE = 6
 
 
+def release_memo() -> None:
+    """Drop the memo of recent casts and the cached pixel rays: the Open3D memory this module
+    keeps between calls. Open3D counts a tensor still alive when it unloads as a leak, and a
+    process that imported it then exits with status 1 (isl-org/Open3D#3666)."""
+    _RECENT.clear()
+    _pinhole_rays.cache_clear()
+
+
 def raycast_mesh(vertices: np.ndarray, faces: np.ndarray, camera: Camera) -> RaycastImage:
     """Ray-cast a mesh given in the world frame into ``camera``.
 

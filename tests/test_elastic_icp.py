@@ -255,10 +255,11 @@ def test_the_depth_design_moves_a_point_as_its_depth_model_says():
     np.testing.assert_allclose(moved[:, :2] / moved[:, 2:3], slope, rtol=1e-12)  # on its ray
 
 
-@pytest.mark.parametrize("bad", [{"depth_model": "free"}])
-def test_an_unknown_depth_model_is_refused(bad):
-    with pytest.raises(ValueError, match="depth_model"):
-        ElasticICPSettings(**bad)
+@pytest.mark.parametrize("key, value", [("depth_model", "free"), ("silhouette_sides", "inside"),
+                                        ("support_motion", "glued")])
+def test_an_unknown_choice_is_refused(key, value):
+    with pytest.raises(ValueError, match=f"{key} '{value}' is not one of"):
+        ElasticICPSettings(**{key: value})
 
 
 @pytest.mark.slow
@@ -321,12 +322,6 @@ def test_a_depth_held_by_a_stiff_prior_gives_the_held_depths_fit_with_a_moving_p
     assert max(abs(d["scale"] - 1.0) + abs(d["tilt_x"]) for d in solved.depth_corrections) < 1e-6
 
 
-@pytest.mark.parametrize("bad", [{"silhouette_sides": "inside"}])
-def test_an_unknown_silhouette_side_is_refused(bad):
-    with pytest.raises(ValueError, match="silhouette_sides"):
-        ElasticICPSettings(**bad)
-
-
 def test_the_silhouettes_pull_back_a_rim_that_spills_over_the_mask(fem_case):
     """From the true pose, the undeformed rim spills over the deformed liver's masks in places;
     with the silhouettes in the stage (``silhouette_sides = "outside"``) less of the final rim
@@ -370,14 +365,14 @@ def test_the_unseen_prior_holds_the_nodes_far_from_the_data(fem_case):
 
 
 def test_a_posterior_support_holds_the_most_posterior_nodes_and_needs_the_cases_frame(fem_case):
-    """``support_fraction`` with the case's posterior (synth records the FEM's): the nodes
-    beyond the plane leaving that fraction of the vertices behind it do not move; the rest
-    deform. Without a posterior the setting changes nothing, bit for bit."""
+    """``support_fraction`` with the case's posterior (synth records the FEM's), held at u = 0
+    (``support_motion = "held"``): the nodes beyond the plane leaving that fraction of the
+    vertices behind it do not move; the rest deform. Without a posterior the setting changes nothing, bit for bit."""
     from v2r.nonrigid.elastic_icp import preop_items, support_nodes
 
     assert fem_case.posterior is not None and abs(np.linalg.norm(fem_case.posterior) - 1.0) < 1e-12
     gt = fem_case.gt
-    s = ElasticICPSettings(iters=3, support_fraction=0.1)
+    s = ElasticICPSettings(iters=3, support_fraction=0.1, support_motion="held")
     model = preop_items(fem_case.preop.vertices, fem_case.preop.faces, s)[0]
     held = support_nodes(model, fem_case.preop.vertices, fem_case.posterior, 0.1)
     h = model.nodes @ fem_case.posterior
@@ -389,3 +384,30 @@ def test_a_posterior_support_holds_the_most_posterior_nodes_and_needs_the_cases_
     no_frame = dataclasses.replace(fem_case, posterior=None)
     a, b = elastic_icp(no_frame, gt.transform, s), elastic_icp(no_frame, gt.transform, replace(s, support_fraction=0.0))
     assert a.support_nodes == 0 and np.array_equal(a.u, b.u)
+
+
+def test_a_rigid_support_moves_as_one_body_and_keeps_the_zero_rigid_part(fem_case):
+    """``support_motion = "rigid"`` (the default): the held nodes' displacement is one rigid
+    motion, not zero, and the displacement's rigid part over the vertices stays zero (the
+    gauge of a fit without a support), so the pose is the whole liver's. Checked on the
+    displacement the fit returns, not on the rows it solves with."""
+    from v2r.nonrigid import elastic
+    from v2r.nonrigid.elastic_icp import preop_items, support_nodes
+
+    gt = fem_case.gt
+    s = ElasticICPSettings(iters=3, support_fraction=0.1)
+    assert s.support_motion == "rigid"
+    model = preop_items(fem_case.preop.vertices, fem_case.preop.faces, s)[0]
+    held = support_nodes(model, fem_case.preop.vertices, fem_case.posterior, 0.1)
+    r = elastic_icp(fem_case, gt.transform, s)
+    assert r.support_nodes == len(held) >= 3
+    u = r.u.reshape(-1)
+    assert np.abs(elastic.rigid_rows(model) @ u).max() < 1e-8 * np.abs(u).max()
+    nodes = model.nodes[held]
+    basis = elastic.rigid_motions(nodes, nodes.mean(0))
+    motion, *_ = np.linalg.lstsq(basis, r.u[held].reshape(-1), rcond=None)
+    strain = np.abs(basis @ motion - r.u[held].reshape(-1)).max()
+    assert strain < 1e-8 * np.abs(u).max() and np.abs(r.u[held]).max() > 1e-3, (strain, np.abs(r.u[held]).max())
+    # the rest deforms, and differently from a support held at u = 0
+    other = elastic_icp(fem_case, gt.transform, replace(s, support_motion="held"))
+    assert np.abs(r.u).max() > 0.5 and not np.allclose(r.warped, other.warped, atol=1e-3)

@@ -151,10 +151,12 @@ def test_real_keyframes_become_cases_in_time_order(ds, tmp_path):
 
 def test_one_view_per_case_all_splits_and_patients(ds, tmp_path):
     src, _ = ds
-    res = _import(src, tmp_path / "out", "--views", "1", "--split", "all")
+    res = _import(src, tmp_path / "out", "--views", "1", "--split", "all", "--preop-frame", "lps")
     assert res.exit_code == 0, res.output
     names = sorted(q.name for q in (tmp_path / "out").iterdir() if q.is_dir())
     assert len(names) == 12 and names[0] == "01-real-test-000" and names[-1] == "05-real-train-001"
+    # --preop-frame lps: every case records the mesh frame's posterior (+y in LPS)
+    assert all(load_case(tmp_path / "out" / n).posterior.tolist() == [0.0, 1.0, 0.0] for n in names)
     index = json.loads((tmp_path / "out" / "import.json").read_text())
     assert index["format"] == "v2r-import/1" and index["left_out"] == []
     assert index["cases"][0] == {"name": "01-real-train-000", "frames": ["frame_9_json"]}

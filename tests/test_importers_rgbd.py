@@ -81,6 +81,21 @@ def test_frames_grouped_in_natural_order(cap, tmp_path):
     assert CliRunner().invoke(app, ["check", str(tmp_path / "out" / "rgbd-000")]).exit_code == 0
 
 
+@pytest.mark.parametrize("frame, posterior", [("lps", [0, 1, 0]), ("RAS", [0, -1, 0]), ("0,0,-2", [0, 0, -1])])
+def test_the_preop_frame_is_recorded_in_every_case(frame, posterior, cap, tmp_path):
+    """``--preop-frame``: the CT frame's name or the posterior direction itself, in every
+    case.json as ``preop_frame`` (the default pipeline's support reads it), and in
+    import.json's settings; without it, no frame."""
+    src, _ = cap
+    assert _import(src, tmp_path / "f", "--views", "1", "--preop-frame", frame).exit_code == 0
+    for i in range(4):
+        np.testing.assert_allclose(load_case(tmp_path / "f" / f"rgbd-{i:03d}").posterior, posterior, atol=1e-12)
+    index = json.loads((tmp_path / "f" / "import.json").read_text())
+    np.testing.assert_allclose(index["settings"]["preop_posterior"], posterior, atol=1e-12)
+    assert _import(src, tmp_path / "n", "--views", "1").exit_code == 0
+    assert load_case(tmp_path / "n" / "rgbd-000").posterior is None
+
+
 @pytest.mark.parametrize("fmt,unit_mm,scale", [("png", 0.1, "0.1"), ("exr", 1000.0, "1000")])
 def test_depth_formats_and_scale(fmt, unit_mm, scale, capture, tmp_path, liver_mesh):
     """16-bit PNG in 0.1 mm and EXR in metres, with --depth-scale, give the .npy-in-mm clouds."""
@@ -192,6 +207,8 @@ BAD = {
     "no frames": (lambda s: [p.unlink() for p in s.glob("*_*.*")], [], "cap", "no frame found"),
     "bad depth scale": (lambda s: None, ["--depth-scale", "-1"], "--depth-scale", "-1.0 is outside (0, inf)"),
     "bad mesh unit": (lambda s: None, ["--mesh-units", "inch"], "--mesh-units", "'inch' is not one of mm, cm, m"),
+    "bad preop frame": (lambda s: None, ["--preop-frame", "lpi"], "--preop-frame", "'lpi' is not one of lps, ras"),
+    "zero posterior": (lambda s: None, ["--preop-frame", "0,0,0"], "--preop-frame", "non-zero direction x,y,z"),
 }
 
 

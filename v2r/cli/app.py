@@ -10,7 +10,7 @@ from typing import Optional
 
 import typer
 
-from .support import SEED_RANGE, OneLineErrors, in_range, one_of, parse_list, parse_range, setting_range
+from .support import SEED_RANGE, OneLineErrors, in_range, one_of, parse_list, parse_range, parsed_by, setting_range
 from ..errors import InputError, first_line
 from ..io.outdir import claim
 from ..runner import batch_code
@@ -627,6 +627,13 @@ import_app = typer.Typer(no_args_is_help=True, help="Import real data as v2r cas
 app.add_typer(import_app, name="import")
 
 
+# Both importers: the preop mesh's CT frame, where the default pipeline holds the liver's back.
+PREOP_FRAME = typer.Option("", callback=parsed_by("io.case:parse_posterior"),
+                           help="the preop mesh's frame where it keeps its CT frame: lps | ras, or the posterior "
+                                "direction x,y,z; recorded in case.json (preop_frame), where the default pipeline "
+                                "holds the liver's back (default: unknown)")
+
+
 @import_app.command("p2ilreg")
 @cli_errors
 def import_p2ilreg(
@@ -646,6 +653,7 @@ def import_p2ilreg(
     min_cloud_in_mask: float = typer.Option(0.5, callback=setting_range("importers.p2ilreg:P2ILRegSettings", "min_cloud_in_mask"),
                                             help="least fraction of a cloud that must project onto its mask "
                                                  "(0 = no check)"),
+    preop_frame: str = PREOP_FRAME,
     overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
 ):
     """Import the P2I-LReg dataset (Self-P2IR): real keyframes, or synthetic frames with ground truth."""
@@ -653,7 +661,8 @@ def import_p2ilreg(
 
     s = P2ILRegSettings(part=part, split=split, views=views, syn_axes=syn_axes, max_points=max_points,
                         min_cloud_in_mask=min_cloud_in_mask,
-                        patients=tuple(p for p in patients.split(",") if p.strip()))
+                        patients=tuple(p for p in patients.split(",") if p.strip()),
+                        preop_posterior=preop_frame)
     claim(out_dir, inputs=(src,), overwrite=overwrite)
     typer.echo(run(src, out_dir, s, overwrite).summary())
 
@@ -676,13 +685,15 @@ def import_rgbd(
     max_points: Optional[int] = typer.Option(None, callback=setting_range("importers.rgbd:RGBDSettings", "max_points"),
                                              help="keep at most this many points per view (default: all)"),
     depth: bool = typer.Option(False, help="also write depth.npy (mm) per view"),
+    preop_frame: str = PREOP_FRAME,
     overwrite: bool = typer.Option(False, help="replace OUT_DIR if it exists"),
 ):
     """Import a plain RGB-D capture: depth back-projected inside each mask, grouped into F-view cases."""
     from ..importers.rgbd import RGBDSettings, import_rgbd as run
 
     s = RGBDSettings(views=views, depth_scale=depth_scale, mesh_units=mesh_units, undistort=undistort,
-                     max_points=max_points, write_depth=depth)
+                     max_points=max_points, write_depth=depth,
+                     preop_posterior=preop_frame)
     claim(out_dir, inputs=(src, mesh, intrinsics), overwrite=overwrite)
     typer.echo(run(src, out_dir, mesh, s, intrinsics, overwrite).summary())
 

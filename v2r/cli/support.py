@@ -164,6 +164,22 @@ def one_of(choices, parse=None, alias=None):
     return check
 
 
+def parsed_by(spec: str):
+    """A typer callback turning the text through ``"module:NAME"`` (a function under v2r that
+    raises InputError on a bad value) into its value; "" stays None, and a bad value is the
+    option's one-line error."""
+
+    def check(value):
+        if not value:
+            return None
+        try:
+            return _named(spec)(value)
+        except InputError as e:
+            raise typer.BadParameter(e.problem) from None
+
+    return check
+
+
 def _named(spec: str):
     """``"module:NAME"``: that name of module ``v2r.module``, imported when an option is parsed
     (not when the CLI is: ``v2r --help`` stays light)."""

@@ -9,7 +9,7 @@ and if any of them fails nothing of OUT_DIR is left.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterable, Sequence, TypeVar
 
@@ -73,11 +73,14 @@ class ImportReport:
 
 
 def write_case_set(cases: Iterable[ImportedCase], out_dir: str | Path, manifest: dict,
-                   overwrite: bool = False, left_out: Sequence[str] = ()) -> ImportReport:
+                   overwrite: bool = False, left_out: Sequence[str] = (),
+                   posterior: Sequence[float] | None = None) -> ImportReport:
     """Write every case of ``cases`` (an iterable, consumed lazily) under ``out_dir``, atomically.
 
     manifest: JSON-ready description of the import (importer, source, settings), written
-    with the case list to ``out_dir/import.json``. Raises InputError when there is no case.
+    with the case list to ``out_dir/import.json``. posterior: (3,) the preop frame's
+    posterior direction, recorded in every case.json as ``preop_frame`` (None: unknown).
+    Raises InputError when there is no case.
     """
     out_dir = Path(out_dir)
     names: list[str] = []
@@ -88,7 +91,8 @@ def write_case_set(cases: Iterable[ImportedCase], out_dir: str | Path, manifest:
                 raise InputError(None, f"two cases are named {item.name!r}")
             d = tmp / item.name
             d.mkdir()
-            write_case_to(d, item.case)
+            case = item.case if posterior is None else replace(item.case, posterior=np.asarray(posterior, float))
+            write_case_to(d, case)
             names.append(item.name)
             index.append({"name": item.name, "frames": list(item.frames)})
         if not names:

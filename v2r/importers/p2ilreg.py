@@ -70,7 +70,9 @@ class P2ILRegSettings:
     sign of z), "blender" or "opencv"; max_points: keep at most this many points per
     view (seeded subset), None = all; min_cloud_in_mask: least fraction of a cloud that
     must project onto its mask (0 disables the check); pose_tolerance_mm: largest median
-    distance (mm) from a synthetic cloud to the mesh posed by camPose.
+    distance (mm) from a synthetic cloud to the mesh posed by camPose; preop_posterior: the
+    preop mesh frame's posterior direction, recorded in every case.json (None: unknown;
+    :func:`v2r.io.case.parse_posterior`).
     """
 
     part: str = "real"
@@ -82,11 +84,12 @@ class P2ILRegSettings:
     min_cloud_in_mask: float = 0.5
     pose_tolerance_mm: float = 5.0
     seed: int = 0
+    preop_posterior: tuple[float, float, float] | None = None
 
     # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
         "views": "[1, inf)", "max_points": "[1, inf)", "min_cloud_in_mask": "[0, 1]",
-        "pose_tolerance_mm": "(0, inf)", "seed": "[0, 4294967295]"
+        "pose_tolerance_mm": "(0, inf)", "seed": "[0, 4294967295]", "preop_posterior": "[-1, 1]"
     }
 
     def __post_init__(self):
@@ -492,4 +495,4 @@ def import_p2ilreg(src: str | Path, out_dir: str | Path, settings: P2ILRegSettin
     src = Path(src)
     groups, left = plan(src, settings)
     manifest = {"importer": "p2ilreg", "source": str(src), "settings": settings.to_json()}
-    return write_case_set(iter_cases(groups, settings), out_dir, manifest, overwrite, left)
+    return write_case_set(iter_cases(groups, settings), out_dir, manifest, overwrite, left, settings.preop_posterior)

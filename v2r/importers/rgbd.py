@@ -47,7 +47,9 @@ class RGBDSettings:
     mesh_units: unit of the preop mesh file ("mm", "cm" or "m"); undistort: undistort
     when the intrinsics carry distortion (False imports the frames as if pinhole);
     max_points: keep at most this many points per view (seeded subset), None = all;
-    write_depth: also write each view's depth.npy (mm, after undistortion)."""
+    write_depth: also write each view's depth.npy (mm, after undistortion); preop_posterior:
+    the mesh frame's posterior direction, recorded in every case.json (None: unknown;
+    :func:`v2r.io.case.parse_posterior`)."""
 
     views: int = 3
     depth_scale: float = 1.0
@@ -56,10 +58,11 @@ class RGBDSettings:
     max_points: int | None = None
     write_depth: bool = False
     seed: int = 0
+    preop_posterior: tuple[float, float, float] | None = None
 
     # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
-        "views": "[1, inf)", "depth_scale": "(0, inf)", "max_points": "[1, inf)", "seed": "[0, 4294967295]"
+        "views": "[1, inf)", "depth_scale": "(0, inf)", "max_points": "[1, inf)", "seed": "[0, 4294967295]", "preop_posterior": "[-1, 1]"
     }
 
     def __post_init__(self):
@@ -250,4 +253,4 @@ def import_rgbd(src: str | Path, out_dir: str | Path, mesh: str | Path, settings
     manifest = {"importer": "rgbd", "source": str(src), "mesh": str(mesh), "intrinsics": str(intr_path),
                 "settings": asdict(settings)}
     return write_case_set(iter_cases(groups, intr, preop, src, settings, meta, umap), out_dir, manifest, overwrite,
-                          [f.stem for f in left])
+                          [f.stem for f in left], settings.preop_posterior)

@@ -120,6 +120,27 @@ def _finite_number(path: Path, d: dict, key: str, positive: bool = False) -> flo
     return x
 
 
+# The posterior direction of the frames a CT-space mesh keeps (docs/case-format.md).
+POSTERIOR_OF_FRAME = {"lps": (0.0, 1.0, 0.0), "ras": (0.0, -1.0, 0.0)}
+
+
+def parse_posterior(text: str) -> tuple[float, float, float]:
+    """``lps``, ``ras`` (the frame a CT-space mesh was exported in) or ``x,y,z`` (the
+    direction itself, preop frame) -> the preop frame's posterior direction, unit length.
+    InputError when it is none of these."""
+    key = str(text).strip().lower()
+    if key in POSTERIOR_OF_FRAME:
+        return POSTERIOR_OF_FRAME[key]
+    try:
+        v = np.array([float(c) for c in key.split(",")], dtype=np.float64)
+    except ValueError:
+        v = np.zeros(0)
+    if len(v) != 3 or not np.isfinite(v).all() or np.linalg.norm(v) < 1e-9:
+        raise InputError(None, f"preop frame {text!r} is not one of {', '.join(POSTERIOR_OF_FRAME)} or a "
+                               "non-zero direction x,y,z (the preop frame's posterior)")
+    return tuple(float(c) for c in v / np.linalg.norm(v))
+
+
 def read_posterior(path: Path, frame) -> np.ndarray | None:
     """case.json's ``preop_frame`` ({"posterior": [x, y, z]}, the preop frame's posterior
     direction, any length > 0) as a (3,) unit vector; None when it is absent."""

@@ -442,8 +442,14 @@ def rigid_basis(model: ElasticModel) -> np.ndarray:
     """B (3n, 6), node-major: the node displacement ``τ + ω × (x − c)`` of a small rigid
     motion p = (τ mm, ω rad), c = :func:`rigid_centre` (so G B is invertible and a
     displacement splits into B p plus a part with G u = 0)."""
-    r = model.nodes - rigid_centre(model)
-    b = np.zeros((model.n_nodes, 3, 6))
+    return rigid_motions(model.nodes, rigid_centre(model))
+
+
+def rigid_motions(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """(3m, 6), point-major: the displacement ``τ + ω × (x − centre)`` of (m, 3) ``points``
+    (mm) under a small rigid motion p = (τ mm, ω rad)."""
+    r = np.asarray(points, dtype=np.float64) - centre
+    b = np.zeros((len(r), 3, 6))
     b[:, :, :3] = np.eye(3)
     # ω × r = −[r]× ω
     b[:, 0, 4], b[:, 0, 5] = r[:, 2], -r[:, 1]

@@ -47,6 +47,7 @@ DEPTH_MODELS = ("held", "solve")
 ROBUST_SCALES = ("fixed", "view")
 SILHOUETTE_SIDES = ("both", "outside")
 SILHOUETTE_RIMS = ("samples", "outline")
+SUPPORT_MOTIONS = ("held", "rigid")
 
 
 @dataclass(frozen=True)
@@ -114,9 +115,16 @@ class ElasticICPSettings:
     support_fraction: where the case says which way is posterior (case.json ``preop_frame``,
     :attr:`v2r.io.case.Case.posterior`), the liver is held there, as the posterior supports
     of BCF-FEM and LIBR (issue 34, item 2): the nodes beyond the plane that leaves this
-    fraction of the preop vertices on its posterior side do not move with respect to the
-    pose (u = 0 there, which replaces the zero rigid part as what fixes u's rigid motion;
-    :func:`support_nodes`). 0, or a case without a posterior: off.
+    fraction of the preop vertices on its posterior side (:func:`support_nodes`) are held as
+    ``support_motion`` says. 0, or a case without a posterior: off.
+    support_motion: how the support holds them. "rigid" (the default): the held nodes move
+    as one rigid body (no strain there), and the displacement's rigid part over the preop
+    vertices stays zero, as without a support, so the pose is still the whole liver's and
+    its prior still applies to it. "held": u = 0 there, which replaces the zero rigid part as
+    the gauge, so the pose becomes the support's. A liver attached at its back does not move
+    there in the world, but the pose a fit reports (and the ground truth's, the best rigid fit
+    of the whole deformed liver) differs from the support's by the deformation's rigid part:
+    "held" makes the pose prior fight it (``benchmarks/results/accuracy-issue34.md``).
     """
 
     iters: int = 0
@@ -153,6 +161,7 @@ class ElasticICPSettings:
     unseen_near_mm: float = 5.0
     unseen_ramp_mm: float = 20.0
     support_fraction: float = 0.0
+    support_motion: str = "rigid"
 
     RANGES = {
         "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
@@ -178,6 +187,8 @@ class ElasticICPSettings:
             raise ValueError(f"silhouette_sides {self.silhouette_sides!r} is not one of {', '.join(SILHOUETTE_SIDES)}")
         if self.silhouette_rim not in SILHOUETTE_RIMS:
             raise ValueError(f"silhouette_rim {self.silhouette_rim!r} is not one of {', '.join(SILHOUETTE_RIMS)}")
+        if self.support_motion not in SUPPORT_MOTIONS:
+            raise ValueError(f"support_motion {self.support_motion!r} is not one of {', '.join(SUPPORT_MOTIONS)}")
         if self.robust_scale not in ROBUST_SCALES:
             raise ValueError(f"robust_scale {self.robust_scale!r} is not one of {', '.join(ROBUST_SCALES)}")
 
@@ -578,7 +589,7 @@ def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Prob
         area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
         spacing = float(np.sqrt(area / len(xs)))
     held = support_nodes(model, x, case.posterior, s.support_fraction)
-    gauge = elastic.rigid_rows(model) if len(held) == 0 else support_rows(model, held)
+    gauge = elastic.rigid_rows(model) if len(held) == 0 else support_rows(model, held, s.support_motion)
     surface = (x, faces) if s.silhouette_weight > 0 and s.silhouette_rim == "outline" else ()
     return _Problem(model, xs, link, ns, rays, factors, k0, a_const, gauge, contours, spacing, held, surface)
 
@@ -597,12 +608,26 @@ def support_nodes(model, vertices: np.ndarray, posterior: np.ndarray | None, fra
     return held
 
 
-def support_rows(model, held: np.ndarray):
-    """(3m, 3n) sparse rows selecting the held nodes' displacement components: G u = 0 holds them."""
+def support_rows(model, held: np.ndarray, motion: str = "held"):
+    """The gauge rows G (r, 3n), sparse, of a posterior support on the m ``held`` nodes:
+    "held": (3m, 3n), the held nodes' displacement components (G u = 0 holds them);
+    "rigid": (3m, 3n), the zero rigid part over the preop vertices (:func:`elastic.rigid_rows`)
+    and the held nodes' displacement orthogonal to their rigid motions (G u = 0 moves them
+    as one rigid body)."""
     import scipy.sparse as sp
 
+    from . import elastic
+
     cols = (3 * np.asarray(held)[:, None] + np.arange(3)).ravel()
-    return sp.csr_matrix((np.ones(len(cols)), (np.arange(len(cols)), cols)), shape=(len(cols), 3 * model.n_nodes))
+    select = sp.csr_matrix((np.ones(len(cols)), (np.arange(len(cols)), cols)), shape=(len(cols), 3 * model.n_nodes))
+    if motion == "held":
+        return select
+    nodes = np.asarray(model.nodes)[held]
+    rigid = elastic.rigid_motions(nodes, nodes.mean(0))
+    q, _ = np.linalg.qr(rigid, mode="complete")
+    rank = np.linalg.matrix_rank(rigid)
+    complement = q[:, rank:].T  # (3m - rank, 3m): orthogonal to the held nodes' rigid motions
+    return sp.vstack([elastic.rigid_rows(model), sp.csr_matrix(complement) @ select]).tocsr()
 
 
 def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth_corrections=None,

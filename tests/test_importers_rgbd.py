@@ -92,8 +92,11 @@ def test_the_preop_frame_is_recorded_in_every_case(frame, posterior, cap, tmp_pa
         np.testing.assert_allclose(load_case(tmp_path / "f" / f"rgbd-{i:03d}").posterior, posterior, atol=1e-12)
     index = json.loads((tmp_path / "f" / "import.json").read_text())
     np.testing.assert_allclose(index["settings"]["preop_posterior"], posterior, atol=1e-12)
+    shown = CliRunner().invoke(app, ["check", str(tmp_path / "f" / "rgbd-000")]).output
+    assert f"preop frame: posterior {[float(c) for c in posterior]}" in shown, shown
     assert _import(src, tmp_path / "n", "--views", "1").exit_code == 0
     assert load_case(tmp_path / "n" / "rgbd-000").posterior is None
+    assert "preop frame" not in CliRunner().invoke(app, ["check", str(tmp_path / "n" / "rgbd-000")]).output
 
 
 @pytest.mark.parametrize("fmt,unit_mm,scale", [("png", 0.1, "0.1"), ("exr", 1000.0, "1000")])

@@ -8,7 +8,8 @@ from ..io.case import Case
 
 
 def describe_case(case: Case) -> list[str]:
-    """Lines describing a loaded (hence valid) case: views, clouds, masks, extents, gt."""
+    """Lines describing a loaded (hence valid) case: views, clouds, masks, extents, the preop
+    frame's posterior when given, gt."""
     m = case.preop
     ext = np.ptp(m.vertices, axis=0)
     lines = [
@@ -25,6 +26,9 @@ def describe_case(case: Case) -> list[str]:
             f"  {v.name}: {c.width} x {c.height} px, f {c.fx:.1f} px, {len(v.points):,} points "
             f"(z {np.percentile(z, 5):.0f}-{np.percentile(z, 95):.0f} mm), mask {v.mask.mean():.1%} of the image{ign}"
             + (f", with {' + '.join(extras)}" if extras else ""))
+    if case.posterior is not None:
+        lines.append(f"  preop frame: posterior {np.round(case.posterior, 3).tolist()} (preop frame; the default "
+                     "pipeline holds the liver's back there)")
     if case.gt is not None:
         from ..evaluation.metrics import seen_vertices
         from ..geometry.mesh import vertex_areas

@@ -2,7 +2,7 @@
 cases with ground truth: per-vertex (and subsurface-target) error of a pipeline against the
 distance to the data the fit used.
 
-    python benchmarks/uncertainty.py CASE_DIR... [--pipeline tto] [--held-out N] [--md OUT.md]
+    python benchmarks/uncertainty.py CASE_DIR... [--pipeline tto] [--held-out N] [--md OUT.md] [--compare F,S,C]
 
 Registers every case (``v2r.pipeline.register``, seed 0), maps its vertices and its
 ``gt/targets.ply`` through the volume deformation, takes each one's distance to data
@@ -86,6 +86,9 @@ def main():
     ap.add_argument("--held-out", type=int, default=2)
     ap.add_argument("--raw", type=Path, default=None, help="folder of per-case arrays (reused when present)")
     ap.add_argument("--md", type=Path, default=None)
+    ap.add_argument("--compare", default=None, metavar="FLOOR,SLOPE,CAP",
+                    help="also report how often this band (mm, mm/mm, mm) covers the error, beside the fitted one "
+                         "(the band v2r ships before a recalibration)")
     a = ap.parse_args()
     per = {}
     for c in a.cases:
@@ -119,7 +122,8 @@ def main():
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     lines = [f"# Uncertainty band of the distance-to-data map ({datetime.date.today().isoformat()}, commit {commit})",
              "", "```", "python benchmarks/uncertainty.py " + " ".join(str(c) for c in a.cases)
-             + f" --pipeline {a.pipeline} --held-out {a.held_out}", "```", "",
+             + f" --pipeline {a.pipeline} --held-out {a.held_out}"
+             + (f" --compare {a.compare}" if a.compare else ""), "```", "",
              f"Pipeline `{a.pipeline}`, seed 0; fitted on {', '.join(fit_names)}; held out: {', '.join(held) or 'none'}; "
              f"left out as low-confidence results: {', '.join(flagged) or 'none'}.",
              "", "Per case: mean TRE, its Spearman correlation with the distance to data, the seen fraction "
@@ -143,6 +147,19 @@ def main():
             lines += [f"### {title}", "", *head, *rows(dd, ee, band(dd)),
                       f"| all | {len(dd)} | {np.median(ee):.2f} | {np.quantile(ee, QUANTILE):.2f} | "
                       f"{np.median(band(dd)):.2f} | {np.mean(ee <= band(dd)):.0%} |", ""]
+    if a.compare:
+        f0, s0, c0 = (float(x) for x in a.compare.split(","))
+        lines += [f"### Covered by the band compared, min({f0:g} + {s0:g} · d, {c0:g}), against the fitted one", "",
+                  "| cases | " + " | ".join(f"{lo:g}-{hi:g}" if np.isfinite(hi) else f"≥ {lo:g}"
+                                          for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:])) + " | all |",
+                  "|---|" + "---|" * len(BINS_MM)]
+        for title, ns in (("fitted", fit_names), ("held out", held)):
+            dd, ee = pooled(ns, "distance"), pooled(ns, "error")
+            for label, bb in (("compared", np.minimum(f0 + s0 * dd, c0)), ("fitted", band(dd))):
+                cells = [f"{np.mean(ee[k] <= bb[k]):.0%}" if k.any() else "—"
+                         for k in ((dd >= lo) & (dd < hi) for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:]))]
+                lines.append(f"| {title}, {label} band | " + " | ".join(cells) + f" | {np.mean(ee <= bb):.0%} |")
+        lines.append("")
     text = "\n".join(lines)
     print(text)
     if a.md:

@@ -52,11 +52,13 @@ class Calibration(NamedTuple):
 
 # Measured by benchmarks/uncertainty.py (benchmarks/results/uncertainty.md holds the table,
 # the date, the commit and the command): see that file before trusting it on other livers.
-# Weak where it matters: on held-out cases it covered 81 % of the vertices, not 90 %, and on
-# the FEM cases the error hardly grows with distance (Spearman 0.25-0.5).
-CALIBRATION = Calibration(floor_mm=4.98, slope=0.212, cap_mm=31.5,
-                          source="benchmarks/results/uncertainty.md: default pipeline, 7 synthetic cases of the "
-                                 "shipped liver (smooth and fem), 90th percentile of the per-vertex error")
+# Fitted on the bench's 20 cases over four real livers with the default of 2026-12-24; on 14
+# cases of livers no sweep saw it covered 91 % of the vertices (81-86 % within 20 mm of data,
+# 96-97 % beyond 30 mm). The band of 2026-12-23 (4.98 + 0.212 d, cap 31.5, one liver) covered
+# 88 % there.
+CALIBRATION = Calibration(floor_mm=4.51, slope=0.278, cap_mm=43.8,
+                          source="benchmarks/results/uncertainty.md: default pipeline, 17 bench cases over four real "
+                                 "livers (smooth and fem), 90th percentile of the per-vertex error")
 
 
 class Confidence(NamedTuple):

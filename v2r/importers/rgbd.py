@@ -62,7 +62,8 @@ class RGBDSettings:
 
     # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
-        "views": "[1, inf)", "depth_scale": "(0, inf)", "max_points": "[1, inf)", "seed": "[0, 4294967295]", "preop_posterior": "[-1, 1]"
+        "views": "[1, inf)", "depth_scale": "(0, inf)", "max_points": "[1, inf)", "seed": "[0, 4294967295]",
+        "preop_posterior": "[-1, 1]"
     }
 
     def __post_init__(self):

@@ -608,7 +608,7 @@ def support_nodes(model, vertices: np.ndarray, posterior: np.ndarray | None, fra
     return held
 
 
-def support_rows(model, held: np.ndarray, motion: str = "held"):
+def support_rows(model, held: np.ndarray, motion: str = "rigid"):
     """The gauge rows G (r, 3n), sparse, of a posterior support on the m ``held`` nodes:
     "held": (3m, 3n), the held nodes' displacement components (G u = 0 holds them);
     "rigid": (3m, 3n), the zero rigid part over the preop vertices (:func:`elastic.rigid_rows`)

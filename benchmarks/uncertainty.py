@@ -7,10 +7,12 @@ distance to the data the fit used.
 Registers every case (``v2r.pipeline.register``, seed 0), maps its vertices and its
 ``gt/targets.ply`` through the volume deformation, takes each one's distance to data
 (:func:`v2r.geometry.confidence.confidence_at`, world frame) and error (mm, against ``gt/``), then
-fits the band ``floor + slope · d`` as the 90th percentile of the error (quantile regression,
-pinball loss) on all but the last ``--held-out`` cases, and reports per distance bin the
-counts, median and p90 error, and how often the band covers the error, on the fitted and on
-the held-out cases. Prints a markdown table (written to ``--md`` when given).
+fits the band, piecewise linear in d through fixed knots and never decreasing, as the 90th
+percentile of the error (quantile regression, pinball loss, solved as a linear programme) on
+all but the last ``--held-out`` cases, and reports per distance bin the counts, median and
+p90 error, and how often the band covers the error, on the fitted and on the held-out cases.
+``--compare F,S,C`` (repeatable) adds how often the line ``min(F + S · d, C)`` covers it.
+Prints a markdown table (written to ``--md`` when given).
 """
 
 from __future__ import annotations
@@ -53,18 +55,37 @@ def measure(case_dir: Path, pipeline: str) -> dict:
     return out
 
 
-def fit_band(d: np.ndarray, e: np.ndarray, q: float = QUANTILE) -> tuple[float, float]:
-    """(floor, slope) of the line whose q-quantile regression of e on d is best (pinball
-    loss, both ≥ 0)."""
-    from scipy.optimize import minimize
+# the band's knots, mm (the last one is the 99th percentile of the distances, added per fit)
+KNOTS_MM = (0.0, 2.0, 5.0, 10.0, 20.0, 30.0, 50.0, 80.0)
 
-    def pinball(p):
-        r = e - (p[0] + p[1] * d)
-        return np.mean(np.maximum(q * r, (q - 1) * r))
 
-    x0 = np.array([np.quantile(e, q), 0.0])
-    best = minimize(pinball, x0, method="Nelder-Mead", options={"xatol": 1e-4, "fatol": 1e-6, "maxiter": 4000})
-    return float(max(best.x[0], 0.0)), float(max(best.x[1], 0.0))
+def knot_weights(d: np.ndarray, knots: np.ndarray):
+    """(N, K) sparse: row i interpolates the K knot values linearly at d_i (clamped to the ends)."""
+    import scipy.sparse as sp
+
+    x = np.clip(d, knots[0], knots[-1])
+    i = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, len(knots) - 2)
+    t = (x - knots[i]) / (knots[i + 1] - knots[i])
+    rows = np.r_[np.arange(len(x)), np.arange(len(x))]
+    return sp.csr_matrix((np.r_[1 - t, t], (rows, np.r_[i, i + 1])), shape=(len(x), len(knots)))
+
+
+def fit_band(d: np.ndarray, e: np.ndarray, knots: np.ndarray, q: float = QUANTILE) -> np.ndarray:
+    """(K,) the band at ``knots`` (mm): the q-quantile regression of e on d, piecewise linear
+    through the knots and never decreasing (the pinball loss, exactly, as a linear programme)."""
+    import scipy.sparse as sp
+    from scipy.optimize import linprog
+
+    a = knot_weights(d, knots)
+    n, k = a.shape
+    cost = np.r_[np.zeros(k), np.full(n, q), np.full(n, 1 - q)] / n
+    equal = sp.hstack([a, sp.eye(n), -sp.eye(n)]).tocsr()  # a b + over - under = e
+    rising = sp.hstack([sp.diags([np.ones(k - 1), -np.ones(k - 1)], [0, 1], shape=(k - 1, k)),
+                        sp.csr_matrix((k - 1, 2 * n))])  # b_j - b_(j+1) <= 0
+    res = linprog(cost, A_ub=rising, b_ub=np.zeros(k - 1), A_eq=equal, b_eq=e, bounds=(0, None), method="highs")
+    if res.status != 0:
+        raise RuntimeError(f"the band's quantile regression did not solve: {res.message}")
+    return res.x[:k]
 
 
 def rows(d, e, band) -> list[str]:
@@ -86,7 +107,7 @@ def main():
     ap.add_argument("--held-out", type=int, default=2)
     ap.add_argument("--raw", type=Path, default=None, help="folder of per-case arrays (reused when present)")
     ap.add_argument("--md", type=Path, default=None)
-    ap.add_argument("--compare", default=None, metavar="FLOOR,SLOPE,CAP",
+    ap.add_argument("--compare", action="append", default=[], metavar="FLOOR,SLOPE,CAP",
                     help="also report how often this band (mm, mm/mm, mm) covers the error, beside the fitted one "
                          "(the band v2r ships before a recalibration)")
     a = ap.parse_args()
@@ -112,18 +133,18 @@ def main():
         return np.concatenate([per[n][key] for n in ns if key in per[n]]) if ns else np.zeros(0)
 
     d, e = pooled(fit_names, "distance"), pooled(fit_names, "error")
-    floor, slope = fit_band(d, e)
-    cap = floor + slope * float(np.quantile(d, 0.99))
+    knots = np.r_[KNOTS_MM, round(float(np.quantile(d, 0.99)), 1)]
+    values = fit_band(d, e, knots)
     from scipy.stats import spearmanr
 
     def band(x):
-        return np.minimum(floor + slope * x, cap)
+        return np.interp(x, knots, values)
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     lines = [f"# Uncertainty band of the distance-to-data map ({datetime.date.today().isoformat()}, commit {commit})",
              "", "```", "python benchmarks/uncertainty.py " + " ".join(str(c) for c in a.cases)
              + f" --pipeline {a.pipeline} --held-out {a.held_out}"
-             + (f" --compare {a.compare}" if a.compare else ""), "```", "",
+             + "".join(f" --compare {c}" for c in a.compare), "```", "",
              f"Pipeline `{a.pipeline}`, seed 0; fitted on {', '.join(fit_names)}; held out: {', '.join(held) or 'none'}; "
              f"left out as low-confidence results: {', '.join(flagged) or 'none'}.",
              "", "Per case: mean TRE, its Spearman correlation with the distance to data, the seen fraction "
@@ -134,9 +155,11 @@ def main():
         role = " (held out)" if n in held else " (low confidence, left out)" if n in flagged else ""
         lines.append(f"| {n}{role} | {len(m['error'])} | {m['error'].mean():.2f} | "
                      f"{spearmanr(m['distance'], m['error']).statistic:.2f} | {np.mean(m['distance'] <= 2):.0%} |")
-    lines += ["", f"Band: **uncertainty_mm = min({floor:.2f} + {slope:.3f} · d, {cap:.1f})** (the {QUANTILE:.0%} "
-              f"quantile regression of the per-vertex error on d over {len(d)} vertices; the cap is the band at "
-              f"the 99th percentile of d, {np.quantile(d, 0.99):.0f} mm, beyond which nothing was measured).", ""]
+    lines += ["", f"Band: **uncertainty_mm through (d, band) = "
+              + ", ".join(f"({k:g}, {b:.2f})" for k, b in zip(knots, values))
+              + f"** mm, linear between the knots and constant beyond the last (the {QUANTILE:.0%} quantile "
+              f"regression of the per-vertex error on d over {len(d)} vertices, never decreasing; the last knot is the "
+              f"99th percentile of d, beyond which nothing was measured).", ""]
     head = ["| d (mm) | n | median error (mm) | p90 error (mm) | band (mm) | covered |", "|---|---|---|---|---|---|"]
     for title, ns, key in (("Surface vertices, fitted cases", fit_names, ""),
                            ("Surface vertices, held-out cases", held, ""),
@@ -148,17 +171,18 @@ def main():
                       f"| all | {len(dd)} | {np.median(ee):.2f} | {np.quantile(ee, QUANTILE):.2f} | "
                       f"{np.median(band(dd)):.2f} | {np.mean(ee <= band(dd)):.0%} |", ""]
     if a.compare:
-        f0, s0, c0 = (float(x) for x in a.compare.split(","))
-        lines += [f"### Covered by the band compared, min({f0:g} + {s0:g} · d, {c0:g}), against the fitted one", "",
-                  "| cases | " + " | ".join(f"{lo:g}-{hi:g}" if np.isfinite(hi) else f"≥ {lo:g}"
-                                          for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:])) + " | all |",
+        lines += ["### Covered by the lines compared and by the fitted band", "",
+                  "| cases, band | " + " | ".join(f"{lo:g}-{hi:g}" if np.isfinite(hi) else f"≥ {lo:g}"
+                                                 for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:])) + " | all |",
                   "|---|" + "---|" * len(BINS_MM)]
+        lines_compared = [tuple(float(x) for x in c.split(",")) for c in a.compare]
         for title, ns in (("fitted", fit_names), ("held out", held)):
             dd, ee = pooled(ns, "distance"), pooled(ns, "error")
-            for label, bb in (("compared", np.minimum(f0 + s0 * dd, c0)), ("fitted", band(dd))):
+            for label, bb in [(f"min({f0:g} + {s0:g} d, {c0:g})", np.minimum(f0 + s0 * dd, c0))
+                              for f0, s0, c0 in lines_compared] + [("fitted", band(dd))]:
                 cells = [f"{np.mean(ee[k] <= bb[k]):.0%}" if k.any() else "—"
                          for k in ((dd >= lo) & (dd < hi) for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:]))]
-                lines.append(f"| {title}, {label} band | " + " | ".join(cells) + f" | {np.mean(ee <= bb):.0%} |")
+                lines.append(f"| {title}, {label} | " + " | ".join(cells) + f" | {np.mean(ee <= bb):.0%} |")
         lines.append("")
     text = "\n".join(lines)
     print(text)

@@ -159,7 +159,20 @@ def test_distance_to_data_is_zero_on_the_data_and_grows_away_from_it():
     np.testing.assert_allclose(c.distance_mm[5:], np.arange(5, 50), rtol=0.02)
     np.testing.assert_array_equal(c.uncertainty_mm, CALIBRATION.band(c.distance_mm))
     assert np.all(np.diff(CALIBRATION.band(np.linspace(0, 500, 50))) >= 0)
-    assert CALIBRATION.band(np.array([0.0]))[0] == CALIBRATION.floor_mm
+    assert CALIBRATION.band(np.array([0.0]))[0] == CALIBRATION.band_mm[0]
+    assert CALIBRATION.band(np.array([np.inf, 1e6]))[0] == CALIBRATION.cap_mm == CALIBRATION.band_mm[-1]
+
+
+def test_a_calibration_reads_back_from_result_json_and_so_does_the_line_before_it():
+    """result.json's ``uncertainty`` gives the band back; one written with the line
+    ``min(floor + slope · d, cap)`` (2026-12-23) reads as that same line."""
+    from v2r.geometry.confidence import CALIBRATION, Calibration
+
+    d = np.linspace(0, 300, 301)
+    np.testing.assert_array_equal(Calibration.from_json(CALIBRATION.to_json()).band(d), CALIBRATION.band(d))
+    old = Calibration.from_json({"floor_mm": 4.98, "slope": 0.212, "cap_mm": 31.5, "source": "x"})
+    np.testing.assert_allclose(old.band(d), np.minimum(4.98 + 0.212 * d, 31.5), atol=1e-12)
+    assert old.describe().startswith("5.0 mm at the data, 9.2 mm 20 mm from it, 32 mm far")
 
 
 def test_data_points_follow_the_fits_depth_corrections(small_case):

@@ -10,8 +10,8 @@ from what was seen. A result says so with two per-point maps:
   fit used (:func:`data_points`: every view's cloud, which is mask-gated, at the depth the fit
   corrected it to, less the points farther than ``gate_mm`` from the registered surface, which
   elastic ICP leaves out too). Interior points count their depth below the seen surface.
-- ``uncertainty_mm``: :data:`CALIBRATION`'s band at that distance, ``floor + slope · d``
-  capped at ``cap``: the 90th percentile of the per-vertex error of the default pipeline at
+- ``uncertainty_mm``: :data:`CALIBRATION`'s band at that distance, piecewise linear in d
+  through its knots: the 90th percentile of the per-vertex error of the default pipeline at
   that distance on synthetic cases with ground truth (``benchmarks/uncertainty.py``,
   ``benchmarks/results/uncertainty.md``). A proxy: it knows the distance only, not the case.
 
@@ -33,30 +33,56 @@ NAMES = ("distance_to_data_mm", "uncertainty_mm")
 
 
 class Calibration(NamedTuple):
-    """The uncertainty band ``min(floor_mm + slope · d, cap_mm)`` of a distance d (mm): the
-    90th percentile of the per-vertex error at that distance, measured as ``source`` says."""
+    """The uncertainty band of a distance d (mm), piecewise linear through the points
+    (``knots_mm[i]``, ``band_mm[i]``) and constant beyond the last knot: the 90th percentile
+    of the per-vertex error at that distance, measured as ``source`` says. Both tuples are
+    increasing, the knots from 0 mm."""
 
-    floor_mm: float
-    slope: float
-    cap_mm: float
+    knots_mm: tuple[float, ...]
+    band_mm: tuple[float, ...]
     source: str
 
+    MODEL = ("piecewise linear in distance_to_data_mm through (knots_mm, band_mm), constant beyond the last knot: "
+             "the 90th percentile of the per-vertex error at that distance")
+
     def band(self, distance_mm: np.ndarray) -> np.ndarray:
-        """(N,) distances to data, mm -> (N,) the error band, mm."""
-        return np.minimum(self.floor_mm + self.slope * np.asarray(distance_mm, dtype=np.float64), self.cap_mm)
+        """(N,) distances to data, mm (inf: none) -> (N,) the error band, mm."""
+        return np.interp(np.asarray(distance_mm, dtype=np.float64), self.knots_mm, self.band_mm)
+
+    @property
+    def cap_mm(self) -> float:
+        """The band far from any data, mm."""
+        return float(self.band_mm[-1])
 
     def to_json(self) -> dict:
-        return {"model": "min(floor_mm + slope * distance_to_data_mm, cap_mm): the 90th percentile of the "
-                         "per-vertex error at that distance", **self._asdict()}
+        return {"model": self.MODEL, "knots_mm": list(self.knots_mm), "band_mm": list(self.band_mm),
+                "source": self.source}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Calibration":
+        """A result.json's ``distance_to_data.uncertainty``; one written before the knots (the
+        line ``min(floor_mm + slope · d, cap_mm)``) as the same band."""
+        if "knots_mm" in d:
+            return cls(tuple(d["knots_mm"]), tuple(d["band_mm"]), d.get("source", ""))
+        floor, slope, cap = float(d["floor_mm"]), float(d["slope"]), float(d["cap_mm"])
+        end = (cap - floor) / slope if slope > 0 else 0.0
+        return cls((0.0, end) if end > 0 else (0.0,), (floor, cap) if end > 0 else (min(floor, cap),),
+                   d.get("source", ""))
+
+    def describe(self) -> str:
+        """The band in words, mm: at the data, 20 mm from it and far from it."""
+        at = self.band(np.array([0.0, 20.0]))
+        return f"{at[0]:.1f} mm at the data, {at[1]:.1f} mm 20 mm from it, {self.cap_mm:.0f} mm far from it"
 
 
 # Measured by benchmarks/uncertainty.py (benchmarks/results/uncertainty.md holds the table,
 # the date, the commit and the command): see that file before trusting it on other livers.
-# Fitted on the bench's 20 cases over four real livers with the default of 2026-12-24; on 14
-# cases of livers no sweep saw it covered 91 % of the vertices (81-86 % within 20 mm of data,
-# 96-97 % beyond 30 mm). The band of 2026-12-23 (4.98 + 0.212 d, cap 31.5, one liver) covered
-# 88 % there.
-CALIBRATION = Calibration(floor_mm=4.51, slope=0.278, cap_mm=43.8,
+# Fitted on the bench's 20 cases over four real livers with the default of 2026-12-24 (90 %
+# covered in every distance bin there); on 14 cases of livers no sweep saw it covered 91 % of
+# the vertices, 85-88 % within 20 mm of data and 94-98 % beyond 30 mm. A line fitted to the
+# same cases covered 82-86 % and 96-97 %; the band of 2026-12-23 (one liver) 88 % in all.
+CALIBRATION = Calibration(knots_mm=(0.0, 2.0, 5.0, 10.0, 20.0, 30.0, 50.0, 80.0, 141.3),
+                          band_mm=(3.14, 6.68, 6.68, 8.05, 10.54, 13.0, 16.33, 26.02, 50.01),
                           source="benchmarks/results/uncertainty.md: default pipeline, 17 bench cases over four real "
                                  "livers (smooth and fem), 90th percentile of the per-vertex error")
 

@@ -284,13 +284,13 @@ def _distance_note(result: dict) -> str:
     s = result.get("distance_to_data")
     if not s:
         return ""
-    from ..geometry.confidence import summary_line
+    from ..geometry.confidence import Calibration, summary_line
 
-    u = s["uncertainty"]
+    band = Calibration.from_json(s["uncertainty"]).describe()
     return (f'<p id="distance-to-data">{html.escape(summary_line(s)[0].upper() + summary_line(s)[1:])}. '
             "Far from the data the surface is the elastic model's extrapolation: the uncertainty band "
-            f"(min({u['floor_mm']:.1f} + {u['slope']:.2f} · distance, {u['cap_mm']:.0f}) mm, the 90th percentile "
-            "of the error at that distance on synthetic cases) says how far to trust it.</p>")
+            f"({html.escape(band)}; the 90th percentile of the error at that distance on synthetic cases) says "
+            "how far to trust it.</p>")
 
 
 def _write_page(path, title: str, body: str, plotlyjs: str | None) -> None:

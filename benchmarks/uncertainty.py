@@ -59,15 +59,14 @@ def measure(case_dir: Path, pipeline: str) -> dict:
 KNOTS_MM = (0.0, 2.0, 5.0, 10.0, 20.0, 30.0, 50.0, 80.0)
 
 
-def knot_weights(d: np.ndarray, knots: np.ndarray):
-    """(N, K) sparse: row i interpolates the K knot values linearly at d_i (clamped to the ends)."""
-    import scipy.sparse as sp
+def knot_weights(d: np.ndarray, knots: np.ndarray) -> np.ndarray:
+    """(N, K): column j is the band that is 1 at knot j and 0 at the others, read at d the way
+    :class:`v2r.geometry.confidence.Calibration` reads every band, so the fitted values give
+    the shipped band exactly."""
+    from v2r.geometry.confidence import Calibration
 
-    x = np.clip(d, knots[0], knots[-1])
-    i = np.clip(np.searchsorted(knots, x, side="right") - 1, 0, len(knots) - 2)
-    t = (x - knots[i]) / (knots[i + 1] - knots[i])
-    rows = np.r_[np.arange(len(x)), np.arange(len(x))]
-    return sp.csr_matrix((np.r_[1 - t, t], (rows, np.r_[i, i + 1])), shape=(len(x), len(knots)))
+    return np.column_stack([Calibration(tuple(knots), tuple(np.eye(len(knots))[j]), "").band(d)
+                            for j in range(len(knots))])
 
 
 def fit_band(d: np.ndarray, e: np.ndarray, knots: np.ndarray, q: float = QUANTILE) -> np.ndarray:
@@ -76,7 +75,7 @@ def fit_band(d: np.ndarray, e: np.ndarray, knots: np.ndarray, q: float = QUANTIL
     import scipy.sparse as sp
     from scipy.optimize import linprog
 
-    a = knot_weights(d, knots)
+    a = sp.csr_matrix(knot_weights(d, knots))
     n, k = a.shape
     cost = np.r_[np.zeros(k), np.full(n, q), np.full(n, 1 - q)] / n
     equal = sp.hstack([a, sp.eye(n), -sp.eye(n)]).tocsr()  # a b + over - under = e
@@ -133,12 +132,13 @@ def main():
         return np.concatenate([per[n][key] for n in ns if key in per[n]]) if ns else np.zeros(0)
 
     d, e = pooled(fit_names, "distance"), pooled(fit_names, "error")
-    knots = np.r_[KNOTS_MM, round(float(np.quantile(d, 0.99)), 1)]
-    values = fit_band(d, e, knots)
     from scipy.stats import spearmanr
 
-    def band(x):
-        return np.interp(x, knots, values)
+    from v2r.geometry.confidence import Calibration
+
+    knots = np.r_[KNOTS_MM, round(float(np.quantile(d, 0.99)), 1)]
+    values = fit_band(d, e, knots)
+    band = Calibration(tuple(knots), tuple(values), "").band
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     lines = [f"# Uncertainty band of the distance-to-data map ({datetime.date.today().isoformat()}, commit {commit})",
@@ -175,11 +175,12 @@ def main():
                   "| cases, band | " + " | ".join(f"{lo:g}-{hi:g}" if np.isfinite(hi) else f"≥ {lo:g}"
                                                  for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:])) + " | all |",
                   "|---|" + "---|" * len(BINS_MM)]
-        lines_compared = [tuple(float(x) for x in c.split(",")) for c in a.compare]
+        compared = [(f"min({c.replace(',', ' + ', 1).replace(',', ' d, ')})",
+                     Calibration.from_json(dict(zip(("floor_mm", "slope", "cap_mm"), map(float, c.split(","))))).band)
+                    for c in a.compare]
         for title, ns in (("fitted", fit_names), ("held out", held)):
             dd, ee = pooled(ns, "distance"), pooled(ns, "error")
-            for label, bb in [(f"min({f0:g} + {s0:g} d, {c0:g})", np.minimum(f0 + s0 * dd, c0))
-                              for f0, s0, c0 in lines_compared] + [("fitted", band(dd))]:
+            for label, bb in [(name, line(dd)) for name, line in compared] + [("fitted", band(dd))]:
                 cells = [f"{np.mean(ee[k] <= bb[k]):.0%}" if k.any() else "—"
                          for k in ((dd >= lo) & (dd < hi) for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:]))]
                 lines.append(f"| {title}, {label} | " + " | ".join(cells) + f" | {np.mean(ee <= bb):.0%} |")

@@ -65,9 +65,9 @@ class Calibration(NamedTuple):
         if "knots_mm" in d:
             return cls(tuple(d["knots_mm"]), tuple(d["band_mm"]), d.get("source", ""))
         floor, slope, cap = float(d["floor_mm"]), float(d["slope"]), float(d["cap_mm"])
-        end = (cap - floor) / slope if slope > 0 else 0.0
-        return cls((0.0, end) if end > 0 else (0.0,), (floor, cap) if end > 0 else (min(floor, cap),),
-                   d.get("source", ""))
+        if slope <= 0 or cap <= floor:  # the line is its floor or its cap everywhere
+            return cls((0.0,), (min(floor, cap),), d.get("source", ""))
+        return cls((0.0, (cap - floor) / slope), (floor, cap), d.get("source", ""))
 
     def describe(self) -> str:
         """The band in words, mm: at the data, 20 mm from it and far from it."""

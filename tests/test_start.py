@@ -212,3 +212,24 @@ def test_a_seed_doubted_for_another_reason_or_a_given_pose_is_not_searched_aroun
     seed = replace(off, low_confidence=True, method=method, rival_deg=rival)
     start, record, _, _ = choose_start(small_case, seed, tto, 0, rigid=rigid)
     assert record["candidates_tried"] == 1 and start is seed.transform
+
+
+def test_the_rescue_screen_keeps_the_turned_starts_a_short_warm_up_ranks_lowest(small_case):
+    """With more turned starts than ``rescue_keep``, a short warm-up chooses which join the
+    ranking: the true pose among turns of 40-90° is kept, the given order is kept, and with the
+    screen off (or few starts) every start goes on."""
+    from v2r.rigid.seed import Candidate
+    from v2r.tto.start import screened
+
+    centre = small_case.preop.vertices.mean(0)
+    truth = small_case.gt.transform
+    poses = [turned_about(truth, np.radians(deg) * np.asarray(axis, float), centre)
+             for deg, axis in ((60.0, (1, 0, 0)), (0.0, (1, 0, 0)), (90.0, (0, 0, 1)), (45.0, (0, 1, 0)),
+                               (75.0, (0, 1, 0)))]
+    starts = [Candidate(p, 1.0, 0.5, 0.9, 0.0) for p in poses]
+    tto = small_tto(load_pipeline("tto").tto, rescue_screen_iters=2, rescue_keep=2)
+    kept = screened(small_case, starts, tto, 0)
+    assert len(kept) == 2 and starts[1] in kept, [rotation_angle_deg(c.transform.rotation, truth.rotation) for c in kept]
+    assert [starts.index(c) for c in kept] == sorted(starts.index(c) for c in kept)
+    assert screened(small_case, starts, replace(tto, rescue_screen_iters=0), 0) == starts
+    assert screened(small_case, starts[:2], tto, 0) == starts[:2]

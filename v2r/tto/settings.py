@@ -54,6 +54,9 @@ class TTOSettings:
     network's) is ambiguous (another pose tens of degrees away fits about as well), its kept
     candidates turned by ± each of ``rescue_turns_deg`` (degrees, about three axes) and
     refined by the seed's short ICP join the ranking (:func:`v2r.rigid.seed.turned_candidates`).
+    rescue_screen_iters, rescue_keep: with more than ``rescue_keep`` turned starts, each first
+    gets a warm-up of ``rescue_screen_iters`` iterations, and only the ``rescue_keep`` lowest
+    join the ranking (0: every turned start gets the whole warm-up).
 
     Data. data_term: "point" (the paper's squared point-to-point CD→) or "plane" (squared
     point-to-plane distance to the nearest model point's normal). robust_mm: Geman-McClure
@@ -105,6 +108,8 @@ class TTOSettings:
     candidate_margin: float = 0.05
     rescue: bool = False
     rescue_turns_deg: tuple[float, ...] = (10.0, 20.0, 30.0)
+    rescue_screen_iters: int = 0
+    rescue_keep: int = 6
     data_term: str = "point"
     robust_mm: float = 0.0
     depth_scale: str = "none"
@@ -147,7 +152,8 @@ class TTOSettings:
         "elastic_weight": "[0, inf)", "elastic_vertices": "[10, inf)", "young_kpa": "(0, inf)",
         "poisson": "[0, 0.5)", "pose_prior_weight": "[0, inf)", "pose_prior_deg": "(0, 180]",
         "pose_prior_mm": "[0, inf)", "candidates": "[1, 16]", "candidate_deg": "[0, 180]",
-        "candidate_margin": "[0, 1]", "rescue_turns_deg": "(0, 180]", "robust_mm": "[0, inf)", "depth_scale_bound": "[0, 1)",
+        "candidate_margin": "[0, 1]", "rescue_turns_deg": "(0, 180]", "rescue_screen_iters": "[0, 100000]",
+        "rescue_keep": "[1, 1000]", "robust_mm": "[0, inf)", "depth_scale_bound": "[0, 1)",
         "depth_tilt_bound": "[0, 1)", "depth_prior_weight": "[0, inf)", "depth_prior_sigma": "(0, 1)",
         "closing_fraction": "[0, 1]", "silhouette_dilation": "[0, 10]",
         # max_points: trimesh draws 3 x this many surface samples at once (1e9 asked for 22 GiB); a
@@ -189,7 +195,8 @@ class TTOSettings:
 # Each TTOSettings field's stage: its pipeline section. weights: the data terms' λ are the
 # warm-up's (the joint phase uses them too), the priors' the joint phase's.
 STAGES: dict[str, tuple[str, ...]] = {
-    "start": ("candidates", "candidate_deg", "candidate_margin", "rescue", "rescue_turns_deg"),
+    "start": ("candidates", "candidate_deg", "candidate_margin", "rescue", "rescue_turns_deg", "rescue_screen_iters",
+              "rescue_keep"),
     "pose_warmup": ("pose_prior_weight", "pose_prior_deg", "pose_prior_mm", "pose_prior_from", "data_term",
                     "robust_mm", "depth_scale", "depth_tilt", "depth_scale_bound", "depth_tilt_bound",
                     "depth_prior_weight", "depth_prior_sigma", "outlier_removal", "silhouette", "closing_fraction",

@@ -81,6 +81,19 @@ def distinct_candidates(seed_result, s: TTOSettings) -> list:
     return kept
 
 
+def screened(case, turned: list, s: TTOSettings, seed: int = 0) -> list:
+    """The rescue's turned starts that join the ranking: all of them, or with more than
+    ``s.rescue_keep`` (and ``s.rescue_screen_iters`` > 0) the ``rescue_keep`` whose warm-up of
+    ``rescue_screen_iters`` iterations ends lowest, in the given order. The whole warm-up of
+    each start is what a rescue costs (~0.6 s; an ambiguous seed turns into 40-60 starts)."""
+    if s.rescue_screen_iters <= 0 or len(turned) <= s.rescue_keep:
+        return turned
+    short = dataclasses.replace(s, warmup_iters=min(s.rescue_screen_iters, s.warmup_iters))
+    losses = rank_poses(case, [c.transform for c in turned], short, seed).losses
+    best = np.sort(np.argsort(losses, kind="stable")[: s.rescue_keep])
+    return [turned[i] for i in best]
+
+
 def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -> Start:
     """The start pose of the fit: the rigid seed's winner, or another of its candidates that
     the data prefer.
@@ -90,7 +103,8 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
     (``SEARCHED``: FPFH's or the network's matches) is ambiguous (``seed_result.rival_deg``)
     and ``s.rescue`` is on, the kept candidates turned by ``s.rescue_turns_deg`` and refined
     with ``rigid`` (the seed's :class:`v2r.rigid.RigidSettings`) join the ranking
-    (:func:`v2r.rigid.seed.turned_candidates`). When the ranking is ambiguous the choice is
+    (:func:`v2r.rigid.seed.turned_candidates`), screened first when there are many
+    (:func:`screened`). When the ranking is ambiguous the choice is
     doubtful and said so.
     """
     from ..rigid.prosac import rotation_angle_deg
@@ -105,7 +119,7 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
             and kept:
         from ..rigid.seed import turned_candidates
 
-        turned = turned_candidates(case, kept, rigid, s.rescue_turns_deg, seed)
+        turned = screened(case, turned_candidates(case, kept, rigid, s.rescue_turns_deg, seed), s, seed)
         kept = kept + turned
     if len(kept) <= 1:
         return Start(seed_result.transform, {"candidates_tried": 1, "chosen": 0}, ())

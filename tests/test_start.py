@@ -129,7 +129,7 @@ def _flipped_seed_with_the_right_pose_second(case):
 
 def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(small_case):
     tto, seed = _flipped_seed_with_the_right_pose_second(small_case)
-    start, record, doubts, warmup = choose_start(small_case, seed, tto, 0)
+    start, record, doubts, warmup, _ = choose_start(small_case, seed, tto, 0)
     assert record["candidates_tried"] == 2 and record["chosen"] == 1, record
     assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0
     assert not doubts
@@ -199,7 +199,7 @@ def test_an_ambiguous_seed_20_degrees_off_is_searched_around_and_recovered(small
     assert method in SEARCHED
     rigid, tto, off = _twenty_degrees_off(small_case)
     doubtful = replace(off, low_confidence=True, method=method, rival_deg=30.0)
-    start, record, doubts, _ = choose_start(small_case, doubtful, tto, 0, rigid=rigid)
+    start, record, doubts, _, _ = choose_start(small_case, doubtful, tto, 0, rigid=rigid)
     assert record["turned_candidates"] >= 1, record
     assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0, record
 
@@ -210,8 +210,9 @@ def test_a_seed_doubted_for_another_reason_or_a_given_pose_is_not_searched_aroun
     (--init), is left alone."""
     rigid, tto, off = _twenty_degrees_off(small_case)
     seed = replace(off, low_confidence=True, method=method, rival_deg=rival)
-    start, record, _, _ = choose_start(small_case, seed, tto, 0, rigid=rigid)
+    start, record, _, _, given = choose_start(small_case, seed, tto, 0, rigid=rigid)
     assert record["candidates_tried"] == 1 and start is seed.transform
+    assert given == (method == "init")
 
 
 def test_the_rescue_screen_keeps_the_turned_starts_a_short_warm_up_ranks_lowest(small_case):
@@ -233,3 +234,24 @@ def test_the_rescue_screen_keeps_the_turned_starts_a_short_warm_up_ranks_lowest(
     assert [starts.index(c) for c in kept] == sorted(starts.index(c) for c in kept)
     assert screened(small_case, starts, replace(tto, rescue_screen_iters=0), 0) == starts
     assert screened(small_case, starts[:2], tto, 0) == starts[:2]
+
+
+def test_a_given_start_holds_elastic_icps_axial_translation_and_a_searched_seed_leaves_it_free(small_case,
+                                                                                                 monkeypatch):
+    """The default's elastic ICP holds the translation along the line of sight (σ
+    ``given_axial_mm``) when the fit starts from a pose it was given (``--init``), and leaves it
+    free from a seed the global search found; result.json's start record says which."""
+    import v2r.pipeline as pipeline
+    from v2r.nonrigid.elastic_icp import ElasticICPSettings
+
+    seen = []
+    monkeypatch.setattr(pipeline, "_refine_elastic", lambda case, s, fit, *a: seen.append(s) or fit)
+    s = load_pipeline("tto")
+    s = replace(s, tto=small_tto(s.tto))
+    assert s.elastic_icp.given_axial_mm == 3.0 and s.elastic_icp.pose_prior_axial_mm == 0.0
+    given = register(small_case, s, 0, init=small_case.gt.transform)
+    searched = register(small_case, s, 0)
+    assert [x.pose_prior_axial_mm for x in seen] == [3.0, 0.0]
+    assert given.extra["tto"]["start"]["given"] and not searched.extra["tto"]["start"]["given"]
+    off = ElasticICPSettings(pose_prior_axial_mm=1.0)
+    assert off.for_start(True) is off and off.for_start(False) is off

@@ -171,13 +171,13 @@ def _tto_stage(s: TTOSettings) -> str:
 def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra: dict | None = None,
                     started: float | None = None) -> Fit:
     """The Fit of a TTO run ``r`` from ``start`` (:func:`choose_start`): its record under
-    ``extra["tto"]["start"]``, elastic ICP after it with the prior centred on the start, the
-    start's doubts (the tto and amortized+tto modes alike). started: when the TTO's part
+    ``extra["tto"]["start"]``, elastic ICP after it with the prior centred on the start (its
+    axial σ a given start's, ``ElasticICPSettings.for_start``), the start's doubts (the tto and amortized+tto modes alike). started: when the TTO's part
     began (``time.perf_counter``), so that it and elastic ICP are timed apart."""
     fit = _tto_fit(r, extra, settings.tto)
-    fit.extra["tto"]["start"] = start.record
+    fit.extra["tto"]["start"] = {**start.record, "given": start.given}
     t = time.perf_counter()
-    fit = _refine_elastic(case, settings.elastic_icp, fit, r.depth_corrections, r.start, seed)
+    fit = _refine_elastic(case, settings.elastic_icp.for_start(start.given), fit, r.depth_corrections, r.start, seed)
     stages = {} if started is None else {_tto_stage(settings.tto): t - started}
     if "elastic_icp" in fit.extra:
         stages["elastic_icp"] = time.perf_counter() - t

@@ -77,7 +77,12 @@ class ElasticICPSettings:
     sight (a tilt out of the image, which the partial surface cannot tell from deformation)
     and about it (a turn in the image, which the silhouettes and the seen outline show);
     pose_prior_mm, pose_prior_axial_mm: σ of the translation across and along it, mm (any
-    σ = 0: that part is free).
+    σ = 0: that part is free). given_axial_mm: σ along it instead when the start is a pose the
+    fit was given (``--init``, a benchmark's true pose; :meth:`for_start`), not one a global
+    search found: a searched seed's axial position carries the views' depth bias and must stay
+    free, while a given pose's is itself a measurement that the depth cannot correct (a
+    common depth scale and a move along the line of sight look alike to the clouds); 0: as
+    ``pose_prior_axial_mm``.
     depth_model: "held" (the depth corrections of ``depth_from`` stay) or "solve" (issue 34:
     each view's low-order depth error, z' = (scale + tilt · (x, y)/z) z + shift, is solved
     with the nodes and the pose in every Gauss-Newton step, under a prior centred on where
@@ -144,6 +149,7 @@ class ElasticICPSettings:
     pose_prior_roll_deg: float = 4.0
     pose_prior_mm: float = 3.0
     pose_prior_axial_mm: float = 0.0
+    given_axial_mm: float = 0.0
     depth_model: str = "held"
     depth_prior_weight: float = 1.0
     depth_scale_sigma: float = 0.02
@@ -168,7 +174,7 @@ class ElasticICPSettings:
         "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)", "poisson": "[0, 0.5)", "samples": "[16, 1000000]",
         "obs_points": "[1, inf)", "data_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
         "pose_prior_roll_deg": "[0, 180]",
-        "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)",
+        "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)", "given_axial_mm": "[0, inf)",
         "depth_prior_weight": "(0, inf)", "depth_scale_sigma": "[0, 1)", "depth_tilt_sigma": "[0, 1)",
         "depth_shift_mm": "[0, inf)", "robust_view_factor": "(0, inf)", "robust_floor_mm": "(0, inf)",
         "silhouette_weight": "[0, inf)", "silhouette_robust_mm": "(0, inf)", "silhouette_closing_fraction": "[0, 1]",
@@ -191,6 +197,12 @@ class ElasticICPSettings:
             raise ValueError(f"support_motion {self.support_motion!r} is not one of {', '.join(SUPPORT_MOTIONS)}")
         if self.robust_scale not in ROBUST_SCALES:
             raise ValueError(f"robust_scale {self.robust_scale!r} is not one of {', '.join(ROBUST_SCALES)}")
+
+    def for_start(self, given: bool) -> "ElasticICPSettings":
+        """These settings for a fit from a start that was given (``given``) or searched."""
+        if given and self.given_axial_mm > 0:
+            return dataclasses.replace(self, pose_prior_axial_mm=self.given_axial_mm)
+        return self
 
     def depth_sigmas(self) -> np.ndarray:
         """(4,) σ of the solved depth parts (scale, tilt_x, tilt_y, shift mm); 0: held."""

@@ -42,12 +42,15 @@ class PoseRanking(NamedTuple):
 class Start(NamedTuple):
     """The fit's start (:func:`choose_start`): pose preop → world; record: JSON-ready;
     doubts: reasons for low confidence; warmup: the chosen pose's rigid warm-up when the
-    candidates were ranked (a fit of ``iters = 0`` from ``pose``: the same result), else None."""
+    candidates were ranked (a fit of ``iters = 0`` from ``pose``: the same result), else None;
+    given: the seed was a pose the fit was given (``--init``, a benchmark's true pose), not
+    one a search found (``SEARCHED``)."""
 
     pose: Similarity
     record: dict
     doubts: tuple
     warmup: object = None
+    given: bool = False
 
 
 def rank_poses(case, poses: list[Similarity], s: TTOSettings, seed: int = 0) -> PoseRanking:
@@ -122,8 +125,9 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
         made = turned_candidates(case, kept, rigid, s.rescue_turns_deg, seed)
         turned = screened(case, made, s, seed)
         kept = kept + turned
+    given = seed_result.method not in SEARCHED
     if len(kept) <= 1:
-        return Start(seed_result.transform, {"candidates_tried": 1, "chosen": 0}, ())
+        return Start(seed_result.transform, {"candidates_tried": 1, "chosen": 0}, (), given=given)
     rank = rank_poses(case, [c.transform for c in kept], s, seed)
     losses, best, second = rank.losses, rank.best, rank.second
     record = {"candidates_tried": len(kept), "turned_candidates": len(turned), "turned_screened": len(made) - len(turned),
@@ -134,7 +138,7 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
     if rank.ambiguous:
         doubts = (f"ambiguous start: candidate poses {record['rotation_from_seed_deg'][second]:.0f} deg apart fit the "
                   f"views about equally (loss {losses[best]:.4g} vs {losses[second]:.4g})",)
-    return Start(kept[best].transform, record, doubts, rank.fits[best])
+    return Start(kept[best].transform, record, doubts, rank.fits[best], given)
 
 
 def fit_from(case, start: Start, s: TTOSettings, seed: int = 0, progress=None):

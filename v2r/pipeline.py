@@ -172,12 +172,14 @@ def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra
                     started: float | None = None) -> Fit:
     """The Fit of a TTO run ``r`` from ``start`` (:func:`choose_start`): its record under
     ``extra["tto"]["start"]``, elastic ICP after it with the prior centred on the start (its
-    axial σ a given start's, ``ElasticICPSettings.for_start``), the start's doubts (the tto and amortized+tto modes alike). started: when the TTO's part
-    began (``time.perf_counter``), so that it and elastic ICP are timed apart."""
+    axial σ a given start's, ``ElasticICPSettings.for_start``), the start's doubts (the tto and
+    amortized+tto modes alike). started: when the TTO's part began (``time.perf_counter``), so
+    that it and elastic ICP are timed apart."""
     fit = _tto_fit(r, extra, settings.tto)
     fit.extra["tto"]["start"] = {**start.record, "given": start.given}
     t = time.perf_counter()
-    fit = _refine_elastic(case, settings.elastic_icp.for_start(start.given), fit, r.depth_corrections, r.start, seed)
+    s = settings.elastic_icp.for_start(start.given)
+    fit = _refine_elastic(case, s, fit, r.depth_corrections, r.start, seed)
     stages = {} if started is None else {_tto_stage(settings.tto): t - started}
     if "elastic_icp" in fit.extra:
         stages["elastic_icp"] = time.perf_counter() - t

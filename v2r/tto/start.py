@@ -113,25 +113,24 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
     from ..rigid.prosac import rotation_angle_deg
 
     kept = distinct_candidates(seed_result, s)
+    given = seed_result.method not in SEARCHED
     made = turned = []
     # Only an ambiguous searched seed (another pose tens of degrees away fits about as well) is
     # searched around: there the search itself is in doubt. A seed doubted for its fit (a low
     # silhouette Dice, a high residual) has one pose the data single out, and more starts
     # only give the warm-up's objective more wrong poses to prefer (docs/tto.md).
-    if s.rescue and rigid is not None and seed_result.rival_deg is not None and seed_result.method in SEARCHED \
-            and kept:
+    if s.rescue and rigid is not None and seed_result.rival_deg is not None and not given and kept:
         from ..rigid.seed import turned_candidates
 
         made = turned_candidates(case, kept, rigid, s.rescue_turns_deg, seed)
         turned = screened(case, made, s, seed)
         kept = kept + turned
-    given = seed_result.method not in SEARCHED
     if len(kept) <= 1:
         return Start(seed_result.transform, {"candidates_tried": 1, "chosen": 0}, (), given=given)
     rank = rank_poses(case, [c.transform for c in kept], s, seed)
     losses, best, second = rank.losses, rank.best, rank.second
-    record = {"candidates_tried": len(kept), "turned_candidates": len(turned), "turned_screened": len(made) - len(turned),
-              "chosen": best, "warmup_losses": losses,
+    record = {"candidates_tried": len(kept), "turned_candidates": len(turned),
+              "turned_screened": len(made) - len(turned), "chosen": best, "warmup_losses": losses,
               "rotation_from_seed_deg": [float(rotation_angle_deg(c.transform.rotation, kept[0].transform.rotation))
                                          for c in kept]}
     doubts = ()

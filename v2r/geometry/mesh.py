@@ -21,14 +21,49 @@ def vertex_areas(mesh: trimesh.Trimesh) -> np.ndarray:
     return a
 
 
+def _outward_mesh(vertices: np.ndarray, faces: np.ndarray) -> trimesh.Trimesh:
+    """A copy of the mesh with its winding repaired and its faces turned outward."""
+    m = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
+    trimesh.repair.fix_winding(m)
+    if m.is_watertight and m.volume < 0:
+        m.invert()
+    return m
+
+
 def outward_vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3) unit vertex normals pointing out of the surface.
 
     Real meshes come with inconsistent winding (the P2ILF ``meshGT.obj`` does), so the
     winding is repaired on a copy first; the caller's faces are left as they are.
     """
-    m = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64), np.asarray(faces), process=False)
-    trimesh.repair.fix_winding(m)
-    if m.is_watertight and m.volume < 0:
-        m.invert()
-    return np.asarray(m.vertex_normals, dtype=np.float64)
+    return np.asarray(_outward_mesh(vertices, faces).vertex_normals, dtype=np.float64)
+
+
+def smoothed_vertex_normals(vertices: np.ndarray, faces: np.ndarray, radius_mm: float) -> np.ndarray:
+    """(V, 3) unit outward normals at the scale of ``radius_mm``: each vertex's is the
+    area-weighted mean of the normals of its own faces and of every face whose centroid lies
+    within ``radius_mm`` of it (0: :func:`outward_vertex_normals`).
+
+    A segmentation's surface turns at the scale of its voxels (steps of a 2 mm slice, facets
+    that decimation leaves on them), while a cloud's points are compared with the surface at
+    the scale of its noise and spacing: a point-to-plane residual along a step's normal
+    measures the step, not the distance. On a smooth mesh whose curvature radius is well
+    above ``radius_mm`` the two agree to a few degrees.
+    """
+    if radius_mm <= 0:
+        return outward_vertex_normals(vertices, faces)
+    from scipy import sparse
+    from scipy.spatial import cKDTree
+
+    m = _outward_mesh(vertices, faces)
+    f = np.asarray(m.faces)
+    near = cKDTree(m.triangles_center).query_ball_point(np.asarray(vertices, dtype=np.float64), radius_mm)
+    rows = np.concatenate([np.repeat(np.arange(len(near)), [len(i) for i in near]), f.ravel()])
+    cols = np.concatenate([np.concatenate([np.asarray(i, dtype=np.int64) for i in near] or [np.zeros(0, np.int64)]),
+                           np.repeat(np.arange(len(f)), 3)])
+    ring = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(vertices), len(f)))
+    ring.data[:] = 1.0  # a face both near and the vertex's own counts once
+    n = np.asarray(ring @ (m.area_faces[:, None] * m.face_normals))
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    # a vertex on no face, or whose faces cancel (a sheet folded on itself), keeps trimesh's
+    return np.where(length > 1e-12, n / length.clip(1e-12), np.asarray(m.vertex_normals, dtype=np.float64))

@@ -58,6 +58,9 @@ class ElasticICPSettings:
     more than ``tolerance_mm``. data_stiffness: β, the spring of one observed point in units
     of a typical node's own stiffness k0 (larger: the seen surface is followed more closely,
     noise too). robust_mm: Geman-McClure scale of the point-to-plane residuals, mm.
+    normal_radius_mm: the model's normals, in the point-to-plane residuals and the occluding
+    contour, are the surface's at this scale (:func:`v2r.geometry.mesh.smoothed_vertex_normals`;
+    0: each vertex's own, which on a segmentation's staircase surface turn with its steps).
     max_distance_mm: observed points farther than this from the model are left out.
     elastic_vertices: the preop surface is decimated to about this many vertices before it
     is tetrahedralised. poisson: the model's Poisson ratio ν (Young's modulus only scales
@@ -136,6 +139,7 @@ class ElasticICPSettings:
     tolerance_mm: float = 0.05
     data_stiffness: float = 1.0
     robust_mm: float = 3.0
+    normal_radius_mm: float = 0.0
     max_distance_mm: float = 20.0
     elastic_vertices: int = 1500
     poisson: float = 0.45
@@ -171,7 +175,8 @@ class ElasticICPSettings:
 
     RANGES = {
         "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
-        "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)", "poisson": "[0, 0.5)", "samples": "[16, 1000000]",
+        "normal_radius_mm": "[0, 100]", "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)",
+        "poisson": "[0, 0.5)", "samples": "[16, 1000000]",
         "obs_points": "[1, inf)", "data_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
         "pose_prior_roll_deg": "[0, 180]",
         "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)", "given_axial_mm": "[0, inf)",
@@ -574,13 +579,13 @@ def unseen_weights(case, model, transform: Similarity, depth_corrections, s: Ela
 
 def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Problem:
     from . import elastic
-    from ..geometry.mesh import outward_vertex_normals
+    from ..geometry.mesh import smoothed_vertex_normals
 
     x = np.asarray(case.preop.vertices, dtype=np.float64)
     faces = np.asarray(case.preop.faces)
     model, xs, bary = preop_items(x, faces, s, seed)
     link = (bary @ model.interp).tocsr()  # samples <- nodes
-    ns = np.asarray(bary @ outward_vertex_normals(x, faces))
+    ns = np.asarray(bary @ smoothed_vertex_normals(x, faces, s.normal_radius_mm))
     ns /= np.linalg.norm(ns, axis=1, keepdims=True).clip(1e-12)
     rays = observed_rays(case, s.obs_points, seed, weigh_as=s.data_points)
     # per view: depth scale, tilt along x/z, tilt along y/z

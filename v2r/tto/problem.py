@@ -138,7 +138,7 @@ class ProblemParts(NamedTuple):
 
             elastic = elastic_model(verts_np, faces_np, elastic_settings(s))
         return cls(verts_np, faces_np, x_np, bary, point_spacing(x_np), knn_graph(x_np, s.knn),
-                   sample_normals(verts_np, faces_np, bary), elastic, view_data(case, s, rng))
+                   sample_normals(verts_np, faces_np, bary, s.normal_radius_mm), elastic, view_data(case, s, rng))
 
 
 def elastic_settings(s: TTOSettings):
@@ -149,12 +149,13 @@ def elastic_settings(s: TTOSettings):
                            coarse_vertices=s.elastic_vertices)
 
 
-def sample_normals(vertices: np.ndarray, faces: np.ndarray, bary) -> torch.Tensor:
+def sample_normals(vertices: np.ndarray, faces: np.ndarray, bary, radius_mm: float = 0.0) -> torch.Tensor:
     """(N, 3) float32 unit outward normals at the samples of :func:`surface_samples`
-    (``bary`` its (N, V) barycentric matrix), preop frame."""
-    from ..geometry.mesh import outward_vertex_normals
+    (``bary`` its (N, V) barycentric matrix), preop frame, at the scale of ``radius_mm``
+    (:func:`v2r.geometry.mesh.smoothed_vertex_normals`; 0: the vertices' own)."""
+    from ..geometry.mesh import smoothed_vertex_normals
 
-    n = np.asarray(bary @ outward_vertex_normals(vertices, faces))
+    n = np.asarray(bary @ smoothed_vertex_normals(vertices, faces, radius_mm))
     return torch.as_tensor(n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12), dtype=torch.float32)
 
 

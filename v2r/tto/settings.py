@@ -60,7 +60,9 @@ class TTOSettings:
 
     Data. data_term: "point" (the paper's squared point-to-point CD→) or "plane" (squared
     point-to-plane distance to the nearest model point's normal). robust_mm: Geman-McClure
-    scale of the data residuals, mm (0 = plain squares). depth_scale: "none"; "relative"
+    scale of the data residuals, mm (0 = plain squares). normal_radius_mm: those normals are
+    the surface's at this scale (:func:`v2r.geometry.mesh.smoothed_vertex_normals`; 0: each
+    vertex's own). depth_scale: "none"; "relative"
     (a per-view depth scale, mean-free across the views, the liver's similarity scale
     carrying the common part); "absolute" (the preop liver is metric, so its scale is
     pinned at 1, the seed's scale dropped about the part the views see
@@ -112,6 +114,7 @@ class TTOSettings:
     rescue_keep: int = 6
     data_term: str = "point"
     robust_mm: float = 0.0
+    normal_radius_mm: float = 0.0
     depth_scale: str = "none"
     depth_tilt: bool = False
     depth_scale_bound: float = 0.1
@@ -153,7 +156,7 @@ class TTOSettings:
         "poisson": "[0, 0.5)", "pose_prior_weight": "[0, inf)", "pose_prior_deg": "(0, 180]",
         "pose_prior_mm": "[0, inf)", "candidates": "[1, 16]", "candidate_deg": "[0, 180]",
         "candidate_margin": "[0, 1]", "rescue_turns_deg": "(0, 180]", "rescue_screen_iters": "[0, 100000]",
-        "rescue_keep": "[1, 1000]", "robust_mm": "[0, inf)", "depth_scale_bound": "[0, 1)",
+        "rescue_keep": "[1, 1000]", "robust_mm": "[0, inf)", "normal_radius_mm": "[0, 100]", "depth_scale_bound": "[0, 1)",
         "depth_tilt_bound": "[0, 1)", "depth_prior_weight": "[0, inf)", "depth_prior_sigma": "(0, 1)",
         "closing_fraction": "[0, 1]", "silhouette_dilation": "[0, 10]",
         # max_points: trimesh draws 3 x this many surface samples at once (1e9 asked for 22 GiB); a
@@ -198,7 +201,7 @@ STAGES: dict[str, tuple[str, ...]] = {
     "start": ("candidates", "candidate_deg", "candidate_margin", "rescue", "rescue_turns_deg", "rescue_screen_iters",
               "rescue_keep"),
     "pose_warmup": ("pose_prior_weight", "pose_prior_deg", "pose_prior_mm", "pose_prior_from", "data_term",
-                    "robust_mm", "depth_scale", "depth_tilt", "depth_scale_bound", "depth_tilt_bound",
+                    "robust_mm", "normal_radius_mm", "depth_scale", "depth_tilt", "depth_scale_bound", "depth_tilt_bound",
                     "depth_prior_weight", "depth_prior_sigma", "outlier_removal", "silhouette", "closing_fraction",
                     "silhouette_dilation", "max_points", "resolution", "points_per_pixel", "splat_scale", "obs_points",
                     "gate", "symmetric_l3d", "warmup_iters", "lr_rotation", "lr_translation", "lr_scale", "lr_depth",

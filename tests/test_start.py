@@ -255,3 +255,29 @@ def test_a_given_start_holds_elastic_icps_axial_translation_and_a_searched_seed_
     assert given.extra["tto"]["start"]["given"] and not searched.extra["tto"]["start"]["given"]
     off = ElasticICPSettings(pose_prior_axial_mm=1.0)
     assert off.for_start(True) is off and off.for_start(False) is off
+
+
+def test_elastic_icps_pose_prior_is_centred_on_the_warm_up_from_a_searched_seed_and_on_a_given_start(
+        small_case, monkeypatch):
+    """From a searched seed the default's elastic ICP centres its pose prior on the pose the
+    warm-up reached (``pose_prior_from = "warmup"``); from a given start, on that start."""
+    import v2r.pipeline as pipeline
+    from v2r.nonrigid.elastic_icp import ElasticICPSettings
+
+    seen = []
+    monkeypatch.setattr(pipeline, "_refine_elastic",
+                        lambda case, s, fit, depth, centre, seed: seen.append((fit.transform, centre)) or fit)
+    s = load_pipeline("tto")
+    assert s.elastic_icp.pose_prior_from == "warmup"
+    s = replace(s, tto=small_tto(s.tto))
+    register(small_case, s, 0, init=small_case.gt.transform)
+    register(small_case, s, 0)
+    (given_warm, given_centre), (searched_warm, searched_centre) = seen
+    assert searched_centre is searched_warm
+    assert given_centre is not given_warm
+    assert np.allclose(given_centre.matrix(), small_case.gt.transform.matrix())
+    a, b = small_case.gt.transform, searched_warm
+    start = ElasticICPSettings(pose_prior_from="start")
+    assert start.prior_centre(False, a, b) is a and start.prior_centre(True, a, b) is a
+    with pytest.raises(ValueError, match="pose_prior_from"):
+        ElasticICPSettings(pose_prior_from="seed")

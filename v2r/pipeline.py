@@ -171,15 +171,17 @@ def _tto_stage(s: TTOSettings) -> str:
 def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra: dict | None = None,
                     started: float | None = None) -> Fit:
     """The Fit of a TTO run ``r`` from ``start`` (:func:`choose_start`): its record under
-    ``extra["tto"]["start"]``, elastic ICP after it with the prior centred on the start (its
-    axial σ a given start's, ``ElasticICPSettings.for_start``), the start's doubts (the tto and
+    ``extra["tto"]["start"]``, elastic ICP after it with the prior centred on the start or the
+    warm-up's pose (``ElasticICPSettings.prior_centre``; its axial σ a given start's,
+    ``ElasticICPSettings.for_start``), the start's doubts (the tto and
     amortized+tto modes alike). started: when the TTO's part began (``time.perf_counter``), so
     that it and elastic ICP are timed apart."""
     fit = _tto_fit(r, extra, settings.tto)
     fit.extra["tto"]["start"] = {**start.record, "given": start.given}
     t = time.perf_counter()
     s = settings.elastic_icp.for_start(start.given)
-    fit = _refine_elastic(case, s, fit, r.depth_corrections, r.start, seed)
+    fit = _refine_elastic(case, s, fit, r.depth_corrections, s.prior_centre(start.given, r.start, fit.transform),
+                          seed)
     stages = {} if started is None else {_tto_stage(settings.tto): t - started}
     if "elastic_icp" in fit.extra:
         stages["elastic_icp"] = time.perf_counter() - t
@@ -190,8 +192,8 @@ def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra
 def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, start: Similarity, seed: int) -> Fit:
     """With ``[elastic_icp] iters > 0``: the fit's deformation replaced by elastic ICP's from
     the fit's pose and depth scales (:mod:`v2r.nonrigid.elastic_icp`; with ``pose = "prior"`` the pose
-    moves too, under a prior centred on ``start``, the TTO's own start: metric where the TTO's
-    is); otherwise ``fit`` unchanged."""
+    moves too, under a prior centred on ``start``: the TTO's own start, metric where the TTO's
+    is, or the warm-up's pose); otherwise ``fit`` unchanged."""
     if s.iters == 0:
         return fit
     from .nonrigid.elastic_icp import elastic_icp

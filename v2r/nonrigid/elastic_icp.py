@@ -43,6 +43,7 @@ from ..geometry.transform import Similarity
 
 DEPTH_FROM = ("fit", "none")
 POSES = ("held", "prior")
+PRIOR_CENTRES = ("start", "warmup")
 DEPTH_MODELS = ("held", "solve")
 ROBUST_SCALES = ("fixed", "view")
 SILHOUETTE_SIDES = ("both", "outside")
@@ -85,7 +86,9 @@ class ElasticICPSettings:
     search found: a searched seed's axial position carries the views' depth bias and must stay
     free, while a given pose's is itself a measurement that the depth cannot correct (a
     common depth scale and a move along the line of sight look alike to the clouds); 0: as
-    ``pose_prior_axial_mm``.
+    ``pose_prior_axial_mm``. pose_prior_from: the prior's centre for a searched start: "start"
+    (the start pose itself, the seed's candidate) or "warmup" (the pose the rigid warm-up
+    reached from it, which the silhouettes have corrected); a given start is always the centre.
     depth_model: "held" (the depth corrections of ``depth_from`` stay) or "solve" (issue 34:
     each view's low-order depth error, z' = (scale + tilt · (x, y)/z) z + shift, is solved
     with the nodes and the pose in every Gauss-Newton step, under a prior centred on where
@@ -154,6 +157,7 @@ class ElasticICPSettings:
     pose_prior_mm: float = 3.0
     pose_prior_axial_mm: float = 0.0
     given_axial_mm: float = 0.0
+    pose_prior_from: str = "start"
     depth_model: str = "held"
     depth_prior_weight: float = 1.0
     depth_scale_sigma: float = 0.02
@@ -192,6 +196,8 @@ class ElasticICPSettings:
             raise ValueError(f"depth_from {self.depth_from!r} is not one of {', '.join(DEPTH_FROM)}")
         if self.pose not in POSES:
             raise ValueError(f"pose {self.pose!r} is not one of {', '.join(POSES)}")
+        if self.pose_prior_from not in PRIOR_CENTRES:
+            raise ValueError(f"pose_prior_from {self.pose_prior_from!r} is not one of {', '.join(PRIOR_CENTRES)}")
         if self.depth_model not in DEPTH_MODELS:
             raise ValueError(f"depth_model {self.depth_model!r} is not one of {', '.join(DEPTH_MODELS)}")
         if self.silhouette_sides not in SILHOUETTE_SIDES:
@@ -208,6 +214,11 @@ class ElasticICPSettings:
         if given and self.given_axial_mm > 0:
             return dataclasses.replace(self, pose_prior_axial_mm=self.given_axial_mm)
         return self
+
+    def prior_centre(self, given: bool, start: Similarity, warmed: Similarity) -> Similarity:
+        """The pose prior's centre for a fit from ``start`` (given or searched) that the
+        warm-up took to ``warmed``."""
+        return warmed if self.pose_prior_from == "warmup" and not given else start
 
     def depth_sigmas(self) -> np.ndarray:
         """(4,) σ of the solved depth parts (scale, tilt_x, tilt_y, shift mm); 0: held."""

@@ -260,19 +260,23 @@ def test_a_given_start_holds_elastic_icps_axial_translation_and_a_searched_seed_
 def test_elastic_icps_pose_prior_is_centred_on_the_warm_up_from_a_searched_seed_and_on_a_given_start(
         small_case, monkeypatch):
     """From a searched seed the default's elastic ICP centres its pose prior on the pose the
-    warm-up reached (``pose_prior_from = "warmup"``); from a given start, on that start."""
+    warm-up reached (``pose_prior_from = "warmup"``) and holds its rotation more loosely
+    (``searched_prior_deg``); from a given start, on that start, as tightly as before."""
     import v2r.pipeline as pipeline
     from v2r.nonrigid.elastic_icp import ElasticICPSettings
 
     seen = []
     monkeypatch.setattr(pipeline, "_refine_elastic",
-                        lambda case, s, fit, depth, centre, seed: seen.append((fit.transform, centre)) or fit)
+                        lambda case, s, fit, depth, centre, seed: seen.append((fit.transform, centre, s)) or fit)
     s = load_pipeline("tto")
     assert s.elastic_icp.pose_prior_from == "warmup"
     s = replace(s, tto=small_tto(s.tto))
     register(small_case, s, 0, init=small_case.gt.transform)
     register(small_case, s, 0)
-    (given_warm, given_centre), (searched_warm, searched_centre) = seen
+    (given_warm, given_centre, given_s), (searched_warm, searched_centre, searched_s) = seen
+    # a searched seed's rotation is held three times more loosely than a given start's
+    assert (given_s.pose_prior_deg, given_s.pose_prior_roll_deg) == (2.0, 4.0)
+    assert (searched_s.pose_prior_deg, searched_s.pose_prior_roll_deg) == (6.0, 12.0)
     assert searched_centre is searched_warm
     assert given_centre is not given_warm
     assert np.allclose(given_centre.matrix(), small_case.gt.transform.matrix())

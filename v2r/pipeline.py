@@ -172,7 +172,7 @@ def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra
                     started: float | None = None) -> Fit:
     """The Fit of a TTO run ``r`` from ``start`` (:func:`choose_start`): its record under
     ``extra["tto"]["start"]``, elastic ICP after it with the prior centred on the start or the
-    warm-up's pose (``ElasticICPSettings.prior_centre``; its axial σ a given start's,
+    warm-up's pose (``ElasticICPSettings.prior_centre``; its σ as the start's kind wants,
     ``ElasticICPSettings.for_start``), the start's doubts (the tto and
     amortized+tto modes alike). started: when the TTO's part began (``time.perf_counter``), so
     that it and elastic ICP are timed apart."""
@@ -189,10 +189,10 @@ def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra
                                stages=stages)
 
 
-def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, start: Similarity, seed: int) -> Fit:
+def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, centre: Similarity, seed: int) -> Fit:
     """With ``[elastic_icp] iters > 0``: the fit's deformation replaced by elastic ICP's from
     the fit's pose and depth scales (:mod:`v2r.nonrigid.elastic_icp`; with ``pose = "prior"`` the pose
-    moves too, under a prior centred on ``start``: the TTO's own start, metric where the TTO's
+    moves too, under a prior centred on ``centre``: the TTO's own start, metric where the TTO's
     is, or the warm-up's pose); otherwise ``fit`` unchanged."""
     if s.iters == 0:
         return fit
@@ -200,7 +200,7 @@ def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, st
     from .geometry.volume import VolumeError
 
     try:
-        e = elastic_icp(case, fit.transform, s, depth_corrections, seed, anchor=start)
+        e = elastic_icp(case, fit.transform, s, depth_corrections, seed, anchor=centre)
     except VolumeError as err:  # the documented fallback: the pose without a deformation, low-confidence
         why = f"no elastic model of the preop could be built ({err}); the result is the rigid pose, undeformed"
         return dataclasses.replace(fit, warnings=fit.warnings + (why,), doubts=fit.doubts + (why,),

@@ -89,9 +89,10 @@ class ElasticICPSettings:
     ``pose_prior_axial_mm``. searched_prior_deg, searched_prior_roll_deg: σ of the rotation
     (across and about the line of sight) instead when the start was searched (FPFH's seed, a
     network's): its rotation error of a few degrees is the seed's to lose, not a drift the
-    prior must stop; 0: as ``pose_prior_deg`` / ``pose_prior_roll_deg``. pose_prior_from: the prior's centre for a searched start: "start"
-    (the start pose itself, the seed's candidate) or "warmup" (the pose the rigid warm-up
-    reached from it, which the silhouettes have corrected); a given start is always the centre.
+    prior must stop; 0: as ``pose_prior_deg`` / ``pose_prior_roll_deg``. pose_prior_from: the
+    prior's centre for a searched start: "start" (the start pose itself, the seed's candidate)
+    or "warmup" (the pose the rigid warm-up reached from it, which the silhouettes have
+    corrected); a given start is always the centre.
     depth_model: "held" (the depth corrections of ``depth_from`` stay) or "solve" (issue 34:
     each view's low-order depth error, z' = (scale + tilt · (x, y)/z) z + shift, is solved
     with the nodes and the pose in every Gauss-Newton step, under a prior centred on where

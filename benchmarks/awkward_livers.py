@@ -11,6 +11,10 @@ the corpus does not depend on any patient's data:
     python -m benchmarks.awkward_livers OUT_DIR [--count N]   # writes OUT_DIR/*.ply, one line each
     python -m benchmarks.awkward_livers --check OUT_DIR        # what each volume model does on them
     python -m benchmarks.awkward_livers --register OUT_DIR     # every user pipeline on a case of each
+    python -m benchmarks.awkward_livers OUT_DIR --cases CASES --case-seed S   # deformed cases for v2r bench
+
+The issue-34 bench sets are ``--count 8 --cases seg-deformed --case-seed 7000`` (livers 00-07) and
+``--first 8 --count 8 --cases seg2-deformed --case-seed 7100`` (livers 08-15, which no sweep saw).
 
 Every length is in mm. The label volume uses CT-like voxels of 0.8 × 0.8 × 2.0 mm.
 """
@@ -215,6 +219,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
     ap.add_argument("--count", type=int, default=6)
+    ap.add_argument("--first", type=int, default=0, help="index of the first liver (its seed is 100 + index)")
+    ap.add_argument("--cases", type=Path, help="also write 2 deformed cases a liver here (smooth and fem, "
+                                                "benchmarks.bench_cases.deformed_grid), for v2r bench")
+    ap.add_argument("--case-seed", type=int, default=7000, help="the first deformed case's seed")
     ap.add_argument("--check", action="store_true", help="report what the volume models do on OUT's meshes")
     ap.add_argument("--register", action="store_true", help="register a small synthetic case of each of OUT's "
                                                             "meshes with every user pipeline (a table row each)")
@@ -224,14 +232,33 @@ def main(argv=None) -> int:
     if a.register:
         return register_all(a.out)
     a.out.mkdir(parents=True, exist_ok=True)
-    for i in range(a.count):
+    paths = []
+    for i in range(a.first, a.first + a.count):
         tunnels = i % 7  # genus 0 to 6
         v, f = segmented_liver(seed=100 + i, tunnels=tunnels, cavities=int(i == 5),
                                tool=("open3d", "vtk")[i % 2])
-        name = f"segmented-{i:02d}.ply"
-        _write_ply(a.out / name, v, f)
-        print(name, len(v), "vertices", "components/euler/genus", genus(v, f), flush=True)
+        paths.append(a.out / f"segmented-{i:02d}.ply")
+        _write_ply(paths[-1], v, f)
+        print(paths[-1].name, len(v), "vertices", "components/euler/genus", genus(v, f), flush=True)
+    if a.cases is not None:
+        write_deformed_cases(paths, a.cases, a.case_seed)
     return 0
+
+
+def write_deformed_cases(meshes: list[Path], out: Path, base_seed: int) -> None:
+    """Two deformed cases a mesh (mm), smooth then fem, with ``v2r synth``'s other defaults, into
+    ``out/<index>-<mesh>-<deformation>``, seeds ``base_seed`` on (the bench's deformed grid)."""
+    from v2r.io.case import save_case
+    from v2r.synth.cases import SynthSettings, synthesize
+
+    from .bench_cases import deformed_grid
+    from .livers import Liver
+
+    livers = [Liver(p.stem, p, 1.0) for p in meshes]
+    for name, liver, deform, seed in deformed_grid(2 * len(livers), livers, base_seed):
+        case = synthesize(liver.load(), seed, SynthSettings(deform=deform), source=liver.path.name)
+        save_case(case, out / name, overwrite=True)
+        print(out / name, flush=True)
 
 
 PIPELINES = ("tto", "rigid", "amortized", "amortized-tto")

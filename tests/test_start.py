@@ -274,9 +274,9 @@ def test_elastic_icps_pose_prior_is_centred_on_the_warm_up_from_a_searched_seed_
     register(small_case, s, 0, init=small_case.gt.transform)
     register(small_case, s, 0)
     (given_warm, given_centre, given_s), (searched_warm, searched_centre, searched_s) = seen
-    # a searched seed's rotation is held three times more loosely than a given start's
-    assert (given_s.pose_prior_deg, given_s.pose_prior_roll_deg) == (2.0, 4.0)
-    assert (searched_s.pose_prior_deg, searched_s.pose_prior_roll_deg) == (6.0, 12.0)
+    # a searched seed's pose is held more loosely than a given start's
+    assert (given_s.pose_prior_deg, given_s.pose_prior_roll_deg, given_s.pose_prior_mm) == (2.0, 4.0, 3.0)
+    assert (searched_s.pose_prior_deg, searched_s.pose_prior_roll_deg, searched_s.pose_prior_mm) == (6.0, 12.0, 6.0)
     assert searched_centre is searched_warm
     assert given_centre is not given_warm
     assert np.allclose(given_centre.matrix(), small_case.gt.transform.matrix())

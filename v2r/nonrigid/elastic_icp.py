@@ -89,7 +89,9 @@ class ElasticICPSettings:
     ``pose_prior_axial_mm``. searched_prior_deg, searched_prior_roll_deg: σ of the rotation
     (across and about the line of sight) instead when the start was searched (FPFH's seed, a
     network's): its rotation error of a few degrees is the seed's to lose, not a drift the
-    prior must stop; 0: as ``pose_prior_deg`` / ``pose_prior_roll_deg``. pose_prior_from: the
+    prior must stop; 0: as ``pose_prior_deg`` / ``pose_prior_roll_deg``. searched_prior_mm: σ
+    of the translation across the line of sight instead, for the same start (0: as
+    ``pose_prior_mm``). pose_prior_from: the
     prior's centre for a searched start: "start" (the start pose itself, the seed's candidate)
     or "warmup" (the pose the rigid warm-up reached from it, which the silhouettes have
     corrected); a given start is always the centre.
@@ -163,6 +165,7 @@ class ElasticICPSettings:
     given_axial_mm: float = 0.0
     searched_prior_deg: float = 0.0
     searched_prior_roll_deg: float = 0.0
+    searched_prior_mm: float = 0.0
     pose_prior_from: str = "start"
     depth_model: str = "held"
     depth_prior_weight: float = 1.0
@@ -190,7 +193,7 @@ class ElasticICPSettings:
         "obs_points": "[1, inf)", "data_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
         "pose_prior_roll_deg": "[0, 180]",
         "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)", "given_axial_mm": "[0, inf)",
-        "searched_prior_deg": "[0, 180]", "searched_prior_roll_deg": "[0, 180]",
+        "searched_prior_deg": "[0, 180]", "searched_prior_roll_deg": "[0, 180]", "searched_prior_mm": "[0, inf)",
         "depth_prior_weight": "(0, inf)", "depth_scale_sigma": "[0, 1)", "depth_tilt_sigma": "[0, 1)",
         "depth_shift_mm": "[0, inf)", "robust_view_factor": "(0, inf)", "robust_floor_mm": "(0, inf)",
         "silhouette_weight": "[0, inf)", "silhouette_robust_mm": "(0, inf)", "silhouette_closing_fraction": "[0, 1]",
@@ -222,7 +225,8 @@ class ElasticICPSettings:
             held = self.given_axial_mm > 0
             return dataclasses.replace(self, pose_prior_axial_mm=self.given_axial_mm) if held else self
         wider = {k: v for k, v in (("pose_prior_deg", self.searched_prior_deg),
-                                   ("pose_prior_roll_deg", self.searched_prior_roll_deg)) if v > 0}
+                                   ("pose_prior_roll_deg", self.searched_prior_roll_deg),
+                                   ("pose_prior_mm", self.searched_prior_mm)) if v > 0}
         return dataclasses.replace(self, **wider) if wider else self
 
     def prior_centre(self, given: bool, start: Similarity, warmed: Similarity) -> Similarity:

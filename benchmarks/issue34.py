@@ -72,7 +72,9 @@ SETS = (
     BenchSet("seg", "seg-deformed", True, _segmented(0, 7000, "corpus-seg")),
     BenchSet("novel", "novel-pf", False, _novel),
     BenchSet("seg2", "seg2-deformed", False, _segmented(8, 7100, "corpus-seg2")),
-    BenchSet("press", "press", False, _press(False)),
+    # earlier sweeps chose settings on the press frames too (the support's fraction, the warm-up's
+    # depth rate: benchmarks/results/press-sequences.md)
+    BenchSet("press", "press", True, _press(False)),
     BenchSet("press-novel", "press-novel", False, _press(True)),
 )
 

@@ -67,3 +67,10 @@ def smoothed_vertex_normals(vertices: np.ndarray, faces: np.ndarray, radius_mm: 
     length = np.linalg.norm(n, axis=1, keepdims=True)
     # a vertex on no face, or whose faces cancel (a sheet folded on itself), keeps trimesh's
     return np.where(length > 1e-12, n / length.clip(1e-12), np.asarray(m.vertex_normals, dtype=np.float64))
+
+
+def interpolated_normals(vertices: np.ndarray, faces: np.ndarray, bary, radius_mm: float = 0.0) -> np.ndarray:
+    """(N, 3) unit outward normals at surface samples (``bary``: their (N, V) barycentric
+    matrix over ``vertices``, mm), from :func:`smoothed_vertex_normals` at ``radius_mm``."""
+    n = np.asarray(bary @ smoothed_vertex_normals(vertices, faces, radius_mm))
+    return n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)

@@ -604,14 +604,13 @@ def unseen_weights(case, model, transform: Similarity, depth_corrections, s: Ela
 
 def _problem(case, s: ElasticICPSettings, depth_corrections, seed: int) -> _Problem:
     from . import elastic
-    from ..geometry.mesh import smoothed_vertex_normals
+    from ..geometry.mesh import interpolated_normals
 
     x = np.asarray(case.preop.vertices, dtype=np.float64)
     faces = np.asarray(case.preop.faces)
     model, xs, bary = preop_items(x, faces, s, seed)
     link = (bary @ model.interp).tocsr()  # samples <- nodes
-    ns = np.asarray(bary @ smoothed_vertex_normals(x, faces, s.normal_radius_mm))
-    ns /= np.linalg.norm(ns, axis=1, keepdims=True).clip(1e-12)
+    ns = interpolated_normals(x, faces, bary, s.normal_radius_mm)
     rays = observed_rays(case, s.obs_points, seed, weigh_as=s.data_points)
     # per view: depth scale, tilt along x/z, tilt along y/z
     # (and a shift, mm, when the stage solves the depth: a fourth column)

@@ -152,11 +152,10 @@ def elastic_settings(s: TTOSettings):
 def sample_normals(vertices: np.ndarray, faces: np.ndarray, bary, radius_mm: float = 0.0) -> torch.Tensor:
     """(N, 3) float32 unit outward normals at the samples of :func:`surface_samples`
     (``bary`` its (N, V) barycentric matrix), preop frame, at the scale of ``radius_mm``
-    (:func:`v2r.geometry.mesh.smoothed_vertex_normals`; 0: the vertices' own)."""
-    from ..geometry.mesh import smoothed_vertex_normals
+    (:func:`v2r.geometry.mesh.interpolated_normals`; 0: the vertices' own)."""
+    from ..geometry.mesh import interpolated_normals
 
-    n = np.asarray(bary @ smoothed_vertex_normals(vertices, faces, radius_mm))
-    return torch.as_tensor(n / np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12), dtype=torch.float32)
+    return torch.as_tensor(interpolated_normals(vertices, faces, bary, radius_mm), dtype=torch.float32)
 
 
 def view_terms(world: torch.Tensor, targets: list[ViewTarget], s: TTOSettings, spacing: float,

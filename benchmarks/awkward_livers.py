@@ -248,17 +248,11 @@ def main(argv=None) -> int:
 def write_deformed_cases(meshes: list[Path], out: Path, base_seed: int) -> None:
     """Two deformed cases a mesh (mm), smooth then fem, with ``v2r synth``'s other defaults, into
     ``out/<index>-<mesh>-<deformation>``, seeds ``base_seed`` on (the bench's deformed grid)."""
-    from v2r.io.case import save_case
-    from v2r.synth.cases import SynthSettings, synthesize
-
-    from .bench_cases import deformed_grid
+    from .bench_cases import ensure_deformed
     from .livers import Liver
 
-    livers = [Liver(p.stem, p, 1.0) for p in meshes]
-    for name, liver, deform, seed in deformed_grid(2 * len(livers), livers, base_seed):
-        case = synthesize(liver.load(), seed, SynthSettings(deform=deform), source=liver.path.name)
-        save_case(case, out / name, overwrite=True)
-        print(out / name, flush=True)
+    for folder in ensure_deformed(2 * len(meshes), out, [Liver(p.stem, p, 1.0) for p in meshes], base_seed):
+        print(folder, flush=True)
 
 
 PIPELINES = ("tto", "rigid", "amortized", "amortized-tto")

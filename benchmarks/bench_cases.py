@@ -76,13 +76,14 @@ def deformed_grid(n: int, livers: list[Liver] | None = None, base_seed: int = 20
     return out
 
 
-def ensure_deformed(n: int, cache: Path) -> list[Path]:
-    """Synthesize the first ``n`` cases of :func:`deformed_grid` into ``cache`` (kept across runs)."""
+def ensure_deformed(n: int, cache: Path, livers: list[Liver] | None = None, base_seed: int = 2000) -> list[Path]:
+    """Synthesize the first ``n`` cases of :func:`deformed_grid` (over ``livers``, seeds from
+    ``base_seed``) into ``cache`` (kept across runs)."""
     from v2r.io.case import save_case
     from v2r.synth.cases import SynthSettings, synthesize
 
     folders = []
-    for name, liver, deform, seed in deformed_grid(n):
+    for name, liver, deform, seed in deformed_grid(n, livers, base_seed):
         folder = Path(cache) / name
         if not (folder / "case.json").is_file():
             case = synthesize(liver.load(), seed, SynthSettings(deform=deform), source=liver.path.name)

@@ -411,3 +411,48 @@ def test_a_rigid_support_moves_as_one_body_and_keeps_the_zero_rigid_part(fem_cas
     # the rest deforms, and differently from a support held at u = 0
     other = elastic_icp(fem_case, gt.transform, replace(s, support_motion="held"))
     assert np.abs(r.u).max() > 0.5 and not np.allclose(r.warped, other.warped, atol=1e-3)
+
+
+def test_coarse_steps_at_the_models_own_stiffness_are_plain_steps(fem_case):
+    """The stiffness schedule adds its steps before ``iters``: at ``coarse_stiffness = 1`` they are
+    ordinary Gauss-Newton steps, so 2 coarse + 2 steps give the 4-step fit."""
+    gt = fem_case.gt
+    s = ElasticICPSettings(iters=4, pose="prior", tolerance_mm=0.0)
+    plain = elastic_icp(fem_case, gt.transform, s)
+    sched = elastic_icp(fem_case, gt.transform, replace(s, iters=2, coarse_steps=2, coarse_stiffness=1.0))
+    assert sched.iterations == plain.iterations == 4
+    assert np.allclose(sched.u, plain.u, atol=1e-9) and np.allclose(sched.rms_mm, plain.rms_mm)
+
+
+@pytest.mark.slow
+def test_stiff_first_steps_move_the_pose_before_the_nodes_bend(fem_case):
+    """From the true pose shifted 8 mm and turned 6° (exact clouds, the weak prior centred on
+    that start), two steps leave the pose far off; six bend the model to take up much of the
+    misfit (|u| well above the case's 12 mm); four steps at a 100 times stiffer model first, then
+    two, end as close to the truth as six with half the bending."""
+    from v2r.geometry.transform import Similarity
+
+    case, gt = clean_views(fem_case), fem_case.gt
+    t = gt.transform
+    centre = case.preop.vertices.mean(0)[None]
+    shifted = Similarity(t.scale, t.rotation, t.translation + np.array([8.0, 0.0, 0.0]))
+    start = _turned(shifted, t.apply(centre)[0], 6.0)
+    s = ElasticICPSettings(iters=2, pose="prior", tolerance_mm=0.0)
+    two = elastic_icp(case, start, s, anchor=start)
+    six = elastic_icp(case, start, replace(s, iters=6), anchor=start)
+    sched = elastic_icp(case, start, replace(s, coarse_steps=4, coarse_stiffness=100.0), anchor=start)
+    off = lambda r: float(np.linalg.norm(r.transform.apply(centre) - t.apply(centre)))  # noqa: E731
+    assert sched.iterations == six.iterations == 6
+    assert off(sched) < 0.5 * off(two), (off(sched), off(two))
+    assert mean_tre(case, sched.warped) <= mean_tre(case, six.warped) + 0.1, (mean_tre(case, sched.warped),
+                                                                              mean_tre(case, six.warped))
+    assert np.abs(sched.u).max() < 0.6 * np.abs(six.u).max(), (np.abs(sched.u).max(), np.abs(six.u).max())
+
+
+def test_a_searched_start_gets_the_coarse_steps_and_a_given_one_does_not():
+    """``searched_coarse_steps`` replaces ``coarse_steps`` for a searched start only: a given
+    start is a measurement whose pose has no far to go."""
+    s = ElasticICPSettings(iters=6, searched_coarse_steps=10)
+    assert s.for_start(False).coarse_steps == 10 and s.for_start(True).coarse_steps == 0
+    both = ElasticICPSettings(iters=6, coarse_steps=3)
+    assert both.for_start(True).coarse_steps == both.for_start(False).coarse_steps == 3

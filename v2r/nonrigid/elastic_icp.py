@@ -56,7 +56,13 @@ class ElasticICPSettings:
     """The elastic ICP stage (pipeline section ``[elastic_icp]``).
 
     iters: Gauss-Newton steps (0 = the stage is off); it stops earlier when no node moves
-    more than ``tolerance_mm``. data_stiffness: β, the spring of one observed point in units
+    more than ``tolerance_mm``. coarse_steps: steps before those with the model's stiffness
+    times ``coarse_stiffness`` (a stiffness schedule, as non-rigid ICP's): the pose and the
+    depth settle on matches that a barely bending model gives, and the ``iters`` steps then
+    deform it from there; converged early, the rest of them are skipped (0 = none).
+    searched_coarse_steps: the same count instead when the start was searched (0: as
+    ``coarse_steps``): a seed's pose may be some way off, a given start's is a measurement.
+    data_stiffness: β, the spring of one observed point in units
     of a typical node's own stiffness k0 (larger: the seen surface is followed more closely,
     noise too). robust_mm: Geman-McClure scale of the point-to-plane residuals, mm.
     normal_radius_mm: the model's normals, in the point-to-plane residuals and the occluding
@@ -145,6 +151,9 @@ class ElasticICPSettings:
     """
 
     iters: int = 0
+    coarse_steps: int = 0
+    coarse_stiffness: float = 10.0
+    searched_coarse_steps: int = 0
     tolerance_mm: float = 0.05
     data_stiffness: float = 1.0
     robust_mm: float = 3.0
@@ -187,7 +196,7 @@ class ElasticICPSettings:
     support_motion: str = "rigid"
 
     RANGES = {
-        "iters": "[0, 1000]", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
+        "iters": "[0, 1000]", "coarse_steps": "[0, 1000]", "searched_coarse_steps": "[0, 1000]", "coarse_stiffness": "[1, inf)", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
         "normal_radius_mm": "[0, 100]", "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)",
         "poisson": "[0, 0.5)", "samples": "[16, 1000000]",
         "obs_points": "[1, inf)", "data_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
@@ -226,7 +235,8 @@ class ElasticICPSettings:
             return dataclasses.replace(self, pose_prior_axial_mm=self.given_axial_mm) if held else self
         wider = {k: v for k, v in (("pose_prior_deg", self.searched_prior_deg),
                                    ("pose_prior_roll_deg", self.searched_prior_roll_deg),
-                                   ("pose_prior_mm", self.searched_prior_mm)) if v > 0}
+                                   ("pose_prior_mm", self.searched_prior_mm),
+                                   ("coarse_steps", self.searched_coarse_steps)) if v > 0}
         return dataclasses.replace(self, **wider) if wider else self
 
     def prior_centre(self, given: bool, start: Similarity, warmed: Similarity) -> Similarity:
@@ -713,16 +723,20 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     factors0 = factors = pb.factors
     pose = transform
     u = np.zeros((n, 3)) if start is None or len(start) != n else np.array(start, dtype=np.float64)
-    rms = []
-    it = 0
-    for it in range(1, s.iters + 1):
+    rms = []  # one per step taken
+    coarse = s.coarse_steps if s.iters else 0
+    settled = False  # the coarse steps converged: the rest of them are skipped
+    for it in range(1, coarse + s.iters + 1):
+        if it <= coarse and settled:
+            continue
         lin = dataclasses.replace(pb, factors=factors).linearise(pose, u, s) if solve_depth else pb.linearise(pose, u, s)
         if lin is None:
-            it -= 1
             break
         rms.append(float(np.sqrt(np.mean(lin.residuals ** 2))))
-        h = (a_const + lin.hessian).tocsr()
-        grad = a_const @ u.reshape(-1) + lin.gradient
+        # a barely bending model first: far off, the nodes would bend to wrong matches
+        a_step = a_const * s.coarse_stiffness if it <= coarse else a_const
+        h = (a_step + lin.hessian).tocsr()
+        grad = a_step @ u.reshape(-1) + lin.gradient
         solve = elastic.spd_solver(h, pb.gauge)
         if solve_depth:
             du, dp, dth = _depth_step(lin, h, grad, solve, basis if free_pose else None,
@@ -748,7 +762,9 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
             pose = pose.compose(small_motion(dp, centre))
         u = u + du
         if max(np.abs(du).max(), np.abs(basis @ dp).max() if free_pose else 0.0) < s.tolerance_mm:
-            break
+            if it >= coarse:
+                break
+            settled = True
     disp = model.surface_displacement(u)
 
     corrections = [{"scale": float(f[0]), "tilt_x": float(f[1]), "tilt_y": float(f[2]),
@@ -758,7 +774,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
     shifted = float(np.linalg.norm(pose.apply(c) - transform.apply(c)))
     volume_model = {"method": model.method, "nodes": model.n_nodes, "tets": int(len(model.tets)),
                     "notes": list(model.notes), "why_lattice": model.why or None}
-    return ElasticICPResult(pose, u, disp, pose.apply(x + disp), corrections, rms, it,
+    return ElasticICPResult(pose, u, disp, pose.apply(x + disp), corrections, rms, len(rms),
                             time.perf_counter() - t0, elastic.node_field(model, u), turned, shifted, volume_model,
                             len(pb.held))
 

@@ -456,3 +456,9 @@ def test_a_searched_start_gets_the_coarse_steps_and_a_given_one_does_not():
     assert s.for_start(False).coarse_steps == 10 and s.for_start(True).coarse_steps == 0
     both = ElasticICPSettings(iters=6, coarse_steps=3)
     assert both.for_start(True).coarse_steps == both.for_start(False).coarse_steps == 3
+
+
+def test_a_given_start_can_be_held_more_firmly_than_a_searched_one():
+    s = ElasticICPSettings(pose_prior_weight=1e-3, given_prior_weight=1e-2, given_axial_mm=3.0)
+    assert s.for_start(True).pose_prior_weight == 1e-2 and s.for_start(True).pose_prior_axial_mm == 3.0
+    assert s.for_start(False).pose_prior_weight == 1e-3 and s.for_start(False).pose_prior_axial_mm == 0.0

@@ -92,7 +92,10 @@ class ElasticICPSettings:
     search found: a searched seed's axial position carries the views' depth bias and must stay
     free, while a given pose's is itself a measurement that the depth cannot correct (a
     common depth scale and a move along the line of sight look alike to the clouds); 0: as
-    ``pose_prior_axial_mm``. searched_prior_deg, searched_prior_roll_deg: σ of the rotation
+    ``pose_prior_axial_mm``. given_prior_weight: λ instead for a given start (0: as
+    ``pose_prior_weight``): a start known to be good (a tracker's) can be held more firmly, at
+    the cost of keeping a rough one where it is (``benchmarks/results/accuracy-issue34.md``).
+    searched_prior_deg, searched_prior_roll_deg: σ of the rotation
     (across and about the line of sight) instead when the start was searched (FPFH's seed, a
     network's): its rotation error of a few degrees is the seed's to lose, not a drift the
     prior must stop; 0: as ``pose_prior_deg`` / ``pose_prior_roll_deg``. searched_prior_mm: σ
@@ -172,6 +175,7 @@ class ElasticICPSettings:
     pose_prior_mm: float = 3.0
     pose_prior_axial_mm: float = 0.0
     given_axial_mm: float = 0.0
+    given_prior_weight: float = 0.0
     searched_prior_deg: float = 0.0
     searched_prior_roll_deg: float = 0.0
     searched_prior_mm: float = 0.0
@@ -201,7 +205,7 @@ class ElasticICPSettings:
         "poisson": "[0, 0.5)", "samples": "[16, 1000000]",
         "obs_points": "[1, inf)", "data_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
         "pose_prior_roll_deg": "[0, 180]",
-        "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)", "given_axial_mm": "[0, inf)",
+        "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)", "given_axial_mm": "[0, inf)", "given_prior_weight": "[0, inf)",
         "searched_prior_deg": "[0, 180]", "searched_prior_roll_deg": "[0, 180]", "searched_prior_mm": "[0, inf)",
         "depth_prior_weight": "(0, inf)", "depth_scale_sigma": "[0, 1)", "depth_tilt_sigma": "[0, 1)",
         "depth_shift_mm": "[0, inf)", "robust_view_factor": "(0, inf)", "robust_floor_mm": "(0, inf)",
@@ -231,8 +235,9 @@ class ElasticICPSettings:
     def for_start(self, given: bool) -> "ElasticICPSettings":
         """These settings for a fit from a start that was given (``given``) or searched."""
         if given:
-            held = self.given_axial_mm > 0
-            return dataclasses.replace(self, pose_prior_axial_mm=self.given_axial_mm) if held else self
+            held = {k: v for k, v in (("pose_prior_axial_mm", self.given_axial_mm),
+                                      ("pose_prior_weight", self.given_prior_weight)) if v > 0}
+            return dataclasses.replace(self, **held) if held else self
         wider = {k: v for k, v in (("pose_prior_deg", self.searched_prior_deg),
                                    ("pose_prior_roll_deg", self.searched_prior_roll_deg),
                                    ("pose_prior_mm", self.searched_prior_mm),

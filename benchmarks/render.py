@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 from v2r.geometry.camera import Camera  # noqa: E402
 from v2r.io.case import load_mesh  # noqa: E402
 from v2r.nonrigid.losses import chamfer_one_way  # noqa: E402
-import v2r.render.points.points  # noqa: E402
+import v2r.render.points  # noqa: E402
 from v2r.render.points import point_spacing, splat_radius  # noqa: E402
 from v2r.synth.cases import P2ILF_CAMERA, SynthSettings, synthesize  # noqa: E402
 

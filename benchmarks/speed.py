@@ -46,6 +46,13 @@ ROOT = Path(__file__).resolve().parents[1]
 CASE = ROOT / "cases" / "p2ilf-deformed"
 BASE_REV = "054730f"
 IMPORTS_ROW = "process start, imports, load (not hidden by the seed run ahead)"
+FIT_ROW = "fit (TTO, or its pose warm-up and elastic ICP)"
+
+
+def fit_seconds(timings: dict) -> float:
+    """The fit's seconds from result.json's ``timings_s``: the TTO's stage, or, since the joint
+    SIREN phase left the default, its pose warm-up and elastic ICP."""
+    return sum(timings.get(k, 0.0) for k in ("tto", "pose_warmup", "elastic_icp"))
 
 # Runs inside the tree under test (PYTHONPATH=tree): prints JSON {threads: [ms per step]}.
 RASTER_SNIPPET = r"""
@@ -146,7 +153,7 @@ def main(argv=None) -> None:
     ap.add_argument("--base", default=BASE_REV, help="git revision of the 'before' column")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--batch", type=int, default=10)
-    ap.add_argument("--raster-runs", type=int, default=30)
+    ap.add_argument("--raster-runs", type=int, default=30, help="0: no rasterizer rows (a base whose benchmarks/render.py does not run)")
     ap.add_argument("--threads", type=int, default=2, help="torch threads of the whole-command rows (the issue: 2)")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "speed.md")
     args = ap.parse_args(argv)
@@ -176,14 +183,14 @@ def main(argv=None) -> None:
                 wall, t = register(tree, tmp / f"out-{version}", cache, "--threads", str(args.threads))
                 add(f"whole command, cold, {args.threads} thread(s)", version, wall, True)
                 add("rigid seed", version, t["rigid_seed"])
-                add("TTO", version, t["tto"])
+                add(FIT_ROW, version, fit_seconds(t))
                 add("outputs (ray-cast Dice, overlays, plots)", version, t["outputs"])
-                add(IMPORTS_ROW, version, wall - t["rigid_seed"] - t["tto"] - t["outputs"])
+                add(IMPORTS_ROW, version, wall - t["rigid_seed"] - fit_seconds(t) - t["outputs"])
                 if args.threads != 1:
                     wall1, t1 = register(tree, tmp / f"out-{version}", tmp / f"cache1-{version}-{run}",
                                          "--threads", "1")
                     add("whole command, cold, 1 thread", version, wall1, True)
-                    add("TTO, 1 thread", version, t1["tto"])
+                    add(f"{FIT_ROW}, 1 thread", version, fit_seconds(t1))
                 for name, extra in (("--pipeline rigid", ("--pipeline", "rigid")),
                                     ("--mode amortized", ("--mode", "amortized"))):
                     wall_m, _ = register(tree, tmp / f"out-{version}", tmp / f"cachem-{version}-{run}",
@@ -218,14 +225,14 @@ def main(argv=None) -> None:
             add(f"batch of {args.batch} cases of one patient, per case", version, total / len(cases), True)
             print(f"batch {version}: {total:.1f} s", file=sys.stderr)
 
-        for _ in range(2):
+        for _ in range(2 if args.raster_runs > 0 else 0):
             for version, tree in trees.items():
                 r = raster(tree, args.raster_runs // 2)
                 for threads, ts in r.items():
                     rows.setdefault(f"rasterizer, {threads} thread{'s' * (threads > 1)} (ms)", {}).setdefault(
                         version, []).extend(ts)
         with Burner():
-            for version, tree in trees.items():
+            for version, tree in trees.items() if args.raster_runs > 0 else ():
                 r = raster(tree, args.raster_runs, "1,2")
                 for threads, ts in r.items():
                     rows.setdefault(f"rasterizer, {threads} thread{'s' * (threads > 1)}, another process busy (ms)",

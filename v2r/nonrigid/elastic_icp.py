@@ -200,12 +200,14 @@ class ElasticICPSettings:
     support_motion: str = "rigid"
 
     RANGES = {
-        "iters": "[0, 1000]", "coarse_steps": "[0, 1000]", "searched_coarse_steps": "[0, 1000]", "coarse_stiffness": "[1, inf)", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
+        "iters": "[0, 1000]", "coarse_steps": "[0, 1000]", "searched_coarse_steps": "[0, 1000]",
+        "coarse_stiffness": "[1, inf)", "tolerance_mm": "[0, inf)", "data_stiffness": "(0, inf)", "robust_mm": "(0, inf)",
         "normal_radius_mm": "[0, 100]", "max_distance_mm": "(0, inf)", "elastic_vertices": "[10, inf)",
         "poisson": "[0, 0.5)", "samples": "[16, 1000000]",
         "obs_points": "[1, inf)", "data_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
         "pose_prior_roll_deg": "[0, 180]",
-        "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)", "given_axial_mm": "[0, inf)", "given_prior_weight": "[0, inf)",
+        "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)", "given_axial_mm": "[0, inf)",
+        "given_prior_weight": "[0, inf)",
         "searched_prior_deg": "[0, 180]", "searched_prior_roll_deg": "[0, 180]", "searched_prior_mm": "[0, inf)",
         "depth_prior_weight": "(0, inf)", "depth_scale_sigma": "[0, 1)", "depth_tilt_sigma": "[0, 1)",
         "depth_shift_mm": "[0, inf)", "robust_view_factor": "(0, inf)", "robust_floor_mm": "(0, inf)",
@@ -235,14 +237,12 @@ class ElasticICPSettings:
     def for_start(self, given: bool) -> "ElasticICPSettings":
         """These settings for a fit from a start that was given (``given``) or searched."""
         if given:
-            held = {k: v for k, v in (("pose_prior_axial_mm", self.given_axial_mm),
-                                      ("pose_prior_weight", self.given_prior_weight)) if v > 0}
-            return dataclasses.replace(self, **held) if held else self
-        wider = {k: v for k, v in (("pose_prior_deg", self.searched_prior_deg),
-                                   ("pose_prior_roll_deg", self.searched_prior_roll_deg),
-                                   ("pose_prior_mm", self.searched_prior_mm),
-                                   ("coarse_steps", self.searched_coarse_steps)) if v > 0}
-        return dataclasses.replace(self, **wider) if wider else self
+            instead = (("pose_prior_axial_mm", self.given_axial_mm), ("pose_prior_weight", self.given_prior_weight))
+        else:
+            instead = (("pose_prior_deg", self.searched_prior_deg), ("pose_prior_roll_deg", self.searched_prior_roll_deg),
+                       ("pose_prior_mm", self.searched_prior_mm), ("coarse_steps", self.searched_coarse_steps))
+        chosen = {k: v for k, v in instead if v > 0}  # 0: the base key's value stays
+        return dataclasses.replace(self, **chosen) if chosen else self
 
     def prior_centre(self, given: bool, start: Similarity, warmed: Similarity) -> Similarity:
         """The pose prior's centre for a fit from ``start`` (given or searched) that the

@@ -2,7 +2,8 @@
 cases with ground truth: per-vertex (and subsurface-target) error of a pipeline against the
 distance to the data the fit used.
 
-    python benchmarks/uncertainty.py CASE_DIR... [--pipeline tto] [--held-out N] [--md OUT.md] [--compare F,S,C]
+    python benchmarks/uncertainty.py CASE_DIR... [--pipeline tto] [--held-out N] [--raw DIR] [--md OUT.md]
+                                     [--compare F,S,C]
 
 Registers every case (``v2r.pipeline.register``, seed 0), maps its vertices and its
 ``gt/targets.ply`` through the volume deformation, takes each one's distance to data
@@ -11,7 +12,10 @@ fits the band, piecewise linear in d through fixed knots and never decreasing, a
 percentile of the error (quantile regression, pinball loss, solved as a linear programme) on
 all but the last ``--held-out`` cases, and reports per distance bin the counts, median and
 p90 error, and how often the band covers the error, on the fitted and on the held-out cases.
-``--compare F,S,C`` (repeatable) adds how often the line ``min(F + S · d, C)`` covers it.
+How often the band v2r ships (:data:`v2r.geometry.confidence.CALIBRATION`) covers the error
+is reported beside the fitted band's, on the fitted and held-out cases and on each set of
+cases (the cases' parent folder); ``--compare F,S,C`` (repeatable) adds the line
+``min(F + S · d, C)``.
 Prints a markdown table (written to ``--md`` when given).
 """
 
@@ -170,21 +174,31 @@ def main():
             lines += [f"### {title}", "", *head, *rows(dd, ee, band(dd)),
                       f"| all | {len(dd)} | {np.median(ee):.2f} | {np.quantile(ee, QUANTILE):.2f} | "
                       f"{np.median(band(dd)):.2f} | {np.mean(ee <= band(dd)):.0%} |", ""]
-    if a.compare:
-        lines += ["### Covered by the lines compared and by the fitted band", "",
-                  "| cases, band | " + " | ".join(f"{lo:g}-{hi:g}" if np.isfinite(hi) else f"≥ {lo:g}"
-                                                 for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:])) + " | all |",
-                  "|---|" + "---|" * len(BINS_MM)]
-        compared = [(f"min({c.replace(',', ' + ', 1).replace(',', ' d, ')})",
-                     Calibration.from_json(dict(zip(("floor_mm", "slope", "cap_mm"), map(float, c.split(","))))).band)
-                    for c in a.compare]
-        for title, ns in (("fitted", fit_names), ("held out", held)):
-            dd, ee = pooled(ns, "distance"), pooled(ns, "error")
-            for label, bb in [(name, line(dd)) for name, line in compared] + [("fitted", band(dd))]:
-                cells = [f"{np.mean(ee[k] <= bb[k]):.0%}" if k.any() else "—"
-                         for k in ((dd >= lo) & (dd < hi) for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:]))]
-                lines.append(f"| {title}, {label} | " + " | ".join(cells) + f" | {np.mean(ee <= bb):.0%} |")
-        lines.append("")
+    from v2r.geometry.confidence import CALIBRATION
+
+    compared = [(f"min({c.replace(',', ' + ', 1).replace(',', ' d, ')})",
+                 Calibration.from_json(dict(zip(("floor_mm", "slope", "cap_mm"), map(float, c.split(","))))).band)
+                for c in a.compare] + [("shipped", CALIBRATION.band), ("fitted", band)]
+    sets = {}  # each case folder's parent: one set of cases
+    for c in a.cases:
+        sets.setdefault(c.resolve().parent.name, []).append(c.name)
+    groups = [("fitted", fit_names), ("held out", held)]
+    groups += [(f"set {k}", [n for n in v if n in names]) for k, v in sets.items()] if len(sets) > 1 else []
+    lines += ["### Covered by the band v2r ships, the lines compared and the fitted band", "",
+              "Not flagged low-confidence; a set is the cases' folder.", "",
+              "| cases, band | " + " | ".join(f"{lo:g}-{hi:g}" if np.isfinite(hi) else f"≥ {lo:g}"
+                                             for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:])) + " | all |",
+              "|---|" + "---|" * len(BINS_MM)]
+    for title, ns in groups:
+        dd, ee = pooled(ns, "distance"), pooled(ns, "error")
+        if not len(dd):
+            continue
+        for label, line in compared:
+            bb = line(dd)
+            cells = [f"{np.mean(ee[k] <= bb[k]):.0%}" if k.any() else "—"
+                     for k in ((dd >= lo) & (dd < hi) for lo, hi in zip(BINS_MM[:-1], BINS_MM[1:]))]
+            lines.append(f"| {title}, {label} | " + " | ".join(cells) + f" | {np.mean(ee <= bb):.0%} |")
+    lines.append("")
     text = "\n".join(lines)
     print(text)
     if a.md:

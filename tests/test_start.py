@@ -253,6 +253,12 @@ def test_a_given_start_holds_elastic_icps_axial_translation_and_a_searched_seed_
     searched = register(small_case, s, 0)
     assert [x.pose_prior_axial_mm for x in seen] == [3.0, 0.0]
     assert given.extra["tto"]["start"]["given"] and not searched.extra["tto"]["start"]["given"]
+    # how far the warm-up moved each start: from the truth, little; the record is the pose change itself
+    from v2r.geometry.transform import pose_change
+
+    moved = pose_change(small_case.gt.transform, given.transform, small_case.preop.vertices.mean(0))
+    assert (given.extra["tto"]["pose_moved_deg"], given.extra["tto"]["pose_moved_mm"]) == moved  # elastic ICP stubbed
+    assert 0 < given.extra["tto"]["pose_moved_mm"] < 10 and searched.extra["tto"]["pose_moved_deg"] >= 0
     off = ElasticICPSettings(pose_prior_axial_mm=1.0)
     assert off.for_start(True) is off and off.for_start(False) is off
 

@@ -34,3 +34,15 @@ def test_turned_about_keeps_the_posed_centre_and_turns_by_the_angle():
     np.testing.assert_allclose(out.apply(centre[None]), tf.apply(centre[None]), atol=1e-9)
     assert out.scale == tf.scale
     assert abs(rotation_angle_deg(out.rotation, tf.rotation) - 25.0) < 1e-9
+
+
+def test_pose_change_is_the_turn_and_the_point_shift_between_two_poses():
+    from v2r.geometry.transform import pose_change, turned_about
+
+    tf = Similarity(1.0, rotation_from_axis_angle(np.array([0.1, 0.4, -0.2])), np.array([5.0, -3.0, 120.0]))
+    centre = np.array([10.0, 20.0, -5.0])
+    turned = turned_about(tf, np.radians(3.0) * np.array([0.6, 0.0, 0.8]), centre)
+    moved = Similarity(1.0, turned.rotation, turned.translation + np.array([0.0, 3.0, 4.0]))
+    deg, mm = pose_change(tf, moved, centre)
+    assert abs(deg - 3.0) < 1e-9 and abs(mm - 5.0) < 1e-9
+    assert pose_change(tf, tf, centre) == (0.0, 0.0)

@@ -32,7 +32,7 @@ from .amortized.settings import AmortizedSettings
 from .nonrigid.elastic_icp import ElasticICPSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
 from .rigid.seed import seed_from
-from .geometry.transform import Similarity
+from .geometry.transform import Similarity, pose_change
 from .evaluation.peers import CPDSettings
 from .runtime.resources import shipped_dir
 from .io.settings_check import read_toml, section_from_dict
@@ -171,13 +171,16 @@ def _tto_stage(s: TTOSettings) -> str:
 def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra: dict | None = None,
                     started: float | None = None) -> Fit:
     """The Fit of a TTO run ``r`` from ``start`` (:func:`choose_start`): its record under
-    ``extra["tto"]["start"]``, elastic ICP after it with the prior centred on the start or the
+    ``extra["tto"]["start"]`` and how far the warm-up moved it (``pose_moved_deg``, ``pose_moved_mm``:
+    the posed preop centroid, mm), elastic ICP after it with the prior centred on the start or the
     warm-up's pose (``ElasticICPSettings.prior_centre``; its σ as the start's kind wants,
     ``ElasticICPSettings.for_start``), the start's doubts (the tto and
     amortized+tto modes alike). started: when the TTO's part began (``time.perf_counter``), so
     that it and elastic ICP are timed apart."""
     fit = _tto_fit(r, extra, settings.tto)
     fit.extra["tto"]["start"] = {**start.record, "given": start.given}
+    turned, shifted = pose_change(r.start, fit.transform, np.asarray(case.preop.vertices).mean(0))
+    fit.extra["tto"].update(pose_moved_deg=turned, pose_moved_mm=shifted)
     t = time.perf_counter()
     s = settings.elastic_icp.for_start(start.given)
     fit = _refine_elastic(case, s, fit, r.depth_corrections, s.prior_centre(start.given, r.start, fit.transform),

@@ -81,6 +81,9 @@ class Calibration(NamedTuple):
 # covered in every distance bin there); on 14 cases of livers no sweep saw it covered 91 % of
 # the vertices, 85-88 % within 20 mm of data and 94-98 % beyond 30 mm. A line fitted to the
 # same cases covered 82-86 % and 96-97 %; the band of 2026-12-23 (one liver) 88 % in all.
+# Re-measured with the default of 2026-12-25 (benchmarks/results/uncertainty-2026-12-25.md):
+# 93 % on the swept sets, 95 % on three sets no sweep saw, 88 % or more in every distance bin;
+# a refit would cover only 83 % within 2 mm of data there, so this band stays.
 CALIBRATION = Calibration(knots_mm=(0.0, 2.0, 5.0, 10.0, 20.0, 30.0, 50.0, 80.0, 141.3),
                           band_mm=(3.14, 6.68, 6.68, 8.05, 10.54, 13.0, 16.33, 26.02, 50.01),
                           source="benchmarks/results/uncertainty.md: default pipeline, 17 bench cases over four real "

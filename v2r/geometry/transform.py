@@ -68,6 +68,16 @@ class Similarity:
         return Similarity(d.get("scale", 1.0), d["rotation"], d["translation"])
 
 
+def pose_change(before: Similarity, after: Similarity, point: np.ndarray) -> tuple[float, float]:
+    """How far ``after`` is from ``before``: (the angle of the rotation between them, degrees;
+    how far ``point``, (3,) preop frame mm, moves between its two posed places, mm)."""
+    from scipy.spatial.transform import Rotation
+
+    angle = np.degrees(Rotation.from_matrix(before.rotation.T @ after.rotation).magnitude())
+    point = np.asarray(point, dtype=np.float64)[None]
+    return float(angle), float(np.linalg.norm(after.apply(point) - before.apply(point)))
+
+
 def is_rotation(r: np.ndarray, atol: float = 1e-4) -> bool:
     r = np.asarray(r, dtype=np.float64)
     return r.shape == (3, 3) and np.allclose(r.T @ r, np.eye(3), atol=atol) and np.linalg.det(r) > 0

@@ -39,7 +39,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..runtime.threads import workers
-from ..geometry.transform import Similarity
+from ..geometry.transform import Similarity, pose_change
 
 DEPTH_FROM = ("fit", "none")
 POSES = ("held", "prior")
@@ -774,9 +774,7 @@ def elastic_icp(case, transform: Similarity, settings: ElasticICPSettings, depth
 
     corrections = [{"scale": float(f[0]), "tilt_x": float(f[1]), "tilt_y": float(f[2]),
                     **({"shift_mm": float(f[3])} if solve_depth else {})} for f in factors]
-    c = x.mean(0)[None]
-    turned = float(np.degrees(np.linalg.norm(rigid_offset(transform, pose, c[0])[3:])))
-    shifted = float(np.linalg.norm(pose.apply(c) - transform.apply(c)))
+    turned, shifted = pose_change(transform, pose, x.mean(0))
     volume_model = {"method": model.method, "nodes": model.n_nodes, "tets": int(len(model.tets)),
                     "notes": list(model.notes), "why_lattice": model.why or None}
     return ElasticICPResult(pose, u, disp, pose.apply(x + disp), corrections, rms, len(rms),

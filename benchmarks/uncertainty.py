@@ -138,7 +138,7 @@ def main():
     d, e = pooled(fit_names, "distance"), pooled(fit_names, "error")
     from scipy.stats import spearmanr
 
-    from v2r.geometry.confidence import Calibration
+    from v2r.geometry.confidence import CALIBRATION, Calibration
 
     knots = np.r_[KNOTS_MM, round(float(np.quantile(d, 0.99)), 1)]
     values = fit_band(d, e, knots)
@@ -174,7 +174,6 @@ def main():
             lines += [f"### {title}", "", *head, *rows(dd, ee, band(dd)),
                       f"| all | {len(dd)} | {np.median(ee):.2f} | {np.quantile(ee, QUANTILE):.2f} | "
                       f"{np.median(band(dd)):.2f} | {np.mean(ee <= band(dd)):.0%} |", ""]
-    from v2r.geometry.confidence import CALIBRATION
 
     compared = [(f"min({c.replace(',', ' + ', 1).replace(',', ' d, ')})",
                  Calibration.from_json(dict(zip(("floor_mm", "slope", "cap_mm"), map(float, c.split(","))))).band)

@@ -27,23 +27,20 @@ import numpy as np
 def rough_starts(cases: list[Path], deg: float, mm: float, seed: int) -> list[dict]:
     """Each case's true pose turned ``deg`` and shifted ``mm`` (a similarity in
     gt/transform.json's schema, preop -> world, mm)."""
-    from scipy.spatial.transform import Rotation
-
+    from v2r.geometry.transform import Similarity, turned_about
     from v2r.io.case import load_case
 
     rng = np.random.default_rng(seed)
     starts = []
     for case in cases:
-        gt = json.loads((case / "gt" / "transform.json").read_text())
+        gt = Similarity.from_json(json.loads((case / "gt" / "transform.json").read_text()))
         centre = np.asarray(load_case(case).preop.vertices, dtype=np.float64).mean(0)
-        s, r, t = float(gt["scale"]), np.asarray(gt["rotation"]), np.asarray(gt["translation"])
-        posed = s * r @ centre + t
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
         shift = rng.normal(size=3)
         shift *= mm / np.linalg.norm(shift)
-        q = Rotation.from_rotvec(np.radians(deg) * axis).as_matrix()
-        starts.append({"scale": s, "rotation": (q @ r).tolist(), "translation": (q @ (t - posed) + posed + shift).tolist()})
+        turned = turned_about(gt, np.radians(deg) * axis, centre)
+        starts.append(Similarity(turned.scale, turned.rotation, turned.translation + shift).to_json())
     return starts
 
 

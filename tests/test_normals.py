@@ -49,6 +49,15 @@ def test_a_segmentations_steps_are_smoothed_out(segmented_ellipsoid):
     assert np.percentile(smooth, 90) < np.percentile(own, 90)
 
 
+def test_normals_at_some_vertices_are_those_of_every_vertex(segmented_ellipsoid):
+    """``at`` asks for a few vertices (the placement search's anchors): the same normals as
+    the whole mesh's, at those vertices, in the order asked; radius 0 too."""
+    v, f, _ = segmented_ellipsoid
+    at = np.array([17, 3, 900, 41])
+    for radius in (5.0, 0.0):
+        np.testing.assert_array_equal(smoothed_vertex_normals(v, f, radius, at), smoothed_vertex_normals(v, f, radius)[at])
+
+
 def test_a_smooth_surface_keeps_its_normals_and_they_point_out():
     m = trimesh.creation.icosphere(subdivisions=4, radius=50.0)
     v, f = np.asarray(m.vertices), np.asarray(m.faces)[:, ::-1]  # wound inward: repaired on a copy

@@ -342,6 +342,74 @@ def test_a_doubtful_seed_is_searched_again(clean_case):
     assert not good.low_confidence and "retry" not in good.timings
 
 
+# ---------------------------------------------------------------- placement (no features)
+
+def test_kabsch_batch_agrees_with_umeyama_per_set():
+    from v2r.rigid.placement import kabsch_batch
+
+    rng = np.random.default_rng(5)
+    src = rng.normal(size=(4, 30, 3)) * 20
+    w = (rng.random((4, 30)) > 0.3).astype(float)
+    truths = [_random_similarity(rng) for _ in range(4)]
+    dst = np.stack([t.apply(x) for t, x in zip(truths, src)]) + rng.normal(size=(4, 30, 3)) * 0.5
+    r, t = kabsch_batch(src, dst, w)
+    for k in range(4):
+        ref = umeyama(src[k], dst[k], w[k], with_scale=False)
+        np.testing.assert_allclose(r[k], ref.rotation, atol=1e-9)
+        np.testing.assert_allclose(t[k], ref.translation, atol=1e-7)
+        assert np.linalg.det(r[k]) == pytest.approx(1.0)
+
+
+def test_spread_points_cover_the_cloud_evenly_and_deterministically():
+    from scipy.spatial import cKDTree
+
+    from v2r.rigid.placement import spread_points
+
+    pts = np.random.default_rng(6).random((3000, 3)) * 100
+    a, b = spread_points(pts, 40), spread_points(pts, 40)
+    np.testing.assert_array_equal(a, b)
+    assert len(set(a.tolist())) == 40
+    # every point lies nearer to a spread anchor than to 40 points drawn at random, at worst
+    far_spread = cKDTree(pts[a]).query(pts)[0].max()
+    far_random = cKDTree(pts[np.random.default_rng(7).choice(3000, 40, replace=False)]).query(pts)[0].max()
+    assert far_spread < far_random
+
+
+def test_placement_lays_the_patch_near_its_true_place_without_features(clean_case):
+    """From no start at all, a start among the search's best is within ~20° of the truth."""
+    from v2r.rigid.placement import placement_poses
+    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.rigid.seed import _setup
+
+    model, _, (q, origins, _), _ = _setup(clean_case, RigidSettings(), np.random.default_rng(0))
+    truth = clean_case.gt.transform.compose(Similarity(1.0, np.eye(3), model.centre))
+    found = placement_poses(q, origins, model.vertices, model.faces, model.surface.samples)
+    assert 1 <= len(found) <= 6
+    assert [r for _, r in found] == sorted(r for _, r in found)
+    assert all(p.scale == 1.0 for p, _ in found)
+    assert min(rotation_angle_deg(p.rotation, truth.rotation) for p, _ in found) < 20.0
+    # the same search twice is the same
+    again = placement_poses(q, origins, model.vertices, model.faces, model.surface.samples)
+    for (p, _), (p2, _) in zip(found, again):
+        np.testing.assert_array_equal(p.rotation, p2.rotation)
+
+
+def test_a_seed_that_fits_badly_is_rescued_by_the_placement(clean_case):
+    """PROSAC cut to one sample misses the pose (a gross, low-confidence seed); the placement
+    search among the retry's hypotheses finds it, and runs only when asked and in doubt."""
+    from v2r.rigid.prosac import rotation_angle_deg
+
+    short = RigidSettings(min_samples=1, max_samples=1, ramp_samples=1, guided_sampling=False, retry_budget=1)
+    off = rigid_seed(clean_case, replace(short, placement_anchors=0), seed=0)
+    assert off.low_confidence and "placement" not in off.timings
+    assert rotation_angle_deg(off.transform.rotation, clean_case.gt.transform.rotation) > 30.0
+    on = rigid_seed(clean_case, short, seed=0)
+    assert "placement" in on.timings and not on.low_confidence
+    assert rigid_errors(on.transform, clean_case.gt.transform)["rre_deg"] < 0.5
+    good = rigid_seed(clean_case, RigidSettings(), seed=0)
+    assert "placement" not in good.timings
+
+
 def test_metric_pose_drops_the_scale_keeping_the_seen_part_on_the_data(small_case):
     from v2r.evaluation.metrics import seen_vertices
     from v2r.rigid.seed import metric_pose

@@ -22,6 +22,7 @@ from .features import (FeatureCloud, merge_views, model_features, observation_fe
                        voxel_downsample)
 from .icp import ModelSurface, plane_samples, residuals, trimmed_icp_point_to_plane, trimmed_icp_point_to_point, trimmed_rms
 from .matches import Matches, mutual_matches
+from .placement import placement_poses
 from .prosac import prosac
 from .silhouette import low_res_views, silhouette_agreement
 
@@ -79,6 +80,12 @@ class RigidSettings:
       (:func:`patch_flipped`), each refined the same way, and they compete: a smooth patch
       matched the wrong way round (about its normal) or upside down (about an axis in its
       plane) fits its features almost as well, and PROSAC may never draw the right way round.
+    placement_*: a seed that misses a fit threshold (inliers, silhouette Dice, residual; not
+      the ambiguity alone) also gets the ``placement_keep`` best poses of a search without
+      features (:func:`v2r.rigid.placement.placement_poses`: the patch laid on the preop at
+      ``placement_anchors`` surface points, ``placement_turns`` turns each) among the retry's
+      hypotheses (0 anchors = never): on a liver like segmentation output FPFH may draw no
+      hypothesis near the truth.
     """
 
     method: str = "prosac"
@@ -132,6 +139,9 @@ class RigidSettings:
     ambiguous_inliers: float = 0.03
     retry_budget: float = 4.0
     patch_flip: bool = True
+    placement_anchors: int = 120
+    placement_turns: int = 12
+    placement_keep: int = 6
 
     # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
@@ -151,7 +161,8 @@ class RigidSettings:
         "polish_points": "[3, inf)", "kernel_voxels": "(0, inf)", "silhouette_px": "[16, 4096]",
         "tie_ratio": "[0, inf)", "inlier_mm": "(0, inf)", "min_inlier_ratio": "[0, 1]", "min_dice": "[0, 1]",
         "max_rms_mm": "(0, inf)", "ambiguous_deg": "[0, 180]", "ambiguous_dice": "[0, 1]", "ambiguous_inliers": "[0, 1]",
-        "retry_budget": "[0, inf)"
+        "retry_budget": "[0, inf)", "placement_anchors": "[0, 100000]", "placement_turns": "[1, 360]",
+        "placement_keep": "[1, 1000]",
     }
 
     def __post_init__(self):
@@ -478,6 +489,11 @@ def _doubts(best: Candidate, rival: float | None, n_obs: int, n_matches: int | N
     return reasons
 
 
+def _fit_doubted(best: Candidate, s: RigidSettings) -> bool:
+    """The seed misses a threshold on its own fit (inliers, silhouette Dice, residual)."""
+    return bool(best.inlier_ratio < s.min_inlier_ratio or best.dice < s.min_dice or best.rms_mm > s.max_rms_mm)
+
+
 def patch_flipped(pose: Similarity, observed: np.ndarray, matches: _Putative, tol_mm: float) -> list[Similarity]:
     """The poses the features confuse ``pose`` with: its rotation followed by half a turn about
     each of the observed patch's principal axes, at scale 1, each placed where the most
@@ -590,6 +606,12 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         t = time.perf_counter()
         more, extra = _hypotheses(putative, model, voxel, s, rng, s.retry_budget)
         samples += extra
+        if s.placement_anchors > 0 and _fit_doubted(best, s):
+            t_place = time.perf_counter()
+            more = more + [(pose, 0.0) for pose, _ in
+                           placement_poses(q, origins, model.vertices, model.faces, model.surface.samples,
+                                           s.placement_anchors, s.placement_turns, keep=s.placement_keep)]
+            timings["placement"] = time.perf_counter() - t_place
         best, others, rival, reasons = settle(refined + judge.coarse(more))
         timings["retry"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0

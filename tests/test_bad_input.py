@@ -645,3 +645,18 @@ def test_rigid_settings_that_sample_the_preop_past_any_memory_are_refused(tmp_pa
             line = cli_one_line_error(args + ["--pipeline", str(toml)])
             assert line.startswith(f"error: {toml}: [rigid]: {problem}") and "keep it >= 0.001" in line, line
     assert not (tmp_path / "o").exists() and not (tmp_path / "c").exists()
+
+
+# ---------------------------------------------------------------- the fuzz14 probe
+
+def test_a_camera_pose_past_any_laparoscope_is_refused(case, tmp_path):
+    """A world_from_camera translated 1e300 mm passed the rigidity check and overflowed scipy's
+    kd-tree in the rigid seed (a traceback, exit 1; in bench a failed row)."""
+    cam = json.loads((case / "view1" / "camera.json").read_text())
+    pose = np.eye(4)
+    pose[0, 3] = 1e300
+    (case / "view1" / "camera.json").write_text(json.dumps({**cam, "world_from_camera": pose.tolist()}))
+    for args in (["check", str(case)], ["register", str(case), "--pipeline", "rigid", "--out", str(tmp_path / "o")]):
+        line = cli_one_line_error(args)
+        assert line.startswith(f"error: {case / 'view1' / 'camera.json'}: 'world_from_camera' translation 1e+300 mm"), line
+    assert not (tmp_path / "o").exists()

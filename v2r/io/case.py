@@ -21,7 +21,7 @@ from .decoding import check_pixels, decode_image, load_npy
 from ..errors import InputError, missing
 from .jsonio import read_json, write_json
 from .plausibility import check_case, check_mesh
-from ..geometry.transform import Similarity, is_rotation, transform_points
+from ..geometry.transform import POSE_TRANSLATION_MM, Similarity, is_rotation, transform_points
 from .units import UNIT_MM
 
 FORMAT = "v2r-case/1"
@@ -180,6 +180,12 @@ def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
         if not is_rotation(pose[:3, :3], atol=1e-3) or not np.allclose(pose[3], [0, 0, 0, 1]):
             raise InputError(path, "'world_from_camera' must be a rigid pose [R | t; 0 0 0 1] with R a rotation")
         pose[:3, 3] *= length_scale
+        # The world is view0's camera frame, so every camera of a case is a laparoscope's reach from
+        # it; coordinates near 1e300 overflow the distances of the seed's neighbour searches.
+        if np.abs(pose[:3, 3]).max() > POSE_TRANSLATION_MM:
+            raise InputError(path, f"'world_from_camera' translation {np.abs(pose[:3, 3]).max():.4g} mm is beyond "
+                                   f"{POSE_TRANSLATION_MM:g} mm of the world frame (view0's camera): no laparoscope's "
+                                   "pose; lengths are in mm")
     return Camera(int(w), int(h), world_from_camera=pose, **vals)
 
 

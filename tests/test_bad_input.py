@@ -660,3 +660,26 @@ def test_a_camera_pose_past_any_laparoscope_is_refused(case, tmp_path):
         line = cli_one_line_error(args)
         assert line.startswith(f"error: {case / 'view1' / 'camera.json'}: 'world_from_camera' translation 1e+300 mm"), line
     assert not (tmp_path / "o").exists()
+
+
+
+def test_a_preop_without_area_is_refused(case, tmp_path, rgbd_capture, liver_mesh):
+    """Every face degenerate (two corners the same vertex): check passed it, register and
+    prepare raised numpy's "Probabilities contain NaN", import rgbd wrote such cases."""
+    f = liver_mesh.faces.copy()
+    f[:, 2] = f[:, 1]
+    _ply(case / "preop.ply", liver_mesh.vertices, f)
+    shutil.rmtree(case / "gt")
+    for args in (["check", str(case)], ["register", str(case), "--pipeline", "rigid", "--out", str(tmp_path / "o")],
+                 ["prepare", str(case / "preop.ply"), "--cache", str(tmp_path / "c")],
+                 ["import", "rgbd", str(rgbd_capture), str(tmp_path / "r"), "--mesh", str(case / "preop.ply"),
+                  "--views", "1"]):
+        line = cli_one_line_error(args)
+        assert line.startswith(f"error: {case / 'preop.ply'}: the mesh's 8000 faces have no area"), line
+    assert not any((tmp_path / n).exists() for n in ("o", "c", "r"))
+    # "v x y" lines: trimesh reads 2-D vertices (refused as "flat" before the area was measured)
+    (case / "preop.obj").write_text("".join(f"v {x} {y}\n" for x, y, _ in liver_mesh.vertices)
+                                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in liver_mesh.faces))
+    _meta(case, preop="preop.obj")
+    assert cli_one_line_error(["check", str(case)]) == \
+        f"error: {case / 'preop.obj'}: mesh vertices must be x y z, got shape ({len(liver_mesh.vertices)}, 2)"

@@ -21,6 +21,8 @@ PIXEL_ASPECT = 2.0
 MAX_FOV_DEG = 170.0
 # A liver is a closed surface: its thinnest principal extent is far above 2 % of its largest.
 FLAT_RATIO = 0.02
+# A surface whose faces add up to less than this fraction of its extent squared has no area.
+ZERO_AREA = 1e-9
 # Vertices on no face farther than this fraction of the surface's diagonal outside its box.
 FAR_UNREFERENCED = 0.1
 # A cloud that spans more than this many times the preop's extent is in another unit.
@@ -43,6 +45,8 @@ def check_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> list[str]
     """
     faces = np.asarray(faces)
     n = len(vertices)
+    if np.ndim(vertices) != 2 or np.shape(vertices)[1] != 3:  # an OBJ of "v x y" lines reads as 2-D
+        raise InputError(path, f"mesh vertices must be x y z, got shape {np.shape(vertices)}")
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise InputError(path, f"faces must be triangles, got shape {faces.shape}")
     bad = (faces < 0) | (faces >= n)
@@ -52,6 +56,14 @@ def check_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> list[str]
                                f"vertices (indices 0-{n - 1})")
     if len(faces) < 4:
         raise InputError(path, f"mesh has {len(faces)} face(s): a liver surface is a closed triangle mesh")
+    # Surface samples are drawn by area: triangles that all repeat a corner (or lie on a line)
+    # leave nothing to draw from, however 3-D their vertices are.
+    v = np.asarray(vertices, np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]]), axis=1)
+    extent = float(np.ptp(v[faces.ravel()], axis=0).max())
+    if not area.sum() > ZERO_AREA * extent ** 2:
+        raise InputError(path, f"the mesh's {len(faces)} faces have no area (every triangle degenerate: a corner "
+                               "repeated, or three on a line): no surface to fit")
     used = np.zeros(n, bool)
     used[faces.ravel()] = True
     x = vertices[used]

@@ -683,3 +683,15 @@ def test_a_preop_without_area_is_refused(case, tmp_path, rgbd_capture, liver_mes
     _meta(case, preop="preop.obj")
     assert cli_one_line_error(["check", str(case)]) == \
         f"error: {case / 'preop.obj'}: mesh vertices must be x y z, got shape ({len(liver_mesh.vertices)}, 2)"
+
+
+
+def test_control_characters_in_names_stay_on_one_line(case, tmp_path):
+    """A view folder named "view\\n0" in case.json: its errors were two lines."""
+    (case / "view0").rename(case / "view\n0")
+    _meta(case, views=["view\n0", "view1", "view2"])
+    line = cli_one_line_error(["check", str(case)])
+    assert line.startswith(f"error: {case / 'case.json'}: view 'view\\n0' has a control character"), line
+    odd = tmp_path / "a\nb"
+    line = cli_one_line_error(["check", str(odd)])
+    assert line == f"error: {tmp_path}/a\\nb: case folder missing", line

@@ -5,6 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 
+# Control characters as a Python string literal writes them (\n, \t, \x01).
+_ESCAPED = {i: repr(chr(i))[1:-1] for i in (*range(32), 127)}
+
+
 class InputError(Exception):
     """Bad user input. ``str(err)`` is ``"<path>: <problem>"``, one line, no traceback needed.
 
@@ -14,7 +18,8 @@ class InputError(Exception):
     def __init__(self, path: str | Path | None, problem: str):
         self.path = None if path is None else Path(path)
         self.problem = problem
-        super().__init__(problem if path is None else f"{path}: {problem}")
+        text = problem if path is None else f"{path}: {problem}"
+        super().__init__(text.translate(_ESCAPED))  # a newline in a file name would break the one line
 
     def __reduce__(self):  # pickled with its own arguments (a forked child's error, v2r.runtime.ahead)
         return type(self), (self.path, self.problem)

@@ -342,6 +342,9 @@ def case_entry(meta_path: Path, what: str, name) -> str:
     if not isinstance(name, str) or name in ("", ".", "..") or any(c in name for c in "/\\\0"):
         raise InputError(meta_path, f"{what} {name!r} must name a file or folder directly inside the case folder "
                                     "(no '/', '..' or absolute path)")
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):  # no message naming it could stay on one line
+        raise InputError(meta_path, f"{what} {name!r} has a control character (a newline, tab, ...) in its name: "
+                                    "rename it")
     return name
 
 

@@ -695,3 +695,22 @@ def test_control_characters_in_names_stay_on_one_line(case, tmp_path):
     odd = tmp_path / "a\nb"
     line = cli_one_line_error(["check", str(odd)])
     assert line == f"error: {tmp_path}/a\\nb: case folder missing", line
+
+
+
+@pytest.mark.parametrize("key, value", [("fx", 1e40), ("fy", 1e300), ("cx", -1e300)])
+def test_intrinsics_past_any_camera_are_refused(case, tmp_path, key, value):
+    """fx = fy = 1e40 px passed (a warning-free check) and overflowed the fit's float32 splat
+    radius: "radius must be > 0 pixels", a traceback from the default pipeline."""
+    cam = json.loads((case / "view0" / "camera.json").read_text())
+    (case / "view0" / "camera.json").write_text(json.dumps({**cam, key: value}))
+    line = cli_one_line_error(["check", str(case)])
+    assert line.startswith(f"error: {case / 'view0' / 'camera.json'}: '{key}' is {value:g} px, beyond"), line
+
+
+
+def test_a_field_of_view_no_laparoscope_has_is_warned_when_narrow(case):
+    cam = json.loads((case / "view0" / "camera.json").read_text())
+    (case / "view0" / "camera.json").write_text(json.dumps({**cam, "fx": 1e5, "fy": 1e5}))
+    r = CliRunner().invoke(app, ["check", str(case)])
+    assert r.exit_code == 0 and "view0/camera.json: a field of view of 0.55 degrees" in r.stderr, r.output

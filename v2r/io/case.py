@@ -28,6 +28,9 @@ FORMAT = "v2r-case/1"
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
 # A liver is ~150-250 mm across; anything under 1 unit across is almost surely metres.
 METRES_EXTENT = 1.0
+# Focal lengths and principal points in pixels: an image v2r reads has at most 40 million pixels,
+# and past ~1e38 px the fit's float32 projections overflow (fx = 1e40 was a traceback).
+MAX_INTRINSIC_PX = 1e7
 
 
 def metres_hint(what: str) -> str:
@@ -169,6 +172,10 @@ def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
         raise InputError(path, f"width and height must be whole pixels, got {w:g} x {h:g}")
     check_pixels(path, int(w), int(h), "camera")
     vals = {k: _finite_number(path, d, k, positive=k in ("fx", "fy")) for k in ("fx", "fy", "cx", "cy")}
+    for k, x in vals.items():
+        if abs(x) > MAX_INTRINSIC_PX:
+            raise InputError(path, f"'{k}' is {x:g} px, beyond {MAX_INTRINSIC_PX:g} px: no calibration of an image "
+                                   "v2r reads (are the intrinsics in pixels?)")
     pose = np.eye(4)
     if d.get("world_from_camera") is not None:
         try:

@@ -19,6 +19,8 @@ from .units import CLOUD_EXTENT_MM, DEPTH_MM, LIVER_EXTENT_MM, UNIT_MM, UNIT_NAM
 PIXEL_ASPECT = 2.0
 # A laparoscope sees 60-120 degrees across; past this the focal length is in other units.
 MAX_FOV_DEG = 170.0
+# ... and below this it is no laparoscope (or the intrinsics are of a much larger image).
+MIN_FOV_DEG = 5.0
 # A liver is a closed surface: its thinnest principal extent is far above 2 % of its largest.
 FLAT_RATIO = 0.02
 # A surface whose faces add up to less than this fraction of its extent squared has no area.
@@ -179,7 +181,7 @@ def check_synth_mesh_size(path: Path, mesh, mesh_scale: float) -> None:
 
 def camera_warnings(path: Path, camera) -> list[str]:
     """Warnings for intrinsics no laparoscope has: a principal point off the image, pixels
-    far from square, a field of view near 180 degrees. Any of them still projects, but
+    far from square, a field of view near 180 degrees or of a few. Any of them still projects, but
     every silhouette and depth term then rests on a calibration that is likely wrong."""
     c, out = camera, []
     if not (0.0 <= c.cx <= c.width and 0.0 <= c.cy <= c.height):
@@ -192,6 +194,10 @@ def camera_warnings(path: Path, camera) -> list[str]:
     if fov > MAX_FOV_DEG:
         out.append(f"{path}: a field of view of {fov:.0f} degrees (fx {c.fx:g}, fy {c.fy:g} px for "
                    f"{c.width} x {c.height} px): is the focal length in pixels?")
+    if fov < MIN_FOV_DEG:
+        out.append(f"{path}: a field of view of {fov:.2g} degrees (fx {c.fx:g}, fy {c.fy:g} px for "
+                   f"{c.width} x {c.height} px), where a laparoscope sees 60-120: are the intrinsics for this "
+                   "image size, in pixels?")
     return out
 
 

@@ -714,3 +714,17 @@ def test_a_field_of_view_no_laparoscope_has_is_warned_when_narrow(case):
     (case / "view0" / "camera.json").write_text(json.dumps({**cam, "fx": 1e5, "fy": 1e5}))
     r = CliRunner().invoke(app, ["check", str(case)])
     assert r.exit_code == 0 and "view0/camera.json: a field of view of 0.55 degrees" in r.stderr, r.output
+
+
+
+def test_prepare_refuses_a_mesh_no_liver_can_be(tmp_path, liver_mesh):
+    """A liver 1000 x too large or in centimetres: check and register refuse such a preop, but
+    prepare filled the cache for it, exit 0."""
+    for k, problem in ((1000.0, "the mesh is 2.148e+05 mm across, not a liver's size (plausible: 30-1000 mm)"),
+                       (0.1, "the mesh is 21.48 mm across, not a liver's size (plausible: 30-1000 mm); the file "
+                             "looks like centimetres")):
+        p = tmp_path / f"x{k:g}.ply"
+        _ply(p, liver_mesh.vertices * k, liver_mesh.faces)
+        line = cli_one_line_error(["prepare", str(p), "--cache", str(tmp_path / "c")])
+        assert line.startswith(f"error: {p}: {problem}"), line
+    assert not (tmp_path / "c").exists()

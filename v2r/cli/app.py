@@ -293,6 +293,7 @@ def prepare(
 
     from ..io import cache as patient_cache
     from ..io.case import load_mesh
+    from ..io.plausibility import check_preop_size
     from ..pipeline import load_pipeline, prepare as run
 
     if out is not None:
@@ -306,6 +307,7 @@ def prepare(
     for note in settings.notes:
         typer.echo(f"warning: {note}", err=True)
     mesh = load_mesh(preop)
+    check_preop_size(preop, mesh)
     store = patient_cache.Cache(root)
     t = time.perf_counter()
     with patient_cache.use(store):

@@ -179,6 +179,17 @@ def check_synth_mesh_size(path: Path, mesh, mesh_scale: float) -> None:
              f"at --mesh-scale {mesh_scale:g} the mesh is {{}} mm across, not a liver's size", mesh_scale, scale_hint)
 
 
+def check_preop_size(path: Path, mesh) -> None:
+    """InputError unless ``mesh`` (a preop read from ``path``, mm) is a liver's size: ``v2r
+    prepare`` would otherwise fill the cache for a preop that ``check`` and ``register`` refuse."""
+    def file_hint(size_mm, k, plausible):
+        guess = likely_unit(size_mm, plausible)
+        return f"; the file looks like {UNIT_NAME[guess]}" if guess and guess != "mm" else ""
+
+    _require(path, surface_extent(mesh.vertices, mesh.faces), LIVER_EXTENT_MM,
+             "the mesh is {} mm across, not a liver's size", 1.0, file_hint)
+
+
 def camera_warnings(path: Path, camera) -> list[str]:
     """Warnings for intrinsics no laparoscope has: a principal point off the image, pixels
     far from square, a field of view near 180 degrees or of a few. Any of them still projects, but

@@ -728,3 +728,10 @@ def test_prepare_refuses_a_mesh_no_liver_can_be(tmp_path, liver_mesh):
         line = cli_one_line_error(["prepare", str(p), "--cache", str(tmp_path / "c")])
         assert line.startswith(f"error: {p}: {problem}"), line
     assert not (tmp_path / "c").exists()
+
+
+
+def test_synth_names_its_own_option_for_a_mesh_in_metres(tmp_path, liver_mesh):
+    _ply(tmp_path / "m.ply", liver_mesh.vertices * 1e-3, liver_mesh.faces)
+    line = cli_one_line_error(["synth", str(tmp_path / "o"), "--mesh", str(tmp_path / "m.ply")])
+    assert "looks like metres" in line and "--mesh-scale 1000" in line and "convert-units" not in line, line

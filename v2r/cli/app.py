@@ -144,7 +144,7 @@ def synth(
     from ..synth.cases import SynthSettings, synthesize
 
     claim(out_dir, inputs=(mesh, camera), overwrite=overwrite)
-    m = load_mesh(mesh, mesh_scale)
+    m = load_mesh(mesh, mesh_scale, metres_advice=f"pass --mesh-scale {mesh_scale * 1000:g}")
     check_synth_mesh_size(mesh, m, mesh_scale)
     kw, notes = {}, []
     if camera is not None:

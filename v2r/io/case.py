@@ -33,9 +33,8 @@ METRES_EXTENT = 1.0
 MAX_INTRINSIC_PX = 1e7
 
 
-def metres_hint(what: str) -> str:
-    return (f"{what} looks like metres, but v2r works in millimetres; "
-            "convert the case with `v2r convert-units CASE_DIR OUT_DIR --from m`")
+def metres_hint(what: str, advice: str = "convert the case with `v2r convert-units CASE_DIR OUT_DIR --from m`") -> str:
+    return f"{what} looks like metres, but v2r works in millimetres; {advice}"
 
 
 @dataclass(frozen=True, eq=False)
@@ -262,10 +261,11 @@ def read_points(path: Path, length_scale: float = 1.0) -> np.ndarray:
     return check_points(path, read_vertices(path) * length_scale, "point cloud")
 
 
-def load_mesh(path: str | Path, length_scale: float = 1.0) -> trimesh.Trimesh:
+def load_mesh(path: str | Path, length_scale: float = 1.0, metres_advice: str | None = None) -> trimesh.Trimesh:
     """Read a triangle mesh (PLY, OBJ, STL, OFF) with vertex order kept, in mm.
 
-    ``length_scale`` converts the file's unit to mm (1000 for metres).
+    ``length_scale`` converts the file's unit to mm (1000 for metres). ``metres_advice``: what
+    the error for a mesh in metres tells to do (default: ``v2r convert-units`` the case).
 
     Raises InputError when missing, unreadable, faceless, non-finite, in metres, or not a
     plausible surface (face indices out of range, fewer than 4 faces, flat:
@@ -295,7 +295,8 @@ def load_mesh(path: str | Path, length_scale: float = 1.0) -> trimesh.Trimesh:
     if np.ptp(v, axis=0).max() == 0.0:  # no unit makes one point a surface
         raise InputError(path, f"the mesh's {len(v)} vertices all lie at one position")
     if np.ptp(v, axis=0).max() < METRES_EXTENT:
-        raise InputError(path, metres_hint(f"mesh extent {np.ptp(v, axis=0).max():.3g}"))
+        raise InputError(path, metres_hint(f"mesh extent {np.ptp(v, axis=0).max():.3g}",
+                                           *([metres_advice] if metres_advice else [])))
     faces = np.asarray(mesh.faces, dtype=np.int64)
     warnings = check_mesh(path, v, faces)
     out = trimesh.Trimesh(v.astype(np.float64), faces, process=False)

@@ -735,3 +735,18 @@ def test_synth_names_its_own_option_for_a_mesh_in_metres(tmp_path, liver_mesh):
     _ply(tmp_path / "m.ply", liver_mesh.vertices * 1e-3, liver_mesh.faces)
     line = cli_one_line_error(["synth", str(tmp_path / "o"), "--mesh", str(tmp_path / "m.ply")])
     assert "looks like metres" in line and "--mesh-scale 1000" in line and "convert-units" not in line, line
+
+
+
+@pytest.mark.parametrize("value, unit", [([1e308, 1e308, 0.0], [0.5 ** 0.5, 0.5 ** 0.5, 0.0]),
+                                         ([1e-300, 0.0, 0.0], [1.0, 0.0, 0.0]), ([0.0, 0.0, 0.0], None)])
+def test_a_posterior_direction_of_any_length(case, value, unit):
+    """[1e308, 1e308, 0] overflowed its norm to inf and was read as (0, 0, 0), silently; a
+    direction of length 1e-300 (any length > 0, docs/case-format.md) was refused as zero."""
+    from v2r.io.case import load_case
+
+    _meta(case, preop_frame={"posterior": value})
+    if unit is None:
+        assert "finite, non-zero direction" in cli_one_line_error(["check", str(case)])
+    else:
+        np.testing.assert_allclose(load_case(case).posterior, unit, atol=1e-12)

@@ -137,10 +137,21 @@ def parse_posterior(text: str) -> tuple[float, float, float]:
         v = np.array([float(c) for c in key.split(",")], dtype=np.float64)
     except ValueError:
         v = np.zeros(0)
-    if len(v) != 3 or not np.isfinite(v).all() or np.linalg.norm(v) < 1e-9:
+    if len(v) != 3 or (u := unit_direction(v)) is None:
         raise InputError(None, f"preop frame {text!r} is not one of {', '.join(POSTERIOR_OF_FRAME)} or a "
                                "non-zero direction x,y,z (the preop frame's posterior)")
-    return tuple(float(c) for c in v / np.linalg.norm(v))
+    return tuple(float(c) for c in u)
+
+
+def unit_direction(v: np.ndarray) -> np.ndarray | None:
+    """``v`` scaled to length 1, or None when it is zero or not finite. Divided by its largest
+    component first: the norm of (1e308, 1e308, 0) overflows to inf, and v / inf is (0, 0, 0)."""
+    v = np.asarray(v, dtype=np.float64)
+    big = float(np.abs(v).max()) if v.size else 0.0
+    if not np.isfinite(v).all() or big == 0.0:
+        return None
+    v = v / big
+    return v / np.linalg.norm(v)
 
 
 def read_posterior(path: Path, frame) -> np.ndarray | None:
@@ -154,11 +165,10 @@ def read_posterior(path: Path, frame) -> np.ndarray | None:
     if not isinstance(v, list) or len(v) != 3 or not all(isinstance(c, (int, float)) and not isinstance(c, bool)
                                                           for c in v):
         raise InputError(path, f"'preop_frame.posterior' must be three numbers, got {json.dumps(v)}")
-    a = np.asarray(v, dtype=np.float64)
-    norm = float(np.linalg.norm(a))
-    if not np.isfinite(a).all() or norm < 1e-9:
+    u = unit_direction(v)
+    if u is None:
         raise InputError(path, f"'preop_frame.posterior' must be a finite, non-zero direction, got {json.dumps(v)}")
-    return a / norm
+    return u
 
 
 def read_camera(path: Path, length_scale: float = 1.0) -> Camera:

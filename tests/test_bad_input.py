@@ -750,3 +750,13 @@ def test_a_posterior_direction_of_any_length(case, value, unit):
         assert "finite, non-zero direction" in cli_one_line_error(["check", str(case)])
     else:
         np.testing.assert_allclose(load_case(case).posterior, unit, atol=1e-12)
+
+
+
+@pytest.mark.parametrize("units", [["mm"], None, "km"])
+def test_units_convert_units_cannot_read_are_not_offered_to_it(case, units):
+    """units null or ["mm"] said "convert with `v2r convert-units ... --from None`"."""
+    _meta(case, units=units)
+    line = cli_one_line_error(["check", str(case)])
+    assert line.startswith(f"error: {case / 'case.json'}: units {units!r} are not one of mm, cm, m"), line
+    assert "--from" not in line, line

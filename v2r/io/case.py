@@ -382,6 +382,8 @@ def load_case(path: str | Path, from_units: str | None = None) -> Case:
     if fmt != FORMAT:
         raise InputError(meta_path, f"unknown format {fmt!r} (this v2r reads {FORMAT!r})")
     units = meta.get("units", "mm")
+    if from_units is None and not (isinstance(units, str) and units in UNIT_SCALE):  # not a unit to convert from
+        raise InputError(meta_path, f"units {units!r} are not one of {', '.join(UNIT_SCALE)}: v2r works in mm")
     if from_units is None and units != "mm":
         raise InputError(meta_path, f"units {units!r} are not supported: v2r works in mm; "
                                     f"convert with `v2r convert-units CASE_DIR OUT_DIR --from {units}`")

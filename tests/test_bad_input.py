@@ -760,3 +760,16 @@ def test_units_convert_units_cannot_read_are_not_offered_to_it(case, units):
     line = cli_one_line_error(["check", str(case)])
     assert line.startswith(f"error: {case / 'case.json'}: units {units!r} are not one of mm, cm, m"), line
     assert "--from" not in line, line
+
+
+
+def test_points_behind_the_camera_are_warned(case):
+    """A cloud with some points at z <= 0 (fewer than half, which is refused) loaded without a
+    word; no camera sees them."""
+    p = np.asarray(trimesh.load(str(case / "view0" / "points.ply")).vertices)
+    p[:100, 2] *= -1
+    trimesh.PointCloud(p).export(str(case / "view0" / "points.ply"))
+    r = CliRunner().invoke(app, ["check", str(case)])
+    assert r.exit_code == 0, r.output
+    assert f"warning: {case / 'view0' / 'points.ply'}: 100 of 8000 points (1.2%) are behind the camera" in r.stderr, \
+        r.stderr

@@ -235,6 +235,11 @@ def check_case(case, length_scale: float = 1.0) -> list[str]:
                                     f"{extent:.4g} mm: cloud and preop are in different units")
         _require(where, float(np.median(v.points[:, 2])), DEPTH_MM,
                  "the cloud's median depth is {} mm, not a laparoscopic distance", length_scale)
+        behind = int((v.points[:, 2] <= 0).sum())  # more than half is refused (v2r.io.case.load_view)
+        if behind:
+            warnings.append(f"{where / 'points.ply'}: {behind} of {len(v.points)} points ({behind / len(v.points):.1%}) "
+                            "are behind the camera (z <= 0), where it sees nothing: outliers, or points in "
+                            "another frame? they are fitted as data")
         warnings += camera_warnings(where / "camera.json", v.camera)
         if min(v.camera.size) < MIN_IMAGE_SIDE:
             warnings.append(f"{where / 'camera.json'}: a {v.camera.width} x {v.camera.height} px image: its mask "

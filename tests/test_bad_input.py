@@ -773,3 +773,14 @@ def test_points_behind_the_camera_are_warned(case):
     assert r.exit_code == 0, r.output
     assert f"warning: {case / 'view0' / 'points.ply'}: 100 of 8000 points (1.2%) are behind the camera" in r.stderr, \
         r.stderr
+
+
+@pytest.mark.parametrize("change, problem", [({"scale": 1e308}, "scale 1e+308 and translation"),
+                                             ({"translation": [1e308, 0, 0]}, "translation 1e+308 mm are no pose")])
+def test_a_ground_truth_pose_no_synth_writes_is_refused(case, change, problem):
+    """gt/transform.json with a scale of 1e308 (or a translation of 1e308 mm) loaded, and every
+    gt metric of register came out inf, null or -1 (scale_error), silently."""
+    tj = case / "gt" / "transform.json"
+    tj.write_text(json.dumps({**json.loads(tj.read_text()), **change}))
+    line = cli_one_line_error(["check", str(case)])
+    assert line.startswith(f"error: {tj}: ") and problem in line, line

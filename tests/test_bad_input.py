@@ -784,3 +784,17 @@ def test_a_ground_truth_pose_no_synth_writes_is_refused(case, change, problem):
     tj.write_text(json.dumps({**json.loads(tj.read_text()), **change}))
     line = cli_one_line_error(["check", str(case)])
     assert line.startswith(f"error: {tj}: ") and problem in line, line
+
+
+def test_slicer_markups_of_another_frame_or_shape_are_one_line(warp_result, tmp_path):
+    """A coordinateSystem other than LPS or RAS was read as LPS without a word; a markup that is
+    no object, or whose controlPoints are no list, was "unreadable (AttributeError: ...)"."""
+    for name, markups, problem in (("cs", [{"coordinateSystem": "XYZ", "controlPoints": [{"position": [1, 2, 3]}]}],
+                                    "coordinateSystem 'XYZ' is neither LPS nor RAS"),
+                                   ("int", [5], "a Slicer markup must be an object with a list of 'controlPoints'"),
+                                   ("cp", [{"controlPoints": 5}], "a Slicer markup must be an object with a list of 'controlPoints'")):
+        (tmp_path / f"{name}.json").write_text(json.dumps({"markups": markups}))
+        line = cli_one_line_error(["warp", str(warp_result), str(tmp_path / f"{name}.json"),
+                                   "--out", str(tmp_path / f"w{name}.json")])
+        assert line == f"error: {tmp_path / name}.json: {problem}", line
+    assert not any(p.name.startswith("w") for p in tmp_path.iterdir())

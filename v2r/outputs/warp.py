@@ -312,7 +312,12 @@ def _json(path: Path) -> Geometry:
 
     if isinstance(doc, dict) and isinstance(doc.get("markups"), list):  # 3D Slicer markups
         for mk in doc["markups"]:
-            ras = str(mk.get("coordinateSystem", "LPS")).upper() == "RAS"
+            if not isinstance(mk, dict) or not isinstance(mk.get("controlPoints") or [], list):
+                raise InputError(path, "a Slicer markup must be an object with a list of 'controlPoints'")
+            system = str(mk.get("coordinateSystem", "LPS")).upper()
+            if system not in ("LPS", "RAS"):  # read as LPS, any other would land mirrored without a word
+                raise InputError(path, f"coordinateSystem {mk['coordinateSystem']!r} is neither LPS nor RAS")
+            ras = system == "RAS"
             cps = mk.get("controlPoints") or []
             for j in range(len(cps)):
                 item(cps, j, ras)

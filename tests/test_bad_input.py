@@ -658,7 +658,8 @@ def test_a_camera_pose_past_any_laparoscope_is_refused(case, tmp_path):
     (case / "view1" / "camera.json").write_text(json.dumps({**cam, "world_from_camera": pose.tolist()}))
     for args in (["check", str(case)], ["register", str(case), "--pipeline", "rigid", "--out", str(tmp_path / "o")]):
         line = cli_one_line_error(args)
-        assert line.startswith(f"error: {case / 'view1' / 'camera.json'}: 'world_from_camera' translation 1e+300 mm"), line
+        assert line.startswith(f"error: {case / 'view1' / 'camera.json'}: 'world_from_camera' translation "
+                               "1e+300 mm"), line
     assert not (tmp_path / "o").exists()
 
 
@@ -792,7 +793,8 @@ def test_slicer_markups_of_another_frame_or_shape_are_one_line(warp_result, tmp_
     for name, markups, problem in (("cs", [{"coordinateSystem": "XYZ", "controlPoints": [{"position": [1, 2, 3]}]}],
                                     "coordinateSystem 'XYZ' is neither LPS nor RAS"),
                                    ("int", [5], "a Slicer markup must be an object with a list of 'controlPoints'"),
-                                   ("cp", [{"controlPoints": 5}], "a Slicer markup must be an object with a list of 'controlPoints'")):
+                                   ("cp", [{"controlPoints": 5}],
+                                    "a Slicer markup must be an object with a list of 'controlPoints'")):
         (tmp_path / f"{name}.json").write_text(json.dumps({"markups": markups}))
         line = cli_one_line_error(["warp", str(warp_result), str(tmp_path / f"{name}.json"),
                                    "--out", str(tmp_path / f"w{name}.json")])

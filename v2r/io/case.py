@@ -416,8 +416,8 @@ def load_case(path: str | Path, from_units: str | None = None) -> Case:
         # any pose's bounds (synth draws scales in (0, 10]): a scale of 1e308 made every gt metric
         # of register inf, null or -1, silently
         if not tf.scale <= POSE_SCALE[1] or not np.abs(tf.translation).max() <= POSE_TRANSLATION_MM:
-            raise InputError(tj, f"scale {tf.scale:g} and translation {np.abs(tf.translation).max():.4g} mm are no pose "
-                                 f"(scale at most {POSE_SCALE[1]:g}, translation within {POSE_TRANSLATION_MM:g} mm)")
+            raise InputError(tj, f"scale {tf.scale:g} and translation {np.abs(tf.translation).max():.4g} mm are "
+                                 f"no pose (scale at most {POSE_SCALE[1]:g}, translation within {POSE_TRANSLATION_MM:g} mm)")
         dp = path / "gt" / "deformed.ply"
         deformed = read_points(dp, k)
         if len(deformed) != len(preop.vertices):

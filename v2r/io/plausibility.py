@@ -237,8 +237,8 @@ def check_case(case, length_scale: float = 1.0) -> list[str]:
                  "the cloud's median depth is {} mm, not a laparoscopic distance", length_scale)
         behind = int((v.points[:, 2] <= 0).sum())  # more than half is refused (v2r.io.case.load_view)
         if behind:
-            warnings.append(f"{where / 'points.ply'}: {behind} of {len(v.points)} points ({behind / len(v.points):.1%}) "
-                            "are behind the camera (z <= 0), where it sees nothing: outliers, or points in "
+            warnings.append(f"{where / 'points.ply'}: {behind} of {len(v.points)} points "
+                            f"({behind / len(v.points):.1%}) are behind the camera (z <= 0), where it sees nothing: outliers, or points in "
                             "another frame? they are fitted as data")
         warnings += camera_warnings(where / "camera.json", v.camera)
         if min(v.camera.size) < MIN_IMAGE_SIDE:

@@ -800,3 +800,15 @@ def test_slicer_markups_of_another_frame_or_shape_are_one_line(warp_result, tmp_
                                    "--out", str(tmp_path / f"w{name}.json")])
         assert line == f"error: {tmp_path / name}.json: {problem}", line
     assert not any(p.name.startswith("w") for p in tmp_path.iterdir())
+
+
+def test_an_import_refuses_intrinsics_its_cases_could_not_load(tmp_path, rgbd_capture):
+    """fx = fy = 1e40 px in an RGB-D capture's intrinsics.json: import wrote two cases, exit 0,
+    that check refuses (and that the default pipeline crashed on)."""
+    src = tmp_path / "cap"
+    shutil.copytree(rgbd_capture, src)
+    intr = json.loads((src / "intrinsics.json").read_text())
+    (src / "intrinsics.json").write_text(json.dumps({**intr, "fx": "1e40", "fy": "1e40"}))
+    line = cli_one_line_error(["import", "rgbd", str(src), str(tmp_path / "r"), "--mesh", str(LIVER), "--views", "1"])
+    assert line.startswith(f"error: {src / 'intrinsics.json'}: 'fx' is 1e+40 px, beyond 1e+07 px"), line
+    assert not (tmp_path / "r").exists()

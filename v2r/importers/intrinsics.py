@@ -24,6 +24,7 @@ import numpy as np
 
 from ..geometry.camera import Camera
 from ..io.decoding import check_pixels
+from ..io.case import check_intrinsics_range
 from ..errors import InputError, first_line, missing
 from ..io.jsonio import read_json
 
@@ -139,6 +140,7 @@ def camera_from_k(path: Path, k: np.ndarray, width: int, height: int) -> Camera:
         raise InputError(path, f"K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {k.tolist()}")
     if not (k[0, 0] > 0 and k[1, 1] > 0):
         raise InputError(path, f"fx and fy must be > 0, got {k[0, 0]:g} and {k[1, 1]:g}")
+    check_intrinsics_range(path, {"fx": k[0, 0], "fy": k[1, 1], "cx": k[0, 2], "cy": k[1, 2]})
     return Camera(width, height, k[0, 0], k[1, 1], k[0, 2], k[1, 2])
 
 

@@ -171,6 +171,15 @@ def read_posterior(path: Path, frame) -> np.ndarray | None:
     return u
 
 
+def check_intrinsics_range(path: Path, values: dict[str, float]) -> None:
+    """InputError for an intrinsic (name -> px) past ``MAX_INTRINSIC_PX``: camera.json's and
+    the importers' alike, so that no import writes a case that check refuses."""
+    for k, x in values.items():
+        if not abs(x) <= MAX_INTRINSIC_PX:
+            raise InputError(path, f"'{k}' is {x:g} px, beyond {MAX_INTRINSIC_PX:g} px: no calibration of an image "
+                                   "v2r reads (are the intrinsics in pixels?)")
+
+
 def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
     """Read ``camera.json`` (see the module doc of :mod:`v2r.geometry.camera` for conventions).
     ``length_scale`` multiplies the pose's translation (unit conversion)."""
@@ -181,10 +190,7 @@ def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
         raise InputError(path, f"width and height must be whole pixels, got {w:g} x {h:g}")
     check_pixels(path, int(w), int(h), "camera")
     vals = {k: _finite_number(path, d, k, positive=k in ("fx", "fy")) for k in ("fx", "fy", "cx", "cy")}
-    for k, x in vals.items():
-        if abs(x) > MAX_INTRINSIC_PX:
-            raise InputError(path, f"'{k}' is {x:g} px, beyond {MAX_INTRINSIC_PX:g} px: no calibration of an image "
-                                   "v2r reads (are the intrinsics in pixels?)")
+    check_intrinsics_range(path, vals)
     pose = np.eye(4)
     if d.get("world_from_camera") is not None:
         try:

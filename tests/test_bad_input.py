@@ -812,3 +812,21 @@ def test_an_import_refuses_intrinsics_its_cases_could_not_load(tmp_path, rgbd_ca
     line = cli_one_line_error(["import", "rgbd", str(src), str(tmp_path / "r"), "--mesh", str(LIVER), "--views", "1"])
     assert line.startswith(f"error: {src / 'intrinsics.json'}: 'fx' is 1e+40 px, beyond 1e+07 px"), line
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("name", ["view0/depth.npy", "view0/image.png", "view0/points.ply", "view0/mask.png",
+                                  "view0/ignore.png", "preop.ply"])
+def test_a_fifo_in_a_case_is_one_line_not_a_hang(case, name):
+    """A FIFO as depth.npy or image.png blocked v2r check forever (their first read waits for a
+    writer); as points.ply, mask.png or preop.ply it was called "missing"."""
+    import os
+    import signal
+
+    (case / name).unlink(missing_ok=True)
+    os.mkfifo(case / name)
+    signal.alarm(60)  # a blocking read would hang the suite instead of failing it
+    try:
+        line = cli_one_line_error(["check", str(case)])
+    finally:
+        signal.alarm(0)
+    assert line == f"error: {case / name}: is a device, FIFO or socket, not a regular file", line

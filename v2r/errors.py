@@ -32,10 +32,13 @@ class NativeFailure(RuntimeError):
 
 
 def missing(path: str | Path, what: str = "") -> InputError:
-    """The error for a file (``what``, e.g. "checkpoint") that is not there: a folder in its
-    place is named as such, since the path is wrong rather than the file absent."""
+    """The error for a file (``what``, e.g. "checkpoint") that is not there, or not a regular
+    file: a folder, FIFO or device in its place is named as such, since the path is wrong
+    rather than the file absent."""
     if Path(path).is_dir():
         return InputError(path, f"is a folder, not a {what or 'file'}")
+    if Path(path).exists():  # there, but no regular file: reading a FIFO would block, a device never end
+        return InputError(path, "is a device, FIFO or socket, not a regular file")
     return InputError(path, f"{what} missing" if what else "missing")
 
 

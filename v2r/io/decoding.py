@@ -46,6 +46,8 @@ def image_header(path: str | Path, what: str = "image") -> tuple[str, int, int]:
     the file is missing, empty, or of no format v2r knows.
     """
     path = Path(path)
+    if not path.is_file():  # a FIFO would block the read below forever
+        raise missing(path)
     try:
         with open(path, "rb") as f:
             head = f.read(33)
@@ -140,6 +142,8 @@ def load_npy(path: str | Path, shape: tuple[int, ...] | None = None, what: str =
     """A ``.npy`` array, its header checked first: no pickles, at most ``max_elements``
     values, and ``shape`` when given. InputError on anything else (a truncated file too)."""
     path = Path(path)
+    if not path.is_file():  # a FIFO would block the read below forever
+        raise missing(path)
     try:
         with open(path, "rb") as f:
             version = np.lib.format.read_magic(f)

@@ -21,7 +21,7 @@ from .decoding import check_pixels, decode_image, load_npy
 from ..errors import InputError, missing
 from .jsonio import read_json, write_json
 from .plausibility import check_case, check_mesh
-from ..geometry.transform import POSE_SCALE, POSE_TRANSLATION_MM, Similarity, is_rotation, transform_points
+from ..geometry.transform import POSE_TRANSLATION_MM, Similarity, is_rotation, transform_points
 from .units import UNIT_MM
 
 FORMAT = "v2r-case/1"
@@ -419,11 +419,6 @@ def load_case(path: str | Path, from_units: str | None = None) -> Case:
             raise InputError(tj, "expected {scale, rotation (3 x 3), translation (3)}") from None
         if not is_rotation(tf.rotation, atol=1e-3) or not tf.scale > 0:
             raise InputError(tj, "rotation must be a proper rotation and scale > 0")
-        # any pose's bounds (synth draws scales in (0, 10]): a scale of 1e308 made every gt metric
-        # of register inf, null or -1, silently
-        if not tf.scale <= POSE_SCALE[1] or not np.abs(tf.translation).max() <= POSE_TRANSLATION_MM:
-            raise InputError(tj, f"scale {tf.scale:g} and translation {np.abs(tf.translation).max():.4g} mm are "
-                                 f"no pose (scale at most {POSE_SCALE[1]:g}, translation within {POSE_TRANSLATION_MM:g} mm)")
         dp = path / "gt" / "deformed.ply"
         deformed = read_points(dp, k)
         if len(deformed) != len(preop.vertices):

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.transform import POSE_SCALE, POSE_TRANSLATION_MM
 from .units import CLOUD_EXTENT_MM, DEPTH_MM, LIVER_EXTENT_MM, UNIT_MM, UNIT_NAME, likely_unit
 
 # Square pixels give fx = fy; a ratio past this is a swapped or mis-scaled calibration.
@@ -251,4 +252,11 @@ def check_case(case, length_scale: float = 1.0) -> list[str]:
         if key in seen:
             warnings.append(f"{where}: identical to {seen[key]} (same mask and points): it adds nothing")
         seen.setdefault(key, v.name)
+    # any pose's bounds (synth draws scales in (0, 10]), after the sizes that name a unit mix-up: a
+    # scale of 1e308 made every gt metric of register inf, null or -1, silently
+    tf = case.gt.transform if case.gt is not None else None
+    if tf is not None and not (tf.scale <= POSE_SCALE[1] and np.abs(tf.translation).max() <= POSE_TRANSLATION_MM):
+        raise InputError(path / "gt" / "transform.json",
+                         f"scale {tf.scale:g} and translation {np.abs(tf.translation).max():.4g} mm are no pose "
+                         f"(scale at most {POSE_SCALE[1]:g}, translation within {POSE_TRANSLATION_MM:g} mm)")
     return warnings

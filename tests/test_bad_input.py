@@ -830,3 +830,13 @@ def test_a_fifo_in_a_case_is_one_line_not_a_hang(case, name):
     finally:
         signal.alarm(0)
     assert line == f"error: {case / name}: is a device, FIFO or socket, not a regular file", line
+
+
+def test_synth_refuses_a_camera_no_case_may_have(tmp_path):
+    """--width 8192 --height 8192, each in its range: 67 million pixels, which check refuses in
+    the case synth would write, and whose rendering peaks near 480 bytes a pixel (~25 GB here:
+    the OOM killer's SIGKILL before anything was written)."""
+    line = cli_one_line_error(["synth", str(tmp_path / "o"), "--mesh", str(LIVER), "--width", "8192",
+                               "--height", "8192"])
+    assert line.startswith("error: --width, --height: 8192 x 8192 px is 67,108,864 pixels, more than"), line
+    assert not (tmp_path / "o").exists()

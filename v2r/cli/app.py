@@ -140,9 +140,13 @@ def synth(
 ):
     """Write a synthetic case with ground truth (gt/) from a real liver mesh."""
     from ..io.case import load_mesh, read_camera, save_case
+    from ..io.decoding import MAX_PIXELS
     from ..io.plausibility import camera_warnings, check_synth_mesh_size
     from ..synth.cases import SynthSettings, synthesize
 
+    if width * height > MAX_PIXELS:  # each in its range, together past what check reads (and rendering's memory)
+        _fail(f"--width, --height: {width} x {height} px is {width * height:,} pixels, more than a v2r camera may "
+              f"have ({MAX_PIXELS:,})")
     claim(out_dir, inputs=(mesh, camera), overwrite=overwrite)
     m = load_mesh(mesh, mesh_scale, metres_advice=f"pass --mesh-scale {mesh_scale * 1000:g}")
     check_synth_mesh_size(mesh, m, mesh_scale)

@@ -645,3 +645,198 @@ def test_rigid_settings_that_sample_the_preop_past_any_memory_are_refused(tmp_pa
             line = cli_one_line_error(args + ["--pipeline", str(toml)])
             assert line.startswith(f"error: {toml}: [rigid]: {problem}") and "keep it >= 0.001" in line, line
     assert not (tmp_path / "o").exists() and not (tmp_path / "c").exists()
+
+
+# ---------------------------------------------------------------- the fuzz14 probe
+
+def test_a_camera_pose_past_any_laparoscope_is_refused(case, tmp_path):
+    """A world_from_camera translated 1e300 mm passed the rigidity check and overflowed scipy's
+    kd-tree in the rigid seed (a traceback, exit 1; in bench a failed row)."""
+    cam = json.loads((case / "view1" / "camera.json").read_text())
+    pose = np.eye(4)
+    pose[0, 3] = 1e300
+    (case / "view1" / "camera.json").write_text(json.dumps({**cam, "world_from_camera": pose.tolist()}))
+    for args in (["check", str(case)], ["register", str(case), "--pipeline", "rigid", "--out", str(tmp_path / "o")]):
+        line = cli_one_line_error(args)
+        assert line.startswith(f"error: {case / 'view1' / 'camera.json'}: 'world_from_camera' translation "
+                               "1e+300 mm"), line
+    assert not (tmp_path / "o").exists()
+
+
+
+def test_a_preop_without_area_is_refused(case, tmp_path, rgbd_capture, liver_mesh):
+    """Every face degenerate (two corners the same vertex): check passed it, register and
+    prepare raised numpy's "Probabilities contain NaN", import rgbd wrote such cases."""
+    f = liver_mesh.faces.copy()
+    f[:, 2] = f[:, 1]
+    _ply(case / "preop.ply", liver_mesh.vertices, f)
+    shutil.rmtree(case / "gt")
+    for args in (["check", str(case)], ["register", str(case), "--pipeline", "rigid", "--out", str(tmp_path / "o")],
+                 ["prepare", str(case / "preop.ply"), "--cache", str(tmp_path / "c")],
+                 ["import", "rgbd", str(rgbd_capture), str(tmp_path / "r"), "--mesh", str(case / "preop.ply"),
+                  "--views", "1"]):
+        line = cli_one_line_error(args)
+        assert line.startswith(f"error: {case / 'preop.ply'}: the mesh's 8000 faces have no area"), line
+    assert not any((tmp_path / n).exists() for n in ("o", "c", "r"))
+    # "v x y" lines: trimesh reads 2-D vertices (refused as "flat" before the area was measured)
+    (case / "preop.obj").write_text("".join(f"v {x} {y}\n" for x, y, _ in liver_mesh.vertices)
+                                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in liver_mesh.faces))
+    _meta(case, preop="preop.obj")
+    assert cli_one_line_error(["check", str(case)]) == \
+        f"error: {case / 'preop.obj'}: mesh vertices must be x y z, got shape ({len(liver_mesh.vertices)}, 2)"
+
+
+
+def test_control_characters_in_names_stay_on_one_line(case, tmp_path):
+    """A view folder named "view\\n0" in case.json: its errors were two lines."""
+    (case / "view0").rename(case / "view\n0")
+    _meta(case, views=["view\n0", "view1", "view2"])
+    line = cli_one_line_error(["check", str(case)])
+    assert line.startswith(f"error: {case / 'case.json'}: view 'view\\n0' has a control character"), line
+    odd = tmp_path / "a\nb"
+    line = cli_one_line_error(["check", str(odd)])
+    assert line == f"error: {tmp_path}/a\\nb: case folder missing", line
+
+
+
+@pytest.mark.parametrize("key, value", [("fx", 1e40), ("fy", 1e300), ("cx", -1e300)])
+def test_intrinsics_past_any_camera_are_refused(case, tmp_path, key, value):
+    """fx = fy = 1e40 px passed (a warning-free check) and overflowed the fit's float32 splat
+    radius: "radius must be > 0 pixels", a traceback from the default pipeline."""
+    cam = json.loads((case / "view0" / "camera.json").read_text())
+    (case / "view0" / "camera.json").write_text(json.dumps({**cam, key: value}))
+    line = cli_one_line_error(["check", str(case)])
+    assert line.startswith(f"error: {case / 'view0' / 'camera.json'}: '{key}' is {value:g} px, beyond"), line
+
+
+
+def test_a_field_of_view_no_laparoscope_has_is_warned_when_narrow(case):
+    cam = json.loads((case / "view0" / "camera.json").read_text())
+    (case / "view0" / "camera.json").write_text(json.dumps({**cam, "fx": 1e5, "fy": 1e5}))
+    r = CliRunner().invoke(app, ["check", str(case)])
+    assert r.exit_code == 0 and "view0/camera.json: a field of view of 0.55 degrees" in r.stderr, r.output
+
+
+
+def test_prepare_refuses_a_mesh_no_liver_can_be(tmp_path, liver_mesh):
+    """A liver 1000 x too large or in centimetres: check and register refuse such a preop, but
+    prepare filled the cache for it, exit 0."""
+    for k, problem in ((1000.0, "the mesh is 2.148e+05 mm across, not a liver's size (plausible: 30-1000 mm)"),
+                       (0.1, "the mesh is 21.48 mm across, not a liver's size (plausible: 30-1000 mm); the file "
+                             "looks like centimetres")):
+        p = tmp_path / f"x{k:g}.ply"
+        _ply(p, liver_mesh.vertices * k, liver_mesh.faces)
+        line = cli_one_line_error(["prepare", str(p), "--cache", str(tmp_path / "c")])
+        assert line.startswith(f"error: {p}: {problem}"), line
+    assert not (tmp_path / "c").exists()
+
+
+
+def test_synth_names_its_own_option_for_a_mesh_in_metres(tmp_path, liver_mesh):
+    _ply(tmp_path / "m.ply", liver_mesh.vertices * 1e-3, liver_mesh.faces)
+    line = cli_one_line_error(["synth", str(tmp_path / "o"), "--mesh", str(tmp_path / "m.ply")])
+    assert "looks like metres" in line and "--mesh-scale 1000" in line and "convert-units" not in line, line
+
+
+
+@pytest.mark.parametrize("value, unit", [([1e308, 1e308, 0.0], [0.5 ** 0.5, 0.5 ** 0.5, 0.0]),
+                                         ([1e-300, 0.0, 0.0], [1.0, 0.0, 0.0]), ([0.0, 0.0, 0.0], None)])
+def test_a_posterior_direction_of_any_length(case, value, unit):
+    """[1e308, 1e308, 0] overflowed its norm to inf and was read as (0, 0, 0), silently; a
+    direction of length 1e-300 (any length > 0, docs/case-format.md) was refused as zero."""
+    from v2r.io.case import load_case
+
+    _meta(case, preop_frame={"posterior": value})
+    if unit is None:
+        assert "finite, non-zero direction" in cli_one_line_error(["check", str(case)])
+    else:
+        np.testing.assert_allclose(load_case(case).posterior, unit, atol=1e-12)
+
+
+
+@pytest.mark.parametrize("units", [["mm"], None, "km"])
+def test_units_convert_units_cannot_read_are_not_offered_to_it(case, units):
+    """units null or ["mm"] said "convert with `v2r convert-units ... --from None`"."""
+    _meta(case, units=units)
+    line = cli_one_line_error(["check", str(case)])
+    assert line.startswith(f"error: {case / 'case.json'}: units {units!r} are not one of mm, cm, m"), line
+    assert "--from" not in line, line
+
+
+
+def test_points_behind_the_camera_are_warned(case):
+    """A cloud with some points at z <= 0 (fewer than half, which is refused) loaded without a
+    word; no camera sees them."""
+    p = np.asarray(trimesh.load(str(case / "view0" / "points.ply")).vertices)
+    p[:100, 2] *= -1
+    trimesh.PointCloud(p).export(str(case / "view0" / "points.ply"))
+    r = CliRunner().invoke(app, ["check", str(case)])
+    assert r.exit_code == 0, r.output
+    assert f"warning: {case / 'view0' / 'points.ply'}: 100 of 8000 points (1.2%) are behind the camera" in r.stderr, \
+        r.stderr
+
+
+@pytest.mark.parametrize("change, problem", [({"scale": 1e308}, "scale 1e+308 and translation"),
+                                             ({"translation": [1e308, 0, 0]}, "translation 1e+308 mm are no pose")])
+def test_a_ground_truth_pose_no_synth_writes_is_refused(case, change, problem):
+    """gt/transform.json with a scale of 1e308 (or a translation of 1e308 mm) loaded, and every
+    gt metric of register came out inf, null or -1 (scale_error), silently."""
+    tj = case / "gt" / "transform.json"
+    tj.write_text(json.dumps({**json.loads(tj.read_text()), **change}))
+    line = cli_one_line_error(["check", str(case)])
+    assert line.startswith(f"error: {tj}: ") and problem in line, line
+
+
+def test_slicer_markups_of_another_frame_or_shape_are_one_line(warp_result, tmp_path):
+    """A coordinateSystem other than LPS or RAS was read as LPS without a word; a markup that is
+    no object, or whose controlPoints are no list, was "unreadable (AttributeError: ...)"."""
+    for name, markups, problem in (("cs", [{"coordinateSystem": "XYZ", "controlPoints": [{"position": [1, 2, 3]}]}],
+                                    "coordinateSystem 'XYZ' is neither LPS nor RAS"),
+                                   ("int", [5], "a Slicer markup must be an object with a list of 'controlPoints'"),
+                                   ("cp", [{"controlPoints": 5}],
+                                    "a Slicer markup must be an object with a list of 'controlPoints'")):
+        (tmp_path / f"{name}.json").write_text(json.dumps({"markups": markups}))
+        line = cli_one_line_error(["warp", str(warp_result), str(tmp_path / f"{name}.json"),
+                                   "--out", str(tmp_path / f"w{name}.json")])
+        assert line == f"error: {tmp_path / name}.json: {problem}", line
+    assert not any(p.name.startswith("w") for p in tmp_path.iterdir())
+
+
+def test_an_import_refuses_intrinsics_its_cases_could_not_load(tmp_path, rgbd_capture):
+    """fx = fy = 1e40 px in an RGB-D capture's intrinsics.json: import wrote two cases, exit 0,
+    that check refuses (and that the default pipeline crashed on)."""
+    src = tmp_path / "cap"
+    shutil.copytree(rgbd_capture, src)
+    intr = json.loads((src / "intrinsics.json").read_text())
+    (src / "intrinsics.json").write_text(json.dumps({**intr, "fx": "1e40", "fy": "1e40"}))
+    line = cli_one_line_error(["import", "rgbd", str(src), str(tmp_path / "r"), "--mesh", str(LIVER), "--views", "1"])
+    assert line.startswith(f"error: {src / 'intrinsics.json'}: 'fx' is 1e+40 px, beyond 1e+07 px"), line
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("name", ["view0/depth.npy", "view0/image.png", "view0/points.ply", "view0/mask.png",
+                                  "view0/ignore.png", "preop.ply"])
+def test_a_fifo_in_a_case_is_one_line_not_a_hang(case, name):
+    """A FIFO as depth.npy or image.png blocked v2r check forever (their first read waits for a
+    writer); as points.ply, mask.png or preop.ply it was called "missing"."""
+    import os
+    import signal
+
+    (case / name).unlink(missing_ok=True)
+    os.mkfifo(case / name)
+    signal.alarm(60)  # a blocking read would hang the suite instead of failing it
+    try:
+        line = cli_one_line_error(["check", str(case)])
+    finally:
+        signal.alarm(0)
+    assert line == f"error: {case / name}: is a device, FIFO or socket, not a regular file", line
+
+
+def test_synth_refuses_a_camera_no_case_may_have(tmp_path):
+    """--width 8192 --height 8192, each in its range: 67 million pixels, which check refuses in
+    the case synth would write, and whose rendering peaks near 480 bytes a pixel (~25 GB here:
+    the OOM killer's SIGKILL before anything was written)."""
+    line = cli_one_line_error(["synth", str(tmp_path / "o"), "--mesh", str(LIVER), "--width", "8192",
+                               "--height", "8192"])
+    assert line.startswith("error: --width, --height: 8192 x 8192 px is 67,108,864 pixels, more than"), line
+    assert not (tmp_path / "o").exists()

@@ -5,6 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 
+# Control characters as a Python string literal writes them (\n, \t, \x01).
+_ESCAPED = {i: repr(chr(i))[1:-1] for i in (*range(32), 127)}
+
+
 class InputError(Exception):
     """Bad user input. ``str(err)`` is ``"<path>: <problem>"``, one line, no traceback needed.
 
@@ -14,7 +18,8 @@ class InputError(Exception):
     def __init__(self, path: str | Path | None, problem: str):
         self.path = None if path is None else Path(path)
         self.problem = problem
-        super().__init__(problem if path is None else f"{path}: {problem}")
+        text = problem if path is None else f"{path}: {problem}"
+        super().__init__(text.translate(_ESCAPED))  # a newline in a file name would break the one line
 
     def __reduce__(self):  # pickled with its own arguments (a forked child's error, v2r.runtime.ahead)
         return type(self), (self.path, self.problem)
@@ -27,10 +32,13 @@ class NativeFailure(RuntimeError):
 
 
 def missing(path: str | Path, what: str = "") -> InputError:
-    """The error for a file (``what``, e.g. "checkpoint") that is not there: a folder in its
-    place is named as such, since the path is wrong rather than the file absent."""
+    """The error for a file (``what``, e.g. "checkpoint") that is not there, or not a regular
+    file: a folder, FIFO or device in its place is named as such, since the path is wrong
+    rather than the file absent."""
     if Path(path).is_dir():
         return InputError(path, f"is a folder, not a {what or 'file'}")
+    if Path(path).exists():  # there, but no regular file: reading a FIFO would block, a device never end
+        return InputError(path, "is a device, FIFO or socket, not a regular file")
     return InputError(path, f"{what} missing" if what else "missing")
 
 

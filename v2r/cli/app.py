@@ -140,11 +140,15 @@ def synth(
 ):
     """Write a synthetic case with ground truth (gt/) from a real liver mesh."""
     from ..io.case import load_mesh, read_camera, save_case
+    from ..io.decoding import MAX_PIXELS
     from ..io.plausibility import camera_warnings, check_synth_mesh_size
     from ..synth.cases import SynthSettings, synthesize
 
+    if width * height > MAX_PIXELS:  # each in its range, together past what check reads (and rendering's memory)
+        _fail(f"--width, --height: {width} x {height} px is {width * height:,} pixels, more than a v2r camera may "
+              f"have ({MAX_PIXELS:,})")
     claim(out_dir, inputs=(mesh, camera), overwrite=overwrite)
-    m = load_mesh(mesh, mesh_scale)
+    m = load_mesh(mesh, mesh_scale, metres_advice=f"pass --mesh-scale {mesh_scale * 1000:g}")
     check_synth_mesh_size(mesh, m, mesh_scale)
     kw, notes = {}, []
     if camera is not None:
@@ -293,6 +297,7 @@ def prepare(
 
     from ..io import cache as patient_cache
     from ..io.case import load_mesh
+    from ..io.plausibility import check_preop_size
     from ..pipeline import load_pipeline, prepare as run
 
     if out is not None:
@@ -306,6 +311,7 @@ def prepare(
     for note in settings.notes:
         typer.echo(f"warning: {note}", err=True)
     mesh = load_mesh(preop)
+    check_preop_size(preop, mesh)
     store = patient_cache.Cache(root)
     t = time.perf_counter()
     with patient_cache.use(store):

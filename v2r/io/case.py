@@ -21,18 +21,20 @@ from .decoding import check_pixels, decode_image, load_npy
 from ..errors import InputError, missing
 from .jsonio import read_json, write_json
 from .plausibility import check_case, check_mesh
-from ..geometry.transform import Similarity, is_rotation, transform_points
+from ..geometry.transform import POSE_TRANSLATION_MM, Similarity, is_rotation, transform_points
 from .units import UNIT_MM
 
 FORMAT = "v2r-case/1"
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off")
 # A liver is ~150-250 mm across; anything under 1 unit across is almost surely metres.
 METRES_EXTENT = 1.0
+# Focal lengths and principal points in pixels: an image v2r reads has at most 40 million pixels,
+# and past ~1e38 px the fit's float32 projections overflow (fx = 1e40 was a traceback).
+MAX_INTRINSIC_PX = 1e7
 
 
-def metres_hint(what: str) -> str:
-    return (f"{what} looks like metres, but v2r works in millimetres; "
-            "convert the case with `v2r convert-units CASE_DIR OUT_DIR --from m`")
+def metres_hint(what: str, advice: str = "convert the case with `v2r convert-units CASE_DIR OUT_DIR --from m`") -> str:
+    return f"{what} looks like metres, but v2r works in millimetres; {advice}"
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,10 +137,21 @@ def parse_posterior(text: str) -> tuple[float, float, float]:
         v = np.array([float(c) for c in key.split(",")], dtype=np.float64)
     except ValueError:
         v = np.zeros(0)
-    if len(v) != 3 or not np.isfinite(v).all() or np.linalg.norm(v) < 1e-9:
+    if len(v) != 3 or (u := unit_direction(v)) is None:
         raise InputError(None, f"preop frame {text!r} is not one of {', '.join(POSTERIOR_OF_FRAME)} or a "
                                "non-zero direction x,y,z (the preop frame's posterior)")
-    return tuple(float(c) for c in v / np.linalg.norm(v))
+    return tuple(float(c) for c in u)
+
+
+def unit_direction(v: np.ndarray) -> np.ndarray | None:
+    """``v`` scaled to length 1, or None when it is zero or not finite. Divided by its largest
+    component first: the norm of (1e308, 1e308, 0) overflows to inf, and v / inf is (0, 0, 0)."""
+    v = np.asarray(v, dtype=np.float64)
+    big = float(np.abs(v).max()) if v.size else 0.0
+    if not np.isfinite(v).all() or big == 0.0:
+        return None
+    v = v / big
+    return v / np.linalg.norm(v)
 
 
 def read_posterior(path: Path, frame) -> np.ndarray | None:
@@ -152,11 +165,19 @@ def read_posterior(path: Path, frame) -> np.ndarray | None:
     if not isinstance(v, list) or len(v) != 3 or not all(isinstance(c, (int, float)) and not isinstance(c, bool)
                                                           for c in v):
         raise InputError(path, f"'preop_frame.posterior' must be three numbers, got {json.dumps(v)}")
-    a = np.asarray(v, dtype=np.float64)
-    norm = float(np.linalg.norm(a))
-    if not np.isfinite(a).all() or norm < 1e-9:
+    u = unit_direction(v)
+    if u is None:
         raise InputError(path, f"'preop_frame.posterior' must be a finite, non-zero direction, got {json.dumps(v)}")
-    return a / norm
+    return u
+
+
+def check_intrinsics_range(path: Path, values: dict[str, float]) -> None:
+    """InputError for an intrinsic (name -> px) past ``MAX_INTRINSIC_PX``: camera.json's and
+    the importers' alike, so that no import writes a case that check refuses."""
+    for k, x in values.items():
+        if not abs(x) <= MAX_INTRINSIC_PX:
+            raise InputError(path, f"'{k}' is {x:g} px, beyond {MAX_INTRINSIC_PX:g} px: no calibration of an image "
+                                   "v2r reads (are the intrinsics in pixels?)")
 
 
 def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
@@ -169,6 +190,7 @@ def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
         raise InputError(path, f"width and height must be whole pixels, got {w:g} x {h:g}")
     check_pixels(path, int(w), int(h), "camera")
     vals = {k: _finite_number(path, d, k, positive=k in ("fx", "fy")) for k in ("fx", "fy", "cx", "cy")}
+    check_intrinsics_range(path, vals)
     pose = np.eye(4)
     if d.get("world_from_camera") is not None:
         try:
@@ -180,6 +202,12 @@ def read_camera(path: Path, length_scale: float = 1.0) -> Camera:
         if not is_rotation(pose[:3, :3], atol=1e-3) or not np.allclose(pose[3], [0, 0, 0, 1]):
             raise InputError(path, "'world_from_camera' must be a rigid pose [R | t; 0 0 0 1] with R a rotation")
         pose[:3, 3] *= length_scale
+        # The world is view0's camera frame, so every camera of a case is a laparoscope's reach from
+        # it; coordinates near 1e300 overflow the distances of the seed's neighbour searches.
+        if np.abs(pose[:3, 3]).max() > POSE_TRANSLATION_MM:
+            raise InputError(path, f"'world_from_camera' translation {np.abs(pose[:3, 3]).max():.4g} mm is beyond "
+                                   f"{POSE_TRANSLATION_MM:g} mm of the world frame (view0's camera): no laparoscope's "
+                                   "pose; lengths are in mm")
     return Camera(int(w), int(h), world_from_camera=pose, **vals)
 
 
@@ -249,10 +277,11 @@ def read_points(path: Path, length_scale: float = 1.0) -> np.ndarray:
     return check_points(path, read_vertices(path) * length_scale, "point cloud")
 
 
-def load_mesh(path: str | Path, length_scale: float = 1.0) -> trimesh.Trimesh:
+def load_mesh(path: str | Path, length_scale: float = 1.0, metres_advice: str | None = None) -> trimesh.Trimesh:
     """Read a triangle mesh (PLY, OBJ, STL, OFF) with vertex order kept, in mm.
 
-    ``length_scale`` converts the file's unit to mm (1000 for metres).
+    ``length_scale`` converts the file's unit to mm (1000 for metres). ``metres_advice``: what
+    the error for a mesh in metres tells to do (default: ``v2r convert-units`` the case).
 
     Raises InputError when missing, unreadable, faceless, non-finite, in metres, or not a
     plausible surface (face indices out of range, fewer than 4 faces, flat:
@@ -282,7 +311,8 @@ def load_mesh(path: str | Path, length_scale: float = 1.0) -> trimesh.Trimesh:
     if np.ptp(v, axis=0).max() == 0.0:  # no unit makes one point a surface
         raise InputError(path, f"the mesh's {len(v)} vertices all lie at one position")
     if np.ptp(v, axis=0).max() < METRES_EXTENT:
-        raise InputError(path, metres_hint(f"mesh extent {np.ptp(v, axis=0).max():.3g}"))
+        raise InputError(path, metres_hint(f"mesh extent {np.ptp(v, axis=0).max():.3g}",
+                                           *([metres_advice] if metres_advice else [])))
     faces = np.asarray(mesh.faces, dtype=np.int64)
     warnings = check_mesh(path, v, faces)
     out = trimesh.Trimesh(v.astype(np.float64), faces, process=False)
@@ -336,6 +366,9 @@ def case_entry(meta_path: Path, what: str, name) -> str:
     if not isinstance(name, str) or name in ("", ".", "..") or any(c in name for c in "/\\\0"):
         raise InputError(meta_path, f"{what} {name!r} must name a file or folder directly inside the case folder "
                                     "(no '/', '..' or absolute path)")
+    if any(ord(c) < 32 or ord(c) == 127 for c in name):  # no message naming it could stay on one line
+        raise InputError(meta_path, f"{what} {name!r} has a control character (a newline, tab, ...) in its name: "
+                                    "rename it")
     return name
 
 
@@ -355,6 +388,8 @@ def load_case(path: str | Path, from_units: str | None = None) -> Case:
     if fmt != FORMAT:
         raise InputError(meta_path, f"unknown format {fmt!r} (this v2r reads {FORMAT!r})")
     units = meta.get("units", "mm")
+    if from_units is None and not (isinstance(units, str) and units in UNIT_SCALE):  # not a unit to convert from
+        raise InputError(meta_path, f"units {units!r} are not one of {', '.join(UNIT_SCALE)}: v2r works in mm")
     if from_units is None and units != "mm":
         raise InputError(meta_path, f"units {units!r} are not supported: v2r works in mm; "
                                     f"convert with `v2r convert-units CASE_DIR OUT_DIR --from {units}`")

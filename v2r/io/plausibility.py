@@ -13,14 +13,19 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.transform import POSE_SCALE, POSE_TRANSLATION_MM
 from .units import CLOUD_EXTENT_MM, DEPTH_MM, LIVER_EXTENT_MM, UNIT_MM, UNIT_NAME, likely_unit
 
 # Square pixels give fx = fy; a ratio past this is a swapped or mis-scaled calibration.
 PIXEL_ASPECT = 2.0
 # A laparoscope sees 60-120 degrees across; past this the focal length is in other units.
 MAX_FOV_DEG = 170.0
+# ... and below this it is no laparoscope (or the intrinsics are of a much larger image).
+MIN_FOV_DEG = 5.0
 # A liver is a closed surface: its thinnest principal extent is far above 2 % of its largest.
 FLAT_RATIO = 0.02
+# A surface whose faces add up to less than this fraction of its extent squared has no area.
+ZERO_AREA = 1e-9
 # Vertices on no face farther than this fraction of the surface's diagonal outside its box.
 FAR_UNREFERENCED = 0.1
 # A cloud that spans more than this many times the preop's extent is in another unit.
@@ -43,6 +48,8 @@ def check_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> list[str]
     """
     faces = np.asarray(faces)
     n = len(vertices)
+    if np.ndim(vertices) != 2 or np.shape(vertices)[1] != 3:  # an OBJ of "v x y" lines reads as 2-D
+        raise InputError(path, f"mesh vertices must be x y z, got shape {np.shape(vertices)}")
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise InputError(path, f"faces must be triangles, got shape {faces.shape}")
     bad = (faces < 0) | (faces >= n)
@@ -52,6 +59,14 @@ def check_mesh(path: Path, vertices: np.ndarray, faces: np.ndarray) -> list[str]
                                f"vertices (indices 0-{n - 1})")
     if len(faces) < 4:
         raise InputError(path, f"mesh has {len(faces)} face(s): a liver surface is a closed triangle mesh")
+    # Surface samples are drawn by area: triangles that all repeat a corner (or lie on a line)
+    # leave nothing to draw from, however 3-D their vertices are.
+    v = np.asarray(vertices, np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]]), axis=1)
+    extent = float(np.ptp(v[faces.ravel()], axis=0).max())
+    if not area.sum() > ZERO_AREA * extent ** 2:
+        raise InputError(path, f"the mesh's {len(faces)} faces have no area (every triangle degenerate: a corner "
+                               "repeated, or three on a line): no surface to fit")
     used = np.zeros(n, bool)
     used[faces.ravel()] = True
     x = vertices[used]
@@ -165,9 +180,20 @@ def check_synth_mesh_size(path: Path, mesh, mesh_scale: float) -> None:
              f"at --mesh-scale {mesh_scale:g} the mesh is {{}} mm across, not a liver's size", mesh_scale, scale_hint)
 
 
+def check_preop_size(path: Path, mesh) -> None:
+    """InputError unless ``mesh`` (a preop read from ``path``, mm) is a liver's size: ``v2r
+    prepare`` would otherwise fill the cache for a preop that ``check`` and ``register`` refuse."""
+    def file_hint(size_mm, k, plausible):
+        guess = likely_unit(size_mm, plausible)
+        return f"; the file looks like {UNIT_NAME[guess]}" if guess and guess != "mm" else ""
+
+    _require(path, surface_extent(mesh.vertices, mesh.faces), LIVER_EXTENT_MM,
+             "the mesh is {} mm across, not a liver's size", 1.0, file_hint)
+
+
 def camera_warnings(path: Path, camera) -> list[str]:
     """Warnings for intrinsics no laparoscope has: a principal point off the image, pixels
-    far from square, a field of view near 180 degrees. Any of them still projects, but
+    far from square, a field of view near 180 degrees or of a few. Any of them still projects, but
     every silhouette and depth term then rests on a calibration that is likely wrong."""
     c, out = camera, []
     if not (0.0 <= c.cx <= c.width and 0.0 <= c.cy <= c.height):
@@ -180,6 +206,10 @@ def camera_warnings(path: Path, camera) -> list[str]:
     if fov > MAX_FOV_DEG:
         out.append(f"{path}: a field of view of {fov:.0f} degrees (fx {c.fx:g}, fy {c.fy:g} px for "
                    f"{c.width} x {c.height} px): is the focal length in pixels?")
+    if fov < MIN_FOV_DEG:
+        out.append(f"{path}: a field of view of {fov:.2g} degrees (fx {c.fx:g}, fy {c.fy:g} px for "
+                   f"{c.width} x {c.height} px), where a laparoscope sees 60-120: are the intrinsics for this "
+                   "image size, in pixels?")
     return out
 
 
@@ -206,6 +236,11 @@ def check_case(case, length_scale: float = 1.0) -> list[str]:
                                     f"{extent:.4g} mm: cloud and preop are in different units")
         _require(where, float(np.median(v.points[:, 2])), DEPTH_MM,
                  "the cloud's median depth is {} mm, not a laparoscopic distance", length_scale)
+        behind = int((v.points[:, 2] <= 0).sum())  # more than half is refused (v2r.io.case.load_view)
+        if behind:
+            warnings.append(f"{where / 'points.ply'}: {behind} of {len(v.points)} points "
+                            f"({behind / len(v.points):.1%}) are behind the camera (z <= 0), where it sees nothing: outliers, or points in "
+                            "another frame? they are fitted as data")
         warnings += camera_warnings(where / "camera.json", v.camera)
         if min(v.camera.size) < MIN_IMAGE_SIDE:
             warnings.append(f"{where / 'camera.json'}: a {v.camera.width} x {v.camera.height} px image: its mask "
@@ -217,4 +252,11 @@ def check_case(case, length_scale: float = 1.0) -> list[str]:
         if key in seen:
             warnings.append(f"{where}: identical to {seen[key]} (same mask and points): it adds nothing")
         seen.setdefault(key, v.name)
+    # any pose's bounds (synth draws scales in (0, 10]), after the sizes that name a unit mix-up: a
+    # scale of 1e308 made every gt metric of register inf, null or -1, silently
+    tf = case.gt.transform if case.gt is not None else None
+    if tf is not None and not (tf.scale <= POSE_SCALE[1] and np.abs(tf.translation).max() <= POSE_TRANSLATION_MM):
+        raise InputError(path / "gt" / "transform.json",
+                         f"scale {tf.scale:g} and translation {np.abs(tf.translation).max():.4g} mm are no pose "
+                         f"(scale at most {POSE_SCALE[1]:g}, translation within {POSE_TRANSLATION_MM:g} mm)")
     return warnings

@@ -408,6 +408,19 @@ def test_a_seed_that_fits_badly_is_rescued_by_the_placement(clean_case):
     assert rigid_errors(on.transform, clean_case.gt.transform)["rre_deg"] < 0.5
     good = rigid_seed(clean_case, RigidSettings(), seed=0)
     assert "placement" not in good.timings
+    # a learned matcher's seed keeps its own matches' hypotheses (its mode falls back to FPFH's
+    # seed, which has the placement): 100 random matches, a gross seed searched again without it
+    from v2r.geometry.mesh import outward_vertex_normals
+    from v2r.rigid import ExternalMatches
+
+    rng = np.random.default_rng(1)
+    v = np.asarray(clean_case.preop.vertices)
+    n = outward_vertex_normals(v, clean_case.preop.faces)
+    a, b = rng.choice(len(v), 100), rng.choice(len(v), 100)
+    gt = clean_case.gt.transform
+    m = ExternalMatches(v[a], n[a], gt.apply(v[b]), n[b] @ gt.rotation.T, np.linspace(1.0, 0.1, 100), method="test")
+    external = rigid_seed(clean_case, short, seed=0, matches=m)
+    assert external.low_confidence and "retry" in external.timings and "placement" not in external.timings
 
 
 def test_metric_pose_drops_the_scale_keeping_the_seen_part_on_the_data(small_case):

@@ -85,7 +85,8 @@ class RigidSettings:
       features (:func:`v2r.rigid.placement.placement_poses`: the patch laid on the preop at
       ``placement_anchors`` surface points, ``placement_turns`` turns each) among the retry's
       hypotheses (0 anchors = never): on a liver like segmentation output FPFH may draw no
-      hypothesis near the truth.
+      hypothesis near the truth. FPFH's seed only: a seed on ``ExternalMatches`` (the
+      amortized network's) that fits badly falls back to FPFH's, which has it.
     """
 
     method: str = "prosac"
@@ -606,7 +607,7 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         t = time.perf_counter()
         more, extra = _hypotheses(putative, model, voxel, s, rng, s.retry_budget)
         samples += extra
-        if s.placement_anchors > 0 and _fit_doubted(best, s):
+        if s.placement_anchors > 0 and matches is None and _fit_doubted(best, s):
             t_place = time.perf_counter()
             more = more + [(pose, 0.0) for pose, _ in
                            placement_poses(q, origins, model.vertices, model.faces, model.surface.samples,

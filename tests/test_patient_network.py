@@ -22,7 +22,8 @@ import torch
 from typer.testing import CliRunner
 
 from v2r.io import cache
-from v2r.amortized.patient import PatientNetSettings, elastic_modes, farthest_samples
+from v2r.amortized.patient import PatientNetSettings, elastic_modes
+from v2r.geometry.sampling import farthest_samples
 from v2r.amortized.patient_store import patient_network, train_into_cache
 from v2r.amortized.patient_settings import PatientTrainSettings
 from v2r.amortized.patient_training import train_patient

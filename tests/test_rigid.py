@@ -344,32 +344,35 @@ def test_a_doubtful_seed_is_searched_again(clean_case):
 
 # ---------------------------------------------------------------- placement (no features)
 
-def test_kabsch_batch_agrees_with_umeyama_per_set():
-    from v2r.rigid.placement import kabsch_batch
-
+def test_weighted_umeyama_batch_agrees_with_umeyama_per_set():
+    """The placement search's rigid fits: umeyama_batch with weights and bounds (1, 1)."""
     rng = np.random.default_rng(5)
     src = rng.normal(size=(4, 30, 3)) * 20
     w = (rng.random((4, 30)) > 0.3).astype(float)
     truths = [_random_similarity(rng) for _ in range(4)]
     dst = np.stack([t.apply(x) for t, x in zip(truths, src)]) + rng.normal(size=(4, 30, 3)) * 0.5
-    r, t = kabsch_batch(src, dst, w)
+    s, r, t = umeyama_batch(src, dst, (1.0, 1.0), w)
     for k in range(4):
         ref = umeyama(src[k], dst[k], w[k], with_scale=False)
         np.testing.assert_allclose(r[k], ref.rotation, atol=1e-9)
         np.testing.assert_allclose(t[k], ref.translation, atol=1e-7)
-        assert np.linalg.det(r[k]) == pytest.approx(1.0)
+        assert s[k] == 1.0 and np.linalg.det(r[k]) == pytest.approx(1.0)
+    # unit weights are the unweighted estimator
+    for a, b in zip(umeyama_batch(src, dst, (0.8, 1.25), np.ones((4, 30))), umeyama_batch(src, dst, (0.8, 1.25))):
+        np.testing.assert_allclose(a, b, atol=1e-9)
 
 
-def test_spread_points_cover_the_cloud_evenly_and_deterministically():
+def test_farthest_samples_cover_the_cloud_evenly_and_deterministically():
+    """The placement's anchors (geometry.sampling.farthest_samples): the same every time,
+    distinct, and nearer to every point than as many drawn at random."""
     from scipy.spatial import cKDTree
 
-    from v2r.rigid.placement import spread_points
+    from v2r.geometry.sampling import farthest_samples
 
     pts = np.random.default_rng(6).random((3000, 3)) * 100
-    a, b = spread_points(pts, 40), spread_points(pts, 40)
+    a, b = farthest_samples(pts, 40), farthest_samples(pts, 40)
     np.testing.assert_array_equal(a, b)
     assert len(set(a.tolist())) == 40
-    # every point lies nearer to a spread anchor than to 40 points drawn at random, at worst
     far_spread = cKDTree(pts[a]).query(pts)[0].max()
     far_random = cKDTree(pts[np.random.default_rng(7).choice(3000, 40, replace=False)]).query(pts)[0].max()
     assert far_spread < far_random

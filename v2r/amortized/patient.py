@@ -70,21 +70,6 @@ def physical(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 # ---------------------------------------------------------------- the preop's fixed parts
 
-def farthest_samples(points: np.ndarray, count: int) -> np.ndarray:
-    """(count,) indices of ``points`` (V, 3) by farthest-point sampling from the point nearest
-    the centroid: deterministic, even over the surface."""
-    x = np.asarray(points, dtype=np.float64)
-    count = min(count, len(x))
-    first = int(np.argmin(((x - x.mean(0)) ** 2).sum(1)))
-    chosen = np.empty(count, np.int64)
-    chosen[0] = first
-    d = ((x - x[first]) ** 2).sum(1)
-    for i in range(1, count):
-        chosen[i] = int(np.argmax(d))
-        d = np.minimum(d, ((x - x[chosen[i]]) ** 2).sum(1))
-    return chosen
-
-
 def elastic_modes(model, count: int) -> np.ndarray:
     """(count, n, 3) the lowest non-rigid vibration modes of the elastic model ``model``
     (:class:`v2r.elastic.ElasticModel`; K φ = λ M φ, M the lumped node volumes), node

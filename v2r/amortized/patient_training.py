@@ -29,9 +29,10 @@ from typing import Callable, Optional
 import numpy as np
 import torch
 
+from ..geometry.sampling import farthest_samples
 from ..geometry.transform import Similarity, rotation_from_axis_angle
 from .patient import (ModalPrior, PatientNetSettings, PatientNetwork, Preop, corrected_pose, elastic_modes,
-                      farthest_samples, modal_prior, patient_features)
+                      modal_prior, patient_features)
 from .patient_net import PatientNet, predicted_offsets, split_outputs
 from . import patient_settings
 from .patient_settings import PatientTrainSettings

@@ -9,6 +9,22 @@ from __future__ import annotations
 import numpy as np
 
 
+def farthest_samples(points: np.ndarray, count: int) -> np.ndarray:
+    """(count,) indices of ``points`` (V, 3) by farthest-point sampling from the point nearest
+    the centroid: deterministic, even over the surface (the patient network's fixed samples,
+    the placement search's anchors)."""
+    x = np.asarray(points, dtype=np.float64)
+    count = min(count, len(x))
+    first = int(np.argmin(((x - x.mean(0)) ** 2).sum(1)))
+    chosen = np.empty(count, np.int64)
+    chosen[0] = first
+    d = ((x - x[first]) ** 2).sum(1)
+    for i in range(1, count):
+        chosen[i] = int(np.argmax(d))
+        d = np.minimum(d, ((x - x[chosen[i]]) ** 2).sum(1))
+    return chosen
+
+
 def surface_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int):
     """:func:`even_surface_samples` through the patient cache (:mod:`v2r.io.cache`)."""
     from ..io.cache import fetch

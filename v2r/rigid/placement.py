@@ -5,7 +5,7 @@ segmentation (voxel steps on its surface) FPFH can match such a patch to the wro
 the liver in every hypothesis PROSAC draws, and ICP from there stays wrong (the seed 80-140°
 off, the trimmed residual several times the truth's; ``benchmarks/results/accuracy-issue34.md``).
 This search needs no descriptor: it lays the patch on the preop at ``anchors`` vertices
-spread evenly over the liver, the patch's normal on the surface's, turned about it in ``turns``
+spread evenly over the liver (farthest-point sampling), the patch's normal on the surface's, turned about it in ``turns``
 steps, runs a few steps of trimmed point-to-point ICP from each of these starts at once, and
 keeps the ``keep`` distinct poses that fit the patch best. They join the seed's hypotheses
 (:func:`v2r.rigid.seed.rigid_seed`), which judges them like PROSAC's.
@@ -17,22 +17,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..geometry.mesh import smoothed_vertex_normals
+from ..geometry.sampling import farthest_samples
 from ..geometry.transform import Similarity, rotation_from_axis_angle
 from ..runtime.threads import workers
-
-
-def spread_points(points: np.ndarray, n: int) -> np.ndarray:
-    """Indices (≤ n,) of ``points`` (M, 3) spread evenly by farthest-point sampling, from the
-    point farthest from the centroid (deterministic)."""
-    points = np.asarray(points, dtype=np.float64)
-    n = min(n, len(points))
-    chosen = np.empty(n, dtype=np.int64)
-    chosen[0] = int(np.argmax(((points - points.mean(0)) ** 2).sum(1)))
-    dist = ((points - points[chosen[0]]) ** 2).sum(1)
-    for k in range(1, n):
-        chosen[k] = int(np.argmax(dist))
-        dist = np.minimum(dist, ((points - points[chosen[k]]) ** 2).sum(1))
-    return chosen
 
 
 def _turn_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -46,21 +33,6 @@ def _turn_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         p = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
         return rotation_from_axis_angle(np.pi * p / np.linalg.norm(p))
     return rotation_from_axis_angle(axis / sin * np.arctan2(sin, cos))
-
-
-def kabsch_batch(src: np.ndarray, dst: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted rigid fits ``dst ≈ R src + t`` of S point sets at once.
-
-    src, dst: (S, P, 3) mm; w: (S, P) ≥ 0 weights. Returns R (S, 3, 3), t (S, 3)."""
-    ws = w / np.maximum(w.sum(1, keepdims=True), 1e-12)
-    mu_s = np.einsum("sp,spd->sd", ws, src)
-    mu_d = np.einsum("sp,spd->sd", ws, dst)
-    cov = np.einsum("sp,spi,spj->sij", ws, dst - mu_d[:, None], src - mu_s[:, None])
-    u, _, vt = np.linalg.svd(cov)
-    e = np.ones((len(src), 3))
-    e[:, 2] = np.sign(np.linalg.det(u) * np.linalg.det(vt))
-    r = np.einsum("sij,sj,sjk->sik", u, e, vt)
-    return r, mu_d - np.einsum("sij,sj->si", r, mu_s)
 
 
 def placement_poses(observed: np.ndarray, origins: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
@@ -80,7 +52,7 @@ def placement_poses(observed: np.ndarray, origins: np.ndarray, vertices: np.ndar
     steps only the best quarter of the starts goes on. Returns up to ``keep`` (pose, trimmed RMS mm) at least
     ``distinct_deg`` apart in rotation, best first. Deterministic.
     """
-    from .prosac import rotation_angle_deg
+    from .prosac import rotation_angle_deg, umeyama_batch
 
     q = np.asarray(observed, dtype=np.float64)
     if len(q) < 3 or anchors < 1 or turns < 1:
@@ -91,7 +63,7 @@ def placement_poses(observed: np.ndarray, origins: np.ndarray, vertices: np.ndar
     m = axes[:, 0]
     if m @ (np.asarray(origins, dtype=np.float64).mean(0) - centre) < 0:
         m = -m  # the patch's normal points towards the cameras, as the surface's outward normal does
-    at = spread_points(vertices, anchors)
+    at = farthest_samples(vertices, anchors)
     an = smoothed_vertex_normals(vertices, faces, normal_radius, at)
     spin = [rotation_from_axis_angle(m * (2.0 * np.pi * k / turns)) for k in range(turns)]
     rot = np.stack([sp @ _turn_onto(n, m) for n in an for sp in spin])  # (A·T, 3, 3)
@@ -116,7 +88,7 @@ def placement_poses(observed: np.ndarray, origins: np.ndarray, vertices: np.ndar
             # most starts are far off after a few steps: only the best quarter goes on
             best = np.sort(np.argsort(rms, kind="stable")[: max(keep, len(rms) // 4)])
             rot, tra, j, w = rot[best], tra[best], j[best], w[best]
-        rot, tra = kabsch_batch(model[j], np.broadcast_to(qs, j.shape + (3,)), w)
+        _, rot, tra = umeyama_batch(model[j], np.broadcast_to(qs, j.shape + (3,)), (1.0, 1.0), w)
     out: list[tuple[Similarity, float]] = []
     for i in np.argsort(rms, kind="stable"):
         if len(out) >= keep:

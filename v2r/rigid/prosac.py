@@ -156,24 +156,33 @@ def guided_samples(compatible: np.ndarray, n_samples: int, rng: np.random.Genera
 
 # ---------------------------------------------------------------- hypotheses
 
-def umeyama_batch(src: np.ndarray, dst: np.ndarray, scale_bounds: tuple[float, float]):
+def umeyama_batch(src: np.ndarray, dst: np.ndarray, scale_bounds: tuple[float, float],
+                  weights: np.ndarray | None = None):
     """Least-squares similarities ``dst ≈ s R src + t`` for a batch, s clamped to the bounds.
 
-    src, dst: (B, K, 3) mm. Returns (s (B,), R (B, 3, 3), t (B, 3) mm). Same estimator as
-    :func:`v2r.geometry.transform.umeyama` (unit weights); when s is clamped, t is re-centred.
+    src, dst: (B, K, 3) mm; weights: (B, K) ≥ 0 or None (unit weights). Returns (s (B,),
+    R (B, 3, 3), t (B, 3) mm). Same estimator as :func:`v2r.geometry.transform.umeyama`; when
+    s is clamped, t is re-centred. Bounds (1, 1) give rigid fits (the placement search's ICP).
     """
-    mu_s = src.mean(1)
-    mu_d = dst.mean(1)
+    if weights is None:
+        mu_s, mu_d = src.mean(1), dst.mean(1)
+    else:
+        w = weights / np.maximum(weights.sum(1, keepdims=True), 1e-12)
+        mu_s, mu_d = np.einsum("bk,bki->bi", w, src), np.einsum("bk,bki->bi", w, dst)
     xs = src - mu_s[:, None]
     xd = dst - mu_d[:, None]
-    cov = np.einsum("bki,bkj->bij", xd, xs) / src.shape[1]
+    if weights is None:
+        cov = np.einsum("bki,bkj->bij", xd, xs) / src.shape[1]
+        var_s = (xs**2).sum((1, 2)) / src.shape[1]
+    else:
+        cov = np.einsum("bk,bki,bkj->bij", w, xd, xs)
+        var_s = np.einsum("bk,bk->b", w, (xs**2).sum(2))
     u, d, vt = np.linalg.svd(cov)
     sign = np.sign(np.linalg.det(u) * np.linalg.det(vt))
     sign[sign == 0] = 1.0
     e = np.ones((len(src), 3))
     e[:, 2] = sign
     r = np.einsum("bij,bj,bjk->bik", u, e, vt)
-    var_s = (xs**2).sum((1, 2)) / src.shape[1]
     s = (d * e).sum(1) / np.maximum(var_s, 1e-12)
     s = np.clip(s, scale_bounds[0], scale_bounds[1])
     t = mu_d - s[:, None] * np.einsum("bij,bj->bi", r, mu_s)

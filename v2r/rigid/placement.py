@@ -5,9 +5,9 @@ segmentation (voxel steps on its surface) FPFH can match such a patch to the wro
 the liver in every hypothesis PROSAC draws, and ICP from there stays wrong (the seed 80-140°
 off, the trimmed residual several times the truth's; ``benchmarks/results/accuracy-issue34.md``).
 This search needs no descriptor: it lays the patch on the preop at ``anchors`` vertices
-spread evenly over the liver (farthest-point sampling), the patch's normal on the surface's, turned about it in ``turns``
-steps, runs a few steps of trimmed point-to-point ICP from each of these starts at once, and
-keeps the ``keep`` distinct poses that fit the patch best. They join the seed's hypotheses
+spread evenly over the liver (farthest-point sampling), the patch's normal on the surface's,
+turned about it in ``turns`` steps, runs a few steps of trimmed point-to-point ICP from each of
+these starts at once, and keeps the ``keep`` distinct poses that fit the patch best. They join the seed's hypotheses
 (:func:`v2r.rigid.seed.rigid_seed`), which judges them like PROSAC's.
 """
 
@@ -49,8 +49,8 @@ def placement_poses(observed: np.ndarray, origins: np.ndarray, vertices: np.ndar
     ``normal_radius`` mm (:func:`v2r.geometry.mesh.smoothed_vertex_normals`); every start runs
     ``iterations`` steps of point-to-point ICP on ``points`` of the observations against
     ``model_points`` of the samples, keeping the best ``trim`` of pairs; after ``prune_after``
-    steps only the best quarter of the starts goes on. Returns up to ``keep`` (pose, trimmed RMS mm) at least
-    ``distinct_deg`` apart in rotation, best first. Deterministic.
+    steps only the best quarter of the starts goes on. Returns up to ``keep`` (pose, trimmed
+    RMS mm) at least ``distinct_deg`` apart in rotation, best first. Deterministic.
     """
     from .prosac import rotation_angle_deg, umeyama_batch
 

@@ -83,7 +83,7 @@ class RigidSettings:
     placement_*: a seed that misses a fit threshold (inliers, silhouette Dice, residual; not
       the ambiguity alone) also gets the ``placement_keep`` best poses of a search without
       features (:func:`v2r.rigid.placement.placement_poses`: the patch laid on the preop at
-      ``placement_anchors`` surface points, ``placement_turns`` turns each) among the retry's
+      ``placement_anchors`` vertices, ``placement_turns`` turns each) among the retry's
       hypotheses (0 anchors = never): on a liver like segmentation output FPFH may draw no
       hypothesis near the truth. FPFH's seed only: a seed on ``ExternalMatches`` (the
       amortized network's) that fits badly falls back to FPFH's, which has it.

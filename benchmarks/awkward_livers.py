@@ -14,7 +14,10 @@ the corpus does not depend on any patient's data:
     python -m benchmarks.awkward_livers OUT_DIR --cases CASES --case-seed S   # deformed cases for v2r bench
 
 The issue-34 bench sets are ``--count 8 --cases seg-deformed --case-seed 7000`` (livers 00-07) and
-``--first 8 --count 8 --cases seg2-deformed --case-seed 7100`` (livers 08-15, which no sweep saw).
+``--first 8 --count 8 --cases seg2-deformed --case-seed 7100`` (livers 08-15, which no sweep saw);
+session 14 added ``--first 16 --liver-seed 200 --count 8 --cases seg3-deformed --case-seed 7300``
+and ``--first 24 --liver-seed 300 --count 8 --cases seg4-deformed --case-seed 7400``, made after the
+placement search was set.
 
 Every length is in mm. The label volume uses CT-like voxels of 0.8 × 0.8 × 2.0 mm.
 """
@@ -219,7 +222,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
     ap.add_argument("--count", type=int, default=6)
-    ap.add_argument("--first", type=int, default=0, help="index of the first liver (its seed is 100 + index)")
+    ap.add_argument("--first", type=int, default=0, help="index of the first liver (its seed is --liver-seed + index)")
+    ap.add_argument("--liver-seed", type=int, default=100, help="the livers' seeds are this + their index")
     ap.add_argument("--cases", type=Path, help="also write 2 deformed cases a liver here (smooth and fem, "
                                                 "benchmarks.bench_cases.deformed_grid), for v2r bench")
     ap.add_argument("--case-seed", type=int, default=7000, help="the first deformed case's seed")
@@ -235,7 +239,7 @@ def main(argv=None) -> int:
     paths = []
     for i in range(a.first, a.first + a.count):
         tunnels = i % 7  # genus 0 to 6
-        v, f = segmented_liver(seed=100 + i, tunnels=tunnels, cavities=int(i == 5),
+        v, f = segmented_liver(seed=a.liver_seed + i, tunnels=tunnels, cavities=int(i == 5),
                                tool=("open3d", "vtk")[i % 2])
         paths.append(a.out / f"segmented-{i:02d}.ply")
         _write_ply(paths[-1], v, f)

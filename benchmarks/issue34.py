@@ -48,12 +48,12 @@ def _press(novel: bool) -> Callable[[Path], None]:
     return build
 
 
-def _segmented(first: int, case_seed: int, corpus: str) -> Callable[[Path], None]:
+def _segmented(first: int, case_seed: int, corpus: str, liver_seed: int = 100) -> Callable[[Path], None]:
     def build(folder: Path) -> None:
         from . import awkward_livers
 
         awkward_livers.main([str(folder.parent / corpus), "--first", str(first), "--count", "8",
-                             "--cases", str(folder), "--case-seed", str(case_seed)])
+                             "--liver-seed", str(liver_seed), "--cases", str(folder), "--case-seed", str(case_seed)])
     return build
 
 
@@ -72,6 +72,9 @@ SETS = (
     BenchSet("seg", "seg-deformed", True, _segmented(0, 7000, "corpus-seg")),
     BenchSet("novel", "novel-pf", False, _novel),
     BenchSet("seg2", "seg2-deformed", False, _segmented(8, 7100, "corpus-seg2")),
+    # made after the rigid seed's placement search was set (session 14), seen by no sweep
+    BenchSet("seg3", "seg3-deformed", False, _segmented(16, 7300, "corpus-seg3", 200)),
+    BenchSet("seg4", "seg4-deformed", False, _segmented(24, 7400, "corpus-seg4", 300)),
     # earlier sweeps chose settings on the press frames too (the support's fraction, the warm-up's
     # depth rate: benchmarks/results/press-sequences.md)
     BenchSet("press", "press", True, _press(False)),

@@ -83,6 +83,21 @@ def voxel_downsample(points: np.ndarray, voxel: float, origins: np.ndarray | Non
     return mean(points), None if origins is None else mean(np.asarray(origins, dtype=np.float64))
 
 
+def stride_subsample(points: np.ndarray, n: int) -> np.ndarray:
+    """At most ``n`` of points (N, ...), by a fixed stride (deterministic, spread over all views)."""
+    if len(points) <= n:
+        return points
+    return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
+
+
+def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The observed patch's centroid (3,) and principal axes (3, 3), one a column, least spread
+    first: its normal, then its short and long in-plane axes (points (N, 3) mm)."""
+    q = np.asarray(points, dtype=np.float64)
+    centre = q.mean(0)
+    return centre, np.linalg.eigh(np.cov((q - centre).T))[1]
+
+
 def estimate_normals(points: np.ndarray, radius: float, max_nn: int = 30) -> np.ndarray:
     """(N, 3) unit PCA normals over a ``radius`` mm ball (sign arbitrary)."""
     from ..runtime.open3d_light import open3d_module

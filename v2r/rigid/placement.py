@@ -20,6 +20,7 @@ from ..geometry.mesh import smoothed_vertex_normals
 from ..geometry.sampling import farthest_samples
 from ..geometry.transform import Similarity, rotation_from_axis_angle
 from ..runtime.threads import workers
+from .features import principal_axes, stride_subsample
 
 
 def _turn_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -57,9 +58,8 @@ def placement_poses(observed: np.ndarray, origins: np.ndarray, vertices: np.ndar
     q = np.asarray(observed, dtype=np.float64)
     if len(q) < 3 or anchors < 1 or turns < 1:
         return []
-    qs = q[np.linspace(0, len(q) - 1, min(points, len(q))).astype(np.int64)]
-    centre = q.mean(0)
-    _, axes = np.linalg.eigh(np.cov((q - centre).T))
+    qs = stride_subsample(q, points)
+    centre, axes = principal_axes(q)
     m = axes[:, 0]
     if m @ (np.asarray(origins, dtype=np.float64).mean(0) - centre) < 0:
         m = -m  # the patch's normal points towards the cameras, as the surface's outward normal does
@@ -71,7 +71,7 @@ def placement_poses(observed: np.ndarray, origins: np.ndarray, vertices: np.ndar
     tra = centre - np.einsum("sij,sj->si", rot, anchor_at)  # the anchor onto the patch's centroid
 
     # a sparser copy of the samples for the search: a start's residual only ranks it
-    model = samples[np.linspace(0, len(samples) - 1, min(model_points, len(samples))).astype(np.int64)]
+    model = stride_subsample(samples, model_points)
     tree = cKDTree(model)
     n_keep = max(3, int(np.ceil(trim * len(qs))))
     rms = np.full(len(rot), np.inf)

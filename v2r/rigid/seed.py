@@ -18,8 +18,8 @@ from ..geometry.mesh import outward_vertex_normals, vertex_areas
 from ..evaluation.metrics import mean_known
 from ..runtime.threads import on_one_blas_thread
 from ..geometry.transform import Similarity
-from .features import (FeatureCloud, merge_views, model_features, observation_features, statistical_inliers,
-                       voxel_downsample)
+from .features import (FeatureCloud, merge_views, model_features, observation_features, principal_axes,
+                       statistical_inliers, stride_subsample, voxel_downsample)
 from .icp import ModelSurface, plane_samples, residuals, trimmed_icp_point_to_plane, trimmed_icp_point_to_point, trimmed_rms
 from .matches import Matches, mutual_matches
 from .placement import placement_poses
@@ -367,13 +367,6 @@ def _refine(obs: np.ndarray, model: _Model, init: Similarity, voxel: float, s: R
                                       iterations=plane_iterations, tol_mm=tol_mm, **kw).pose
 
 
-def _subsample(points: np.ndarray, n: int) -> np.ndarray:
-    """At most ``n`` of points (N, 3), by a fixed stride (deterministic, spread over all views)."""
-    if len(points) <= n:
-        return points
-    return points[np.linspace(0, len(points) - 1, n).astype(np.int64)]
-
-
 @dataclass(frozen=True, eq=False)
 class _Putative:
     """Ranked matches, best first: model points / normals (M, 3) in the centred model frame,
@@ -439,8 +432,8 @@ class _Judge:
         self.model, self.voxel, self.s = model, voxel, s
         self.verts = model.vertices + model.centre
         obs, _ = voxel_downsample(q, s.icp_voxels * voxel)
-        self.coarse_obs = _subsample(obs, s.icp_points)
-        self.polish_obs = _subsample(obs, s.polish_points)
+        self.coarse_obs = stride_subsample(obs, s.icp_points)
+        self.polish_obs = stride_subsample(obs, s.polish_points)
         self.lowres = low_res_views(case.views, s.silhouette_px)
 
     def candidate(self, pose: Similarity, obs: np.ndarray, score: float) -> Candidate:
@@ -518,7 +511,7 @@ def patch_flipped(pose: Similarity, observed: np.ndarray, matches: _Putative, to
     from ..geometry.transform import rotation_from_axis_angle
 
     q = np.asarray(observed, dtype=np.float64)
-    _, axes = np.linalg.eigh(np.cov((q - q.mean(0)).T))
+    _, axes = principal_axes(q)
     flips = []
     for axis in axes.T:
         rotation = rotation_from_axis_angle(axis * np.pi) @ pose.rotation

@@ -95,7 +95,7 @@ def evaluate(cache: Path, cases_dir: Path, out: Path, variants: list[str]) -> No
     from v2r.io.case import load_case
     from v2r.nonrigid.elastic_icp import elastic_icp
     from v2r.pipeline import load_pipeline
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
 
     base = load_pipeline("tto").elastic_icp
     rows = []
@@ -132,7 +132,7 @@ def information(cache: Path, cases_dir: Path, start: str) -> None:
     from v2r.io.case import load_case
     from v2r.nonrigid.elastic_icp import elastic_icp, pose_information
     from v2r.pipeline import load_pipeline
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
 
     s = load_pipeline("tto").elastic_icp
     print("| case | RRE ° | TRE mm | residual RMS mm | held: rotation for +1 mm² (°, loosest first) "
@@ -170,7 +170,7 @@ def search(cache: Path, cases_dir: Path, out: Path, degs: list[float], rounds: i
     from v2r.io.case import load_case
     from v2r.nonrigid.elastic_icp import elastic_icp
     from v2r.pipeline import load_pipeline
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
     from v2r.geometry.transform import turned_about
     from v2r.tto.fit import fit_tto
 

@@ -29,7 +29,7 @@ def main(argv=None) -> None:
     from v2r.io.case import load_case
     from v2r.pipeline import load_pipeline
     from v2r.rigid import rigid_seed
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
     from v2r.rigid.seed import turned_candidates
     from v2r.tto.start import distinct_candidates, rank_poses
 

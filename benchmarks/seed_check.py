@@ -36,7 +36,7 @@ def main():
     from v2r.evaluation.metrics import rre_deg
     from v2r.pipeline import load_pipeline
     from v2r.rigid import rigid_seed
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
 
     s = load_pipeline("amortized")
     net = load_network(a.checkpoint)

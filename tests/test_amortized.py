@@ -291,7 +291,7 @@ def test_jittered_seed_pose_stays_within_its_bounds(small_case, small_inputs):
     """Stage 2's pose jitter: a turn about the posed centre of at most max_deg and a shift of
     at most max_mm; the normals turn with the pose, the views and the truth stay."""
     from v2r.amortized.objective import jittered, prepare_objective
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
     from v2r.tto import TTOSettings
 
     tto = TTOSettings(resolution=96, max_points=1500, obs_points=800)
@@ -446,7 +446,7 @@ def test_a_flipped_network_seed_is_replaced_by_the_fpfh_seed(small_case, monkeyp
     from v2r.amortized.settings import AmortizedSettings
     from v2r.pipeline import load_pipeline
     from v2r.rigid import RigidSettings, rigid_seed
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
 
     from conftest import small_tto
 

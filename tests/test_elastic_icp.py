@@ -118,7 +118,7 @@ def test_a_moving_pose_takes_out_a_rotated_start_that_a_held_pose_keeps(fem_case
     closer to the truth than the held pose, whose Δ cannot rotate the liver; Δ itself keeps no
     rigid part."""
     from v2r.nonrigid.field import rigid_part
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
 
     case, gt = clean_views(fem_case), fem_case.gt
     start = _turned(gt.transform, case.preop.vertices.mean(0), 4.0)

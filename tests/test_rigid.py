@@ -261,7 +261,7 @@ def test_a_patch_matched_the_wrong_way_round_is_flipped_back_and_placed_by_the_v
     normal, 1 and 2 in its plane, shorter first), then the translation most matches agree on.
     A pose flipped about one of them (and placed elsewhere) comes back to the truth in that
     axis's flip; a third of the matches wrong do not move it."""
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
     from v2r.rigid.seed import _Putative, patch_flipped
 
     rng = np.random.default_rng(4)
@@ -381,7 +381,7 @@ def test_farthest_samples_cover_the_cloud_evenly_and_deterministically():
 def test_placement_lays_the_patch_near_its_true_place_without_features(clean_case):
     """From no start at all, a start among the search's best is within ~20° of the truth."""
     from v2r.rigid.placement import placement_poses
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
     from v2r.rigid.seed import _setup
 
     model, _, (q, origins, _), _ = _setup(clean_case, RigidSettings(), np.random.default_rng(0))
@@ -400,7 +400,7 @@ def test_placement_lays_the_patch_near_its_true_place_without_features(clean_cas
 def test_a_seed_that_fits_badly_is_rescued_by_the_placement(clean_case):
     """PROSAC cut to one sample misses the pose (a gross, low-confidence seed); the placement
     search among the retry's hypotheses finds it, and runs only when asked and in doubt."""
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
 
     short = RigidSettings(min_samples=1, max_samples=1, ramp_samples=1, guided_sampling=False, retry_budget=1)
     off = rigid_seed(clean_case, replace(short, placement_anchors=0), seed=0)

@@ -12,9 +12,9 @@ import pytest
 
 from v2r.evaluation.metrics import evaluate, rigid_errors
 from v2r.pipeline import choose_start, load_pipeline, register
-from v2r.rigid.prosac import rotation_angle_deg
 from v2r.rigid.seed import seed_from
-from v2r.geometry.transform import Similarity, read_transform, rotation_from_axis_angle, turned_about
+from v2r.geometry.transform import (Similarity, read_transform, rotation_angle_deg, rotation_from_axis_angle,
+                                    turned_about)
 from v2r.tto import fit_tto
 
 from conftest import CASES, cli_one_line_error, small_tto

@@ -25,7 +25,7 @@ def test_umeyama_rigid_has_unit_scale():
 
 
 def test_turned_about_keeps_the_posed_centre_and_turns_by_the_angle():
-    from v2r.rigid.prosac import rotation_angle_deg
+    from v2r.geometry.transform import rotation_angle_deg
     from v2r.geometry.transform import turned_about
 
     tf = Similarity(1.1, rotation_from_axis_angle(np.array([0.2, -0.5, 0.3])), np.array([5.0, -3.0, 120.0]))

@@ -65,7 +65,7 @@ def _fit_score(warped: np.ndarray, obs: np.ndarray) -> float:
 
 def distinct_poses(seed_result, limit: int = 3) -> list[Similarity]:
     """The seed's pose and its candidates at least DISTINCT_DEG from every one kept, at most ``limit``."""
-    from ..rigid.prosac import rotation_angle_deg
+    from ..geometry.transform import rotation_angle_deg
 
     poses = [seed_result.transform]
     for c in getattr(seed_result, "candidates", ()):
@@ -95,7 +95,7 @@ def patient_fit(case, pn: PatientNetwork, seed_result, seed: int = 0, passes: in
     the pose and the modes under this liver's prior after them (:func:`v2r.amortized.patient.modal_refine`)."""
     from scipy.spatial import cKDTree
 
-    from ..rigid.prosac import rotation_angle_deg
+    from ..geometry.transform import rotation_angle_deg
     from ..rigid.seed import metric_pose
 
     t0 = time.perf_counter()

@@ -110,7 +110,7 @@ def check_against_fpfh(case, net_seed: RigidSeed, fpfh: RigidSeed, settings: Amo
       lower loss is kept (``disagreement`` "network" or "fpfh"); a runner-up within
       ``tto.candidate_margin`` is "unresolved": the lower is still kept, low-confidence.
     """
-    from ..rigid.prosac import rotation_angle_deg
+    from ..geometry.transform import rotation_angle_deg
     from ..tto.start import rank_poses
 
     angle = float(rotation_angle_deg(net_seed.transform.rotation, fpfh.transform.rotation))

@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from ..geometry.camera import Camera
 from ..render.raycast import raycast_mesh, visible_vertices
 from ..runtime.threads import workers
-from ..geometry.transform import Similarity
+from ..geometry.transform import Similarity, rotation_angle_deg
 
 
 def dice(pred: np.ndarray, target: np.ndarray, valid: np.ndarray | None = None) -> float:
@@ -136,8 +136,7 @@ def data_fit(case, warped: np.ndarray, rays=None) -> dict[str, float]:
 
 def rre_deg(r_est: np.ndarray, r_gt: np.ndarray) -> float:
     """Relative rotation error, degrees."""
-    c = (np.trace(np.asarray(r_gt).T @ np.asarray(r_est)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+    return rotation_angle_deg(r_gt, r_est)
 
 
 def rte_mm(t_est: np.ndarray, t_gt: np.ndarray) -> float:

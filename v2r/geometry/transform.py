@@ -78,6 +78,13 @@ def pose_change(before: Similarity, after: Similarity, point: np.ndarray) -> tup
     return float(angle), float(np.linalg.norm(after.apply(point) - before.apply(point)))
 
 
+def rotation_angle_deg(r1: np.ndarray, r2: np.ndarray) -> float:
+    """The angle of the rotation between r1 and r2 (3, 3), degrees, from the trace of r1ᵀ r2
+    (GeoTransformer's RRE; the seed's distinct-pose tests)."""
+    c = (np.trace(np.asarray(r1).T @ np.asarray(r2)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
 def is_rotation(r: np.ndarray, atol: float = 1e-4) -> bool:
     r = np.asarray(r, dtype=np.float64)
     return r.shape == (3, 3) and np.allclose(r.T @ r, np.eye(3), atol=atol) and np.linalg.det(r) > 0

@@ -18,9 +18,10 @@ from scipy.spatial import cKDTree
 
 from ..geometry.mesh import smoothed_vertex_normals
 from ..geometry.sampling import farthest_samples
-from ..geometry.transform import Similarity, rotation_from_axis_angle
+from ..geometry.transform import Similarity, rotation_angle_deg, rotation_from_axis_angle
 from ..runtime.threads import workers
 from .features import principal_axes, stride_subsample
+from .prosac import umeyama_batch
 
 
 def _turn_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -53,8 +54,6 @@ def placement_poses(observed: np.ndarray, origins: np.ndarray, vertices: np.ndar
     steps only the best quarter of the starts goes on. Returns up to ``keep`` (pose, trimmed
     RMS mm) at least ``distinct_deg`` apart in rotation, best first. Deterministic.
     """
-    from .prosac import rotation_angle_deg, umeyama_batch
-
     q = np.asarray(observed, dtype=np.float64)
     if len(q) < 3 or anchors < 1 or turns < 1:
         return []

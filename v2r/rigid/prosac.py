@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry.transform import rotation_angle_deg
+
 SAMPLE_SIZE = 3
 
 
@@ -358,11 +360,6 @@ def _samples_needed(inlier: np.ndarray, pool: int, confidence: float, min_pool: 
     if p <= 0.0:
         return np.inf
     return np.log(1.0 - confidence) / np.log(1.0 - p)
-
-
-def rotation_angle_deg(r1: np.ndarray, r2: np.ndarray) -> float:
-    c = (np.trace(r1.T @ r2) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def _insert_distinct(found: list[Hypothesis], h: Hypothesis, keep: int, deg: float, mm: float) -> list[Hypothesis]:

@@ -623,7 +623,7 @@ def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(
     candidates and from each other, in the order made (a pose a narrow search never drew
     may still be found from a few tens of degrees away; docs/tto.md, multi-start).
     """
-    from .prosac import rotation_angle_deg
+    from ..geometry.transform import rotation_angle_deg
     from ..geometry.transform import turned_about
 
     model, _, _, judge = _setup(case, settings, np.random.default_rng(seed))
@@ -699,7 +699,7 @@ def _rival(winner: Candidate, others: list[Candidate], s: RigidSettings) -> floa
     """The rotation (degrees) to the nearest candidate that is a different pose
     (≥ ``ambiguous_deg``) yet ties with the winner on residual and on silhouette or inliers;
     None if none."""
-    from .prosac import rotation_angle_deg
+    from ..geometry.transform import rotation_angle_deg
 
     angles = [rotation_angle_deg(winner.transform.rotation, c.transform.rotation) for c in others
               if c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio)

@@ -73,7 +73,7 @@ def rank_poses(case, poses: list[Similarity], s: TTOSettings, seed: int = 0) -> 
 def distinct_candidates(seed_result, s: TTOSettings) -> list:
     """The rigid seed's candidates the start ranks: up to ``s.candidates``, in the seed's order,
     each at least ``s.candidate_deg`` in rotation from those kept before it."""
-    from ..rigid.prosac import rotation_angle_deg
+    from ..geometry.transform import rotation_angle_deg
 
     kept = []
     for c in seed_result.candidates or ():
@@ -110,7 +110,7 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
     (:func:`screened`). When the ranking is ambiguous the choice is
     doubtful and said so.
     """
-    from ..rigid.prosac import rotation_angle_deg
+    from ..geometry.transform import rotation_angle_deg
 
     kept = distinct_candidates(seed_result, s)
     given = seed_result.method not in SEARCHED

@@ -27,6 +27,21 @@ def cli_one_line_error(args) -> str:
     return lines[0]
 
 
+def refused(res) -> str:
+    """A CliRunner result (stderr apart) that must be a refusal of bad input: exit code 2, one
+    ``error: ...`` line on stderr, no traceback; returns that line."""
+    err = res.stderr.strip()
+    assert res.exit_code == 2 and len(err.splitlines()) == 1 and err.startswith("error: "), res.output
+    assert "Traceback" not in res.output
+    return err
+
+
+def nothing_written(out: Path, folder: Path) -> bool:
+    """Whether a refused command left neither its output ``out`` nor a hidden temporary beside
+    it in ``folder``."""
+    return not out.exists() and not [q for q in folder.iterdir() if q.name.startswith(".")]
+
+
 # The tests' one tiny pipeline: the default's stages (start, the rigid warm-up, elastic ICP; its
 # `iters = 0` kept, so no SIREN phase), shrunk so that a fit takes a second or two: few samples,
 # a coarse working resolution, a short warm-up.

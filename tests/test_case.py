@@ -15,6 +15,8 @@ from v2r.io.case import load_case, save_case, write_points
 from v2r.cli.app import app
 from v2r.errors import InputError
 
+from conftest import refused
+
 
 def _edit_json(path, **changes):
     d = json.loads(path.read_text())
@@ -81,12 +83,8 @@ def test_bad_input_is_one_line_exit_2(name, small_case_dir, tmp_path):
     c = tmp_path / "case"
     shutil.copytree(small_case_dir, c)
     mutate(c)
-    res = CliRunner().invoke(app, ["check", str(c)])
-    assert res.exit_code == 2, res.output
-    err = res.stderr.strip()
-    assert len(err.splitlines()) == 1, err
-    assert err.startswith("error: ") and fname in err and problem in err, err
-    assert "Traceback" not in res.output
+    err = refused(CliRunner().invoke(app, ["check", str(c)]))
+    assert fname in err and problem in err, err
 
 
 @pytest.mark.slow

@@ -26,6 +26,7 @@ from v2r.importers.units import read_mesh_mm
 from v2r.evaluation.metrics import dice, silhouette, surface_distances
 from v2r.geometry.transform import rigid_inverse, transform_points
 
+from conftest import nothing_written, refused
 from p2ilreg_fixture import Spec, make_patient
 
 
@@ -47,10 +48,6 @@ def ds(dataset, tmp_path):
 
 def _import(src, out, *args):
     return CliRunner().invoke(app, ["import", "p2ilreg", str(src), str(out), *args])
-
-
-def _no_leftovers(folder):
-    return not [q for q in folder.iterdir() if q.name.startswith(".")]
 
 
 # ---------------------------------------------------------------- camPose convention
@@ -112,12 +109,10 @@ def test_an_inverted_conversion_would_fail_both_checks(ds, tmp_path, monkeypatch
 def test_inverted_campose_is_refused_with_a_hint(tmp_path, liver_mesh):
     """camPose written world-to-camera does not pose the mesh onto the cloud: exit 2, nothing written."""
     make_patient(tmp_path / "ds", liver_mesh, spec=Spec(campose="w2c"))
-    res = _import(tmp_path / "ds", tmp_path / "out", "--part", "syn")
-    assert res.exit_code == 2
-    err = res.stderr.strip()
-    assert len(err.splitlines()) == 1 and "camPose.yml" in err and "does not put the preop mesh" in err, err
+    err = refused(_import(tmp_path / "ds", tmp_path / "out", "--part", "syn"))
+    assert "camPose.yml" in err and "does not put the preop mesh" in err, err
     assert "fits when read as world-to-camera" in err
-    assert not (tmp_path / "out").exists() and _no_leftovers(tmp_path)
+    assert nothing_written(tmp_path / "out", tmp_path)
 
 
 def test_wrong_camera_axes_are_refused(ds, tmp_path):
@@ -265,13 +260,9 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(name, ds, tmp_path):
     src, _ = ds
     mutate, args, fname, problem = BAD[name]
     mutate(src)
-    res = _import(src, tmp_path / "out", *args)
-    assert res.exit_code == 2, res.output
-    err = res.stderr.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
+    err = refused(_import(src, tmp_path / "out", *args))
     assert fname in err and problem in err, err
-    assert "Traceback" not in res.output
-    assert not (tmp_path / "out").exists() and _no_leftovers(tmp_path)
+    assert nothing_written(tmp_path / "out", tmp_path)
 
 
 def test_not_a_dataset_folder(tmp_path):
@@ -288,12 +279,13 @@ def test_failure_on_the_fifth_case_leaves_nothing(ds, tmp_path):
     _rewrite_label("real/labels/frame_23_json/label.png", lambda a: a * 3)(src)
     with pytest.raises(InputError, match="frame_23_json/label.png"):
         import_p2ilreg(src, tmp_path / "out", P2ILRegSettings(views=1, split="all", patients=("01",)))
-    assert not (tmp_path / "out").exists() and _no_leftovers(tmp_path)
+    assert nothing_written(tmp_path / "out", tmp_path)
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "keep.txt").write_text("x")
     res = _import(src, tmp_path / "out", "--views", "1", "--split", "all", "--overwrite")
     assert res.exit_code == 2 and "frame_23_json" in res.stderr
-    assert [q.name for q in (tmp_path / "out").iterdir()] == ["keep.txt"] and _no_leftovers(tmp_path)
+    assert [q.name for q in (tmp_path / "out").iterdir()] == ["keep.txt"]
+    assert not [q for q in tmp_path.iterdir() if q.name.startswith(".")]
 
 
 # ---------------------------------------------------------------- shared pieces

@@ -17,7 +17,7 @@ from v2r.importers.rgbd import RGBDSettings, import_rgbd
 from v2r.importers.undistort import fold_radius
 from v2r.evaluation.metrics import dice, silhouette, surface_distances
 
-from conftest import LIVER, data_file
+from conftest import LIVER, data_file, nothing_written, refused
 from rgbd_fixture import P2ILF_DISTORTION, make_capture
 
 
@@ -220,12 +220,9 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(name, cap, tmp_path):
     src, _ = cap
     mutate, args, fname, problem = BAD[name]
     mutate(src)
-    res = _import(src, tmp_path / "out", *args)
-    assert res.exit_code == 2, res.output
-    err = res.stderr.strip()
-    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
+    err = refused(_import(src, tmp_path / "out", *args))
     assert fname in err and problem in err, err
-    assert not (tmp_path / "out").exists() and not [q for q in tmp_path.iterdir() if q.name.startswith(".")]
+    assert nothing_written(tmp_path / "out", tmp_path)
 
 
 def test_library_call_raises_input_error(cap, tmp_path):

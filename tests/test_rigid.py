@@ -411,6 +411,8 @@ def test_a_seed_that_fits_badly_is_rescued_by_the_placement(clean_case):
     assert rigid_errors(on.transform, clean_case.gt.transform)["rre_deg"] < 0.5
     good = rigid_seed(clean_case, RigidSettings(), seed=0)
     assert "placement" not in good.timings
+    # a sound seed is only checked against the search's poses, and passes
+    assert "placement_check" in good.timings and not good.low_confidence
     # a learned matcher's seed keeps its own matches' hypotheses (its mode falls back to FPFH's
     # seed, which has the placement): 100 random matches, a gross seed searched again without it
     from v2r.geometry.mesh import outward_vertex_normals
@@ -424,6 +426,32 @@ def test_a_seed_that_fits_badly_is_rescued_by_the_placement(clean_case):
     m = ExternalMatches(v[a], n[a], gt.apply(v[b]), n[b] @ gt.rotation.T, np.linspace(1.0, 0.1, 100), method="test")
     external = rigid_seed(clean_case, short, seed=0, matches=m)
     assert external.low_confidence and "retry" in external.timings and "placement" not in external.timings
+
+
+@pytest.mark.slow
+def test_a_seed_whose_patch_fits_as_well_elsewhere_is_doubted_not_moved(rigid_settings):
+    """A triaxial ellipsoid's seen patch fits as well half a turn about any of its axes. With
+    FPFH's own rivals kept out of the doubt (``ambiguous_deg`` 180), the seed passes every
+    threshold; the placement check finds the twin pose and doubts it, and leaves its pose."""
+    import trimesh
+
+    from v2r.geometry.transform import rotation_angle_deg
+
+    ellipsoid = trimesh.creation.icosphere(4)
+    ellipsoid.vertices *= np.array([100.0, 70.0, 45.0])  # mm, the size of a liver
+    case = synthesize(ellipsoid, 21, rigid_settings)
+    unchecked = rigid_seed(case, RigidSettings(ambiguous_deg=180.0, placement_check_anchors=0), seed=0)
+    assert not unchecked.low_confidence and "placement_check" not in unchecked.timings
+    checked = rigid_seed(case, RigidSettings(ambiguous_deg=180.0), seed=0)
+    assert checked.low_confidence and len(checked.reasons) == 1
+    angle = float(checked.reasons[0].split("fits ")[1].split(" deg")[0])
+    assert angle > 150.0 and "without features" in checked.reasons[0]
+    # a doubt only: the same pose, the same candidates, no rival for the start's rescue
+    np.testing.assert_array_equal(checked.transform.matrix(), unchecked.transform.matrix())
+    assert len(checked.candidates) == len(unchecked.candidates) and checked.rival_deg is None
+    # the twin is a real one: the seed's pose is 180° from the truth or at it
+    assert min(rotation_angle_deg(checked.transform.rotation, case.gt.transform.rotation), 180.0 - rotation_angle_deg(
+        checked.transform.rotation, case.gt.transform.rotation)) < 5.0
 
 
 def test_metric_pose_drops_the_scale_keeping_the_seen_part_on_the_data(small_case):

@@ -87,6 +87,15 @@ class RigidSettings:
       hypotheses (0 anchors = never): on a liver like segmentation output FPFH may draw no
       hypothesis near the truth. FPFH's seed only: a seed on ``ExternalMatches`` (the
       amortized network's) that fits badly falls back to FPFH's, which has it.
+    placement_check_anchors, placement_rival_deg: a seed that passes every threshold is
+      checked by the same search at ``placement_check_anchors`` anchors (only to doubt it,
+      never to move it): a placed pose at least ``placement_rival_deg`` away in rotation that
+      ties with the winner as an FPFH rival must (residual, and masks or inliers) makes the
+      seed low-confidence. A half-turn that fits its patch well passes every other threshold,
+      and FPFH may never draw the true pose to be its rival. 30°, one of the search's turns: a
+      placed pose nearer is the seed's own basin that the search's few ICP steps did not
+      finish. 40 anchors found the same rivals as 120 on the issue-34 sets in half the time
+      (benchmarks/results/accuracy-issue34.md, session 17). 0 anchors = no check.
     """
 
     method: str = "prosac"
@@ -143,6 +152,8 @@ class RigidSettings:
     placement_anchors: int = 120
     placement_turns: int = 12
     placement_keep: int = 6
+    placement_check_anchors: int = 40
+    placement_rival_deg: float = 30.0
 
     # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
@@ -164,6 +175,7 @@ class RigidSettings:
         "max_rms_mm": "(0, inf)", "ambiguous_deg": "[0, 180]", "ambiguous_dice": "[0, 1]", "ambiguous_inliers": "[0, 1]",
         "retry_budget": "[0, inf)", "placement_anchors": "[0, 100000]", "placement_turns": "[1, 360]",
         "placement_keep": "[1, 1000]",
+        "placement_check_anchors": "[0, 100000]", "placement_rival_deg": "[0, 180]",
     }
 
     def __post_init__(self):
@@ -602,12 +614,19 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         samples += extra
         if s.placement_anchors > 0 and matches is None and _fit_doubted(best, s):
             t_place = time.perf_counter()
-            more = more + [(pose, 0.0) for pose, _ in
-                           placement_poses(q, origins, model.vertices, model.faces, model.surface.samples,
-                                           s.placement_anchors, s.placement_turns, keep=s.placement_keep)]
+            more = more + _placed(q, origins, model, s, s.placement_anchors)
             timings["placement"] = time.perf_counter() - t_place
         best, others, rival, reasons = settle(refined + judge.coarse(more))
         timings["retry"] = time.perf_counter() - t
+    # a seed searched already had the placed poses among its rivals (at ambiguous_deg)
+    if not reasons and s.placement_check_anchors > 0 and matches is None and "placement" not in timings:
+        t = time.perf_counter()
+        placed = judge.coarse(_placed(q, origins, model, s, s.placement_check_anchors))
+        far = _rival(best, [c for _, c in placed], s, s.placement_rival_deg)
+        if far is not None:
+            reasons = [f"ambiguous: the seen patch also fits {far:.0f} deg away (a placement found without "
+                       f"features: residual, and masks or inliers, as good)"]
+        timings["placement_check"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     method = s.method if matches is None else matches.method
     return RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
@@ -695,17 +714,25 @@ def seed_from(case, transform: Similarity, settings: RigidSettings = RigidSettin
                      method, voxel, len(q), 0, 0, timings, (best,))
 
 
-def _rival(winner: Candidate, others: list[Candidate], s: RigidSettings) -> float | None:
+def _placed(q: np.ndarray, origins: np.ndarray, model: _Model, s: RigidSettings,
+            anchors: int) -> list[tuple[Similarity, float]]:
+    """The placement search's poses from ``anchors`` anchors as hypotheses (score 0): q (N, 3)
+    and origins (N, 3), world mm."""
+    return [(pose, 0.0) for pose, _ in placement_poses(q, origins, model.vertices, model.faces, model.surface.samples,
+                                                       anchors, s.placement_turns, keep=s.placement_keep)]
+
+
+def _rival(winner: Candidate, others: list[Candidate], s: RigidSettings, min_deg: float | None = None) -> float | None:
     """The rotation (degrees) to the nearest candidate that is a different pose
-    (≥ ``ambiguous_deg``) yet ties with the winner on residual and on silhouette or inliers;
-    None if none."""
+    (≥ ``min_deg``, by default ``ambiguous_deg``) yet ties with the winner on residual and on
+    silhouette or inliers; None if none."""
     from ..geometry.transform import rotation_angle_deg
 
     angles = [rotation_angle_deg(winner.transform.rotation, c.transform.rotation) for c in others
               if c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio)
               and (c.dice >= winner.dice - s.ambiguous_dice
                    or abs(c.inlier_ratio - winner.inlier_ratio) <= s.ambiguous_inliers)]
-    angles = [a for a in angles if a >= s.ambiguous_deg]
+    angles = [a for a in angles if a >= (s.ambiguous_deg if min_deg is None else min_deg)]
     return min(angles) if angles else None
 
 

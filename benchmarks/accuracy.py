@@ -9,7 +9,8 @@ pipeline's own rigid seed (with ``--bounds``).
 Prints, per pipeline: from the truth, the mean surface / target TRE as a ratio of the true
 pose's and the cases worse than it by more than 0.5 mm; from the seed, the same against the
 seed on the cases whose seed is sound (RRE < 10°), the gross seed failures repaired (final
-RRE < 10°) and, of those not repaired, how many are flagged low-confidence; the cases whose
+RRE < 10°) and, of those not repaired, how many are flagged low-confidence; the flag judged on
+the results (those ending ≥ 10° off that it misses, those under 10° that it doubts); the cases whose
 seen surface ends worse than the true pose fits it by more than 0.5 mm (``tre_seen_mean_mm``
 against the ``--init truth`` run's rigid row; from the seed on its sound cases), issue 34's
 "do no harm" check; and the mean TRE
@@ -76,10 +77,11 @@ def report(truth_dir: Path, seed_dir: Path) -> str:
            f"{b_free:.2f} mm with the pose free ({b_free_sound:.2f} mm on the sound cases); "
            f"aim (halfway) {aim:.2f} mm.", "",
            "| pipeline | from truth: TRE | / true pose | targets / true pose | worse > 0.5 mm | from seed (sound): TRE "
-           "| / seed | targets / seed | worse > 0.5 mm | gross repaired | unrepaired flagged | all cases: TRE | "
+           "| / seed | targets / seed | worse > 0.5 mm | gross repaired | unrepaired flagged | results ≥ 10° off: unflagged "
+           "| results < 10° off: flagged | all cases: TRE | "
            "targets | vs aim | sound vs pose-free bound | all vs pose-free bound | seen > true pose's + 0.5 mm: "
            "from truth | from seed (sound) |",
-           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in pipelines:
         ft, fs = by(tr, p), by(sd, p)
         ct = [c for c in cases if c in ft]
@@ -95,12 +97,18 @@ def report(truth_dir: Path, seed_dir: Path) -> str:
         repaired = [c for c in gross if c in fs and fs[c]["rre_deg"] < GROSS_DEG]
         unrepaired = [c for c in gross if c in fs and c not in repaired]
         flagged = sum(bool(fs[c].get("low_confidence")) for c in unrepaired)
+        # the flag judged on the results, whatever the seed was: a wrong result it misses, a right one it doubts
+        wrong = [c for c in cases if c in fs and fs[c]["rre_deg"] >= GROSS_DEG]
+        right = [c for c in cases if c in fs and c not in wrong]
+        missed = sum(not fs[c].get("low_confidence") for c in wrong)
+        doubted = sum(bool(fs[c].get("low_confidence")) for c in right)
         seen_t = sum(_seen_worse(ft[c], truth_pose[c]) for c in ct)
         seen_s = sum(_seen_worse(fs[c], truth_pose[c]) for c in cs)
         ta = mean(fs[c]["tre_mean_mm"] for c in cases if c in fs)
         tga = mean(target(fs[c]) for c in cases if c in fs)
         out.append(f"| {p} | {tt:.2f} | {ratio_t:.3f} | {tgt_t:.3f} | {worse_t}/{len(ct)} | {ts:.2f} | {ratio_s:.3f} | "
                    f"{tgt_s:.3f} | {worse_s}/{len(cs)} | {len(repaired)}/{len(gross)} | {flagged}/{len(unrepaired)} | "
+                   f"{missed}/{len(wrong)} | {doubted}/{len(right)} | "
                    f"{ta:.2f} | {tga:.2f} | {ta - aim:+.2f} | {ts - b_free_sound:+.2f} | {ta - b_free:+.2f} | {seen_t}/{len(ct)} | {seen_s}/{len(cs)} |")
     out += ["", *by_class(tr, truth_pose, pipelines)]
     return "\n".join(out) + "\n"

@@ -171,7 +171,7 @@ def test_a_distinct_pose_that_ties_on_residual_and_inliers_is_ambiguous_whatever
     win = Candidate(Similarity(1.0, np.eye(3), np.zeros(3)), 1.75, 0.82, 0.970, 1.0)
     tied = Candidate(Similarity(1.0, r, np.zeros(3)), 1.77, 0.815, 0.935, 1.0)
     worse = Candidate(Similarity(1.0, r, np.zeros(3)), 2.40, 0.70, 0.935, 1.0)
-    assert _rival(win, [tied], s) == pytest.approx(45.0, abs=1e-6)
+    assert _rival(win, [tied], s)[0] == pytest.approx(45.0, abs=1e-6) and _rival(win, [tied], s)[1] is tied
     assert _rival(win, [worse], s) is None
 
 

@@ -616,9 +616,9 @@ def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init
     extra = {"rigid_seed": {"method": rs.method, "voxel_mm": rs.voxel_mm, "observed_points": rs.n_observed,
                             "matches": rs.n_matches, "prosac_samples": rs.samples_drawn,
                             "timings_s": rs.timings,
-                            "candidates": [{"transform": c.transform.to_json(), "rms_mm": c.rms_mm,
-                                            "inlier_ratio": c.inlier_ratio, "silhouette_dice": c.dice}
-                                           for c in rs.candidates]},
+                            "candidates": [c.to_json() for c in rs.candidates],
+                            **({} if rs.placed_rival is None else
+                               {"placed_rival": {**rs.placed_rival.to_json(), "angle_deg": rs.placed_rival_deg}})},
              **fit.extra}
     transform = fit.transform if fit.transform is not None else rs.transform
     confidence = rs.confidence()

@@ -222,6 +222,11 @@ class Candidate:
     dice: float
     prosac_score: float
 
+    def to_json(self) -> dict:
+        """The candidate as result.json holds it (mm)."""
+        return {"transform": self.transform.to_json(), "rms_mm": self.rms_mm, "inlier_ratio": self.inlier_ratio,
+                "silhouette_dice": self.dice}
+
 
 @dataclass(frozen=True, eq=False)
 class RigidSeed:
@@ -233,7 +238,9 @@ class RigidSeed:
     working resolution; low_confidence and reasons: which thresholds it missed.
     timings: seconds per stage. candidates: the refined hypotheses, the winner first.
     rival_deg: the rotation to a different candidate pose that fits about as well (the
-    "ambiguous" doubt), None when there is none.
+    "ambiguous" doubt), None when there is none. placed_rival: the placement check's pose that
+    fits about as well ``placed_rival_deg`` away (its doubt; not among the candidates), None
+    when the check found none or did not run.
     """
 
     transform: Similarity
@@ -250,6 +257,8 @@ class RigidSeed:
     timings: dict = field(default_factory=dict)
     candidates: tuple[Candidate, ...] = ()
     rival_deg: float | None = None
+    placed_rival: Candidate | None = None
+    placed_rival_deg: float | None = None
 
     def confidence(self) -> dict:
         """The confidence figure as plain JSON-ready values."""
@@ -603,6 +612,7 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         others = [c for i, c in enumerate(cands)
                   if i != k and (not any(c is f for f in flips) or c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio))]
         rival = _rival(best, others, s)
+        rival = None if rival is None else rival[0]
         return best, others, rival, _doubts(best, rival, len(q), n_matches, s)
 
     t = time.perf_counter()
@@ -618,19 +628,21 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
             timings["placement"] = time.perf_counter() - t_place
         best, others, rival, reasons = settle(refined + judge.coarse(more))
         timings["retry"] = time.perf_counter() - t
+    far = None
     # a seed searched already had the placed poses among its rivals (at ambiguous_deg)
     if not reasons and s.placement_check_anchors > 0 and matches is None and "placement" not in timings:
         t = time.perf_counter()
         placed = judge.coarse(_placed(q, origins, model, s, s.placement_check_anchors))
         far = _rival(best, [c for _, c in placed], s, s.placement_rival_deg)
         if far is not None:
-            reasons = [f"ambiguous: the seen patch also fits {far:.0f} deg away (a placement found without "
+            reasons = [f"ambiguous: the seen patch also fits {far[0]:.0f} deg away (a placement found without "
                        f"features: residual, and masks or inliers, as good)"]
         timings["placement_check"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     method = s.method if matches is None else matches.method
     return RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
-                     method, voxel, len(q), n_matches or 0, samples, timings, (best, *others), rival)
+                     method, voxel, len(q), n_matches or 0, samples, timings, (best, *others), rival,
+                     *((None, None) if far is None else (far[1], far[0])))
 
 
 def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(), turns_deg=(10.0, 20.0, 30.0),
@@ -722,18 +734,19 @@ def _placed(q: np.ndarray, origins: np.ndarray, model: _Model, s: RigidSettings,
                                                        anchors, s.placement_turns, keep=s.placement_keep)]
 
 
-def _rival(winner: Candidate, others: list[Candidate], s: RigidSettings, min_deg: float | None = None) -> float | None:
-    """The rotation (degrees) to the nearest candidate that is a different pose
-    (≥ ``min_deg``, by default ``ambiguous_deg``) yet ties with the winner on residual and on
-    silhouette or inliers; None if none."""
+def _rival(winner: Candidate, others: list[Candidate], s: RigidSettings,
+           min_deg: float | None = None) -> tuple[float, Candidate] | None:
+    """The nearest candidate that is a different pose (≥ ``min_deg`` degrees away, by default
+    ``ambiguous_deg``) yet ties with the winner on residual and on silhouette or inliers, with
+    its rotation from the winner (degrees): (angle, candidate); None if none."""
     from ..geometry.transform import rotation_angle_deg
 
-    angles = [rotation_angle_deg(winner.transform.rotation, c.transform.rotation) for c in others
-              if c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio)
-              and (c.dice >= winner.dice - s.ambiguous_dice
-                   or abs(c.inlier_ratio - winner.inlier_ratio) <= s.ambiguous_inliers)]
-    angles = [a for a in angles if a >= (s.ambiguous_deg if min_deg is None else min_deg)]
-    return min(angles) if angles else None
+    tied = [(rotation_angle_deg(winner.transform.rotation, c.transform.rotation), c) for c in others
+            if c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio)
+            and (c.dice >= winner.dice - s.ambiguous_dice
+                 or abs(c.inlier_ratio - winner.inlier_ratio) <= s.ambiguous_inliers)]
+    tied = [(a, c) for a, c in tied if a >= (s.ambiguous_deg if min_deg is None else min_deg)]
+    return min(tied, key=lambda ac: ac[0]) if tied else None
 
 
 def choose(cands: list[Candidate], tie_ratio: float) -> Candidate:

@@ -451,8 +451,7 @@ def test_a_seed_whose_patch_fits_as_well_elsewhere_is_doubted_not_moved(rigid_se
     assert len(checked.candidates) == len(unchecked.candidates) and checked.rival_deg is None
     # the rival itself is kept for result.json (extra.rigid_seed.placed_rival)
     assert unchecked.placed_rival is None and checked.placed_rival_deg == pytest.approx(angle, abs=0.5)
-    assert rotation_angle_deg(checked.placed_rival.transform.rotation, checked.transform.rotation) == pytest.approx(
-        checked.placed_rival_deg)
+    assert checked.placed_rival.rms_mm <= checked.rms_mm * (1.0 + RigidSettings().tie_ratio)
     # the twin is a real one: the seed's pose is 180° from the truth or at it
     assert min(rotation_angle_deg(checked.transform.rotation, case.gt.transform.rotation), 180.0 - rotation_angle_deg(
         checked.transform.rotation, case.gt.transform.rotation)) < 5.0

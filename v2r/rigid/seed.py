@@ -258,7 +258,14 @@ class RigidSeed:
     candidates: tuple[Candidate, ...] = ()
     rival_deg: float | None = None
     placed_rival: Candidate | None = None
-    placed_rival_deg: float | None = None
+
+    @property
+    def placed_rival_deg(self) -> float | None:
+        """The rotation (degrees) from the seed's pose to ``placed_rival``'s; None without one."""
+        from ..geometry.transform import rotation_angle_deg
+
+        return None if self.placed_rival is None else rotation_angle_deg(self.transform.rotation,
+                                                                        self.placed_rival.transform.rotation)
 
     def confidence(self) -> dict:
         """The confidence figure as plain JSON-ready values."""
@@ -633,16 +640,15 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
     if not reasons and s.placement_check_anchors > 0 and matches is None and "placement" not in timings:
         t = time.perf_counter()
         placed = judge.coarse(_placed(q, origins, model, s, s.placement_check_anchors))
-        far = _rival(best, [c for _, c in placed], s, s.placement_rival_deg)
+        far_deg, far = _rival(best, [c for _, c in placed], s, s.placement_rival_deg) or (None, None)
         if far is not None:
-            reasons = [f"ambiguous: the seen patch also fits {far[0]:.0f} deg away (a placement found without "
+            reasons = [f"ambiguous: the seen patch also fits {far_deg:.0f} deg away (a placement found without "
                        f"features: residual, and masks or inliers, as good)"]
         timings["placement_check"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     method = s.method if matches is None else matches.method
     return RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
-                     method, voxel, len(q), n_matches or 0, samples, timings, (best, *others), rival,
-                     *((None, None) if far is None else (far[1], far[0])))
+                     method, voxel, len(q), n_matches or 0, samples, timings, (best, *others), rival, far)
 
 
 def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(), turns_deg=(10.0, 20.0, 30.0),

@@ -17,7 +17,7 @@ from ..io.cache import Kind, fetch_random
 from ..geometry.mesh import outward_vertex_normals, vertex_areas
 from ..evaluation.metrics import mean_known
 from ..runtime.threads import on_one_blas_thread
-from ..geometry.transform import Similarity
+from ..geometry.transform import Similarity, rotation_angle_deg, turned_about
 from .features import (FeatureCloud, merge_views, model_features, observation_features, principal_axes,
                        statistical_inliers, stride_subsample, voxel_downsample)
 from .icp import ModelSurface, plane_samples, residuals, trimmed_icp_point_to_plane, trimmed_icp_point_to_point, trimmed_rms
@@ -262,8 +262,6 @@ class RigidSeed:
     @property
     def placed_rival_deg(self) -> float | None:
         """The rotation (degrees) from the seed's pose to ``placed_rival``'s; None without one."""
-        from ..geometry.transform import rotation_angle_deg
-
         return None if self.placed_rival is None else rotation_angle_deg(self.transform.rotation,
                                                                         self.placed_rival.transform.rotation)
 
@@ -660,9 +658,6 @@ def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(
     candidates and from each other, in the order made (a pose a narrow search never drew
     may still be found from a few tens of degrees away; docs/tto.md, multi-start).
     """
-    from ..geometry.transform import rotation_angle_deg
-    from ..geometry.transform import turned_about
-
     model, _, _, judge = _setup(case, settings, np.random.default_rng(seed))
     centre = np.asarray(case.preop.vertices, dtype=np.float64).mean(0)
     to_model = Similarity(1.0, np.eye(3), model.centre)  # the judge's poses are of the centred model
@@ -745,8 +740,6 @@ def _rival(winner: Candidate, others: list[Candidate], s: RigidSettings,
     """The nearest candidate that is a different pose (≥ ``min_deg`` degrees away, by default
     ``ambiguous_deg``) yet ties with the winner on residual and on silhouette or inliers, with
     its rotation from the winner (degrees): (angle, candidate); None if none."""
-    from ..geometry.transform import rotation_angle_deg
-
     tied = [(rotation_angle_deg(winner.transform.rotation, c.transform.rotation), c) for c in others
             if c.rms_mm <= winner.rms_mm * (1.0 + s.tie_ratio)
             and (c.dice >= winner.dice - s.ambiguous_dice

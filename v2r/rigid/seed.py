@@ -623,6 +623,7 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
     t = time.perf_counter()
     best, others, rival, reasons = settle(refined)
     timings["polish"] = time.perf_counter() - t
+    searched = False  # the placement search's poses already among the candidates
     if reasons and putative is not None and s.retry_budget > 0 and n_matches >= s.min_matches:
         t = time.perf_counter()
         more, extra = _hypotheses(putative, model, voxel, s, rng, s.retry_budget)
@@ -630,12 +631,13 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
         if s.placement_anchors > 0 and matches is None and _fit_doubted(best, s):
             t_place = time.perf_counter()
             more = more + _placed(q, origins, model, s, s.placement_anchors)
+            searched = True
             timings["placement"] = time.perf_counter() - t_place
         best, others, rival, reasons = settle(refined + judge.coarse(more))
         timings["retry"] = time.perf_counter() - t
     far = None
     # a seed searched already had the placed poses among its rivals (at ambiguous_deg)
-    if not reasons and s.placement_check_anchors > 0 and matches is None and "placement" not in timings:
+    if not reasons and s.placement_check_anchors > 0 and matches is None and not searched:
         t = time.perf_counter()
         placed = judge.coarse(_placed(q, origins, model, s, s.placement_check_anchors))
         far_deg, far = _rival(best, [c for _, c in placed], s, s.placement_rival_deg) or (None, None)

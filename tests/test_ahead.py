@@ -126,6 +126,10 @@ def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case
     # in a fresh process with a second core free it is run ahead wherever fork exists
     assert fresh["extra"]["rigid_seed"]["ran_ahead"] is ahead.can_fork()
     assert fresh["transform"] == here["transform"]
+    # the seed's placement check ran beside the fit in the child, and doubts the seed as here
+    assert fresh["confidence"] == here["confidence"]
+    assert ("placement_check" in fresh["timings_s"]) is ahead.can_fork() and "placement_check" not in here["timings_s"]
+    assert "placement_check" in fresh["extra"]["rigid_seed"]["timings_s"]
     # what the seed's child fetched is recorded as if fetched here (--no-cache: all "off")
     items = fresh["extra"]["cache"]["items"]
     assert set(items) == set(here["extra"]["cache"]["items"]) and set(items.values()) == {"off"}, items

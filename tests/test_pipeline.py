@@ -8,7 +8,7 @@ import pytest
 from v2r.errors import InputError
 from v2r.pipeline import (PipelineSettings, load_pipeline, pipeline_for_mode, register, research_pipelines,
                           settings_from_dict, settings_to_dict, shipped_pipelines, with_overrides)
-from v2r.rigid import RigidSettings
+from v2r.rigid import RigidSettings, rigid_seed
 
 from conftest import cli_one_line_error
 
@@ -103,6 +103,31 @@ def test_register_rigid_pipeline(small_case):
     assert [st for st, _ in stages] == ["rigid seed"] and stages[0][1] > 0
     assert set(r.confidence) >= {"inlier_ratio", "rms_mm", "silhouette_dice", "low_confidence"}
     assert "rigid_seed" in r.timings and r.extra["rigid_seed"]["matches"] > 0
+
+
+def test_a_seed_whose_placement_check_is_due_is_checked_once_the_fit_is_done(small_case):
+    from v2r.pipeline import Seeded
+    from v2r.rigid.seed import placement_check
+
+    s = load_pipeline("tto")
+    s = replace(s, elastic_icp=replace(s.elastic_icp, iters=1), tto=replace(s.tto, warmup_iters=2))
+    here = register(small_case, s, seed=0)
+    assert "placement_check" not in here.timings and not here.rigid_seed.check_due  # checked in the seed's stage
+    due = rigid_seed(small_case, s.rigid, 0, check=False)
+    stages, asked = [], []
+
+    def checked(rs):
+        asked.append([st for st, _ in stages])
+        return placement_check(small_case, rs, s.rigid, 0)
+    later = register(small_case, s, seed=0, rigid=Seeded(due, 1.0), checked=checked,
+                     progress=lambda st, sec, fraction=None: fraction is None and stages.append((st, sec)))
+    assert asked == [["rigid seed", "pose warm-up", "elastic ICP"]]  # after the fit, not before
+    assert stages[-1][0] == "placement check" and "placement_check" in later.timings
+    assert later.confidence == here.confidence and not later.rigid_seed.check_due
+    np.testing.assert_array_equal(later.warped_vertices, here.warped_vertices)
+    # without ``checked`` the registration runs the check itself
+    alone = register(small_case, s, seed=0, rigid=Seeded(due, 1.0))
+    assert alone.confidence == here.confidence and "placement_check" in alone.timings
 
 
 def test_cli_unknown_pipeline_and_key_exit_2(small_case_dir, tmp_path):

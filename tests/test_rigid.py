@@ -10,6 +10,7 @@ from v2r.rigid import RigidSettings, rigid_seed
 from v2r.rigid.features import mls_project, voxel_downsample
 from v2r.rigid.icp import ModelSurface, residuals, trimmed_icp_point_to_plane, trimmed_icp_point_to_point, trimmed_rms
 from v2r.rigid.matches import mutual_matches
+from v2r.rigid.seed import placement_check
 from v2r.rigid.prosac import precheck, prosac, prosac_pool_sizes, prosac_samples, umeyama_batch
 from v2r.synth.cases import synthesize
 from v2r.geometry.transform import Similarity, rotation_from_axis_angle, umeyama
@@ -412,7 +413,15 @@ def test_a_seed_that_fits_badly_is_rescued_by_the_placement(clean_case):
     good = rigid_seed(clean_case, RigidSettings(), seed=0)
     assert "placement" not in good.timings
     # a sound seed is only checked against the search's poses, and passes
-    assert "placement_check" in good.timings and not good.low_confidence
+    assert "placement_check" in good.timings and not good.low_confidence and not good.check_due
+    # the check can wait (v2r register runs it beside the fit): left due, it gives that seed later
+    due = rigid_seed(clean_case, RigidSettings(), seed=0, check=False)
+    assert due.check_due and "placement_check" not in due.timings
+    later = placement_check(clean_case, due, RigidSettings(), seed=0)
+    assert not later.check_due and "placement_check" in later.timings
+    assert (later.low_confidence, later.reasons, later.placed_rival) == (good.low_confidence, good.reasons, None)
+    np.testing.assert_array_equal(later.transform.matrix(), good.transform.matrix())
+    assert placement_check(clean_case, later) is later and not on.check_due  # nothing left due
     # a learned matcher's seed keeps its own matches' hypotheses (its mode falls back to FPFH's
     # seed, which has the placement): 100 random matches, a gross seed searched again without it
     from v2r.geometry.mesh import outward_vertex_normals
@@ -444,6 +453,11 @@ def test_a_seed_whose_patch_fits_as_well_elsewhere_is_doubted_not_moved(rigid_se
     assert not unchecked.low_confidence and "placement_check" not in unchecked.timings
     checked = rigid_seed(case, RigidSettings(ambiguous_deg=180.0), seed=0)
     assert checked.low_confidence and len(checked.reasons) == 1
+    # run later (beside the fit), the check doubts it the same way, against the same pose
+    later = placement_check(case, rigid_seed(case, RigidSettings(ambiguous_deg=180.0), seed=0, check=False),
+                            RigidSettings(ambiguous_deg=180.0), seed=0)
+    assert later.reasons == checked.reasons and later.low_confidence
+    np.testing.assert_array_equal(later.placed_rival.transform.matrix(), checked.placed_rival.transform.matrix())
     angle = float(checked.reasons[0].split("fits ")[1].split(" deg")[0])
     assert angle > 150.0 and "without features" in checked.reasons[0]
     # a doubt only: the same pose, the same candidates, no rival for the start's rescue

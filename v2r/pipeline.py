@@ -31,7 +31,7 @@ from .modes import Mode
 from .amortized.settings import AmortizedSettings
 from .nonrigid.elastic_icp import ElasticICPSettings
 from .rigid import RigidSeed, RigidSettings, rigid_seed
-from .rigid.seed import seed_from
+from .rigid.seed import placement_check, seed_from
 from .geometry.transform import Similarity, pose_change
 from .evaluation.peers import CPDSettings
 from .runtime.resources import shipped_dir
@@ -471,7 +471,8 @@ def preflight(settings: PipelineSettings) -> None:
 
 
 def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress | None = None,
-             rigid: tuple[RigidSeed, float] | None = None, init: Similarity | None = None) -> Registration:
+             rigid: tuple[RigidSeed, float] | None = None, init: Similarity | None = None,
+             checked: Callable[[RigidSeed], RigidSeed] | None = None) -> Registration:
     """Register a case: the rigid seed, then the fit of ``settings.mode``.
 
     case: a loaded :class:`v2r.io.case.Case`; seed: the only source of randomness.
@@ -482,14 +483,18 @@ def register(case, settings: PipelineSettings, seed: int = 0, progress: Progress
     cache's record);
     the amortized modes ignore it and seed from the network's matches. init: a starting pose preop → world
     (``v2r register --init``) that replaces the global search: a fit starts from it as given
-    (:func:`seed_stage`), the rigid mode polishes it by the seed's trimmed ICP.
+    (:func:`seed_stage`), the rigid mode polishes it by the seed's trimmed ICP. checked: for
+    a seed whose placement check is still due (``RigidSeed.check_due``, :func:`seed_ahead`'s
+    child runs it beside the fit), what gives it checked once the fit is done (``ask_checked``
+    of that child); by default the check runs here then. It only doubts the seed: the fit is
+    the same either way, and so is the result.
     """
     modes.get(settings.mode)  # an unknown mode: its one line before any work
     from .io import cache
     from .runtime.threads import one_blas_thread
 
     with cache.recording() as record, one_blas_thread():
-        reg = _register(case, settings, seed, progress, rigid, init)
+        reg = _register(case, settings, seed, progress, rigid, init, checked)
     root = cache.active()
     reg.extra["cache"] = {"dir": None if root is None else str(root.root), "items": dict(record)}
     return reg
@@ -517,10 +522,11 @@ class Seeded(NamedTuple):
 
 
 def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity | None = None,
-               score: bool = False) -> Seeded:
+               score: bool = False, check: bool = True) -> Seeded:
     """The first stage of :func:`register`: the rigid seed (from ``init`` when given, else the
     mode's own search) and the seconds it took; with ``score``, then the metrics of its pose
-    (not counted in the seconds)."""
+    (not counted in the seconds). check: False leaves the FPFH seed's placement check due
+    (:func:`v2r.rigid.seed.placement_check`, after the fit)."""
     check_init(settings, init, case)
     t = time.perf_counter()
     if init is not None:
@@ -533,7 +539,7 @@ def seed_stage(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     elif (mode := modes.for_case(modes.get(settings.mode), case, settings)).seed is not None:
         rs = mode.seed(case, settings, seed)
     else:
-        rs = rigid_seed(case, settings.rigid, seed)
+        rs = rigid_seed(case, settings.rigid, seed, check=check)
     seconds = time.perf_counter() - t
     if not score:
         return Seeded(rs, seconds)
@@ -551,7 +557,9 @@ def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     outputs in a batch). Otherwise it runs here when asked for. Pass its ``result`` as
     :func:`register`'s ``rigid``: the registration is the same either way. A child also
     scores the seed's pose for the outputs (``Seeded.metrics``) once the seed is in: before
-    it answers without ``serve``, after it with (then only what it serves carries the metrics).
+    it answers without ``serve``, after it with (then only what it serves carries the metrics,
+    and the seed's placement check also runs there after the answer: pass
+    ``ask_checked(the Ahead)`` as :func:`register`'s ``checked``).
     serve: what the child then goes on serving (:meth:`v2r.runtime.ahead.Ahead.ask`;
     ``serve(the Seeded, *args)``, the Seeded with or without its metrics).
     imports: what the caller will import meanwhile besides the fit's modules (the outputs'),
@@ -566,17 +574,40 @@ def seed_ahead(case, settings: PipelineSettings, seed: int = 0, init: Similarity
     score = fork and mode.deforms
     if serve is None or not score:  # scored before the answer: nothing else would come back
         return ahead.start(seed_stage, case, settings, seed, init, score, fork=fork)
-    # scored once the seed is sent, beside this process's fit (the patient network's takes
-    # less than the scoring): the seed's Seeded comes without metrics, the served ones with
-    return ahead.start(seed_stage, case, settings, seed, init, False, fork=fork, serve=serve,
-                       then=functools.partial(_scored, case))
+    # scored and checked once the seed is sent, beside this process's fit (the patient
+    # network's takes less than the scoring): the seed's Seeded comes unchecked and without
+    # metrics, the served ones with them (ask_checked: the check, once the fit is done)
+    return ahead.start(seed_stage, case, settings, seed, init, False, False, fork=fork,
+                       serve=functools.partial(_serving, case, settings, seed, serve),
+                       then=functools.partial(_scored, case, settings, seed))
 
 
-def _scored(case, seeded: Seeded) -> Seeded:
-    """``seeded`` with the metrics of its pose (:func:`v2r.evaluation.metrics.seed_metrics`)."""
+# what register's ``checked`` asks a seed's serving child for (ask_checked)
+_CHECKED = "the seed checked"
+
+
+def ask_checked(early) -> Callable[[RigidSeed], RigidSeed]:
+    """:func:`register`'s ``checked`` for the seed of :func:`seed_ahead`'s ``early`` (started
+    with ``serve``): the seed as its child checked it beside the fit, or checked here when the
+    child is gone or never forked."""
+    return lambda rs: early.ask(_CHECKED).result()
+
+
+def _serving(case, settings: PipelineSettings, seed: int, serve, seeded: Seeded, *args):
+    """What a seed's child serves: the seed checked (:func:`ask_checked`; checked already
+    when ``seeded`` went through :func:`_scored`), else the caller's ``serve``."""
+    if len(args) == 1 and isinstance(args[0], str) and args[0] == _CHECKED:
+        return placement_check(case, seeded.seed, settings.rigid, seed)
+    return serve(seeded, *args)
+
+
+def _scored(case, settings: PipelineSettings, seed: int, seeded: Seeded) -> Seeded:
+    """``seeded`` with its placement check run (the fit waits for it first) and the metrics of
+    its pose (:func:`v2r.evaluation.metrics.seed_metrics`)."""
     from .evaluation.metrics import seed_metrics
 
-    return seeded._replace(metrics=seed_metrics(case, seeded.seed.transform))
+    return seeded._replace(seed=placement_check(case, seeded.seed, settings.rigid, seed),
+                           metrics=seed_metrics(case, seeded.seed.transform))
 
 
 def import_fit(settings: PipelineSettings, case=None, imports: tuple[str, ...] = ()) -> None:
@@ -589,7 +620,7 @@ def import_fit(settings: PipelineSettings, case=None, imports: tuple[str, ...] =
         importlib.import_module(name)
 
 
-def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init) -> Registration:
+def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init, checked) -> Registration:
     timings: dict[str, float] = {}
     mode = modes.for_case(modes.get(settings.mode), case, settings)
     if rigid is None or mode.seed is not None:
@@ -608,6 +639,12 @@ def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init
         if progress:
             for stage, seconds in stages.items():
                 progress(STAGE_LABELS.get(stage, stage), seconds)
+    if rs.check_due:
+        t = time.perf_counter()
+        rs = checked(rs) if checked is not None else placement_check(case, rs, settings.rigid, seed)
+        timings["placement_check"] = time.perf_counter() - t  # what this process waited for it
+        if progress:
+            progress("placement check", timings["placement_check"])
 
     warnings = [*case.warnings, *fit.warnings]
     if rs.low_confidence:

@@ -285,7 +285,7 @@ def _register_case(case_dir: Path, out_dir: Path, ctx: RunContext, t0: float, lo
     from .runtime import ahead
     from .io import cache as patient_cache
     from .runtime.device import use as on_device
-    from .pipeline import import_fit, register as run
+    from .pipeline import ask_checked, import_fit, register as run
     from .runtime.threads import torch_threads
 
     settings, threads = ctx.settings, ctx.threads
@@ -309,7 +309,8 @@ def _register_case(case_dir: Path, out_dir: Path, ctx: RunContext, t0: float, lo
             # left waits at every parallel op (README, Threads)
             fit_threads = max(threads - beside, 1) if threads else 0
             with torch_threads(fit_threads) as n_threads, on_device(ctx.device):
-                reg = run(case, settings, ctx.seed, progress, rigid=early.result, init=ctx.init)
+                reg = run(case, settings, ctx.seed, progress, rigid=early.result, init=ctx.init,
+                          checked=ask_checked(early) if early.serve is not None else None)
             reg = dataclasses.replace(reg, timings=_run_timings(reg.timings, setup, seconds, waited, early.forked))
             stored = patient_cache.not_stored(reg.extra.get("cache", {}).get("items", {}))
             if ctx.notes or stored:

@@ -9,7 +9,7 @@ hypotheses' translations are the liver centre's position). Lengths in mm.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -240,7 +240,8 @@ class RigidSeed:
     rival_deg: the rotation to a different candidate pose that fits about as well (the
     "ambiguous" doubt), None when there is none. placed_rival: the placement check's pose that
     fits about as well ``placed_rival_deg`` away (its doubt; not among the candidates), None
-    when the check found none or did not run.
+    when the check found none or did not run. check_due: the placement check is still to run
+    on this seed (``rigid_seed(check=False)``; :func:`placement_check` runs it).
     """
 
     transform: Similarity
@@ -258,6 +259,7 @@ class RigidSeed:
     candidates: tuple[Candidate, ...] = ()
     rival_deg: float | None = None
     placed_rival: Candidate | None = None
+    check_due: bool = False
 
     @property
     def placed_rival_deg(self) -> float | None:
@@ -558,7 +560,7 @@ def _setup(case, s: RigidSettings, rng: np.random.Generator):
 
 @on_one_blas_thread
 def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
-               matches: ExternalMatches | None = None) -> RigidSeed:
+               matches: ExternalMatches | None = None, check: bool = True) -> RigidSeed:
     """Register the preop liver rigidly (similarity, bounded scale) to the case's observations.
 
     matches: putative correspondences from elsewhere (a learned matcher) used instead of
@@ -571,7 +573,10 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
     judged; the winner is polished on up to ``polish_points`` observations. When the
     winner misses a confidence threshold, PROSAC runs again with ``retry_budget`` times the
     samples (a wrong seed is usually a search that ended before the right sample came) and
-    the candidates of both runs compete.
+    the candidates of both runs compete. check: run the placement check on a seed that
+    passes every threshold now; False leaves it due (``check_due``) for
+    :func:`placement_check`, which gives the same seed later (``v2r register`` runs it in the
+    seed's child beside the fit: it only doubts a seed, so the fit does not wait for it).
     """
     s = settings
     rng = np.random.default_rng(seed)
@@ -635,20 +640,44 @@ def rigid_seed(case, settings: RigidSettings = RigidSettings(), seed: int = 0,
             timings["placement"] = time.perf_counter() - t_place
         best, others, rival, reasons = settle(refined + judge.coarse(more))
         timings["retry"] = time.perf_counter() - t
-    far = None
     # a seed searched already had the placed poses among its rivals (at ambiguous_deg)
-    if not reasons and s.placement_check_anchors > 0 and matches is None and not searched:
-        t = time.perf_counter()
-        placed = judge.coarse(_placed(q, origins, model, s, s.placement_check_anchors))
-        far_deg, far = _rival(best, [c for _, c in placed], s, s.placement_rival_deg) or (None, None)
-        if far is not None:
-            reasons = [f"ambiguous: the seen patch also fits {far_deg:.0f} deg away (a placement found without "
-                       f"features: residual, and masks or inliers, as good)"]
-        timings["placement_check"] = time.perf_counter() - t
+    due = not reasons and s.placement_check_anchors > 0 and matches is None and not searched
     timings["total"] = time.perf_counter() - t0
     method = s.method if matches is None else matches.method
-    return RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
-                     method, voxel, len(q), n_matches or 0, samples, timings, (best, *others), rival, far)
+    rs = RigidSeed(best.transform, best.inlier_ratio, best.rms_mm, best.dice, bool(reasons), tuple(reasons),
+                   method, voxel, len(q), n_matches or 0, samples, timings, (best, *others), rival, check_due=due)
+    return _checked(rs, q, origins, model, judge, s) if check else rs
+
+
+@on_one_blas_thread
+def placement_check(case, rs: RigidSeed, settings: RigidSettings = RigidSettings(), seed: int = 0) -> RigidSeed:
+    """``rs`` with the placement check run if it is due (``rs.check_due``: ``rigid_seed``
+    with ``check=False``), else ``rs`` itself: the seed ``rigid_seed(case, settings, seed)``
+    gives. A placed pose at least ``placement_rival_deg`` away that ties with the seed makes it
+    low-confidence (``placed_rival``); the pose and the candidates stay. Its seconds are
+    ``timings["placement_check"]``, apart from the search's ``total``."""
+    if not rs.check_due:
+        return rs
+    model, _, (q, origins, _), judge = _setup(case, settings, np.random.default_rng(seed))
+    return _checked(rs, q, origins, model, judge, settings)
+
+
+def _checked(rs: RigidSeed, q: np.ndarray, origins: np.ndarray, model: _Model, judge: "_Judge",
+             s: RigidSettings) -> RigidSeed:
+    """:func:`placement_check` on the seed's own observations q, origins (N, 3) world mm,
+    centred model and judge."""
+    if not rs.check_due:
+        return rs
+    t = time.perf_counter()
+    placed = judge.coarse(_placed(q, origins, model, s, s.placement_check_anchors))
+    hit = _rival(rs.candidates[0], [c for _, c in placed], s, s.placement_rival_deg)
+    timings = {**rs.timings, "placement_check": time.perf_counter() - t}
+    if hit is None:
+        return replace(rs, timings=timings, check_due=False)
+    reason = (f"ambiguous: the seen patch also fits {hit[0]:.0f} deg away (a placement found without features: "
+              f"residual, and masks or inliers, as good)")
+    return replace(rs, low_confidence=True, reasons=(*rs.reasons, reason), timings=timings, placed_rival=hit[1],
+                   check_due=False)
 
 
 def turned_candidates(case, candidates, settings: RigidSettings = RigidSettings(), turns_deg=(10.0, 20.0, 30.0),

@@ -129,7 +129,7 @@ def _flipped_seed_with_the_right_pose_second(case):
 
 def test_a_flipped_seed_with_the_right_pose_among_its_candidates_is_recovered(small_case):
     tto, seed = _flipped_seed_with_the_right_pose_second(small_case)
-    start, record, doubts, warmup, _ = choose_start(small_case, seed, tto, 0)
+    start, record, doubts, warmup, _, _ = choose_start(small_case, seed, tto, 0)
     assert record["candidates_tried"] == 2 and record["chosen"] == 1, record
     assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0
     assert not doubts
@@ -199,9 +199,20 @@ def test_an_ambiguous_seed_20_degrees_off_is_searched_around_and_recovered(small
     assert method in SEARCHED
     rigid, tto, off = _twenty_degrees_off(small_case)
     doubtful = replace(off, low_confidence=True, method=method, rival_deg=30.0)
-    start, record, doubts, _, _ = choose_start(small_case, doubtful, tto, 0, rigid=rigid)
+    start, record, doubts, _, _, settled = choose_start(small_case, doubtful, tto, 0, rigid=rigid)
     assert record["turned_candidates"] >= 1, record
     assert rotation_angle_deg(start.rotation, small_case.gt.transform.rotation) < 5.0, record
+    assert tto.settle_rival_deg == 30.0 and settled == () and "settled" not in record  # 30° off: a doubt still
+    # a rival nearer than that, once the ranking with the turned starts has a clear winner, is
+    # no longer the seed's doubt; the start is the same
+    from v2r.rigid.seed import rival_reason
+
+    near = replace(doubtful, rival_deg=12.0, reasons=("another doubt", rival_reason(12.0)))
+    again = choose_start(small_case, near, tto, 0, rigid=rigid)
+    assert not again.doubts and again.settled == (rival_reason(12.0),) and "12 deg" in again.record["settled"]
+    np.testing.assert_array_equal(again.pose.matrix(), start.matrix())
+    off_switch = choose_start(small_case, near, replace(tto, settle_rival_deg=0.0), 0, rigid=rigid)
+    assert off_switch.settled == () and np.array_equal(off_switch.pose.matrix(), start.matrix())
 
 
 @pytest.mark.parametrize("method,rival", [("prosac", None), ("init", 30.0)])
@@ -210,7 +221,7 @@ def test_a_seed_doubted_for_another_reason_or_a_given_pose_is_not_searched_aroun
     (--init), is left alone."""
     rigid, tto, off = _twenty_degrees_off(small_case)
     seed = replace(off, low_confidence=True, method=method, rival_deg=rival)
-    start, record, _, _, given = choose_start(small_case, seed, tto, 0, rigid=rigid)
+    start, record, _, _, given, settled = choose_start(small_case, seed, tto, 0, rigid=rigid)
     assert record["candidates_tried"] == 1 and start is seed.transform
     assert given == (method == "init")
 

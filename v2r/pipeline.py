@@ -126,7 +126,9 @@ class Fit:
     (None = the seed's); extra: JSON-ready details; warnings: for the user. displacement_at:
     the deformation as a function (N, 3) preop points, mm -> (N, 3) Δ, mm, inside the volume
     too, with ``warped = transform.apply(vertices + Δ(vertices))``; None = no deformation.
-    doubts: reasons the result may be wrong (they make it low-confidence). source: which
+    doubts: reasons the result may be wrong (they make it low-confidence). settled: the rigid
+    seed's doubts the fit settled (its reasons as the seed gave them: no longer the result's,
+    result.json ``confidence.settled``). source: which
     stage's field ``displacement_at`` is, in words (result.json ``deformation.source``), so
     that the outputs need not guess it from the mode. stages: seconds of the fit's own stages
     in the order they ran ({timings key: seconds}; empty: the fit is one stage, named like the
@@ -138,6 +140,7 @@ class Fit:
     warnings: tuple[str, ...] = ()
     displacement_at: Optional[Callable] = None
     doubts: tuple[str, ...] = ()
+    settled: tuple[str, ...] = ()
     source: str = ""
     stages: dict = field(default_factory=dict)
 
@@ -189,7 +192,7 @@ def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra
     if "elastic_icp" in fit.extra:
         stages["elastic_icp"] = time.perf_counter() - t
     return dataclasses.replace(fit, doubts=fit.doubts + start.doubts, warnings=fit.warnings + start.doubts,
-                               stages=stages)
+                               settled=start.settled, stages=stages)
 
 
 def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, centre: Similarity, seed: int) -> Fit:
@@ -647,8 +650,9 @@ def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init
             progress("placement check", timings["placement_check"])
 
     warnings = [*case.warnings, *fit.warnings]
-    if rs.low_confidence:
-        warnings.append("low-confidence rigid seed: " + "; ".join(rs.reasons)
+    doubted = [r for r in rs.reasons if r not in fit.settled]
+    if rs.low_confidence and doubted:
+        warnings.append("low-confidence rigid seed: " + "; ".join(doubted)
                         + " (check the overlays; the registration may be wrong)")
     extra = {"rigid_seed": {"method": rs.method, "voxel_mm": rs.voxel_mm, "observed_points": rs.n_observed,
                             "matches": rs.n_matches, "prosac_samples": rs.samples_drawn,
@@ -659,6 +663,8 @@ def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init
              **fit.extra}
     transform = fit.transform if fit.transform is not None else rs.transform
     confidence = rs.confidence()
+    if fit.settled:
+        confidence = {**confidence, "low_confidence": bool(doubted), "reasons": doubted, "settled": list(fit.settled)}
     if fit.doubts:
         confidence = {**confidence, "low_confidence": True, "reasons": confidence["reasons"] + list(fit.doubts)}
     source = fit.source or ("zero (rigid)" if fit.displacement_at is None else f"the {settings.mode} fit's field")

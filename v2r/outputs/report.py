@@ -136,7 +136,8 @@ def final_confidence(registration, metrics: dict) -> dict:
     from the seed, so they do not describe the result."""
     return {"dice": metrics["dice"], "chamfer_obs_to_surface_mm": metrics["chamfer_obs_to_surface_mm"],
             "low_confidence": registration.low_confidence,
-            "reasons": list(registration.confidence.get("reasons", []))}
+            "reasons": list(registration.confidence.get("reasons", [])),
+            **({"settled": registration.confidence["settled"]} if registration.confidence.get("settled") else {})}
 
 
 def seed_confidence(result: dict) -> dict:

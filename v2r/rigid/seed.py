@@ -506,9 +506,13 @@ def _doubts(best: Candidate, rival: float | None, n_obs: int, n_matches: int | N
     if best.rms_mm > s.max_rms_mm:
         reasons.append(f"trimmed RMS {best.rms_mm:.2f} mm > {s.max_rms_mm:.2f} mm")
     if rival is not None:
-        reasons.append(f"ambiguous: another pose {rival:.0f} deg away fits about as well (residual, and masks or "
-                       "inliers)")
+        reasons.append(rival_reason(rival))
     return reasons
+
+
+def rival_reason(rival_deg: float) -> str:
+    """The doubt of a seed with a rival pose ``rival_deg`` degrees away (``RigidSeed.rival_deg``)."""
+    return f"ambiguous: another pose {rival_deg:.0f} deg away fits about as well (residual, and masks or inliers)"
 
 
 def _fit_doubted(best: Candidate, s: RigidSettings) -> bool:

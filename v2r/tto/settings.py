@@ -57,6 +57,11 @@ class TTOSettings:
     rescue_screen_iters, rescue_keep: with more than ``rescue_keep`` turned starts, each first
     gets a warm-up of ``rescue_screen_iters`` iterations, and only the ``rescue_keep`` lowest
     join the ranking (0: every turned start gets the whole warm-up).
+    settle_rival_deg: a searched seed doubted for a rival pose nearer than this (degrees; 0 =
+    never) is no longer doubted for it when the ranking, which then includes turned starts
+    about it, has a clear winner (no runner-up within ``candidate_margin``): so near, the
+    warm-up's silhouettes and depth are the finer judge of the two poses. A rival farther
+    off (a half-turn) stays a doubt: the warm-up's loss can prefer the wrong one of those.
 
     Data. data_term: "point" (the paper's squared point-to-point CD→) or "plane" (squared
     point-to-plane distance to the nearest model point's normal). robust_mm: Geman-McClure
@@ -112,6 +117,7 @@ class TTOSettings:
     rescue_turns_deg: tuple[float, ...] = (10.0, 20.0, 30.0)
     rescue_screen_iters: int = 0
     rescue_keep: int = 6
+    settle_rival_deg: float = 0.0
     data_term: str = "point"
     robust_mm: float = 0.0
     normal_radius_mm: float = 0.0
@@ -156,7 +162,7 @@ class TTOSettings:
         "poisson": "[0, 0.5)", "pose_prior_weight": "[0, inf)", "pose_prior_deg": "(0, 180]",
         "pose_prior_mm": "[0, inf)", "candidates": "[1, 16]", "candidate_deg": "[0, 180]",
         "candidate_margin": "[0, 1]", "rescue_turns_deg": "(0, 180]", "rescue_screen_iters": "[0, 100000]",
-        "rescue_keep": "[1, 1000]", "robust_mm": "[0, inf)", "normal_radius_mm": "[0, 100]", "depth_scale_bound": "[0, 1)",
+        "rescue_keep": "[1, 1000]", "settle_rival_deg": "[0, 180]", "robust_mm": "[0, inf)", "normal_radius_mm": "[0, 100]", "depth_scale_bound": "[0, 1)",
         "depth_tilt_bound": "[0, 1)", "depth_prior_weight": "[0, inf)", "depth_prior_sigma": "(0, 1)",
         "closing_fraction": "[0, 1]", "silhouette_dilation": "[0, 10]",
         # max_points: trimesh draws 3 x this many surface samples at once (1e9 asked for 22 GiB); a
@@ -199,7 +205,7 @@ class TTOSettings:
 # warm-up's (the joint phase uses them too), the priors' the joint phase's.
 STAGES: dict[str, tuple[str, ...]] = {
     "start": ("candidates", "candidate_deg", "candidate_margin", "rescue", "rescue_turns_deg", "rescue_screen_iters",
-              "rescue_keep"),
+              "rescue_keep", "settle_rival_deg"),
     "pose_warmup": ("pose_prior_weight", "pose_prior_deg", "pose_prior_mm", "pose_prior_from", "data_term",
                     "robust_mm", "normal_radius_mm", "depth_scale", "depth_tilt", "depth_scale_bound", "depth_tilt_bound",
                     "depth_prior_weight", "depth_prior_sigma", "outlier_removal", "silhouette", "closing_fraction",

@@ -44,13 +44,15 @@ class Start(NamedTuple):
     doubts: reasons for low confidence; warmup: the chosen pose's rigid warm-up when the
     candidates were ranked (a fit of ``iters = 0`` from ``pose``: the same result), else None;
     given: the seed was a pose the fit was given (``--init``, a benchmark's true pose), not
-    one a search found (``SEARCHED``)."""
+    one a search found (``SEARCHED``); settled: the seed's doubts the ranking settled (its
+    reasons, as the seed gave them: ``TTOSettings.settle_rival_deg``)."""
 
     pose: Similarity
     record: dict
     doubts: tuple
     warmup: object = None
     given: bool = False
+    settled: tuple = ()
 
 
 def rank_poses(case, poses: list[Similarity], s: TTOSettings, seed: int = 0) -> PoseRanking:
@@ -108,7 +110,8 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
     with ``rigid`` (the seed's :class:`v2r.rigid.RigidSettings`) join the ranking
     (:func:`v2r.rigid.seed.turned_candidates`), screened first when there are many
     (:func:`screened`). When the ranking is ambiguous the choice is
-    doubtful and said so.
+    doubtful and said so; when it is not, a rival nearer than ``s.settle_rival_deg`` is no
+    longer a doubt of the seed's (``Start.settled``).
     """
     from ..geometry.transform import rotation_angle_deg
 
@@ -133,11 +136,19 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
               "turned_screened": len(made) - len(turned), "chosen": best, "warmup_losses": losses,
               "rotation_from_seed_deg": [float(rotation_angle_deg(c.transform.rotation, kept[0].transform.rotation))
                                          for c in kept]}
-    doubts = ()
+    doubts = settled = ()
     if rank.ambiguous:
-        doubts = (f"ambiguous start: candidate poses {record['rotation_from_seed_deg'][second]:.0f} deg apart fit the "
+        apart = rotation_angle_deg(kept[best].transform.rotation, kept[second].transform.rotation)
+        doubts = (f"ambiguous start: candidate poses {apart:.0f} deg apart fit the "
                   f"views about equally (loss {losses[best]:.4g} vs {losses[second]:.4g})",)
-    return Start(kept[best].transform, record, doubts, rank.fits[best], given)
+    elif made and seed_result.rival_deg < s.settle_rival_deg:  # the rescue ran: a searched seed with a rival
+        from ..rigid.seed import rival_reason
+
+        settled = tuple(r for r in seed_result.reasons if r == rival_reason(seed_result.rival_deg))
+        if settled:
+            record["settled"] = (f"the seed's rival {seed_result.rival_deg:.0f} deg away: the ranking's runner-up "
+                                 f"ends {losses[second] / losses[best] - 1.0:.0%} above its winner")
+    return Start(kept[best].transform, record, doubts, rank.fits[best], given, settled)
 
 
 def fit_from(case, start: Start, s: TTOSettings, seed: int = 0, progress=None):

@@ -127,3 +127,32 @@ def test_a_per_case_record_decides_the_seed_and_the_fit(small_case):
         assert reg.extra["toy"]["delta_mm"] == 0.5
     finally:
         modes.remove("toy2")
+
+
+def test_a_seed_doubt_the_fit_settled_is_no_longer_the_results(small_case):
+    """A fit's ``settled`` (the start's ranking deciding a near rival, ``[start]
+    settle_rival_deg``) takes that reason off the result's confidence and its warning; the
+    seed's own figures keep it, and the seed's other doubts stay the result's."""
+    from v2r.pipeline import register
+    from v2r.rigid.seed import rival_reason, seed_from
+
+    settings = dataclasses.replace(load_pipeline("rigid"), mode="toy3", name="toy3")
+    truth = seed_from(small_case, small_case.gt.transform, settings.rigid, refine=False)
+
+    def settling(case, settings, seed, seed_result, progress):
+        return dataclasses.replace(_toy_fit(case, settings, seed, seed_result, progress),
+                                   settled=(rival_reason(12.0),))
+
+    modes.add(modes.Mode("toy3", settling, ("rigid",), summary="toy"))
+    try:
+        for others in ((), ("silhouette Dice 0.80 < 0.90",)):
+            seed = dataclasses.replace(truth, low_confidence=True, rival_deg=12.0,
+                                       reasons=(*others, rival_reason(12.0)))
+            reg = register(small_case, settings, 0, rigid=(seed, 0.0))
+            assert reg.confidence["reasons"] == list(others) and reg.low_confidence == bool(others)
+            assert reg.confidence["settled"] == [rival_reason(12.0)]
+            assert reg.rigid_seed.low_confidence and rival_reason(12.0) in reg.rigid_seed.confidence()["reasons"]
+            assert not any(rival_reason(12.0) in w for w in reg.warnings)
+            assert any("low-confidence rigid seed" in w for w in reg.warnings) == bool(others)
+    finally:
+        modes.remove("toy3")

@@ -651,7 +651,7 @@ def _register(case, settings: PipelineSettings, seed: int, progress, rigid, init
 
     warnings = [*case.warnings, *fit.warnings]
     doubted = [r for r in rs.reasons if r not in fit.settled]
-    if rs.low_confidence and doubted:
+    if rs.low_confidence and (doubted or not fit.settled):
         warnings.append("low-confidence rigid seed: " + "; ".join(doubted)
                         + " (check the overlays; the registration may be wrong)")
     extra = {"rigid_seed": {"method": rs.method, "voxel_mm": rs.voxel_mm, "observed_points": rs.n_observed,

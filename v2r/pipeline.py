@@ -126,13 +126,13 @@ class Fit:
     (None = the seed's); extra: JSON-ready details; warnings: for the user. displacement_at:
     the deformation as a function (N, 3) preop points, mm -> (N, 3) Δ, mm, inside the volume
     too, with ``warped = transform.apply(vertices + Δ(vertices))``; None = no deformation.
-    doubts: reasons the result may be wrong (they make it low-confidence). settled: the rigid
-    seed's doubts the fit settled (its reasons as the seed gave them: no longer the result's,
-    result.json ``confidence.settled``). source: which
+    doubts: reasons the result may be wrong (they make it low-confidence). source: which
     stage's field ``displacement_at`` is, in words (result.json ``deformation.source``), so
     that the outputs need not guess it from the mode. stages: seconds of the fit's own stages
     in the order they ran ({timings key: seconds}; empty: the fit is one stage, named like the
-    mode), so that result.json and the progress lines name what ran."""
+    mode), so that result.json and the progress lines name what ran. settled: the rigid seed's
+    doubts the fit settled (its reasons as the seed gave them: no longer the result's,
+    result.json ``confidence.settled``)."""
 
     warped: np.ndarray
     transform: Optional[Similarity] = None
@@ -140,9 +140,9 @@ class Fit:
     warnings: tuple[str, ...] = ()
     displacement_at: Optional[Callable] = None
     doubts: tuple[str, ...] = ()
-    settled: tuple[str, ...] = ()
     source: str = ""
     stages: dict = field(default_factory=dict)
+    settled: tuple[str, ...] = ()
 
 
 # A fit's stage as a timings key -> as the progress lines and the summary name it.

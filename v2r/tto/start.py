@@ -144,7 +144,8 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
     elif made and seed_result.rival_deg < s.settle_rival_deg:  # the rescue ran: a searched seed with a rival
         from ..rigid.seed import rival_reason
 
-        settled = tuple(r for r in seed_result.reasons if r == rival_reason(seed_result.rival_deg))
+        reason = rival_reason(seed_result.rival_deg)
+        settled = (reason,) if reason in seed_result.reasons else ()
         if settled:
             record["settled"] = (f"the seed's rival {seed_result.rival_deg:.0f} deg away: the ranking's runner-up "
                                  f"ends {losses[second] / losses[best] - 1.0:.0%} above its winner")

@@ -75,6 +75,24 @@ def test_bench_cli(small_case_dir, tmp_path):
     assert res.exit_code == 2 and "nope" in res.output and not (tmp_path / "c").exists()
 
 
+def test_bench_from_the_truth_of_a_mode_that_seeds_from_its_network(small_case_dir, tmp_path):
+    """--init truth cannot replace the shipped network's matches, the amortized mode's search:
+    without a patient cache that holds no patient network can be found, so one line, before
+    any output; with one that holds none for this preop, that pipeline's row says so, as
+    ``v2r register --init`` would, and the others run from the truth."""
+    line = cli_one_line_error(["bench", str(small_case_dir), "--pipeline", "amortized", "--init", "truth",
+                               "--out", str(tmp_path / "refused")])
+    assert "--cache" in line and not (tmp_path / "refused").exists()
+    res = CliRunner().invoke(app, ["bench", str(small_case_dir), "--pipeline", "rigid", "--pipeline", "amortized",
+                                   "--init", "truth", "--cache", str(tmp_path / "cache"), "--threads", "1",
+                                   "--no-reports", "--quiet", "--out", str(tmp_path / "b")])
+    assert res.exit_code == 2, res.output
+    rows = {r["pipeline"]: r for r in json.loads((tmp_path / "b" / "bench.json").read_text())["rows"]}
+    assert rows["amortized"]["status"] == "bad input" and "no patient network" in rows["amortized"]["error"]
+    assert rows["rigid"]["status"] == "ok" and rows["rigid"]["rre_deg"] < 1e-6  # the truth itself
+    assert "--cache" in (tmp_path / "b" / "bench.md").read_text()
+
+
 @pytest.mark.slow
 def test_a_bench_row_scores_the_registration_register_gives(small_case_dir, small_case, tmp_path):
     """A bench row scores exactly the registration ``register`` returns for the case with one

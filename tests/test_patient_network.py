@@ -232,6 +232,13 @@ def test_prepare_train_network_then_register_names_it(tmp_path):
     assert res.exit_code == 0, res.output
     r = json.loads((tmp_path / "from-prev" / "result.json").read_text())
     assert r["extra"]["rigid_seed"]["method"] == "init" and r["extra"]["amortized"]["network"]["which"] == "patient"
+    # and `v2r bench --cache` runs it too, from the true pose
+    cache.clear_memory()
+    res = runner.invoke(app, ["bench", str(case), "--pipeline", "amortized", "--init", "truth", "--cache", str(root),
+                              "--threads", "1", "--quiet", "--out", str(tmp_path / "bench")])
+    assert res.exit_code == 0, res.output
+    r = json.loads((tmp_path / "bench" / "cases" / case.name / "amortized" / "result.json").read_text())
+    assert r["extra"]["rigid_seed"]["method"] == "truth" and r["extra"]["amortized"]["network"]["which"] == "patient"
     # the shipped network's matches are the search itself: --init is refused in one line, before any output
     cache.clear_memory()
     res = runner.invoke(app, ["register", str(case), "--mode", "amortized", "--no-cache", "--init", str(prev),

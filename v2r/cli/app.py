@@ -555,6 +555,11 @@ def bench(
                                                "bench"),
     strict: bool = typer.Option(False, help="exit with code 3 when a registration has low confidence"),
     quiet: bool = typer.Option(False, help="no progress lines"),
+    cache: Optional[Path] = typer.Option(None, help="a patient cache folder (`v2r prepare`) every case runs with, "
+                                                    "as `v2r register --cache`: the amortized modes run a case's "
+                                                    "patient network where it holds one (then --init truth "
+                                                    "replaces their FPFH seed too). Default: no disk cache, each "
+                                                    "case's preop prepared cold"),
 ):
     """Run pipelines on cases and write a table: Dice, Chamfer, TRE (seen/unseen), RRE/RTE, s/case, memory.
 
@@ -573,13 +578,21 @@ def bench(
     settings = [load_pipeline(p) for p in pipeline]
     for note in dict.fromkeys(n for st in settings for n in st.notes):
         typer.echo(f"warning: {note}", err=True)
-    if init == "truth":
+    if cache is not None:
+        from ..io.cache import open_store
+
+        store, warning = open_store(cache)  # unusable: a warning, and memory only
+        if warning:
+            typer.echo(f"warning: {warning}", err=True)
+        cache = None if store is None else store.root
+    if init == "truth" and cache is None:
         from .. import modes
 
         own = [st.name for st in settings if modes.get(st.mode).seed is not None]
         if own:
+            # only a patient network makes such a mode seed by FPFH, and without a cache none is found
             raise InputError(None, f"--init truth: pipeline {own[0]!r} seeds itself from its network; "
-                                   "bench it from its own seed")
+                                   "bench it from its own seed, or give --cache with this liver's patient network")
     cases = find_cases(cases_dir)[: limit or None]
     claim(out, **out_rules(cases_dir, cases, overwrite))  # before any work; held while it runs
 
@@ -592,12 +605,13 @@ def bench(
 
     with report_staging(out if reports else None) as staging:
         rows = run_bench(cases, settings, seed, workers, threads, bounds, progress, init=init, reports_dir=staging,
-                         executor=ex)
+                         executor=ex, cache_dir=cache)
         summary = summarize(rows, "rigid" if "rigid" in [s.name for s in settings] else None)
         header = (f"# v2r bench\n\n`v2r bench {cases_dir} " + " ".join(f"--pipeline {p}" for p in pipeline)
                   + f" --seed {seed} --workers {workers} --threads {threads}" + (" --bounds" if bounds else "")
                   + (f" --limit {limit}" if limit else "") + (f" --init {init}" if init != "seed" else "")
                   + (f" --executor {executor}" if executor != "local" else "")
+                  + (f" --cache {cache}" if cache is not None else "")
                   + f"`: {len(cases)} cases. Lengths in mm.")
         write_tables(out, rows, summary, header, reports=staging)
     typer.echo(markdown(summary, [])[: markdown(summary, []).find("\n\n| case")])

@@ -109,6 +109,7 @@ class BenchJob:
     threads: int
     init: str = "seed"
     reports_dir: str = ""
+    cache_dir: str = ""
 
 
 def report_path(case: str, pipeline: str) -> str:
@@ -149,9 +150,15 @@ def report_staging(out_dir: str | Path | None):
 def bench_case(job: BenchJob) -> list[dict]:
     """Rows (one per pipeline, plus the bounds) for one case; a case that cannot be run (bad
     input, a crash of its own) gives one :func:`failed_row` per pipeline instead, so that the
-    other cases go on and their tables are still written."""
+    other cases go on and their tables are still written. With ``job.cache_dir`` the case runs
+    with that patient cache (:func:`v2r.io.cache.open_store`): its prepared preop items and
+    patient networks, as ``v2r register --cache`` would; without it, memory only."""
+    from ..io import cache
+
+    store = cache.open_store(job.cache_dir)[0] if job.cache_dir else None
     try:
-        return _bench_case(job)
+        with cache.use(store):
+            return _bench_case(job)
     except Exception as e:  # noqa: BLE001 - one case's failure is its rows, not the benchmark's end
         return failed_rows(job, e)
 
@@ -168,7 +175,7 @@ def _bench_case(job: BenchJob) -> list[dict]:
     from ..io.case import load_case
     from .metrics import evaluate, reference_metrics, target_tre
     from .. import modes
-    from ..pipeline import register
+    from ..pipeline import check_init, register
     from ..rigid import rigid_seed
     from ..rigid.seed import seed_from
 
@@ -182,9 +189,18 @@ def _bench_case(job: BenchJob) -> list[dict]:
     reference = reference_metrics(case) if case.gt is not None else None
     for settings in job.pipelines:
         with PeakMemory() as mem:
-            # the amortized modes seed from the shipped network's matches (``v2r bench`` refuses them --init
-            # truth); with a patient network they share the FPFH seed
+            # the amortized modes seed from the shipped network's matches, which --init truth cannot
+            # replace (that pipeline's row says so, as `v2r register --init` would); with a patient
+            # network they share the FPFH seed
             own_seed = modes.for_case(modes.get(settings.mode), case, settings).seed is not None
+            if own_seed and job.init == "truth":
+                try:
+                    if case.gt is None:
+                        raise InputError(case.path, "--init truth needs gt/transform.json")
+                    check_init(settings, case.gt.transform, case)
+                except InputError as e:
+                    rows.append(failed_row(dict(base, pipeline=settings.name), e))
+                    continue
             if not own_seed and settings.rigid not in seeds:
                 t = time.perf_counter()
                 if job.init == "truth":
@@ -229,14 +245,16 @@ def _bench_case(job: BenchJob) -> list[dict]:
 
 def run_bench(case_dirs: list[Path], pipelines: list, seed: int = 0, workers: int = 1, threads: int = 1,
               bounds: bool = False, progress=None, init: str = "seed",
-              reports_dir: str | Path | None = None, executor=None) -> list[dict]:
+              reports_dir: str | Path | None = None, executor=None, cache_dir: str | Path | None = None) -> list[dict]:
     """All rows of the benchmark; ``workers`` cases run in parallel processes with ``threads``
     torch threads each, or, with ``executor`` (:class:`v2r.runtime.executors.ExecutorSettings`)
     of kind "ray", one Ray task per case asking for ``threads`` CPUs. init: "seed" (each
     pipeline's rigid seed) or "truth" (exactly the case's gt/transform.json, no refinement:
-    the error of the fit alone). reports_dir: where each run's outputs go (:func:`report_staging`)."""
-    jobs = [BenchJob(str(c), tuple(pipelines), seed, bounds, threads, init, str(reports_dir or ""))
-            for c in case_dirs]
+    the error of the fit alone). reports_dir: where each run's outputs go (:func:`report_staging`).
+    cache_dir: the patient cache every case runs with (None: memory only, each case's preop
+    prepared cold)."""
+    jobs = [BenchJob(str(c), tuple(pipelines), seed, bounds, threads, init, str(reports_dir or ""),
+                     str(cache_dir or "")) for c in case_dirs]
     rows: list[dict] = []
     if executor is not None and executor.kind == "ray":
         from ..runtime.executors import run_jobs

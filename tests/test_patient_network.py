@@ -24,7 +24,7 @@ from typer.testing import CliRunner
 from v2r.io import cache
 from v2r.amortized.patient import PatientNetSettings, elastic_modes
 from v2r.geometry.sampling import farthest_samples
-from v2r.amortized.patient_store import patient_network, train_into_cache
+from v2r.amortized.patient_store import patient_network, train_into_cache, training_warnings
 from v2r.amortized.patient_settings import PatientTrainSettings
 from v2r.amortized.patient_training import train_patient
 from v2r.cli.app import app
@@ -101,6 +101,19 @@ def test_same_seed_same_network_and_resume_is_exact(tiny_run, liver_mesh, tmp_pa
     # another seed: another network
     seeded, _ = train_patient(liver_mesh.vertices, liver_mesh.faces, dataclasses.replace(TINY, seed=1), None)
     assert not _same(_weights(net), _weights(seeded))
+
+
+def test_a_network_no_step_improved_is_said_to_correct_nothing():
+    """A training whose best validation is its untrained step 0 (a budget too short for this
+    liver: `--minutes 6` measured so on the press livers) is a warning, as a run the clock
+    stopped is; a network that learnt is not."""
+    meta = {"stopped_by_clock": False, "steps_done": 1500, "best_step": 0, "best_val_mm": 7.04, "seed_val_mm": 7.04}
+    (w,) = training_warnings(meta, 1500)
+    assert "no step of the 1500 improved" in w and "7.04 mm" in w and "--minutes" in w
+    assert training_warnings(dict(meta, best_step=3750, best_val_mm=5.98, seed_val_mm=8.83), 7500) == []
+    both = training_warnings(dict(meta, stopped_by_clock=True, steps_done=40), 1500)
+    assert len(both) == 2 and "step 40 of 1500" in both[0]
+    assert training_warnings(dict(meta, steps_done=0), 0) == []  # nothing trained: nothing to say of its steps
 
 
 def test_inference_in_numpy_is_the_modules_forward():

@@ -105,6 +105,22 @@ def patient_network(vertices, faces) -> Optional[PatientNetwork]:
     return dataclasses.replace(net, model=model, key=index["key"])
 
 
+def training_warnings(meta: dict, planned_steps: int) -> list[str]:
+    """What a patient network's training record (``PatientNetwork.meta``) says a user should
+    know before registering with it: the clock stopped it short of ``planned_steps``, or no
+    step improved on the untrained network's validation error (step 0: the seed's error, no
+    correction learnt; a longer budget, ``--minutes``, is what helps)."""
+    out = []
+    if meta["stopped_by_clock"]:
+        out.append(f"the clock stopped the training at step {meta['steps_done']} of {planned_steps}; the "
+                   f"network is its best so far and another run may differ")
+    if meta["best_step"] == 0 and meta["steps_done"] > 0:
+        out.append(f"no step of the {meta['steps_done']} improved on the untrained network's validation error "
+                   f"({meta['best_val_mm']:.2f} mm, the seed's {meta['seed_val_mm']:.2f} mm): this network "
+                   "corrects nothing; train it longer (--minutes)")
+    return out
+
+
 def settings_from_json(d: dict) -> PatientTrainSettings:
     """The inverse of ``dataclasses.asdict`` on :class:`PatientTrainSettings`."""
     return PatientTrainSettings(**{**d, "net": PatientNetSettings(**d["net"])})

@@ -336,7 +336,7 @@ def _train_patient_network(mesh, store, minutes: float, steps: int | None, worke
     import numpy as np
 
     from ..io import cache as patient_cache
-    from ..amortized.patient_store import train_into_cache
+    from ..amortized.patient_store import train_into_cache, training_warnings
     from ..amortized.patient_settings import PatientTrainSettings, budget_for_minutes
 
     s = budget_for_minutes(minutes, PatientTrainSettings(seed=seed))
@@ -357,9 +357,8 @@ def _train_patient_network(mesh, store, minutes: float, steps: int | None, worke
                f"validation on {s.val_cases} fresh cases of this liver: "
                f"mean vertex error {m['best_val_mm']:.2f} mm (step {m['best_step']}; "
                f"{m['seed_val_mm']:.2f} mm at the seed)")
-    if m["stopped_by_clock"]:
-        typer.echo(f"warning: the clock stopped the training at step {m['steps_done']} of {s.steps}; the "
-                   f"network is its best so far and another run may differ", err=True)
+    for w in training_warnings(m, s.steps):
+        typer.echo(f"warning: {w}", err=True)
     if r.folder is not None:
         typer.echo(f"  validation curve: {r.folder / 'curve.png'} ({r.folder / 'curve.csv'})")
 

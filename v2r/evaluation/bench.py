@@ -155,9 +155,8 @@ def bench_case(job: BenchJob) -> list[dict]:
     patient networks, as ``v2r register --cache`` would; without it, memory only."""
     from ..io import cache
 
-    store = cache.open_store(job.cache_dir)[0] if job.cache_dir else None
     try:
-        with cache.use(store):
+        with cache.use(cache.open_store(job.cache_dir)[0] if job.cache_dir else None):
             return _bench_case(job)
     except Exception as e:  # noqa: BLE001 - one case's failure is its rows, not the benchmark's end
         return failed_rows(job, e)

@@ -186,6 +186,8 @@ def _bench_case(job: BenchJob) -> list[dict]:
     seeds: dict = {}
     rows = []
     reference = reference_metrics(case) if case.gt is not None else None
+    if job.init == "truth" and case.gt is None:  # every pipeline of the case would start there
+        raise InputError(case.path, "--init truth needs gt/transform.json")
     for settings in job.pipelines:
         with PeakMemory() as mem:
             # the amortized modes seed from the shipped network's matches, which --init truth cannot
@@ -194,8 +196,6 @@ def _bench_case(job: BenchJob) -> list[dict]:
             own_seed = modes.for_case(modes.get(settings.mode), case, settings).seed is not None
             if own_seed and job.init == "truth":
                 try:
-                    if case.gt is None:
-                        raise InputError(case.path, "--init truth needs gt/transform.json")
                     check_init(settings, case.gt.transform, case)
                 except InputError as e:
                     rows.append(failed_row(dict(base, pipeline=settings.name), e))
@@ -203,8 +203,6 @@ def _bench_case(job: BenchJob) -> list[dict]:
             if not own_seed and settings.rigid not in seeds:
                 t = time.perf_counter()
                 if job.init == "truth":
-                    if case.gt is None:
-                        raise InputError(case.path, "--init truth needs gt/transform.json")
                     s0 = seed_from(case, case.gt.transform, settings.rigid, refine=False, seed=job.seed,
                                    method="truth")
                 else:

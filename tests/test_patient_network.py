@@ -263,8 +263,8 @@ def test_prepare_train_network_then_register_names_it(tmp_path):
 
 @pytest.mark.slow
 def test_compare_shows_both_networks(small_case_dir, small_case, tmp_path, monkeypatch):
-    """With a patient network in the (default) patient cache for the case's preop, ``v2r
-    compare`` runs the amortized mode with it and with the shipped network, as two rows."""
+    """With a patient network in the (default, or ``--cache``'s) patient cache for the case's
+    preop, ``v2r compare`` runs the amortized mode with it and with the shipped network, as two rows."""
     root = tmp_path / "default-cache"
     monkeypatch.setenv("V2R_CACHE", str(root))
     case = tmp_path / "cases" / "one"
@@ -281,6 +281,17 @@ def test_compare_shows_both_networks(small_case_dir, small_case, tmp_path, monke
     assert all("error" not in r for r in rows)
     table = (tmp_path / "cmp" / "table.md").read_text()
     assert "| amortized (patient network) |" in table
+    # --cache names the patient cache in place of the default, both ways round
+    monkeypatch.setenv("V2R_CACHE", str(tmp_path / "empty-default"))
+    for where, expect in ((root, ["amortized", "amortized (patient network)"]), (tmp_path / "empty", ["amortized"])):
+        cache.clear_memory()
+        out = tmp_path / f"cmp-{where.name}"
+        res = CliRunner().invoke(app, ["compare", str(case.parent), "--methods", "amortized", "--no-isolate",
+                                       "--cache", str(where), "--out", str(out)])
+        assert res.exit_code == 0, res.output
+        rows = json.loads((out / "results.json").read_text())["rows"]
+        assert sorted(r["method"] for r in rows) == expect, where
+        assert all("error" not in r for r in rows)
     cache.clear_memory()
 
 

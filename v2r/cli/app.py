@@ -493,6 +493,9 @@ def compare(
     ship_cases: bool = typer.Option(False, help="--executor ray: send the case files through Ray's object store "
                                                 "(no shared folder needed)"),
     quiet: bool = typer.Option(False, help="no progress lines"),
+    cache: Optional[Path] = typer.Option(None, help="the patient cache (`v2r prepare`) where the amortized modes "
+                                                    "look for a case's patient network, as `v2r register --cache` "
+                                                    "(default $V2R_CACHE, else ~/.cache/v2r)"),
 ):
     """Run TTO, amortized and amortized+tto on the same cases: table (Markdown, CSV, JSON) and plots.
 
@@ -506,9 +509,15 @@ def compare(
     from ..runtime.threads import thread_count
 
     try:
-        s = CompareSettings(methods or default_methods(), seed, str(checkpoint) if checkpoint else "", thread_count(threads), isolate)
+        s = CompareSettings(methods or default_methods(), seed, str(checkpoint) if checkpoint else "", thread_count(threads), isolate,
+                            str(cache) if cache is not None else "")
     except ValueError as e:
         raise InputError(None, str(e)) from None
+    if cache is not None:
+        from ..io.cache import open_store
+
+        if (warning := open_store(cache)[1]) is not None:  # unusable: no patient network is found there
+            typer.echo(f"warning: {warning}", err=True)
     ex = _executor(executor, address, workers, ship_cases)
     out_dir = out if out is not None else default_out(cases_dir)
     claim(out_dir, **out_rules(cases_dir, find_cases(cases_dir), overwrite))  # before any work; held meanwhile

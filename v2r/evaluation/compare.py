@@ -50,13 +50,16 @@ FIGURES = (
 class CompareSettings:
     """methods: which modes to run (of ``v2r.modes.compared()``; ``rigid`` is the FPFH rigid seed alone). seed: the registrations' seed. checkpoint: the
     amortized network ("" = the shipped one). threads: torch threads in each run. isolate:
-    one fresh process per (case, method) (honest seconds and memory) or all in this one."""
+    one fresh process per (case, method) (honest seconds and memory) or all in this one.
+    cache: the patient cache (``v2r prepare``) where the amortized modes look for a case's
+    patient network ("" = the default one: ``$V2R_CACHE``, else ``~/.cache/v2r``)."""
 
     methods: tuple[str, ...] = field(default_factory=lambda: default_methods())
     seed: int = 0
     checkpoint: str = ""
     threads: int = 1
     isolate: bool = True
+    cache: str = ""
 
     # valid ranges of the fields (v2r.io.settings_check: [ closed, ( open)
     RANGES = {
@@ -85,13 +88,14 @@ def _settings(method: str, checkpoint: str):
 PATIENT_LABEL = " (patient network)"
 
 
-def patient_network_held(case_dir: str | Path) -> bool:
-    """Whether the default patient cache holds a patient network for this case's preop."""
+def patient_network_held(case_dir: str | Path, cache_dir: str = "") -> bool:
+    """Whether the patient cache at ``cache_dir`` ("" = the default one) holds a patient
+    network for this case's preop."""
     from ..io import cache
     from ..amortized.patient_store import INDEX, _preop_parts
     from ..io.case import load_case
 
-    store, _ = cache.open_store()
+    store, _ = cache.open_store(cache_dir or None)
     if store is None:
         return False
     preop = load_case(case_dir).preop
@@ -100,15 +104,15 @@ def patient_network_held(case_dir: str | Path) -> bool:
 
 
 def run_one(case_dir: str, method: str, seed: int = 0, checkpoint: str = "", threads: int = 1,
-            reports_dir: str = "", network: str = "") -> dict:
+            reports_dir: str = "", network: str = "", cache_dir: str = "") -> dict:
     """Register one case with one method; its row of the comparison (JSON-ready). With
     ``reports_dir`` the run's outputs are written there too (after the clock stops).
     network: the amortized modes' ``[amortized] network`` ("" the pipeline's; ``patient``
-    reads the default patient cache, and the row's method says so)."""
+    reads the patient cache at ``cache_dir``, "" the default one, and the row's method says so)."""
     if network:
         from ..io import cache
 
-        store, _ = cache.open_store()
+        store, _ = cache.open_store(cache_dir or None)
         with cache.use(store):
             return run_one(case_dir, method + (PATIENT_LABEL if network == "patient" else ""), seed, checkpoint,
                            threads, reports_dir)
@@ -178,13 +182,15 @@ class CompareJob:
     threads: int = 1
     reports_dir: str = ""
     network: str = ""
+    cache_dir: str = ""
 
 
 def _run_job(job: CompareJob) -> dict:
     """:func:`run_one`, or its failure as a row: one case does not stop the comparison."""
     t = time.perf_counter()
     try:
-        return run_one(job.case_dir, job.method, job.seed, job.checkpoint, job.threads, job.reports_dir, job.network)
+        return run_one(job.case_dir, job.method, job.seed, job.checkpoint, job.threads, job.reports_dir, job.network,
+                       job.cache_dir)
     except Exception as e:  # noqa: BLE001 - the row says what went wrong; the other runs go on
         return _failed(job, e, time.perf_counter() - t)
 
@@ -243,8 +249,9 @@ def _compare(cases_dir, cases, out_dir: Path, settings: CompareSettings, progres
             for c in cases for m in settings.methods]
     # both networks where the patient cache holds a patient network for a case's preop
     amortized = [m for m in settings.methods if "amortized" in get_mode(m).sections]
-    held = {str(c) for c in cases if amortized and patient_network_held(c)}
-    jobs += [CompareJob(str(c), m, settings.seed, settings.checkpoint, settings.threads, str(staging), "patient")
+    held = {str(c) for c in cases if amortized and patient_network_held(c, settings.cache)}
+    jobs += [CompareJob(str(c), m, settings.seed, settings.checkpoint, settings.threads, str(staging), "patient",
+                        settings.cache)
              for c in cases if str(c) in held for m in amortized]
     labels = tuple(settings.methods) + tuple(m + PATIENT_LABEL for m in amortized if held)
     rows = []

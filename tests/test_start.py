@@ -302,3 +302,32 @@ def test_elastic_icps_pose_prior_is_centred_on_the_warm_up_from_a_searched_seed_
     assert start.prior_centre(False, a, b) is a and start.prior_centre(True, a, b) is a
     with pytest.raises(ValueError, match="pose_prior_from"):
         ElasticICPSettings(pose_prior_from="seed")
+
+
+def test_a_given_starts_rotation_is_held_by_the_warm_up_and_a_searched_seeds_is_not(small_case, monkeypatch):
+    """From a start the fit was given (``--init``), the default's warm-up moves the translation
+    and the views' depth but not the rotation (``[pose_warmup] given_rotation = "held"``): a
+    rigid fit of a deformed patch turns the liver to follow it. ``"free"`` turns it as before,
+    and a searched seed is turned either way."""
+    import v2r.pipeline as pipeline
+    from v2r.tto.settings import TTOSettings
+
+    monkeypatch.setattr(pipeline, "_refine_elastic", lambda case, s, fit, *a: fit)  # the warm-up's pose itself
+    s = load_pipeline("tto")
+    assert s.tto.given_rotation == "held"
+    s = replace(s, tto=small_tto(s.tto))
+    start = perturbed(small_case.gt.transform, 4.0, 3.0)
+
+    def moved(settings, init):
+        tto = register(small_case, settings, 0, init=init).extra["tto"]
+        return tto["pose_moved_deg"], tto["pose_moved_mm"]
+
+    held_deg, held_mm = moved(s, start)
+    assert held_deg < 1e-3 and held_mm > 0.05, (held_deg, held_mm)
+    assert moved(replace(s, tto=replace(s.tto, given_rotation="free")), start)[0] > 0.05
+    assert moved(s, None)[0] > 0.05
+    t = TTOSettings(given_rotation="held")
+    assert t.for_start(True).lr_rotation == 0.0 and t.for_start(False) is t
+    assert TTOSettings().for_start(True) == TTOSettings()
+    with pytest.raises(ValueError, match="given_rotation"):
+        TTOSettings(given_rotation="fixed")

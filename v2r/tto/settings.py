@@ -22,6 +22,7 @@ DEPTH_SCALES = ("none", "relative", "absolute")
 SILHOUETTES = ("full", "robust")
 POSE_FROM = ("all", "silhouette")
 POSE_PRIOR_FROM = ("start", "warmup")
+GIVEN_ROTATIONS = ("free", "held")
 MAX_RESCUE_TURNS = 16
 
 
@@ -47,6 +48,11 @@ class TTOSettings:
     pose_prior_from: its centre, the "start" pose or the pose at the end of the rigid
     "warmup" (then the warm-up moves the pose freely). pose_from: "all" (every term moves the
     pose) or "silhouette" (in the joint phase the surface data shape Δ only).
+    given_rotation: from a start the fit was given (``--init``, a benchmark's true pose; not a
+    searched seed), the rigid refinement's rotation "free" or "held" (its translation, the
+    views' depth and the rest still move; :meth:`for_start`): a rigid fit of a deformed
+    partial patch turns the liver to take up the patch's own motion, and a given pose's
+    rotation is a measurement. Elastic ICP's pose prior still turns it, from that pose.
     Start: candidates: how many of the rigid seed's distinct candidate poses (at least
     ``candidate_deg`` apart) get the rigid warm-up, the lowest final loss starting the fit
     (1 = the seed's winner only); when the runner-up comes within ``candidate_margin``
@@ -110,6 +116,7 @@ class TTOSettings:
     pose_prior_mm: float = 3.0
     pose_prior_from: str = "start"
     pose_from: str = "all"
+    given_rotation: str = "free"
     candidates: int = 1
     candidate_deg: float = 10.0
     candidate_margin: float = 0.05
@@ -185,7 +192,8 @@ class TTOSettings:
                                    ("depth_scale", self.depth_scale, DEPTH_SCALES),
                                    ("silhouette", self.silhouette, SILHOUETTES),
                                    ("pose_from", self.pose_from, POSE_FROM),
-                                   ("pose_prior_from", self.pose_prior_from, POSE_PRIOR_FROM)):
+                                   ("pose_prior_from", self.pose_prior_from, POSE_PRIOR_FROM),
+                                   ("given_rotation", self.given_rotation, GIVEN_ROTATIONS)):
             if value not in valid:
                 raise ValueError(f"{name} {value!r} is not one of {', '.join(valid)}")
         # each turn adds up to 6 starts per kept candidate, each one a warm-up of a second or more
@@ -194,6 +202,14 @@ class TTOSettings:
                              f"(each is 6 more starts to warm up for every candidate)")
         if self.knn >= self.max_points:  # the kNN graph is of the max_points surface samples
             raise ValueError(f"knn = {self.knn} needs max_points > {self.knn}, got {self.max_points}")
+
+    def for_start(self, given: bool) -> "TTOSettings":
+        """These settings for a fit from a start that was given (``given``) or searched."""
+        import dataclasses
+
+        if given and self.given_rotation == "held":
+            return dataclasses.replace(self, lr_rotation=0.0)
+        return self
 
     @property
     def calibrates_depth(self) -> bool:
@@ -206,7 +222,7 @@ class TTOSettings:
 STAGES: dict[str, tuple[str, ...]] = {
     "start": ("candidates", "candidate_deg", "candidate_margin", "rescue", "rescue_turns_deg", "rescue_screen_iters",
               "rescue_keep", "settle_rival_deg"),
-    "pose_warmup": ("pose_prior_weight", "pose_prior_deg", "pose_prior_mm", "pose_prior_from", "data_term",
+    "pose_warmup": ("pose_prior_weight", "pose_prior_deg", "pose_prior_mm", "pose_prior_from", "given_rotation", "data_term",
                     "robust_mm", "normal_radius_mm", "depth_scale", "depth_tilt", "depth_scale_bound", "depth_tilt_bound",
                     "depth_prior_weight", "depth_prior_sigma", "outlier_removal", "silhouette", "closing_fraction",
                     "silhouette_dilation", "max_points", "resolution", "points_per_pixel", "splat_scale", "obs_points",

@@ -153,10 +153,11 @@ def choose_start(case, seed_result, s: TTOSettings, seed: int = 0, rigid=None) -
 
 
 def fit_from(case, start: Start, s: TTOSettings, seed: int = 0, progress=None):
-    """The TTO from ``start`` (:func:`v2r.tto.fit.fit_tto`); with ``s.iters = 0`` and the
-    candidates ranked, the chosen pose's warm-up is that very fit and is not run again."""
+    """The TTO from ``start`` (:func:`v2r.tto.fit.fit_tto`), with the settings its kind wants
+    (:meth:`TTOSettings.for_start`: a given start's rotation held or free); with ``s.iters = 0``
+    and the candidates ranked, the chosen pose's warm-up is that very fit and is not run again."""
     from .fit import fit_tto
 
     if start.warmup is not None and s.iters == 0:
         return start.warmup
-    return fit_tto(case, start.pose, s, seed, progress)
+    return fit_tto(case, start.pose, s.for_start(start.given), seed, progress)

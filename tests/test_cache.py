@@ -41,6 +41,20 @@ def test_fetch_reuses_and_rebuilds_what_cannot_be_trusted(tmp_path):
     with cache.use(store), cache.recording() as rec:
         assert cache.fetch(KIND, ("mesh", 1), build) is b and rec == {"test-item": "memory"}
     (path,) = tmp_path.glob("test-item-*.npz")
+    # an item built in memory alone is stored when a cache that lacks it becomes active
+    with cache.use(None):
+        m = cache.fetch(KIND, ("mesh", 2), build)
+    with cache.use(store), cache.recording() as rec:
+        assert cache.fetch(KIND, ("mesh", 2), build) is m and rec == {"test-item": "memory; stored"}
+    with cache.use(store), cache.recording() as rec:
+        assert cache.fetch(KIND, ("mesh", 2), build) is m and rec == {"test-item": "memory"}
+    (path2,) = [p for p in tmp_path.glob("test-item-*.npz") if p != path]
+    cache.clear_memory()
+    with cache.use(store), cache.recording() as rec:
+        np.testing.assert_array_equal(cache.fetch(KIND, ("mesh", 2), build), m)
+        assert rec == {"test-item": "hit"} and len(built) == 2
+    path2.unlink()
+    cache.clear_memory()
     assert not list(tmp_path.glob(".*"))  # no temporary file left behind
 
     for damage, why in ((lambda p: p.write_bytes(p.read_bytes()[:50]), "unreadable"),
@@ -56,7 +70,7 @@ def test_fetch_reuses_and_rebuilds_what_cannot_be_trusted(tmp_path):
         with cache.use(store), cache.recording() as rec:
             cache.fetch(KIND, ("mesh", 1), build)
         assert rec == {"test-item": "hit"}  # the rebuilt entry is sound again
-    assert len(built) == 4
+    assert len(built) == 5
     cache.clear_memory()
 
 

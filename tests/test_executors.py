@@ -39,11 +39,16 @@ def local_ray():
 
 
 @pytest.mark.slow  # a local Ray instance: ~5 s to start, ~25 s in all
-def test_ray_rows_equal_the_local_pool_rows(two_cases, local_ray):
+def test_ray_rows_equal_the_local_pool_rows(two_cases, local_ray, tmp_path):
     rigid = load_pipeline("rigid")
     local = run_bench(two_cases, [rigid], workers=2, threads=1)
     ray_rows = run_bench(two_cases, [rigid], workers=2, threads=1, executor=ExecutorSettings("ray", workers=2))
     _same(local, ray_rows)
+    # --cache reaches the Ray workers: they prepare the preop into that folder, with the same rows
+    cached = run_bench(two_cases, [rigid], workers=2, threads=1, executor=ExecutorSettings("ray", workers=2),
+                       cache_dir=tmp_path / "cache")
+    _same(local, cached)
+    assert any(p.name.startswith("rigid-features-") for p in (tmp_path / "cache").iterdir())
     shipped = run_bench(two_cases, [rigid], workers=2, threads=1,
                         executor=ExecutorSettings("ray", workers=2, ship_cases=True))
     _same(local, shipped)

@@ -215,13 +215,20 @@ def clear_memory() -> None:
 
 def fetch(kind: Kind, key_parts: tuple, build: Callable[[], Any]) -> Any:
     """The item of ``kind`` for inputs ``key_parts``, built by ``build()`` only when neither
-    memory nor the active cache holds a sound copy."""
+    memory nor the active cache holds a sound copy. An item found in memory that the active
+    cache lacks (built in this process before that cache was active: a notebook's
+    ``register`` then ``prepare``, a reused Ray worker) is stored there too."""
     key = content_key(FORMAT, kind.name, kind.version, *key_parts)
     cache = _ACTIVE.get()
     mem_key = (kind.name, key)
     if mem_key in _MEMORY:
-        _note(kind, "memory")
-        return _recall(mem_key)
+        item = _recall(mem_key)
+        status = "memory"
+        if cache is not None and not cache.path(kind, key).is_file():
+            problem = cache.write(kind, key, kind.encode(item))
+            status = f"memory; not stored: {problem}" if problem else "memory; stored"
+        _note(kind, status)
+        return item
     status = "off"
     item = None
     if cache is not None:

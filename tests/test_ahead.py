@@ -303,3 +303,45 @@ def test_a_serving_child_computes_then_after_its_answer_and_serves_from_it():
     # a then that fails leaves the child serving from the value
     with ahead.start(int, 40, serve=_offset, then=lambda v: 1 / 0) as early:
         assert early.ask(3).result()[1] == 43
+
+
+def _stuck_in_the_child(parent):
+    if os.getpid() != parent:
+        import threading
+
+        threading.Event().wait()  # as a deadlocked thread pool: alive, no CPU, no answer
+    return "here"
+
+
+def _serves_stuck(value, parent):
+    return _stuck_in_the_child(parent)
+
+
+@fork_only
+def test_a_child_stuck_without_using_cpu_leaves_the_work_to_the_parent(monkeypatch):
+    """A forked child that waits for ever (a native pool's workers left behind by the fork)
+    is killed once it has used no CPU for ``STUCK_S`` seconds, and the parent does the work,
+    its answer and a request alike; a child that computes is waited for however long."""
+    import time
+
+    monkeypatch.setattr(ahead, "STUCK_S", 1.0)
+    monkeypatch.setattr(ahead, "POLL_S", 0.1)
+    t = time.monotonic()
+    with ahead.start(_stuck_in_the_child, os.getpid()) as early:
+        assert early.result() == "here" and not early.forked and early.pid is None
+    with ahead.start(int, 40, serve=_serves_stuck) as early:
+        assert early.result() == 40
+        asked = early.ask(os.getpid())
+        assert asked.result() == "here" and asked.served == "here" and early.pid is None
+    assert time.monotonic() - t < 30
+    with ahead.start(_busy_for, 2.5) as early:  # computing longer than STUCK_S: not stuck
+        assert early.result() != os.getpid() and early.forked
+
+
+def _busy_for(seconds):
+    import time
+
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        pass
+    return os.getpid()

@@ -13,18 +13,23 @@ records what the cache did.
 
 Without a child (no safe ``os.fork``, or nothing to overlap) the function runs here when
 its result is first asked for, and not at all if it never is; so it does when the child
-dies without an answer (killed, crashed). An exception in the child is raised again in
-the parent (an :class:`v2r.errors.InputError` keeps its file and message). Leaving the
-``with`` block early kills the child.
+dies without an answer (killed, crashed), and when it is stuck: alive, but using no CPU for
+``STUCK_S`` seconds while this process waits for it. A fork leaves a native thread pool's
+workers behind, and the child can then wait for them for ever: Open3D's ray casting (TBB)
+hung so in a child forked after this process had cast rays. An exception in the child is
+raised again in the parent (an :class:`v2r.errors.InputError` keeps its file and message).
+Leaving the ``with`` block early kills the child.
 """
 
 from __future__ import annotations
 
 import os
 import pickle
+import select
 import signal
 import struct
 import sys
+import time
 import traceback
 import warnings
 from typing import Any, Callable
@@ -34,6 +39,10 @@ from ..errors import InputError, NativeFailure
 
 # Signals of a crash in native code (not of a kill from outside, whose work can be redone here)
 _CRASHES = {signal.SIGSEGV, signal.SIGABRT, signal.SIGBUS, signal.SIGILL, signal.SIGFPE}
+# A child waited for that has used no CPU for this long (s) is stuck, not slow: a seed or a ray
+# cast computes all the time it runs, and even on a loaded machine it gets a tick in seconds.
+STUCK_S = 10.0
+POLL_S = 0.5
 
 
 def can_fork() -> bool:
@@ -102,12 +111,30 @@ class Ahead:
         if qr is not None:
             os.close(qr)
             self.requests = os.fdopen(qw, "wb")
-        self.pid, self.replies = pid, os.fdopen(r, "rb")
+        # unbuffered: whether a reply has begun is the pipe's to say (select), not a buffer's
+        self.pid, self.replies = pid, os.fdopen(r, "rb", buffering=0)
+
+    def _answering(self) -> bool:
+        """Wait until the child's next message begins (or it ends); False when the child is
+        stuck: alive, its CPU time unchanged for ``STUCK_S`` seconds (see the module doc)."""
+        fd = self.replies.fileno()
+        last, since = _cpu_ticks(self.pid), time.monotonic()
+        while not select.select([fd], [], [], POLL_S)[0]:
+            now = _cpu_ticks(self.pid)
+            if now is None or now != last:  # no /proc to ask: wait as before
+                last, since = now, time.monotonic()
+            elif time.monotonic() - since > STUCK_S:
+                return False
+        return True
 
     def wait(self) -> None:
         """Wait for the child's answer, if there is a child; the cache's part of it is taken
         in by :meth:`result`."""
         if self.done or self.pid is None:
+            return
+        if not self._answering():  # stuck: the work is done here
+            self.forked = False
+            self.cancel()
             return
         try:
             self.answer, self.done = _receive(self.replies), True
@@ -159,6 +186,9 @@ class Ahead:
     def _reply(self):
         """The serving child's reply to the request sent, or None when it died first."""
         self.asked = None
+        if not self._answering():  # stuck: the request is served here
+            self.cancel()
+            return None
         try:
             return _receive(self.replies)
         except Exception:  # noqa: BLE001 - killed or crashed: the request is served here
@@ -259,14 +289,37 @@ def _send(f, obj: Any) -> None:
 
 def _receive(f) -> Any:
     """The next message of :func:`_send`; EOFError when the pipe ends before it does."""
-    head = f.read(8)
+    head = _read_exactly(f, 8)
     if len(head) < 8:
         raise EOFError("the pipe ended")
     n = struct.unpack("<Q", head)[0]
-    data = f.read(n)
+    data = _read_exactly(f, n)
     if len(data) < n:
         raise EOFError("the pipe ended inside a message")
     return pickle.loads(data)
+
+
+def _read_exactly(f, n: int) -> bytes:
+    """``n`` bytes from ``f``, fewer only where it ends: an unbuffered pipe returns what it holds."""
+    chunks, got = [], 0
+    while got < n:
+        chunk = f.read(n - got)
+        if not chunk:
+            break
+        chunks.append(chunk)
+        got += len(chunk)
+    return b"".join(chunks)
+
+
+def _cpu_ticks(pid: int) -> int | None:
+    """The process's user + system CPU time in clock ticks (``/proc/PID/stat``), or None where
+    that cannot be read (no /proc, the process gone)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])  # utime, stime: fields 14 and 15 of proc(5)
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def start(fn: Callable[..., Any], *args, fork: bool = True, serve: Callable[..., Any] | None = None,

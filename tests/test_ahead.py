@@ -317,6 +317,7 @@ def _serves_stuck(value, parent):
     return _stuck_in_the_child(parent)
 
 
+@pytest.mark.slow  # ~4 s: two children left stuck for STUCK_S, one computing beyond it
 @fork_only
 def test_a_child_stuck_without_using_cpu_leaves_the_work_to_the_parent(monkeypatch):
     """A forked child that waits for ever (a native pool's workers left behind by the fork)
@@ -334,7 +335,7 @@ def test_a_child_stuck_without_using_cpu_leaves_the_work_to_the_parent(monkeypat
         asked = early.ask(os.getpid())
         assert asked.result() == "here" and asked.served == "here" and early.pid is None
     assert time.monotonic() - t < 30
-    with ahead.start(_busy_for, 2.5) as early:  # computing longer than STUCK_S: not stuck
+    with ahead.start(_busy_for, 1.5) as early:  # computing longer than STUCK_S: not stuck
         assert early.result() != os.getpid() and early.forked
 
 

@@ -112,17 +112,23 @@ def test_the_seed_run_ahead_is_the_seed_run_here(small_case):
 
 
 @pytest.mark.slow
-def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case_dir, tmp_path):
+def test_register_in_a_fresh_process_writes_what_it_writes_in_process(small_case_dir, tmp_path, monkeypatch):
+    import v2r.runtime.threads as threads
+
     pipeline = tiny_pipeline(tmp_path)
     args = ["register", str(small_case_dir), "--pipeline", str(pipeline), "--threads", "1", "--quiet", "--no-cache"]
-    res = CliRunner().invoke(app, args + ["--out", str(tmp_path / "here")])
+    # here, no core is free: the seed runs in this process whatever this process has imported
+    # (run alone, the test process has not yet imported what the fit needs, and it would fork)
+    with monkeypatch.context() as m:
+        m.setattr(threads, "free_cores", lambda: 0)
+        res = CliRunner().invoke(app, args + ["--out", str(tmp_path / "here")])
     assert res.exit_code == 0, res.output
     p = subprocess.run([sys.executable, "-c", TWO_FREE_CORES, *args, "--out", str(tmp_path / "fresh")],
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr
     here = json.loads((tmp_path / "here" / "result.json").read_text())
     fresh = json.loads((tmp_path / "fresh" / "result.json").read_text())
-    assert here["extra"]["rigid_seed"]["ran_ahead"] is False  # torch is imported in the test process
+    assert here["extra"]["rigid_seed"]["ran_ahead"] is False
     # in a fresh process with a second core free it is run ahead wherever fork exists
     assert fresh["extra"]["rigid_seed"]["ran_ahead"] is ahead.can_fork()
     assert fresh["transform"] == here["transform"]

@@ -110,6 +110,11 @@ def test_a_bench_row_scores_the_registration_register_gives(small_case_dir, smal
         reg = register(small_case, settings, 0)
     m = evaluate(small_case, reg.warped_vertices, reg.transform)
     assert row["tre_mean_mm"] == m["tre_mean_mm"] and row["rre_deg"] == m["rre_deg"]
+    # and its deformation alone, carried by the true pose (the part of the error that is not the pose's)
+    gt, x = small_case.gt, np.asarray(small_case.preop.vertices)
+    alone = np.linalg.norm(gt.transform.apply(x + reg.displacement_at(x)) - gt.deformed, axis=1).mean()
+    assert row["tre_at_true_pose_mean_mm"] == pytest.approx(alone, abs=1e-4)  # Δ read at the vertices two ways
+    assert np.isfinite(row["target_tre_at_true_pose_mean_mm"])
 
 
 def _mixed_cases(small_case_dir, root, broken=True):

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from v2r.evaluation.metrics import chamfer, dice, evaluate, rre_deg, rte_mm, surface_distances, tre
+from v2r.evaluation.metrics import at_true_pose, chamfer, dice, evaluate, rre_deg, rte_mm, surface_distances, tre
 from v2r.geometry.transform import Similarity, rotation_from_axis_angle
 
 
@@ -74,3 +74,22 @@ def test_evaluate_at_ground_truth_and_off_it(small_case):
     assert off["rte_mm"] == pytest.approx(5.0) and off["rte_centre_mm"] == pytest.approx(5.0)
     assert off["dice"] < at["dice"]
     assert off["chamfer_obs_to_surface_mm"] > at["chamfer_obs_to_surface_mm"]
+
+
+def test_the_deformation_at_the_true_pose_drops_the_poses_error_and_keeps_the_deformations(small_case):
+    gt = small_case.gt
+    x = np.asarray(small_case.preop.vertices, dtype=np.float64)
+    true_delta = gt.transform.inverse().apply(gt.deformed) - x
+    true_target_delta = gt.transform.inverse().apply(gt.targets_deformed) - gt.targets
+    off = Similarity(1.0, rotation_from_axis_angle(np.array([0.0, 0.0, 0.05])), [5.0, 0, 0]).compose(gt.transform)
+    # the true deformation at a wrong pose: all of its error is the pose's
+    exact = at_true_pose(small_case, off, off.apply(x + true_delta), true_target_delta)
+    assert evaluate(small_case, off.apply(x + true_delta), off)["tre_mean_mm"] > 4.0
+    assert exact["tre_at_true_pose_mean_mm"] < 1e-6 and exact["target_tre_at_true_pose_mean_mm"] < 1e-6
+    # no deformation at a wrong pose: what is left is the true pose's own error
+    rigid = at_true_pose(small_case, off, off.apply(x), np.zeros_like(gt.targets))
+    true_pose = evaluate(small_case, gt.transform.apply(x), gt.transform)["tre_mean_mm"]
+    assert rigid["tre_at_true_pose_mean_mm"] == pytest.approx(true_pose) and true_pose > 0.5
+    target_pose = np.linalg.norm(gt.transform.apply(gt.targets) - gt.targets_deformed, axis=1).mean()
+    assert rigid["target_tre_at_true_pose_mean_mm"] == pytest.approx(target_pose)
+    assert "target_tre_at_true_pose_mean_mm" not in at_true_pose(small_case, off, off.apply(x))

@@ -172,7 +172,7 @@ def _bench_case(job: BenchJob) -> list[dict]:
     import torch
 
     from ..io.case import load_case
-    from .metrics import evaluate, reference_metrics, target_tre
+    from .metrics import at_true_pose, evaluate, reference_metrics, target_tre
     from .. import modes
     from ..pipeline import check_init, register
     from ..rigid import rigid_seed
@@ -224,7 +224,10 @@ def _bench_case(job: BenchJob) -> list[dict]:
             from ..nonrigid.deformation import VolumeDeformation
 
             vd = VolumeDeformation.build(case.preop.vertices, case.preop.faces, reg.transform, reg.displacement_at)
-            m |= target_tre(vd.apply(case.gt.targets), case.gt.targets_deformed)
+            warped_targets = vd.warp(case.gt.targets)
+            m |= target_tre(warped_targets.points, case.gt.targets_deformed)
+        if case.gt is not None:
+            m |= at_true_pose(case, reg.transform, reg.warped_vertices, None if vd is None else warped_targets.displacement)
         row = dict(base, pipeline=settings.name, status="ok", seconds=seconds, peak_mem_mb=mem.peak,
                    low_confidence=reg.low_confidence, diverged=bool(modes.fit_summary(reg.mode, reg.extra).get("diverged", False)))
         row |= {k: v for k, v in m.items() if not isinstance(v, list)}

@@ -18,6 +18,9 @@ Every figure carries its exact definition in its name (``result.json`` keys):
 - ``tre_*``: per-vertex distance between the registered and the true deformed liver.
 - ``target_tre_*``: distance between predicted and true positions of subsurface targets
   (:func:`target_tre`).
+- ``tre_at_true_pose_mean_mm``, ``target_tre_at_true_pose_mean_mm``: the same means with the
+  result's deformation carried by the true pose instead of its own (:func:`at_true_pose`): the
+  error of the deformation alone.
 """
 
 from __future__ import annotations
@@ -199,6 +202,26 @@ def target_tre(predicted: np.ndarray, true: np.ndarray) -> dict[str, float]:
     out = _summary(d, "target_tre")
     out["target_tre_max_mm"] = float(d.max()) if len(d) else float("nan")
     out["targets"] = int(len(d))
+    return out
+
+
+def at_true_pose(case, transform: Similarity, warped: np.ndarray,
+                 target_displacement: np.ndarray | None = None) -> dict[str, float]:
+    """The result's deformation alone, carried by the true pose instead of its own: the error it
+    would have with its pose exact. Beside ``tre_mean_mm`` it splits a result's error into its
+    pose's part and its deformation's part (of a rigid result it is the true pose's own error).
+
+    transform, warped: the result's pose (preop -> world similarity) and its warped preop
+    vertices (V, 3), world frame, mm, ``transform(x + Δ(x))``; target_displacement: (T, 3) Δ at
+    ``case.gt.targets``, preop frame, mm (from the volume deformation ``v2r warp`` maps them
+    with), or None. Returns ``tre_at_true_pose_mean_mm`` and, with targets,
+    ``target_tre_at_true_pose_mean_mm``: means of ‖T_gt(x + Δ) − true‖, mm."""
+    gt = case.gt
+    own = transform.inverse().apply(np.asarray(warped, dtype=np.float64))  # x + Δ, preop frame
+    out = {"tre_at_true_pose_mean_mm": float(np.linalg.norm(gt.transform.apply(own) - gt.deformed, axis=1).mean())}
+    if target_displacement is not None and gt.targets is not None:
+        p = gt.transform.apply(np.asarray(gt.targets, dtype=np.float64) + target_displacement)
+        out["target_tre_at_true_pose_mean_mm"] = float(np.linalg.norm(p - gt.targets_deformed, axis=1).mean())
     return out
 
 

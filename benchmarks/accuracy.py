@@ -13,7 +13,8 @@ RRE < 10°) and, of those not repaired, how many are flagged low-confidence; the
 the results (those ending ≥ 10° off that it misses, those under 10° that it doubts); the cases whose
 seen surface ends worse than the true pose fits it by more than 0.5 mm (``tre_seen_mean_mm``
 against the ``--init truth`` run's rigid row; from the seed on its sound cases), issue 34's
-"do no harm" check; and the mean TRE
+"do no harm" check; the whole error beside the fit's deformation's alone, carried by the true
+pose (the rest is the pose's); and the mean TRE
 over all cases against the aim (halfway from the true pose's TRE to the normal-only
 information bound), and both from-seed means against the same bound with the pose fitted too
 (``bound_posefree_normal``, the floor for a fit that starts from no pose). Lengths in mm.
@@ -110,8 +111,32 @@ def report(truth_dir: Path, seed_dir: Path) -> str:
                    f"{tgt_s:.3f} | {worse_s}/{len(cs)} | {len(repaired)}/{len(gross)} | {flagged}/{len(unrepaired)} | "
                    f"{missed}/{len(wrong)} | {doubted}/{len(right)} | "
                    f"{ta:.2f} | {tga:.2f} | {ta - aim:+.2f} | {ts - b_free_sound:+.2f} | {ta - b_free:+.2f} | {seen_t}/{len(ct)} | {seen_s}/{len(cs)} |")
-    out += ["", *by_class(tr, truth_pose, pipelines)]
+    out += ["", *pose_and_deformation(tr, sd, truth_pose, pipelines, sound), "", *by_class(tr, truth_pose, pipelines)]
     return "\n".join(out) + "\n"
+
+
+def pose_and_deformation(tr: list[dict], sd: list[dict], truth_pose: dict, pipelines: list[str],
+                         sound: list[str]) -> list[str]:
+    """Per pipeline and start, the whole error against the true pose's, and the error of the
+    fit's deformation alone carried by the true pose (``tre_at_true_pose_mean_mm``,
+    ``target_tre_at_true_pose_mean_mm``): what is left between the two is the pose's. Empty
+    for bench runs written before those columns."""
+    if not any("tre_at_true_pose_mean_mm" in r for r in tr + sd):
+        return []
+    out = ["The pose's part and the deformation's (mean over the cases, / the true pose's; from the seed, "
+           "sound cases):", "",
+           "| pipeline | start | TRE | its deformation at the true pose | targets | its deformation's, at the true pose |",
+           "|---|---|---|---|---|---|"]
+    for p in pipelines:
+        for start, fits, cases in (("truth", by(tr, p), truth_pose), ("seed", by(sd, p), sound)):
+            cs = [c for c in cases if c in fits and c in truth_pose]
+            ref = mean(truth_pose[c]["tre_mean_mm"] for c in cs)
+            ref_t = mean(target(truth_pose[c]) for c in cs)
+            cells = [mean(fits[c].get(k) for c in cs) / r for k, r in
+                     (("tre_mean_mm", ref), ("tre_at_true_pose_mean_mm", ref),
+                      ("target_tre_mean_mm", ref_t), ("target_tre_at_true_pose_mean_mm", ref_t))]
+            out.append(f"| {p} | {start} | " + " | ".join(f"{x:.3f}" for x in cells) + " |")
+    return out
 
 
 def by_class(tr: list[dict], truth_pose: dict, pipelines: list[str]) -> list[str]:

@@ -331,3 +331,37 @@ def test_a_given_starts_rotation_is_held_by_the_warm_up_and_a_searched_seeds_is_
     assert TTOSettings().for_start(True) == TTOSettings()
     with pytest.raises(ValueError, match="given_rotation"):
         TTOSettings(given_rotation="fixed")
+
+
+@pytest.mark.slow
+def test_a_given_start_the_clouds_agree_with_is_held_firmly_and_one_they_turn_is_not(small_case):
+    """From a given start, elastic ICP runs under the start's prior; when it turned the pose by
+    no more than ``[elastic_icp] given_hold_deg``, the stage runs again from the same warm-up
+    with the prior's λ at ``given_hold_weight``: the result is then the firm prior's, bit for
+    bit, and otherwise the loose one's. A searched seed is never looked at twice."""
+    from v2r.runtime.threads import torch_threads
+
+    s = load_pipeline("tto")
+    assert s.elastic_icp.given_hold_deg == 1.0 and s.elastic_icp.given_hold_weight == 1e-2
+    s = replace(s, tto=small_tto(s.tto))
+    e = s.elastic_icp
+    start = perturbed(small_case.gt.transform, 0.5, 0.5)
+
+    def run(elastic, init=start):
+        with torch_threads(1):
+            return register(small_case, replace(s, elastic_icp=elastic), 0, init=init)
+
+    loose = run(replace(e, given_hold_deg=0.0))
+    firm = run(replace(e, given_hold_deg=0.0, given_prior_weight=e.given_hold_weight))
+    assert "given_hold" not in loose.extra["elastic_icp"]
+    turned = loose.extra["elastic_icp"]["pose_moved_deg"]
+    assert firm.extra["elastic_icp"]["pose_moved_deg"] < turned  # the firm prior does hold the pose
+    always = run(replace(e, given_hold_deg=180.0))
+    assert always.extra["elastic_icp"]["given_hold"] == {"turned_deg": turned, "at_most_deg": 180.0, "held": True}
+    assert np.array_equal(always.warped_vertices, firm.warped_vertices)
+    never = run(replace(e, given_hold_deg=0.5 * turned))
+    assert never.extra["elastic_icp"]["given_hold"]["held"] is False
+    assert np.array_equal(never.warped_vertices, loose.warped_vertices)
+    searched = run(replace(e, given_hold_deg=180.0), init=None)
+    assert "given_hold" not in searched.extra["elastic_icp"]
+    assert e.held().pose_prior_weight == e.given_hold_weight and e.held().given_hold_deg == 0.0

@@ -186,13 +186,32 @@ def _tto_from_start(case, settings: PipelineSettings, seed: int, start, r, extra
     fit.extra["tto"].update(pose_moved_deg=turned, pose_moved_mm=shifted)
     t = time.perf_counter()
     s = settings.elastic_icp.for_start(start.given)
-    fit = _refine_elastic(case, s, fit, r.depth_corrections, s.prior_centre(start.given, r.start, fit.transform),
-                          seed)
+    centre = s.prior_centre(start.given, r.start, fit.transform)
+    loose = _refine_elastic(case, s, fit, r.depth_corrections, centre, seed)
+    fit = _given_held(case, s, fit, loose, r.depth_corrections, centre, seed) if start.given else loose
     stages = {} if started is None else {_tto_stage(settings.tto): t - started}
     if "elastic_icp" in fit.extra:
         stages["elastic_icp"] = time.perf_counter() - t
     return dataclasses.replace(fit, doubts=fit.doubts + start.doubts, warnings=fit.warnings + start.doubts,
                                settled=start.settled, stages=stages)
+
+
+def _given_held(case, s: ElasticICPSettings, before: Fit, loose: Fit, depth_corrections, centre: Similarity,
+                seed: int) -> Fit:
+    """From a given start: elastic ICP's fit ``loose`` under the start's prior, or, when that
+    turned the pose by no more than ``s.given_hold_deg`` (the clouds agree with the start's
+    rotation), the stage again from the same warm-up (``before``) with the start held firmly
+    (:meth:`ElasticICPSettings.held`). From the true pose the looser prior lets the pose slide
+    with the seen patch's own motion; from a start 5° off it must let the data turn it
+    (benchmarks/results/accuracy-issue34.md, session 21). Recorded under
+    ``extra["elastic_icp"]["given_hold"]``."""
+    turned = loose.extra.get("elastic_icp", {}).get("pose_moved_deg")
+    if s.given_hold_deg <= 0 or turned is None:  # off, or no elastic ICP ran
+        return loose
+    record = {"turned_deg": turned, "at_most_deg": s.given_hold_deg, "held": turned <= s.given_hold_deg}
+    fit = _refine_elastic(case, s.held(), before, depth_corrections, centre, seed) if record["held"] else loose
+    fit.extra["elastic_icp"]["given_hold"] = record
+    return fit
 
 
 def _refine_elastic(case, s: ElasticICPSettings, fit: Fit, depth_corrections, centre: Similarity, seed: int) -> Fit:

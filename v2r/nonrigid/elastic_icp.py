@@ -95,6 +95,11 @@ class ElasticICPSettings:
     ``pose_prior_axial_mm``. given_prior_weight: λ instead for a given start (0: as
     ``pose_prior_weight``): a start known to be good (a tracker's) can be held more firmly, at
     the cost of keeping a rough one where it is (``benchmarks/results/accuracy-issue34.md``).
+    given_hold_deg: from a given start, when the stage turned the pose by no more than this
+    (degrees; 0 = off), the clouds agree with the start's rotation, and the stage is run again
+    from the same pose and depth with the prior's λ at ``given_hold_weight`` (:meth:`held`):
+    a start the data confirm is kept, a start they turn away from is left to them (the pipeline
+    decides, ``v2r.pipeline``).
     searched_prior_deg, searched_prior_roll_deg: σ of the rotation
     (across and about the line of sight) instead when the start was searched (FPFH's seed, a
     network's): its rotation error of a few degrees is the seed's to lose, not a drift the
@@ -176,6 +181,8 @@ class ElasticICPSettings:
     pose_prior_axial_mm: float = 0.0
     given_axial_mm: float = 0.0
     given_prior_weight: float = 0.0
+    given_hold_deg: float = 0.0
+    given_hold_weight: float = 1e-2
     searched_prior_deg: float = 0.0
     searched_prior_roll_deg: float = 0.0
     searched_prior_mm: float = 0.0
@@ -207,7 +214,7 @@ class ElasticICPSettings:
         "obs_points": "[1, inf)", "data_points": "[1, inf)", "pose_prior_weight": "(0, inf)", "pose_prior_deg": "[0, 180]",
         "pose_prior_roll_deg": "[0, 180]",
         "pose_prior_mm": "[0, inf)", "pose_prior_axial_mm": "[0, inf)", "given_axial_mm": "[0, inf)",
-        "given_prior_weight": "[0, inf)",
+        "given_prior_weight": "[0, inf)", "given_hold_deg": "[0, 180]", "given_hold_weight": "(0, inf)",
         "searched_prior_deg": "[0, 180]", "searched_prior_roll_deg": "[0, 180]", "searched_prior_mm": "[0, inf)",
         "depth_prior_weight": "(0, inf)", "depth_scale_sigma": "[0, 1)", "depth_tilt_sigma": "[0, 1)",
         "depth_shift_mm": "[0, inf)", "robust_view_factor": "(0, inf)", "robust_floor_mm": "(0, inf)",
@@ -243,6 +250,11 @@ class ElasticICPSettings:
                        ("pose_prior_mm", self.searched_prior_mm), ("coarse_steps", self.searched_coarse_steps))
         chosen = {k: v for k, v in instead if v > 0}  # 0: the base key's value stays
         return dataclasses.replace(self, **chosen) if chosen else self
+
+    def held(self) -> "ElasticICPSettings":
+        """These settings with a given start held firmly: the pose prior's λ at
+        ``given_hold_weight``, and no second look (``given_hold_deg`` 0)."""
+        return dataclasses.replace(self, pose_prior_weight=self.given_hold_weight, given_hold_deg=0.0)
 
     def prior_centre(self, given: bool, start: Similarity, warmed: Similarity) -> Similarity:
         """The pose prior's centre for a fit from ``start`` (given or searched) that the

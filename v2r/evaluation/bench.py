@@ -217,7 +217,7 @@ def _bench_case(job: BenchJob) -> list[dict]:
                 continue
             seconds = time.perf_counter() - t + (shared[1] if shared else 0.0)
         m = evaluate(case, reg.warped_vertices, reg.transform, reference)
-        vd = None
+        vd = target_delta = None
         if case.gt is not None and case.gt.targets is not None:
             # the targets go through the volume deformation that ``v2r warp`` uses (built once:
             # the run's outputs below are written from it too)
@@ -225,9 +225,10 @@ def _bench_case(job: BenchJob) -> list[dict]:
 
             vd = VolumeDeformation.build(case.preop.vertices, case.preop.faces, reg.transform, reg.displacement_at)
             warped_targets = vd.warp(case.gt.targets)
+            target_delta = warped_targets.displacement
             m |= target_tre(warped_targets.points, case.gt.targets_deformed)
         if case.gt is not None:
-            m |= at_true_pose(case, reg.transform, reg.warped_vertices, None if vd is None else warped_targets.displacement)
+            m |= at_true_pose(case, reg.transform, reg.warped_vertices, target_delta)
         row = dict(base, pipeline=settings.name, status="ok", seconds=seconds, peak_mem_mb=mem.peak,
                    low_confidence=reg.low_confidence, diverged=bool(modes.fit_summary(reg.mode, reg.extra).get("diverged", False)))
         row |= {k: v for k, v in m.items() if not isinstance(v, list)}
